@@ -1,0 +1,239 @@
+//! Command-line interface: clap definitions, validation into library types before any I/O,
+//! and the progress bar (the only place that draws anything).
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use terrain_ao::io::sink::{Compression, OutputType};
+use terrain_ao::kernel::{AoParams, Falloff};
+use terrain_ao::render::{render_ao, AoJob, NoProgress, Progress};
+
+/// Cartographic ambient occlusion for digital elevation models.
+#[derive(Debug, Parser)]
+#[command(name = "terrain-ao", version, about, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Render horizon-based ambient occlusion of a DEM into a Cloud-Optimized GeoTIFF.
+    Ao(AoArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct AoArgs {
+    /// Input DEM (any GDAL-readable raster).
+    dem: PathBuf,
+    /// Output GeoTIFF (COG layout).
+    out: PathBuf,
+    /// Scan radius in cells (of the cell height at the raster's middle row).
+    #[arg(long, default_value_t = 30.0, value_name = "CELLS")]
+    radius: f64,
+    /// Number of rays.
+    #[arg(long, default_value_t = 20, value_name = "N")]
+    rays: usize,
+    /// Aperture of the fan of rays in degrees; 360 = all around.
+    #[arg(long, default_value_t = 360.0, value_name = "DEG")]
+    aperture: f64,
+    /// Direction the light comes from (0 = north, clockwise); oriented rays point away from it.
+    #[arg(
+        long,
+        default_value_t = 315.0,
+        value_name = "DEG",
+        allow_negative_numbers = true
+    )]
+    azimuth: f64,
+    /// Distance between samples along a ray, in cells.
+    #[arg(long, default_value_t = 1.0, value_name = "CELLS")]
+    step: f64,
+    /// Flat-area reduction strength a (1 = off; 2-5 brighten valley floors).
+    #[arg(long, default_value_t = 1.0, value_name = "A")]
+    flat: f64,
+    /// Gradient threshold Gmax (rise/run) of the flat-area reduction [default: arctan(2a)].
+    #[arg(long, value_name = "G")]
+    flat_gradient: Option<f64>,
+    /// Distance threshold Dmax of the flat-area reduction, in cells [default: radius/2].
+    #[arg(long, value_name = "CELLS")]
+    flat_distance: Option<f64>,
+    /// Vertical exaggeration applied to elevations (after conversion to metres).
+    #[arg(long, default_value_t = 1.0, value_name = "Z")]
+    zfactor: f64,
+    /// Band of the input to use (1-based).
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    band: usize,
+    /// Output sample type.
+    #[arg(long, value_enum, default_value_t = OutputTypeArg::U8)]
+    output_type: OutputTypeArg,
+    /// Distance falloff of the occlusion.
+    #[arg(long, value_enum, default_value_t = FalloffArg::Quadratic)]
+    falloff: FalloffArg,
+    /// Compression of the output tiles.
+    #[arg(long, value_enum, default_value_t = CompressArg::Deflate)]
+    compress: CompressArg,
+    /// Worker threads [default: all cores].
+    #[arg(long, value_name = "N")]
+    threads: Option<usize>,
+    /// No progress bar or summary.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum OutputTypeArg {
+    U8,
+    U16,
+    F32,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum FalloffArg {
+    Quadratic,
+    None,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum CompressArg {
+    Deflate,
+    Zstd,
+    None,
+}
+
+/// The validated configuration of one `ao` run.
+struct AoConfig {
+    job: AoJob,
+    quiet: bool,
+}
+
+impl AoArgs {
+    /// Second stage: clap's values become library types, checked before any I/O.
+    fn into_config(self) -> Result<AoConfig> {
+        let params = AoParams {
+            radius_cells: self.radius,
+            rays: self.rays,
+            aperture_deg: self.aperture,
+            azimuth_deg: self.azimuth,
+            step_cells: self.step,
+            flat: self.flat,
+            flat_gradient: self.flat_gradient,
+            flat_distance_cells: self.flat_distance,
+            falloff: match self.falloff {
+                FalloffArg::Quadratic => Falloff::Quadratic,
+                FalloffArg::None => Falloff::None,
+            },
+        };
+        params.validate()?;
+        if !self.zfactor.is_finite() || self.zfactor < 0.0 {
+            anyhow::bail!(
+                "invalid parameter --zfactor: {}; it must be finite and >= 0",
+                self.zfactor
+            );
+        }
+        if self.band < 1 {
+            anyhow::bail!("invalid parameter --band: bands are numbered from 1");
+        }
+        if self.threads == Some(0) {
+            anyhow::bail!("invalid parameter --threads: 0; it must be at least 1");
+        }
+        Ok(AoConfig {
+            job: AoJob {
+                input: self.dem,
+                output: self.out,
+                band: self.band,
+                zfactor: self.zfactor,
+                params,
+                output_type: match self.output_type {
+                    OutputTypeArg::U8 => OutputType::U8,
+                    OutputTypeArg::U16 => OutputType::U16,
+                    OutputTypeArg::F32 => OutputType::F32,
+                },
+                compression: match self.compress {
+                    CompressArg::Deflate => Compression::Deflate,
+                    CompressArg::Zstd => Compression::Zstd,
+                    CompressArg::None => Compression::None,
+                },
+                threads: self.threads,
+            },
+            quiet: self.quiet,
+        })
+    }
+}
+
+/// Parses the command line and runs it.
+pub fn run() -> Result<()> {
+    let cli = Cli::parse();
+    // GDAL prints its own errors to stderr; ours carry its message, so keep it quiet.
+    gdal::config::set_error_handler(|_, _, _| {});
+    match cli.command {
+        Command::Ao(args) => run_ao(args.into_config()?),
+    }
+}
+
+fn run_ao(cfg: AoConfig) -> Result<()> {
+    let job = &cfg.job;
+    let bar = (!cfg.quiet && std::io::stderr().is_terminal()).then(BarProgress::new);
+    let progress: &dyn Progress = match &bar {
+        Some(b) => b,
+        None => &NoProgress,
+    };
+    let report = render_ao(job, progress).with_context(|| {
+        format!(
+            "rendering {} -> {}",
+            job.input.display(),
+            job.output.display()
+        )
+    })?;
+    if !cfg.quiet {
+        let secs = report.kernel_time.as_secs_f64().max(1e-9);
+        eprintln!(
+            "wrote {} ({} x {} cells) in {:.2} s; kernel {:.2} s, {:.2} G samples/s",
+            job.output.display(),
+            report.width,
+            report.height,
+            report.total_time.as_secs_f64(),
+            secs,
+            report.samples as f64 / secs / 1e9
+        );
+    }
+    Ok(())
+}
+
+/// An indicatif bar on stderr, one phase at a time.
+struct BarProgress {
+    bar: ProgressBar,
+}
+
+impl BarProgress {
+    fn new() -> Self {
+        let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
+        bar.enable_steady_tick(Duration::from_millis(200));
+        Self { bar }
+    }
+}
+
+impl Progress for BarProgress {
+    fn start(&self, phase: &'static str, total: u64) {
+        self.bar.reset();
+        self.bar.set_length(total);
+        self.bar.set_position(0);
+        let style = ProgressStyle::with_template(
+            "{msg:>18} [{bar:40}] {pos}/{len} rows ({per_sec}, eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+        self.bar.set_style(style);
+        self.bar.set_message(phase);
+    }
+    fn advance(&self, n: u64) {
+        self.bar.inc(n);
+    }
+    fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}

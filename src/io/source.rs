@@ -1,0 +1,312 @@
+//! The DEM source: opens any GDAL-readable raster, checks it, works out its units and reads
+//! windows of elevations in metres as `f32`, with every kind of nodata mapped to NaN.
+//!
+//! Nodata comes from the band's nodata value, from NaN cells, and from a GDAL mask band or
+//! alpha band when the file has one (a mask value of 0 is nodata). Elevations are scaled to
+//! metres (band scale/offset, then the unit rule of [`crate::units`], then the z-factor).
+//! A `Dataset` is not `Sync`: open one `DemSource` per reader thread.
+
+use std::path::{Path, PathBuf};
+
+use gdal::raster::GdalDataType;
+use gdal::Dataset;
+
+use super::gdal_message;
+use crate::error::{Error, Result};
+use crate::grid::{GeoTransform, Window};
+use crate::units::{elevation_unit_metres, Georef, HorizontalUnits};
+
+/// An opened DEM band with its georeferencing resolved.
+pub struct DemSource {
+    path: PathBuf,
+    dataset: Dataset,
+    band: usize,
+    width: usize,
+    height: usize,
+    georef: Georef,
+    projection_wkt: String,
+    nodata: Option<f64>,
+    use_mask: bool,
+    /// Raw value to metres: `z = (raw * scale + offset) * metres`.
+    raw_scale: f64,
+    raw_offset: f64,
+    data_type: GdalDataType,
+}
+
+impl std::fmt::Debug for DemSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DemSource")
+            .field("path", &self.path)
+            .field("band", &self.band)
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("georef", &self.georef)
+            .finish()
+    }
+}
+
+impl DemSource {
+    /// Opens band `band` (1-based) of `path`; `zfactor` multiplies elevations after the unit
+    /// conversion to metres.
+    pub fn open(path: &Path, band: usize, zfactor: f64) -> Result<Self> {
+        let path_buf = path.to_path_buf();
+        // GDAL also opens things that are not files (/vsi paths, connection strings); only
+        // call a plain path "not found" when it looks like one.
+        let is_virtual =
+            path.to_string_lossy().starts_with("/vsi") || path.to_string_lossy().contains(':');
+        if !is_virtual && !path.exists() {
+            return Err(Error::InputNotFound { path: path_buf });
+        }
+        if path.is_dir() && !is_virtual {
+            return Err(Error::Open {
+                path: path_buf,
+                message: "is a directory, not a raster".into(),
+            });
+        }
+        let dataset = Dataset::open(path).map_err(|e| Error::Open {
+            path: path_buf.clone(),
+            message: gdal_message(e),
+        })?;
+        let count = dataset.raster_count();
+        if count == 0 {
+            return Err(Error::Open {
+                path: path_buf,
+                message: "the file has no raster bands".into(),
+            });
+        }
+        if band < 1 || band > count {
+            return Err(Error::BandOutOfRange {
+                path: path_buf,
+                band,
+                count,
+            });
+        }
+        let (width, height) = dataset.raster_size();
+        let gt = match dataset.geo_transform() {
+            Ok(g) => GeoTransform(g),
+            // No geotransform: pixel coordinates, 1 x 1 "metre" cells, north-up.
+            Err(_) => GeoTransform([0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
+        };
+        if !gt.is_north_up() {
+            return Err(Error::RotatedGeoTransform {
+                path: path_buf,
+                row_rotation: gt.0[2],
+                col_rotation: gt.0[4],
+            });
+        }
+        let (pw, ph) = (gt.0[1], gt.0[5]);
+        if !(pw.is_finite() && ph.is_finite() && pw != 0.0 && ph != 0.0) {
+            return Err(Error::BadPixelSize {
+                path: path_buf,
+                dx: pw,
+                dy: ph,
+            });
+        }
+        let projection_wkt = dataset.projection();
+        let units = horizontal_units(&dataset, &path_buf)?;
+        let rb = dataset.rasterband(band).map_err(|e| Error::Open {
+            path: path_buf.clone(),
+            message: gdal_message(e),
+        })?;
+        let unit = rb.unit();
+        let metres = if unit.trim().is_empty() {
+            match units {
+                HorizontalUnits::Projected { metres_per_unit } => metres_per_unit,
+                _ => 1.0,
+            }
+        } else {
+            elevation_unit_metres(&unit).ok_or_else(|| Error::UnknownElevationUnit {
+                path: path_buf.clone(),
+                unit: unit.clone(),
+            })?
+        };
+        if !zfactor.is_finite() || zfactor < 0.0 {
+            return Err(Error::InvalidParameter {
+                name: "zfactor",
+                message: format!("{zfactor}; it must be finite and >= 0"),
+            });
+        }
+        let scale = rb.scale().unwrap_or(1.0);
+        let offset = rb.offset().unwrap_or(0.0);
+        let nodata = rb.no_data_value();
+        let flags = rb.mask_flags().map_err(|e| Error::Open {
+            path: path_buf.clone(),
+            message: gdal_message(e),
+        })?;
+        let use_mask = !flags.is_all_valid() && !flags.is_nodata();
+        let data_type = rb.band_type();
+        Ok(Self {
+            path: path_buf,
+            dataset,
+            band,
+            width,
+            height,
+            georef: Georef {
+                geotransform: gt,
+                units,
+                height,
+            },
+            projection_wkt,
+            nodata,
+            use_mask,
+            raw_scale: scale * metres * zfactor,
+            raw_offset: offset * metres * zfactor,
+            data_type,
+        })
+    }
+
+    /// The input path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+    /// Width in cells.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    /// Height in cells.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    /// Georeferencing (cell sizes in metres per row, orientation).
+    pub fn georef(&self) -> &Georef {
+        &self.georef
+    }
+    /// The CRS as WKT (empty when the file has none).
+    pub fn projection_wkt(&self) -> &str {
+        &self.projection_wkt
+    }
+    /// The band's declared nodata value, if any.
+    pub fn nodata(&self) -> Option<f64> {
+        self.nodata
+    }
+    /// The band's storage type.
+    pub fn data_type(&self) -> GdalDataType {
+        self.data_type
+    }
+
+    /// Reads `window` (must lie inside the raster) as elevations in metres, row-major,
+    /// NaN for nodata.
+    pub fn read_window(&self, window: Window) -> Result<Vec<f32>> {
+        let mut buf = vec![0.0f32; window.cells()];
+        self.read_window_into(window, &mut buf)?;
+        Ok(buf)
+    }
+
+    /// Like [`DemSource::read_window`], into a caller's buffer of `window.cells()` values.
+    pub fn read_window_into(&self, window: Window, buf: &mut [f32]) -> Result<()> {
+        let err = |message: String| Error::Read {
+            path: self.path.clone(),
+            window,
+            message,
+        };
+        let rb = self
+            .dataset
+            .rasterband(self.band)
+            .map_err(|e| err(gdal_message(e)))?;
+        let pos = (window.col as isize, window.row as isize);
+        let size = (window.width, window.height);
+        // Read as f64 when f32 cannot hold the raw values exactly (Int32/UInt32/Float64), so a
+        // nodata sentinel is compared before it is rounded.
+        let wide = matches!(
+            self.data_type,
+            GdalDataType::Int32
+                | GdalDataType::UInt32
+                | GdalDataType::Float64
+                | GdalDataType::Int64
+                | GdalDataType::UInt64
+        );
+        let nodata = self.nodata;
+        let (scale, offset) = (self.raw_scale, self.raw_offset);
+        let convert = |raw: f64| -> f32 {
+            let is_nodata = raw.is_nan() || nodata.is_some_and(|nd| raw == nd);
+            if is_nodata {
+                f32::NAN
+            } else {
+                let v = raw * scale + offset;
+                if v.is_finite() {
+                    v as f32
+                } else {
+                    f32::NAN
+                }
+            }
+        };
+        if wide {
+            let mut raw = vec![0.0f64; window.cells()];
+            rb.read_into_slice::<f64>(pos, size, size, &mut raw, None)
+                .map_err(|e| err(gdal_message(e)))?;
+            for (o, r) in buf.iter_mut().zip(&raw) {
+                *o = convert(*r);
+            }
+        } else {
+            rb.read_into_slice::<f32>(pos, size, size, buf, None)
+                .map_err(|e| err(gdal_message(e)))?;
+            // Compare the nodata value as the f32 the raw value was converted to.
+            let nd32 = nodata.map(|v| v as f32);
+            for v in buf.iter_mut() {
+                let raw = *v;
+                let is_nodata = raw.is_nan() || nd32.is_some_and(|nd| raw == nd);
+                *v = if is_nodata {
+                    f32::NAN
+                } else {
+                    let z = raw as f64 * scale + offset;
+                    if z.is_finite() {
+                        z as f32
+                    } else {
+                        f32::NAN
+                    }
+                };
+            }
+        }
+        if self.use_mask {
+            let mask = rb.open_mask_band().map_err(|e| err(gdal_message(e)))?;
+            let mut m = vec![0u8; window.cells()];
+            mask.read_into_slice::<u8>(pos, size, size, &mut m, None)
+                .map_err(|e| err(gdal_message(e)))?;
+            for (v, m) in buf.iter_mut().zip(&m) {
+                if *m == 0 {
+                    *v = f32::NAN;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn horizontal_units(dataset: &Dataset, path: &Path) -> Result<HorizontalUnits> {
+    if dataset.projection().trim().is_empty() {
+        return Ok(HorizontalUnits::Unknown);
+    }
+    let srs = dataset.spatial_ref().map_err(|e| Error::UnsupportedCrs {
+        path: path.to_path_buf(),
+        what: gdal_message(e),
+    })?;
+    if srs.is_projected() || srs.is_local() {
+        let m = srs.linear_units();
+        if !(m.is_finite() && m > 0.0) {
+            return Err(Error::UnsupportedCrs {
+                path: path.to_path_buf(),
+                what: format!("linear unit of {m} metres"),
+            });
+        }
+        Ok(HorizontalUnits::Projected { metres_per_unit: m })
+    } else if srs.is_geographic() {
+        let r = srs.angular_units();
+        if !(r.is_finite() && r > 0.0) {
+            return Err(Error::UnsupportedCrs {
+                path: path.to_path_buf(),
+                what: format!("angular unit of {r} radians"),
+            });
+        }
+        Ok(HorizontalUnits::Geographic {
+            radians_per_unit: r,
+        })
+    } else {
+        Err(Error::UnsupportedCrs {
+            path: path.to_path_buf(),
+            what: format!(
+                "{} is neither projected nor geographic",
+                srs.name().unwrap_or_else(|| "the CRS".into())
+            ),
+        })
+    }
+}

@@ -1,0 +1,652 @@
+//! The fast AO path: `f32`, data-parallel over the cells of a row.
+//!
+//! For a fixed ray direction and distance, the sample offset in cells is the same for every
+//! cell of a row (for every cell of the raster on a projected CRS), so the bilinear weights are
+//! shared and a row of samples is four shifted contiguous loads and three FMAs. The kernel
+//! walks a row in strips of `LANES` cells; for each strip it keeps the horizon sine `S` and the
+//! occlusion sum in registers across all steps of a ray and all rays, and writes the strip once.
+//!
+//! Strips whose samples all fall inside the buffer (the usual case: the halo covers the ray
+//! reach) load directly. Other strips (a core narrower than a vector, a halo clipped at extreme
+//! latitudes) gather their corner values with positions clamped to the raster, then run the
+//! same arithmetic, so both ways give bit-identical results for a cell.
+//!
+//! Per-sample arithmetic, in this order (the contract's rules 4 to 7):
+//! `z = bilinear`, `dz = z - z0`, `sin = dz / sqrt(dz^2 + d^2)`, and where `sin > S`:
+//! `WAO += W(d) (sin - S) / f`, `S = sin`; finally `A = clamp(1 - WAO / N, 0, 1)`.
+
+use std::ops::Range;
+
+use super::simd::{Backend, Lanes, Scalar};
+use super::{flat, split_offset, AoParams, DemBlock, FlatPlan, RayPlan, FLAT_HALO};
+use crate::error::{Error, Result};
+use crate::grid::{CellSize, Orientation};
+
+/// One (ray, step) sample of a row, packed for the interior loop.
+#[derive(Debug, Clone, Copy, Default)]
+struct Tap {
+    /// Offset of the top-left corner from the centre cell in the buffer (iy * width + ix).
+    off: isize,
+    /// Column and row fractions.
+    fx: f32,
+    fy: f32,
+    /// Falloff weight W(d_k).
+    weight: f32,
+    /// d_k^2 (square metres).
+    d2: f32,
+    /// (d_k / Dmax)^2, >= 1 where the flat reduction no longer applies.
+    dn2: f32,
+    /// Bit 0: fx > 0 (right column takes part); bit 1: fy > 0 (lower row takes part).
+    kind: u8,
+}
+
+/// Per-row sample table: one entry ("tap") per (ray, step), ray-major.
+#[derive(Debug, Clone, Default)]
+struct RowTaps {
+    /// Packed taps for the interior loop (offsets valid for `packed_width`).
+    packed: Vec<Tap>,
+    packed_width: usize,
+    /// Column offset, integer part (cells).
+    ix: Vec<isize>,
+    /// Row offset, integer part (cells).
+    iy: Vec<isize>,
+    /// Column fraction in [0, 1).
+    fx: Vec<f32>,
+    /// Row fraction in [0, 1).
+    fy: Vec<f32>,
+    /// Falloff weight W(d_k).
+    weight: Vec<f32>,
+    /// d_k^2 (square metres).
+    d2: Vec<f32>,
+    /// (d_k / Dmax)^2 for the flat reduction, or a value >= 1 where it no longer applies.
+    dn2: Vec<f32>,
+    /// Smallest ix, largest ix + (fx > 0), smallest iy, largest iy + (fy > 0).
+    min_ix: isize,
+    max_ix1: isize,
+    min_iy: isize,
+    max_iy1: isize,
+    /// The cell size the table was built for.
+    cell: Option<CellSize>,
+}
+
+impl RowTaps {
+    fn build(&mut self, plan: &RayPlan, cell: CellSize, buffer_width: usize) {
+        if self.cell == Some(cell) && self.packed_width == buffer_width {
+            return;
+        }
+        let n = plan.rays.len() * plan.steps.len();
+        self.ix.clear();
+        self.iy.clear();
+        self.fx.clear();
+        self.fy.clear();
+        self.weight.clear();
+        self.d2.clear();
+        self.dn2.clear();
+        self.ix.reserve(n);
+        let (mut min_ix, mut max_ix1, mut min_iy, mut max_iy1) = (0, 0, 0, 0);
+        for ray in &plan.rays {
+            for step in &plan.steps {
+                let (ox, oy) = plan.offset(ray, step.d_m, cell);
+                let (ix, fx) = split_offset(ox);
+                let (iy, fy) = split_offset(oy);
+                let (ix, iy) = (ix as isize, iy as isize);
+                min_ix = min_ix.min(ix);
+                max_ix1 = max_ix1.max(ix + (fx > 0.0) as isize);
+                min_iy = min_iy.min(iy);
+                max_iy1 = max_iy1.max(iy + (fy > 0.0) as isize);
+                self.ix.push(ix);
+                self.iy.push(iy);
+                self.fx.push(fx as f32);
+                self.fy.push(fy as f32);
+                self.weight.push(step.weight as f32);
+                self.d2.push((step.d_m * step.d_m) as f32);
+                let dn = plan.flat.map_or(1.0, |f| (step.d_m / f.dmax_m).min(1.0));
+                self.dn2.push((dn * dn) as f32);
+            }
+        }
+        let w = buffer_width as isize;
+        self.packed = (0..self.ix.len())
+            .map(|t| Tap {
+                off: self.iy[t] * w + self.ix[t],
+                fx: self.fx[t],
+                fy: self.fy[t],
+                weight: self.weight[t],
+                d2: self.d2[t],
+                dn2: self.dn2[t],
+                kind: (self.fx[t] > 0.0) as u8 | (((self.fy[t] > 0.0) as u8) << 1),
+            })
+            .collect();
+        self.packed_width = buffer_width;
+        self.min_ix = min_ix;
+        self.max_ix1 = max_ix1;
+        self.min_iy = min_iy;
+        self.max_iy1 = max_iy1;
+        self.cell = Some(cell);
+    }
+}
+
+/// The AO kernel for one raster: the ray plan plus the chosen vector back-end.
+#[derive(Debug, Clone)]
+pub struct AoKernel {
+    plan: RayPlan,
+    backend: Backend,
+}
+
+impl AoKernel {
+    /// A kernel for `params` on a raster whose reference cell size (contract rule 2) is
+    /// `reference_cell_m` metres, using the best vector back-end of this CPU.
+    pub fn new(params: &AoParams, reference_cell_m: f64, orientation: Orientation) -> Result<Self> {
+        Ok(Self {
+            plan: RayPlan::new(params, reference_cell_m, orientation)?,
+            backend: Backend::detect(),
+        })
+    }
+
+    /// The same kernel on another back-end (falls back to scalar if the CPU lacks it).
+    pub fn with_backend(mut self, backend: Backend) -> Self {
+        self.backend = if backend.is_supported() {
+            backend
+        } else {
+            Backend::Scalar
+        };
+        self
+    }
+
+    /// The back-end in use.
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// The ray plan.
+    pub fn plan(&self) -> &RayPlan {
+        &self.plan
+    }
+
+    /// Halo (cells) a block needs so that no sample of its core cells leaves the buffer:
+    /// the ray reach over the given rows' cell sizes, plus one cell for bilinear interpolation
+    /// and one of margin, and at least what the flat-area gradient needs.
+    pub fn halo_for(&self, cells: impl IntoIterator<Item = CellSize>) -> usize {
+        let reach = cells
+            .into_iter()
+            .map(|c| self.plan.reach_cells(c))
+            .fold(0.0, f64::max);
+        (reach.ceil() as usize + 2).max(FLAT_HALO)
+    }
+
+    /// Computes A for the core rows `rows` of `dem` into `out` (row-major,
+    /// `rows.len() x core.width`). `cells[r]` is the cell size of core row `r`. NaN marks
+    /// nodata.
+    ///
+    /// The block must carry [`FLAT_HALO`] cells of halo (or reach the raster edge); a smaller
+    /// halo than [`AoKernel::halo_for`] is allowed and only costs speed, since samples are
+    /// clamped to the raster, never read beyond the buffer.
+    pub fn run_rows(
+        &self,
+        dem: &DemBlock,
+        cells: &[CellSize],
+        rows: Range<usize>,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let core = dem.core();
+        let ras = dem.raster();
+        assert_eq!(out.len(), rows.len() * core.width, "output slice size");
+        assert!(
+            rows.end <= core.height && cells.len() >= core.height,
+            "rows out of the core"
+        );
+        // The flat blur reads 4 cells around the core, or up to the raster edge.
+        let margin_ok = (core.col >= FLAT_HALO || core.col == ras.col)
+            && (core.row >= FLAT_HALO || core.row == ras.row)
+            && (dem.width() - core.col_end() >= FLAT_HALO || core.col_end() == ras.col_end())
+            && (dem.height() - core.row_end() >= FLAT_HALO || core.row_end() == ras.row_end());
+        if !margin_ok {
+            return Err(Error::HaloTooSmall {
+                core,
+                have: dem.halo(),
+                need: FLAT_HALO,
+            });
+        }
+        let slope = self
+            .plan
+            .flat
+            .map(|_| flat::gradient_rows(dem, cells, rows.clone()));
+        let job = Job {
+            dem,
+            plan: &self.plan,
+            cells,
+            rows,
+            slope: slope.as_deref(),
+        };
+        match self.backend {
+            Backend::Scalar => job.run::<Scalar>(out),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `self.backend` is Avx2 only if the CPU supports AVX2 and FMA
+            // (`with_backend` and `Backend::detect` check `is_supported`).
+            Backend::Avx2 => unsafe { run_avx2(&job, out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `self.backend` is Avx512 only if the CPU supports AVX-512F.
+            Backend::Avx512 => unsafe { run_avx512(&job, out) },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => job.run::<Scalar>(out),
+        }
+        Ok(())
+    }
+}
+
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_avx2(job: &Job<'_>, out: &mut [f32]) {
+    job.run::<super::simd::Avx2>(out)
+}
+
+/// # Safety
+/// The CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_avx512(job: &Job<'_>, out: &mut [f32]) {
+    job.run::<super::simd::Avx512>(out)
+}
+
+/// Everything one call of the kernel works on.
+struct Job<'a> {
+    dem: &'a DemBlock,
+    plan: &'a RayPlan,
+    cells: &'a [CellSize],
+    rows: Range<usize>,
+    /// Gradient G per cell of `rows`, when the flat reduction is on.
+    slope: Option<&'a [f32]>,
+}
+
+/// Flat-reduction constants as `f32` lanes inputs.
+#[derive(Clone, Copy)]
+struct FlatConsts {
+    a: f32,
+    a_minus_1: f32,
+    inv_gmax: f32,
+}
+
+const NO_FLAT: FlatConsts = FlatConsts {
+    a: 1.0,
+    a_minus_1: 0.0,
+    inv_gmax: 0.0,
+};
+
+impl From<FlatPlan> for FlatConsts {
+    fn from(f: FlatPlan) -> Self {
+        Self {
+            a: f.a as f32,
+            a_minus_1: (f.a - 1.0) as f32,
+            inv_gmax: (1.0 / f.gmax) as f32,
+        }
+    }
+}
+
+impl Job<'_> {
+    #[inline(always)]
+    fn run<L: Lanes>(&self, out: &mut [f32]) {
+        let core = self.dem.core();
+        let width = core.width;
+        let mut taps = RowTaps::default();
+        let flat = self.plan.flat.map(FlatConsts::from);
+        let mut g = vec![0.0f32; width];
+        for (ri, r) in self.rows.clone().enumerate() {
+            taps.build(self.plan, self.cells[r], self.dem.width());
+            let out_row = &mut out[ri * width..(ri + 1) * width];
+            // Normalised gradient g = min(G / Gmax, 1), squared.
+            if let (Some(slope), Some(f)) = (self.slope, flat) {
+                for (gi, s) in g.iter_mut().zip(&slope[ri * width..(ri + 1) * width]) {
+                    let v = (s * f.inv_gmax).min(1.0);
+                    *gi = v * v;
+                }
+            }
+            let mut c0 = 0;
+            // Pairs of vectors where every sample stays inside the buffer.
+            while c0 + 2 * L::LANES <= width && self.is_interior(&taps, r, c0, 2 * L::LANES) {
+                match flat {
+                    Some(f) => self.strip_pair::<L, true>(&taps, r, c0, &g, f, out_row),
+                    None => self.strip_pair::<L, false>(&taps, r, c0, &g, NO_FLAT, out_row),
+                }
+                c0 += 2 * L::LANES;
+            }
+            while c0 < width {
+                let (start, lanes) = if c0 + L::LANES <= width {
+                    (c0, L::LANES)
+                } else if width >= L::LANES {
+                    // Last strip overlaps the previous one; cells are recomputed identically.
+                    (width - L::LANES, L::LANES)
+                } else {
+                    (c0, width - c0)
+                };
+                match flat {
+                    Some(f) => self.strip::<L, true>(&taps, r, start, lanes, &g, f, out_row),
+                    None => self.strip::<L, false>(&taps, r, start, lanes, &g, NO_FLAT, out_row),
+                }
+                c0 = start + lanes;
+            }
+        }
+    }
+
+    /// Whether every sample of cells `start .. start + n` of core row `r` lies in the buffer.
+    #[inline(always)]
+    fn is_interior(&self, taps: &RowTaps, r: usize, start: usize, n: usize) -> bool {
+        let core = self.dem.core();
+        let (w, h) = (self.dem.width() as isize, self.dem.height() as isize);
+        let by = (core.row + r) as isize;
+        let bx = (core.col + start) as isize;
+        bx + taps.min_ix >= 0
+            && bx + n as isize - 1 + taps.max_ix1 < w
+            && by + taps.min_iy >= 0
+            && by + taps.max_iy1 < h
+    }
+
+    /// Computes cells `start .. start + 2 LANES` of core row `r`, all of whose samples lie
+    /// inside the buffer, with two vectors in flight. Same arithmetic as [`Job::strip`].
+    #[inline(always)]
+    fn strip_pair<L: Lanes, const FLAT: bool>(
+        &self,
+        taps: &RowTaps,
+        r: usize,
+        start: usize,
+        g2: &[f32],
+        flat: FlatConsts,
+        out_row: &mut [f32],
+    ) {
+        let dem = self.dem;
+        let core = dem.core();
+        let w = dem.width() as isize;
+        let n_steps = self.plan.steps.len();
+        let n = L::LANES;
+        let data = dem.data();
+        let base = (core.row + r) * dem.width() + core.col + start;
+        assert!(start + 2 * n <= g2.len() && base + 2 * n <= data.len());
+        let p = data.as_ptr();
+        // SAFETY: `base .. base + 2n` lies in core row r and `start .. start + 2n` in `g2`
+        // (asserted above).
+        let (z0a, z0b, g2a, g2b) = unsafe {
+            (
+                L::load(p.add(base)),
+                L::load(p.add(base + n)),
+                L::load(g2.as_ptr().add(start)),
+                L::load(g2.as_ptr().add(start + n)),
+            )
+        };
+        let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
+        let one = L::splat(1.0);
+        let av = L::splat(flat.a);
+        let am1 = L::splat(flat.a_minus_1);
+        for ray in taps.packed.chunks_exact(n_steps) {
+            let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
+            for tap in ray {
+                let off = base as isize + tap.off;
+                let fx = L::splat(tap.fx);
+                let fy = L::splat(tap.fy);
+                let (za, zb);
+                // SAFETY: the caller checked with `is_interior` that rows by+iy .. by+iy+1
+                // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap, so each
+                // load reads n floats within `data`.
+                // Degenerate corners skip the interpolation terms that would add exactly 0
+                // (`bilinear` with equal corners returns the corner bit for bit).
+                unsafe {
+                    let q = p.offset(off);
+                    let (a0, a1) = (L::load(q), L::load(q.add(n)));
+                    match tap.kind {
+                        0 => (za, zb) = (a0, a1),
+                        1 => {
+                            za = L::mul_add(fx, L::sub(L::load(q.add(1)), a0), a0);
+                            zb = L::mul_add(fx, L::sub(L::load(q.add(n + 1)), a1), a1);
+                        }
+                        2 => {
+                            za = L::mul_add(fy, L::sub(L::load(q.offset(w)), a0), a0);
+                            zb = L::mul_add(fy, L::sub(L::load(q.offset(w).add(n)), a1), a1);
+                        }
+                        _ => {
+                            let b0 = L::load(q.add(1));
+                            let b1 = L::load(q.add(n + 1));
+                            let c0 = L::load(q.offset(w));
+                            let c1 = L::load(q.offset(w).add(n));
+                            let d0 = L::load(q.offset(w + 1));
+                            let d1 = L::load(q.offset(w + 1).add(n));
+                            za = bilinear::<L>(a0, b0, c0, d0, fx, fy);
+                            zb = bilinear::<L>(a1, b1, c1, d1, fx, fy);
+                        }
+                    }
+                }
+                let d2 = L::splat(tap.d2);
+                let weight = L::splat(tap.weight);
+                let dza = L::sub(za, z0a);
+                let dzb = L::sub(zb, z0b);
+                let sina = L::mul(dza, L::rsqrt(L::mul_add(dza, dza, d2)));
+                let sinb = L::mul(dzb, L::rsqrt(L::mul_add(dzb, dzb, d2)));
+                if FLAT && tap.dn2 < 1.0 {
+                    let dn2 = L::splat(tap.dn2);
+                    let fa = flat_factor::<L>(g2a, dn2, av, am1, one, weight);
+                    let fb = flat_factor::<L>(g2b, dn2, av, am1, one, weight);
+                    L::horizon_step(&mut sa, &mut acca, sina, fa);
+                    L::horizon_step(&mut sb, &mut accb, sinb, fb);
+                } else {
+                    L::horizon_step(&mut sa, &mut acca, sina, weight);
+                    L::horizon_step(&mut sb, &mut accb, sinb, weight);
+                }
+            }
+        }
+        let mut accbuf = [0.0f32; 32];
+        // SAFETY: `accbuf` holds 32 >= 2n floats.
+        unsafe {
+            L::store(accbuf.as_mut_ptr(), acca);
+            L::store(accbuf.as_mut_ptr().add(n), accb);
+        }
+        finish_cells(
+            dem,
+            r,
+            start,
+            &accbuf[..2 * n],
+            self.plan.rays.len(),
+            out_row,
+        );
+    }
+
+    /// Computes cells `start .. start + lanes` of core row `r` into `out_row`.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn strip<L: Lanes, const FLAT: bool>(
+        &self,
+        taps: &RowTaps,
+        r: usize,
+        start: usize,
+        lanes: usize,
+        g2: &[f32],
+        flat: FlatConsts,
+        out_row: &mut [f32],
+    ) {
+        let dem = self.dem;
+        let core = dem.core();
+        let w = dem.width() as isize;
+        let h = dem.height() as isize;
+        let by = (core.row + r) as isize;
+        let bx = (core.col + start) as isize;
+        let interior = lanes == L::LANES && self.is_interior(taps, r, start, L::LANES);
+        let n_steps = self.plan.steps.len();
+        let n_rays = self.plan.rays.len();
+        let mut acc = L::splat(0.0);
+        let data = dem.data();
+        let base = (by * w + bx) as usize;
+        let mut z0buf = [0.0f32; 16];
+        let mut g2buf = [0.0f32; 16];
+        let (z0, g2v) = if lanes == L::LANES {
+            // SAFETY: `base .. base + LANES` lies in core row `r` (start + LANES <= width),
+            // and `start .. start + LANES` in `g2` (length width).
+            unsafe {
+                (
+                    L::load(data.as_ptr().add(base)),
+                    L::load(g2.as_ptr().add(start)),
+                )
+            }
+        } else {
+            for l in 0..L::LANES {
+                let c = start + l.min(lanes - 1);
+                z0buf[l] = dem.at(core.col + c, core.row + r);
+                g2buf[l] = g2[c];
+            }
+            // SAFETY: the buffers hold 16 >= LANES floats.
+            unsafe { (L::load(z0buf.as_ptr()), L::load(g2buf.as_ptr())) }
+        };
+        let mut corner = [[0.0f32; 16]; 6];
+        for j in 0..n_rays {
+            let mut s = L::splat(0.0);
+            for k in 0..n_steps {
+                let t = j * n_steps + k;
+                let (a, b, c, d, fx, fy);
+                if interior {
+                    let off = base as isize + taps.iy[t] * w + taps.ix[t];
+                    let p = data.as_ptr();
+                    let (hx, hy) = (taps.fx[t] > 0.0, taps.fy[t] > 0.0);
+                    // SAFETY: `interior` guarantees that rows by+iy .. by+iy+hy and columns
+                    // bx+ix .. bx+LANES-1+ix+hx lie inside the buffer, so every load below
+                    // reads LANES floats within `data`.
+                    unsafe {
+                        a = L::load(p.offset(off));
+                        b = if hx { L::load(p.offset(off + 1)) } else { a };
+                        c = if hy { L::load(p.offset(off + w)) } else { a };
+                        d = match (hx, hy) {
+                            (true, true) => L::load(p.offset(off + w + 1)),
+                            (true, false) => b,
+                            (false, _) => c,
+                        };
+                    }
+                    fx = L::splat(taps.fx[t]);
+                    fy = L::splat(taps.fy[t]);
+                } else {
+                    self.gather(taps, t, by, bx, lanes, L::LANES, &mut corner);
+                    // SAFETY: each gathered buffer holds 16 >= LANES floats.
+                    unsafe {
+                        a = L::load(corner[0].as_ptr());
+                        b = L::load(corner[1].as_ptr());
+                        c = L::load(corner[2].as_ptr());
+                        d = L::load(corner[3].as_ptr());
+                        fx = L::load(corner[4].as_ptr());
+                        fy = L::load(corner[5].as_ptr());
+                    }
+                }
+                let z = bilinear::<L>(a, b, c, d, fx, fy);
+                let dz = L::sub(z, z0);
+                let sin = L::mul(dz, L::rsqrt(L::mul_add(dz, dz, L::splat(taps.d2[t]))));
+                let weight = L::splat(taps.weight[t]);
+                let factor = if FLAT && taps.dn2[t] < 1.0 {
+                    flat_factor::<L>(
+                        g2v,
+                        L::splat(taps.dn2[t]),
+                        L::splat(flat.a),
+                        L::splat(flat.a_minus_1),
+                        L::splat(1.0),
+                        weight,
+                    )
+                } else {
+                    weight
+                };
+                L::horizon_step(&mut s, &mut acc, sin, factor);
+            }
+        }
+        let mut accbuf = [0.0f32; 16];
+        // SAFETY: `accbuf` holds 16 >= LANES floats.
+        unsafe { L::store(accbuf.as_mut_ptr(), acc) };
+        finish_cells(dem, r, start, &accbuf[..lanes], n_rays, out_row);
+    }
+
+    /// Gathers the four corner values and fractions of tap `t` for the lanes of a strip at
+    /// buffer (bx, by), clamping each sample position to the raster (contract rule 4).
+    /// Lanes past `lanes` repeat the last cell.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn gather(
+        &self,
+        taps: &RowTaps,
+        t: usize,
+        by: isize,
+        bx: isize,
+        lanes: usize,
+        vec_lanes: usize,
+        corner: &mut [[f32; 16]; 6],
+    ) {
+        let dem = self.dem;
+        let ras = dem.raster();
+        let clamp_axis = |i: isize, f: f32, lo: usize, hi_excl: usize| -> (usize, usize, f32) {
+            // Position i + f clamped to [lo, hi_excl - 1]; returns (i0, i1, fraction).
+            let (lo, hi) = (lo as isize, hi_excl as isize - 1);
+            if i < lo {
+                (lo as usize, lo as usize, 0.0)
+            } else if i > hi || (i == hi && f > 0.0) {
+                (hi as usize, hi as usize, 0.0)
+            } else if f > 0.0 {
+                (i as usize, i as usize + 1, f)
+            } else {
+                (i as usize, i as usize, 0.0)
+            }
+        };
+        let (y0, y1, fy) = clamp_axis(by + taps.iy[t], taps.fy[t], ras.row, ras.row_end());
+        for l in 0..vec_lanes {
+            let lx = bx + l.min(lanes - 1) as isize;
+            let (x0, x1, fx) = clamp_axis(lx + taps.ix[t], taps.fx[t], ras.col, ras.col_end());
+            let a = dem.at(x0, y0);
+            let b = if fx > 0.0 { dem.at(x1, y0) } else { a };
+            let c = if fy > 0.0 { dem.at(x0, y1) } else { a };
+            let d = match (fx > 0.0, fy > 0.0) {
+                (true, true) => dem.at(x1, y1),
+                (true, false) => b,
+                (false, _) => c,
+            };
+            for (slot, v) in corner.iter_mut().zip([a, b, c, d, fx, fy]) {
+                slot[l] = v;
+            }
+        }
+    }
+}
+
+/// Bilinear interpolation of corners a (top-left), b (top-right), c (bottom-left),
+/// d (bottom-right) at fractions (fx, fy).
+#[inline(always)]
+fn bilinear<L: Lanes>(a: L::V, b: L::V, c: L::V, d: L::V, fx: L::V, fy: L::V) -> L::V {
+    let top = L::mul_add(fx, L::sub(b, a), a);
+    let bot = L::mul_add(fx, L::sub(d, c), c);
+    L::mul_add(fy, L::sub(bot, top), top)
+}
+
+/// `W / f` with `f = a - (a - 1) min(sqrt(g^2 + dn^2), 1)` (contract rule 6).
+#[inline(always)]
+fn flat_factor<L: Lanes>(
+    g2: L::V,
+    dn2: L::V,
+    a: L::V,
+    a_minus_1: L::V,
+    one: L::V,
+    weight: L::V,
+) -> L::V {
+    let w = L::min(L::sqrt(L::add(g2, dn2)), one);
+    let f = L::sub(a, L::mul(a_minus_1, w));
+    L::div(weight, f)
+}
+
+/// Turns occlusion sums into A for cells `start ..` of core row `r`:
+/// `A = clamp(1 - WAO / N, 0, 1)`, NaN where the centre cell is nodata.
+#[inline(always)]
+fn finish_cells(
+    dem: &DemBlock,
+    r: usize,
+    start: usize,
+    acc: &[f32],
+    n_rays: usize,
+    out_row: &mut [f32],
+) {
+    let core = dem.core();
+    let n = n_rays as f32;
+    for (l, wao) in acc.iter().enumerate() {
+        let c = start + l;
+        let z0 = dem.at(core.col + c, core.row + r);
+        out_row[c] = if z0.is_nan() {
+            f32::NAN
+        } else {
+            (1.0 - wao / n).clamp(0.0, 1.0)
+        };
+    }
+}

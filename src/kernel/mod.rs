@@ -1,0 +1,558 @@
+//! Kernels: pure functions from a block of elevations to a block of results.
+//!
+//! A kernel never sees GDAL, files, threads or progress. It receives a [`DemBlock`] (elevations
+//! in metres as `f32`, NaN for nodata, a core window plus a halo) and the cell sizes of the core
+//! rows, and fills a row-major slice for (a range of) the core rows. The caller decides how to
+//! split rows over threads; the result of a cell never depends on that split, nor on the block
+//! layout, as long as the halo is at least [`AoKernel::halo_for`].
+//!
+//! - [`ao`] holds the fast `f32` AO path (data-parallel over the cells of a row, SIMD);
+//! - [`flat`] the Gaussian blur and Shary gradient behind the flat-area reduction;
+//! - [`reference`] the plain `f64` implementation of the contract, for tests and benchmarks;
+//! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512), chosen once at run time.
+
+pub mod ao;
+pub mod flat;
+pub mod reference;
+pub mod simd;
+
+use crate::error::{Error, Result};
+use crate::grid::{Block, CellSize, Orientation, Window};
+
+pub use ao::AoKernel;
+
+/// Distance falloff `W(d)` applied to each rise of the horizon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Falloff {
+    /// `W(d) = 1 - (d/R)^2`.
+    #[default]
+    Quadratic,
+    /// `W(d) = 1`: the result is the sky-view factor (Zaksek et al. 2011).
+    None,
+}
+
+/// Ambient-occlusion parameters, in the user's units (cells and degrees).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AoParams {
+    /// Scan radius in cells of the reference cell size (`--radius`).
+    pub radius_cells: f64,
+    /// Number of rays (`--rays`).
+    pub rays: usize,
+    /// Aperture of the fan of rays in degrees, 360 for a full circle (`--aperture`).
+    pub aperture_deg: f64,
+    /// Direction the light comes from, degrees, 0 = north, clockwise (`--azimuth`).
+    /// Rays point around the opposite direction.
+    pub azimuth_deg: f64,
+    /// Distance between samples along a ray, in cells (`--step`).
+    pub step_cells: f64,
+    /// Flat-area attenuation knob `a` (`--flat`); 1 turns the reduction off.
+    pub flat: f64,
+    /// Gradient threshold `Gmax` as rise/run (`--flat-gradient`); default `arctan(2a)`.
+    pub flat_gradient: Option<f64>,
+    /// Distance threshold `Dmax` in cells (`--flat-distance`); default half the radius.
+    pub flat_distance_cells: Option<f64>,
+    /// Distance falloff.
+    pub falloff: Falloff,
+}
+
+impl Default for AoParams {
+    fn default() -> Self {
+        Self {
+            radius_cells: 30.0,
+            rays: 20,
+            aperture_deg: 360.0,
+            azimuth_deg: 315.0,
+            step_cells: 1.0,
+            flat: 1.0,
+            flat_gradient: None,
+            flat_distance_cells: None,
+            falloff: Falloff::Quadratic,
+        }
+    }
+}
+
+/// Largest radius accepted, in cells.
+pub const MAX_RADIUS_CELLS: f64 = 10_000.0;
+/// Largest number of rays accepted.
+pub const MAX_RAYS: usize = 3600;
+/// Largest number of samples per ray accepted (radius / step).
+pub const MAX_SAMPLES_PER_RAY: usize = 100_000;
+
+fn invalid(name: &'static str, message: String) -> Error {
+    Error::InvalidParameter { name, message }
+}
+
+impl AoParams {
+    /// Checks every parameter against its valid range; the message names the flag.
+    pub fn validate(&self) -> Result<()> {
+        let r = self.radius_cells;
+        if !r.is_finite() || r < 1.0 {
+            return Err(invalid(
+                "radius",
+                format!("{r} cells; it must be at least 1"),
+            ));
+        }
+        if r > MAX_RADIUS_CELLS {
+            return Err(invalid(
+                "radius",
+                format!("{r} cells is absurd; the maximum is {MAX_RADIUS_CELLS}"),
+            ));
+        }
+        if self.rays < 1 || self.rays > MAX_RAYS {
+            return Err(invalid(
+                "rays",
+                format!("{}; it must be between 1 and {MAX_RAYS}", self.rays),
+            ));
+        }
+        let a = self.aperture_deg;
+        if !(a.is_finite() && a > 0.0 && a <= 360.0) {
+            return Err(invalid(
+                "aperture",
+                format!("{a} degrees; it must be in (0, 360]"),
+            ));
+        }
+        if !self.azimuth_deg.is_finite() {
+            return Err(invalid("azimuth", format!("{}", self.azimuth_deg)));
+        }
+        let s = self.step_cells;
+        if !s.is_finite() || s <= 0.0 {
+            return Err(invalid("step", format!("{s} cells; it must be > 0")));
+        }
+        if s > r {
+            return Err(invalid(
+                "step",
+                format!("{s} cells is larger than the radius ({r}); a ray would have no samples"),
+            ));
+        }
+        if samples_per_ray(r, s) > MAX_SAMPLES_PER_RAY {
+            return Err(invalid(
+                "step",
+                format!(
+                    "radius/step = {} samples per ray; the maximum is {MAX_SAMPLES_PER_RAY}",
+                    r / s
+                ),
+            ));
+        }
+        let f = self.flat;
+        if !f.is_finite() || f < 1.0 {
+            return Err(invalid("flat", format!("{f}; it must be >= 1 (1 = off)")));
+        }
+        if let Some(g) = self.flat_gradient {
+            if !g.is_finite() || g <= 0.0 {
+                return Err(invalid("flat-gradient", format!("{g}; it must be > 0")));
+            }
+        }
+        if let Some(d) = self.flat_distance_cells {
+            if !d.is_finite() || d <= 0.0 {
+                return Err(invalid(
+                    "flat-distance",
+                    format!("{d} cells; it must be > 0"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `K = floor(R/s)`, samples per ray. A relative tolerance of 1e-9 absorbs the rounding of
+/// `R/s` (so radius 3 with step 0.1 gives 30 samples, not 29).
+pub fn samples_per_ray(radius_cells: f64, step_cells: f64) -> usize {
+    let q = radius_cells / step_cells;
+    (q * (1.0 + 1e-9)).floor().max(0.0) as usize
+}
+
+/// Offsets within this distance of an integer (in cells) are snapped to it, so a ray that runs
+/// exactly along a row or column samples that row or column only (see the contract's rule 4).
+pub const SNAP_CELLS: f64 = 1e-9;
+
+/// Splits an offset in cells into its integer part and a fraction in `[0, 1)`, snapping
+/// fractions within [`SNAP_CELLS`] of 0 or 1 to 0.
+pub fn split_offset(o: f64) -> (i64, f64) {
+    let i = o.floor();
+    let f = o - i;
+    if f < SNAP_CELLS {
+        (i as i64, 0.0)
+    } else if f > 1.0 - SNAP_CELLS {
+        (i as i64 + 1, 0.0)
+    } else {
+        (i as i64, f)
+    }
+}
+
+/// Flat-area reduction constants (contract rule 6), resolved to metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlatPlan {
+    /// The knob `a` (> 1 when the reduction is on).
+    pub a: f64,
+    /// Gradient threshold `Gmax` (rise/run).
+    pub gmax: f64,
+    /// Distance threshold `Dmax` (metres).
+    pub dmax_m: f64,
+}
+
+/// One ray direction: the unit vector on the ground (east, north components).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RayDir {
+    /// Azimuth theta of the ray, degrees clockwise from north.
+    pub azimuth_deg: f64,
+    /// sin(theta): eastward component.
+    pub east: f64,
+    /// cos(theta): northward component.
+    pub north: f64,
+}
+
+/// One sample distance along every ray.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepDist {
+    /// Ground distance `d_k = k s` (metres).
+    pub d_m: f64,
+    /// Falloff weight `W(d_k)`.
+    pub weight: f64,
+}
+
+/// The raster-wide ray geometry: directions, sample distances, falloff, flat constants.
+/// Everything is in metres except where a name says cells.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RayPlan {
+    /// Ray directions.
+    pub rays: Vec<RayDir>,
+    /// Sample distances, shared by all rays.
+    pub steps: Vec<StepDist>,
+    /// `R` in metres.
+    pub radius_m: f64,
+    /// Flat-area constants, `None` when `a = 1`.
+    pub flat: Option<FlatPlan>,
+    /// Axis directions of the raster.
+    pub orientation: Orientation,
+}
+
+impl RayPlan {
+    /// Builds the plan from validated parameters and the reference cell size `c` (metres).
+    pub fn new(params: &AoParams, reference_cell_m: f64, orientation: Orientation) -> Result<Self> {
+        params.validate()?;
+        if !(reference_cell_m.is_finite() && reference_cell_m > 0.0) {
+            return Err(invalid(
+                "radius",
+                format!("reference cell size {reference_cell_m} m is not positive"),
+            ));
+        }
+        let radius_m = params.radius_cells * reference_cell_m;
+        let step_m = params.step_cells * reference_cell_m;
+        let k = samples_per_ray(params.radius_cells, params.step_cells);
+        let steps = (1..=k)
+            .map(|i| {
+                let d_m = i as f64 * step_m;
+                let weight = match params.falloff {
+                    Falloff::Quadratic => (1.0 - (d_m / radius_m).powi(2)).max(0.0),
+                    Falloff::None => 1.0,
+                };
+                StepDist { d_m, weight }
+            })
+            .collect();
+        let n = params.rays;
+        let rays = (0..n)
+            .map(|j| {
+                let theta = params.azimuth_deg + 180.0 - params.aperture_deg / 2.0
+                    + (j as f64 + 0.5) * params.aperture_deg / n as f64;
+                let t = theta.to_radians();
+                RayDir {
+                    azimuth_deg: theta.rem_euclid(360.0),
+                    east: t.sin(),
+                    north: t.cos(),
+                }
+            })
+            .collect();
+        let flat = (params.flat > 1.0).then(|| FlatPlan {
+            a: params.flat,
+            gmax: params
+                .flat_gradient
+                .unwrap_or_else(|| (2.0 * params.flat).atan()),
+            dmax_m: params
+                .flat_distance_cells
+                .map_or(radius_m / 2.0, |d| d * reference_cell_m),
+        });
+        Ok(Self {
+            rays,
+            steps,
+            radius_m,
+            flat,
+            orientation,
+        })
+    }
+
+    /// Sample offset in cells `(col, row)` of distance `d_m` along `ray`, for cells of size
+    /// `cell`: `col + d sin(theta)/dx`, `row - d cos(theta)/dy` on a north-up raster.
+    pub fn offset(&self, ray: &RayDir, d_m: f64, cell: CellSize) -> (f64, f64) {
+        let sx = if self.orientation.cols_east {
+            1.0
+        } else {
+            -1.0
+        };
+        let sy = if self.orientation.rows_south {
+            -1.0
+        } else {
+            1.0
+        };
+        (
+            sx * d_m * ray.east / cell.dx,
+            sy * d_m * ray.north / cell.dy,
+        )
+    }
+
+    /// The farthest a sample reaches from its cell, in cells, for cells of size `cell`.
+    pub fn reach_cells(&self, cell: CellSize) -> f64 {
+        let d = self.steps.last().map_or(0.0, |s| s.d_m);
+        self.rays
+            .iter()
+            .map(|r| {
+                let (ox, oy) = self.offset(r, d, cell);
+                ox.abs().max(oy.abs())
+            })
+            .fold(0.0, f64::max)
+    }
+}
+
+/// Cells of halo the flat-area gradient needs: 3 for the blur plus 1 for the 3x3 gradient.
+pub const FLAT_HALO: usize = 4;
+
+/// A block of elevations as the kernels see it.
+///
+/// `data` is a row-major `width x height` buffer of elevations in metres (NaN = nodata).
+/// `core` is the part to compute, in buffer coordinates. `raster` is the part of the buffer
+/// that holds real raster cells; every cell outside it holds the value of the nearest cell of
+/// `raster` (edge replication), which is what the contract's clamping of positions to the
+/// outermost cell centres amounts to. [`DemBlock::from_raster_part`] builds that padding, so
+/// the invariant holds by construction.
+#[derive(Debug, Clone)]
+pub struct DemBlock {
+    data: Vec<f32>,
+    width: usize,
+    height: usize,
+    core: Window,
+    raster: Window,
+}
+
+impl DemBlock {
+    /// Builds the buffer of `block` (raster coordinates) of a raster of `raster_width x
+    /// raster_height` cells from `part`: the cells of the raster that fall inside the block's
+    /// window (core plus halo, clipped to the raster), row-major. Cells of the window outside
+    /// the raster are filled by edge replication.
+    ///
+    /// Panics if `part` does not have the clipped window's size (a programming error).
+    pub fn from_raster_part(
+        block: &Block,
+        raster_width: usize,
+        raster_height: usize,
+        part: &[f32],
+    ) -> Self {
+        let clip = clipped_window(block, raster_width, raster_height);
+        assert_eq!(part.len(), clip.cells(), "raster part has the wrong size");
+        let h = block.halo;
+        let width = block.core.width + 2 * h;
+        let height = block.core.height + 2 * h;
+        // Buffer coordinate of raster cell (c, r) is (c + h - core.col, r + h - core.row).
+        let raster = Window::new(
+            clip.col + h - block.core.col,
+            clip.row + h - block.core.row,
+            clip.width,
+            clip.height,
+        );
+        let mut data = vec![0.0f32; width * height];
+        for by in 0..height {
+            let sy = by.clamp(raster.row, raster.row_end() - 1) - raster.row;
+            let src = &part[sy * clip.width..(sy + 1) * clip.width];
+            let dst = &mut data[by * width..(by + 1) * width];
+            let left = raster.col;
+            let right = raster.col_end();
+            dst[..left].fill(src[0]);
+            dst[left..right].copy_from_slice(src);
+            dst[right..].fill(src[clip.width - 1]);
+        }
+        Self {
+            data,
+            width,
+            height,
+            core: Window::new(h, h, block.core.width, block.core.height),
+            raster,
+        }
+    }
+
+    /// A whole raster as one block with `halo` cells of replicated padding.
+    pub fn whole(raster: &[f32], width: usize, height: usize, halo: usize) -> Self {
+        let block = Block {
+            core: Window::new(0, 0, width, height),
+            halo,
+        };
+        Self::from_raster_part(&block, width, height, raster)
+    }
+
+    /// The elevation buffer (row-major, `width x height`).
+    pub fn data(&self) -> &[f32] {
+        &self.data
+    }
+    /// Buffer width in cells.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    /// Buffer height in cells.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    /// The core window in buffer coordinates.
+    pub fn core(&self) -> Window {
+        self.core
+    }
+    /// The real raster cells in buffer coordinates.
+    pub fn raster(&self) -> Window {
+        self.raster
+    }
+    /// Halo of the block: the smallest margin between core and buffer edge (cells).
+    pub fn halo(&self) -> usize {
+        self.core.col.min(self.core.row)
+    }
+    /// Elevation at buffer cell (col, row).
+    #[inline]
+    pub fn at(&self, col: usize, row: usize) -> f32 {
+        self.data[row * self.width + col]
+    }
+}
+
+/// The block's window (core plus halo) clipped to the raster, in raster coordinates.
+pub fn clipped_window(block: &Block, raster_width: usize, raster_height: usize) -> Window {
+    let c0 = block.core.col.saturating_sub(block.halo);
+    let r0 = block.core.row.saturating_sub(block.halo);
+    let c1 = (block.core.col_end() + block.halo).min(raster_width);
+    let r1 = (block.core.row_end() + block.halo).min(raster_height);
+    Window::new(c0, r0, c1 - c0, r1 - r0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rays_follow_the_contract_formula() {
+        let p = AoParams {
+            rays: 4,
+            aperture_deg: 360.0,
+            azimuth_deg: 0.0,
+            ..AoParams::default()
+        };
+        let plan = RayPlan::new(&p, 1.0, Orientation::default()).unwrap();
+        let az: Vec<f64> = plan.rays.iter().map(|r| r.azimuth_deg).collect();
+        // theta_j = 0 + 180 - 180 + (j + 0.5) 90
+        assert_eq!(az, vec![45.0, 135.0, 225.0, 315.0]);
+        let p = AoParams {
+            rays: 3,
+            aperture_deg: 90.0,
+            azimuth_deg: 315.0,
+            ..AoParams::default()
+        };
+        let plan = RayPlan::new(&p, 1.0, Orientation::default()).unwrap();
+        let az: Vec<f64> = plan.rays.iter().map(|r| r.azimuth_deg).collect();
+        // Fan around 135 (opposite the NW light): 90 + 15, +45, +75.
+        for (a, e) in az.iter().zip([105.0, 135.0, 165.0]) {
+            assert!((a - e).abs() < 1e-9, "{a} vs {e}");
+        }
+    }
+
+    #[test]
+    fn samples_per_ray_absorbs_rounding() {
+        assert_eq!(samples_per_ray(30.0, 1.0), 30);
+        assert_eq!(samples_per_ray(3.0, 0.1), 30);
+        assert_eq!(samples_per_ray(30.0, 0.7), 42);
+        assert_eq!(samples_per_ray(1.0, 1.0), 1);
+    }
+
+    #[test]
+    fn split_offset_snaps_near_integers() {
+        assert_eq!(split_offset(-2.4e-15), (0, 0.0));
+        assert_eq!(split_offset(3.0 - 1e-12), (3, 0.0));
+        assert_eq!(split_offset(-0.25), (-1, 0.75));
+        let (i, f) = split_offset(2.5);
+        assert_eq!((i, f), (2, 0.5));
+    }
+
+    #[test]
+    fn padding_replicates_edges() {
+        let raster: Vec<f32> = (0..6).map(|v| v as f32).collect(); // 3 x 2
+        let b = DemBlock::whole(&raster, 3, 2, 2);
+        assert_eq!(b.width(), 7);
+        assert_eq!(b.height(), 6);
+        assert_eq!(b.raster(), Window::new(2, 2, 3, 2));
+        assert_eq!(b.at(0, 0), 0.0);
+        assert_eq!(b.at(6, 0), 2.0);
+        assert_eq!(b.at(0, 5), 3.0);
+        assert_eq!(b.at(6, 5), 5.0);
+        assert_eq!(b.at(3, 3), 4.0);
+    }
+
+    #[test]
+    fn validation_names_the_flag() {
+        let bad = [
+            (
+                AoParams {
+                    radius_cells: 0.5,
+                    ..Default::default()
+                },
+                "radius",
+            ),
+            (
+                AoParams {
+                    radius_cells: 20_000.0,
+                    ..Default::default()
+                },
+                "radius",
+            ),
+            (
+                AoParams {
+                    rays: 0,
+                    ..Default::default()
+                },
+                "rays",
+            ),
+            (
+                AoParams {
+                    aperture_deg: 0.0,
+                    ..Default::default()
+                },
+                "aperture",
+            ),
+            (
+                AoParams {
+                    aperture_deg: 361.0,
+                    ..Default::default()
+                },
+                "aperture",
+            ),
+            (
+                AoParams {
+                    step_cells: 0.0,
+                    ..Default::default()
+                },
+                "step",
+            ),
+            (
+                AoParams {
+                    step_cells: -1.0,
+                    ..Default::default()
+                },
+                "step",
+            ),
+            (
+                AoParams {
+                    flat: 0.5,
+                    ..Default::default()
+                },
+                "flat",
+            ),
+        ];
+        for (p, name) in bad {
+            match p.validate() {
+                Err(Error::InvalidParameter { name: n, .. }) => assert_eq!(n, name),
+                other => panic!("{p:?}: expected an error for {name}, got {other:?}"),
+            }
+        }
+        AoParams::default().validate().unwrap();
+    }
+}

@@ -1,0 +1,35 @@
+//! # terrain-ao
+//!
+//! Cartographic ambient occlusion (AO) for digital elevation models: horizon-based AO after
+//! Bavoil et al. (2008) as used by the Eduard relief-shading application, with oriented AO
+//! (a fan of rays opposite the light) and reduced AO in flat areas (Jenny, "Ambient Occlusion
+//! for Terrain Shading"). The exact contract is in `docs/contract.md`.
+//!
+//! Data flows one way:
+//!
+//! ```text
+//!  DEM file ──► io::source ──► DemBlock (core + halo, metres, NaN nodata)
+//!                                  │
+//!                                  ▼
+//!               kernel::AoKernel::run_rows  (pure; rows split over threads by render)
+//!                                  │
+//!                                  ▼
+//!               io::sink (u8/u16 + mask, or f32 + NaN) ──► COG, renamed into place
+//! ```
+//!
+//! Conventions: azimuths in degrees, 0 = north, clockwise; the light's azimuth is where the
+//! light comes from and oriented rays point away from it. Distances and cell sizes in metres;
+//! radius, step and halo in cells (of the reference cell size: `dy` of the raster's middle row).
+#![deny(missing_docs)]
+
+pub mod error;
+pub mod grid;
+pub mod io;
+pub mod kernel;
+pub mod render;
+pub mod synth;
+pub mod units;
+
+pub use error::{Error, Result};
+pub use grid::{Block, CellSize, GeoTransform, Window};
+pub use kernel::{AoKernel, AoParams, DemBlock, Falloff};

@@ -1,0 +1,304 @@
+//! The AO contract, checked: analytic cases, symmetry, rotation, nodata, and the fast path
+//! against the in-crate f64 reference on crops of real DEMs.
+
+mod common;
+
+use common::{compare, have_shared, Crop};
+use terrain_ao::grid::{CellSize, Orientation, Window};
+use terrain_ao::kernel::reference::{self, RasterRef};
+use terrain_ao::kernel::simd::Backend;
+use terrain_ao::kernel::{AoKernel, AoParams, Falloff};
+use terrain_ao::render::{ao_in_memory, NoProgress};
+
+/// Fast-path AO of a synthetic raster with square cells of `cell` metres.
+fn fast(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams) -> Vec<f32> {
+    let k = AoKernel::new(p, cell, Orientation::default()).unwrap();
+    let cells = vec![CellSize { dx: cell, dy: cell }; h];
+    ao_in_memory(&k, z, w, h, &cells, &NoProgress).unwrap().0
+}
+
+fn reference_of(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams) -> Vec<f64> {
+    let cells = vec![CellSize { dx: cell, dy: cell }; h];
+    let r = RasterRef {
+        z,
+        width: w,
+        height: h,
+        cells: &cells,
+        orientation: Orientation::default(),
+        reference_cell_m: cell,
+    };
+    reference::ambient_occlusion(&r, p).unwrap()
+}
+
+const BOUND_MAX: f64 = 5e-4;
+const BOUND_MEAN: f64 = 5e-5;
+
+#[test]
+fn flat_plane_is_exactly_one() {
+    let (w, h) = (80, 70);
+    for elevation in [0.0f32, 312.5, 8848.0] {
+        let z = vec![elevation; w * h];
+        for p in [
+            AoParams::default(),
+            AoParams {
+                flat: 3.0,
+                aperture_deg: 135.0,
+                ..AoParams::default()
+            },
+            AoParams {
+                falloff: Falloff::None,
+                radius_cells: 5.0,
+                step_cells: 0.5,
+                ..AoParams::default()
+            },
+        ] {
+            let a = fast(&z, w, h, 10.0, &p);
+            assert!(a.iter().all(|&v| v == 1.0 && v.is_sign_positive()), "{p:?}");
+            let r = reference_of(&z, w, h, 10.0, &p);
+            assert!(r.iter().all(|&v| v == 1.0));
+        }
+    }
+}
+
+/// Expected A on an infinite uniform slope of gradient gamma (rise/run), away from edges.
+fn slope_expected(p: &AoParams, gamma: f64, uphill_az_deg: f64) -> f64 {
+    let n = p.rays;
+    let k = (p.radius_cells / p.step_cells).floor() as usize;
+    let mut wao = 0.0;
+    for j in 0..n {
+        let theta = p.azimuth_deg + 180.0 - p.aperture_deg / 2.0
+            + (j as f64 + 0.5) * p.aperture_deg / n as f64;
+        let alpha = (theta - uphill_az_deg).to_radians();
+        let gc = gamma * alpha.cos();
+        // Every sample has the same sine, so only the first one raises the horizon.
+        let sin = (gc / (1.0 + gc * gc).sqrt()).max(0.0);
+        let s = p.step_cells;
+        let weight = match p.falloff {
+            Falloff::Quadratic => 1.0 - (s / p.radius_cells).powi(2),
+            Falloff::None => 1.0,
+        };
+        let _ = k;
+        wao += weight * sin;
+    }
+    1.0 - wao / n as f64
+}
+
+#[test]
+fn uniform_slope_matches_the_closed_form() {
+    let (w, h) = (160, 160);
+    let cell = 5.0;
+    for (gamma, uphill) in [(0.3f64, 0.0f64), (1.0, 90.0), (2.5, 45.0), (0.7, 200.0)] {
+        // z rises by gamma per metre towards azimuth `uphill`.
+        let (ue, un) = (uphill.to_radians().sin(), uphill.to_radians().cos());
+        let z: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (c, r) = ((i % w) as f64, (i / w) as f64);
+                let (east, north) = (c * cell, -r * cell);
+                (gamma * (ue * east + un * north) + 1000.0) as f32
+            })
+            .collect();
+        for p in [
+            AoParams {
+                radius_cells: 20.0,
+                ..AoParams::default()
+            },
+            AoParams {
+                radius_cells: 20.0,
+                aperture_deg: 135.0,
+                rays: 9,
+                ..AoParams::default()
+            },
+            AoParams {
+                radius_cells: 12.0,
+                falloff: Falloff::None,
+                ..AoParams::default()
+            },
+        ] {
+            let expect = slope_expected(&p, gamma, uphill);
+            let a = fast(&z, w, h, cell, &p);
+            let m = 25; // beyond the radius from every edge
+            for r in m..h - m {
+                for c in m..w - m {
+                    let v = a[r * w + c] as f64;
+                    assert!(
+                        (v - expect).abs() < 2e-4,
+                        "gamma {gamma} uphill {uphill} {p:?}: {v} vs {expect} at ({c},{r})"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn symmetric_v_valley_is_symmetric() {
+    let (w, h) = (121, 60);
+    let z: Vec<f32> = (0..w * h)
+        .map(|i| ((i % w) as f32 - 60.0).abs().min(40.0) * 3.0)
+        .collect();
+    // Rays symmetric about north-south: azimuth 0 with a full circle and an even count.
+    let p = AoParams {
+        rays: 16,
+        azimuth_deg: 0.0,
+        radius_cells: 15.0,
+        ..AoParams::default()
+    };
+    let a = fast(&z, w, h, 10.0, &p);
+    for r in 0..h {
+        for c in 0..w {
+            let (x, y) = (a[r * w + c], a[r * w + (w - 1 - c)]);
+            assert!((x - y).abs() < 1e-6, "row {r} col {c}: {x} vs {y}");
+        }
+    }
+    // The valley floor is darker than the flanks, and those darker than the flat rim.
+    let row = 30 * w;
+    assert!(a[row + 60] < a[row + 50], "{} {}", a[row + 60], a[row + 50]);
+    assert!(a[row + 50] < a[row + 5], "{} {}", a[row + 50], a[row + 5]);
+    assert_eq!(a[row + 5], 1.0);
+}
+
+#[test]
+fn rotating_the_dem_and_azimuth_rotates_the_result() {
+    if !have_shared("bigtujunga_30m.tif") {
+        return;
+    }
+    let crop = Crop::load("bigtujunga_30m.tif", Some(Window::new(300, 200, 90, 70)));
+    let (w, h) = (crop.width, crop.height);
+    // Rotate 90 degrees clockwise: new (col, row) = (h - 1 - row, col); new size h x w.
+    let mut rot = vec![0.0f32; w * h];
+    for r in 0..h {
+        for c in 0..w {
+            rot[c * h + (h - 1 - r)] = crop.z[r * w + c];
+        }
+    }
+    for p in [
+        AoParams {
+            radius_cells: 12.0,
+            aperture_deg: 135.0,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 10.0,
+            rays: 8,
+            flat: 3.0,
+            ..AoParams::default()
+        },
+    ] {
+        let a = fast(&crop.z, w, h, 30.0, &p);
+        let pr = AoParams {
+            azimuth_deg: p.azimuth_deg + 90.0,
+            ..p
+        };
+        let b = fast(&rot, h, w, 30.0, &pr);
+        for r in 0..h {
+            for c in 0..w {
+                let (x, y) = (a[r * w + c], b[c * h + (h - 1 - r)]);
+                assert!((x - y).abs() < 1e-5, "{p:?} ({c},{r}): {x} vs {y}");
+            }
+        }
+    }
+}
+
+/// The parameter sets every real-DEM comparison runs.
+fn parameter_sets() -> Vec<AoParams> {
+    vec![
+        AoParams {
+            radius_cells: 12.0,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 10.0,
+            aperture_deg: 135.0,
+            azimuth_deg: 315.0,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 9.0,
+            rays: 7,
+            step_cells: 0.7,
+            flat: 3.0,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 8.0,
+            flat: 2.0,
+            flat_gradient: Some(0.2),
+            flat_distance_cells: Some(3.0),
+            azimuth_deg: 100.0,
+            aperture_deg: 200.0,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 6.5,
+            rays: 5,
+            step_cells: 1.5,
+            falloff: Falloff::None,
+            ..AoParams::default()
+        },
+    ]
+}
+
+fn check_crop(name: &str, window: Window) {
+    if !have_shared(name) {
+        eprintln!("skipping {name}: not present");
+        return;
+    }
+    let crop = Crop::load(name, Some(window));
+    for p in parameter_sets() {
+        let r = crop.reference(&p);
+        for backend in Backend::available() {
+            let k = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation())
+                .unwrap()
+                .with_backend(backend);
+            let f = ao_in_memory(
+                &k,
+                &crop.z,
+                crop.width,
+                crop.height,
+                &crop.cells,
+                &NoProgress,
+            )
+            .unwrap()
+            .0;
+            let (max, mean) = compare(&f, &r);
+            assert!(
+                max <= BOUND_MAX && mean <= BOUND_MEAN,
+                "{name} {backend:?} {p:?}: max {max:e} mean {mean:e}"
+            );
+        }
+    }
+}
+
+#[test]
+fn fast_matches_reference_projected_lidar() {
+    check_crop("slovenia_lidar_1m.tif", Window::new(400, 300, 96, 80));
+}
+
+#[test]
+fn fast_matches_reference_nan_holes() {
+    // This window of the _nan variant holds several of its NaN cells.
+    check_crop("slovenia_lidar_1m_nan.tif", Window::new(0, 0, 120, 90));
+}
+
+#[test]
+fn fast_matches_reference_geographic_hgt_with_voids() {
+    // Steep terrain around SRTM voids of the Ventoux tile (Int16, big-endian HGT).
+    check_crop("N44E005.hgt", Window::new(600, 850, 100, 80));
+}
+
+#[test]
+fn fast_matches_reference_integer_srtm() {
+    check_crop("bigtujunga_30m.tif", Window::new(500, 300, 100, 90));
+}
+
+#[test]
+fn fast_matches_reference_high_latitude_and_extreme_relief() {
+    check_crop("N57E011.hgt", Window::new(200, 300, 90, 70));
+    check_crop("baltoro_srtm3.tif", Window::new(300, 150, 90, 80));
+}
+
+#[test]
+fn fast_matches_reference_small_nodata_masks() {
+    check_crop("hugo_site.asc", Window::new(0, 0, 76, 55));
+    check_crop("west_bijou_gully.asc", Window::new(0, 0, 43, 89));
+}
