@@ -463,7 +463,6 @@ impl Job<'_> {
         let dem = self.dem;
         let core = dem.core();
         let w = dem.width() as isize;
-        let h = dem.height() as isize;
         let by = (core.row + r) as isize;
         let bx = (core.col + start) as isize;
         let interior = lanes == L::LANES && self.is_interior(taps, r, start, L::LANES);
