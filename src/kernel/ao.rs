@@ -177,9 +177,10 @@ impl AoKernel {
     /// `rows.len() x core.width`). `cells[r]` is the cell size of core row `r`. NaN marks
     /// nodata.
     ///
-    /// The block must carry [`FLAT_HALO`] cells of halo (or reach the raster edge); a smaller
-    /// halo than [`AoKernel::halo_for`] is allowed and only costs speed, since samples are
-    /// clamped to the raster, never read beyond the buffer.
+    /// On every side where the raster continues beyond the buffer, the block must carry at
+    /// least [`AoKernel::halo_for`] the rows' cell sizes, else [`Error::HaloTooSmall`]. Where
+    /// the raster ends inside the buffer, samples clamp to it (the edge rule), so a halo
+    /// clipped there (e.g. capped at the raster size near the poles) is fine.
     pub fn run_rows(
         &self,
         dem: &DemBlock,
@@ -188,22 +189,18 @@ impl AoKernel {
         out: &mut [f32],
     ) -> Result<()> {
         let core = dem.core();
-        let ras = dem.raster();
         assert_eq!(out.len(), rows.len() * core.width, "output slice size");
         assert!(
             rows.end <= core.height && cells.len() >= core.height,
             "rows out of the core"
         );
-        // The flat blur reads 4 cells around the core, or up to the raster edge.
-        let margin_ok = (core.col >= FLAT_HALO || core.col == ras.col)
-            && (core.row >= FLAT_HALO || core.row == ras.row)
-            && (dem.width() - core.col_end() >= FLAT_HALO || core.col_end() == ras.col_end())
-            && (dem.height() - core.row_end() >= FLAT_HALO || core.row_end() == ras.row_end());
-        if !margin_ok {
+        // Every sample must come from the buffer or clamp at a true raster edge.
+        let need = self.halo_for(rows.clone().map(|r| cells[r]));
+        if !dem.has_context(need) {
             return Err(Error::HaloTooSmall {
                 core,
                 have: dem.halo(),
-                need: FLAT_HALO,
+                need,
             });
         }
         let slope = self

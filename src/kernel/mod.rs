@@ -330,6 +330,21 @@ pub struct DemBlock {
     height: usize,
     core: Window,
     raster: Window,
+    edges: RasterEdges,
+}
+
+/// Which sides of a block's raster window are the raster's own edges (where the contract
+/// clamps samples), as opposed to cuts through a larger raster.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RasterEdges {
+    /// The raster ends at the left of the window.
+    pub left: bool,
+    /// The raster ends at the top of the window.
+    pub top: bool,
+    /// The raster ends at the right of the window.
+    pub right: bool,
+    /// The raster ends at the bottom of the window.
+    pub bottom: bool,
 }
 
 impl DemBlock {
@@ -374,6 +389,12 @@ impl DemBlock {
             height,
             core: Window::new(h, h, block.core.width, block.core.height),
             raster,
+            edges: RasterEdges {
+                left: clip.col == 0,
+                top: clip.row == 0,
+                right: clip.col_end() == raster_width,
+                bottom: clip.row_end() == raster_height,
+            },
         }
     }
 
@@ -406,9 +427,26 @@ impl DemBlock {
     pub fn raster(&self) -> Window {
         self.raster
     }
+    /// Which sides of [`DemBlock::raster`] are edges of the whole raster.
+    pub fn edges(&self) -> RasterEdges {
+        self.edges
+    }
     /// Halo of the block: the smallest margin between core and buffer edge (cells).
     pub fn halo(&self) -> usize {
-        self.core.col.min(self.core.row)
+        self.core
+            .col
+            .min(self.core.row)
+            .min(self.width - self.core.col_end())
+            .min(self.height - self.core.row_end())
+    }
+    /// Whether the block gives its core `need` cells of context on every side where the
+    /// raster continues (sides where the raster ends need none: samples clamp there).
+    pub fn has_context(&self, need: usize) -> bool {
+        let c = self.core;
+        (self.edges.left || c.col >= need)
+            && (self.edges.top || c.row >= need)
+            && (self.edges.right || self.width - c.col_end() >= need)
+            && (self.edges.bottom || self.height - c.row_end() >= need)
     }
     /// Elevation at buffer cell (col, row).
     #[inline]

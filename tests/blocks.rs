@@ -1,0 +1,121 @@
+//! The kernel on blocks: any split of a raster into blocks with the kernel's halo, and any
+//! split of rows over threads, gives the whole-raster result bit for bit.
+
+mod common;
+
+use common::{have_shared, Crop};
+use terrain_ao::grid::{Block, CellSize, Window};
+use terrain_ao::kernel::simd::Backend;
+use terrain_ao::kernel::{clipped_window, AoKernel, AoParams, DemBlock, Falloff};
+use terrain_ao::render::{ao_in_memory, NoProgress};
+use terrain_ao::Error;
+
+/// Renders `crop` block by block (blocks of `bw x bh` cells, halo from the kernel) and
+/// returns the assembled raster.
+fn by_blocks(crop: &Crop, kernel: &AoKernel, bw: usize, bh: usize) -> Vec<f32> {
+    let (w, h) = (crop.width, crop.height);
+    let mut out = vec![f32::NAN; w * h];
+    for row in (0..h).step_by(bh) {
+        for col in (0..w).step_by(bw) {
+            let core = Window::new(col, row, bw.min(w - col), bh.min(h - row));
+            let halo = kernel.halo_for(crop.cells[row..core.row_end()].iter().copied());
+            let block = Block { core, halo };
+            let clip = clipped_window(&block, w, h);
+            let part: Vec<f32> = (clip.row..clip.row_end())
+                .flat_map(|r| crop.z[r * w + clip.col..r * w + clip.col_end()].iter().copied())
+                .collect();
+            let dem = DemBlock::from_raster_part(&block, w, h, &part);
+            let cells: Vec<CellSize> = crop.cells[core.row..core.row_end()].to_vec();
+            let mut tile = vec![0.0f32; core.cells()];
+            kernel.run_rows(&dem, &cells, 0..core.height, &mut tile).unwrap();
+            for r in 0..core.height {
+                out[(core.row + r) * w + core.col..(core.row + r) * w + core.col_end()]
+                    .copy_from_slice(&tile[r * core.width..(r + 1) * core.width]);
+            }
+        }
+    }
+    out
+}
+
+fn assert_bitwise_equal(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()),
+            "{what}: cell {i} differs: {x} vs {y}"
+        );
+    }
+}
+
+fn matrix(name: &str, window: Window) {
+    if !have_shared(name) {
+        eprintln!("skipping {name}: not present");
+        return;
+    }
+    let crop = Crop::load(name, Some(window));
+    let params = [
+        AoParams { radius_cells: 10.0, ..AoParams::default() },
+        AoParams { radius_cells: 7.0, aperture_deg: 135.0, flat: 3.0, step_cells: 0.8, ..AoParams::default() },
+        AoParams { radius_cells: 5.0, rays: 6, falloff: Falloff::None, ..AoParams::default() },
+    ];
+    for p in params {
+        for backend in Backend::available() {
+            let kernel = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation())
+                .unwrap()
+                .with_backend(backend);
+            let whole = ao_in_memory(&kernel, &crop.z, crop.width, crop.height, &crop.cells, &NoProgress)
+                .unwrap()
+                .0;
+            // Block sizes: tiny (narrower than a vector), odd, not a multiple of anything,
+            // and one block.
+            for (bw, bh) in [(5, 7), (13, 11), (40, 23), (64, 64), (crop.width, crop.height)] {
+                let tiled = by_blocks(&crop, &kernel, bw, bh);
+                assert_bitwise_equal(&whole, &tiled, &format!("{name} {backend:?} {bw}x{bh} {p:?}"));
+            }
+            // Row splits over 1 and 2 threads.
+            for threads in [1, 2] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let again = pool.install(|| {
+                    ao_in_memory(&kernel, &crop.z, crop.width, crop.height, &crop.cells, &NoProgress)
+                        .unwrap()
+                        .0
+                });
+                assert_bitwise_equal(&whole, &again, &format!("{name} {threads} threads"));
+            }
+        }
+    }
+}
+
+#[test]
+fn blocks_equal_whole_projected() {
+    matrix("bigtujunga_30m.tif", Window::new(200, 100, 97, 71));
+}
+
+#[test]
+fn blocks_equal_whole_geographic_with_voids() {
+    matrix("N44E005.hgt", Window::new(620, 860, 83, 66));
+}
+
+#[test]
+fn blocks_equal_whole_nan_holes() {
+    matrix("slovenia_lidar_1m_nan.tif", Window::new(0, 0, 90, 75));
+}
+
+#[test]
+fn a_halo_too_small_is_an_error_not_a_wrong_answer() {
+    let crop = Crop::load("bigtujunga_30m.tif", Some(Window::new(0, 0, 60, 60)));
+    let p = AoParams { radius_cells: 10.0, ..AoParams::default() };
+    let kernel = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation()).unwrap();
+    let core = Window::new(20, 20, 20, 20);
+    let block = Block { core, halo: 5 };
+    let clip = clipped_window(&block, 60, 60);
+    let part: Vec<f32> = (clip.row..clip.row_end())
+        .flat_map(|r| crop.z[r * 60 + clip.col..r * 60 + clip.col_end()].iter().copied())
+        .collect();
+    let dem = DemBlock::from_raster_part(&block, 60, 60, &part);
+    let mut out = vec![0.0; 400];
+    let err = kernel
+        .run_rows(&dem, &crop.cells[20..40], 0..20, &mut out)
+        .unwrap_err();
+    assert!(matches!(err, Error::HaloTooSmall { need, .. } if need == 12), "{err}");
+}
