@@ -17,7 +17,10 @@ fn kernel(c: &mut Criterion) {
     let z = synth::mountains(n, n, 1);
     let cells = vec![CellSize { dx: cell, dy: cell }; n];
     let params = AoParams::default();
-    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
     let mut g = c.benchmark_group("ao_512x512_r30_1thread");
     g.sample_size(10);
     g.throughput(Throughput::Elements((n * n * params.rays * 30) as u64));
@@ -25,12 +28,18 @@ fn kernel(c: &mut Criterion) {
         let k = AoKernel::new(&params, cell, Orientation::default())
             .unwrap()
             .with_backend(backend);
-        g.bench_with_input(BenchmarkId::new("fast", format!("{backend:?}")), &k, |b, k| {
-            b.iter(|| one.install(|| ao_in_memory(k, &z, n, n, &cells, &NoProgress).unwrap()))
-        });
+        g.bench_with_input(
+            BenchmarkId::new("fast", format!("{backend:?}")),
+            &k,
+            |b, k| {
+                b.iter(|| one.install(|| ao_in_memory(k, &z, n, n, &cells, &NoProgress).unwrap()))
+            },
+        );
     }
     let small = 96;
-    let zc: Vec<f32> = (0..small * small).map(|i| z[(i / small) * n + i % small]).collect();
+    let zc: Vec<f32> = (0..small * small)
+        .map(|i| z[(i / small) * n + i % small])
+        .collect();
     let rc = RasterRef {
         z: &zc,
         width: small,
@@ -39,7 +48,9 @@ fn kernel(c: &mut Criterion) {
         orientation: Orientation::default(),
         reference_cell_m: cell,
     };
-    g.throughput(Throughput::Elements((small * small * params.rays * 30) as u64));
+    g.throughput(Throughput::Elements(
+        (small * small * params.rays * 30) as u64,
+    ));
     g.bench_function("reference_96x96", |b| {
         b.iter(|| reference::ambient_occlusion(&rc, &params).unwrap())
     });

@@ -34,13 +34,28 @@ struct AoArgs {
     /// Output GeoTIFF (COG layout).
     out: PathBuf,
     /// Scan radius in cells (of the cell height at the raster's middle row).
-    #[arg(long, default_value_t = 30.0, value_name = "CELLS")]
+    #[arg(
+        long,
+        default_value_t = 30.0,
+        value_name = "CELLS",
+        allow_negative_numbers = true
+    )]
     radius: f64,
     /// Number of rays.
-    #[arg(long, default_value_t = 20, value_name = "N")]
+    #[arg(
+        long,
+        default_value_t = 20,
+        value_name = "N",
+        allow_negative_numbers = true
+    )]
     rays: usize,
     /// Aperture of the fan of rays in degrees; 360 = all around.
-    #[arg(long, default_value_t = 360.0, value_name = "DEG")]
+    #[arg(
+        long,
+        default_value_t = 360.0,
+        value_name = "DEG",
+        allow_negative_numbers = true
+    )]
     aperture: f64,
     /// Direction the light comes from (0 = north, clockwise); oriented rays point away from it.
     #[arg(
@@ -51,22 +66,42 @@ struct AoArgs {
     )]
     azimuth: f64,
     /// Distance between samples along a ray, in cells.
-    #[arg(long, default_value_t = 1.0, value_name = "CELLS")]
+    #[arg(
+        long,
+        default_value_t = 1.0,
+        value_name = "CELLS",
+        allow_negative_numbers = true
+    )]
     step: f64,
     /// Flat-area reduction strength a (1 = off; 2-5 brighten valley floors).
-    #[arg(long, default_value_t = 1.0, value_name = "A")]
+    #[arg(
+        long,
+        default_value_t = 1.0,
+        value_name = "A",
+        allow_negative_numbers = true
+    )]
     flat: f64,
     /// Gradient threshold Gmax (rise/run) of the flat-area reduction [default: arctan(2a)].
-    #[arg(long, value_name = "G")]
+    #[arg(long, value_name = "G", allow_negative_numbers = true)]
     flat_gradient: Option<f64>,
     /// Distance threshold Dmax of the flat-area reduction, in cells [default: radius/2].
-    #[arg(long, value_name = "CELLS")]
+    #[arg(long, value_name = "CELLS", allow_negative_numbers = true)]
     flat_distance: Option<f64>,
     /// Vertical exaggeration applied to elevations (after conversion to metres).
-    #[arg(long, default_value_t = 1.0, value_name = "Z")]
+    #[arg(
+        long,
+        default_value_t = 1.0,
+        value_name = "Z",
+        allow_negative_numbers = true
+    )]
     zfactor: f64,
     /// Band of the input to use (1-based).
-    #[arg(long, default_value_t = 1, value_name = "N")]
+    #[arg(
+        long,
+        default_value_t = 1,
+        value_name = "N",
+        allow_negative_numbers = true
+    )]
     band: usize,
     /// Output sample type.
     #[arg(long, value_enum, default_value_t = OutputTypeArg::U8)]
@@ -78,7 +113,7 @@ struct AoArgs {
     #[arg(long, value_enum, default_value_t = CompressArg::Deflate)]
     compress: CompressArg,
     /// Worker threads [default: all cores].
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", allow_negative_numbers = true)]
     threads: Option<usize>,
     /// No progress bar or summary.
     #[arg(long, short)]
@@ -167,7 +202,17 @@ impl AoArgs {
 
 /// Parses the command line and runs it.
 pub fn run() -> Result<()> {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) if !e.use_stderr() => e.exit(), // --help, --version
+        Err(e) => {
+            // clap's message is several lines (usage, tips); keep the first, which names the
+            // flag and the problem.
+            let text = e.to_string();
+            let first = text.lines().next().unwrap_or("invalid arguments");
+            anyhow::bail!("{}", first.trim_start_matches("error: "));
+        }
+    };
     // GDAL prints its own errors to stderr; ours carry its message, so keep it quiet.
     gdal::config::set_error_handler(|_, _, _| {});
     match cli.command {

@@ -22,12 +22,18 @@ fn by_blocks(crop: &Crop, kernel: &AoKernel, bw: usize, bh: usize) -> Vec<f32> {
             let block = Block { core, halo };
             let clip = clipped_window(&block, w, h);
             let part: Vec<f32> = (clip.row..clip.row_end())
-                .flat_map(|r| crop.z[r * w + clip.col..r * w + clip.col_end()].iter().copied())
+                .flat_map(|r| {
+                    crop.z[r * w + clip.col..r * w + clip.col_end()]
+                        .iter()
+                        .copied()
+                })
                 .collect();
             let dem = DemBlock::from_raster_part(&block, w, h, &part);
             let cells: Vec<CellSize> = crop.cells[core.row..core.row_end()].to_vec();
             let mut tile = vec![0.0f32; core.cells()];
-            kernel.run_rows(&dem, &cells, 0..core.height, &mut tile).unwrap();
+            kernel
+                .run_rows(&dem, &cells, 0..core.height, &mut tile)
+                .unwrap();
             for r in 0..core.height {
                 out[(core.row + r) * w + core.col..(core.row + r) * w + core.col_end()]
                     .copy_from_slice(&tile[r * core.width..(r + 1) * core.width]);
@@ -54,31 +60,72 @@ fn matrix(name: &str, window: Window) {
     }
     let crop = Crop::load(name, Some(window));
     let params = [
-        AoParams { radius_cells: 10.0, ..AoParams::default() },
-        AoParams { radius_cells: 7.0, aperture_deg: 135.0, flat: 3.0, step_cells: 0.8, ..AoParams::default() },
-        AoParams { radius_cells: 5.0, rays: 6, falloff: Falloff::None, ..AoParams::default() },
+        AoParams {
+            radius_cells: 10.0,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 7.0,
+            aperture_deg: 135.0,
+            flat: 3.0,
+            step_cells: 0.8,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 5.0,
+            rays: 6,
+            falloff: Falloff::None,
+            ..AoParams::default()
+        },
     ];
     for p in params {
         for backend in Backend::available() {
             let kernel = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation())
                 .unwrap()
                 .with_backend(backend);
-            let whole = ao_in_memory(&kernel, &crop.z, crop.width, crop.height, &crop.cells, &NoProgress)
-                .unwrap()
-                .0;
+            let whole = ao_in_memory(
+                &kernel,
+                &crop.z,
+                crop.width,
+                crop.height,
+                &crop.cells,
+                &NoProgress,
+            )
+            .unwrap()
+            .0;
             // Block sizes: tiny (narrower than a vector), odd, not a multiple of anything,
             // and one block.
-            for (bw, bh) in [(5, 7), (13, 11), (40, 23), (64, 64), (crop.width, crop.height)] {
+            for (bw, bh) in [
+                (5, 7),
+                (13, 11),
+                (40, 23),
+                (64, 64),
+                (crop.width, crop.height),
+            ] {
                 let tiled = by_blocks(&crop, &kernel, bw, bh);
-                assert_bitwise_equal(&whole, &tiled, &format!("{name} {backend:?} {bw}x{bh} {p:?}"));
+                assert_bitwise_equal(
+                    &whole,
+                    &tiled,
+                    &format!("{name} {backend:?} {bw}x{bh} {p:?}"),
+                );
             }
             // Row splits over 1 and 2 threads.
             for threads in [1, 2] {
-                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
                 let again = pool.install(|| {
-                    ao_in_memory(&kernel, &crop.z, crop.width, crop.height, &crop.cells, &NoProgress)
-                        .unwrap()
-                        .0
+                    ao_in_memory(
+                        &kernel,
+                        &crop.z,
+                        crop.width,
+                        crop.height,
+                        &crop.cells,
+                        &NoProgress,
+                    )
+                    .unwrap()
+                    .0
                 });
                 assert_bitwise_equal(&whole, &again, &format!("{name} {threads} threads"));
             }
@@ -104,18 +151,28 @@ fn blocks_equal_whole_nan_holes() {
 #[test]
 fn a_halo_too_small_is_an_error_not_a_wrong_answer() {
     let crop = Crop::load("bigtujunga_30m.tif", Some(Window::new(0, 0, 60, 60)));
-    let p = AoParams { radius_cells: 10.0, ..AoParams::default() };
+    let p = AoParams {
+        radius_cells: 10.0,
+        ..AoParams::default()
+    };
     let kernel = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation()).unwrap();
     let core = Window::new(20, 20, 20, 20);
     let block = Block { core, halo: 5 };
     let clip = clipped_window(&block, 60, 60);
     let part: Vec<f32> = (clip.row..clip.row_end())
-        .flat_map(|r| crop.z[r * 60 + clip.col..r * 60 + clip.col_end()].iter().copied())
+        .flat_map(|r| {
+            crop.z[r * 60 + clip.col..r * 60 + clip.col_end()]
+                .iter()
+                .copied()
+        })
         .collect();
     let dem = DemBlock::from_raster_part(&block, 60, 60, &part);
     let mut out = vec![0.0; 400];
     let err = kernel
         .run_rows(&dem, &crop.cells[20..40], 0..20, &mut out)
         .unwrap_err();
-    assert!(matches!(err, Error::HaloTooSmall { need, .. } if need == 12), "{err}");
+    assert!(
+        matches!(err, Error::HaloTooSmall { need, .. } if need == 12),
+        "{err}"
+    );
 }

@@ -91,9 +91,10 @@ pub fn check_output_path(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Quantises A in [0, 1] to an integer scale `max` with round-half-away-from-zero.
-fn quantise(a: f32, max: f32) -> f32 {
-    (a.clamp(0.0, 1.0) * max).round()
+/// Quantises A in [0, 1] to `round(max A)` (half away from zero), computed in f64 so the
+/// product is exact and a value like 0.9 * 255 = 229.4999... never rounds up.
+pub fn quantise(a: f32, max: f32) -> f32 {
+    (a.clamp(0.0, 1.0) as f64 * max as f64).round() as f32
 }
 
 /// Writes `values` (row-major A values, NaN = nodata) as a COG at `spec.path`.

@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use gdal::raster::GdalDataType;
-use gdal::Dataset;
+use gdal::{Dataset, DatasetOptions, GdalOpenFlags};
 
 use super::gdal_message;
 use crate::error::{Error, Result};
@@ -63,7 +63,13 @@ impl DemSource {
                 message: "is a directory, not a raster".into(),
             });
         }
-        let dataset = Dataset::open(path).map_err(|e| Error::Open {
+        let options = DatasetOptions {
+            open_flags: GdalOpenFlags::GDAL_OF_RASTER
+                | GdalOpenFlags::GDAL_OF_READONLY
+                | GdalOpenFlags::GDAL_OF_VERBOSE_ERROR,
+            ..Default::default()
+        };
+        let dataset = Dataset::open_ex(path, options).map_err(|e| Error::Open {
             path: path_buf.clone(),
             message: gdal_message(e),
         })?;

@@ -1,0 +1,191 @@
+//! The block plan: how a render splits into blocks. Pure and deterministic, so that a single
+//! run, a resumed run and (later) cluster shards always agree on block numbers.
+//!
+//! The render covers an output window of the raster (the whole raster by default). Blocks are
+//! laid on a grid anchored at the window's top-left corner with `block_size` cells per side
+//! (the last row and column of blocks are smaller), numbered row-major, which is also the
+//! processing order: reads move along bands of rows. With `block_size` a multiple of the
+//! output tile size (512), every block covers whole tiles. Each block carries the halo the
+//! kernel needs for its rows (geographic rasters: the largest reach over the block's rows).
+
+use std::ops::Range;
+
+use crate::error::{Error, Result};
+use crate::grid::{Block, Window};
+
+/// Output tile size of the COG (cells).
+pub const TILE_SIZE: usize = 512;
+
+/// One block of the plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlannedBlock {
+    /// Position in the plan (row-major), the block's identity in journals.
+    pub index: usize,
+    /// Core (raster coordinates) and halo.
+    pub block: Block,
+}
+
+impl PlannedBlock {
+    /// The block's core in output coordinates (relative to the plan's window).
+    pub fn output_window(&self, window: &Window) -> Window {
+        Window::new(
+            self.block.core.col - window.col,
+            self.block.core.row - window.row,
+            self.block.core.width,
+            self.block.core.height,
+        )
+    }
+}
+
+/// The block grid of one render.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BlockPlan {
+    /// Raster size (cells).
+    pub raster_width: usize,
+    /// Raster height (cells).
+    pub raster_height: usize,
+    /// The rendered window, raster coordinates.
+    pub window: Window,
+    /// Block side (cells).
+    pub block_size: usize,
+    /// Blocks per row of the grid.
+    pub cols: usize,
+    /// Block rows of the grid.
+    pub rows: usize,
+    /// All blocks, row-major.
+    pub blocks: Vec<PlannedBlock>,
+}
+
+impl BlockPlan {
+    /// Plans `window` of a `raster_width x raster_height` raster in blocks of `block_size`;
+    /// `halo_for_rows(rows)` gives the halo for blocks covering raster rows `rows`.
+    pub fn new(
+        raster_width: usize,
+        raster_height: usize,
+        window: Window,
+        block_size: usize,
+        halo_for_rows: impl Fn(Range<usize>) -> usize,
+    ) -> Result<Self> {
+        if block_size < 1 {
+            return Err(Error::InvalidParameter {
+                name: "block",
+                message: "block size must be at least 1 cell".into(),
+            });
+        }
+        let full = Window::new(0, 0, raster_width, raster_height);
+        if window.width == 0 || window.height == 0 || !full.contains(&window) {
+            return Err(Error::InvalidParameter {
+                name: "window",
+                message: format!(
+                    "{window} is empty or not inside the raster ({raster_width} x {raster_height})"
+                ),
+            });
+        }
+        let cols = window.width.div_ceil(block_size);
+        let rows = window.height.div_ceil(block_size);
+        let mut blocks = Vec::with_capacity(cols * rows);
+        for br in 0..rows {
+            let row = window.row + br * block_size;
+            let height = block_size.min(window.row_end() - row);
+            let halo = halo_for_rows(row..row + height);
+            for bc in 0..cols {
+                let col = window.col + bc * block_size;
+                let width = block_size.min(window.col_end() - col);
+                blocks.push(PlannedBlock {
+                    index: blocks.len(),
+                    block: Block {
+                        core: Window::new(col, row, width, height),
+                        halo,
+                    },
+                });
+            }
+        }
+        Ok(Self {
+            raster_width,
+            raster_height,
+            window,
+            block_size,
+            cols,
+            rows,
+            blocks,
+        })
+    }
+
+    /// Number of blocks.
+    pub fn len(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Whether the plan has no blocks (never true for a valid plan).
+    pub fn is_empty(&self) -> bool {
+        self.blocks.is_empty()
+    }
+
+    /// The largest block buffer (core plus halo on every side) in cells.
+    pub fn max_buffer_cells(&self) -> usize {
+        self.blocks
+            .iter()
+            .map(|b| {
+                (b.block.core.width + 2 * b.block.halo) * (b.block.core.height + 2 * b.block.halo)
+            })
+            .max()
+            .unwrap_or(0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocks_tile_the_window_exactly_once() {
+        for (w, h, bs) in [
+            (1000, 700, 64),
+            (1000, 700, 200),
+            (513, 1, 512),
+            (7, 9, 1024),
+        ] {
+            let win = Window::new(0, 0, w, h);
+            let plan = BlockPlan::new(w, h, win, bs, |_| 5).unwrap();
+            let mut covered = vec![0u8; w * h];
+            for (i, b) in plan.blocks.iter().enumerate() {
+                assert_eq!(b.index, i);
+                assert_eq!(b.block.halo, 5);
+                let c = b.block.core;
+                assert!(c.width <= bs && c.height <= bs);
+                for r in c.row..c.row_end() {
+                    for col in c.col..c.col_end() {
+                        covered[r * w + col] += 1;
+                    }
+                }
+            }
+            assert!(covered.iter().all(|&n| n == 1), "{w}x{h} by {bs}");
+            assert_eq!(plan.len(), w.div_ceil(bs) * h.div_ceil(bs));
+        }
+    }
+
+    #[test]
+    fn row_major_order_and_window_offsets() {
+        let win = Window::new(100, 50, 300, 250);
+        let plan = BlockPlan::new(1000, 1000, win, 128, |rows| rows.start / 100).unwrap();
+        assert_eq!((plan.cols, plan.rows), (3, 2));
+        let cores: Vec<Window> = plan.blocks.iter().map(|b| b.block.core).collect();
+        assert_eq!(cores[0], Window::new(100, 50, 128, 128));
+        assert_eq!(cores[2], Window::new(356, 50, 44, 128));
+        assert_eq!(cores[3], Window::new(100, 178, 128, 122));
+        // Halo depends on the block's rows.
+        assert_eq!(plan.blocks[0].block.halo, 0);
+        assert_eq!(plan.blocks[3].block.halo, 1);
+        assert_eq!(
+            plan.blocks[4].output_window(&win),
+            Window::new(128, 128, 128, 122)
+        );
+    }
+
+    #[test]
+    fn rejects_bad_windows_and_blocks() {
+        assert!(BlockPlan::new(10, 10, Window::new(0, 0, 11, 10), 4, |_| 0).is_err());
+        assert!(BlockPlan::new(10, 10, Window::new(0, 0, 0, 10), 4, |_| 0).is_err());
+        assert!(BlockPlan::new(10, 10, Window::new(0, 0, 10, 10), 0, |_| 0).is_err());
+    }
+}
