@@ -9,9 +9,11 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
+use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType};
 use terrain_ao::kernel::{AoParams, Falloff};
-use terrain_ao::render::{render_ao, AoJob, NoProgress, Progress};
+use terrain_ao::pipeline::{render_ao, AoJob, Region, ResumeMode};
+use terrain_ao::render::{NoProgress, Progress};
 
 /// Cartographic ambient occlusion for digital elevation models.
 #[derive(Debug, Parser)]
@@ -115,6 +117,35 @@ struct AoArgs {
     /// Worker threads [default: all cores].
     #[arg(long, value_name = "N", allow_negative_numbers = true)]
     threads: Option<usize>,
+    /// Block side in cells for the streaming engine.
+    #[arg(
+        long,
+        default_value_t = 1024,
+        value_name = "CELLS",
+        allow_negative_numbers = true
+    )]
+    block: usize,
+    /// Memory budget in MiB (blocks in flight, queues and GDAL's cache).
+    #[arg(
+        long,
+        default_value_t = 1024,
+        value_name = "MIB",
+        allow_negative_numbers = true
+    )]
+    memory: usize,
+    /// Resume an interrupted render; fail if it cannot be resumed (same command without
+    /// --resume resumes when it can and starts over otherwise).
+    #[arg(long)]
+    resume: bool,
+    /// Render only this rectangle, in map units of the DEM's CRS.
+    #[arg(long, num_args = 4, value_names = ["XMIN", "YMIN", "XMAX", "YMAX"], allow_negative_numbers = true, conflicts_with = "window")]
+    extent: Option<Vec<f64>>,
+    /// Render only this window, in cells of the DEM.
+    #[arg(long, num_args = 4, value_names = ["COL", "ROW", "WIDTH", "HEIGHT"])]
+    window: Option<Vec<usize>>,
+    /// Seconds between durable commits of the partial output (resume granularity).
+    #[arg(long, default_value_t = 5.0, value_name = "SECONDS", hide = true)]
+    checkpoint_secs: f64,
     /// No progress bar or summary.
     #[arg(long, short)]
     quiet: bool,
@@ -176,6 +207,46 @@ impl AoArgs {
         if self.threads == Some(0) {
             anyhow::bail!("invalid parameter --threads: 0; it must be at least 1");
         }
+        if self.block < 16 || self.block > 65536 {
+            anyhow::bail!(
+                "invalid parameter --block: {}; it must be between 16 and 65536 cells",
+                self.block
+            );
+        }
+        if self.memory < 64 {
+            anyhow::bail!(
+                "invalid parameter --memory: {} MiB; it must be at least 64",
+                self.memory
+            );
+        }
+        if !(self.checkpoint_secs.is_finite() && self.checkpoint_secs >= 0.0) {
+            anyhow::bail!(
+                "invalid parameter --checkpoint-secs: {}",
+                self.checkpoint_secs
+            );
+        }
+        let region = match (&self.extent, &self.window) {
+            (Some(e), _) => {
+                if e.iter().any(|v| !v.is_finite()) || e[0] >= e[2] || e[1] >= e[3] {
+                    anyhow::bail!(
+                        "invalid parameter --extent: {e:?}; it must be XMIN YMIN XMAX YMAX with XMIN < XMAX and YMIN < YMAX"
+                    );
+                }
+                Region::Extent {
+                    xmin: e[0],
+                    ymin: e[1],
+                    xmax: e[2],
+                    ymax: e[3],
+                }
+            }
+            (None, Some(w)) => {
+                if w[2] == 0 || w[3] == 0 {
+                    anyhow::bail!("invalid parameter --window: width and height must be > 0");
+                }
+                Region::Window(Window::new(w[0], w[1], w[2], w[3]))
+            }
+            (None, None) => Region::Whole,
+        };
         Ok(AoConfig {
             job: AoJob {
                 input: self.dem,
@@ -194,6 +265,15 @@ impl AoArgs {
                     CompressArg::None => Compression::None,
                 },
                 threads: self.threads,
+                block_size: self.block,
+                memory_mib: self.memory,
+                region,
+                resume: if self.resume {
+                    ResumeMode::Required
+                } else {
+                    ResumeMode::Auto
+                },
+                checkpoint: Duration::from_secs_f64(self.checkpoint_secs),
             },
             quiet: self.quiet,
         })
@@ -222,10 +302,16 @@ pub fn run() -> Result<()> {
 
 fn run_ao(cfg: AoConfig) -> Result<()> {
     let job = &cfg.job;
-    let bar = (!cfg.quiet && std::io::stderr().is_terminal()).then(BarProgress::new);
-    let progress: &dyn Progress = match &bar {
-        Some(b) => b,
-        None => &NoProgress,
+    let bar;
+    let log;
+    let progress: &dyn Progress = if cfg.quiet {
+        &NoProgress
+    } else if std::io::stderr().is_terminal() {
+        bar = BarProgress::new();
+        &bar
+    } else {
+        log = LogProgress::default();
+        &log
     };
     let report = render_ao(job, progress).with_context(|| {
         format!(
@@ -237,10 +323,14 @@ fn run_ao(cfg: AoConfig) -> Result<()> {
     if !cfg.quiet {
         let secs = report.kernel_time.as_secs_f64().max(1e-9);
         eprintln!(
-            "wrote {} ({} x {} cells) in {:.2} s; kernel {:.2} s, {:.2} G samples/s",
+            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s ({:.2} G samples/s)",
             job.output.display(),
             report.width,
             report.height,
+            report.blocks,
+            report.computed,
+            report.empty,
+            report.resumed,
             report.total_time.as_secs_f64(),
             secs,
             report.samples as f64 / secs / 1e9
@@ -249,36 +339,148 @@ fn run_ao(cfg: AoConfig) -> Result<()> {
     Ok(())
 }
 
-/// An indicatif bar on stderr, one phase at a time.
+/// Shared bookkeeping of the two progress displays.
+#[derive(Default)]
+struct Counters {
+    phase: &'static str,
+    unit: &'static str,
+    total: u64,
+    done: u64,
+    cells: u64,
+    started: Option<std::time::Instant>,
+}
+
+impl Counters {
+    fn line(&self) -> String {
+        let secs = self.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        let rate = if secs > 0.0 {
+            self.cells as f64 / secs / 1e6
+        } else {
+            0.0
+        };
+        let eta = if self.done > 0 && self.total > self.done {
+            format!(
+                ", eta {:.0} s",
+                secs * (self.total - self.done) as f64 / self.done as f64
+            )
+        } else {
+            String::new()
+        };
+        if self.cells > 0 {
+            format!(
+                "{}: {}/{} {} ({:.1} Mcells/s{eta})",
+                self.phase, self.done, self.total, self.unit, rate
+            )
+        } else {
+            format!(
+                "{}: {}/{} {}{eta}",
+                self.phase, self.done, self.total, self.unit
+            )
+        }
+    }
+}
+
+/// An indicatif bar on stderr (when it is a terminal), one phase at a time.
 struct BarProgress {
     bar: ProgressBar,
+    counters: std::sync::Mutex<Counters>,
 }
 
 impl BarProgress {
     fn new() -> Self {
         let bar = ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr());
-        bar.enable_steady_tick(Duration::from_millis(200));
-        Self { bar }
+        bar.enable_steady_tick(Duration::from_millis(250));
+        Self {
+            bar,
+            counters: Default::default(),
+        }
     }
 }
 
 impl Progress for BarProgress {
-    fn start(&self, phase: &'static str, total: u64) {
+    fn start(&self, phase: &'static str, total: u64, unit: &'static str) {
         self.bar.reset();
         self.bar.set_length(total);
         self.bar.set_position(0);
-        let style = ProgressStyle::with_template(
-            "{msg:>18} [{bar:40}] {pos}/{len} rows ({per_sec}, eta {eta})",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> ");
+        let style =
+            ProgressStyle::with_template("{prefix:>18} [{bar:36}] {pos}/{len} {msg} (eta {eta})")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> ");
         self.bar.set_style(style);
-        self.bar.set_message(phase);
+        self.bar.set_prefix(phase);
+        self.bar.set_message(unit);
+        if let Ok(mut c) = self.counters.lock() {
+            *c = Counters {
+                phase,
+                unit,
+                total,
+                started: Some(std::time::Instant::now()),
+                ..Default::default()
+            };
+        }
     }
-    fn advance(&self, n: u64) {
+    fn advance(&self, n: u64, cells: u64) {
         self.bar.inc(n);
+        if let Ok(mut c) = self.counters.lock() {
+            c.done += n;
+            c.cells += cells;
+            if c.cells > 0 {
+                let secs = c
+                    .started
+                    .map_or(1.0, |t| t.elapsed().as_secs_f64().max(1e-3));
+                self.bar.set_message(format!(
+                    "{}, {:.1} Mcells/s",
+                    c.unit,
+                    c.cells as f64 / secs / 1e6
+                ));
+            }
+        }
     }
     fn finish(&self) {
         self.bar.finish_and_clear();
+    }
+    fn note(&self, message: &str) {
+        self.bar.println(message);
+    }
+}
+
+/// When stderr is not a terminal: one short line every 10 seconds, and the notes.
+#[derive(Default)]
+struct LogProgress {
+    counters: std::sync::Mutex<Counters>,
+    last: std::sync::Mutex<Option<std::time::Instant>>,
+}
+
+impl Progress for LogProgress {
+    fn start(&self, phase: &'static str, total: u64, unit: &'static str) {
+        if let Ok(mut c) = self.counters.lock() {
+            *c = Counters {
+                phase,
+                unit,
+                total,
+                started: Some(std::time::Instant::now()),
+                ..Default::default()
+            };
+        }
+        if let Ok(mut l) = self.last.lock() {
+            *l = Some(std::time::Instant::now());
+        }
+    }
+    fn advance(&self, n: u64, cells: u64) {
+        let Ok(mut c) = self.counters.lock() else {
+            return;
+        };
+        c.done += n;
+        c.cells += cells;
+        let Ok(mut last) = self.last.lock() else {
+            return;
+        };
+        if last.is_some_and(|t| t.elapsed() >= Duration::from_secs(10)) {
+            eprintln!("{}", c.line());
+            *last = Some(std::time::Instant::now());
+        }
+    }
+    fn note(&self, message: &str) {
+        eprintln!("{message}");
     }
 }

@@ -26,6 +26,7 @@ pub mod error;
 pub mod grid;
 pub mod io;
 pub mod kernel;
+pub mod pipeline;
 pub mod plan;
 pub mod render;
 pub mod synth;

@@ -1,0 +1,408 @@
+//! The output file, from first tile to finished COG. Owned by exactly one writer thread.
+//!
+//! 1. **Staging**: a tiled (512 x 512), compressed, sparse GeoTIFF `OUT.partial.tif` receives
+//!    each finished block as it arrives (blocks need not align with tiles: GDAL merges partial
+//!    tiles). Integer outputs get an internal per-dataset mask band; `f32` gets NaN nodata.
+//!    Blocks whose core is all nodata are never written: sparse tiles read back as nodata.
+//! 2. **Commit** ([`Staging::commit`]): close the dataset (this, not `FlushCache`, is what
+//!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
+//!    commit may the journal record the blocks written before it.
+//! 3. **Finish** ([`Staging::finish`]): GDAL's COG driver copies the staging file into
+//!    `OUT.partial.cog.tif` with AVERAGE overviews; that file is fsynced and renamed to `OUT`,
+//!    and the staging file and journal are removed. `OUT` therefore only ever appears
+//!    complete.
+
+use std::ffi::{c_int, c_void, CString};
+use std::path::{Path, PathBuf};
+
+use gdal::raster::{Buffer, RasterCreationOptions};
+use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags};
+
+use super::sink::{quantise, Compression, OutputSpec, OutputType};
+use super::{fsync_dir_of, fsync_path, gdal_message};
+use crate::error::{Error, Result};
+use crate::grid::Window;
+
+/// A finished block, encoded for the output type.
+#[derive(Debug, Clone)]
+pub struct Tile {
+    /// Where it goes, in output coordinates.
+    pub window: Window,
+    /// The samples (row-major, `window` sized).
+    pub data: TileData,
+}
+
+/// Samples of a [`Tile`].
+#[derive(Debug, Clone)]
+pub enum TileData {
+    /// `round(255 A)` and the mask (255 valid, 0 nodata).
+    U8(Vec<u8>, Vec<u8>),
+    /// `round(65535 A)` and the mask.
+    U16(Vec<u16>, Vec<u8>),
+    /// A, NaN at nodata.
+    F32(Vec<f32>),
+}
+
+impl Tile {
+    /// Encodes A values (NaN = nodata) of `window` for `output_type`.
+    pub fn encode(window: Window, a: Vec<f32>, output_type: OutputType) -> Tile {
+        let mask = || {
+            a.iter()
+                .map(|v| if v.is_nan() { 0u8 } else { 255 })
+                .collect()
+        };
+        let data = match output_type {
+            OutputType::F32 => TileData::F32(a),
+            OutputType::U8 => {
+                let v = a
+                    .iter()
+                    .map(|&x| {
+                        if x.is_nan() {
+                            0
+                        } else {
+                            quantise(x, 255.0) as u8
+                        }
+                    })
+                    .collect();
+                TileData::U8(v, mask())
+            }
+            OutputType::U16 => {
+                let v = a
+                    .iter()
+                    .map(|&x| {
+                        if x.is_nan() {
+                            0
+                        } else {
+                            quantise(x, 65535.0) as u16
+                        }
+                    })
+                    .collect();
+                TileData::U16(v, mask())
+            }
+        };
+        Tile { window, data }
+    }
+
+    /// Heap bytes held by the tile.
+    pub fn bytes(&self) -> usize {
+        match &self.data {
+            TileData::U8(v, m) => v.len() + m.len(),
+            TileData::U16(v, m) => 2 * v.len() + m.len(),
+            TileData::F32(v) => 4 * v.len(),
+        }
+    }
+}
+
+/// The staging GeoTIFF of a render.
+pub struct Staging {
+    spec: OutputSpec,
+    path: PathBuf,
+    ds: Option<Dataset>,
+}
+
+impl std::fmt::Debug for Staging {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Staging").field("path", &self.path).finish()
+    }
+}
+
+/// Path of the staging file for `output`.
+pub fn staging_path(output: &Path) -> PathBuf {
+    super::sink::partial_path(output)
+}
+
+/// Path of the COG being finished for `output`.
+pub fn finishing_path(output: &Path) -> PathBuf {
+    let mut s = output.as_os_str().to_owned();
+    s.push(".partial.cog.tif");
+    PathBuf::from(s)
+}
+
+impl Staging {
+    fn err(&self, message: String) -> Error {
+        Error::Write {
+            path: self.path.clone(),
+            message,
+        }
+    }
+
+    /// Creates a new, empty staging file for `spec` (replacing any old one).
+    pub fn create(spec: &OutputSpec) -> Result<Self> {
+        let path = staging_path(&spec.path);
+        let werr = |message: String| Error::Write {
+            path: path.clone(),
+            message,
+        };
+        let _ = std::fs::remove_file(&path);
+        let driver =
+            DriverManager::get_driver_by_name("GTiff").map_err(|e| werr(gdal_message(e)))?;
+        let mut opts = RasterCreationOptions::new();
+        let (compress, predictor) = match (spec.compression, spec.output_type) {
+            (Compression::None, _) => ("NONE", None),
+            (c, t) => (
+                if c == Compression::Zstd {
+                    "ZSTD"
+                } else {
+                    "DEFLATE"
+                },
+                Some(if t == OutputType::F32 { "3" } else { "2" }),
+            ),
+        };
+        let mut kv = vec![
+            ("TILED", "YES"),
+            ("BLOCKXSIZE", "512"),
+            ("BLOCKYSIZE", "512"),
+            ("COMPRESS", compress),
+            ("SPARSE_OK", "TRUE"),
+            ("BIGTIFF", "IF_SAFER"),
+        ];
+        if let Some(p) = predictor {
+            kv.push(("PREDICTOR", p));
+        }
+        for (k, v) in kv {
+            opts.add_name_value(k, v)
+                .map_err(|e| werr(gdal_message(e)))?;
+        }
+        let ds = match spec.output_type {
+            OutputType::U8 => driver.create_with_band_type_with_options::<u8, _>(
+                &path,
+                spec.width,
+                spec.height,
+                1,
+                &opts,
+            ),
+            OutputType::U16 => driver.create_with_band_type_with_options::<u16, _>(
+                &path,
+                spec.width,
+                spec.height,
+                1,
+                &opts,
+            ),
+            OutputType::F32 => driver.create_with_band_type_with_options::<f32, _>(
+                &path,
+                spec.width,
+                spec.height,
+                1,
+                &opts,
+            ),
+        }
+        .map_err(|e| werr(gdal_message(e)))?;
+        let mut staging = Staging {
+            spec: spec.clone(),
+            path,
+            ds: Some(ds),
+        };
+        staging.init_metadata()?;
+        staging.commit()?;
+        Ok(staging)
+    }
+
+    fn init_metadata(&mut self) -> Result<()> {
+        let spec = self.spec.clone();
+        let ds = self.ds.as_mut().expect("open staging dataset");
+        let r = (|| {
+            ds.set_geo_transform(&spec.geotransform.0)?;
+            if !spec.projection_wkt.is_empty() {
+                ds.set_projection(&spec.projection_wkt)?;
+            }
+            let mut band = ds.rasterband(1)?;
+            if spec.output_type == OutputType::F32 {
+                band.set_no_data_value(Some(f64::NAN))?;
+            } else {
+                band.create_mask_band(true)?;
+            }
+            Ok::<(), gdal::errors::GdalError>(())
+        })();
+        r.map_err(|e| self.err(gdal_message(e)))
+    }
+
+    /// Reopens an existing staging file to resume a render; checks its size and type.
+    pub fn reopen(spec: &OutputSpec) -> Result<Self> {
+        let path = staging_path(&spec.path);
+        let mut s = Staging {
+            spec: spec.clone(),
+            path,
+            ds: None,
+        };
+        s.open()?;
+        let ds = s.ds.as_ref().expect("opened");
+        if ds.raster_size() != (spec.width, spec.height) {
+            return Err(s.err(format!(
+                "staging file is {:?}, expected {} x {}",
+                ds.raster_size(),
+                spec.width,
+                spec.height
+            )));
+        }
+        Ok(s)
+    }
+
+    fn open(&mut self) -> Result<()> {
+        let options = DatasetOptions {
+            open_flags: GdalOpenFlags::GDAL_OF_RASTER
+                | GdalOpenFlags::GDAL_OF_UPDATE
+                | GdalOpenFlags::GDAL_OF_VERBOSE_ERROR,
+            ..Default::default()
+        };
+        let ds = Dataset::open_ex(&self.path, options).map_err(|e| self.err(gdal_message(e)))?;
+        self.ds = Some(ds);
+        Ok(())
+    }
+
+    /// Writes a tile into the staging file (not yet durable: see [`Staging::commit`]).
+    pub fn write(&mut self, tile: Tile) -> Result<()> {
+        let w = tile.window;
+        let pos = (w.col as isize, w.row as isize);
+        let size = (w.width, w.height);
+        let ds = self.ds.as_ref().expect("open staging dataset");
+        let r = (|| {
+            let mut band = ds.rasterband(1)?;
+            let mask = match tile.data {
+                TileData::F32(v) => {
+                    band.write(pos, size, &mut Buffer::new(size, v))?;
+                    None
+                }
+                TileData::U8(v, m) => {
+                    band.write(pos, size, &mut Buffer::new(size, v))?;
+                    Some(m)
+                }
+                TileData::U16(v, m) => {
+                    band.write(pos, size, &mut Buffer::new(size, v))?;
+                    Some(m)
+                }
+            };
+            if let Some(m) = mask {
+                let mut mb = band.open_mask_band()?;
+                mb.write(pos, size, &mut Buffer::new(size, m))?;
+            }
+            Ok::<(), gdal::errors::GdalError>(())
+        })();
+        r.map_err(|e| self.err(format!("block at {w}: {}", gdal_message(e))))
+    }
+
+    /// Makes everything written so far durable: close, fsync, reopen.
+    pub fn commit(&mut self) -> Result<()> {
+        self.close()?;
+        self.open()
+    }
+
+    fn close(&mut self) -> Result<()> {
+        if let Some(ds) = self.ds.take() {
+            ds.close().map_err(|e| self.err(gdal_message(e)))?;
+        }
+        fsync_path(&self.path).map_err(|e| self.err(format!("fsync: {e}")))
+    }
+
+    /// Turns the staging file into the final COG at `spec.path` (see the module docs).
+    /// `progress(fraction)` is called as GDAL copies.
+    pub fn finish(mut self, progress: &mut dyn FnMut(f64)) -> Result<()> {
+        self.close()?;
+        let out = self.spec.path.clone();
+        let fin = finishing_path(&out);
+        let werr = |message: String| Error::Write {
+            path: out.clone(),
+            message,
+        };
+        let _ = std::fs::remove_file(&fin);
+        let compress = match self.spec.compression {
+            Compression::Deflate => "DEFLATE",
+            Compression::Zstd => "ZSTD",
+            Compression::None => "NONE",
+        };
+        let mut opts = vec![
+            format!("COMPRESS={compress}"),
+            "BLOCKSIZE=512".into(),
+            "RESAMPLING=AVERAGE".into(),
+            "OVERVIEWS=AUTO".into(),
+            "BIGTIFF=IF_SAFER".into(),
+            "NUM_THREADS=ALL_CPUS".into(),
+        ];
+        if self.spec.compression != Compression::None {
+            opts.push("PREDICTOR=YES".into());
+        }
+        let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
+        let result = create_copy_with_progress("COG", &src, &fin, &opts, progress);
+        drop(src);
+        if let Err(message) = result {
+            let _ = std::fs::remove_file(&fin);
+            return Err(werr(message));
+        }
+        fsync_path(&fin).map_err(|e| werr(format!("fsync: {e}")))?;
+        std::fs::rename(&fin, &out).map_err(|e| {
+            let _ = std::fs::remove_file(&fin);
+            werr(format!("renaming the finished file into place: {e}"))
+        })?;
+        fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
+        let _ = std::fs::remove_file(&self.path);
+        Ok(())
+    }
+}
+
+/// GDALCreateCopy with a progress callback (the `gdal` crate's `create_copy` has none).
+fn create_copy_with_progress(
+    driver: &str,
+    src: &Dataset,
+    dst: &Path,
+    options: &[String],
+    progress: &mut dyn FnMut(f64),
+) -> std::result::Result<(), String> {
+    let driver = DriverManager::get_driver_by_name(driver).map_err(gdal_message)?;
+    let c_dst = CString::new(dst.to_string_lossy().as_bytes()).map_err(|e| e.to_string())?;
+    let c_opts: Vec<CString> = options
+        .iter()
+        .map(|o| CString::new(o.as_str()).map_err(|e| e.to_string()))
+        .collect::<std::result::Result<_, _>>()?;
+    let mut ptrs: Vec<*mut std::ffi::c_char> =
+        c_opts.iter().map(|c| c.as_ptr() as *mut _).collect();
+    ptrs.push(std::ptr::null_mut());
+
+    unsafe extern "C" fn on_progress(
+        complete: f64,
+        _message: *const std::ffi::c_char,
+        arg: *mut c_void,
+    ) -> c_int {
+        // SAFETY: `arg` is the `&mut &mut dyn FnMut(f64)` passed below, alive for the whole
+        // GDALCreateCopy call that invokes this callback, on the same thread.
+        let f = unsafe { &mut *(arg as *mut &mut dyn FnMut(f64)) };
+        f(complete);
+        1
+    }
+    let mut progress_ref: &mut dyn FnMut(f64) = progress;
+    // SAFETY: all pointers are valid for the call: the driver and source handles come from
+    // live `gdal` objects, `c_dst` and `ptrs` (a NULL-terminated list of C strings owned by
+    // `c_opts`) outlive it, and the progress argument points at `progress_ref` (see above).
+    let handle = unsafe {
+        gdal_sys::GDALCreateCopy(
+            driver.c_driver(),
+            c_dst.as_ptr(),
+            src.c_dataset(),
+            0,
+            ptrs.as_mut_ptr(),
+            Some(on_progress),
+            &mut progress_ref as *mut &mut dyn FnMut(f64) as *mut c_void,
+        )
+    };
+    if handle.is_null() {
+        // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated
+        // string owned by GDAL, valid until the next GDAL call on this thread.
+        let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }
+            .to_string_lossy()
+            .into_owned();
+        return Err(if msg.is_empty() {
+            "GDAL could not create the COG".into()
+        } else {
+            msg
+        });
+    }
+    // SAFETY: `handle` is a dataset GDALCreateCopy just returned; closing it once is how its
+    // ownership ends. GDALClose flushes and reports errors through CPLGetLastErrorType.
+    let err = unsafe {
+        gdal_sys::CPLErrorReset();
+        gdal_sys::GDALClose(handle);
+        gdal_sys::CPLGetLastErrorType()
+    };
+    if err == gdal_sys::CPLErr::CE_Failure || err == gdal_sys::CPLErr::CE_Fatal {
+        return Err("GDAL failed while closing the COG".into());
+    }
+    Ok(())
+}

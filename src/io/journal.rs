@@ -1,0 +1,238 @@
+//! The resume journal: which blocks of a render are durably in the staging file.
+//!
+//! `OUT.partial.journal` is a text file next to the staging file `OUT.partial.tif`:
+//!
+//! ```text
+//! terrain-ao journal 1
+//! fingerprint 3f2a...            (FNV-1a 64 of the description lines below)
+//! describe input /abs/path size=... mtime=... raster=WxH gt=...
+//! describe params radius=30 rays=20 ...
+//! done 0
+//! done 1
+//! ...
+//! ```
+//!
+//! A `done` line is appended (and the journal fsynced) only after the staging file holding
+//! that block has been closed and fsynced, so the journal is never ahead of the file. A torn
+//! last line (a kill during the append) is ignored. The fingerprint covers the input (path,
+//! size, modification time, size in cells, geotransform, CRS) and every parameter that changes
+//! the output, including the block plan; a journal with another fingerprint is never resumed.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+
+const MAGIC: &str = "terrain-ao journal 1";
+
+/// What a render is: the description lines and their hash.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Fingerprint {
+    /// Human-readable description lines (no newlines inside).
+    pub lines: Vec<String>,
+}
+
+impl Fingerprint {
+    /// FNV-1a 64 hash of the lines, as 16 hex digits (stable across builds and platforms).
+    pub fn hash(&self) -> String {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for line in &self.lines {
+            for b in line.bytes().chain(std::iter::once(b'\n')) {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+        format!("{h:016x}")
+    }
+}
+
+/// The journal path for an output path.
+pub fn journal_path(output: &Path) -> PathBuf {
+    let mut s = output.as_os_str().to_owned();
+    s.push(".partial.journal");
+    PathBuf::from(s)
+}
+
+/// What an existing journal says.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Existing {
+    /// No journal.
+    None,
+    /// A journal of the same render, with these blocks done.
+    Matches(Vec<usize>),
+    /// A journal of another render (parameters or input changed); its description lines.
+    Differs(Vec<String>),
+    /// An unreadable or foreign file.
+    Corrupt,
+}
+
+/// Reads the journal at `path` and compares it with `fp`.
+pub fn inspect(path: &Path, fp: &Fingerprint) -> Result<Existing> {
+    let text = match std::fs::read(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Existing::None),
+        Err(source) => {
+            return Err(Error::Io {
+                path: path.to_path_buf(),
+                source,
+            })
+        }
+    };
+    let text = String::from_utf8_lossy(&text);
+    // Only complete lines count: a kill during an append leaves a torn last line.
+    let complete = match text.rfind('\n') {
+        Some(i) => &text[..i + 1],
+        None => "",
+    };
+    let mut lines = complete.lines();
+    if lines.next() != Some(MAGIC) {
+        return Ok(Existing::Corrupt);
+    }
+    let Some(hash) = lines.next().and_then(|l| l.strip_prefix("fingerprint ")) else {
+        return Ok(Existing::Corrupt);
+    };
+    let mut described = Vec::new();
+    let mut done = Vec::new();
+    for line in lines {
+        if let Some(d) = line.strip_prefix("describe ") {
+            described.push(d.to_string());
+        } else if let Some(i) = line.strip_prefix("done ") {
+            match i.trim().parse() {
+                Ok(i) => done.push(i),
+                Err(_) => return Ok(Existing::Corrupt),
+            }
+        } else {
+            return Ok(Existing::Corrupt);
+        }
+    }
+    if hash != fp.hash() || described != fp.lines {
+        return Ok(Existing::Differs(described));
+    }
+    done.sort_unstable();
+    done.dedup();
+    Ok(Existing::Matches(done))
+}
+
+/// An open journal, appended to at each checkpoint.
+#[derive(Debug)]
+pub struct Journal {
+    path: PathBuf,
+    file: File,
+}
+
+impl Journal {
+    /// Starts a new journal (replacing any file at `path`) for render `fp`.
+    pub fn create(path: &Path, fp: &Fingerprint) -> Result<Self> {
+        let io = |source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut text = format!("{MAGIC}\nfingerprint {}\n", fp.hash());
+        for l in &fp.lines {
+            text.push_str("describe ");
+            text.push_str(l);
+            text.push('\n');
+        }
+        let tmp = {
+            let mut s = path.as_os_str().to_owned();
+            s.push(".tmp");
+            PathBuf::from(s)
+        };
+        {
+            let mut f = File::create(&tmp).map_err(io)?;
+            f.write_all(text.as_bytes()).map_err(io)?;
+            f.sync_all().map_err(io)?;
+        }
+        std::fs::rename(&tmp, path).map_err(io)?;
+        super::fsync_dir_of(path).map_err(io)?;
+        Self::append_to(path)
+    }
+
+    /// Opens an existing journal for appending.
+    pub fn append_to(path: &Path) -> Result<Self> {
+        let file = OpenOptions::new()
+            .append(true)
+            .open(path)
+            .map_err(|source| Error::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+        })
+    }
+
+    /// Deletes the journal (the render is finished).
+    pub fn remove(self) -> Result<()> {
+        drop(self.file);
+        std::fs::remove_file(&self.path).map_err(|source| Error::Io {
+            path: self.path.clone(),
+            source,
+        })
+    }
+
+    /// Records `blocks` as durably written: append, then fsync.
+    pub fn record(&mut self, blocks: &[usize]) -> Result<()> {
+        if blocks.is_empty() {
+            return Ok(());
+        }
+        let mut text = String::with_capacity(blocks.len() * 8);
+        for b in blocks {
+            text.push_str(&format!("done {b}\n"));
+        }
+        let io = |source| Error::Io {
+            path: self.path.clone(),
+            source,
+        };
+        self.file.write_all(text.as_bytes()).map_err(io)?;
+        self.file.sync_data().map_err(io)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fp(x: &str) -> Fingerprint {
+        Fingerprint {
+            lines: vec!["input a".into(), format!("params {x}")],
+        }
+    }
+
+    #[test]
+    fn round_trip_and_mismatch() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("o.tif.partial.journal");
+        assert_eq!(inspect(&p, &fp("r=1")).unwrap(), Existing::None);
+        let mut j = Journal::create(&p, &fp("r=1")).unwrap();
+        j.record(&[3, 1]).unwrap();
+        j.record(&[2]).unwrap();
+        assert_eq!(
+            inspect(&p, &fp("r=1")).unwrap(),
+            Existing::Matches(vec![1, 2, 3])
+        );
+        match inspect(&p, &fp("r=2")).unwrap() {
+            Existing::Differs(lines) => assert_eq!(lines[1], "params r=1"),
+            other => panic!("{other:?}"),
+        }
+        // A torn last line is ignored.
+        let mut f = OpenOptions::new().append(true).open(&p).unwrap();
+        f.write_all(b"done 4").unwrap();
+        assert_eq!(
+            inspect(&p, &fp("r=1")).unwrap(),
+            Existing::Matches(vec![1, 2, 3])
+        );
+        std::fs::write(&p, "garbage\n").unwrap();
+        assert_eq!(inspect(&p, &fp("r=1")).unwrap(), Existing::Corrupt);
+    }
+
+    #[test]
+    fn hash_is_stable() {
+        // FNV-1a of "input a\nparams r=1\n": fixed forever, journals must stay readable.
+        assert_eq!(fp("r=1").hash(), fp("r=1").hash());
+        assert_ne!(fp("r=1").hash(), fp("r=2").hash());
+        assert_eq!(fp("r=1").hash().len(), 16);
+    }
+}

@@ -1,0 +1,602 @@
+//! The streaming engine: DEMs of any size through the AO kernel with bounded memory.
+//!
+//! ```text
+//!  reader thread ──(bounded)──► compute (rayon pool, rows of a block) ──(bounded)──► writer
+//!  own DemSource                 kernel::run_rows                                    thread
+//!  reusable buffer                                                                  Staging + Journal
+//! ```
+//!
+//! - The [`BlockPlan`] splits the rendered window into blocks; blocks already in the journal
+//!   (resume) are skipped, blocks whose core is all nodata are journaled without computing.
+//! - One reader thread owns its own GDAL dataset, reads each block's window (core plus halo,
+//!   clipped to the raster) into a reusable buffer and pads it by edge replication.
+//! - The compute stage runs the kernel on one block at a time with all worker threads, so even
+//!   a one-block render uses every core, while the reader prefetches the next block.
+//! - Exactly one writer thread owns the output: staging GeoTIFF, periodic commits (close,
+//!   fsync, reopen) followed by journal appends, and finally the COG.
+//!
+//! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
+//! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
+//! blocks in flight: each costs its padded input (4 bytes per cell), the reader's raw window
+//! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
+//! per core cell). Queues between the stages are sized from what remains (at least one block
+//! in each); a budget that cannot hold three blocks is an error that suggests a smaller
+//! `--block`. Not covered: GDAL's own overhead outside its cache (drivers, VRT source handles)
+//! and the COG driver's temporary overview file, which lives on disk.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant, UNIX_EPOCH};
+
+use crossbeam_channel::{bounded, Receiver, Sender};
+
+use crate::error::{Error, Result};
+use crate::grid::{CellSize, Window};
+use crate::io::cog::{staging_path, Staging, Tile};
+use crate::io::journal::{self, Existing, Fingerprint, Journal};
+use crate::io::sink::{self, Compression, OutputSpec, OutputType};
+use crate::io::source::DemSource;
+use crate::kernel::{clipped_window, AoKernel, AoParams, DemBlock};
+use crate::plan::{BlockPlan, PlannedBlock};
+use crate::render::{compute_block, Progress};
+
+/// Which part of the raster to render.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Region {
+    /// The whole raster.
+    #[default]
+    Whole,
+    /// A window in cells (`--window col row w h`).
+    Window(Window),
+    /// A rectangle in map units (`--extent xmin ymin xmax ymax`), widened to whole cells.
+    Extent {
+        /// West edge.
+        xmin: f64,
+        /// South edge.
+        ymin: f64,
+        /// East edge.
+        xmax: f64,
+        /// North edge.
+        ymax: f64,
+    },
+}
+
+/// How to treat an existing partial output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ResumeMode {
+    /// Resume if the journal matches this render, else start over.
+    #[default]
+    Auto,
+    /// Resume or fail (`--resume`): refuse if the journal is missing or from another render.
+    Required,
+}
+
+/// A validated `ao` job.
+#[derive(Debug, Clone)]
+pub struct AoJob {
+    /// Input DEM.
+    pub input: PathBuf,
+    /// Output file.
+    pub output: PathBuf,
+    /// Band of the input (1-based).
+    pub band: usize,
+    /// Elevation multiplier applied after unit conversion.
+    pub zfactor: f64,
+    /// AO parameters.
+    pub params: AoParams,
+    /// Output encoding.
+    pub output_type: OutputType,
+    /// Output compression.
+    pub compression: Compression,
+    /// Worker threads (`None` = all cores).
+    pub threads: Option<usize>,
+    /// Block side in cells.
+    pub block_size: usize,
+    /// Memory budget in MiB.
+    pub memory_mib: usize,
+    /// What to render.
+    pub region: Region,
+    /// Resume policy.
+    pub resume: ResumeMode,
+    /// Time between commits of the staging file (each commit closes and reopens it).
+    pub checkpoint: Duration,
+}
+
+impl AoJob {
+    /// A job with the defaults of the CLI for everything but the paths.
+    pub fn new(input: impl Into<PathBuf>, output: impl Into<PathBuf>) -> Self {
+        Self {
+            input: input.into(),
+            output: output.into(),
+            band: 1,
+            zfactor: 1.0,
+            params: AoParams::default(),
+            output_type: OutputType::U8,
+            compression: Compression::Deflate,
+            threads: None,
+            block_size: 1024,
+            memory_mib: 1024,
+            region: Region::Whole,
+            resume: ResumeMode::Auto,
+            checkpoint: Duration::from_secs(5),
+        }
+    }
+}
+
+/// What a render did.
+#[derive(Debug, Clone, Default)]
+pub struct RenderReport {
+    /// Output width in cells.
+    pub width: usize,
+    /// Output height in cells.
+    pub height: usize,
+    /// Blocks in the plan.
+    pub blocks: usize,
+    /// Blocks computed by this run.
+    pub computed: usize,
+    /// Blocks skipped because their core is all nodata.
+    pub empty: usize,
+    /// Blocks found done in the journal.
+    pub resumed: usize,
+    /// Time spent in the kernel (compute stage).
+    pub kernel_time: Duration,
+    /// Time spent turning the staging file into the COG.
+    pub finish_time: Duration,
+    /// Total wall time.
+    pub total_time: Duration,
+    /// Ray samples evaluated (cells x rays x samples per ray).
+    pub samples: u64,
+}
+
+/// Memory set aside for everything but blocks and GDAL's cache.
+const FIXED_OVERHEAD_MIB: usize = 48;
+
+/// Queue depths and cache size derived from the memory budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryPlan {
+    /// GDAL block cache (bytes).
+    pub gdal_cache: usize,
+    /// Blocks waiting between reader and compute.
+    pub read_queue: usize,
+    /// Tiles waiting between compute and writer.
+    pub write_queue: usize,
+}
+
+impl MemoryPlan {
+    /// Splits `memory_mib` for a plan whose largest block buffer has `buffer_cells` cells and
+    /// largest core `core_cells` cells.
+    pub fn new(memory_mib: usize, buffer_cells: usize, core_cells: usize) -> Result<Self> {
+        let budget = memory_mib << 20;
+        let gdal_cache = (budget / 4).clamp(16 << 20, 256 << 20);
+        let per_block = buffer_cells * 8 + core_cells * 9;
+        let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20));
+        // One block being read, one computed, one written, plus the queues.
+        let in_flight = rest / per_block.max(1);
+        if in_flight < 5 {
+            return Err(Error::InvalidParameter {
+                name: "memory",
+                message: format!(
+                    "{memory_mib} MiB cannot hold 5 blocks of {:.1} MiB in flight; raise --memory or lower --block",
+                    per_block as f64 / (1 << 20) as f64
+                ),
+            });
+        }
+        let queues = (in_flight - 3).min(8);
+        let read_queue = (queues / 2).max(1);
+        let write_queue = (queues - read_queue).max(1);
+        Ok(Self {
+            gdal_cache,
+            read_queue,
+            write_queue,
+        })
+    }
+}
+
+/// Resolves the region to a window of a `width x height` raster.
+pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
+    let (w, h) = (src.width(), src.height());
+    let bad = |message: String| Error::InvalidParameter {
+        name: "window",
+        message,
+    };
+    match region {
+        Region::Whole => Ok(Window::new(0, 0, w, h)),
+        Region::Window(win) => {
+            if win.width == 0 || win.height == 0 || win.col_end() > w || win.row_end() > h {
+                return Err(bad(format!(
+                    "{win} is empty or not inside the raster ({w} x {h})"
+                )));
+            }
+            Ok(win)
+        }
+        Region::Extent {
+            xmin,
+            ymin,
+            xmax,
+            ymax,
+        } => {
+            let g = src.georef().geotransform.0;
+            let cols = [(xmin - g[0]) / g[1], (xmax - g[0]) / g[1]];
+            let rows = [(ymin - g[3]) / g[5], (ymax - g[3]) / g[5]];
+            let c0 = cols[0].min(cols[1]).floor().max(0.0);
+            let c1 = cols[0].max(cols[1]).ceil().min(w as f64);
+            let r0 = rows[0].min(rows[1]).floor().max(0.0);
+            let r1 = rows[0].max(rows[1]).ceil().min(h as f64);
+            if !(xmin < xmax && ymin < ymax) || c1 <= c0 || r1 <= r0 {
+                return Err(Error::InvalidParameter {
+                    name: "extent",
+                    message: format!(
+                        "{xmin} {ymin} {xmax} {ymax} is empty or does not overlap the raster"
+                    ),
+                });
+            }
+            Ok(Window::new(
+                c0 as usize,
+                r0 as usize,
+                (c1 - c0) as usize,
+                (r1 - r0) as usize,
+            ))
+        }
+    }
+}
+
+/// The fingerprint of a render: input identity and every parameter that changes the output.
+pub fn fingerprint(job: &AoJob, src: &DemSource, plan: &BlockPlan) -> Fingerprint {
+    let meta = std::fs::metadata(&job.input).ok();
+    let size = meta.as_ref().map_or(0, |m| m.len());
+    let mtime = meta
+        .and_then(|m| m.modified().ok())
+        .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos());
+    let input = std::fs::canonicalize(&job.input).unwrap_or_else(|_| job.input.clone());
+    let p = &job.params;
+    let g = src.georef().geotransform.0;
+    Fingerprint {
+        lines: vec![
+            format!("version {}", env!("CARGO_PKG_VERSION")),
+            format!(
+                "input {} size={size} mtime={mtime} raster={}x{} band={} gt={:?} crs_len={}",
+                input.display(),
+                src.width(),
+                src.height(),
+                job.band,
+                g,
+                src.projection_wkt().len()
+            ),
+            format!(
+                "params radius={} rays={} aperture={} azimuth={} step={} flat={} flat_gradient={:?} flat_distance={:?} falloff={:?} zfactor={}",
+                p.radius_cells,
+                p.rays,
+                p.aperture_deg,
+                p.azimuth_deg,
+                p.step_cells,
+                p.flat,
+                p.flat_gradient,
+                p.flat_distance_cells,
+                p.falloff,
+                job.zfactor
+            ),
+            format!(
+                "output type={:?} compression={:?} window={} block={}",
+                job.output_type, job.compression, plan.window, plan.block_size
+            ),
+        ],
+    }
+}
+
+/// What the reader hands to the compute stage.
+enum ReadMsg {
+    /// A block to compute.
+    Block(PlannedBlock, DemBlock),
+    /// A block whose core is all nodata.
+    Empty(PlannedBlock),
+}
+
+/// What the compute stage hands to the writer.
+enum WriteMsg {
+    /// A finished tile of block `index`.
+    Tile(usize, Tile),
+    /// Block `index` needs no writing (all nodata): only journal it.
+    Skip(usize),
+}
+
+/// Renders the AO of `job.input` into `job.output` through the block pipeline.
+pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
+    let t0 = Instant::now();
+    sink::check_output_path(&job.output)?;
+    let src = DemSource::open(&job.input, job.band, job.zfactor)?;
+    let (rw, rh) = (src.width(), src.height());
+    let georef = *src.georef();
+    let kernel = AoKernel::new(&job.params, georef.reference_cell_m(), georef.orientation())?;
+    let window = resolve_region(job.region, &src)?;
+    let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
+        kernel
+            .halo_for(rows.map(|r| georef.cell_size(r)))
+            .min(rw.max(rh) + 2)
+    })?;
+    let max_core = plan
+        .blocks
+        .iter()
+        .map(|b| b.block.core.cells())
+        .max()
+        .unwrap_or(0);
+    let mem = MemoryPlan::new(job.memory_mib, plan.max_buffer_cells(), max_core)?;
+    // SAFETY: GDALSetCacheMax64 only sets a global size limit; it is safe to call at any time.
+    unsafe { gdal_sys::GDALSetCacheMax64(mem.gdal_cache as i64) };
+
+    let spec = OutputSpec {
+        path: job.output.clone(),
+        width: window.width,
+        height: window.height,
+        geotransform: georef.geotransform.for_window(&window),
+        projection_wkt: src.projection_wkt().to_string(),
+        output_type: job.output_type,
+        compression: job.compression,
+    };
+    let fp = fingerprint(job, &src, &plan);
+    let (staging, journal, done) = open_output(job, &spec, &fp, plan.len(), progress)?;
+    let pending: Vec<PlannedBlock> = {
+        let mut is_done = vec![false; plan.len()];
+        for &d in &done {
+            if d < is_done.len() {
+                is_done[d] = true;
+            }
+        }
+        plan.blocks
+            .iter()
+            .filter(|b| !is_done[b.index])
+            .copied()
+            .collect()
+    };
+    let mut report = RenderReport {
+        width: window.width,
+        height: window.height,
+        blocks: plan.len(),
+        resumed: plan.len() - pending.len(),
+        ..Default::default()
+    };
+
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(job.threads.unwrap_or(0))
+        .build()
+        .map_err(|e| Error::InvalidParameter {
+            name: "threads",
+            message: e.to_string(),
+        })?;
+    let (read_tx, read_rx) = bounded::<Result<ReadMsg>>(mem.read_queue);
+    let (write_tx, write_rx) = bounded::<WriteMsg>(mem.write_queue);
+    let samples_per_cell = (kernel.plan().rays.len() * kernel.plan().steps.len()) as u64;
+
+    progress.start("ambient occlusion", pending.len() as u64, "blocks");
+    let outcome = std::thread::scope(|scope| {
+        let reader = scope.spawn(|| read_blocks(job, rw, rh, &pending, read_tx));
+        let writer =
+            scope.spawn(|| write_tiles(staging, journal, write_rx, job.checkpoint, progress));
+        let computed = compute_stage(
+            &kernel,
+            &georef,
+            window,
+            job.output_type,
+            &pool,
+            &read_rx,
+            &write_tx,
+            &mut report,
+            samples_per_cell,
+            progress,
+        );
+        drop(write_tx);
+        drop(read_rx);
+        let read_result = reader.join().unwrap_or_else(|_| Err(panicked("reader")));
+        let write_result = writer.join().unwrap_or_else(|_| Err(panicked("writer")));
+        // The first real cause wins: a writer failure makes the compute stage's send fail.
+        write_result.and(computed).and(read_result)
+    });
+    outcome?;
+    progress.finish();
+    report.total_time = t0.elapsed();
+    Ok(report)
+}
+
+fn panicked(what: &str) -> Error {
+    Error::Write {
+        path: PathBuf::from(what),
+        message: format!("the {what} thread panicked"),
+    }
+}
+
+/// Decides between resuming and starting over, and opens staging file and journal.
+fn open_output(
+    job: &AoJob,
+    spec: &OutputSpec,
+    fp: &Fingerprint,
+    n_blocks: usize,
+    progress: &dyn Progress,
+) -> Result<(Staging, Journal, Vec<usize>)> {
+    let jpath = journal::journal_path(&job.output);
+    let existing = journal::inspect(&jpath, fp)?;
+    let refuse = |why: String| Error::Write {
+        path: job.output.clone(),
+        message: format!("cannot resume: {why}"),
+    };
+    let staged = staging_path(&job.output).exists();
+    match existing {
+        Existing::Matches(done) if staged => match Staging::reopen(spec) {
+            Ok(staging) => {
+                progress.note(&format!(
+                    "resuming: {} of {n_blocks} blocks already done",
+                    done.len()
+                ));
+                let journal = Journal::append_to(&jpath)?;
+                return Ok((staging, journal, done));
+            }
+            Err(e) if job.resume == ResumeMode::Required => {
+                return Err(refuse(format!("the partial output is unreadable ({e})")))
+            }
+            Err(_) => progress.note("the partial output is unreadable; starting over"),
+        },
+        Existing::Matches(_) if job.resume == ResumeMode::Required => {
+            return Err(refuse("the partial output file is missing".into()))
+        }
+        Existing::Differs(lines) if job.resume == ResumeMode::Required => {
+            let changed = fp
+                .lines
+                .iter()
+                .zip(&lines)
+                .find(|(a, b)| a != b)
+                .map_or_else(
+                    || "the render description".to_string(),
+                    |(a, b)| format!("was `{b}`, now `{a}`"),
+                );
+            return Err(refuse(format!(
+                "the input or parameters changed: {changed}"
+            )));
+        }
+        Existing::Corrupt if job.resume == ResumeMode::Required => {
+            return Err(refuse(format!(
+                "{} is not a terrain-ao journal",
+                jpath.display()
+            )))
+        }
+        Existing::None if job.resume == ResumeMode::Required => {
+            return Err(refuse(format!(
+                "no journal {} to resume from",
+                jpath.display()
+            )))
+        }
+        Existing::Differs(_) => {
+            progress.note("the partial output is from another render; starting over")
+        }
+        _ => {}
+    }
+    let staging = Staging::create(spec)?;
+    let journal = Journal::create(&jpath, fp)?;
+    Ok((staging, journal, Vec::new()))
+}
+
+/// Reader stage: its own dataset, one reusable raw buffer, blocks in plan order.
+fn read_blocks(
+    job: &AoJob,
+    rw: usize,
+    rh: usize,
+    pending: &[PlannedBlock],
+    tx: Sender<Result<ReadMsg>>,
+) -> Result<()> {
+    let src = match DemSource::open(&job.input, job.band, job.zfactor) {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = tx.send(Err(e));
+            return Ok(());
+        }
+    };
+    let mut raw: Vec<f32> = Vec::new();
+    for pb in pending {
+        let clip = clipped_window(&pb.block, rw, rh);
+        raw.resize(clip.cells(), 0.0);
+        if let Err(e) = src.read_window_into(clip, &mut raw) {
+            let _ = tx.send(Err(e));
+            return Ok(());
+        }
+        let core = pb.block.core;
+        let (dc, dr) = (core.col - clip.col, core.row - clip.row);
+        let all_nodata = (0..core.height).all(|r| {
+            let s = (dr + r) * clip.width + dc;
+            raw[s..s + core.width].iter().all(|v| v.is_nan())
+        });
+        let msg = if all_nodata {
+            ReadMsg::Empty(*pb)
+        } else {
+            ReadMsg::Block(*pb, DemBlock::from_raster_part(&pb.block, rw, rh, &raw))
+        };
+        if tx.send(Ok(msg)).is_err() {
+            break; // the compute stage stopped (an error elsewhere)
+        }
+    }
+    Ok(())
+}
+
+/// Compute stage (calling thread): the kernel per block on the pool, encode, hand over.
+#[allow(clippy::too_many_arguments)]
+fn compute_stage(
+    kernel: &AoKernel,
+    georef: &crate::units::Georef,
+    window: Window,
+    output_type: OutputType,
+    pool: &rayon::ThreadPool,
+    rx: &Receiver<Result<ReadMsg>>,
+    tx: &Sender<WriteMsg>,
+    report: &mut RenderReport,
+    samples_per_cell: u64,
+    progress: &dyn Progress,
+) -> Result<()> {
+    let writer_gone = || Error::Write {
+        path: PathBuf::from("writer"),
+        message: "the writer stopped".into(),
+    };
+    for msg in rx {
+        match msg? {
+            ReadMsg::Empty(pb) => {
+                report.empty += 1;
+                tx.send(WriteMsg::Skip(pb.index))
+                    .map_err(|_| writer_gone())?;
+                progress.advance(1, pb.block.core.cells() as u64);
+            }
+            ReadMsg::Block(pb, dem) => {
+                let core = pb.block.core;
+                let cells: Vec<CellSize> = (core.row..core.row_end())
+                    .map(|r| georef.cell_size(r))
+                    .collect();
+                let mut a = vec![0.0f32; core.cells()];
+                let t = Instant::now();
+                pool.install(|| compute_block(kernel, &dem, &cells, &mut a))?;
+                report.kernel_time += t.elapsed();
+                report.computed += 1;
+                report.samples += core.cells() as u64 * samples_per_cell;
+                drop(dem);
+                let tile = Tile::encode(pb.output_window(&window), a, output_type);
+                tx.send(WriteMsg::Tile(pb.index, tile))
+                    .map_err(|_| writer_gone())?;
+                progress.advance(1, core.cells() as u64);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Writer stage: owns staging file and journal; commits every `checkpoint`; then the COG.
+fn write_tiles(
+    mut staging: Staging,
+    mut journal: Journal,
+    rx: Receiver<WriteMsg>,
+    checkpoint: Duration,
+    progress: &dyn Progress,
+) -> Result<()> {
+    let mut pending: Vec<usize> = Vec::new();
+    let mut last = Instant::now();
+    for msg in rx {
+        match msg {
+            WriteMsg::Tile(index, tile) => {
+                staging.write(tile)?;
+                pending.push(index);
+            }
+            WriteMsg::Skip(index) => pending.push(index),
+        }
+        if last.elapsed() >= checkpoint {
+            staging.commit()?;
+            journal.record(&pending)?;
+            pending.clear();
+            last = Instant::now();
+        }
+    }
+    staging.commit()?;
+    journal.record(&pending)?;
+    progress.finish();
+    progress.start("writing COG", 1000, "permille");
+    let mut done = 0u64;
+    staging.finish(&mut |f| {
+        let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
+        if now > done {
+            progress.advance(now - done, 0);
+            done = now;
+        }
+    })?;
+    journal.remove()
+}
