@@ -8,14 +8,20 @@
 //! Data flows one way:
 //!
 //! ```text
-//!  DEM file ──► io::source ──► DemBlock (core + halo, metres, NaN nodata)
-//!                                  │
-//!                                  ▼
-//!               kernel::AoKernel::run_rows  (pure; rows split over threads by render)
-//!                                  │
-//!                                  ▼
-//!               io::sink (u8/u16 + mask, or f32 + NaN) ──► COG, renamed into place
+//!  DEM file ──► plan::BlockPlan (blocks + halos, row-major)
+//!      │
+//!      ▼
+//!  io::source (reader thread, own GDAL dataset) ──► kernel::DemBlock (core + halo, metres, NaN)
+//!      │ bounded channel
+//!      ▼
+//!  kernel::AoKernel::run_rows (pure; rows of a block split over the rayon pool by render)
+//!      │ bounded channel
+//!      ▼
+//!  io::cog::Staging (one writer thread; commits, then io::journal) ──► COG, renamed into place
 //! ```
+//!
+//! [`pipeline`] wires the stages; [`render::ao_in_memory`] is the one-block, in-memory case that
+//! tests and benchmarks use.
 //!
 //! Conventions: azimuths in degrees, 0 = north, clockwise; the light's azimuth is where the
 //! light comes from and oriented rays point away from it. Distances and cell sizes in metres;

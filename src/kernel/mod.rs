@@ -8,7 +8,7 @@
 //!
 //! - [`ao`] holds the fast `f32` AO path (data-parallel over the cells of a row, SIMD);
 //! - [`flat`] the Gaussian blur and Shary gradient behind the flat-area reduction;
-//! - [`reference`] the plain `f64` implementation of the contract, for tests and benchmarks;
+//! - [`reference`](mod@reference) the plain `f64` implementation of the contract, for tests and benchmarks;
 //! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512), chosen once at run time.
 
 pub mod ao;
