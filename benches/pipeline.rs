@@ -39,14 +39,18 @@ fn main() {
     let z = synth::mountains(n, n, 1);
     {
         let drv = DriverManager::get_driver_by_name("GTiff").unwrap();
-        let opts = RasterCreationOptions::from_iter(["TILED=YES", "COMPRESS=DEFLATE", "PREDICTOR=3"]);
+        let opts =
+            RasterCreationOptions::from_iter(["TILED=YES", "COMPRESS=DEFLATE", "PREDICTOR=3"]);
         let mut ds = drv
             .create_with_band_type_with_options::<f32, _>(&dem, n, n, 1, &opts)
             .unwrap();
-        ds.set_geo_transform(&[500_000.0, cell, 0.0, 5_000_000.0, 0.0, -cell]).unwrap();
-        ds.set_spatial_ref(&gdal::spatial_ref::SpatialRef::from_epsg(32631).unwrap()).unwrap();
+        ds.set_geo_transform(&[500_000.0, cell, 0.0, 5_000_000.0, 0.0, -cell])
+            .unwrap();
+        ds.set_spatial_ref(&gdal::spatial_ref::SpatialRef::from_epsg(32631).unwrap())
+            .unwrap();
         let mut band = ds.rasterband(1).unwrap();
-        band.write((0, 0), (n, n), &mut Buffer::new((n, n), z.clone())).unwrap();
+        band.write((0, 0), (n, n), &mut Buffer::new((n, n), z.clone()))
+            .unwrap();
     }
     let params = AoParams::default();
     let kernel = AoKernel::new(&params, cell, Orientation::default()).unwrap();
@@ -60,7 +64,9 @@ fn main() {
 
     println!("| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only |");
     println!("|---|---|---|---|---|");
-    println!("| kernel only, in memory, one block | {kernel_only:.2} | - | {kernel_only:.2} | 1.00 |");
+    println!(
+        "| kernel only, in memory, one block | {kernel_only:.2} | - | {kernel_only:.2} | 1.00 |"
+    );
     for block in [1024usize, 512] {
         let mut job = AoJob::new(&dem, dir.path().join(format!("ao_{block}.tif")));
         job.block_size = block;
@@ -71,7 +77,11 @@ fn main() {
         let t = Instant::now();
         let report = render_ao(&job, &clock).unwrap();
         let total = t.elapsed().as_secs_f64();
-        let cog_at = clock.cog_start.lock().unwrap().map_or(total, |c| (c - t).as_secs_f64());
+        let cog_at = clock
+            .cog_start
+            .lock()
+            .unwrap()
+            .map_or(total, |c| (c - t).as_secs_f64());
         println!(
             "| pipeline, --block {block} | {cog_at:.2} | {:.2} | {:.2} | {:.2} |",
             total - cog_at,

@@ -13,6 +13,7 @@ use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType};
 use terrain_ao::kernel::{AoParams, Falloff};
 use terrain_ao::pipeline::{render_ao, AoJob, Region, ResumeMode};
+use terrain_ao::plan::Shard;
 use terrain_ao::render::{NoProgress, Progress};
 
 /// Cartographic ambient occlusion for digital elevation models.
@@ -26,7 +27,28 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Render horizon-based ambient occlusion of a DEM into a Cloud-Optimized GeoTIFF.
-    Ao(AoArgs),
+    Ao(Box<AoArgs>),
+    /// Assemble the parts of a sharded render (`ao --shard`) into one COG.
+    Assemble(AssembleArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct AssembleArgs {
+    /// The directory the shards wrote into.
+    dir: PathBuf,
+    /// Output GeoTIFF (COG layout).
+    out: PathBuf,
+    /// Memory budget in MiB (GDAL's cache gets a quarter of it).
+    #[arg(
+        long,
+        default_value_t = 1024,
+        value_name = "MIB",
+        allow_negative_numbers = true
+    )]
+    memory: usize,
+    /// No progress bar or summary.
+    #[arg(long, short)]
+    quiet: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -143,6 +165,14 @@ struct AoArgs {
     /// Render only this window, in cells of the DEM.
     #[arg(long, num_args = 4, value_names = ["COL", "ROW", "WIDTH", "HEIGHT"])]
     window: Option<Vec<usize>>,
+    /// Render only shard I of N (0-based) of the block plan into OUT, then a directory shared
+    /// by all shards; `auto` takes I and N from SLURM_ARRAY_TASK_ID/_COUNT/_MIN, or
+    /// JOB_COMPLETION_INDEX or AWS_BATCH_JOB_ARRAY_INDEX with --shard-count.
+    #[arg(long, value_name = "I/N|auto")]
+    shard: Option<String>,
+    /// Number of shards for `--shard auto` with Kubernetes Indexed Jobs or AWS Batch arrays.
+    #[arg(long, value_name = "N")]
+    shard_count: Option<usize>,
     /// Seconds between durable commits of the partial output (resume granularity).
     #[arg(long, default_value_t = 5.0, value_name = "SECONDS", hide = true)]
     checkpoint_secs: f64,
@@ -247,6 +277,21 @@ impl AoArgs {
             }
             (None, None) => Region::Whole,
         };
+        let shard = match self.shard.as_deref() {
+            None => None,
+            Some("auto") => Some(shard_from_env(self.shard_count)?),
+            Some(text) => {
+                let (i, n) = text
+                    .split_once('/')
+                    .and_then(|(i, n)| Some((i.trim().parse().ok()?, n.trim().parse().ok()?)))
+                    .ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "invalid parameter --shard: {text:?}; expected I/N (e.g. 0/4) or auto"
+                        )
+                    })?;
+                Some(Shard::new(i, n)?)
+            }
+        };
         Ok(AoConfig {
             job: AoJob {
                 input: self.dem,
@@ -274,6 +319,7 @@ impl AoArgs {
                     ResumeMode::Auto
                 },
                 checkpoint: Duration::from_secs_f64(self.checkpoint_secs),
+                shard,
             },
             quiet: self.quiet,
         })
@@ -297,7 +343,91 @@ pub fn run() -> Result<()> {
     gdal::config::set_error_handler(|_, _, _| {});
     match cli.command {
         Command::Ao(args) => run_ao(args.into_config()?),
+        Command::Assemble(args) => run_assemble(args),
     }
+}
+
+/// Shard index and count from the environment of a cluster array job.
+fn shard_from_env(count_flag: Option<usize>) -> Result<Shard> {
+    let var = |k: &str| -> Result<Option<usize>> {
+        match std::env::var(k) {
+            Ok(v) => v
+                .trim()
+                .parse()
+                .map(Some)
+                .map_err(|_| anyhow::anyhow!("--shard auto: {k}={v:?} is not a number")),
+            Err(_) => Ok(None),
+        }
+    };
+    let need_count = |source: &str| {
+        count_flag
+            .ok_or_else(|| anyhow::anyhow!("--shard auto with {source} needs --shard-count N"))
+    };
+    if let Some(id) = var("SLURM_ARRAY_TASK_ID")? {
+        let min = var("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
+        let count = match var("SLURM_ARRAY_TASK_COUNT")? {
+            Some(c) => c,
+            None => need_count("SLURM_ARRAY_TASK_ID")?,
+        };
+        let index = id.checked_sub(min).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--shard auto: SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"
+            )
+        })?;
+        return Ok(Shard::new(index, count)?);
+    }
+    if let Some(i) = var("JOB_COMPLETION_INDEX")? {
+        return Ok(Shard::new(i, need_count("JOB_COMPLETION_INDEX")?)?);
+    }
+    if let Some(i) = var("AWS_BATCH_JOB_ARRAY_INDEX")? {
+        return Ok(Shard::new(i, need_count("AWS_BATCH_JOB_ARRAY_INDEX")?)?);
+    }
+    anyhow::bail!(
+        "--shard auto: none of SLURM_ARRAY_TASK_ID, JOB_COMPLETION_INDEX, AWS_BATCH_JOB_ARRAY_INDEX is set"
+    )
+}
+
+fn run_assemble(args: AssembleArgs) -> Result<()> {
+    if args.memory < 64 {
+        anyhow::bail!(
+            "invalid parameter --memory: {} MiB; it must be at least 64",
+            args.memory
+        );
+    }
+    let cache = ((args.memory << 20) / 4).clamp(16 << 20, 256 << 20);
+    terrain_ao::io::set_gdal_cache_bytes(cache);
+    let bar;
+    let log;
+    let progress: &dyn Progress = if args.quiet {
+        &NoProgress
+    } else if std::io::stderr().is_terminal() {
+        bar = BarProgress::new();
+        &bar
+    } else {
+        log = LogProgress::default();
+        &log
+    };
+    let t = std::time::Instant::now();
+    let report =
+        terrain_ao::assemble::assemble(&args.dir, &args.out, progress).with_context(|| {
+            format!(
+                "assembling {} -> {}",
+                args.dir.display(),
+                args.out.display()
+            )
+        })?;
+    if !args.quiet {
+        eprintln!(
+            "wrote {} ({} x {} cells) from {} shards, {} blocks, in {:.2} s",
+            args.out.display(),
+            report.width,
+            report.height,
+            report.shards,
+            report.blocks,
+            t.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
 }
 
 fn run_ao(cfg: AoConfig) -> Result<()> {

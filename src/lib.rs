@@ -28,6 +28,7 @@
 //! radius, step and halo in cells (of the reference cell size: `dy` of the raster's middle row).
 #![deny(missing_docs)]
 
+pub mod assemble;
 pub mod error;
 pub mod grid;
 pub mod io;

@@ -36,7 +36,7 @@ use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
 use crate::io::source::DemSource;
 use crate::kernel::{clipped_window, AoKernel, AoParams, DemBlock};
-use crate::plan::{BlockPlan, PlannedBlock};
+use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard};
 use crate::render::{compute_block, Progress};
 
 /// Which part of the raster to render.
@@ -99,6 +99,8 @@ pub struct AoJob {
     pub resume: ResumeMode,
     /// Time between commits of the staging file (each commit closes and reopens it).
     pub checkpoint: Duration,
+    /// Render only this shard of the plan; `output` is then a directory shared by all shards.
+    pub shard: Option<Shard>,
 }
 
 impl AoJob {
@@ -118,6 +120,42 @@ impl AoJob {
             region: Region::Whole,
             resume: ResumeMode::Auto,
             checkpoint: Duration::from_secs(5),
+            shard: None,
+        }
+    }
+}
+
+/// Where a render's files go.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OutputPaths {
+    /// The staging GeoTIFF.
+    pub staging: PathBuf,
+    /// The journal next to it.
+    pub journal: PathBuf,
+    /// The finished COG, or `None` for a shard (assembled later).
+    pub cog: Option<PathBuf>,
+}
+
+/// File name stem of shard `s`'s part file in the shared output directory.
+pub fn part_stem(s: Shard) -> String {
+    format!("part-{:05}-of-{:05}", s.index, s.count)
+}
+
+impl OutputPaths {
+    /// The paths of `job`: `OUT.partial.tif` + `OUT.partial.journal` -> `OUT`, or for a shard
+    /// `OUTDIR/part-I-of-N.tif` + `.journal`.
+    pub fn of(job: &AoJob) -> Self {
+        match job.shard {
+            None => Self {
+                staging: staging_path(&job.output),
+                journal: journal::journal_path(&job.output),
+                cog: Some(job.output.clone()),
+            },
+            Some(s) => Self {
+                staging: job.output.join(format!("{}.tif", part_stem(s))),
+                journal: job.output.join(format!("{}.journal", part_stem(s))),
+                cog: None,
+            },
         }
     }
 }
@@ -275,12 +313,42 @@ pub fn fingerprint(job: &AoJob, src: &DemSource, plan: &BlockPlan) -> Fingerprin
                 p.falloff,
                 job.zfactor
             ),
-            format!(
-                "output type={:?} compression={:?} window={} block={}",
-                job.output_type, job.compression, plan.window, plan.block_size
-            ),
+            plan_line(plan, job.output_type, job.compression),
         ],
     }
+}
+
+/// The machine-readable plan line of a journal (assemble rebuilds the plan from it).
+fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> String {
+    let w = plan.window;
+    format!(
+        "plan raster={},{} window={},{},{},{} block={} type={} compress={}",
+        plan.raster_width,
+        plan.raster_height,
+        w.col,
+        w.row,
+        w.width,
+        w.height,
+        plan.block_size,
+        match t {
+            OutputType::U8 => "u8",
+            OutputType::U16 => "u16",
+            OutputType::F32 => "f32",
+        },
+        match c {
+            Compression::Deflate => "deflate",
+            Compression::Zstd => "zstd",
+            Compression::None => "none",
+        }
+    )
+}
+
+/// The shard line of a part's journal: which blocks the shard owns.
+pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> String {
+    format!(
+        "shard {}/{} blocks {}..{}",
+        shard.index, shard.count, blocks.start, blocks.end
+    )
 }
 
 /// What the reader hands to the compute stage.
@@ -302,7 +370,23 @@ enum WriteMsg {
 /// Renders the AO of `job.input` into `job.output` through the block pipeline.
 pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
     let t0 = Instant::now();
-    sink::check_output_path(&job.output)?;
+    let paths = OutputPaths::of(job);
+    match job.shard {
+        None => sink::check_output_path(&job.output)?,
+        Some(_) => {
+            if job.output.exists() && !job.output.is_dir() {
+                return Err(Error::Write {
+                    path: job.output.clone(),
+                    message: "with --shard the output must be a directory shared by all shards"
+                        .into(),
+                });
+            }
+            std::fs::create_dir_all(&job.output).map_err(|source| Error::Io {
+                path: job.output.clone(),
+                source,
+            })?;
+        }
+    }
     let src = DemSource::open(&job.input, job.band, job.zfactor)?;
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
@@ -320,8 +404,7 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
         .max()
         .unwrap_or(0);
     let mem = MemoryPlan::new(job.memory_mib, plan.max_buffer_cells(), max_core)?;
-    // SAFETY: GDALSetCacheMax64 only sets a global size limit; it is safe to call at any time.
-    unsafe { gdal_sys::GDALSetCacheMax64(mem.gdal_cache as i64) };
+    crate::io::set_gdal_cache_bytes(mem.gdal_cache);
 
     let spec = OutputSpec {
         path: job.output.clone(),
@@ -332,8 +415,22 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
         output_type: job.output_type,
         compression: job.compression,
     };
-    let fp = fingerprint(job, &src, &plan);
-    let (staging, journal, done) = open_output(job, &spec, &fp, plan.len(), progress)?;
+    let mut fp = fingerprint(job, &src, &plan);
+    // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.
+    let owned = match job.shard {
+        None => 0..plan.len(),
+        Some(shard) => {
+            let weights = plan
+                .blocks
+                .iter()
+                .map(|b| src.estimate_valid_cells(b.block.core))
+                .collect::<Result<Vec<u64>>>()?;
+            let range = shard_ranges(&weights, shard.count)[shard.index].clone();
+            fp.lines.push(shard_line(shard, &range));
+            range
+        }
+    };
+    let (staging, journal, done) = open_output(job, &paths, &spec, &fp, owned.len(), progress)?;
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
         for &d in &done {
@@ -341,7 +438,7 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
                 is_done[d] = true;
             }
         }
-        plan.blocks
+        plan.blocks[owned.clone()]
             .iter()
             .filter(|b| !is_done[b.index])
             .copied()
@@ -350,8 +447,8 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
     let mut report = RenderReport {
         width: window.width,
         height: window.height,
-        blocks: plan.len(),
-        resumed: plan.len() - pending.len(),
+        blocks: owned.len(),
+        resumed: owned.len() - pending.len(),
         ..Default::default()
     };
 
@@ -369,8 +466,16 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
     progress.start("ambient occlusion", pending.len() as u64, "blocks");
     let outcome = std::thread::scope(|scope| {
         let reader = scope.spawn(|| read_blocks(job, rw, rh, &pending, read_tx));
-        let writer =
-            scope.spawn(|| write_tiles(staging, journal, write_rx, job.checkpoint, progress));
+        let writer = scope.spawn(|| {
+            write_tiles(
+                staging,
+                journal,
+                write_rx,
+                job.checkpoint,
+                paths.cog.as_deref(),
+                progress,
+            )
+        });
         let computed = compute_stage(
             &kernel,
             &georef,
@@ -406,26 +511,27 @@ fn panicked(what: &str) -> Error {
 /// Decides between resuming and starting over, and opens staging file and journal.
 fn open_output(
     job: &AoJob,
+    paths: &OutputPaths,
     spec: &OutputSpec,
     fp: &Fingerprint,
     n_blocks: usize,
     progress: &dyn Progress,
 ) -> Result<(Staging, Journal, Vec<usize>)> {
-    let jpath = journal::journal_path(&job.output);
-    let existing = journal::inspect(&jpath, fp)?;
+    let jpath = &paths.journal;
+    let existing = journal::inspect(jpath, fp)?;
     let refuse = |why: String| Error::Write {
         path: job.output.clone(),
         message: format!("cannot resume: {why}"),
     };
-    let staged = staging_path(&job.output).exists();
+    let staged = paths.staging.exists();
     match existing {
-        Existing::Matches(done) if staged => match Staging::reopen(spec) {
+        Existing::Matches(done) if staged => match Staging::reopen(spec, &paths.staging) {
             Ok(staging) => {
                 progress.note(&format!(
                     "resuming: {} of {n_blocks} blocks already done",
                     done.len()
                 ));
-                let journal = Journal::append_to(&jpath)?;
+                let journal = Journal::append_to(jpath)?;
                 return Ok((staging, journal, done));
             }
             Err(e) if job.resume == ResumeMode::Required => {
@@ -467,8 +573,8 @@ fn open_output(
         }
         _ => {}
     }
-    let staging = Staging::create(spec)?;
-    let journal = Journal::create(&jpath, fp)?;
+    let staging = Staging::create(spec, &paths.staging)?;
+    let journal = Journal::create(jpath, fp)?;
     Ok((staging, journal, Vec::new()))
 }
 
@@ -567,6 +673,7 @@ fn write_tiles(
     mut journal: Journal,
     rx: Receiver<WriteMsg>,
     checkpoint: Duration,
+    cog: Option<&std::path::Path>,
     progress: &dyn Progress,
 ) -> Result<()> {
     let mut pending: Vec<usize> = Vec::new();
@@ -589,6 +696,10 @@ fn write_tiles(
     staging.commit()?;
     journal.record(&pending)?;
     progress.finish();
+    if cog.is_none() {
+        // A shard: its part file and journal stay for `assemble`.
+        return Ok(());
+    }
     progress.start("writing COG", 1000, "permille");
     let mut done = 0u64;
     staging.finish(&mut |f| {

@@ -133,6 +133,64 @@ impl BlockPlan {
     }
 }
 
+/// One shard of a plan: `index` (0-based) of `count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    /// This shard, 0-based.
+    pub index: usize,
+    /// Number of shards.
+    pub count: usize,
+}
+
+impl Shard {
+    /// A checked shard.
+    pub fn new(index: usize, count: usize) -> Result<Self> {
+        if count == 0 || index >= count {
+            return Err(Error::InvalidParameter {
+                name: "shard",
+                message: format!("{index}/{count}; it must be I/N with 0 <= I < N"),
+            });
+        }
+        Ok(Self { index, count })
+    }
+}
+
+/// Splits blocks `0..weights.len()` (plan order) into `count` contiguous runs of nearly equal
+/// total weight: block `b` goes to the shard in which the midpoint of its weight interval
+/// falls. Contiguous runs keep each shard's reads local; zero-weight blocks (all nodata) cost
+/// nothing. Deterministic: every shard computes the same split.
+pub fn shard_ranges(weights: &[u64], count: usize) -> Vec<Range<usize>> {
+    let total: u128 = weights.iter().map(|&w| w as u128).sum();
+    let mut ranges = vec![0..0; count];
+    if count == 0 {
+        return ranges;
+    }
+    let mut start = 0;
+    let mut shard = 0;
+    let mut before: u128 = 0;
+    for (b, &w) in weights.iter().enumerate() {
+        // Twice the midpoint of the block's interval, times count, over twice the total.
+        let owner = if total == 0 {
+            (b * count / weights.len().max(1)) as u128
+        } else {
+            ((2 * before + w as u128) * count as u128) / (2 * total)
+        };
+        let owner = (owner as usize).min(count - 1);
+        while shard < owner {
+            ranges[shard] = start..b;
+            start = b;
+            shard += 1;
+        }
+        before += w as u128;
+    }
+    while shard < count {
+        ranges[shard] = start..weights.len();
+        start = weights.len();
+        shard += 1;
+    }
+    ranges
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -180,6 +238,38 @@ mod tests {
             plan.blocks[4].output_window(&win),
             Window::new(128, 128, 128, 122)
         );
+    }
+
+    #[test]
+    fn shards_are_contiguous_balanced_and_cover_everything() {
+        let weights: Vec<u64> = (0..100)
+            .map(|i| if i % 7 == 0 { 0 } else { 100 + i })
+            .collect();
+        for count in [1, 2, 3, 4, 7, 100, 150] {
+            let r = shard_ranges(&weights, count);
+            assert_eq!(r.len(), count);
+            assert_eq!(r[0].start, 0);
+            assert_eq!(r[count - 1].end, 100);
+            for w in r.windows(2) {
+                assert_eq!(w[0].end, w[1].start);
+            }
+            let total: u64 = weights.iter().sum();
+            let heaviest = *weights.iter().max().unwrap();
+            for range in &r {
+                let load: u64 = weights[range.clone()].iter().sum();
+                assert!(
+                    load.abs_diff(total / count as u64) <= 2 * heaviest,
+                    "{count} shards: {range:?} carries {load}"
+                );
+            }
+        }
+        // All-nodata (zero weight) blocks cost nothing; with no weight at all, split by count.
+        let r = shard_ranges(&[0, 0, 5, 5, 0, 0], 2);
+        assert_eq!(r, vec![0..3, 3..6]);
+        let r = shard_ranges(&[0; 4], 2);
+        assert_eq!(r, vec![0..2, 2..4]);
+        assert!(Shard::new(2, 2).is_err());
+        assert!(Shard::new(0, 0).is_err());
     }
 
     #[test]

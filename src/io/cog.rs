@@ -16,7 +16,7 @@ use std::ffi::{c_int, c_void, CString};
 use std::path::{Path, PathBuf};
 
 use gdal::raster::{Buffer, RasterCreationOptions};
-use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags};
+use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
 use super::sink::{quantise, Compression, OutputSpec, OutputType};
 use super::{fsync_dir_of, fsync_path, gdal_message};
@@ -126,9 +126,9 @@ impl Staging {
         }
     }
 
-    /// Creates a new, empty staging file for `spec` (replacing any old one).
-    pub fn create(spec: &OutputSpec) -> Result<Self> {
-        let path = staging_path(&spec.path);
+    /// Creates a new, empty staging file at `path` for `spec` (replacing any old one).
+    pub fn create(spec: &OutputSpec, path: &Path) -> Result<Self> {
+        let path = path.to_path_buf();
         let werr = |message: String| Error::Write {
             path: path.clone(),
             message,
@@ -216,9 +216,9 @@ impl Staging {
         r.map_err(|e| self.err(gdal_message(e)))
     }
 
-    /// Reopens an existing staging file to resume a render; checks its size and type.
-    pub fn reopen(spec: &OutputSpec) -> Result<Self> {
-        let path = staging_path(&spec.path);
+    /// Reopens the existing staging file at `path` to resume a render; checks its size.
+    pub fn reopen(spec: &OutputSpec, path: &Path) -> Result<Self> {
+        let path = path.to_path_buf();
         let mut s = Staging {
             spec: spec.clone(),
             path,
@@ -293,7 +293,8 @@ impl Staging {
         fsync_path(&self.path).map_err(|e| self.err(format!("fsync: {e}")))
     }
 
-    /// Turns the staging file into the final COG at `spec.path` (see the module docs).
+    /// Turns the staging file into the final COG at `spec.path` (see the module docs) and
+    /// deletes the staging file.
     /// `progress(fraction)` is called as GDAL copies.
     pub fn finish(mut self, progress: &mut dyn FnMut(f64)) -> Result<()> {
         self.close()?;
@@ -336,6 +337,45 @@ impl Staging {
         let _ = std::fs::remove_file(&self.path);
         Ok(())
     }
+}
+
+/// Reads `window` of a staging or part file back as a [`Tile`] of `output_type` (values and,
+/// for integer types, the mask). Used to assemble shards.
+pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Result<Tile> {
+    let pos = (window.col as isize, window.row as isize);
+    let size = (window.width, window.height);
+    let r = (|| {
+        let band = ds.rasterband(1)?;
+        let mask = || -> gdal::errors::Result<Vec<u8>> {
+            let mut m = vec![0u8; window.cells()];
+            band.open_mask_band()?
+                .read_into_slice::<u8>(pos, size, size, &mut m, None)?;
+            Ok(m)
+        };
+        Ok::<_, gdal::errors::GdalError>(match output_type {
+            OutputType::F32 => {
+                let mut v = vec![0f32; window.cells()];
+                band.read_into_slice::<f32>(pos, size, size, &mut v, None)?;
+                TileData::F32(v)
+            }
+            OutputType::U8 => {
+                let mut v = vec![0u8; window.cells()];
+                band.read_into_slice::<u8>(pos, size, size, &mut v, None)?;
+                TileData::U8(v, mask()?)
+            }
+            OutputType::U16 => {
+                let mut v = vec![0u16; window.cells()];
+                band.read_into_slice::<u16>(pos, size, size, &mut v, None)?;
+                TileData::U16(v, mask()?)
+            }
+        })
+    })();
+    let data = r.map_err(|e| Error::Read {
+        path: PathBuf::from(ds.description().unwrap_or_default()),
+        window,
+        message: gdal_message(e),
+    })?;
+    Ok(Tile { window, data })
 }
 
 /// GDALCreateCopy with a progress callback (the `gdal` crate's `create_copy` has none).

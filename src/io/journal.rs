@@ -67,11 +67,23 @@ pub enum Existing {
     Corrupt,
 }
 
-/// Reads the journal at `path` and compares it with `fp`.
-pub fn inspect(path: &Path, fp: &Fingerprint) -> Result<Existing> {
+/// The parsed content of a journal.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Contents {
+    /// The fingerprint hash line.
+    pub hash: String,
+    /// The description lines.
+    pub lines: Vec<String>,
+    /// Blocks recorded as done, sorted, without duplicates.
+    pub done: Vec<usize>,
+}
+
+/// Reads the journal at `path`: `Ok(None)` if there is none, `Err` on I/O errors, and
+/// `Ok(Some(Err(())))` for a file that is not a well-formed journal.
+pub fn read(path: &Path) -> Result<Option<std::result::Result<Contents, ()>>> {
     let text = match std::fs::read(path) {
         Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Existing::None),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
         Err(source) => {
             return Err(Error::Io {
                 path: path.to_path_buf(),
@@ -87,10 +99,10 @@ pub fn inspect(path: &Path, fp: &Fingerprint) -> Result<Existing> {
     };
     let mut lines = complete.lines();
     if lines.next() != Some(MAGIC) {
-        return Ok(Existing::Corrupt);
+        return Ok(Some(Err(())));
     }
     let Some(hash) = lines.next().and_then(|l| l.strip_prefix("fingerprint ")) else {
-        return Ok(Existing::Corrupt);
+        return Ok(Some(Err(())));
     };
     let mut described = Vec::new();
     let mut done = Vec::new();
@@ -100,18 +112,29 @@ pub fn inspect(path: &Path, fp: &Fingerprint) -> Result<Existing> {
         } else if let Some(i) = line.strip_prefix("done ") {
             match i.trim().parse() {
                 Ok(i) => done.push(i),
-                Err(_) => return Ok(Existing::Corrupt),
+                Err(_) => return Ok(Some(Err(()))),
             }
         } else {
-            return Ok(Existing::Corrupt);
+            return Ok(Some(Err(())));
         }
-    }
-    if hash != fp.hash() || described != fp.lines {
-        return Ok(Existing::Differs(described));
     }
     done.sort_unstable();
     done.dedup();
-    Ok(Existing::Matches(done))
+    Ok(Some(Ok(Contents {
+        hash: hash.to_string(),
+        lines: described,
+        done,
+    })))
+}
+
+/// Reads the journal at `path` and compares it with `fp`.
+pub fn inspect(path: &Path, fp: &Fingerprint) -> Result<Existing> {
+    Ok(match read(path)? {
+        None => Existing::None,
+        Some(Err(())) => Existing::Corrupt,
+        Some(Ok(c)) if c.hash != fp.hash() || c.lines != fp.lines => Existing::Differs(c.lines),
+        Some(Ok(c)) => Existing::Matches(c.done),
+    })
 }
 
 /// An open journal, appended to at each checkpoint.

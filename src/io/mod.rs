@@ -34,3 +34,10 @@ pub(crate) fn fsync_dir_of(path: &std::path::Path) -> std::io::Result<()> {
         .unwrap_or(std::path::Path::new("."));
     std::fs::File::open(dir)?.sync_all()
 }
+
+/// Sets the size of GDAL's block cache (bytes); it bounds the memory GDAL uses for reads and
+/// writes.
+pub fn set_gdal_cache_bytes(bytes: usize) {
+    // SAFETY: GDALSetCacheMax64 only sets a global size limit; it is safe to call at any time.
+    unsafe { gdal_sys::GDALSetCacheMax64(bytes as i64) };
+}

@@ -200,6 +200,22 @@ impl DemSource {
 
     /// Like [`DemSource::read_window`], into a caller's buffer of `window.cells()` values.
     pub fn read_window_into(&self, window: Window, buf: &mut [f32]) -> Result<()> {
+        self.read_resampled(window, (window.width, window.height), buf)
+    }
+
+    /// Estimated number of valid (non-nodata) cells in `window`, from a nearest-neighbour
+    /// sample of at most 16 x 16 cells (GDAL uses overviews when the file has them). Used to
+    /// weigh blocks when sharding; deterministic for a given file.
+    pub fn estimate_valid_cells(&self, window: Window) -> Result<u64> {
+        let size = (window.width.min(16), window.height.min(16));
+        let mut buf = vec![0.0f32; size.0 * size.1];
+        self.read_resampled(window, size, &mut buf)?;
+        let valid = buf.iter().filter(|v| !v.is_nan()).count() as u64;
+        Ok(valid * window.cells() as u64 / buf.len().max(1) as u64)
+    }
+
+    /// Reads `window` into a buffer of `size` cells (nearest-neighbour when smaller).
+    fn read_resampled(&self, window: Window, size: (usize, usize), buf: &mut [f32]) -> Result<()> {
         let err = |message: String| Error::Read {
             path: self.path.clone(),
             window,
@@ -210,7 +226,8 @@ impl DemSource {
             .rasterband(self.band)
             .map_err(|e| err(gdal_message(e)))?;
         let pos = (window.col as isize, window.row as isize);
-        let size = (window.width, window.height);
+        let wsize = (window.width, window.height);
+        let cells = size.0 * size.1;
         // Read as f64 when f32 cannot hold the raw values exactly (Int32/UInt32/Float64), so a
         // nodata sentinel is compared before it is rounded.
         let wide = matches!(
@@ -237,14 +254,14 @@ impl DemSource {
             }
         };
         if wide {
-            let mut raw = vec![0.0f64; window.cells()];
-            rb.read_into_slice::<f64>(pos, size, size, &mut raw, None)
+            let mut raw = vec![0.0f64; cells];
+            rb.read_into_slice::<f64>(pos, wsize, size, &mut raw, None)
                 .map_err(|e| err(gdal_message(e)))?;
             for (o, r) in buf.iter_mut().zip(&raw) {
                 *o = convert(*r);
             }
         } else {
-            rb.read_into_slice::<f32>(pos, size, size, buf, None)
+            rb.read_into_slice::<f32>(pos, wsize, size, buf, None)
                 .map_err(|e| err(gdal_message(e)))?;
             // Compare the nodata value as the f32 the raw value was converted to.
             let nd32 = nodata.map(|v| v as f32);
@@ -265,8 +282,8 @@ impl DemSource {
         }
         if self.use_mask {
             let mask = rb.open_mask_band().map_err(|e| err(gdal_message(e)))?;
-            let mut m = vec![0u8; window.cells()];
-            mask.read_into_slice::<u8>(pos, size, size, &mut m, None)
+            let mut m = vec![0u8; cells];
+            mask.read_into_slice::<u8>(pos, wsize, size, &mut m, None)
                 .map_err(|e| err(gdal_message(e)))?;
             for (v, m) in buf.iter_mut().zip(&m) {
                 if *m == 0 {

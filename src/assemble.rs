@@ -1,0 +1,358 @@
+//! Assembling a sharded render: the part files and journals that `ao --shard I/N` left in a
+//! shared directory become one COG.
+//!
+//! Checks, before any output is written: every shard 0..N-1 has its journal, all journals
+//! describe the same render (input, parameters, plan; only their `shard` line differs), the
+//! shards' block runs partition the plan, and every block is recorded done exactly once.
+//! Missing shards or blocks are named, with the shard to re-run. Then the blocks are copied
+//! shard by shard (one block in memory at a time) into a staging file that becomes the COG
+//! exactly as a single-process render does.
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use gdal::Dataset;
+
+use crate::error::{Error, Result};
+use crate::grid::{GeoTransform, Window};
+use crate::io::cog::{read_tile, staging_path, Staging};
+use crate::io::gdal_message;
+use crate::io::journal::{self, Contents};
+use crate::io::sink::{self, Compression, OutputSpec, OutputType};
+use crate::pipeline::part_stem;
+use crate::plan::{BlockPlan, Shard};
+use crate::render::Progress;
+
+/// What assembling did.
+#[derive(Debug, Clone, Default)]
+pub struct AssembleReport {
+    /// Shards found.
+    pub shards: usize,
+    /// Blocks copied.
+    pub blocks: usize,
+    /// Output size (cells).
+    pub width: usize,
+    /// Output size (cells).
+    pub height: usize,
+}
+
+fn bad(dir: &Path, message: String) -> Error {
+    Error::Write {
+        path: dir.to_path_buf(),
+        message,
+    }
+}
+
+/// Parses `part-IIIII-of-NNNNN.journal`.
+fn parse_part_name(name: &str) -> Option<Shard> {
+    let stem = name.strip_prefix("part-")?.strip_suffix(".journal")?;
+    let (i, n) = stem.split_once("-of-")?;
+    Shard::new(i.parse().ok()?, n.parse().ok()?).ok()
+}
+
+/// A part as its journal describes it.
+struct Part {
+    shard: Shard,
+    journal: PathBuf,
+    contents: Contents,
+    blocks: Range<usize>,
+}
+
+/// Assembles the parts in `dir` into the COG `output`.
+pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<AssembleReport> {
+    sink::check_output_path(output)?;
+    let entries = std::fs::read_dir(dir).map_err(|source| Error::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let mut parts: BTreeMap<usize, Part> = BTreeMap::new();
+    let mut counts = std::collections::BTreeSet::new();
+    for e in entries {
+        let e = e.map_err(|source| Error::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(shard) = parse_part_name(&name) else {
+            continue;
+        };
+        counts.insert(shard.count);
+        let contents = match journal::read(&e.path())? {
+            Some(Ok(c)) => c,
+            _ => return Err(bad(dir, format!("{name} is not a terrain-ao journal"))),
+        };
+        let blocks = contents
+            .lines
+            .iter()
+            .find_map(|l| parse_shard_line(l))
+            .filter(|(s, _)| *s == shard)
+            .map(|(_, r)| r)
+            .ok_or_else(|| {
+                bad(
+                    dir,
+                    format!(
+                        "{name} has no shard line for shard {}/{}",
+                        shard.index, shard.count
+                    ),
+                )
+            })?;
+        parts.insert(
+            shard.index,
+            Part {
+                shard,
+                journal: e.path(),
+                contents,
+                blocks,
+            },
+        );
+    }
+    if counts.is_empty() {
+        return Err(bad(
+            dir,
+            "no part-*-of-*.journal files: nothing to assemble".into(),
+        ));
+    }
+    if counts.len() > 1 {
+        return Err(bad(
+            dir,
+            format!("parts of different shard counts {counts:?} in one directory"),
+        ));
+    }
+    let n = *counts.iter().next().unwrap_or(&0);
+    let missing: Vec<String> = (0..n)
+        .filter(|i| !parts.contains_key(i))
+        .map(|i| i.to_string())
+        .collect();
+    if !missing.is_empty() {
+        return Err(bad(
+            dir,
+            format!(
+                "shard(s) {} of {n} missing (no {}.journal): run them, then assemble again",
+                missing.join(", "),
+                part_stem(Shard {
+                    index: missing[0].parse().unwrap_or(0),
+                    count: n
+                })
+            ),
+        ));
+    }
+    // Same render everywhere, the shard line aside.
+    let strip = |c: &Contents| -> Vec<String> {
+        c.lines
+            .iter()
+            .filter(|l| !l.starts_with("shard "))
+            .cloned()
+            .collect()
+    };
+    let first = &parts[&0];
+    let common = strip(&first.contents);
+    for p in parts.values() {
+        if strip(&p.contents) != common {
+            let diff = strip(&p.contents)
+                .iter()
+                .zip(&common)
+                .find(|(a, b)| a != b)
+                .map_or_else(String::new, |(a, b)| format!(": `{a}` vs `{b}`"));
+            return Err(bad(
+                dir,
+                format!(
+                    "{} comes from another render than {}{diff}",
+                    p.journal.display(),
+                    first.journal.display()
+                ),
+            ));
+        }
+    }
+    let plan_desc = common
+        .iter()
+        .find_map(|l| l.strip_prefix("plan "))
+        .ok_or_else(|| bad(dir, "journals carry no plan line".into()))?;
+    let (plan, output_type, compression) = parse_plan_line(plan_desc)
+        .ok_or_else(|| bad(dir, format!("unreadable plan line `{plan_desc}`")))?;
+    // The shards' runs must partition the plan, and each block be done exactly once.
+    let mut expected_start = 0;
+    for p in parts.values() {
+        if p.blocks.start != expected_start {
+            return Err(bad(
+                dir,
+                format!(
+                    "shard {} starts at block {}, expected {expected_start}",
+                    p.shard.index, p.blocks.start
+                ),
+            ));
+        }
+        expected_start = p.blocks.end;
+    }
+    if expected_start != plan.len() {
+        return Err(bad(
+            dir,
+            format!("the shards cover {expected_start} of {} blocks", plan.len()),
+        ));
+    }
+    let mut owners = vec![0u32; plan.len()];
+    for p in parts.values() {
+        for &b in &p.contents.done {
+            if b < owners.len() {
+                owners[b] += 1;
+            }
+        }
+    }
+    let mut problems = Vec::new();
+    for p in parts.values() {
+        let absent: Vec<usize> = p.blocks.clone().filter(|&b| owners[b] == 0).collect();
+        if !absent.is_empty() {
+            let list: Vec<String> = absent.iter().take(8).map(|b| b.to_string()).collect();
+            problems.push(format!(
+                "shard {} is missing {} of its {} blocks ({}{}): re-run shard {}",
+                p.shard.index,
+                absent.len(),
+                p.blocks.len(),
+                list.join(", "),
+                if absent.len() > 8 { ", ..." } else { "" },
+                p.shard.index
+            ));
+        }
+    }
+    if let Some(b) = owners.iter().position(|&c| c > 1) {
+        problems.push(format!("block {b} is recorded by more than one shard"));
+    }
+    if !problems.is_empty() {
+        return Err(bad(dir, problems.join("; ")));
+    }
+
+    // Georeferencing from the first part file.
+    let part_path = |s: Shard| dir.join(format!("{}.tif", part_stem(s)));
+    let first_ds = open_part(&part_path(first.shard))?;
+    let gt = GeoTransform(
+        first_ds
+            .geo_transform()
+            .map_err(|e| bad(dir, gdal_message(e)))?,
+    );
+    let spec = OutputSpec {
+        path: output.to_path_buf(),
+        width: plan.window.width,
+        height: plan.window.height,
+        geotransform: gt,
+        projection_wkt: first_ds.projection(),
+        output_type,
+        compression,
+    };
+    drop(first_ds);
+    let mut staging = Staging::create(&spec, &staging_path(output))?;
+    progress.start("assembling", plan.len() as u64, "blocks");
+    for p in parts.values() {
+        let ds = open_part(&part_path(p.shard))?;
+        if ds.raster_size() != (spec.width, spec.height) {
+            return Err(bad(
+                dir,
+                format!("{} has the wrong size", part_path(p.shard).display()),
+            ));
+        }
+        for b in &plan.blocks[p.blocks.clone()] {
+            let w: Window = b.output_window(&plan.window);
+            staging.write(read_tile(&ds, w, output_type)?)?;
+            progress.advance(1, w.cells() as u64);
+        }
+    }
+    progress.finish();
+    progress.start("writing COG", 1000, "permille");
+    let mut done = 0u64;
+    staging.finish(&mut |f| {
+        let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
+        if now > done {
+            progress.advance(now - done, 0);
+            done = now;
+        }
+    })?;
+    progress.finish();
+    Ok(AssembleReport {
+        shards: n,
+        blocks: plan.len(),
+        width: spec.width,
+        height: spec.height,
+    })
+}
+
+fn open_part(path: &Path) -> Result<Dataset> {
+    Dataset::open(path).map_err(|e| Error::Open {
+        path: path.to_path_buf(),
+        message: gdal_message(e),
+    })
+}
+
+/// Parses `shard I/N blocks A..B`.
+fn parse_shard_line(line: &str) -> Option<(Shard, Range<usize>)> {
+    let rest = line.strip_prefix("shard ")?;
+    let (sn, blocks) = rest.split_once(" blocks ")?;
+    let (i, n) = sn.split_once('/')?;
+    let (a, b) = blocks.split_once("..")?;
+    Some((
+        Shard::new(i.parse().ok()?, n.parse().ok()?).ok()?,
+        a.parse().ok()?..b.parse().ok()?,
+    ))
+}
+
+/// Parses the plan line written by the pipeline's fingerprint.
+fn parse_plan_line(desc: &str) -> Option<(BlockPlan, OutputType, Compression)> {
+    let mut kv = BTreeMap::new();
+    for part in desc.split_whitespace() {
+        let (k, v) = part.split_once('=')?;
+        kv.insert(k, v);
+    }
+    let nums =
+        |k: &str| -> Option<Vec<usize>> { kv.get(k)?.split(',').map(|x| x.parse().ok()).collect() };
+    let raster = nums("raster")?;
+    let win = nums("window")?;
+    let block: usize = kv.get("block")?.parse().ok()?;
+    let t = match *kv.get("type")? {
+        "u8" => OutputType::U8,
+        "u16" => OutputType::U16,
+        "f32" => OutputType::F32,
+        _ => return None,
+    };
+    let c = match *kv.get("compress")? {
+        "deflate" => Compression::Deflate,
+        "zstd" => Compression::Zstd,
+        "none" => Compression::None,
+        _ => return None,
+    };
+    if raster.len() != 2 || win.len() != 4 {
+        return None;
+    }
+    let plan = BlockPlan::new(
+        raster[0],
+        raster[1],
+        Window::new(win[0], win[1], win[2], win[3]),
+        block,
+        |_| 0,
+    )
+    .ok()?;
+    Some((plan, t, c))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_and_lines_parse() {
+        assert_eq!(
+            parse_part_name("part-00002-of-00004.journal"),
+            Some(Shard { index: 2, count: 4 })
+        );
+        assert_eq!(parse_part_name("part-00004-of-00004.journal"), None);
+        assert_eq!(parse_part_name("other.journal"), None);
+        assert_eq!(
+            parse_shard_line("shard 1/3 blocks 10..25"),
+            Some((Shard { index: 1, count: 3 }, 10..25))
+        );
+        let (plan, t, c) =
+            parse_plan_line("raster=100,80 window=0,0,100,80 block=32 type=u16 compress=zstd")
+                .unwrap();
+        assert_eq!(
+            (plan.cols, plan.rows, t, c),
+            (4, 3, OutputType::U16, Compression::Zstd)
+        );
+    }
+}
