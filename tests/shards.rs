@@ -1,0 +1,185 @@
+//! Sharded renders: N separate processes each render their shard into a shared directory,
+//! `assemble` makes the COG, and the result equals a single-process render cell for cell.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use common::dem_path;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    let ds = gdal::Dataset::open(path).unwrap();
+    let band = ds.rasterband(1).unwrap();
+    let (w, h) = ds.raster_size();
+    band.read_as::<f32>((0, 0), (w, h), (w, h), None)
+        .unwrap()
+        .data()
+        .to_vec()
+}
+
+fn same(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len()
+        && a.iter()
+            .zip(b)
+            .all(|(x, y)| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()))
+}
+
+fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{cmd:?} failed: {stderr}");
+    stderr
+}
+
+const ARGS: [&str; 6] = ["--radius", "9", "--block", "128", "--output-type", "f32"];
+
+#[test]
+fn shards_assemble_to_the_single_process_result() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().unwrap();
+    let single = dir.path().join("single.tif");
+    run_ok(bin().arg("ao").arg(&dem).arg(&single).args(ARGS).arg("--quiet"));
+    let expect = read_f32(&single);
+    for n in [1usize, 3, 4] {
+        let parts = dir.path().join(format!("parts{n}"));
+        // Separate processes, started together.
+        let children: Vec<_> = (0..n)
+            .map(|i| {
+                bin()
+                    .arg("ao")
+                    .arg(&dem)
+                    .arg(&parts)
+                    .args(ARGS)
+                    .args(["--shard", &format!("{i}/{n}"), "--quiet", "--threads", "1"])
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        for mut c in children {
+            assert!(c.wait().unwrap().success());
+        }
+        let out = dir.path().join(format!("assembled{n}.tif"));
+        run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
+        assert!(same(&read_f32(&out), &expect), "{n} shards differ from one process");
+    }
+}
+
+#[test]
+fn shard_index_from_slurm_environment() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().unwrap();
+    let single = dir.path().join("single.tif");
+    run_ok(bin().arg("ao").arg(&dem).arg(&single).args(ARGS).arg("--quiet"));
+    let parts = dir.path().join("parts");
+    // Slurm arrays may start at any index: --array=5-6 gives IDs 5 and 6 with MIN 5.
+    for id in [5, 6] {
+        run_ok(
+            bin()
+                .arg("ao")
+                .arg(&dem)
+                .arg(&parts)
+                .args(ARGS)
+                .args(["--shard", "auto", "--quiet"])
+                .env("SLURM_ARRAY_TASK_ID", id.to_string())
+                .env("SLURM_ARRAY_TASK_MIN", "5")
+                .env("SLURM_ARRAY_TASK_COUNT", "2"),
+        );
+    }
+    let out = dir.path().join("assembled.tif");
+    run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
+    assert!(same(&read_f32(&out), &read_f32(&single)));
+    // Kubernetes Indexed Jobs need the count flag.
+    let o = bin()
+        .arg("ao")
+        .arg(&dem)
+        .arg(dir.path().join("k8s"))
+        .args(["--shard", "auto"])
+        .env_remove("SLURM_ARRAY_TASK_ID")
+        .env("JOB_COMPLETION_INDEX", "0")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--shard-count"));
+}
+
+#[test]
+fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
+    let dem = dem_path("N44E005.hgt");
+    if !dem.exists() {
+        eprintln!("skipping: {} not present", dem.display());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["--radius", "14", "--block", "64", "--output-type", "f32"];
+    let single = dir.path().join("single.tif");
+    run_ok(bin().arg("ao").arg(&dem).arg(&single).args(args).arg("--quiet"));
+    let parts = dir.path().join("parts");
+    let shard = |i: usize| {
+        let mut c = bin();
+        c.arg("ao")
+            .arg(&dem)
+            .arg(&parts)
+            .args(args)
+            .args(["--shard", &format!("{i}/2"), "--checkpoint-secs", "0", "--threads", "1"]);
+        c
+    };
+    run_ok(&mut shard(0));
+    // Assemble with shard 1 absent names it.
+    let out = dir.path().join("assembled.tif");
+    let o = bin().arg("assemble").arg(&parts).arg(&out).output().unwrap();
+    let msg = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && msg.contains("shard(s) 1 of 2 missing"), "{msg}");
+    assert!(!out.exists());
+    // Shard 1 killed part-way: assemble names the missing blocks and the shard to re-run.
+    let mut child = shard(1).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let journal = parts.join("part-00001-of-00002.journal");
+    let t = std::time::Instant::now();
+    while t.elapsed() < Duration::from_secs(20) {
+        let done = std::fs::read_to_string(&journal)
+            .map(|j| j.lines().filter(|l| l.starts_with("done ")).count())
+            .unwrap_or(0);
+        if done >= 2 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    let status = child.wait().unwrap();
+    if !status.success() {
+        let o = bin().arg("assemble").arg(&parts).arg(&out).output().unwrap();
+        let msg = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && msg.contains("re-run shard 1"), "{msg}");
+        assert!(!out.exists());
+    }
+    // Restarted, it resumes from its journal.
+    let stderr = run_ok(&mut shard(1));
+    if !status.success() {
+        assert!(!stderr.contains(" 0 resumed"), "{stderr}");
+    }
+    run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
+    assert!(same(&read_f32(&out), &read_f32(&single)));
+}
+
+#[test]
+fn parts_of_different_renders_are_refused() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().unwrap();
+    let parts = dir.path().join("parts");
+    run_ok(bin().arg("ao").arg(&dem).arg(&parts).args(["--radius", "5", "--shard", "0/2", "--quiet"]));
+    run_ok(bin().arg("ao").arg(&dem).arg(&parts).args(["--radius", "6", "--shard", "1/2", "--quiet"]));
+    let o = bin()
+        .arg("assemble")
+        .arg(&parts)
+        .arg(dir.path().join("o.tif"))
+        .output()
+        .unwrap();
+    let msg = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && msg.contains("another render"), "{msg}");
+    assert_eq!(msg.lines().count(), 1, "{msg}");
+}
