@@ -29,6 +29,7 @@
 #![deny(missing_docs)]
 
 pub mod assemble;
+pub mod compose;
 pub mod error;
 pub mod grid;
 pub mod io;

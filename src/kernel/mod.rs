@@ -14,6 +14,7 @@
 pub mod ao;
 pub mod flat;
 pub mod reference;
+pub mod shade;
 pub mod simd;
 
 use crate::error::{Error, Result};

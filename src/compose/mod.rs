@@ -1,0 +1,1 @@
+//! Compositing of layers (placeholder, being written).

@@ -1,0 +1,1 @@
+//! Hillshade kernels (placeholder, being written).
