@@ -12,7 +12,7 @@
 //! same arithmetic, so both ways give bit-identical results for a cell.
 //!
 //! Per-sample arithmetic, in this order (the contract's rules 4 to 7):
-//! `z = bilinear`, `dz = z - z0`, `sin = dz / sqrt(dz^2 + d^2)`, and where `sin > S`:
+//! `dz = bilinear(corners - z0)`, `sin = dz / sqrt(dz^2 + d^2)`, and where `sin > S`:
 //! `WAO += W(d) (sin - S) / f`, `S = sin`; finally `A = clamp(1 - WAO / N, 0, 1)`.
 
 use std::ops::Range;
@@ -389,14 +389,18 @@ impl Job<'_> {
                     let q = p.offset(off);
                     let (a0, a1) = (L::load(q), L::load(q.add(n)));
                     match tap.kind {
-                        0 => (za, zb) = (a0, a1),
+                        0 => (za, zb) = (L::sub(a0, z0a), L::sub(a1, z0b)),
                         1 => {
-                            za = L::mul_add(fx, L::sub(L::load(q.add(1)), a0), a0);
-                            zb = L::mul_add(fx, L::sub(L::load(q.add(n + 1)), a1), a1);
+                            za = L::mul_add(fx, L::sub(L::load(q.add(1)), a0), L::sub(a0, z0a));
+                            zb = L::mul_add(fx, L::sub(L::load(q.add(n + 1)), a1), L::sub(a1, z0b));
                         }
                         2 => {
-                            za = L::mul_add(fy, L::sub(L::load(q.offset(w)), a0), a0);
-                            zb = L::mul_add(fy, L::sub(L::load(q.offset(w).add(n)), a1), a1);
+                            let ta = L::sub(a0, z0a);
+                            let tb = L::sub(a1, z0b);
+                            let ca = L::sub(L::load(q.offset(w)), z0a);
+                            let cb = L::sub(L::load(q.offset(w).add(n)), z0b);
+                            za = L::mul_add(fy, L::sub(ca, ta), ta);
+                            zb = L::mul_add(fy, L::sub(cb, tb), tb);
                         }
                         _ => {
                             let b0 = L::load(q.add(1));
@@ -405,15 +409,14 @@ impl Job<'_> {
                             let c1 = L::load(q.offset(w).add(n));
                             let d0 = L::load(q.offset(w + 1));
                             let d1 = L::load(q.offset(w + 1).add(n));
-                            za = bilinear::<L>(a0, b0, c0, d0, fx, fy);
-                            zb = bilinear::<L>(a1, b1, c1, d1, fx, fy);
+                            za = bilinear_rel::<L>(a0, b0, c0, d0, z0a, fx, fy);
+                            zb = bilinear_rel::<L>(a1, b1, c1, d1, z0b, fx, fy);
                         }
                     }
                 }
                 let d2 = L::splat(tap.d2);
                 let weight = L::splat(tap.weight);
-                let dza = L::sub(za, z0a);
-                let dzb = L::sub(zb, z0b);
+                let (dza, dzb) = (za, zb);
                 let sina = L::mul(dza, L::rsqrt(L::mul_add(dza, dza, d2)));
                 let sinb = L::mul(dzb, L::rsqrt(L::mul_add(dzb, dzb, d2)));
                 if FLAT && tap.dn2 < 1.0 {
@@ -525,8 +528,7 @@ impl Job<'_> {
                         fy = L::load(corner[5].as_ptr());
                     }
                 }
-                let z = bilinear::<L>(a, b, c, d, fx, fy);
-                let dz = L::sub(z, z0);
+                let dz = bilinear_rel::<L>(a, b, c, d, z0, fx, fy);
                 let sin = L::mul(dz, L::rsqrt(L::mul_add(dz, dz, L::splat(taps.d2[t]))));
                 let weight = L::splat(taps.weight[t]);
                 let factor = if FLAT && taps.dn2[t] < 1.0 {
@@ -600,11 +602,27 @@ impl Job<'_> {
 }
 
 /// Bilinear interpolation of corners a (top-left), b (top-right), c (bottom-left),
-/// d (bottom-right) at fractions (fx, fy).
+/// d (bottom-right) at fractions (fx, fy), minus the centre elevation `z0`: `z_k - z_0`.
+///
+/// The corners are taken relative to `z0` before they are weighted (`a - z0` and `b - a` are
+/// exact or nearly so for nearby elevations), so the result keeps the local relief even at
+/// 8,000 m elevations on decimetre cells, where interpolating absolute `f32` elevations would
+/// lose half a millimetre per sample. With equal corners the terms vanish exactly, so the
+/// degenerate cases (`fx = 0`, `fy = 0`) give the same bits as the shortened forms the interior
+/// loop uses.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn bilinear<L: Lanes>(a: L::V, b: L::V, c: L::V, d: L::V, fx: L::V, fy: L::V) -> L::V {
-    let top = L::mul_add(fx, L::sub(b, a), a);
-    let bot = L::mul_add(fx, L::sub(d, c), c);
+fn bilinear_rel<L: Lanes>(
+    a: L::V,
+    b: L::V,
+    c: L::V,
+    d: L::V,
+    z0: L::V,
+    fx: L::V,
+    fy: L::V,
+) -> L::V {
+    let top = L::mul_add(fx, L::sub(b, a), L::sub(a, z0));
+    let bot = L::mul_add(fx, L::sub(d, c), L::sub(c, z0));
     L::mul_add(fy, L::sub(bot, top), top)
 }
 
