@@ -27,9 +27,11 @@ pub struct DemSource {
     projection_wkt: String,
     nodata: Option<f64>,
     use_mask: bool,
-    /// Raw value to metres: `z = (raw * scale + offset) * metres`.
+    /// Raw value to kernel elevation: `z = raw * raw_scale + raw_offset - origin`.
     raw_scale: f64,
     raw_offset: f64,
+    /// Raster-wide elevation origin (metres) subtracted before the `f32` conversion.
+    origin_m: f64,
     data_type: GdalDataType,
 }
 
@@ -141,6 +143,22 @@ impl DemSource {
         })?;
         let use_mask = !flags.is_all_valid() && !flags.is_nodata();
         let data_type = rb.band_type();
+        let raw_scale = scale * metres * zfactor;
+        let raw_offset = offset * metres * zfactor;
+        // A raster-wide origin keeps f32 elevations small (1e5 m offsets lose centimetres in
+        // f32 otherwise): the midpoint of GDAL's approximate range, rounded to 1000 m so that
+        // it is the same for every reader of the file. Results depend only on differences.
+        let origin_m = match rb.compute_raster_min_max(true) {
+            Ok(mm) if mm.min.is_finite() && mm.max.is_finite() => {
+                let mid = 0.5 * (mm.min + mm.max) * raw_scale + raw_offset;
+                if mid.is_finite() && mid.abs() >= 1000.0 {
+                    (mid / 1000.0).round() * 1000.0
+                } else {
+                    0.0
+                }
+            }
+            _ => 0.0,
+        };
         Ok(Self {
             path: path_buf,
             dataset,
@@ -155,8 +173,9 @@ impl DemSource {
             projection_wkt,
             nodata,
             use_mask,
-            raw_scale: scale * metres * zfactor,
-            raw_offset: offset * metres * zfactor,
+            raw_scale,
+            raw_offset: raw_offset - origin_m,
+            origin_m,
             data_type,
         })
     }
@@ -184,6 +203,11 @@ impl DemSource {
     /// The band's declared nodata value, if any.
     pub fn nodata(&self) -> Option<f64> {
         self.nodata
+    }
+    /// The elevation origin (metres) subtracted from every elevation before the `f32`
+    /// conversion.
+    pub fn origin_m(&self) -> f64 {
+        self.origin_m
     }
     /// The band's storage type.
     pub fn data_type(&self) -> GdalDataType {
