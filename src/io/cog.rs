@@ -238,6 +238,7 @@ impl Staging {
     }
 
     fn open(&mut self) -> Result<()> {
+        internal_masks()?;
         let options = DatasetOptions {
             open_flags: GdalOpenFlags::GDAL_OF_RASTER
                 | GdalOpenFlags::GDAL_OF_UPDATE
@@ -337,6 +338,15 @@ impl Staging {
         let _ = std::fs::remove_file(&self.path);
         Ok(())
     }
+}
+
+/// GDAL 3.6 puts a GeoTIFF's dataset mask in an external `.msk` file by default; the staging
+/// file keeps it inside, so one file (one fsync, one rename) holds everything.
+fn internal_masks() -> Result<()> {
+    gdal::config::set_config_option("GDAL_TIFF_INTERNAL_MASK", "YES").map_err(|e| Error::Write {
+        path: PathBuf::from("GDAL_TIFF_INTERNAL_MASK"),
+        message: gdal_message(e),
+    })
 }
 
 /// Reads `window` of a staging or part file back as a [`Tile`] of `output_type` (values and,
