@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType};
-use terrain_ao::kernel::{AoParams, Falloff};
+use terrain_ao::kernel::{AoParams, Falloff, Quality};
 use terrain_ao::pipeline::{render_ao, AoJob, Region, ResumeMode};
 use terrain_ao::plan::Shard;
 use terrain_ao::render::{NoProgress, Progress};
@@ -136,6 +136,14 @@ struct AoArgs {
     /// Compression of the output tiles.
     #[arg(long, value_enum, default_value_t = CompressArg::Deflate)]
     compress: CompressArg,
+    /// Speed against accuracy: `exact` is the contract; the others use the fast paths whose
+    /// measured error is published in the README.
+    #[arg(long, value_enum, default_value_t = QualityArg::Exact)]
+    quality: QualityArg,
+    /// Amount of terrain detail, 1 = all (default); lower values pre-smooth the DEM with a
+    /// Gaussian of sigma = (1 - details) x radius / 10 cells, generalising the image.
+    #[arg(long, default_value_t = 1.0, value_name = "D", allow_negative_numbers = true)]
+    details: f64,
     /// Worker threads [default: all cores].
     #[arg(long, value_name = "N", allow_negative_numbers = true)]
     threads: Option<usize>,
@@ -195,6 +203,15 @@ enum FalloffArg {
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
+enum QualityArg {
+    Exact,
+    High,
+    Balanced,
+    Fast,
+    Draft,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
 enum CompressArg {
     Deflate,
     Zstd,
@@ -225,6 +242,22 @@ impl AoArgs {
             },
         };
         params.validate()?;
+        if !(self.details.is_finite() && (0.0..=1.0).contains(&self.details)) {
+            anyhow::bail!(
+                "invalid parameter --details: {}; it must be in [0, 1] (1 = all detail)",
+                self.details
+            );
+        }
+        let mut fast = match self.quality {
+            QualityArg::Exact => Quality::Exact,
+            QualityArg::High => Quality::High,
+            QualityArg::Balanced => Quality::Balanced,
+            QualityArg::Fast => Quality::Fast,
+            QualityArg::Draft => Quality::Draft,
+        }
+        .options();
+        fast.smoothing_cells = (1.0 - self.details) * self.radius / 10.0;
+        fast.interleave = fast.interleave.min(self.rays);
         if !self.zfactor.is_finite() || self.zfactor < 0.0 {
             anyhow::bail!(
                 "invalid parameter --zfactor: {}; it must be finite and >= 0",
@@ -299,6 +332,7 @@ impl AoArgs {
                 band: self.band,
                 zfactor: self.zfactor,
                 params,
+                fast,
                 output_type: match self.output_type {
                     OutputTypeArg::U8 => OutputType::U8,
                     OutputTypeArg::U16 => OutputType::U16,

@@ -35,7 +35,7 @@ use crate::io::cog::{staging_path, Staging, Tile};
 use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
 use crate::io::source::DemSource;
-use crate::kernel::{clipped_window, AoKernel, AoParams, DemBlock};
+use crate::kernel::{clipped_window, AoKernel, AoParams, DemBlock, FastOptions};
 use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard};
 use crate::render::{compute_block, Progress};
 
@@ -83,6 +83,8 @@ pub struct AoJob {
     pub zfactor: f64,
     /// AO parameters.
     pub params: AoParams,
+    /// Fast paths (the default is the exact contract).
+    pub fast: FastOptions,
     /// Output encoding.
     pub output_type: OutputType,
     /// Output compression.
@@ -112,6 +114,7 @@ impl AoJob {
             band: 1,
             zfactor: 1.0,
             params: AoParams::default(),
+            fast: FastOptions::default(),
             output_type: OutputType::U8,
             compression: Compression::Deflate,
             threads: None,
@@ -313,6 +316,7 @@ pub fn fingerprint(job: &AoJob, src: &DemSource, plan: &BlockPlan) -> Fingerprin
                 p.falloff,
                 job.zfactor
             ),
+            format!("fast {:?}", job.fast),
             plan_line(plan, job.output_type, job.compression),
         ],
     }
@@ -390,7 +394,12 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
     let src = DemSource::open(&job.input, job.band, job.zfactor)?;
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
-    let kernel = AoKernel::new(&job.params, georef.reference_cell_m(), georef.orientation())?;
+    let kernel = AoKernel::with_fast(
+        &job.params,
+        georef.reference_cell_m(),
+        georef.orientation(),
+        job.fast,
+    )?;
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
         kernel

@@ -37,11 +37,12 @@ pub fn compute_block(
     out: &mut [f32],
 ) -> Result<()> {
     let width = dem.core().width;
+    let prep = kernel.prepare(dem);
     out.par_chunks_mut(ROWS_PER_TASK * width)
         .enumerate()
         .try_for_each(|(i, chunk)| {
             let r0 = i * ROWS_PER_TASK;
-            kernel.run_rows(dem, cells, r0..r0 + chunk.len() / width, chunk)
+            kernel.run_prepared(dem, &prep, cells, r0..r0 + chunk.len() / width, chunk)
         })
 }
 

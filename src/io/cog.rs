@@ -134,6 +134,7 @@ impl Staging {
             message,
         };
         let _ = std::fs::remove_file(&path);
+        internal_masks()?;
         let driver =
             DriverManager::get_driver_by_name("GTiff").map_err(|e| werr(gdal_message(e)))?;
         let mut opts = RasterCreationOptions::new();

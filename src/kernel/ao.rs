@@ -17,8 +17,9 @@
 
 use std::ops::Range;
 
+use super::prefilter::{self, TileMax};
 use super::simd::{Backend, Lanes, Scalar};
-use super::{flat, split_offset, AoParams, DemBlock, FlatPlan, RayPlan, FLAT_HALO};
+use super::{flat, split_offset, AoParams, DemBlock, FastOptions, FlatPlan, RayPlan, FLAT_HALO};
 use crate::error::{Error, Result};
 use crate::grid::{CellSize, Orientation};
 
@@ -38,6 +39,8 @@ struct Tap {
     dn2: f32,
     /// Bit 0: fx > 0 (right column takes part); bit 1: fy > 0 (lower row takes part).
     kind: u8,
+    /// Prefiltered level the sample reads.
+    level: u8,
 }
 
 /// Per-row sample table: one entry ("tap") per (ray, step), ray-major.
@@ -65,13 +68,26 @@ struct RowTaps {
     max_ix1: isize,
     min_iy: isize,
     max_iy1: isize,
-    /// The cell size the table was built for.
-    cell: Option<CellSize>,
+    /// Level per tap.
+    level: Vec<u8>,
+    /// Rays in the table (all rays, or one interleaved subset).
+    rays: usize,
+    /// The cell size and interleave phase the table was built for.
+    key: Option<(CellSize, usize)>,
 }
 
 impl RowTaps {
-    fn build(&mut self, plan: &RayPlan, cell: CellSize, buffer_width: usize) {
-        if self.cell == Some(cell) && self.packed_width == buffer_width {
+    /// Builds the table for rows of cell size `cell` using rays `j` with
+    /// `j % interleave == phase` (all rays when `interleave` is 1).
+    fn build(
+        &mut self,
+        plan: &RayPlan,
+        cell: CellSize,
+        buffer_width: usize,
+        phase: usize,
+        interleave: usize,
+    ) {
+        if self.key == Some((cell, phase)) && self.packed_width == buffer_width {
             return;
         }
         let n = plan.rays.len() * plan.steps.len();
@@ -82,9 +98,15 @@ impl RowTaps {
         self.weight.clear();
         self.d2.clear();
         self.dn2.clear();
+        self.level.clear();
         self.ix.reserve(n);
+        self.rays = 0;
         let (mut min_ix, mut max_ix1, mut min_iy, mut max_iy1) = (0, 0, 0, 0);
-        for ray in &plan.rays {
+        for (j, ray) in plan.rays.iter().enumerate() {
+            if j % interleave != phase {
+                continue;
+            }
+            self.rays += 1;
             for step in &plan.steps {
                 let (ox, oy) = plan.offset(ray, step.d_m, cell);
                 let (ix, fx) = split_offset(ox);
@@ -102,6 +124,7 @@ impl RowTaps {
                 self.d2.push((step.d_m * step.d_m) as f32);
                 let dn = plan.flat.map_or(1.0, |f| (step.d_m / f.dmax_m).min(1.0));
                 self.dn2.push((dn * dn) as f32);
+                self.level.push(step.level as u8);
             }
         }
         let w = buffer_width as isize;
@@ -114,6 +137,7 @@ impl RowTaps {
                 d2: self.d2[t],
                 dn2: self.dn2[t],
                 kind: (self.fx[t] > 0.0) as u8 | (((self.fy[t] > 0.0) as u8) << 1),
+                level: self.level[t],
             })
             .collect();
         self.packed_width = buffer_width;
@@ -121,15 +145,28 @@ impl RowTaps {
         self.max_ix1 = max_ix1;
         self.min_iy = min_iy;
         self.max_iy1 = max_iy1;
-        self.cell = Some(cell);
+        self.key = Some((cell, phase));
     }
 }
 
-/// The AO kernel for one raster: the ray plan plus the chosen vector back-end.
+/// The AO kernel for one raster: the ray plan, the fast-path options and the vector back-end.
 #[derive(Debug, Clone)]
 pub struct AoKernel {
     plan: RayPlan,
+    fast: FastOptions,
     backend: Backend,
+}
+
+/// What a block needs besides its elevations for the chosen fast paths (see
+/// [`AoKernel::prepare`]): smoothed base elevations, prefiltered levels and tile maxima.
+#[derive(Debug, Clone, Default)]
+pub struct Prepared {
+    /// Smoothed elevations (details < full), else `None`: the block's own.
+    base: Option<Vec<f32>>,
+    /// Levels 1.. (box means of the base), same layout as the block.
+    levels: Vec<Vec<f32>>,
+    /// Tile maxima of the block's elevations, for the early exit.
+    tiles: Option<TileMax>,
 }
 
 impl AoKernel {
@@ -138,8 +175,72 @@ impl AoKernel {
     pub fn new(params: &AoParams, reference_cell_m: f64, orientation: Orientation) -> Result<Self> {
         Ok(Self {
             plan: RayPlan::new(params, reference_cell_m, orientation)?,
+            fast: FastOptions::default(),
             backend: Backend::detect(),
         })
+    }
+
+    /// A kernel with fast-path options (`FastOptions::default()` is the exact contract).
+    pub fn with_fast(
+        params: &AoParams,
+        reference_cell_m: f64,
+        orientation: Orientation,
+        fast: FastOptions,
+    ) -> Result<Self> {
+        if fast.interleave < 1 || fast.interleave > params.rays {
+            return Err(Error::InvalidParameter {
+                name: "quality",
+                message: format!(
+                    "interleaving {} ray sets needs at least as many rays (have {})",
+                    fast.interleave, params.rays
+                ),
+            });
+        }
+        if !(fast.smoothing_cells.is_finite() && fast.smoothing_cells >= 0.0) {
+            return Err(Error::InvalidParameter {
+                name: "details",
+                message: format!("smoothing of {} cells", fast.smoothing_cells),
+            });
+        }
+        Ok(Self {
+            plan: RayPlan::with_sampling(params, reference_cell_m, orientation, fast.sampling)?,
+            fast,
+            backend: Backend::detect(),
+        })
+    }
+
+    /// The fast-path options.
+    pub fn fast(&self) -> FastOptions {
+        self.fast
+    }
+
+    /// Cells of halo the pre-smoothing reads around a sample.
+    fn smoothing_radius(&self) -> usize {
+        if self.fast.smoothing_cells > 0.0 {
+            (3.0 * self.fast.smoothing_cells).ceil().max(1.0) as usize
+        } else {
+            0
+        }
+    }
+
+    /// Builds what `dem` needs for the chosen fast paths (nothing for the exact contract).
+    pub fn prepare(&self, dem: &DemBlock) -> Prepared {
+        let base = (self.fast.smoothing_cells > 0.0)
+            .then(|| prefilter::gaussian(dem, self.fast.smoothing_cells));
+        let z = base.as_deref().unwrap_or(dem.data());
+        let levels = self.plan.levels[1..]
+            .iter()
+            .map(|&r| prefilter::box_mean(dem, z, r))
+            .collect();
+        let tiles = self
+            .fast
+            .early_exit
+            .then(|| TileMax::new(dem.data(), dem.width(), dem.height()));
+        Prepared {
+            base,
+            levels,
+            tiles,
+        }
     }
 
     /// The same kernel on another back-end (falls back to scalar if the CPU lacks it).
@@ -170,7 +271,8 @@ impl AoKernel {
             .into_iter()
             .map(|c| self.plan.reach_cells(c))
             .fold(0.0, f64::max);
-        (reach.ceil() as usize + 2).max(FLAT_HALO)
+        (reach.ceil() as usize + 2 + self.plan.max_level_radius() + self.smoothing_radius())
+            .max(FLAT_HALO)
     }
 
     /// Computes A for the core rows `rows` of `dem` into `out` (row-major,
@@ -184,6 +286,19 @@ impl AoKernel {
     pub fn run_rows(
         &self,
         dem: &DemBlock,
+        cells: &[CellSize],
+        rows: Range<usize>,
+        out: &mut [f32],
+    ) -> Result<()> {
+        self.run_prepared(dem, &self.prepare(dem), cells, rows, out)
+    }
+
+    /// [`AoKernel::run_rows`] with the block's preparation done once by the caller (so that
+    /// several row ranges of a block share it).
+    pub fn run_prepared(
+        &self,
+        dem: &DemBlock,
+        prep: &Prepared,
         cells: &[CellSize],
         rows: Range<usize>,
         out: &mut [f32],
@@ -207,12 +322,19 @@ impl AoKernel {
             .plan
             .flat
             .map(|_| flat::gradient_rows(dem, cells, rows.clone()));
+        let base = prep.base.as_deref().unwrap_or(dem.data());
+        let mut levels: Vec<&[f32]> = vec![base];
+        levels.extend(prep.levels.iter().map(|l| l.as_slice()));
         let job = Job {
             dem,
             plan: &self.plan,
             cells,
             rows,
             slope: slope.as_deref(),
+            levels,
+            tiles: prep.tiles.as_ref(),
+            bound_margin: (self.plan.max_level_radius() + self.smoothing_radius()) as isize,
+            interleave: self.fast.interleave,
         };
         match self.backend {
             Backend::Scalar => job.run::<Scalar>(out),
@@ -254,6 +376,14 @@ struct Job<'a> {
     rows: Range<usize>,
     /// Gradient G per cell of `rows`, when the flat reduction is on.
     slope: Option<&'a [f32]>,
+    /// Level 0 (the base elevations: the block's, or smoothed) and the prefiltered levels.
+    levels: Vec<&'a [f32]>,
+    /// Tile maxima for the early exit (`None`: no early exit).
+    tiles: Option<&'a TileMax>,
+    /// Cells the filters may reach beyond a sample's corners (for the early-exit bound).
+    bound_margin: isize,
+    /// Ray subsets taking turns row by row.
+    interleave: usize,
 }
 
 /// Flat-reduction constants as `f32` lanes inputs.
@@ -289,7 +419,14 @@ impl Job<'_> {
         let flat = self.plan.flat.map(FlatConsts::from);
         let mut g = vec![0.0f32; width];
         for (ri, r) in self.rows.clone().enumerate() {
-            taps.build(self.plan, self.cells[r], self.dem.width());
+            let global_row = self.dem.core_in_raster().row + r;
+            taps.build(
+                self.plan,
+                self.cells[r],
+                self.dem.width(),
+                global_row % self.interleave,
+                self.interleave,
+            );
             let out_row = &mut out[ri * width..(ri + 1) * width];
             // Normalised gradient g = min(G / Gmax, 1), squared.
             if let (Some(slope), Some(f)) = (self.slope, flat) {
@@ -338,6 +475,48 @@ impl Job<'_> {
             && by + taps.max_iy1 < h
     }
 
+    /// Early-exit state of a strip: `(H+)^2 (1 + eps)` per vector, where `H+` bounds how far
+    /// above the centre any sample of the strip can reach; `None` without early exit.
+    #[inline(always)]
+    fn exit_bound<L: Lanes>(
+        &self,
+        taps: &RowTaps,
+        r: usize,
+        start: usize,
+        n: usize,
+        z0: L::V,
+    ) -> Option<L::V> {
+        let tiles = self.tiles?;
+        let core = self.dem.core();
+        let by = (core.row + r) as isize;
+        let bx = (core.col + start) as isize;
+        let m = self.bound_margin;
+        let top = tiles.max_in(
+            bx + taps.min_ix - m,
+            bx + n as isize - 1 + taps.max_ix1 + m,
+            by + taps.min_iy - m,
+            by + taps.max_iy1 + m,
+        );
+        if top == f32::NEG_INFINITY {
+            return Some(L::splat(0.0));
+        }
+        // H = top - z0 (+ a margin for rounding), clamped at 0; NaN centres give 0 (max
+        // returns its second operand for NaN), so they never hold a strip back.
+        let slack = L::splat(1e-6 * (top.abs() + 1.0));
+        let h = L::max(L::add(L::sub(L::splat(top), z0), slack), L::splat(0.0));
+        Some(L::mul(L::mul(h, h), L::splat(1.0 + 1e-5)))
+    }
+
+    /// Whether no remaining sample (distances >= sqrt(d2)) can raise any lane's horizon:
+    /// `H^2 (1 - S^2) <= S^2 d^2` in every lane, i.e. `H / sqrt(H^2 + d^2) <= S`.
+    #[inline(always)]
+    fn can_stop<L: Lanes>(h2: L::V, s: L::V, d2: f32) -> bool {
+        let s2 = L::mul(s, s);
+        let lhs = L::sub(h2, L::mul(h2, s2));
+        let rhs = L::mul(s2, L::splat(d2));
+        !L::any_gt(lhs, rhs)
+    }
+
     /// Computes cells `start .. start + 2 LANES` of core row `r`, all of whose samples lie
     /// inside the buffer, with two vectors in flight. Same arithmetic as [`Job::strip`].
     #[inline(always)]
@@ -355,36 +534,50 @@ impl Job<'_> {
         let w = dem.width() as isize;
         let n_steps = self.plan.steps.len();
         let n = L::LANES;
-        let data = dem.data();
+        let base_z = self.levels[0];
         let base = (core.row + r) * dem.width() + core.col + start;
-        assert!(start + 2 * n <= g2.len() && base + 2 * n <= data.len());
-        let p = data.as_ptr();
+        assert!(start + 2 * n <= g2.len() && base + 2 * n <= base_z.len());
+        assert!(self.levels.iter().all(|l| l.len() == base_z.len()));
         // SAFETY: `base .. base + 2n` lies in core row r and `start .. start + 2n` in `g2`
         // (asserted above).
         let (z0a, z0b, g2a, g2b) = unsafe {
             (
-                L::load(p.add(base)),
-                L::load(p.add(base + n)),
+                L::load(base_z.as_ptr().add(base)),
+                L::load(base_z.as_ptr().add(base + n)),
                 L::load(g2.as_ptr().add(start)),
                 L::load(g2.as_ptr().add(start + n)),
             )
         };
+        let bounds = self
+            .exit_bound::<L>(taps, r, start, n, z0a)
+            .zip(self.exit_bound::<L>(taps, r, start + n, n, z0b));
         let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
         let one = L::splat(1.0);
         let av = L::splat(flat.a);
         let am1 = L::splat(flat.a_minus_1);
         for ray in taps.packed.chunks_exact(n_steps) {
             let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
-            for tap in ray {
+            for (k, tap) in ray.iter().enumerate() {
+                if let Some((ha, hb)) = bounds {
+                    if k % 8 == 0
+                        && k > 0
+                        && Self::can_stop::<L>(ha, sa, tap.d2)
+                        && Self::can_stop::<L>(hb, sb, tap.d2)
+                    {
+                        break;
+                    }
+                }
                 let off = base as isize + tap.off;
                 let fx = L::splat(tap.fx);
                 let fy = L::splat(tap.fy);
+                let p = self.levels[tap.level as usize].as_ptr();
                 let (za, zb);
                 // SAFETY: the caller checked with `is_interior` that rows by+iy .. by+iy+1
-                // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap, so each
-                // load reads n floats within `data`.
+                // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap, and every
+                // level has the buffer's size (asserted above), so each load reads n floats
+                // within the level.
                 // Degenerate corners skip the interpolation terms that would add exactly 0
-                // (`bilinear` with equal corners returns the corner bit for bit).
+                // (`bilinear_rel` with equal corners gives the same bits).
                 unsafe {
                     let q = p.offset(off);
                     let (a0, a1) = (L::load(q), L::load(q.add(n)));
@@ -416,9 +609,8 @@ impl Job<'_> {
                 }
                 let d2 = L::splat(tap.d2);
                 let weight = L::splat(tap.weight);
-                let (dza, dzb) = (za, zb);
-                let sina = L::mul(dza, L::rsqrt(L::mul_add(dza, dza, d2)));
-                let sinb = L::mul(dzb, L::rsqrt(L::mul_add(dzb, dzb, d2)));
+                let sina = L::mul(za, L::rsqrt(L::mul_add(za, za, d2)));
+                let sinb = L::mul(zb, L::rsqrt(L::mul_add(zb, zb, d2)));
                 if FLAT && tap.dn2 < 1.0 {
                     let dn2 = L::splat(tap.dn2);
                     let fa = flat_factor::<L>(g2a, dn2, av, am1, one, weight);
@@ -437,14 +629,7 @@ impl Job<'_> {
             L::store(accbuf.as_mut_ptr(), acca);
             L::store(accbuf.as_mut_ptr().add(n), accb);
         }
-        finish_cells(
-            dem,
-            r,
-            start,
-            &accbuf[..2 * n],
-            self.plan.rays.len(),
-            out_row,
-        );
+        finish_cells(dem, r, start, &accbuf[..2 * n], taps.rays, out_row);
     }
 
     /// Computes cells `start .. start + lanes` of core row `r` into `out_row`.
@@ -467,9 +652,9 @@ impl Job<'_> {
         let bx = (core.col + start) as isize;
         let interior = lanes == L::LANES && self.is_interior(taps, r, start, L::LANES);
         let n_steps = self.plan.steps.len();
-        let n_rays = self.plan.rays.len();
+        let n_rays = taps.rays;
         let mut acc = L::splat(0.0);
-        let data = dem.data();
+        let data = self.levels[0];
         let base = (by * w + bx) as usize;
         let mut z0buf = [0.0f32; 16];
         let mut g2buf = [0.0f32; 16];
@@ -485,21 +670,28 @@ impl Job<'_> {
         } else {
             for l in 0..L::LANES {
                 let c = start + l.min(lanes - 1);
-                z0buf[l] = dem.at(core.col + c, core.row + r);
+                z0buf[l] = data[(core.row + r) * dem.width() + core.col + c];
                 g2buf[l] = g2[c];
             }
             // SAFETY: the buffers hold 16 >= LANES floats.
             unsafe { (L::load(z0buf.as_ptr()), L::load(g2buf.as_ptr())) }
         };
         let mut corner = [[0.0f32; 16]; 6];
+        let bound = self.exit_bound::<L>(taps, r, start, lanes, z0);
         for j in 0..n_rays {
             let mut s = L::splat(0.0);
             for k in 0..n_steps {
                 let t = j * n_steps + k;
+                if let Some(h) = bound {
+                    if k % 8 == 0 && k > 0 && Self::can_stop::<L>(h, s, taps.d2[t]) {
+                        break;
+                    }
+                }
+                let level = self.levels[taps.level[t] as usize];
                 let (a, b, c, d, fx, fy);
                 if interior {
                     let off = base as isize + taps.iy[t] * w + taps.ix[t];
-                    let p = data.as_ptr();
+                    let p = level.as_ptr();
                     let (hx, hy) = (taps.fx[t] > 0.0, taps.fy[t] > 0.0);
                     // SAFETY: `interior` guarantees that rows by+iy .. by+iy+hy and columns
                     // bx+ix .. bx+LANES-1+ix+hx lie inside the buffer, so every load below
@@ -517,7 +709,7 @@ impl Job<'_> {
                     fx = L::splat(taps.fx[t]);
                     fy = L::splat(taps.fy[t]);
                 } else {
-                    self.gather(taps, t, by, bx, lanes, L::LANES, &mut corner);
+                    self.gather(level, taps, t, by, bx, lanes, L::LANES, &mut corner);
                     // SAFETY: each gathered buffer holds 16 >= LANES floats.
                     unsafe {
                         a = L::load(corner[0].as_ptr());
@@ -559,6 +751,7 @@ impl Job<'_> {
     #[inline(always)]
     fn gather(
         &self,
+        z: &[f32],
         taps: &RowTaps,
         t: usize,
         by: isize,
@@ -586,11 +779,12 @@ impl Job<'_> {
         for l in 0..vec_lanes {
             let lx = bx + l.min(lanes - 1) as isize;
             let (x0, x1, fx) = clamp_axis(lx + taps.ix[t], taps.fx[t], ras.col, ras.col_end());
-            let a = dem.at(x0, y0);
-            let b = if fx > 0.0 { dem.at(x1, y0) } else { a };
-            let c = if fy > 0.0 { dem.at(x0, y1) } else { a };
+            let at = |x: usize, y: usize| z[y * dem.width() + x];
+            let a = at(x0, y0);
+            let b = if fx > 0.0 { at(x1, y0) } else { a };
+            let c = if fy > 0.0 { at(x0, y1) } else { a };
             let d = match (fx > 0.0, fy > 0.0) {
-                (true, true) => dem.at(x1, y1),
+                (true, true) => at(x1, y1),
                 (true, false) => b,
                 (false, _) => c,
             };

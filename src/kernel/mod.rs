@@ -13,6 +13,7 @@
 
 pub mod ao;
 pub mod flat;
+pub mod prefilter;
 pub mod reference;
 pub mod shade;
 pub mod simd;
@@ -68,6 +69,97 @@ impl Default for AoParams {
             flat_gradient: None,
             flat_distance_cells: None,
             falloff: Falloff::Quadratic,
+        }
+    }
+}
+
+/// How samples are spaced along a ray.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Sampling {
+    /// The contract: `d_k = k s` up to the radius.
+    #[default]
+    Uniform,
+    /// Uniform steps up to `near_cells`, then each step `growth` times the distance so far
+    /// (at least one step), read from a box-prefiltered level whose width matches the spacing:
+    /// cost grows with log(radius) instead of radius.
+    Adaptive {
+        /// Distance (cells) up to which steps stay uniform.
+        near_cells: f64,
+        /// Relative step growth beyond `near_cells` (e.g. 0.1 = 10 % of the distance).
+        growth: f64,
+    },
+}
+
+/// The speed-for-accuracy options. `FastOptions::default()` is the exact contract.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FastOptions {
+    /// Stop a ray once no remaining sample can raise its horizon (bound: the maximum elevation
+    /// the strip's samples can reach). Preserves the result up to float rounding.
+    pub early_exit: bool,
+    /// Sample spacing along rays.
+    pub sampling: Sampling,
+    /// Each row uses every `interleave`-th ray only, rows taking turns (1 = all rays).
+    pub interleave: usize,
+    /// Pre-smoothing of the DEM before AO, Gaussian sigma in cells (0 = full detail):
+    /// Eduard's "amount of terrain details", see `docs/contract.md`.
+    pub smoothing_cells: f64,
+}
+
+impl Default for FastOptions {
+    fn default() -> Self {
+        Self {
+            early_exit: false,
+            sampling: Sampling::Uniform,
+            interleave: 1,
+            smoothing_cells: 0.0,
+        }
+    }
+}
+
+/// Quality presets (`--quality`), from the exact contract to a quick draft.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Quality {
+    /// The contract, every sample.
+    #[default]
+    Exact,
+    /// Exact early exit and gently growing steps.
+    High,
+    /// Early exit and moderately growing steps.
+    Balanced,
+    /// Early exit, fast-growing steps and half the rays per row (rows interleaved).
+    Fast,
+    /// Early exit, very sparse steps and a quarter of the rays per row.
+    Draft,
+}
+
+impl Quality {
+    /// The fast-path options of the preset.
+    pub fn options(self) -> FastOptions {
+        let adaptive = |near_cells, growth| Sampling::Adaptive { near_cells, growth };
+        match self {
+            Quality::Exact => FastOptions::default(),
+            Quality::High => FastOptions {
+                early_exit: true,
+                sampling: adaptive(24.0, 0.03),
+                ..FastOptions::default()
+            },
+            Quality::Balanced => FastOptions {
+                early_exit: true,
+                sampling: adaptive(12.0, 0.06),
+                ..FastOptions::default()
+            },
+            Quality::Fast => FastOptions {
+                early_exit: true,
+                sampling: adaptive(6.0, 0.15),
+                interleave: 2,
+                ..FastOptions::default()
+            },
+            Quality::Draft => FastOptions {
+                early_exit: true,
+                sampling: adaptive(3.0, 0.3),
+                interleave: 4,
+                ..FastOptions::default()
+            },
         }
     }
 }
@@ -209,6 +301,8 @@ pub struct StepDist {
     pub d_m: f64,
     /// Falloff weight `W(d_k)`.
     pub weight: f64,
+    /// Prefiltered level the sample reads (0 = the elevations themselves).
+    pub level: usize,
 }
 
 /// The raster-wide ray geometry: directions, sample distances, falloff, flat constants.
@@ -225,11 +319,23 @@ pub struct RayPlan {
     pub flat: Option<FlatPlan>,
     /// Axis directions of the raster.
     pub orientation: Orientation,
+    /// Box radius (cells) of each prefiltered level; `levels[0] = 0`.
+    pub levels: Vec<usize>,
 }
 
 impl RayPlan {
-    /// Builds the plan from validated parameters and the reference cell size `c` (metres).
+    /// Builds the exact plan from validated parameters and the reference cell size `c`.
     pub fn new(params: &AoParams, reference_cell_m: f64, orientation: Orientation) -> Result<Self> {
+        Self::with_sampling(params, reference_cell_m, orientation, Sampling::Uniform)
+    }
+
+    /// Builds the plan with the given sample spacing.
+    pub fn with_sampling(
+        params: &AoParams,
+        reference_cell_m: f64,
+        orientation: Orientation,
+        sampling: Sampling,
+    ) -> Result<Self> {
         params.validate()?;
         if !(reference_cell_m.is_finite() && reference_cell_m > 0.0) {
             return Err(invalid(
@@ -240,16 +346,57 @@ impl RayPlan {
         let radius_m = params.radius_cells * reference_cell_m;
         let step_m = params.step_cells * reference_cell_m;
         let k = samples_per_ray(params.radius_cells, params.step_cells);
-        let steps = (1..=k)
-            .map(|i| {
-                let d_m = i as f64 * step_m;
-                let weight = match params.falloff {
-                    Falloff::Quadratic => (1.0 - (d_m / radius_m).powi(2)).max(0.0),
-                    Falloff::None => 1.0,
-                };
-                StepDist { d_m, weight }
-            })
-            .collect();
+        let weight_at = |d_m: f64| match params.falloff {
+            Falloff::Quadratic => (1.0 - (d_m / radius_m).powi(2)).max(0.0),
+            Falloff::None => 1.0,
+        };
+        let mut levels = vec![0usize];
+        let steps: Vec<StepDist> = match sampling {
+            Sampling::Uniform => (1..=k)
+                .map(|i| {
+                    let d_m = i as f64 * step_m;
+                    StepDist {
+                        d_m,
+                        weight: weight_at(d_m),
+                        level: 0,
+                    }
+                })
+                .collect(),
+            Sampling::Adaptive { near_cells, growth } => {
+                let mut out = Vec::new();
+                let near_m = near_cells.max(params.step_cells) * reference_cell_m;
+                let mut d_m = step_m;
+                // A 1e-9 relative tolerance, as in `samples_per_ray`.
+                while d_m <= radius_m * (1.0 + 1e-9) {
+                    let spacing = if d_m < near_m {
+                        step_m
+                    } else {
+                        (growth * d_m).max(step_m)
+                    };
+                    // Box radius ~ half the spacing, as a power of two, in reference cells.
+                    let half = spacing / reference_cell_m / 2.0;
+                    let radius = if half >= 1.0 {
+                        1usize << (half.log2().floor() as u32).min(6)
+                    } else {
+                        0
+                    };
+                    let level = match levels.iter().position(|&r| r == radius) {
+                        Some(l) => l,
+                        None => {
+                            levels.push(radius);
+                            levels.len() - 1
+                        }
+                    };
+                    out.push(StepDist {
+                        d_m,
+                        weight: weight_at(d_m),
+                        level,
+                    });
+                    d_m += spacing;
+                }
+                out
+            }
+        };
         let n = params.rays;
         let rays = (0..n)
             .map(|j| {
@@ -278,7 +425,13 @@ impl RayPlan {
             radius_m,
             flat,
             orientation,
+            levels,
         })
+    }
+
+    /// Largest box radius (cells) of the prefiltered levels.
+    pub fn max_level_radius(&self) -> usize {
+        self.levels.iter().copied().max().unwrap_or(0)
     }
 
     /// Sample offset in cells `(col, row)` of distance `d_m` along `ray`, for cells of size
@@ -332,6 +485,8 @@ pub struct DemBlock {
     core: Window,
     raster: Window,
     edges: RasterEdges,
+    /// The core's position in the whole raster.
+    core_in_raster: Window,
 }
 
 /// Which sides of a block's raster window are the raster's own edges (where the contract
@@ -396,6 +551,7 @@ impl DemBlock {
                 right: clip.col_end() == raster_width,
                 bottom: clip.row_end() == raster_height,
             },
+            core_in_raster: block.core,
         }
     }
 
@@ -427,6 +583,10 @@ impl DemBlock {
     /// The real raster cells in buffer coordinates.
     pub fn raster(&self) -> Window {
         self.raster
+    }
+    /// The core window in the whole raster's coordinates.
+    pub fn core_in_raster(&self) -> Window {
+        self.core_in_raster
     }
     /// Which sides of [`DemBlock::raster`] are edges of the whole raster.
     pub fn edges(&self) -> RasterEdges {

@@ -45,6 +45,10 @@ pub trait Lanes: Copy + 'static {
     fn sqrt(a: Self::V) -> Self::V;
     /// `min(a, b)` for non-NaN inputs.
     fn min(a: Self::V, b: Self::V) -> Self::V;
+    /// `max(a, b)`; returns `b` where `a` is NaN.
+    fn max(a: Self::V, b: Self::V) -> Self::V;
+    /// Whether `a > b` in any lane (false for NaN lanes).
+    fn any_gt(a: Self::V, b: Self::V) -> bool;
     /// `1 / sqrt(a)` for `a > 0`, accurate to a few `f32` ulps.
     fn rsqrt(a: Self::V) -> Self::V;
     /// The horizon update of the contract (rule 5): in every lane where `sin > s` (false when
@@ -179,6 +183,18 @@ impl Lanes for Scalar {
         }
     }
     #[inline(always)]
+    fn max(a: f32, b: f32) -> f32 {
+        if a > b {
+            a
+        } else {
+            b
+        }
+    }
+    #[inline(always)]
+    fn any_gt(a: f32, b: f32) -> bool {
+        a > b
+    }
+    #[inline(always)]
     fn rsqrt(a: f32) -> f32 {
         1.0 / a.sqrt()
     }
@@ -259,6 +275,16 @@ mod x86 {
         fn min(a: __m256, b: __m256) -> __m256 {
             // SAFETY: see the impl comment.
             unsafe { _mm256_min_ps(a, b) }
+        }
+        #[inline(always)]
+        fn max(a: __m256, b: __m256) -> __m256 {
+            // SAFETY: see the impl comment.
+            unsafe { _mm256_max_ps(a, b) }
+        }
+        #[inline(always)]
+        fn any_gt(a: __m256, b: __m256) -> bool {
+            // SAFETY: see the impl comment.
+            unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(a, b)) != 0 }
         }
         #[inline(always)]
         fn rsqrt(a: __m256) -> __m256 {
@@ -344,6 +370,16 @@ mod x86 {
         fn min(a: __m512, b: __m512) -> __m512 {
             // SAFETY: see the impl comment.
             unsafe { _mm512_min_ps(a, b) }
+        }
+        #[inline(always)]
+        fn max(a: __m512, b: __m512) -> __m512 {
+            // SAFETY: see the impl comment.
+            unsafe { _mm512_max_ps(a, b) }
+        }
+        #[inline(always)]
+        fn any_gt(a: __m512, b: __m512) -> bool {
+            // SAFETY: see the impl comment.
+            unsafe { _mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, b) != 0 }
         }
         #[inline(always)]
         fn rsqrt(a: __m512) -> __m512 {
