@@ -11,6 +11,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType};
+use terrain_ao::io::source::MAX_ZFACTOR;
 use terrain_ao::kernel::{AoParams, Falloff, Quality};
 use terrain_ao::pipeline::{render_ao, AoJob, Region, ResumeMode};
 use terrain_ao::plan::Shard;
@@ -142,7 +143,12 @@ struct AoArgs {
     quality: QualityArg,
     /// Amount of terrain detail, 1 = all (default); lower values pre-smooth the DEM with a
     /// Gaussian of sigma = (1 - details) x radius / 10 cells, generalising the image.
-    #[arg(long, default_value_t = 1.0, value_name = "D", allow_negative_numbers = true)]
+    #[arg(
+        long,
+        default_value_t = 1.0,
+        value_name = "D",
+        allow_negative_numbers = true
+    )]
     details: f64,
     /// Worker threads [default: all cores].
     #[arg(long, value_name = "N", allow_negative_numbers = true)]
@@ -258,9 +264,9 @@ impl AoArgs {
         .options();
         fast.smoothing_cells = (1.0 - self.details) * self.radius / 10.0;
         fast.interleave = fast.interleave.min(self.rays);
-        if !self.zfactor.is_finite() || self.zfactor < 0.0 {
+        if !self.zfactor.is_finite() || !(0.0..=MAX_ZFACTOR).contains(&self.zfactor) {
             anyhow::bail!(
-                "invalid parameter --zfactor: {}; it must be finite and >= 0",
+                "invalid parameter --zfactor: {}; it must be between 0 and {MAX_ZFACTOR:e}",
                 self.zfactor
             );
         }

@@ -37,7 +37,9 @@ pub fn compute_block(
     out: &mut [f32],
 ) -> Result<()> {
     let width = dem.core().width;
-    let prep = kernel.prepare(dem);
+    let prep = kernel.prepare_with(dem, |radii, level| {
+        radii.par_iter().map(|&r| level(r)).collect()
+    });
     out.par_chunks_mut(ROWS_PER_TASK * width)
         .enumerate()
         .try_for_each(|(i, chunk)| {

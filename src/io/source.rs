@@ -16,6 +16,14 @@ use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
 use crate::units::{elevation_unit_metres, Georef, HorizontalUnits};
 
+/// Elevations (metres, after z-factor and origin) beyond this magnitude are nodata: they are
+/// undeclared sentinels such as -3.4e38 or infinities, and their squares would overflow `f32`.
+pub const MAX_ABS_ELEVATION_M: f64 = 1e15;
+
+/// Largest accepted `--zfactor`: a million-fold exaggeration of Everest stays far inside
+/// [`MAX_ABS_ELEVATION_M`] and the `f32` range of squared differences.
+pub const MAX_ZFACTOR: f64 = 1e6;
+
 /// An opened DEM band with its georeferencing resolved.
 pub struct DemSource {
     path: PathBuf,
@@ -128,10 +136,10 @@ impl DemSource {
                 unit: unit.clone(),
             })?
         };
-        if !zfactor.is_finite() || zfactor < 0.0 {
+        if !zfactor.is_finite() || !(0.0..=MAX_ZFACTOR).contains(&zfactor) {
             return Err(Error::InvalidParameter {
                 name: "zfactor",
-                message: format!("{zfactor}; it must be finite and >= 0"),
+                message: format!("{zfactor}; it must be between 0 and {MAX_ZFACTOR:e}"),
             });
         }
         let scale = rb.scale().unwrap_or(1.0);
@@ -149,15 +157,22 @@ impl DemSource {
         // f32 otherwise): the midpoint of GDAL's approximate range, rounded to 1000 m so that
         // it is the same for every reader of the file. Results depend only on differences.
         let origin_m = match rb.compute_raster_min_max(true) {
-            Ok(mm) if mm.min.is_finite() && mm.max.is_finite() => {
-                let mid = 0.5 * (mm.min + mm.max) * raw_scale + raw_offset;
-                if mid.is_finite() && mid.abs() >= 1000.0 {
+            Ok(mm) => {
+                // An undeclared sentinel (say -3.4e38) must not become the origin: use the
+                // plausible end(s) of the range only.
+                let ends: Vec<f64> = [mm.min, mm.max]
+                    .iter()
+                    .map(|v| v * raw_scale + raw_offset)
+                    .filter(|v| v.abs() <= 1e7)
+                    .collect();
+                let mid = ends.iter().sum::<f64>() / ends.len().max(1) as f64;
+                if mid.abs() >= 1000.0 {
                     (mid / 1000.0).round() * 1000.0
                 } else {
                     0.0
                 }
             }
-            _ => 0.0,
+            Err(_) => 0.0,
         };
         Ok(Self {
             path: path_buf,
@@ -270,7 +285,7 @@ impl DemSource {
                 f32::NAN
             } else {
                 let v = raw * scale + offset;
-                if v.is_finite() {
+                if v.abs() <= MAX_ABS_ELEVATION_M {
                     v as f32
                 } else {
                     f32::NAN
@@ -296,7 +311,7 @@ impl DemSource {
                     f32::NAN
                 } else {
                     let z = raw as f64 * scale + offset;
-                    if z.is_finite() {
+                    if z.abs() <= MAX_ABS_ELEVATION_M {
                         z as f32
                     } else {
                         f32::NAN

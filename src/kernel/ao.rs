@@ -224,14 +224,18 @@ impl AoKernel {
     }
 
     /// Builds what `dem` needs for the chosen fast paths (nothing for the exact contract).
-    pub fn prepare(&self, dem: &DemBlock) -> Prepared {
+    /// `map_levels(radii, level)` computes the prefiltered levels, one call of `level(radius)`
+    /// per radius, in order; the caller may run them in parallel.
+    pub fn prepare_with(
+        &self,
+        dem: &DemBlock,
+        map_levels: impl FnOnce(&[usize], &(dyn Fn(usize) -> Vec<f32> + Sync)) -> Vec<Vec<f32>>,
+    ) -> Prepared {
         let base = (self.fast.smoothing_cells > 0.0)
             .then(|| prefilter::gaussian(dem, self.fast.smoothing_cells));
         let z = base.as_deref().unwrap_or(dem.data());
-        let levels = self.plan.levels[1..]
-            .iter()
-            .map(|&r| prefilter::box_mean(dem, z, r))
-            .collect();
+        let level = |r: usize| prefilter::box_mean(dem, z, r);
+        let levels = map_levels(&self.plan.levels[1..], &level);
         let tiles = self
             .fast
             .early_exit
@@ -241,6 +245,11 @@ impl AoKernel {
             levels,
             tiles,
         }
+    }
+
+    /// [`AoKernel::prepare_with`], levels one after the other.
+    pub fn prepare(&self, dem: &DemBlock) -> Prepared {
+        self.prepare_with(dem, |radii, level| radii.iter().map(|&r| level(r)).collect())
     }
 
     /// The same kernel on another back-end (falls back to scalar if the CPU lacks it).

@@ -19,26 +19,31 @@ pub fn box_mean(dem: &DemBlock, z: &[f32], r: usize) -> Vec<f32> {
     let (x0, x1) = (ras.col as isize, ras.col_end() as isize - 1);
     let (y0, y1) = (ras.row as isize, ras.row_end() as isize - 1);
     let r = r as isize;
-    let val = |v: f32| if v.is_nan() { (0.0, 0.0) } else { (v as f64, 1.0) };
-    // Horizontal pass: running sums and counts along each row.
+    // Horizontal pass: running sums and counts along each row, over a copy of the row padded
+    // by clamping (so the loop needs no index checks).
     let mut hs = vec![0.0f64; w * h];
     let mut hc = vec![0.0f64; w * h];
+    let ru = r as usize;
+    let mut pv = vec![0.0f64; w + 2 * ru + 1];
+    let mut pc = vec![0.0f64; w + 2 * ru + 1];
     for y in 0..h {
         let row = &z[y * w..(y + 1) * w];
-        let at = |x: isize| val(row[x.clamp(x0, x1) as usize]);
-        let (mut s, mut c) = (0.0f64, 0.0f64);
-        for dx in -r..=r {
-            let (v, n) = at(dx);
-            s += v;
-            c += n;
+        for (i, (v, c)) in pv.iter_mut().zip(pc.iter_mut()).enumerate() {
+            let e = row[(i as isize - r).clamp(x0, x1) as usize];
+            (*v, *c) = if e.is_nan() { (0.0, 0.0) } else { (e as f64, 1.0) };
         }
-        for x in 0..w as isize {
-            hs[y * w + x as usize] = s;
-            hc[y * w + x as usize] = c;
-            let (vin, nin) = at(x + r + 1);
-            let (vout, nout) = at(x - r);
-            s += vin - vout;
-            c += nin - nout;
+        let (mut s, mut c) = (0.0f64, 0.0f64);
+        for i in 0..2 * ru + 1 {
+            s += pv[i];
+            c += pc[i];
+        }
+        let hs_row = &mut hs[y * w..(y + 1) * w];
+        let hc_row = &mut hc[y * w..(y + 1) * w];
+        for x in 0..w {
+            hs_row[x] = s;
+            hc_row[x] = c;
+            s += pv[x + 2 * ru + 1] - pv[x];
+            c += pc[x + 2 * ru + 1] - pc[x];
         }
     }
     // Vertical pass over the row sums, one column at a time (running, like above).
