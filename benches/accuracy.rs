@@ -125,11 +125,17 @@ fn main() {
             };
             let mut exact: Option<(Vec<f32>, f64)> = None;
             for (pi, (name, q)) in presets.iter().enumerate() {
-                let k = AoKernel::with_fast(&params, dem.reference_cell_m, dem.orientation, q.options())
-                    .expect("kernel");
+                let k = AoKernel::with_fast(
+                    &params,
+                    dem.reference_cell_m,
+                    dem.orientation,
+                    q.options(),
+                )
+                .expect("kernel");
                 let t = Instant::now();
-                let (a, _) = ao_in_memory(&k, &dem.z, dem.width, dem.height, &dem.cells, &NoProgress)
-                    .expect("ao");
+                let (a, _) =
+                    ao_in_memory(&k, &dem.z, dem.width, dem.height, &dem.cells, &NoProgress)
+                        .expect("ao");
                 let secs = t.elapsed().as_secs_f64();
                 totals[pi][ri] += secs;
                 let (e, exact_secs) = exact.get_or_insert_with(|| (a.clone(), secs));

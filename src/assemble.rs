@@ -62,16 +62,16 @@ struct Part {
 /// Assembles the parts in `dir` into the COG `output`.
 pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<AssembleReport> {
     sink::check_output_path(output)?;
-    let entries = std::fs::read_dir(dir).map_err(|source| Error::Io {
+    let entries = std::fs::read_dir(dir).map_err(|cause| Error::Io {
         path: dir.to_path_buf(),
-        source,
+        cause,
     })?;
     let mut parts: BTreeMap<usize, Part> = BTreeMap::new();
     let mut counts = std::collections::BTreeSet::new();
     for e in entries {
-        let e = e.map_err(|source| Error::Io {
+        let e = e.map_err(|cause| Error::Io {
             path: dir.to_path_buf(),
-            source,
+            cause,
         })?;
         let name = e.file_name().to_string_lossy().into_owned();
         let Some(shard) = parse_part_name(&name) else {
@@ -251,7 +251,21 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         }
         for b in &plan.blocks[p.blocks.clone()] {
             let w: Window = b.output_window(&plan.window);
-            staging.write(read_tile(&ds, w, output_type)?)?;
+            let tile = read_tile(&ds, w, output_type)?;
+            if let Some(&crc) = p.contents.checksums.get(&b.index) {
+                if tile.checksum() != crc {
+                    return Err(bad(
+                        dir,
+                        format!(
+                            "block {} in {} does not match its journal: re-run shard {}",
+                            b.index,
+                            part_path(p.shard).display(),
+                            p.shard.index
+                        ),
+                    ));
+                }
+            }
+            staging.write(tile)?;
             progress.advance(1, w.cells() as u64);
         }
     }

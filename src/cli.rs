@@ -379,8 +379,8 @@ pub fn run() -> Result<()> {
             anyhow::bail!("{}", first.trim_start_matches("error: "));
         }
     };
-    // GDAL prints its own errors to stderr; ours carry its message, so keep it quiet.
-    gdal::config::set_error_handler(|_, _, _| {});
+    // GDAL prints its own errors to stderr; ours carry its messages, so capture them.
+    terrain_ao::io::capture_gdal_errors();
     match cli.command {
         Command::Ao(args) => run_ao(args.into_config()?),
         Command::Assemble(args) => run_assemble(args),

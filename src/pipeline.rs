@@ -367,8 +367,11 @@ enum ReadMsg {
 enum WriteMsg {
     /// A finished tile of block `index`.
     Tile(usize, Tile),
-    /// Block `index` needs no writing (all nodata): only journal it.
-    Skip(usize),
+    /// Block `index` (output window) needs no writing (all nodata): only journal it.
+    Skip(usize, Window),
+    /// Every block was handed over: finish the output. Without it (an error elsewhere) the
+    /// writer only commits what it has, for a later resume.
+    Done,
 }
 
 /// Renders the AO of `job.input` into `job.output` through the block pipeline.
@@ -385,9 +388,9 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
                         .into(),
                 });
             }
-            std::fs::create_dir_all(&job.output).map_err(|source| Error::Io {
+            std::fs::create_dir_all(&job.output).map_err(|cause| Error::Io {
                 path: job.output.clone(),
-                source,
+                cause,
             })?;
         }
     }
@@ -439,7 +442,8 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
             range
         }
     };
-    let (staging, journal, done) = open_output(job, &paths, &spec, &fp, owned.len(), progress)?;
+    let (staging, journal, done) =
+        open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
         for &d in &done {
@@ -482,6 +486,7 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
                 write_rx,
                 job.checkpoint,
                 paths.cog.as_deref(),
+                job.output_type,
                 progress,
             )
         });
@@ -495,6 +500,7 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
             &write_tx,
             &mut report,
             samples_per_cell,
+            pending.len(),
             progress,
         );
         drop(write_tx);
@@ -518,11 +524,13 @@ fn panicked(what: &str) -> Error {
 }
 
 /// Decides between resuming and starting over, and opens staging file and journal.
+#[allow(clippy::too_many_arguments)]
 fn open_output(
     job: &AoJob,
     paths: &OutputPaths,
     spec: &OutputSpec,
     fp: &Fingerprint,
+    plan: &BlockPlan,
     n_blocks: usize,
     progress: &dyn Progress,
 ) -> Result<(Staging, Journal, Vec<usize>)> {
@@ -534,20 +542,41 @@ fn open_output(
     };
     let staged = paths.staging.exists();
     match existing {
-        Existing::Matches(done) if staged => match Staging::reopen(spec, &paths.staging) {
-            Ok(staging) => {
-                progress.note(&format!(
-                    "resuming: {} of {n_blocks} blocks already done",
-                    done.len()
+        Existing::Matches(done) if staged => {
+            match Staging::reopen(spec, &paths.staging) {
+                Ok(staging) => {
+                    // Trust nothing: read every recorded block back and check its checksum.
+                    let mut verified = Vec::with_capacity(done.len());
+                    for &(index, crc) in &done {
+                        let Some(pb) = plan.blocks.get(index) else {
+                            continue;
+                        };
+                        let ok = staging
+                            .read_back(pb.output_window(&plan.window))
+                            .is_ok_and(|t| t.checksum() == crc);
+                        if ok {
+                            verified.push(index);
+                        }
+                    }
+                    let bad = done.len() - verified.len();
+                    progress.note(&format!(
+                    "resuming: {} of {n_blocks} blocks already done{}",
+                    verified.len(),
+                    if bad > 0 {
+                        format!("; {bad} recorded block(s) failed verification and are computed again")
+                    } else {
+                        String::new()
+                    }
                 ));
-                let journal = Journal::append_to(jpath)?;
-                return Ok((staging, journal, done));
+                    let journal = Journal::append_to(jpath)?;
+                    return Ok((staging, journal, verified));
+                }
+                Err(e) if job.resume == ResumeMode::Required => {
+                    return Err(refuse(format!("the partial output is unreadable ({e})")))
+                }
+                Err(_) => progress.note("the partial output is unreadable; starting over"),
             }
-            Err(e) if job.resume == ResumeMode::Required => {
-                return Err(refuse(format!("the partial output is unreadable ({e})")))
-            }
-            Err(_) => progress.note("the partial output is unreadable; starting over"),
-        },
+        }
         Existing::Matches(_) if job.resume == ResumeMode::Required => {
             return Err(refuse("the partial output file is missing".into()))
         }
@@ -640,17 +669,20 @@ fn compute_stage(
     tx: &Sender<WriteMsg>,
     report: &mut RenderReport,
     samples_per_cell: u64,
+    expected: usize,
     progress: &dyn Progress,
 ) -> Result<()> {
     let writer_gone = || Error::Write {
         path: PathBuf::from("writer"),
         message: "the writer stopped".into(),
     };
+    let mut handled = 0;
     for msg in rx {
+        handled += 1;
         match msg? {
             ReadMsg::Empty(pb) => {
                 report.empty += 1;
-                tx.send(WriteMsg::Skip(pb.index))
+                tx.send(WriteMsg::Skip(pb.index, pb.output_window(&window)))
                     .map_err(|_| writer_gone())?;
                 progress.advance(1, pb.block.core.cells() as u64);
             }
@@ -673,6 +705,13 @@ fn compute_stage(
             }
         }
     }
+    if handled != expected {
+        return Err(Error::Write {
+            path: PathBuf::from("reader"),
+            message: format!("the reader stopped after {handled} of {expected} blocks"),
+        });
+    }
+    tx.send(WriteMsg::Done).map_err(|_| writer_gone())?;
     Ok(())
 }
 
@@ -683,17 +722,27 @@ fn write_tiles(
     rx: Receiver<WriteMsg>,
     checkpoint: Duration,
     cog: Option<&std::path::Path>,
+    output_type: OutputType,
     progress: &dyn Progress,
 ) -> Result<()> {
-    let mut pending: Vec<usize> = Vec::new();
+    let mut pending: Vec<(usize, u64)> = Vec::new();
     let mut last = Instant::now();
+    let mut complete = false;
     for msg in rx {
         match msg {
             WriteMsg::Tile(index, tile) => {
+                let crc = tile.checksum();
                 staging.write(tile)?;
-                pending.push(index);
+                pending.push((index, crc));
             }
-            WriteMsg::Skip(index) => pending.push(index),
+            WriteMsg::Skip(index, window) => {
+                let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
+                pending.push((index, empty.checksum()));
+            }
+            WriteMsg::Done => {
+                complete = true;
+                break;
+            }
         }
         if last.elapsed() >= checkpoint {
             staging.commit()?;
@@ -702,8 +751,12 @@ fn write_tiles(
             last = Instant::now();
         }
     }
+    // Keep what was written, finished or not: a resume starts from here.
     staging.commit()?;
     journal.record(&pending)?;
+    if !complete {
+        return Ok(());
+    }
     progress.finish();
     if cog.is_none() {
         // A shard: its part file and journal stay for `assemble`.

@@ -44,7 +44,14 @@ fn shards_assemble_to_the_single_process_result() {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let single = dir.path().join("single.tif");
-    run_ok(bin().arg("ao").arg(&dem).arg(&single).args(ARGS).arg("--quiet"));
+    run_ok(
+        bin()
+            .arg("ao")
+            .arg(&dem)
+            .arg(&single)
+            .args(ARGS)
+            .arg("--quiet"),
+    );
     let expect = read_f32(&single);
     for n in [1usize, 3, 4] {
         let parts = dir.path().join(format!("parts{n}"));
@@ -66,7 +73,10 @@ fn shards_assemble_to_the_single_process_result() {
         }
         let out = dir.path().join(format!("assembled{n}.tif"));
         run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
-        assert!(same(&read_f32(&out), &expect), "{n} shards differ from one process");
+        assert!(
+            same(&read_f32(&out), &expect),
+            "{n} shards differ from one process"
+        );
     }
 }
 
@@ -75,7 +85,14 @@ fn shard_index_from_slurm_environment() {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let single = dir.path().join("single.tif");
-    run_ok(bin().arg("ao").arg(&dem).arg(&single).args(ARGS).arg("--quiet"));
+    run_ok(
+        bin()
+            .arg("ao")
+            .arg(&dem)
+            .arg(&single)
+            .args(ARGS)
+            .arg("--quiet"),
+    );
     let parts = dir.path().join("parts");
     // Slurm arrays may start at any index: --array=5-6 gives IDs 5 and 6 with MIN 5.
     for id in [5, 6] {
@@ -118,26 +135,48 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let args = ["--radius", "14", "--block", "64", "--output-type", "f32"];
     let single = dir.path().join("single.tif");
-    run_ok(bin().arg("ao").arg(&dem).arg(&single).args(args).arg("--quiet"));
+    run_ok(
+        bin()
+            .arg("ao")
+            .arg(&dem)
+            .arg(&single)
+            .args(args)
+            .arg("--quiet"),
+    );
     let parts = dir.path().join("parts");
     let shard = |i: usize| {
         let mut c = bin();
-        c.arg("ao")
-            .arg(&dem)
-            .arg(&parts)
-            .args(args)
-            .args(["--shard", &format!("{i}/2"), "--checkpoint-secs", "0", "--threads", "1"]);
+        c.arg("ao").arg(&dem).arg(&parts).args(args).args([
+            "--shard",
+            &format!("{i}/2"),
+            "--checkpoint-secs",
+            "0",
+            "--threads",
+            "1",
+        ]);
         c
     };
     run_ok(&mut shard(0));
     // Assemble with shard 1 absent names it.
     let out = dir.path().join("assembled.tif");
-    let o = bin().arg("assemble").arg(&parts).arg(&out).output().unwrap();
+    let o = bin()
+        .arg("assemble")
+        .arg(&parts)
+        .arg(&out)
+        .output()
+        .unwrap();
     let msg = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && msg.contains("shard(s) 1 of 2 missing"), "{msg}");
+    assert!(
+        !o.status.success() && msg.contains("shard(s) 1 of 2 missing"),
+        "{msg}"
+    );
     assert!(!out.exists());
     // Shard 1 killed part-way: assemble names the missing blocks and the shard to re-run.
-    let mut child = shard(1).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let mut child = shard(1)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     let journal = parts.join("part-00001-of-00002.journal");
     let t = std::time::Instant::now();
     while t.elapsed() < Duration::from_secs(20) {
@@ -152,9 +191,17 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     child.kill().unwrap();
     let status = child.wait().unwrap();
     if !status.success() {
-        let o = bin().arg("assemble").arg(&parts).arg(&out).output().unwrap();
+        let o = bin()
+            .arg("assemble")
+            .arg(&parts)
+            .arg(&out)
+            .output()
+            .unwrap();
         let msg = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && msg.contains("re-run shard 1"), "{msg}");
+        assert!(
+            !o.status.success() && msg.contains("re-run shard 1"),
+            "{msg}"
+        );
         assert!(!out.exists());
     }
     // Restarted, it resumes from its journal.
@@ -171,8 +218,20 @@ fn parts_of_different_renders_are_refused() {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let parts = dir.path().join("parts");
-    run_ok(bin().arg("ao").arg(&dem).arg(&parts).args(["--radius", "5", "--shard", "0/2", "--quiet"]));
-    run_ok(bin().arg("ao").arg(&dem).arg(&parts).args(["--radius", "6", "--shard", "1/2", "--quiet"]));
+    run_ok(
+        bin()
+            .arg("ao")
+            .arg(&dem)
+            .arg(&parts)
+            .args(["--radius", "5", "--shard", "0/2", "--quiet"]),
+    );
+    run_ok(
+        bin()
+            .arg("ao")
+            .arg(&dem)
+            .arg(&parts)
+            .args(["--radius", "6", "--shard", "1/2", "--quiet"]),
+    );
     let o = bin()
         .arg("assemble")
         .arg(&parts)
@@ -180,6 +239,9 @@ fn parts_of_different_renders_are_refused() {
         .output()
         .unwrap();
     let msg = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && msg.contains("another render"), "{msg}");
+    assert!(
+        !o.status.success() && msg.contains("another render"),
+        "{msg}"
+    );
     assert_eq!(msg.lines().count(), 1, "{msg}");
 }

@@ -83,6 +83,38 @@ impl Tile {
         Tile { window, data }
     }
 
+    /// FNV-1a 64 checksum of the encoded samples (and mask), as the journal records it, so a
+    /// resumed render can verify that a block really is in the partial file.
+    pub fn checksum(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        };
+        match &self.data {
+            TileData::U8(v, m) => {
+                eat(v);
+                eat(m);
+            }
+            TileData::U16(v, m) => {
+                for x in v {
+                    eat(&x.to_le_bytes());
+                }
+                eat(m);
+            }
+            TileData::F32(v) => {
+                for x in v {
+                    // All NaNs hash alike (GDAL may not keep a NaN's payload).
+                    let x = if x.is_nan() { f32::NAN } else { *x };
+                    eat(&x.to_le_bytes());
+                }
+            }
+        }
+        h
+    }
+
     /// Heap bytes held by the tile.
     pub fn bytes(&self) -> usize {
         match &self.data {
@@ -290,9 +322,27 @@ impl Staging {
 
     fn close(&mut self) -> Result<()> {
         if let Some(ds) = self.ds.take() {
+            // GDALClose reports nothing before GDAL 3.7 (the `gdal` crate's `close` then
+            // always succeeds), yet it is where deferred tile writes fail, e.g. on a full
+            // disk. Read GDAL's error state around it instead.
+            // SAFETY: CPLErrorReset only clears this thread's error state.
+            unsafe { gdal_sys::CPLErrorReset() };
+            let _ = super::take_gdal_errors();
             ds.close().map_err(|e| self.err(gdal_message(e)))?;
+            if let Some(last) = last_gdal_failure() {
+                let mut all = super::take_gdal_errors();
+                all.dedup();
+                let message = if all.is_empty() { last } else { all.join("; ") };
+                return Err(self.err(format!("closing the partial output: {message}")));
+            }
         }
         fsync_path(&self.path).map_err(|e| self.err(format!("fsync: {e}")))
+    }
+
+    /// Reads `window` back from the (open) staging file as a tile of the spec's type.
+    pub fn read_back(&self, window: Window) -> Result<Tile> {
+        let ds = self.ds.as_ref().expect("open staging dataset");
+        read_tile(ds, window, self.spec.output_type)
     }
 
     /// Turns the staging file into the final COG at `spec.path` (see the module docs) and
@@ -338,6 +388,28 @@ impl Staging {
         fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
         let _ = std::fs::remove_file(&self.path);
         Ok(())
+    }
+}
+
+/// GDAL's last error on this thread if it was a failure (since the last `CPLErrorReset`).
+fn last_gdal_failure() -> Option<String> {
+    // SAFETY: CPLGetLastErrorType/Msg read this thread's error state; the message pointer is
+    // a NUL-terminated string owned by GDAL, valid until the next GDAL call on this thread,
+    // and copied at once.
+    unsafe {
+        let t = gdal_sys::CPLGetLastErrorType();
+        if t == gdal_sys::CPLErr::CE_Failure || t == gdal_sys::CPLErr::CE_Fatal {
+            let msg = std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg())
+                .to_string_lossy()
+                .into_owned();
+            Some(if msg.is_empty() {
+                "GDAL reported a failure".into()
+            } else {
+                msg
+            })
+        } else {
+            None
+        }
     }
 }
 

@@ -7,14 +7,16 @@
 //! fingerprint 3f2a...            (FNV-1a 64 of the description lines below)
 //! describe input /abs/path size=... mtime=... raster=WxH gt=...
 //! describe params radius=30 rays=20 ...
-//! done 0
-//! done 1
+//! done 0 9a3c5e...             (block index, FNV-1a 64 of its encoded tile)
+//! done 1 04f1b2...
 //! ...
 //! ```
 //!
 //! A `done` line is appended (and the journal fsynced) only after the staging file holding
 //! that block has been closed and fsynced, so the journal is never ahead of the file. A torn
-//! last line (a kill during the append) is ignored. The fingerprint covers the input (path,
+//! last line (a kill during the append) is ignored. On resume every recorded block is read
+//! back from the staging file and checked against its checksum; a block that does not match
+//! (a commit the file system lost, a torn write) is computed again instead of trusted. The fingerprint covers the input (path,
 //! size, modification time, size in cells, geotransform, CRS) and every parameter that changes
 //! the output, including the block plan; a journal with another fingerprint is never resumed.
 
@@ -59,8 +61,8 @@ pub fn journal_path(output: &Path) -> PathBuf {
 pub enum Existing {
     /// No journal.
     None,
-    /// A journal of the same render, with these blocks done.
-    Matches(Vec<usize>),
+    /// A journal of the same render, with these blocks done and their checksums.
+    Matches(Vec<(usize, u64)>),
     /// A journal of another render (parameters or input changed); its description lines.
     Differs(Vec<String>),
     /// An unreadable or foreign file.
@@ -76,6 +78,8 @@ pub struct Contents {
     pub lines: Vec<String>,
     /// Blocks recorded as done, sorted, without duplicates.
     pub done: Vec<usize>,
+    /// The checksum recorded with each done block (see `Tile::checksum`), by block.
+    pub checksums: std::collections::BTreeMap<usize, u64>,
 }
 
 /// Reads the journal at `path`: `Ok(None)` if there is none, `Err` on I/O errors, and
@@ -84,10 +88,10 @@ pub fn read(path: &Path) -> Result<Option<std::result::Result<Contents, ()>>> {
     let text = match std::fs::read(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(source) => {
+        Err(cause) => {
             return Err(Error::Io {
                 path: path.to_path_buf(),
-                source,
+                cause,
             })
         }
     };
@@ -106,13 +110,23 @@ pub fn read(path: &Path) -> Result<Option<std::result::Result<Contents, ()>>> {
     };
     let mut described = Vec::new();
     let mut done = Vec::new();
+    let mut checksums = std::collections::BTreeMap::new();
     for line in lines {
         if let Some(d) = line.strip_prefix("describe ") {
             described.push(d.to_string());
-        } else if let Some(i) = line.strip_prefix("done ") {
-            match i.trim().parse() {
-                Ok(i) => done.push(i),
-                Err(_) => return Ok(Some(Err(()))),
+        } else if let Some(rest) = line.strip_prefix("done ") {
+            let mut parts = rest.split_whitespace();
+            let Some(Ok(i)) = parts.next().map(str::parse::<usize>) else {
+                return Ok(Some(Err(())));
+            };
+            done.push(i);
+            if let Some(c) = parts.next() {
+                match u64::from_str_radix(c, 16) {
+                    Ok(c) => {
+                        checksums.insert(i, c);
+                    }
+                    Err(_) => return Ok(Some(Err(()))),
+                }
             }
         } else {
             return Ok(Some(Err(())));
@@ -124,6 +138,7 @@ pub fn read(path: &Path) -> Result<Option<std::result::Result<Contents, ()>>> {
         hash: hash.to_string(),
         lines: described,
         done,
+        checksums,
     })))
 }
 
@@ -133,7 +148,7 @@ pub fn inspect(path: &Path, fp: &Fingerprint) -> Result<Existing> {
         None => Existing::None,
         Some(Err(())) => Existing::Corrupt,
         Some(Ok(c)) if c.hash != fp.hash() || c.lines != fp.lines => Existing::Differs(c.lines),
-        Some(Ok(c)) => Existing::Matches(c.done),
+        Some(Ok(c)) => Existing::Matches(c.checksums.into_iter().collect()),
     })
 }
 
@@ -147,9 +162,9 @@ pub struct Journal {
 impl Journal {
     /// Starts a new journal (replacing any file at `path`) for render `fp`.
     pub fn create(path: &Path, fp: &Fingerprint) -> Result<Self> {
-        let io = |source| Error::Io {
+        let io = |cause| Error::Io {
             path: path.to_path_buf(),
-            source,
+            cause,
         };
         let mut text = format!("{MAGIC}\nfingerprint {}\n", fp.hash());
         for l in &fp.lines {
@@ -177,9 +192,9 @@ impl Journal {
         let file = OpenOptions::new()
             .append(true)
             .open(path)
-            .map_err(|source| Error::Io {
+            .map_err(|cause| Error::Io {
                 path: path.to_path_buf(),
-                source,
+                cause,
             })?;
         Ok(Self {
             path: path.to_path_buf(),
@@ -190,24 +205,24 @@ impl Journal {
     /// Deletes the journal (the render is finished).
     pub fn remove(self) -> Result<()> {
         drop(self.file);
-        std::fs::remove_file(&self.path).map_err(|source| Error::Io {
+        std::fs::remove_file(&self.path).map_err(|cause| Error::Io {
             path: self.path.clone(),
-            source,
+            cause,
         })
     }
 
-    /// Records `blocks` as durably written: append, then fsync.
-    pub fn record(&mut self, blocks: &[usize]) -> Result<()> {
+    /// Records `blocks` (index, tile checksum) as durably written: append, then fsync.
+    pub fn record(&mut self, blocks: &[(usize, u64)]) -> Result<()> {
         if blocks.is_empty() {
             return Ok(());
         }
-        let mut text = String::with_capacity(blocks.len() * 8);
-        for b in blocks {
-            text.push_str(&format!("done {b}\n"));
+        let mut text = String::with_capacity(blocks.len() * 26);
+        for (b, c) in blocks {
+            text.push_str(&format!("done {b} {c:016x}\n"));
         }
-        let io = |source| Error::Io {
+        let io = |cause| Error::Io {
             path: self.path.clone(),
-            source,
+            cause,
         };
         self.file.write_all(text.as_bytes()).map_err(io)?;
         self.file.sync_data().map_err(io)
@@ -230,11 +245,11 @@ mod tests {
         let p = dir.path().join("o.tif.partial.journal");
         assert_eq!(inspect(&p, &fp("r=1")).unwrap(), Existing::None);
         let mut j = Journal::create(&p, &fp("r=1")).unwrap();
-        j.record(&[3, 1]).unwrap();
-        j.record(&[2]).unwrap();
+        j.record(&[(3, 30), (1, 10)]).unwrap();
+        j.record(&[(2, 0xabc)]).unwrap();
         assert_eq!(
             inspect(&p, &fp("r=1")).unwrap(),
-            Existing::Matches(vec![1, 2, 3])
+            Existing::Matches(vec![(1, 10), (2, 0xabc), (3, 30)])
         );
         match inspect(&p, &fp("r=2")).unwrap() {
             Existing::Differs(lines) => assert_eq!(lines[1], "params r=1"),
@@ -245,7 +260,7 @@ mod tests {
         f.write_all(b"done 4").unwrap();
         assert_eq!(
             inspect(&p, &fp("r=1")).unwrap(),
-            Existing::Matches(vec![1, 2, 3])
+            Existing::Matches(vec![(1, 10), (2, 0xabc), (3, 30)])
         );
         std::fs::write(&p, "garbage\n").unwrap();
         assert_eq!(inspect(&p, &fp("r=1")).unwrap(), Existing::Corrupt);

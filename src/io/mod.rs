@@ -41,3 +41,29 @@ pub fn set_gdal_cache_bytes(bytes: usize) {
     // SAFETY: GDALSetCacheMax64 only sets a global size limit; it is safe to call at any time.
     unsafe { gdal_sys::GDALSetCacheMax64(bytes as i64) };
 }
+
+thread_local! {
+    static GDAL_ERRORS: std::cell::RefCell<Vec<String>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Routes GDAL's error messages into a per-thread buffer instead of stderr, so that errors can
+/// carry every message GDAL gave (e.g. "No space left on device" before libtiff's "Write
+/// error"), not only the last one. Call once, before any GDAL work; the CLI does.
+pub fn capture_gdal_errors() {
+    gdal::config::set_error_handler(|class, _code, msg| {
+        if class == gdal::errors::CplErrType::Failure || class == gdal::errors::CplErrType::Fatal {
+            GDAL_ERRORS.with(|e| {
+                let mut e = e.borrow_mut();
+                if e.len() >= 16 {
+                    e.remove(0);
+                }
+                e.push(msg.trim().to_string());
+            });
+        }
+    });
+}
+
+/// Takes the GDAL error messages captured on this thread since the last call.
+pub(crate) fn take_gdal_errors() -> Vec<String> {
+    GDAL_ERRORS.with(|e| std::mem::take(&mut *e.borrow_mut()))
+}

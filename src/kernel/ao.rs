@@ -23,6 +23,9 @@ use super::{flat, split_offset, AoParams, DemBlock, FastOptions, FlatPlan, RayPl
 use crate::error::{Error, Result};
 use crate::grid::{CellSize, Orientation};
 
+/// Taps per early-exit check: a ray may stop at every multiple of this many samples.
+const EXIT_CHUNK: usize = 8;
+
 /// One (ray, step) sample of a row, packed for the interior loop.
 #[derive(Debug, Clone, Copy, Default)]
 struct Tap {
@@ -72,6 +75,9 @@ struct RowTaps {
     level: Vec<u8>,
     /// Rays in the table (all rays, or one interleaved subset).
     rays: usize,
+    /// Per ray, per chunk of [`EXIT_CHUNK`] taps: the chunk's `[min ix, max ix + 1, min iy,
+    /// max iy + 1]`, the corners its samples can touch (for the early-exit bound).
+    chunks: Vec<[isize; 4]>,
     /// The cell size and interleave phase the table was built for.
     key: Option<(CellSize, usize)>,
 }
@@ -99,6 +105,7 @@ impl RowTaps {
         self.d2.clear();
         self.dn2.clear();
         self.level.clear();
+        self.chunks.clear();
         self.ix.reserve(n);
         self.rays = 0;
         let (mut min_ix, mut max_ix1, mut min_iy, mut max_iy1) = (0, 0, 0, 0);
@@ -125,6 +132,18 @@ impl RowTaps {
                 let dn = plan.flat.map_or(1.0, |f| (step.d_m / f.dmax_m).min(1.0));
                 self.dn2.push((dn * dn) as f32);
                 self.level.push(step.level as u8);
+            }
+            let first = self.ix.len() - plan.steps.len();
+            for c in (first..self.ix.len()).step_by(EXIT_CHUNK) {
+                let end = (c + EXIT_CHUNK).min(self.ix.len());
+                let mut b = [isize::MAX, isize::MIN, isize::MAX, isize::MIN];
+                for t in c..end {
+                    b[0] = b[0].min(self.ix[t]);
+                    b[1] = b[1].max(self.ix[t] + (self.fx[t] > 0.0) as isize);
+                    b[2] = b[2].min(self.iy[t]);
+                    b[3] = b[3].max(self.iy[t] + (self.fy[t] > 0.0) as isize);
+                }
+                self.chunks.push(b);
             }
         }
         let w = buffer_width as isize;
@@ -249,7 +268,9 @@ impl AoKernel {
 
     /// [`AoKernel::prepare_with`], levels one after the other.
     pub fn prepare(&self, dem: &DemBlock) -> Prepared {
-        self.prepare_with(dem, |radii, level| radii.iter().map(|&r| level(r)).collect())
+        self.prepare_with(dem, |radii, level| {
+            radii.iter().map(|&r| level(r)).collect()
+        })
     }
 
     /// The same kernel on another back-end (falls back to scalar if the CPU lacks it).
@@ -484,36 +505,51 @@ impl Job<'_> {
             && by + taps.max_iy1 < h
     }
 
-    /// Early-exit state of a strip: `(H+)^2 (1 + eps)` per vector, where `H+` bounds how far
-    /// above the centre any sample of the strip can reach; `None` without early exit.
+    /// For ray `j` of the table and a strip of `n` cells at core row `r`, column `start`:
+    /// `suffix[c]` = the highest elevation any sample of chunks `c..` can reach (tile maxima
+    /// over each chunk's footprint, widened by the filters' reach). Empty without early exit.
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn exit_bound<L: Lanes>(
+    fn exit_suffix(
         &self,
         taps: &RowTaps,
+        j: usize,
         r: usize,
         start: usize,
         n: usize,
-        z0: L::V,
-    ) -> Option<L::V> {
-        let tiles = self.tiles?;
+        suffix: &mut Vec<f32>,
+    ) {
+        suffix.clear();
+        let Some(tiles) = self.tiles else { return };
         let core = self.dem.core();
         let by = (core.row + r) as isize;
         let bx = (core.col + start) as isize;
         let m = self.bound_margin;
-        let top = tiles.max_in(
-            bx + taps.min_ix - m,
-            bx + n as isize - 1 + taps.max_ix1 + m,
-            by + taps.min_iy - m,
-            by + taps.max_iy1 + m,
-        );
-        if top == f32::NEG_INFINITY {
-            return Some(L::splat(0.0));
+        let per_ray = self.plan.steps.len().div_ceil(EXIT_CHUNK);
+        let chunks = &taps.chunks[j * per_ray..(j + 1) * per_ray];
+        suffix.resize(per_ray + 1, f32::NEG_INFINITY);
+        for (c, b) in chunks.iter().enumerate().rev() {
+            let top = tiles.max_in(
+                bx + b[0] - m,
+                bx + n as isize - 1 + b[1] + m,
+                by + b[2] - m,
+                by + b[3] + m,
+            );
+            suffix[c] = top.max(suffix[c + 1]);
         }
-        // H = top - z0 (+ a margin for rounding), clamped at 0; NaN centres give 0 (max
-        // returns its second operand for NaN), so they never hold a strip back.
+    }
+
+    /// `(H+)^2 (1 + eps)`: H+ bounds how far above the centres `z0` a sample can be, given the
+    /// highest reachable elevation `top` (plus a margin for rounding, clamped at 0; NaN centres
+    /// give 0 since `max` returns its second operand for NaN, so they never hold a strip back).
+    #[inline(always)]
+    fn exit_h2<L: Lanes>(top: f32, z0: L::V) -> L::V {
+        if top == f32::NEG_INFINITY {
+            return L::splat(0.0);
+        }
         let slack = L::splat(1e-6 * (top.abs() + 1.0));
         let h = L::max(L::add(L::sub(L::splat(top), z0), slack), L::splat(0.0));
-        Some(L::mul(L::mul(h, h), L::splat(1.0 + 1e-5)))
+        L::mul(L::mul(h, h), L::splat(1.0 + 1e-5))
     }
 
     /// Whether no remaining sample (distances >= sqrt(d2)) can raise any lane's horizon:
@@ -557,21 +593,19 @@ impl Job<'_> {
                 L::load(g2.as_ptr().add(start + n)),
             )
         };
-        let bounds = self
-            .exit_bound::<L>(taps, r, start, n, z0a)
-            .zip(self.exit_bound::<L>(taps, r, start + n, n, z0b));
+        let mut suffix = Vec::new();
         let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
         let one = L::splat(1.0);
         let av = L::splat(flat.a);
         let am1 = L::splat(flat.a_minus_1);
-        for ray in taps.packed.chunks_exact(n_steps) {
+        for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
+            self.exit_suffix(taps, j, r, start, 2 * n, &mut suffix);
             let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
             for (k, tap) in ray.iter().enumerate() {
-                if let Some((ha, hb)) = bounds {
-                    if k % 8 == 0
-                        && k > 0
-                        && Self::can_stop::<L>(ha, sa, tap.d2)
-                        && Self::can_stop::<L>(hb, sb, tap.d2)
+                if k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
+                    let top = suffix[k / EXIT_CHUNK];
+                    if Self::can_stop::<L>(Self::exit_h2::<L>(top, z0a), sa, tap.d2)
+                        && Self::can_stop::<L>(Self::exit_h2::<L>(top, z0b), sb, tap.d2)
                     {
                         break;
                     }
@@ -686,13 +720,15 @@ impl Job<'_> {
             unsafe { (L::load(z0buf.as_ptr()), L::load(g2buf.as_ptr())) }
         };
         let mut corner = [[0.0f32; 16]; 6];
-        let bound = self.exit_bound::<L>(taps, r, start, lanes, z0);
+        let mut suffix = Vec::new();
         for j in 0..n_rays {
+            self.exit_suffix(taps, j, r, start, lanes, &mut suffix);
             let mut s = L::splat(0.0);
             for k in 0..n_steps {
                 let t = j * n_steps + k;
-                if let Some(h) = bound {
-                    if k % 8 == 0 && k > 0 && Self::can_stop::<L>(h, s, taps.d2[t]) {
+                if k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
+                    let h2 = Self::exit_h2::<L>(suffix[k / EXIT_CHUNK], z0);
+                    if Self::can_stop::<L>(h2, s, taps.d2[t]) {
                         break;
                     }
                 }

@@ -30,7 +30,11 @@ pub fn box_mean(dem: &DemBlock, z: &[f32], r: usize) -> Vec<f32> {
         let row = &z[y * w..(y + 1) * w];
         for (i, (v, c)) in pv.iter_mut().zip(pc.iter_mut()).enumerate() {
             let e = row[(i as isize - r).clamp(x0, x1) as usize];
-            (*v, *c) = if e.is_nan() { (0.0, 0.0) } else { (e as f64, 1.0) };
+            (*v, *c) = if e.is_nan() {
+                (0.0, 0.0)
+            } else {
+                (e as f64, 1.0)
+            };
         }
         let (mut s, mut c) = (0.0f64, 0.0f64);
         for i in 0..2 * ru + 1 {

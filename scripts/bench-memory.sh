@@ -1,0 +1,190 @@
+#!/usr/bin/env bash
+# The memory proof: renders a synthetic 40,000 x 40,000 float32 DEM (1.6 G cells, 6 GB of
+# elevations) with --memory 512 and checks that the peak resident set stays below 512 MiB.
+#
+#   scripts/bench-memory.sh [WORKDIR]
+#
+# The DEM is one seamless 4000 x 4000 tile (periodic relief, EPSG:32631, 10 m cells) referenced
+# 100 times by a VRT (10 x 10 grid), so it costs 64 MB of disk. The render uses a small radius
+# (--radius 5 --rays 8) to keep it to minutes. Prints peak RSS, wall time, kernel time and the
+# pipeline overhead (wall minus kernel, as % of kernel) for the AO phase alone and for the whole
+# run (the summary's total includes the COG phase). Exits 1 if peak RSS >= 512 MiB.
+#
+# Temporary data (tile, VRT, output: a few GB at most) goes to a fresh directory under WORKDIR
+# (default: a mktemp directory) and is removed at the end. Needs /usr/bin/python3 with numpy and
+# osgeo (python3-gdal), and /usr/bin/time (Debian package `time`; installed if missing).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+BUDGET_MIB=512
+SIZE=${BENCH_MEMORY_SIZE:-40000} # a multiple of TILE; smaller only for a quick trial of the script
+TILE=4000
+
+PY=/usr/bin/python3
+"$PY" -c 'import numpy, osgeo.gdal' 2>/dev/null \
+  || { echo "bench-memory: $PY needs numpy and osgeo (apt-get install python3-numpy python3-gdal)" >&2; exit 2; }
+
+if [ ! -x /usr/bin/time ]; then
+  echo "bench-memory: installing /usr/bin/time (package time)" >&2
+  sudo=""
+  if [ "$(id -u)" -ne 0 ]; then
+    command -v sudo >/dev/null 2>&1 || { echo "bench-memory: need root or sudo to apt-get install time" >&2; exit 2; }
+    sudo="sudo"
+  fi
+  export DEBIAN_FRONTEND=noninteractive
+  $sudo apt-get update -qq
+  $sudo apt-get install -y -qq --no-install-recommends time >/dev/null
+fi
+
+if [ $# -ge 1 ]; then
+  mkdir -p "$1"
+  WORK=$(mktemp -d "$1/bench-memory.XXXXXX")
+else
+  WORK=$(mktemp -d -t bench-memory.XXXXXX)
+fi
+watcher=""
+cleanup() {
+  [ -n "$watcher" ] && kill "$watcher" 2>/dev/null || true
+  rm -rf "$WORK"
+}
+trap cleanup EXIT
+
+cargo build --release --quiet
+BIN=$PWD/target/release/terrain-ao
+
+echo "bench-memory: building the ${SIZE} x ${SIZE} DEM in $WORK" >&2
+"$PY" - "$WORK" "$SIZE" "$TILE" <<'EOF'
+import math, os, sys
+import numpy as np
+from osgeo import gdal, osr
+
+gdal.UseExceptions()
+work, size, tile = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+n = size // tile
+cell = 10.0
+srs = osr.SpatialReference()
+srs.ImportFromEPSG(32631)
+wkt = srs.ExportToWkt()
+
+# Periodic relief (integer frequencies over the tile), so the 10 x 10 mosaic is seamless.
+rng = np.random.default_rng(42)
+waves = [(1, 1, 400.0), (2, 3, 150.0)] + [
+    (int(fx), int(fy), 60.0 / (1 + k)) for k, (fx, fy) in enumerate(rng.integers(3, 40, size=(8, 2)))
+]
+phases = rng.uniform(0, 2 * math.pi, size=len(waves))
+path = os.path.join(work, "tile.tif")
+ds = gdal.GetDriverByName("GTiff").Create(
+    path, tile, tile, 1, gdal.GDT_Float32, ["TILED=YES", "BLOCKXSIZE=512", "BLOCKYSIZE=512"]
+)
+ds.SetGeoTransform((500000.0, cell, 0.0, 5000000.0, 0.0, -cell))
+ds.SetProjection(wkt)
+band = ds.GetRasterBand(1)
+x = np.arange(tile) * (2 * math.pi / tile)
+step = 500
+for r0 in range(0, tile, step):
+    y = (np.arange(r0, r0 + step) * (2 * math.pi / tile))[:, None]
+    z = np.full((step, tile), 1000.0)
+    for (fx, fy, amp), ph in zip(waves, phases):
+        z += amp * np.sin(fx * x[None, :] + ph) * np.cos(fy * y + 0.5 * ph)
+    band.WriteArray(z.astype(np.float32), 0, r0)
+ds = None
+
+sources = []
+for j in range(n):
+    for i in range(n):
+        sources.append(
+            f"""    <SimpleSource>
+      <SourceFilename relativeToVRT="1">tile.tif</SourceFilename>
+      <SourceBand>1</SourceBand>
+      <SourceProperties RasterXSize="{tile}" RasterYSize="{tile}" DataType="Float32" BlockXSize="512" BlockYSize="512"/>
+      <SrcRect xOff="0" yOff="0" xSize="{tile}" ySize="{tile}"/>
+      <DstRect xOff="{i * tile}" yOff="{j * tile}" xSize="{tile}" ySize="{tile}"/>
+    </SimpleSource>"""
+        )
+srs_xml = wkt.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+vrt = f"""<VRTDataset rasterXSize="{size}" rasterYSize="{size}">
+  <SRS dataAxisToSRSAxisMapping="1,2">{srs_xml}</SRS>
+  <GeoTransform>500000.0, {cell}, 0.0, 5000000.0, 0.0, {-cell}</GeoTransform>
+  <VRTRasterBand dataType="Float32" band="1">
+{chr(10).join(sources)}
+  </VRTRasterBand>
+</VRTDataset>
+"""
+with open(os.path.join(work, "big.vrt"), "w") as f:
+    f.write(vrt)
+v = gdal.Open(os.path.join(work, "big.vrt"))
+assert (v.RasterXSize, v.RasterYSize) == (size, size), (v.RasterXSize, v.RasterYSize)
+EOF
+
+OUT=$WORK/out.tif
+# Watch for the COG phase: the COG driver's files (OUT.partial.cog.tif*) appear when the AO
+# phase is over.
+now() { date +%s.%N; }
+(
+  while :; do
+    if compgen -G "$OUT.partial.cog.tif*" >/dev/null || [ -e "$OUT" ]; then
+      now >"$WORK/cog_start"
+      break
+    fi
+    sleep 0.2
+  done
+) &
+watcher=$!
+
+echo "bench-memory: terrain-ao ao big.vrt out.tif --memory $BUDGET_MIB --radius 5 --rays 8" >&2
+t0=$(now)
+set +e
+/usr/bin/time -v -o "$WORK/time.txt" \
+  "$BIN" ao "$WORK/big.vrt" "$OUT" --memory "$BUDGET_MIB" --radius 5 --rays 8 2>"$WORK/stderr.txt"
+rc=$?
+set -e
+kill "$watcher" 2>/dev/null || true # still watching if the render failed before the COG
+wait "$watcher" 2>/dev/null || true
+watcher=""
+cat "$WORK/stderr.txt" >&2
+if [ $rc -ne 0 ]; then
+  echo "bench-memory: terrain-ao failed (exit $rc)" >&2
+  exit 1
+fi
+gdalinfo "$OUT" | grep -q "Size is $SIZE, $SIZE" \
+  || { echo "bench-memory: $OUT is not $SIZE x $SIZE" >&2; exit 1; }
+
+rss_kb=$(sed -n 's/^[[:space:]]*Maximum resident set size (kbytes): //p' "$WORK/time.txt")
+wall_txt=$(sed -n 's/^[[:space:]]*Elapsed (wall clock) time (h:mm:ss or m:ss): //p' "$WORK/time.txt")
+summary=$(grep '^wrote ' "$WORK/stderr.txt" | tail -1)
+total=$(sed -n 's/.* in \([0-9.]*\) s; kernel .*/\1/p' <<<"$summary")
+kernel=$(sed -n 's/.*; kernel \([0-9.]*\) s .*/\1/p' <<<"$summary")
+rate=$(sed -n 's/.*(\([0-9.]*\) G samples\/s).*/\1/p' <<<"$summary")
+ao_wall=$(awk -v a="$t0" -v b="$(cat "$WORK/cog_start" 2>/dev/null || echo 0)" \
+  'BEGIN { if (b > a) printf "%.2f", b - a; else print "" }')
+
+awk -v rss="$rss_kb" -v wall="$wall_txt" -v total="$total" -v kernel="$kernel" \
+  -v rate="$rate" -v ao="$ao_wall" -v budget="$BUDGET_MIB" -v size="$SIZE" '
+function secs(t,   n, p, s, i) {
+  n = split(t, p, ":"); s = 0
+  for (i = 1; i <= n; i++) s = s * 60 + p[i]
+  return s
+}
+BEGIN {
+  w = secs(wall)
+  printf "DEM:                  %d x %d float32 (%.2f G cells), VRT of %d tiles\n", size, size, size * size / 1e9, (size / 4000) ^ 2
+  printf "peak RSS:             %.1f MiB (budget %d MiB)\n", rss / 1024, budget
+  printf "wall time:            %.2f s (/usr/bin/time)\n", w
+  printf "summary total:        %.2f s (AO phase + COG phase)\n", total
+  printf "kernel time:          %.2f s (%s G samples/s)\n", kernel, rate
+  if (ao != "") {
+    printf "AO phase wall:        %.2f s\n", ao
+    printf "COG phase wall:       %.2f s\n", w - ao
+    printf "AO pipeline overhead: %.2f s = %.1f %% of kernel (AO phase wall - kernel)\n", ao - kernel, 100 * (ao - kernel) / kernel
+  } else {
+    print "AO phase wall:        (COG phase start not observed)"
+  }
+  printf "whole-run overhead:   %.2f s = %.1f %% of kernel (summary total - kernel, COG included)\n", total - kernel, 100 * (total - kernel) / kernel
+}'
+
+rss_mib=$((rss_kb / 1024))
+if [ "$rss_kb" -ge $((BUDGET_MIB * 1024)) ]; then
+  echo "bench-memory: FAIL: peak RSS ${rss_mib} MiB >= ${BUDGET_MIB} MiB" >&2
+  exit 1
+fi
+echo "bench-memory: OK: peak RSS ${rss_mib} MiB < ${BUDGET_MIB} MiB" >&2

@@ -1,0 +1,1063 @@
+//! Crash safety and resume of `terrain-ao ao`: runs killed with SIGKILL at many points resume
+//! to exactly the clean result, `--resume` refuses what it cannot resume, and bad input or a
+//! bad output directory (read-only, full) fail with one line and never leave a file under the
+//! final name.
+//!
+//! Every check that matters compares with a clean render cell for cell (NaN == NaN): a journal
+//! that records blocks the staging file does not hold would make a resumed run skip them, and
+//! they would read back as NaN. The journal is also checked directly after every kill: each
+//! block it lists must already read back from `OUT.partial.tif` as in the clean render.
+
+mod common;
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+use common::{dem_path, have_shared};
+use gdal::{Dataset, Metadata};
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_terrain-ao")
+}
+
+/// `terrain-ao ao DEM OUT ARGS...` as a user would type it (backtraces on, so a panic could
+/// not pass for a one-line error).
+fn ao_command(dem: &Path, out: &Path, args: &[&str]) -> Command {
+    let mut c = Command::new(bin());
+    c.arg("ao")
+        .arg(dem)
+        .arg(out)
+        .args(args)
+        .env("RUST_BACKTRACE", "1")
+        .env("GDAL_PAM_ENABLED", "NO");
+    c
+}
+
+fn run_ao(dem: &Path, out: &Path, args: &[&str]) -> Output {
+    ao_command(dem, out, args).output().expect("run terrain-ao")
+}
+
+fn describe(dem: &Path, out: &Path, args: &[&str]) -> String {
+    format!(
+        "terrain-ao ao {} {} {}",
+        dem.display(),
+        out.display(),
+        args.join(" ")
+    )
+}
+
+fn journal_of(out: &Path) -> PathBuf {
+    suffixed(out, ".partial.journal")
+}
+
+fn staging_of(out: &Path) -> PathBuf {
+    suffixed(out, ".partial.tif")
+}
+
+fn suffixed(out: &Path, suffix: &str) -> PathBuf {
+    let mut s = out.as_os_str().to_owned();
+    s.push(suffix);
+    PathBuf::from(s)
+}
+
+/// Every `OUT.partial*` file next to `out`.
+fn partial_files(out: &Path) -> Vec<PathBuf> {
+    let dir = out.parent().expect("output has a directory");
+    let prefix = format!("{}.partial", out.file_name().unwrap().to_string_lossy());
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .expect("read output directory")
+        .map(|e| e.expect("dir entry").path())
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with(&prefix)
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// The blocks a journal lists as done (complete lines only, as the binary reads it), or
+/// `None` when there is no journal.
+fn journal_done(out: &Path) -> Option<BTreeSet<usize>> {
+    let bytes = std::fs::read(journal_of(out)).ok()?;
+    let text = String::from_utf8_lossy(&bytes);
+    let complete = match text.rfind('\n') {
+        Some(i) => &text[..i + 1],
+        None => "",
+    };
+    Some(
+        complete
+            .lines()
+            .filter_map(|l| l.strip_prefix("done "))
+            .map(|i| {
+                // `done INDEX CHECKSUM`
+                i.split_whitespace()
+                    .next()
+                    .and_then(|i| i.parse().ok())
+                    .expect("block index in journal")
+            })
+            .collect(),
+    )
+}
+
+/// The counts of the summary line `wrote OUT (W x H cells, B blocks: C computed, E
+/// all-nodata, K resumed) in ...`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Summary {
+    blocks: usize,
+    computed: usize,
+    empty: usize,
+    resumed: usize,
+}
+
+fn summary(stderr: &str) -> Option<Summary> {
+    let line = stderr.lines().find(|l| l.starts_with("wrote "))?;
+    let before = |token: &str| -> Option<usize> {
+        let end = line.find(token)?;
+        let digits: String = line[..end]
+            .chars()
+            .rev()
+            .take_while(|c| c.is_ascii_digit())
+            .collect::<Vec<_>>()
+            .into_iter()
+            .rev()
+            .collect();
+        digits.parse().ok()
+    };
+    Some(Summary {
+        blocks: before(" blocks: ")?,
+        computed: before(" computed, ")?,
+        empty: before(" all-nodata, ")?,
+        resumed: before(" resumed)")?,
+    })
+}
+
+/// A single-band f32 raster read back into memory.
+#[derive(Debug, Clone)]
+struct Raster {
+    width: usize,
+    height: usize,
+    data: Vec<f32>,
+}
+
+impl Raster {
+    fn read(path: &Path) -> Raster {
+        Self::try_read(path).unwrap_or_else(|e| panic!("read {}: {e}", path.display()))
+    }
+
+    fn try_read(path: &Path) -> Result<Raster, String> {
+        let ds = Dataset::open(path).map_err(|e| e.to_string())?;
+        let (width, height) = ds.raster_size();
+        let data = read_window(&ds, 0, 0, width, height)?;
+        Ok(Raster {
+            width,
+            height,
+            data,
+        })
+    }
+}
+
+fn read_window(
+    ds: &Dataset,
+    col: usize,
+    row: usize,
+    w: usize,
+    h: usize,
+) -> Result<Vec<f32>, String> {
+    let band = ds.rasterband(1).map_err(|e| e.to_string())?;
+    let buf = band
+        .read_as::<f32>((col as isize, row as isize), (w, h), (w, h), None)
+        .map_err(|e| e.to_string())?;
+    Ok(buf.into_shape_and_vec().1)
+}
+
+fn same(a: f32, b: f32) -> bool {
+    a == b || (a.is_nan() && b.is_nan())
+}
+
+/// Asserts `got` equals `want` cell for cell (NaN == NaN), naming the first differences.
+fn assert_same(what: &str, got: &Raster, want: &Raster) {
+    if let Some(msg) = differences(got, want) {
+        panic!("{what}: {msg}");
+    }
+}
+
+fn differences(got: &Raster, want: &Raster) -> Option<String> {
+    if (got.width, got.height) != (want.width, want.height) {
+        return Some(format!(
+            "size {} x {} instead of {} x {}",
+            got.width, got.height, want.width, want.height
+        ));
+    }
+    let bad: Vec<usize> = (0..got.data.len())
+        .filter(|&i| !same(got.data[i], want.data[i]))
+        .collect();
+    if bad.is_empty() {
+        return None;
+    }
+    let nan = bad.iter().filter(|&&i| got.data[i].is_nan()).count();
+    let first: Vec<String> = bad
+        .iter()
+        .take(5)
+        .map(|&i| {
+            format!(
+                "(col {}, row {}): {} instead of {}",
+                i % got.width,
+                i / got.width,
+                got.data[i],
+                want.data[i]
+            )
+        })
+        .collect();
+    Some(format!(
+        "{} of {} cells differ from the clean render ({nan} of them NaN, i.e. never written); first: {}",
+        bad.len(),
+        got.data.len(),
+        first.join("; ")
+    ))
+}
+
+/// The core window (col, row, width, height) of block `index` of a whole-raster plan
+/// (row-major blocks of `block` cells, the last row and column smaller).
+fn block_window(
+    index: usize,
+    block: usize,
+    width: usize,
+    height: usize,
+) -> (usize, usize, usize, usize) {
+    let cols = width.div_ceil(block);
+    let (col, row) = ((index % cols) * block, (index / cols) * block);
+    (col, row, block.min(width - col), block.min(height - row))
+}
+
+/// The journal's promise: every block it lists is in the staging file, as in the clean render.
+/// Returns a description of the first broken promise.
+fn journal_promise_broken(out: &Path, block: usize, reference: &Raster) -> Option<String> {
+    let done = journal_done(out)?;
+    if done.is_empty() {
+        return None;
+    }
+    let staging = staging_of(out);
+    let ds = match Dataset::open(&staging) {
+        Ok(ds) => ds,
+        Err(e) => {
+            return Some(format!(
+                "the journal lists {} done blocks but {} does not open: {e}",
+                done.len(),
+                staging.display()
+            ))
+        }
+    };
+    let (w, h) = (reference.width, reference.height);
+    let n_blocks = w.div_ceil(block) * h.div_ceil(block);
+    for &i in &done {
+        if i >= n_blocks {
+            return Some(format!(
+                "the journal lists block {i} of a {n_blocks}-block plan"
+            ));
+        }
+        let (c, r, bw, bh) = block_window(i, block, w, h);
+        let got = match read_window(&ds, c, r, bw, bh) {
+            Ok(v) => v,
+            Err(e) => {
+                return Some(format!(
+                    "the journal lists block {i} (col {c} row {r} size {bw}x{bh}) as done but it does not read back from {}: {e}",
+                    staging.display()
+                ))
+            }
+        };
+        for y in 0..bh {
+            for x in 0..bw {
+                let (g, want) = (got[y * bw + x], reference.data[(r + y) * w + c + x]);
+                if !same(g, want) {
+                    return Some(format!(
+                        "the journal lists block {i} (col {c} row {r} size {bw}x{bh}) as done but {} holds {g} instead of {want} at col {} row {}",
+                        staging.display(),
+                        c + x,
+                        r + y
+                    ));
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Asserts a failed run: non-zero exit, one line on stderr, no panic, and the line contains
+/// one of `needles` (case-insensitive). Returns the line.
+fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) -> String {
+    let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(
+        !o.status.success(),
+        "{what}: expected failure, got {}; stderr: {stderr}",
+        o.status
+    );
+    let lines: Vec<&str> = stderr.lines().collect();
+    assert_eq!(
+        lines.len(),
+        1,
+        "{what}: expected exactly one line on stderr, got {}:\n{stderr}",
+        lines.len()
+    );
+    let lower = stderr.to_lowercase();
+    for bad in ["panicked", "backtrace"] {
+        assert!(
+            !lower.contains(bad),
+            "{what}: stderr mentions {bad:?}: {stderr}"
+        );
+    }
+    assert!(
+        needles.iter().any(|n| lower.contains(&n.to_lowercase())),
+        "{what}: stderr does not mention any of {needles:?}: {stderr}"
+    );
+    stderr.trim().to_string()
+}
+
+/// Runs a render that must succeed and returns its summary (runs are not --quiet: stderr is
+/// not a terminal, so the binary prints notes and one summary line).
+fn render_ok(what: &str, dem: &Path, out: &Path, args: &[&str]) -> (Summary, String) {
+    let o = run_ao(dem, out, args);
+    let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(
+        o.status.success(),
+        "{what}: `{}` failed ({}): {stderr}",
+        describe(dem, out, args),
+        o.status
+    );
+    assert!(out.is_file(), "{what}: {} was not written", out.display());
+    let s =
+        summary(&stderr).unwrap_or_else(|| panic!("{what}: no summary line on stderr: {stderr}"));
+    assert_eq!(
+        s.computed + s.empty + s.resumed,
+        s.blocks,
+        "{what}: summary counts do not add up: {stderr}"
+    );
+    let left = partial_files(out);
+    assert!(
+        left.is_empty(),
+        "{what}: a successful run left partial files: {left:?}"
+    );
+    (s, stderr)
+}
+
+// ---- clean references ---------------------------------------------------------------------
+
+/// A clean render and how long it took.
+struct Reference {
+    raster: Raster,
+    secs: f64,
+}
+
+/// The clean render of `dem` with `args` (computed once per test process, into its own
+/// directory).
+fn reference(dem: &Path, args: &[&str]) -> Arc<Reference> {
+    static CACHE: OnceLock<Mutex<HashMap<String, Arc<Reference>>>> = OnceLock::new();
+    let key = format!("{}|{}", dem.display(), args.join(" "));
+    let mut cache = CACHE.get_or_init(Default::default).lock().unwrap();
+    if let Some(r) = cache.get(&key) {
+        return r.clone();
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("clean.tif");
+    let t = Instant::now();
+    render_ok("clean reference run", dem, &out, args);
+    let secs = t.elapsed().as_secs_f64();
+    let r = Arc::new(Reference {
+        raster: Raster::read(&out),
+        secs,
+    });
+    cache.insert(key, r.clone());
+    r
+}
+
+// ---- killing ------------------------------------------------------------------------------
+
+/// When to send SIGKILL.
+#[derive(Debug, Clone, Copy)]
+enum Kill {
+    /// After this long.
+    After(Duration),
+    /// As soon as the journal lists at least this many done blocks.
+    Done(usize),
+}
+
+/// What a killed run left.
+#[derive(Debug)]
+struct Killed {
+    /// The process had exited on its own (successfully) before the kill.
+    finished: bool,
+    /// Done blocks in the journal after the kill (`None`: no journal).
+    done: Option<BTreeSet<usize>>,
+}
+
+/// Spawns the render, kills it at `when` (SIGKILL: `Child::kill` on Unix), reaps it.
+fn spawn_and_kill(dem: &Path, out: &Path, args: &[&str], when: Kill) -> Killed {
+    let mut child: Child = ao_command(dem, out, args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn terrain-ao");
+    let t0 = Instant::now();
+    let deadline = Duration::from_secs(120);
+    let exited = loop {
+        if child.try_wait().expect("try_wait").is_some() {
+            break true;
+        }
+        let due = match when {
+            Kill::After(d) => t0.elapsed() >= d,
+            Kill::Done(k) => journal_done(out).is_some_and(|d| d.len() >= k),
+        };
+        if due {
+            break false;
+        }
+        if t0.elapsed() > deadline {
+            let _ = child.kill();
+            panic!(
+                "`{}` neither finished nor reached {when:?} in {deadline:?}",
+                describe(dem, out, args)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    if !exited {
+        // An error here means it exited in between; wait() tells.
+        let _ = child.kill();
+    }
+    let o = child.wait_with_output().expect("wait for terrain-ao");
+    if exited || o.status.code().is_some() {
+        assert!(
+            o.status.success(),
+            "`{}` failed on its own before the kill ({}): {}",
+            describe(dem, out, args),
+            o.status,
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    Killed {
+        finished: o.status.success(),
+        done: journal_done(out),
+    }
+}
+
+/// The state a kill must leave: no final output; a journal only next to a staging file, with
+/// only blocks that the staging file really holds.
+fn check_killed_state(what: &str, out: &Path, k: &Killed, block: usize, reference: &Raster) {
+    assert!(
+        !out.exists(),
+        "{what}: the killed run left {} under the final name",
+        out.display()
+    );
+    if k.done.is_some() {
+        assert!(
+            staging_of(out).is_file(),
+            "{what}: journal without staging file {}",
+            staging_of(out).display()
+        );
+    }
+    if let Some(msg) = journal_promise_broken(out, block, reference) {
+        panic!("{what}: journal ahead of the file: {msg}");
+    }
+}
+
+// ---- fixtures -----------------------------------------------------------------------------
+
+/// The DEM of the kill tests and its arguments: a few seconds of work in small blocks, a
+/// durable commit after every block, float output (so comparisons are exact A values).
+fn kill_fixture() -> (PathBuf, Vec<&'static str>, usize) {
+    let block = 128;
+    if have_shared("N44E005.hgt") {
+        (
+            dem_path("N44E005.hgt"),
+            vec![
+                "--output-type",
+                "f32",
+                "--block",
+                "128",
+                "--checkpoint-secs",
+                "0",
+                "--radius",
+                "40",
+            ],
+            block,
+        )
+    } else {
+        (
+            dem_path("bigtujunga_30m.tif"),
+            vec![
+                "--output-type",
+                "f32",
+                "--block",
+                "128",
+                "--checkpoint-secs",
+                "0",
+                "--radius",
+                "60",
+            ],
+            block,
+        )
+    }
+}
+
+fn with_arg<'a>(args: &[&'a str], flag: &str, value: &'a str) -> Vec<&'a str> {
+    let mut v = args.to_vec();
+    let i = v.iter().position(|a| *a == flag).expect("flag present");
+    v[i + 1] = value;
+    v
+}
+
+fn n_blocks(r: &Raster, block: usize) -> usize {
+    r.width.div_ceil(block) * r.height.div_ceil(block)
+}
+
+// ---- 1. kill and resume -------------------------------------------------------------------
+
+/// SIGKILL at many points of a render (before the journal exists, after a few blocks, part-way,
+/// twice in a row, after the last block during the COG); each time no final output exists,
+/// the journal holds only blocks that are in the staging file, and re-running the same command
+/// (with or without `--resume`) skips exactly the journaled blocks and gives the clean result.
+#[test]
+fn killed_render_resumes_to_the_clean_result() {
+    let (dem, args, block) = kill_fixture();
+    let clean = reference(&dem, &args);
+    let n = n_blocks(&clean.raster, block);
+    let t = clean.secs;
+    eprintln!("kill fixture: {} blocks, clean run {t:.2} s", n);
+    let after = |f: f64| Kill::After(Duration::from_secs_f64(f * t));
+    let trials: Vec<(&str, Vec<Kill>, bool)> = vec![
+        (
+            "very early",
+            vec![Kill::After(Duration::from_millis(20))],
+            true,
+        ),
+        ("after 3 blocks", vec![Kill::Done(3)], true),
+        ("at 35% of the run time", vec![after(0.35)], false),
+        (
+            "twice: at n/3 and again at 2n/3 blocks",
+            vec![Kill::Done(n / 3), Kill::Done(2 * n / 3)],
+            true,
+        ),
+        ("at 70% of the run time", vec![after(0.7)], false),
+        (
+            "after the last block (COG phase)",
+            vec![Kill::Done(n)],
+            false,
+        ),
+    ];
+    let (mut killed_mid_run, mut max_resumed) = (0, 0);
+    for (name, kills, flag) in trials {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join("ao.tif");
+        let mut last: Option<Killed> = None;
+        let mut finished = false;
+        for (j, &when) in kills.iter().enumerate() {
+            let what = format!("{name}: kill {} at {when:?}", j + 1);
+            let k = spawn_and_kill(&dem, &out, &args, when);
+            if k.finished || out.exists() {
+                // Exited, or killed after the final rename (OUT only ever appears complete).
+                finished = true;
+                break;
+            }
+            check_killed_state(&what, &out, &k, block, &clean.raster);
+            if let Kill::Done(want) = when {
+                let have = k.done.as_ref().map_or(0, |d| d.len());
+                assert!(have >= want, "{what}: journal has {have} done blocks");
+            }
+            last = Some(k);
+        }
+        if finished {
+            eprintln!(
+                "{name}: the run finished before the kill (partial files left: {:?})",
+                partial_files(&out)
+            );
+            assert_same(name, &Raster::read(&out), &clean.raster);
+            // A kill after the rename may leave the journal; the same command must still work.
+            let (_, stderr) = render_ok(&format!("{name}: re-run"), &dem, &out, &args);
+            eprintln!("{name}: re-run: {stderr}");
+            assert_same(name, &Raster::read(&out), &clean.raster);
+            continue;
+        }
+        killed_mid_run += 1;
+        let k = last.expect("killed at least once");
+        let journaled = k.done.as_ref().map_or(0, |d| d.len());
+        let mut rerun = args.clone();
+        if flag {
+            if k.done.is_none() {
+                // Nothing to resume yet: --resume must refuse, and leave no output.
+                let mut a = args.clone();
+                a.push("--resume");
+                let o = run_ao(&dem, &out, &a);
+                assert_one_line_failure(
+                    &format!("{name}: --resume without a journal"),
+                    &o,
+                    &["resume"],
+                );
+                assert!(!out.exists());
+            } else {
+                rerun.push("--resume");
+            }
+        }
+        let (s, stderr) = render_ok(&format!("{name}: resume {rerun:?}"), &dem, &out, &rerun);
+        eprintln!("{name}: journal had {journaled} done blocks; {stderr}");
+        assert_eq!(
+            s.resumed, journaled,
+            "{name}: the journal listed {journaled} done blocks, the resumed run skipped {}: {stderr}",
+            s.resumed
+        );
+        assert_eq!(s.blocks, n);
+        max_resumed = max_resumed.max(s.resumed);
+        assert_same(
+            &format!("{name}: resumed output"),
+            &Raster::read(&out),
+            &clean.raster,
+        );
+    }
+    assert!(
+        killed_mid_run >= 3,
+        "only {killed_mid_run} trials were killed before finishing"
+    );
+    assert!(
+        max_resumed > 0,
+        "no trial resumed any block: the kills never came after a commit"
+    );
+}
+
+// ---- 2. --resume refusals -----------------------------------------------------------------
+
+/// `--resume` refuses, in one line that says so and without touching the partial output, when
+/// the parameters or the input changed or when there is nothing to resume; without `--resume`
+/// a changed render starts over and gives its own clean result.
+#[test]
+fn resume_refuses_changed_render_and_missing_journal() {
+    let (dem, args, block) = kill_fixture();
+    let clean = reference(&dem, &args);
+    let n = n_blocks(&clean.raster, block);
+    let dir = tempfile::tempdir().expect("tempdir");
+    // A private copy of the DEM (same file name: SRTM HGT names carry the georeferencing),
+    // so that its modification time can change.
+    std::fs::create_dir(dir.path().join("in")).unwrap();
+    let input = dir.path().join("in").join(dem.file_name().unwrap());
+    std::fs::copy(&dem, &input).expect("copy DEM");
+    let out = dir.path().join("ao.tif");
+
+    let k = spawn_and_kill(&input, &out, &args, Kill::Done((n / 4).max(1)));
+    assert!(!k.finished, "the render finished before the kill");
+    check_killed_state("kill at n/4", &out, &k, block, &clean.raster);
+    let journal_before = std::fs::read(journal_of(&out)).expect("journal");
+    let staging_before = std::fs::read(staging_of(&out)).expect("staging");
+    let untouched = |what: &str| {
+        assert!(!out.exists(), "{what}: {} was created", out.display());
+        assert_eq!(
+            std::fs::read(journal_of(&out)).ok().as_ref(),
+            Some(&journal_before),
+            "{what}: the journal changed"
+        );
+        assert!(
+            std::fs::read(staging_of(&out)).ok().as_ref() == Some(&staging_before),
+            "{what}: the staging file changed"
+        );
+    };
+
+    // Changed parameter + --resume: refuse.
+    let mut changed = with_arg(&args, "--radius", "20");
+    changed.push("--resume");
+    let o = run_ao(&input, &out, &changed);
+    let line = assert_one_line_failure("--resume with another --radius", &o, &["resume"]);
+    assert!(
+        line.contains("radius"),
+        "the refusal does not say what changed: {line}"
+    );
+    untouched("--resume with another --radius");
+
+    // Changed output type + --resume: refuse.
+    let mut changed_type = with_arg(&args, "--output-type", "u8");
+    changed_type.push("--resume");
+    let o = run_ao(&input, &out, &changed_type);
+    assert_one_line_failure("--resume with another --output-type", &o, &["resume"]);
+    untouched("--resume with another --output-type");
+
+    // Changed input (modification time) + --resume: refuse.
+    let touched = Command::new("touch")
+        .args(["-m", "-d", "2001-02-03 04:05:06"])
+        .arg(&input)
+        .status()
+        .expect("run touch");
+    assert!(touched.success());
+    let mut same_args = args.clone();
+    same_args.push("--resume");
+    let o = run_ao(&input, &out, &same_args);
+    assert_one_line_failure("--resume after the input changed", &o, &["resume"]);
+    untouched("--resume after the input changed");
+
+    // Without --resume, another render starts over and is right.
+    let r20 = with_arg(&args, "--radius", "20");
+    let clean20 = reference(&dem, &r20);
+    let (s, stderr) = render_ok("another --radius without --resume", &input, &out, &r20);
+    assert_eq!(s.resumed, 0, "a changed render resumed blocks: {stderr}");
+    assert_same(
+        "another --radius without --resume",
+        &Raster::read(&out),
+        &clean20.raster,
+    );
+
+    // Nothing to resume (the last render finished): refuse, keep the finished output.
+    let finished = std::fs::read(&out).unwrap();
+    let o = run_ao(&input, &out, &same_args);
+    assert_one_line_failure("--resume after a finished render", &o, &["resume"]);
+    assert_eq!(
+        std::fs::read(&out).unwrap(),
+        finished,
+        "the finished output changed"
+    );
+    assert!(partial_files(&out).is_empty());
+
+    // Nothing to resume in an empty directory: refuse, create nothing.
+    let empty = tempfile::tempdir().expect("tempdir");
+    let out2 = empty.path().join("ao.tif");
+    let o = run_ao(&dem, &out2, &same_args);
+    assert_one_line_failure("--resume in an empty directory", &o, &["resume"]);
+    let left: Vec<_> = std::fs::read_dir(empty.path()).unwrap().collect();
+    assert!(
+        left.is_empty(),
+        "--resume with nothing to resume created {left:?}"
+    );
+}
+
+// ---- 3. unreadable block in the middle of the input ------------------------------------------
+
+/// Overwrites the compressed data of every internal tile of the GeoTIFF `path` with garbage
+/// (header and directory intact, so it still opens).
+fn corrupt_tile_data(path: &Path) {
+    let ranges: Vec<(u64, u64)> = {
+        let ds = Dataset::open(path).expect("open tile");
+        let band = ds.rasterband(1).expect("band");
+        let (bw, bh) = band.block_size();
+        let (w, h) = ds.raster_size();
+        let item = |key: String| -> u64 {
+            band.metadata_item(&key, "TIFF")
+                .unwrap_or_else(|| panic!("no {key} in {}", path.display()))
+                .parse()
+                .unwrap()
+        };
+        (0..h.div_ceil(bh))
+            .flat_map(|by| (0..w.div_ceil(bw)).map(move |bx| (bx, by)))
+            .map(|(bx, by)| {
+                (
+                    item(format!("BLOCK_OFFSET_{bx}_{by}")),
+                    item(format!("BLOCK_SIZE_{bx}_{by}")),
+                )
+            })
+            .collect()
+    };
+    let mut bytes = std::fs::read(path).unwrap();
+    for (off, size) in ranges {
+        for (i, b) in bytes[off as usize..(off + size) as usize]
+            .iter_mut()
+            .enumerate()
+        {
+            *b = (i as u8).wrapping_mul(37) ^ 0xA5;
+        }
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
+fn tool(program: &str, args: &[&str]) -> Output {
+    Command::new(program)
+        .args(args)
+        .env("GDAL_PAM_ENABLED", "NO")
+        .output()
+        .unwrap_or_else(|e| panic!("run {program}: {e}"))
+}
+
+/// A mosaic (VRT over 3 x 3 compressed tiles) whose middle tile is unreadable: the render
+/// fails with one line naming the file or window and leaves no final output; once the tile is
+/// restored, the same command succeeds and equals the clean render of the intact mosaic.
+#[test]
+fn unreadable_tile_in_the_middle_of_a_vrt() {
+    let src = dem_path("bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path();
+    let (w, h) = Dataset::open(&src).unwrap().raster_size();
+    let (tw, th) = (w.div_ceil(3), h.div_ceil(3));
+    let mut tiles = Vec::new();
+    for j in 0..3 {
+        for i in 0..3 {
+            let (c, r) = (i * tw, j * th);
+            let name = format!("tile_{i}_{j}.tif");
+            let (cw, rh) = (tw.min(w - c).to_string(), th.min(h - r).to_string());
+            let (cs, rs) = (c.to_string(), r.to_string());
+            let dst = d.join(&name);
+            let o = tool(
+                "gdal_translate",
+                &[
+                    "-q",
+                    "-srcwin",
+                    &cs,
+                    &rs,
+                    &cw,
+                    &rh,
+                    "-co",
+                    "TILED=YES",
+                    "-co",
+                    "BLOCKXSIZE=128",
+                    "-co",
+                    "BLOCKYSIZE=128",
+                    "-co",
+                    "COMPRESS=DEFLATE",
+                    src.to_str().unwrap(),
+                    dst.to_str().unwrap(),
+                ],
+            );
+            assert!(
+                o.status.success(),
+                "gdal_translate: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            tiles.push(dst);
+        }
+    }
+    let vrt = d.join("mosaic.vrt");
+    let mut a: Vec<&str> = vec!["-q", vrt.to_str().unwrap()];
+    a.extend(tiles.iter().map(|t| t.to_str().unwrap()));
+    let o = tool("gdalbuildvrt", &a);
+    assert!(
+        o.status.success(),
+        "gdalbuildvrt: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+
+    let args = [
+        "--output-type",
+        "f32",
+        "--block",
+        "128",
+        "--checkpoint-secs",
+        "0",
+        "--radius",
+        "10",
+    ];
+    // The clean render of the intact mosaic (same bytes as the original DEM, too).
+    let clean = reference(&vrt, &args);
+    assert_same(
+        "intact mosaic vs original DEM",
+        &clean.raster,
+        &reference(&src, &args).raster,
+    );
+
+    let middle = d.join("tile_1_1.tif");
+    let good = std::fs::read(&middle).unwrap();
+    corrupt_tile_data(&middle);
+    let info = tool("gdalinfo", &[middle.to_str().unwrap()]);
+    assert!(
+        info.status.success() && !String::from_utf8_lossy(&info.stderr).contains("ERROR"),
+        "the corrupted tile must still open: {}",
+        String::from_utf8_lossy(&info.stderr)
+    );
+    let sum = tool("gdalinfo", &["-checksum", vrt.to_str().unwrap()]);
+    let sum_err = String::from_utf8_lossy(&sum.stderr);
+    assert!(
+        sum_err.contains("ERROR"),
+        "reading the corrupted mosaic must fail (gdalinfo -checksum): {sum_err}"
+    );
+
+    let out_dir = tempfile::tempdir().expect("tempdir");
+    let out = out_dir.path().join("ao.tif");
+    let o = run_ao(&vrt, &out, &args);
+    let line = assert_one_line_failure(
+        "unreadable tile",
+        &o,
+        &["tile_1_1.tif", "mosaic.vrt", "window"],
+    );
+    eprintln!("unreadable tile: {line}");
+    // Collect the breaches of the contract, then go on to show what a re-run does.
+    let mut problems = Vec::new();
+    if out.exists() {
+        let got = Raster::read(&out);
+        problems.push(format!(
+            "the failed run left {} under the final name ({}); partial files left: {:?}",
+            out.display(),
+            differences(&got, &clean.raster).unwrap_or_else(|| "equal to the clean render".into()),
+            partial_files(&out)
+        ));
+    } else if let Some(msg) = journal_promise_broken(&out, 128, &clean.raster) {
+        problems.push(format!(
+            "journal ahead of the file after the read error: {msg}"
+        ));
+    }
+    let journaled = journal_done(&out).map_or(0, |d| d.len());
+
+    std::fs::write(&middle, &good).unwrap();
+    let (s, stderr) = render_ok("re-run after restoring the tile", &vrt, &out, &args);
+    eprintln!("after restoring (journal had {journaled} done blocks): {stderr}");
+    if s.resumed != journaled {
+        problems.push(format!(
+            "the journal listed {journaled} done blocks but the re-run resumed {}",
+            s.resumed
+        ));
+    }
+    if let Some(msg) = differences(&Raster::read(&out), &clean.raster) {
+        problems.push(format!("re-run after restoring the tile: {msg}"));
+    }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
+}
+
+// ---- 4. read-only and full output directories -----------------------------------------------
+
+/// A tmpfs mounted for the length of a test, unmounted on drop.
+struct Mount {
+    dir: PathBuf,
+}
+
+impl Mount {
+    /// Mounts a tmpfs with `options` on `dir`, or `None` (with a skip message) when this
+    /// process may not mount.
+    fn tmpfs(dir: &Path, options: &str) -> Option<Mount> {
+        let o = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", options, "tmpfs"])
+            .arg(dir)
+            .output();
+        match o {
+            Ok(o) if o.status.success() => Some(Mount {
+                dir: dir.to_path_buf(),
+            }),
+            Ok(o) => {
+                eprintln!(
+                    "skipping: cannot mount a tmpfs (not root or not permitted): {}",
+                    String::from_utf8_lossy(&o.stderr).trim()
+                );
+                None
+            }
+            Err(e) => {
+                eprintln!("skipping: cannot run mount: {e}");
+                None
+            }
+        }
+    }
+
+    /// Changes the mount options, keeping the files.
+    fn remount(&self, options: &str) {
+        let o = Command::new("mount")
+            .args(["-o", &format!("remount,{options}")])
+            .arg(&self.dir)
+            .output()
+            .expect("run mount");
+        assert!(
+            o.status.success(),
+            "remount {options}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+}
+
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let ok = Command::new("umount")
+            .arg(&self.dir)
+            .status()
+            .is_ok_and(|s| s.success());
+        if !ok {
+            let _ = Command::new("umount").arg("-l").arg(&self.dir).status();
+        }
+    }
+}
+
+#[test]
+fn read_only_output_directory_fails_cleanly() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let Some(_mount) = Mount::tmpfs(dir.path(), "ro,size=1m") else {
+        return;
+    };
+    let out = dir.path().join("ao.tif");
+    let o = run_ao(
+        &dem_path("bigtujunga_30m.tif"),
+        &out,
+        &["--output-type", "f32"],
+    );
+    let line = assert_one_line_failure(
+        "read-only output directory",
+        &o,
+        &["read-only", "read only"],
+    );
+    eprintln!("read-only: {line}");
+    assert!(!out.exists());
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+}
+
+/// A full disk: one clear line, no final output, and a journal whose checksums catch any block
+/// the failed write damaged.
+/// Once there is room (the same tmpfs remounted bigger, keeping the partial files), the same
+/// command must finish with the clean result; a fresh directory with room works too.
+#[test]
+fn full_disk_fails_cleanly_and_a_rerun_with_room_succeeds() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let args = [
+        "--output-type",
+        "f32",
+        "--block",
+        "128",
+        "--checkpoint-secs",
+        "0",
+        "--radius",
+        "10",
+    ];
+    let dir = tempfile::tempdir().expect("tempdir");
+    // 300 KiB fills up after a few blocks. "Room" is generous: with a commit after every
+    // 128-cell block, the staging file grows far beyond the final output (each commit appends
+    // a new copy of every partially filled 512 x 512 tile).
+    let room = "size=256m";
+    let Some(mount) = Mount::tmpfs(dir.path(), "size=300k") else {
+        return;
+    };
+    let clean = reference(&dem, &args);
+    let out = dir.path().join("ao.tif");
+    let o = run_ao(&dem, &out, &args);
+    let line = assert_one_line_failure("full disk", &o, &["ao.tif", "write", "space"]);
+    eprintln!("full disk: {line}");
+    assert!(!out.exists(), "a failed run left {}", out.display());
+    let mut problems = Vec::new();
+    let lower = line.to_lowercase();
+    if !(lower.contains("no space") || lower.contains("disk full") || lower.contains("space left"))
+    {
+        problems.push(format!("the message does not say the disk is full: {line}"));
+    }
+    // A write that fails on a full disk can damage tiles that earlier, committed blocks
+    // share with later ones (GDAL rewrites a partially filled 512 x 512 tile at the end of
+    // the file). The journal's promise then holds only through its checksums: the resume
+    // below must notice such blocks, say so, and compute them again.
+    let damaged = journal_promise_broken(&out, 128, &clean.raster);
+    eprintln!("after the full disk: {damaged:?}");
+    let journaled = journal_done(&out).map_or(0, |d| d.len());
+
+    // Room again, partial files kept: the same command must finish correctly.
+    mount.remount(room);
+    let o = run_ao(&dem, &out, &args);
+    let stderr = String::from_utf8_lossy(&o.stderr).trim().to_string();
+    if !o.status.success() {
+        problems.push(format!(
+            "after remounting with room (journal had {journaled} done blocks), the same command fails: {stderr}"
+        ));
+    } else if let Some(msg) = differences(&Raster::read(&out), &clean.raster) {
+        problems.push(format!("after remounting with room: {msg}"));
+    } else if damaged.is_some() && !stderr.contains("failed verification") {
+        problems.push(format!(
+            "the journal listed damaged blocks, but the resume did not report re-verifying them: {stderr}"
+        ));
+    }
+
+    // A fresh directory with room.
+    let big_dir = tempfile::tempdir().expect("tempdir");
+    if let Some(_big) = Mount::tmpfs(big_dir.path(), room) {
+        let out = big_dir.path().join("ao.tif");
+        render_ok("fresh directory with room", &dem, &out, &args);
+        assert_same(
+            "fresh directory with room",
+            &Raster::read(&out),
+            &clean.raster,
+        );
+    }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
+}
