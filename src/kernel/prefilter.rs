@@ -18,61 +18,89 @@ pub fn box_mean(dem: &DemBlock, z: &[f32], r: usize) -> Vec<f32> {
     let ras = dem.raster();
     let (x0, x1) = (ras.col as isize, ras.col_end() as isize - 1);
     let (y0, y1) = (ras.row as isize, ras.row_end() as isize - 1);
-    let r = r as isize;
-    // Horizontal pass: running sums and counts along each row, over a copy of the row padded
-    // by clamping (so the loop needs no index checks).
+    let ri = r as isize;
+    let span = 2 * r + 1;
+    // Without nodata every window holds (2r+1)^2 cells (clamping repeats edge cells), so the
+    // counts are not needed.
+    let any_nan = z.iter().any(|v| v.is_nan());
+    // Horizontal pass: running sums (and counts) along each row over a copy of the row padded
+    // by clamping; rows go in groups of four so the four dependency chains overlap.
     let mut hs = vec![0.0f64; w * h];
-    let mut hc = vec![0.0f64; w * h];
-    let ru = r as usize;
-    let mut pv = vec![0.0f64; w + 2 * ru + 1];
-    let mut pc = vec![0.0f64; w + 2 * ru + 1];
-    for y in 0..h {
-        let row = &z[y * w..(y + 1) * w];
-        for (i, (v, c)) in pv.iter_mut().zip(pc.iter_mut()).enumerate() {
-            let e = row[(i as isize - r).clamp(x0, x1) as usize];
-            (*v, *c) = if e.is_nan() {
-                (0.0, 0.0)
-            } else {
-                (e as f64, 1.0)
-            };
+    let mut hc = if any_nan {
+        vec![0.0f64; w * h]
+    } else {
+        Vec::new()
+    };
+    const G: usize = 4;
+    let pw = w + span;
+    let mut pv = vec![0.0f64; G * pw];
+    let mut pc = vec![0.0f64; if any_nan { G * pw } else { 0 }];
+    for y0g in (0..h).step_by(G) {
+        let rows = G.min(h - y0g);
+        for g in 0..rows {
+            let row = &z[(y0g + g) * w..(y0g + g + 1) * w];
+            for i in 0..pw {
+                let e = row[(i as isize - ri).clamp(x0, x1) as usize];
+                let nan = e.is_nan();
+                pv[g * pw + i] = if nan { 0.0 } else { e as f64 };
+                if any_nan {
+                    pc[g * pw + i] = if nan { 0.0 } else { 1.0 };
+                }
+            }
         }
-        let (mut s, mut c) = (0.0f64, 0.0f64);
-        for i in 0..2 * ru + 1 {
-            s += pv[i];
-            c += pc[i];
+        let mut s = [0.0f64; G];
+        let mut c = [0.0f64; G];
+        for g in 0..rows {
+            for i in 0..span {
+                s[g] += pv[g * pw + i];
+                if any_nan {
+                    c[g] += pc[g * pw + i];
+                }
+            }
         }
-        let hs_row = &mut hs[y * w..(y + 1) * w];
-        let hc_row = &mut hc[y * w..(y + 1) * w];
         for x in 0..w {
-            hs_row[x] = s;
-            hc_row[x] = c;
-            s += pv[x + 2 * ru + 1] - pv[x];
-            c += pc[x + 2 * ru + 1] - pc[x];
+            for g in 0..rows {
+                let o = (y0g + g) * w + x;
+                hs[o] = s[g];
+                s[g] += pv[g * pw + x + span] - pv[g * pw + x];
+                if any_nan {
+                    hc[o] = c[g];
+                    c[g] += pc[g * pw + x + span] - pc[g * pw + x];
+                }
+            }
         }
     }
-    // Vertical pass over the row sums, one column at a time (running, like above).
+    // Vertical pass over the row sums, running along each column, all columns at once.
     let mut out = vec![f32::NAN; w * h];
     let row_of = |y: isize| y.clamp(y0, y1) as usize * w;
     let mut s = vec![0.0f64; w];
-    let mut c = vec![0.0f64; w];
-    for dy in -r..=r {
+    let mut c = vec![0.0f64; if any_nan { w } else { 0 }];
+    for dy in -ri..=ri {
         let o = row_of(dy);
         for x in 0..w {
             s[x] += hs[o + x];
-            c[x] += hc[o + x];
         }
-    }
-    for y in 0..h as isize {
-        let o = y as usize * w;
-        for x in 0..w {
-            if !z[o + x].is_nan() {
-                out[o + x] = (s[x] / c[x].max(1.0)) as f32;
+        if any_nan {
+            for x in 0..w {
+                c[x] += hc[o + x];
             }
         }
-        let (oin, oout) = (row_of(y + r + 1), row_of(y - r));
+    }
+    let full = (span * span) as f64;
+    for y in 0..h as isize {
+        let o = y as usize * w;
+        let (oin, oout) = (row_of(y + ri + 1), row_of(y - ri));
         for x in 0..w {
+            if !z[o + x].is_nan() {
+                let n = if any_nan { c[x].max(1.0) } else { full };
+                out[o + x] = (s[x] / n) as f32;
+            }
             s[x] += hs[oin + x] - hs[oout + x];
-            c[x] += hc[oin + x] - hc[oout + x];
+        }
+        if any_nan {
+            for x in 0..w {
+                c[x] += hc[oin + x] - hc[oout + x];
+            }
         }
     }
     out
