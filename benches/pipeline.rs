@@ -11,7 +11,7 @@ use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::DriverManager;
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::{AoKernel, AoParams};
-use terrain_ao::pipeline::{render_ao, AoJob};
+use terrain_ao::pipeline::{render_ao, RenderJob};
 use terrain_ao::render::{ao_in_memory, NoProgress, Progress};
 use terrain_ao::synth;
 
@@ -68,9 +68,12 @@ fn main() {
         "| kernel only, in memory, one block | {kernel_only:.2} | - | {kernel_only:.2} | 1.00 |"
     );
     for block in [1024usize, 512] {
-        let mut job = AoJob::new(&dem, dir.path().join(format!("ao_{block}.tif")));
+        let mut job = RenderJob::new(&dem, dir.path().join(format!("ao_{block}.tif")));
         job.block_size = block;
-        job.params = params;
+        job.product = terrain_ao::products::Product::Ao {
+            params,
+            fast: Default::default(),
+        };
         let clock = PhaseClock {
             cog_start: Default::default(),
         };

@@ -12,9 +12,11 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType};
 use terrain_ao::io::source::MAX_ZFACTOR;
+use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
 use terrain_ao::kernel::{AoParams, Falloff, Quality};
-use terrain_ao::pipeline::{render_ao, AoJob, Region, ResumeMode};
+use terrain_ao::pipeline::{render_ao, Region, RenderJob, ResumeMode};
 use terrain_ao::plan::Shard;
+use terrain_ao::products::Product;
 use terrain_ao::render::{NoProgress, Progress};
 
 /// Cartographic ambient occlusion for digital elevation models.
@@ -29,6 +31,8 @@ struct Cli {
 enum Command {
     /// Render horizon-based ambient occlusion of a DEM into a Cloud-Optimized GeoTIFF.
     Ao(Box<AoArgs>),
+    /// Render Lambertian shaded relief (gdaldem's conventions) into a COG.
+    Hillshade(Box<HillshadeArgs>),
     /// Assemble the parts of a sharded render (`ao --shard`) into one COG.
     Assemble(AssembleArgs),
 }
@@ -112,6 +116,29 @@ struct AoArgs {
     /// Distance threshold Dmax of the flat-area reduction, in cells [default: radius/2].
     #[arg(long, value_name = "CELLS", allow_negative_numbers = true)]
     flat_distance: Option<f64>,
+    /// Distance falloff of the occlusion.
+    #[arg(long, value_enum, default_value_t = FalloffArg::Quadratic)]
+    falloff: FalloffArg,
+    /// Speed against accuracy: `exact` is the contract; the others use the fast paths whose
+    /// measured error is published in the README.
+    #[arg(long, value_enum, default_value_t = QualityArg::Exact)]
+    quality: QualityArg,
+    /// Amount of terrain detail, 1 = all (default); lower values pre-smooth the DEM with a
+    /// Gaussian of sigma = (1 - details) x radius / 10 cells, generalising the image.
+    #[arg(
+        long,
+        default_value_t = 1.0,
+        value_name = "D",
+        allow_negative_numbers = true
+    )]
+    details: f64,
+    #[command(flatten)]
+    engine: EngineArgs,
+}
+
+/// Flags of the block engine, shared by every product command.
+#[derive(Debug, clap::Args)]
+struct EngineArgs {
     /// Vertical exaggeration applied to elevations (after conversion to metres).
     #[arg(
         long,
@@ -131,25 +158,9 @@ struct AoArgs {
     /// Output sample type.
     #[arg(long, value_enum, default_value_t = OutputTypeArg::U8)]
     output_type: OutputTypeArg,
-    /// Distance falloff of the occlusion.
-    #[arg(long, value_enum, default_value_t = FalloffArg::Quadratic)]
-    falloff: FalloffArg,
     /// Compression of the output tiles.
     #[arg(long, value_enum, default_value_t = CompressArg::Deflate)]
     compress: CompressArg,
-    /// Speed against accuracy: `exact` is the contract; the others use the fast paths whose
-    /// measured error is published in the README.
-    #[arg(long, value_enum, default_value_t = QualityArg::Exact)]
-    quality: QualityArg,
-    /// Amount of terrain detail, 1 = all (default); lower values pre-smooth the DEM with a
-    /// Gaussian of sigma = (1 - details) x radius / 10 cells, generalising the image.
-    #[arg(
-        long,
-        default_value_t = 1.0,
-        value_name = "D",
-        allow_negative_numbers = true
-    )]
-    details: f64,
     /// Worker threads [default: all cores].
     #[arg(long, value_name = "N", allow_negative_numbers = true)]
     threads: Option<usize>,
@@ -195,6 +206,47 @@ struct AoArgs {
     quiet: bool,
 }
 
+#[derive(Debug, clap::Args)]
+struct HillshadeArgs {
+    /// Input DEM (any GDAL-readable raster).
+    dem: PathBuf,
+    /// Output GeoTIFF (COG layout); u8 holds gdaldem's grey levels 1..255.
+    out: PathBuf,
+    /// Direction the light comes from (0 = north, clockwise), as gdaldem -az.
+    #[arg(
+        long,
+        default_value_t = 315.0,
+        value_name = "DEG",
+        allow_negative_numbers = true
+    )]
+    azimuth: f64,
+    /// Height of the light above the horizon, as gdaldem -alt.
+    #[arg(
+        long,
+        default_value_t = 45.0,
+        value_name = "DEG",
+        allow_negative_numbers = true
+    )]
+    altitude: f64,
+    /// Gradient algorithm, as gdaldem -alg.
+    #[arg(long, value_enum, default_value_t = AlgArg::Horn)]
+    alg: AlgArg,
+    /// GDAL's multidirectional shading (four lights around the azimuth).
+    #[arg(long, conflicts_with = "combined")]
+    multidirectional: bool,
+    /// GDAL's combined shading (slope-weighted).
+    #[arg(long)]
+    combined: bool,
+    #[command(flatten)]
+    engine: EngineArgs,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum AlgArg {
+    Horn,
+    Zevenbergen,
+}
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum OutputTypeArg {
     U8,
@@ -224,46 +276,15 @@ enum CompressArg {
     None,
 }
 
-/// The validated configuration of one `ao` run.
-struct AoConfig {
-    job: AoJob,
+/// The validated configuration of one product run.
+struct Config {
+    job: RenderJob,
     quiet: bool,
 }
 
-impl AoArgs {
-    /// Second stage: clap's values become library types, checked before any I/O.
-    fn into_config(self) -> Result<AoConfig> {
-        let params = AoParams {
-            radius_cells: self.radius,
-            rays: self.rays,
-            aperture_deg: self.aperture,
-            azimuth_deg: self.azimuth,
-            step_cells: self.step,
-            flat: self.flat,
-            flat_gradient: self.flat_gradient,
-            flat_distance_cells: self.flat_distance,
-            falloff: match self.falloff {
-                FalloffArg::Quadratic => Falloff::Quadratic,
-                FalloffArg::None => Falloff::None,
-            },
-        };
-        params.validate()?;
-        if !(self.details.is_finite() && (0.0..=1.0).contains(&self.details)) {
-            anyhow::bail!(
-                "invalid parameter --details: {}; it must be in [0, 1] (1 = all detail)",
-                self.details
-            );
-        }
-        let mut fast = match self.quality {
-            QualityArg::Exact => Quality::Exact,
-            QualityArg::High => Quality::High,
-            QualityArg::Balanced => Quality::Balanced,
-            QualityArg::Fast => Quality::Fast,
-            QualityArg::Draft => Quality::Draft,
-        }
-        .options();
-        fast.smoothing_cells = (1.0 - self.details) * self.radius / 10.0;
-        fast.interleave = fast.interleave.min(self.rays);
+impl EngineArgs {
+    /// Second stage for the engine flags: library types, checked before any I/O.
+    fn into_job(self, dem: PathBuf, out: PathBuf, product: Product) -> Result<Config> {
         if !self.zfactor.is_finite() || !(0.0..=MAX_ZFACTOR).contains(&self.zfactor) {
             anyhow::bail!(
                 "invalid parameter --zfactor: {}; it must be between 0 and {MAX_ZFACTOR:e}",
@@ -331,14 +352,13 @@ impl AoArgs {
                 Some(Shard::new(i, n)?)
             }
         };
-        Ok(AoConfig {
-            job: AoJob {
-                input: self.dem,
-                output: self.out,
+        Ok(Config {
+            job: RenderJob {
+                input: dem,
+                output: out,
                 band: self.band,
                 zfactor: self.zfactor,
-                params,
-                fast,
+                product,
                 output_type: match self.output_type {
                     OutputTypeArg::U8 => OutputType::U8,
                     OutputTypeArg::U16 => OutputType::U16,
@@ -366,6 +386,70 @@ impl AoArgs {
     }
 }
 
+impl AoArgs {
+    /// Second stage: clap's values become library types, checked before any I/O.
+    fn into_config(self) -> Result<Config> {
+        let params = AoParams {
+            radius_cells: self.radius,
+            rays: self.rays,
+            aperture_deg: self.aperture,
+            azimuth_deg: self.azimuth,
+            step_cells: self.step,
+            flat: self.flat,
+            flat_gradient: self.flat_gradient,
+            flat_distance_cells: self.flat_distance,
+            falloff: match self.falloff {
+                FalloffArg::Quadratic => Falloff::Quadratic,
+                FalloffArg::None => Falloff::None,
+            },
+        };
+        params.validate()?;
+        if !(self.details.is_finite() && (0.0..=1.0).contains(&self.details)) {
+            anyhow::bail!(
+                "invalid parameter --details: {}; it must be in [0, 1] (1 = all detail)",
+                self.details
+            );
+        }
+        let mut fast = match self.quality {
+            QualityArg::Exact => Quality::Exact,
+            QualityArg::High => Quality::High,
+            QualityArg::Balanced => Quality::Balanced,
+            QualityArg::Fast => Quality::Fast,
+            QualityArg::Draft => Quality::Draft,
+        }
+        .options();
+        fast.smoothing_cells = (1.0 - self.details) * self.radius / 10.0;
+        fast.interleave = fast.interleave.min(self.rays);
+        self.engine
+            .into_job(self.dem, self.out, Product::Ao { params, fast })
+    }
+}
+
+impl HillshadeArgs {
+    /// Second stage for `hillshade`.
+    fn into_config(self) -> Result<Config> {
+        let params = HillshadeParams {
+            azimuth_deg: self.azimuth,
+            altitude_deg: self.altitude,
+            alg: match self.alg {
+                AlgArg::Horn => GradientAlg::Horn,
+                AlgArg::Zevenbergen => GradientAlg::ZevenbergenThorne,
+            },
+            mode: if self.multidirectional {
+                ShadeMode::Multidirectional
+            } else if self.combined {
+                ShadeMode::Combined
+            } else {
+                ShadeMode::Single
+            },
+            ..HillshadeParams::default()
+        };
+        params.validate()?;
+        self.engine
+            .into_job(self.dem, self.out, Product::Hillshade(params))
+    }
+}
+
 /// Parses the command line and runs it.
 pub fn run() -> Result<()> {
     let cli = match Cli::try_parse() {
@@ -382,7 +466,8 @@ pub fn run() -> Result<()> {
     // GDAL prints its own errors to stderr; ours carry its messages, so capture them.
     terrain_ao::io::capture_gdal_errors();
     match cli.command {
-        Command::Ao(args) => run_ao(args.into_config()?),
+        Command::Ao(args) => run_product(args.into_config()?),
+        Command::Hillshade(args) => run_product(args.into_config()?),
         Command::Assemble(args) => run_assemble(args),
     }
 }
@@ -470,7 +555,7 @@ fn run_assemble(args: AssembleArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_ao(cfg: AoConfig) -> Result<()> {
+fn run_product(cfg: Config) -> Result<()> {
     let job = &cfg.job;
     let bar;
     let log;

@@ -36,6 +36,7 @@ pub mod io;
 pub mod kernel;
 pub mod pipeline;
 pub mod plan;
+pub mod products;
 pub mod render;
 pub mod synth;
 pub mod units;

@@ -1,4 +1,5 @@
-//! The streaming engine: DEMs of any size through the AO kernel with bounded memory.
+//! The streaming engine: DEMs of any size through a block product (AO, hillshade, a recipe)
+//! with bounded memory.
 //!
 //! ```text
 //!  reader thread ──(bounded)──► compute (rayon pool, rows of a block) ──(bounded)──► writer
@@ -35,9 +36,10 @@ use crate::io::cog::{staging_path, Staging, Tile};
 use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
 use crate::io::source::DemSource;
-use crate::kernel::{clipped_window, AoKernel, AoParams, DemBlock, FastOptions};
+use crate::kernel::{clipped_window, DemBlock};
 use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard};
-use crate::render::{compute_block, Progress};
+use crate::products::{BlockKernel, Product};
+use crate::render::Progress;
 
 /// Which part of the raster to render.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -72,7 +74,7 @@ pub enum ResumeMode {
 
 /// A validated `ao` job.
 #[derive(Debug, Clone)]
-pub struct AoJob {
+pub struct RenderJob {
     /// Input DEM.
     pub input: PathBuf,
     /// Output file.
@@ -81,10 +83,8 @@ pub struct AoJob {
     pub band: usize,
     /// Elevation multiplier applied after unit conversion.
     pub zfactor: f64,
-    /// AO parameters.
-    pub params: AoParams,
-    /// Fast paths (the default is the exact contract).
-    pub fast: FastOptions,
+    /// What to render.
+    pub product: Product,
     /// Output encoding.
     pub output_type: OutputType,
     /// Output compression.
@@ -105,7 +105,7 @@ pub struct AoJob {
     pub shard: Option<Shard>,
 }
 
-impl AoJob {
+impl RenderJob {
     /// A job with the defaults of the CLI for everything but the paths.
     pub fn new(input: impl Into<PathBuf>, output: impl Into<PathBuf>) -> Self {
         Self {
@@ -113,8 +113,7 @@ impl AoJob {
             output: output.into(),
             band: 1,
             zfactor: 1.0,
-            params: AoParams::default(),
-            fast: FastOptions::default(),
+            product: Product::default(),
             output_type: OutputType::U8,
             compression: Compression::Deflate,
             threads: None,
@@ -147,7 +146,7 @@ pub fn part_stem(s: Shard) -> String {
 impl OutputPaths {
     /// The paths of `job`: `OUT.partial.tif` + `OUT.partial.journal` -> `OUT`, or for a shard
     /// `OUTDIR/part-I-of-N.tif` + `.journal`.
-    pub fn of(job: &AoJob) -> Self {
+    pub fn of(job: &RenderJob) -> Self {
         match job.shard {
             None => Self {
                 staging: staging_path(&job.output),
@@ -281,7 +280,7 @@ pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
 }
 
 /// The fingerprint of a render: input identity and every parameter that changes the output.
-pub fn fingerprint(job: &AoJob, src: &DemSource, plan: &BlockPlan) -> Fingerprint {
+pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Fingerprint {
     let meta = std::fs::metadata(&job.input).ok();
     let size = meta.as_ref().map_or(0, |m| m.len());
     let mtime = meta
@@ -289,7 +288,6 @@ pub fn fingerprint(job: &AoJob, src: &DemSource, plan: &BlockPlan) -> Fingerprin
         .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
         .map_or(0, |d| d.as_nanos());
     let input = std::fs::canonicalize(&job.input).unwrap_or_else(|_| job.input.clone());
-    let p = &job.params;
     let g = src.georef().geotransform.0;
     Fingerprint {
         lines: vec![
@@ -303,20 +301,7 @@ pub fn fingerprint(job: &AoJob, src: &DemSource, plan: &BlockPlan) -> Fingerprin
                 g,
                 src.projection_wkt().len()
             ),
-            format!(
-                "params radius={} rays={} aperture={} azimuth={} step={} flat={} flat_gradient={:?} flat_distance={:?} falloff={:?} zfactor={}",
-                p.radius_cells,
-                p.rays,
-                p.aperture_deg,
-                p.azimuth_deg,
-                p.step_cells,
-                p.flat,
-                p.flat_gradient,
-                p.flat_distance_cells,
-                p.falloff,
-                job.zfactor
-            ),
-            format!("fast {:?}", job.fast),
+            format!("product {} zfactor={}", job.product.describe(), job.zfactor),
             plan_line(plan, job.output_type, job.compression),
         ],
     }
@@ -375,7 +360,7 @@ enum WriteMsg {
 }
 
 /// Renders the AO of `job.input` into `job.output` through the block pipeline.
-pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
+pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderReport> {
     let t0 = Instant::now();
     let paths = OutputPaths::of(job);
     match job.shard {
@@ -397,16 +382,11 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
     let src = DemSource::open(&job.input, job.band, job.zfactor)?;
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
-    let kernel = AoKernel::with_fast(
-        &job.params,
-        georef.reference_cell_m(),
-        georef.orientation(),
-        job.fast,
-    )?;
+    let kernel = job.product.bind(&georef)?;
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
         kernel
-            .halo_for(rows.map(|r| georef.cell_size(r)))
+            .halo_for(&mut rows.map(|r| georef.cell_size(r)))
             .min(rw.max(rh) + 2)
     })?;
     let max_core = plan
@@ -474,7 +454,7 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
         })?;
     let (read_tx, read_rx) = bounded::<Result<ReadMsg>>(mem.read_queue);
     let (write_tx, write_rx) = bounded::<WriteMsg>(mem.write_queue);
-    let samples_per_cell = (kernel.plan().rays.len() * kernel.plan().steps.len()) as u64;
+    let samples_per_cell = kernel.samples_per_cell();
 
     progress.start("ambient occlusion", pending.len() as u64, "blocks");
     let outcome = std::thread::scope(|scope| {
@@ -491,7 +471,7 @@ pub fn render_ao(job: &AoJob, progress: &dyn Progress) -> Result<RenderReport> {
             )
         });
         let computed = compute_stage(
-            &kernel,
+            kernel.as_ref(),
             &georef,
             window,
             job.output_type,
@@ -526,7 +506,7 @@ fn panicked(what: &str) -> Error {
 /// Decides between resuming and starting over, and opens staging file and journal.
 #[allow(clippy::too_many_arguments)]
 fn open_output(
-    job: &AoJob,
+    job: &RenderJob,
     paths: &OutputPaths,
     spec: &OutputSpec,
     fp: &Fingerprint,
@@ -618,7 +598,7 @@ fn open_output(
 
 /// Reader stage: its own dataset, one reusable raw buffer, blocks in plan order.
 fn read_blocks(
-    job: &AoJob,
+    job: &RenderJob,
     rw: usize,
     rh: usize,
     pending: &[PlannedBlock],
@@ -660,7 +640,7 @@ fn read_blocks(
 /// Compute stage (calling thread): the kernel per block on the pool, encode, hand over.
 #[allow(clippy::too_many_arguments)]
 fn compute_stage(
-    kernel: &AoKernel,
+    kernel: &dyn BlockKernel,
     georef: &crate::units::Georef,
     window: Window,
     output_type: OutputType,
@@ -693,7 +673,7 @@ fn compute_stage(
                     .collect();
                 let mut a = vec![0.0f32; core.cells()];
                 let t = Instant::now();
-                pool.install(|| compute_block(kernel, &dem, &cells, &mut a))?;
+                pool.install(|| kernel.compute(&dem, &cells, &mut a))?;
                 report.kernel_time += t.elapsed();
                 report.computed += 1;
                 report.samples += core.cells() as u64 * samples_per_cell;
