@@ -323,7 +323,21 @@ fn parse_plan_line(desc: &str) -> Option<(BlockPlan, OutputType, Compression)> {
         "u8" => OutputType::U8,
         "u16" => OutputType::U16,
         "f32" => OutputType::F32,
-        _ => return None,
+        other => {
+            // rgb:LR,LG,LB:SR,SG,SB
+            let mut parts = other.strip_prefix("rgb:")?.split(':');
+            let mut colour = || -> Option<[u8; 3]> {
+                let v: Vec<u8> = parts
+                    .next()?
+                    .split(',')
+                    .map(|c| c.parse().ok())
+                    .collect::<Option<_>>()?;
+                v.try_into().ok()
+            };
+            let light = colour()?;
+            let shadow = colour()?;
+            OutputType::Rgb { light, shadow }
+        }
     };
     let c = match *kv.get("compress")? {
         "deflate" => Compression::Deflate,

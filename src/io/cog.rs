@@ -41,6 +41,8 @@ pub enum TileData {
     U16(Vec<u16>, Vec<u8>),
     /// A, NaN at nodata.
     F32(Vec<f32>),
+    /// Red, green and blue planes (one after the other) and the mask.
+    Rgb(Vec<u8>, Vec<u8>),
 }
 
 impl Tile {
@@ -79,6 +81,21 @@ impl Tile {
                     .collect();
                 TileData::U16(v, mask())
             }
+            OutputType::Rgb { light, shadow } => {
+                let n = a.len();
+                let mut planes = vec![0u8; 3 * n];
+                for (i, &x) in a.iter().enumerate() {
+                    if x.is_nan() {
+                        continue;
+                    }
+                    let x = x.clamp(0.0, 1.0) as f64;
+                    for ch in 0..3 {
+                        let (s0, l0) = (shadow[ch] as f64, light[ch] as f64);
+                        planes[ch * n + i] = (s0 + x * (l0 - s0)).round() as u8;
+                    }
+                }
+                TileData::Rgb(planes, mask())
+            }
         };
         Tile { window, data }
     }
@@ -111,6 +128,10 @@ impl Tile {
                     eat(&x.to_le_bytes());
                 }
             }
+            TileData::Rgb(v, m) => {
+                eat(v);
+                eat(m);
+            }
         }
         h
     }
@@ -121,6 +142,7 @@ impl Tile {
             TileData::U8(v, m) => v.len() + m.len(),
             TileData::U16(v, m) => 2 * v.len() + m.len(),
             TileData::F32(v) => 4 * v.len(),
+            TileData::Rgb(v, m) => v.len() + m.len(),
         }
     }
 }
@@ -197,13 +219,14 @@ impl Staging {
                 .map_err(|e| werr(gdal_message(e)))?;
         }
         let ds = match spec.output_type {
-            OutputType::U8 => driver.create_with_band_type_with_options::<u8, _>(
-                &path,
-                spec.width,
-                spec.height,
-                1,
-                &opts,
-            ),
+            OutputType::U8 | OutputType::Rgb { .. } => driver
+                .create_with_band_type_with_options::<u8, _>(
+                    &path,
+                    spec.width,
+                    spec.height,
+                    spec.output_type.bands(),
+                    &opts,
+                ),
             OutputType::U16 => driver.create_with_band_type_with_options::<u16, _>(
                 &path,
                 spec.width,
@@ -237,6 +260,12 @@ impl Staging {
             ds.set_geo_transform(&spec.geotransform.0)?;
             if !spec.projection_wkt.is_empty() {
                 ds.set_projection(&spec.projection_wkt)?;
+            }
+            if let OutputType::Rgb { .. } = spec.output_type {
+                use gdal::raster::ColorInterpretation as Ci;
+                for (b, ci) in [(1, Ci::RedBand), (2, Ci::GreenBand), (3, Ci::BlueBand)] {
+                    ds.rasterband(b)?.set_color_interpretation(ci)?;
+                }
             }
             let mut band = ds.rasterband(1)?;
             if spec.output_type == OutputType::F32 {
@@ -302,6 +331,15 @@ impl Staging {
                 }
                 TileData::U16(v, m) => {
                     band.write(pos, size, &mut Buffer::new(size, v))?;
+                    Some(m)
+                }
+                TileData::Rgb(v, m) => {
+                    let n = w.cells();
+                    for b in 0..3 {
+                        let plane = v[b * n..(b + 1) * n].to_vec();
+                        ds.rasterband(b + 1)?
+                            .write(pos, size, &mut Buffer::new(size, plane))?;
+                    }
                     Some(m)
                 }
             };
@@ -450,6 +488,20 @@ pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Resul
                 let mut v = vec![0u16; window.cells()];
                 band.read_into_slice::<u16>(pos, size, size, &mut v, None)?;
                 TileData::U16(v, mask()?)
+            }
+            OutputType::Rgb { .. } => {
+                let n = window.cells();
+                let mut v = vec![0u8; 3 * n];
+                for b in 0..3 {
+                    ds.rasterband(b + 1)?.read_into_slice::<u8>(
+                        pos,
+                        size,
+                        size,
+                        &mut v[b * n..(b + 1) * n],
+                        None,
+                    )?;
+                }
+                TileData::Rgb(v, mask()?)
             }
         })
     })();

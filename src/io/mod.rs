@@ -4,6 +4,7 @@
 
 pub mod cog;
 pub mod journal;
+pub mod preview;
 pub mod sink;
 pub mod source;
 

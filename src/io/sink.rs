@@ -25,6 +25,23 @@ pub enum OutputType {
     U16,
     /// 32-bit float, A, NaN nodata.
     F32,
+    /// Three 8-bit bands: `shadow + A (light - shadow)` per channel, rounded, masked nodata.
+    Rgb {
+        /// Colour of A = 1.
+        light: [u8; 3],
+        /// Colour of A = 0.
+        shadow: [u8; 3],
+    },
+}
+
+impl OutputType {
+    /// Bands of the output.
+    pub fn bands(self) -> usize {
+        match self {
+            OutputType::Rgb { .. } => 3,
+            _ => 1,
+        }
+    }
 }
 
 /// Compression of the output tiles.
