@@ -323,10 +323,10 @@ fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> String {
             OutputType::U8 => "u8".to_string(),
             OutputType::U16 => "u16".to_string(),
             OutputType::F32 => "f32".to_string(),
-            OutputType::Rgb { light: l, shadow: d } => format!(
-                "rgb:{},{},{}:{},{},{}",
-                l[0], l[1], l[2], d[0], d[1], d[2]
-            ),
+            OutputType::Rgb {
+                light: l,
+                shadow: d,
+            } => format!("rgb:{},{},{}:{},{},{}", l[0], l[1], l[2], d[0], d[1], d[2]),
         },
         match c {
             Compression::Deflate => "deflate",

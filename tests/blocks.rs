@@ -176,3 +176,39 @@ fn a_halo_too_small_is_an_error_not_a_wrong_answer() {
         "{err}"
     );
 }
+
+#[test]
+fn fast_presets_are_seamless_too() {
+    use terrain_ao::kernel::Quality;
+    let crop = Crop::load("bigtujunga_30m.tif", Some(Window::new(100, 100, 150, 120)));
+    for q in [
+        Quality::High,
+        Quality::Balanced,
+        Quality::Fast,
+        Quality::Draft,
+    ] {
+        let mut fast = q.options();
+        fast.smoothing_cells = 1.5; // details < 1 as well
+        let p = AoParams {
+            radius_cells: 45.0,
+            ..AoParams::default()
+        };
+        let kernel =
+            AoKernel::with_fast(&p, crop.reference_cell_m, crop.georef.orientation(), fast)
+                .unwrap();
+        let whole = ao_in_memory(
+            &kernel,
+            &crop.z,
+            crop.width,
+            crop.height,
+            &crop.cells,
+            &NoProgress,
+        )
+        .unwrap()
+        .0;
+        for (bw, bh) in [(13, 11), (64, 37)] {
+            let tiled = by_blocks(&crop, &kernel, bw, bh);
+            assert_bitwise_equal(&whole, &tiled, &format!("{q:?} {bw}x{bh}"));
+        }
+    }
+}

@@ -302,3 +302,62 @@ fn fast_matches_reference_small_nodata_masks() {
     check_crop("hugo_site.asc", Window::new(0, 0, 76, 55));
     check_crop("west_bijou_gully.asc", Window::new(0, 0, 43, 89));
 }
+
+#[test]
+fn early_exit_preserves_the_exact_result() {
+    use terrain_ao::kernel::FastOptions;
+    for (name, window) in [
+        ("bigtujunga_30m.tif", Window::new(300, 150, 160, 130)),
+        ("slovenia_lidar_1m_nan.tif", Window::new(0, 0, 150, 140)),
+    ] {
+        if !have_shared(name) {
+            continue;
+        }
+        let crop = Crop::load(name, Some(window));
+        for p in [
+            AoParams {
+                radius_cells: 60.0,
+                ..AoParams::default()
+            },
+            AoParams {
+                radius_cells: 50.0,
+                flat: 3.0,
+                aperture_deg: 135.0,
+                rays: 9,
+                ..AoParams::default()
+            },
+        ] {
+            let exact = crop.fast(&p);
+            let k = AoKernel::with_fast(
+                &p,
+                crop.reference_cell_m,
+                crop.georef.orientation(),
+                FastOptions {
+                    early_exit: true,
+                    ..FastOptions::default()
+                },
+            )
+            .unwrap();
+            let early = ao_in_memory(
+                &k,
+                &crop.z,
+                crop.width,
+                crop.height,
+                &crop.cells,
+                &NoProgress,
+            )
+            .unwrap()
+            .0;
+            let worst = exact
+                .iter()
+                .zip(&early)
+                .filter(|(a, b)| !(a.is_nan() && b.is_nan()))
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst <= 1e-6,
+                "{name} {p:?}: early exit changed A by {worst}"
+            );
+        }
+    }
+}

@@ -32,14 +32,24 @@ pub fn write_preview(src: &Path, png: &Path, max_size: usize) -> Result<()> {
         for b in 1..=bands {
             let band = ds.rasterband(b)?;
             let mut v = vec![0u8; pw * ph];
-            band.read_into_slice::<u8>((0, 0), (w, h), (pw, ph), &mut v, Some(ResampleAlg::Average))?;
+            band.read_into_slice::<u8>(
+                (0, 0),
+                (w, h),
+                (pw, ph),
+                &mut v,
+                Some(ResampleAlg::Average),
+            )?;
             out.rasterband(b)?
                 .write((0, 0), (pw, ph), &mut Buffer::new((pw, ph), v))?;
         }
         let mut m = vec![0u8; pw * ph];
-        ds.rasterband(1)?
-            .open_mask_band()?
-            .read_into_slice::<u8>((0, 0), (w, h), (pw, ph), &mut m, None)?;
+        ds.rasterband(1)?.open_mask_band()?.read_into_slice::<u8>(
+            (0, 0),
+            (w, h),
+            (pw, ph),
+            &mut m,
+            None,
+        )?;
         let mut alpha = out.rasterband(bands + 1)?;
         alpha.write((0, 0), (pw, ph), &mut Buffer::new((pw, ph), m))?;
         alpha.set_color_interpretation(ColorInterpretation::AlphaBand)?;

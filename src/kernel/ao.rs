@@ -253,10 +253,17 @@ impl AoKernel {
         dem: &DemBlock,
         map_levels: impl FnOnce(&[usize], &(dyn Fn(usize) -> Vec<f32> + Sync)) -> Vec<Vec<f32>>,
     ) -> Prepared {
-        let base = (self.fast.smoothing_cells > 0.0)
-            .then(|| prefilter::gaussian(dem, self.fast.smoothing_cells));
+        let base = (self.fast.smoothing_cells > 0.0).then(|| {
+            let mut b = prefilter::gaussian(dem, self.fast.smoothing_cells);
+            prefilter::replicate_padding(dem, &mut b);
+            b
+        });
         let z = base.as_deref().unwrap_or(dem.data());
-        let level = |r: usize| prefilter::box_mean(dem, z, r);
+        let level = |r: usize| {
+            let mut l = prefilter::box_mean(dem, z, r);
+            prefilter::replicate_padding(dem, &mut l);
+            l
+        };
         let levels = map_levels(&self.plan.levels[1..], &level);
         // Checking costs about 5 %; below MIN_EXIT_STEPS samples per ray a ray rarely gets far
         // enough for a stop to pay (measured: no gain at radius 30, 1.6x at radius 300).

@@ -153,6 +153,24 @@ pub fn gaussian(dem: &DemBlock, sigma: f64) -> Vec<f32> {
     out
 }
 
+/// Overwrites every cell of `z` (a buffer of the block's size) outside the block's raster
+/// window with the nearest cell inside it: the same edge replication the block's elevations
+/// carry, so that a filtered level read in the padding equals the level at the clamped
+/// position (the contract's edge rule), whichever way the kernel reads it.
+pub fn replicate_padding(dem: &DemBlock, z: &mut [f32]) {
+    let (w, h) = (dem.width(), dem.height());
+    let ras = dem.raster();
+    for y in 0..h {
+        let sy = y.clamp(ras.row, ras.row_end() - 1);
+        for x in 0..w {
+            let sx = x.clamp(ras.col, ras.col_end() - 1);
+            if (sx, sy) != (x, y) {
+                z[y * w + x] = z[sy * w + sx];
+            }
+        }
+    }
+}
+
 /// Side of the square tiles of [`TileMax`], in cells.
 pub const TILE: usize = 16;
 

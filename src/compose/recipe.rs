@@ -1,0 +1,1763 @@
+//! Recipes: a TOML file describing a stack of relief layers and how they are composited.
+//!
+//! This module owns the recipe schema, its parsing (serde + `toml`, the serde types are
+//! private) and its validation into the public [`Recipe`]; the per-cell compositing is
+//! [`super::stack`]. Parameter ranges are checked by the kernels' own validators
+//! ([`AoParams::validate`], [`HillshadeParams::validate`]) and by [`Curve::new`] /
+//! [`Levels::new`], so a recipe accepts exactly what the command line accepts.
+//!
+//! The schema (every key optional unless marked *required*):
+//!
+//! ```toml
+//! [output]                  # optional table
+//! mode = "grey"             # "grey" (default) | "rgb"
+//! light = [255, 255, 255]   # rgb only: colour of value 1 (default white)
+//! shadow = [0, 0, 0]        # rgb only: colour of value 0 (default black)
+//! curve = [[0, 0], [1, 1]]  # final tone curve, or `levels = { black, white, gamma }`, not both
+//!
+//! [[layer]]                 # at least one; composited in file order onto a white canvas
+//! kind = "ao"               # required: "ao" | "hillshade" | "slope" | "elevation" | "constant"
+//! blend = "multiply"        # a BlendMode name (default "normal")
+//! opacity = 1.0             # [0, 1]
+//! curve = [[0, 0], [1, 1]]  # per-layer tone curve, or `levels = {...}`, not both
+//!
+//! [layer.mask]              # optional: where the layer applies
+//! source = "elevation"      # required: "elevation" (m) | "slope" (degrees) | "raster"
+//! path = "mask.tif"         # required for "raster" only: band 1 of a co-registered raster
+//! from = 500.0              # source value mapped to mask 0 (required except for "raster")
+//! to = 2500.0               # source value mapped to mask 1 (from > to: falling ramp)
+//! invert = false
+//! blur = 0.0                # Gaussian sigma of the source, cells (0 = none)
+//! curve = [[0, 0], [1, 1]]  # mask tone curve, or `levels = {...}`
+//! ```
+//!
+//! Keys per `kind` (defaults in brackets, units as on the command line):
+//! - `ao`: `radius` (30 cells), `rays` (20), `aperture` (360 degrees), `azimuth` (315 degrees,
+//!   where the light comes from), `step` (1 cell), `flat` (1 = off), `flat_gradient` (rise/run,
+//!   default `arctan(2 flat)`), `flat_distance` (cells, default radius / 2), `falloff`
+//!   (`"quadratic"` | `"none"`), `quality` (`"exact"` | `"high"` | `"balanced"` | `"fast"` |
+//!   `"draft"`), `details` (1 = all detail, in `[0, 1]`);
+//! - `hillshade`: `azimuth` (315), `altitude` (45 degrees), `zfactor` (1), `alg` (`"horn"` |
+//!   `"zevenbergen"`), `mode` (`"single"` | `"multidirectional"` | `"combined"`);
+//! - `slope`: `max_deg` (90): value `1 - min(slope / max_deg, 1)`, flat ground is white;
+//! - `elevation`: `min`, `max` (metres, required, different): value
+//!   `clamp((z - min) / (max - min), 0, 1)` (`min > max` makes low ground white);
+//! - `constant`: `value` (required, `[0, 1]`).
+//!
+//! A key of another kind (say `altitude` on an AO layer) is an error, as is any unknown key.
+//!
+//! Errors: every [`RecipeError`] names the origin (the file), the 1-based TOML line and the
+//! key. Lines come from the spans `toml` reports; for errors the parser reports (syntax, unknown
+//! keys, wrong types) the table (`[[layer]] 2`, `[layer.mask] of [[layer]] 2`) is found by
+//! scanning the table headers above the error, which is best effort: a key inside an inline
+//! table is reported under the enclosing header. A missing required key is reported at the line
+//! of its table's header.
+//!
+//! Units: opacities, tone values and mask values are dimensionless in `[0, 1]`; AO radius,
+//! step, flat distance and mask blur are in cells; angles in degrees (azimuth 0 = north,
+//! clockwise); elevations in metres; slopes in degrees.
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use toml::Spanned;
+
+use super::blend::BlendMode;
+use super::curve::{Curve, CurveError, Levels, Tone};
+use super::mask::MaskSource;
+use crate::error::Error;
+use crate::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
+use crate::kernel::{AoParams, Falloff, Quality};
+
+/// Largest mask blur accepted, Gaussian sigma in cells (the pipeline's halo grows with it).
+pub const MAX_MASK_BLUR_CELLS: f64 = 1000.0;
+
+// ---------------------------------------------------------------------------------------------
+// Public, validated types.
+
+/// A validated layer stack: layers composited in order onto a white canvas, then the output
+/// settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recipe {
+    /// The layers, bottom first (at least one).
+    pub layers: Vec<Layer>,
+    /// Final tone and encoding.
+    pub output: OutputSettings,
+}
+
+impl Default for Recipe {
+    /// One AO layer with the default parameters, normal blend, grey output.
+    fn default() -> Self {
+        Self {
+            layers: vec![Layer::default()],
+            output: OutputSettings::default(),
+        }
+    }
+}
+
+/// One layer of the stack.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layer {
+    /// What the layer's values are.
+    pub kind: LayerKind,
+    /// How the layer is blended onto the canvas below.
+    pub blend: BlendMode,
+    /// Layer opacity in `[0, 1]`.
+    pub opacity: f32,
+    /// Tone mapping of the layer's values before blending.
+    pub tone: Tone,
+    /// Where the layer applies (per-cell opacity), if anywhere in particular.
+    pub mask: Option<MaskSpec>,
+}
+
+impl Default for Layer {
+    /// A default AO layer, normal blend, opaque, no tone, no mask.
+    fn default() -> Self {
+        Self {
+            kind: LayerKind::default(),
+            blend: BlendMode::Normal,
+            opacity: 1.0,
+            tone: Tone::Identity,
+            mask: None,
+        }
+    }
+}
+
+/// What a layer is made of, with its parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LayerKind {
+    /// Ambient occlusion in `[0, 1]` (1 = open sky).
+    Ao {
+        /// Kernel parameters (validated).
+        params: AoParams,
+        /// Speed-for-accuracy preset.
+        quality: Quality,
+        /// Amount of terrain detail in `[0, 1]`, as `--details` (1 = all detail).
+        details: f64,
+    },
+    /// Shaded relief in `[0, 1]`. `orientation` is north-up here; the pipeline sets it from
+    /// the raster.
+    Hillshade(HillshadeParams),
+    /// Slope: value `1 - min(slope / max_deg, 1)`.
+    Slope {
+        /// Slope (degrees, in `(0, 90]`) at and above which the value is 0.
+        max_deg: f64,
+    },
+    /// Elevation: value `clamp((z - min) / (max - min), 0, 1)`.
+    Elevation {
+        /// Elevation mapped to 0, metres.
+        min: f64,
+        /// Elevation mapped to 1, metres (different from `min`).
+        max: f64,
+    },
+    /// The same value in `[0, 1]` everywhere (a flat tint or a paper tone).
+    Constant(f32),
+}
+
+impl Default for LayerKind {
+    /// AO with the default parameters, exact quality, all detail.
+    fn default() -> Self {
+        LayerKind::Ao {
+            params: AoParams::default(),
+            quality: Quality::Exact,
+            details: 1.0,
+        }
+    }
+}
+
+impl LayerKind {
+    /// The recipe's name of the kind (`ao`, `hillshade`, `slope`, `elevation`, `constant`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            LayerKind::Ao { .. } => "ao",
+            LayerKind::Hillshade(_) => "hillshade",
+            LayerKind::Slope { .. } => "slope",
+            LayerKind::Elevation { .. } => "elevation",
+            LayerKind::Constant(_) => "constant",
+        }
+    }
+}
+
+/// A layer's mask: `tone(invert?(ramp(source)))` with the ramp `from -> 0`, `to -> 1`, clamped.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MaskSpec {
+    /// What the mask is made from. A relative raster path is resolved against the recipe's
+    /// directory by [`Recipe::load`] and kept as written by [`Recipe::from_toml`].
+    pub source: MaskSource,
+    /// Source value mapped to 0 (metres, degrees or raster units).
+    pub from: f64,
+    /// Source value mapped to 1 (different from `from`; `from > to` makes a falling ramp).
+    pub to: f64,
+    /// Whether the ramped mask is inverted (`1 - m`) before its tone.
+    pub invert: bool,
+    /// Gaussian sigma in cells applied to the source values before the ramp (0 = none); done
+    /// by the caller, which has the halo.
+    pub blur_cells: f64,
+    /// Tone mapping of the mask, last.
+    pub tone: Tone,
+}
+
+/// How the final value in `[0, 1]` is encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OutputMode {
+    /// One band, `round(255 v)`.
+    #[default]
+    Grey,
+    /// Three bands, linear from `shadow` (value 0) to `light` (value 1).
+    Rgb {
+        /// Colour of value 1.
+        light: [u8; 3],
+        /// Colour of value 0.
+        shadow: [u8; 3],
+    },
+}
+
+impl OutputMode {
+    /// Bands of the encoded output: 1 for grey, 3 for RGB.
+    pub fn channels(&self) -> usize {
+        match self {
+            OutputMode::Grey => 1,
+            OutputMode::Rgb { .. } => 3,
+        }
+    }
+}
+
+/// The `[output]` table.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct OutputSettings {
+    /// Encoding.
+    pub mode: OutputMode,
+    /// Final tone mapping of the composited value.
+    pub tone: Tone,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Errors.
+
+/// Why a recipe could not be read. Messages are one line: `FILE line N: ...` naming the key.
+#[derive(Debug, thiserror::Error)]
+pub enum RecipeError {
+    /// The recipe file could not be read.
+    #[error("cannot read recipe {}: {cause}", .path.display())]
+    Read {
+        /// The recipe path.
+        path: PathBuf,
+        /// The underlying error.
+        cause: std::io::Error,
+    },
+    /// Not TOML, or not this schema: a syntax error, an unknown key, a value of the wrong type
+    /// or an unknown name (as reported by the TOML parser, rephrased).
+    #[error("{}: {message}", place(.origin, .line))]
+    Syntax {
+        /// File name (or whatever the caller passed as origin).
+        origin: String,
+        /// 1-based line of the error, when the parser gives a position.
+        line: Option<usize>,
+        /// The key concerned, when it can be told.
+        key: Option<String>,
+        /// What is wrong, naming the key and the table.
+        message: String,
+    },
+    /// Well-formed TOML with a value out of range, a missing required key or keys that
+    /// contradict each other.
+    #[error("{}: {message}", place(.origin, .line))]
+    Invalid {
+        /// File name (or whatever the caller passed as origin).
+        origin: String,
+        /// 1-based line of the key (or of its table's header); `None` only when the recipe
+        /// has no layer at all.
+        line: Option<usize>,
+        /// The key concerned.
+        key: String,
+        /// What is wrong, naming the key and the table.
+        message: String,
+    },
+}
+
+fn place(origin: &str, line: &Option<usize>) -> String {
+    match line {
+        Some(l) => format!("{origin} line {l}"),
+        None => origin.to_string(),
+    }
+}
+
+impl RecipeError {
+    /// The 1-based TOML line of the error, if known.
+    pub fn line(&self) -> Option<usize> {
+        match self {
+            RecipeError::Read { .. } => None,
+            RecipeError::Syntax { line, .. } | RecipeError::Invalid { line, .. } => *line,
+        }
+    }
+
+    /// The key concerned, if known.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            RecipeError::Read { .. } => None,
+            RecipeError::Syntax { key, .. } => key.as_deref(),
+            RecipeError::Invalid { key, .. } => Some(key),
+        }
+    }
+}
+
+impl From<RecipeError> for Error {
+    /// A read failure becomes [`Error::Io`]; everything else
+    /// `Error::InvalidParameter { name: "recipe", .. }` with the full one-line message.
+    fn from(e: RecipeError) -> Self {
+        match e {
+            RecipeError::Read { path, cause } => Error::Io { path, cause },
+            other => Error::InvalidParameter {
+                name: "recipe",
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Raw serde types (private).
+
+type S<T> = Option<Spanned<T>>;
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRecipe {
+    output: S<RawOutput>,
+    layer: S<Vec<Spanned<RawLayer>>>,
+}
+
+#[derive(Deserialize, Clone, Copy, PartialEq)]
+#[serde(rename_all = "lowercase")]
+enum RawOutputMode {
+    #[serde(alias = "gray")]
+    Grey,
+    Rgb,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawOutput {
+    mode: S<RawOutputMode>,
+    light: S<[u8; 3]>,
+    shadow: S<[u8; 3]>,
+    curve: S<Vec<[f64; 2]>>,
+    levels: S<RawLevels>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawLevels {
+    black: Option<f64>,
+    white: Option<f64>,
+    gamma: Option<f64>,
+}
+
+#[derive(Deserialize, Clone, Copy, PartialEq)]
+#[serde(rename_all = "lowercase")]
+enum RawKind {
+    Ao,
+    Hillshade,
+    Slope,
+    Elevation,
+    Constant,
+}
+
+impl RawKind {
+    fn name(self) -> &'static str {
+        match self {
+            RawKind::Ao => "ao",
+            RawKind::Hillshade => "hillshade",
+            RawKind::Slope => "slope",
+            RawKind::Elevation => "elevation",
+            RawKind::Constant => "constant",
+        }
+    }
+
+    /// The kind-specific keys this kind takes.
+    fn keys(self) -> &'static [&'static str] {
+        match self {
+            RawKind::Ao => &[
+                "radius",
+                "rays",
+                "aperture",
+                "azimuth",
+                "step",
+                "flat",
+                "flat_gradient",
+                "flat_distance",
+                "falloff",
+                "quality",
+                "details",
+            ],
+            RawKind::Hillshade => &["azimuth", "altitude", "zfactor", "alg", "mode"],
+            RawKind::Slope => &["max_deg"],
+            RawKind::Elevation => &["min", "max"],
+            RawKind::Constant => &["value"],
+        }
+    }
+}
+
+#[derive(Deserialize, Clone, Copy)]
+#[serde(rename_all = "lowercase")]
+enum RawFalloff {
+    Quadratic,
+    #[serde(rename = "none")]
+    Off,
+}
+
+#[derive(Deserialize, Clone, Copy)]
+#[serde(rename_all = "lowercase")]
+enum RawQuality {
+    Exact,
+    High,
+    Balanced,
+    Fast,
+    Draft,
+}
+
+#[derive(Deserialize, Clone, Copy)]
+#[serde(rename_all = "lowercase")]
+enum RawAlg {
+    Horn,
+    #[serde(alias = "zevenbergenthorne", alias = "zevenbergen-thorne")]
+    Zevenbergen,
+}
+
+#[derive(Deserialize, Clone, Copy)]
+#[serde(rename_all = "lowercase")]
+enum RawShadeMode {
+    Single,
+    Multidirectional,
+    Combined,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawLayer {
+    kind: S<RawKind>,
+    blend: S<String>,
+    opacity: S<f64>,
+    curve: S<Vec<[f64; 2]>>,
+    levels: S<RawLevels>,
+    mask: S<RawMask>,
+    // ao
+    radius: S<f64>,
+    rays: S<usize>,
+    aperture: S<f64>,
+    azimuth: S<f64>,
+    step: S<f64>,
+    flat: S<f64>,
+    flat_gradient: S<f64>,
+    flat_distance: S<f64>,
+    falloff: S<RawFalloff>,
+    quality: S<RawQuality>,
+    details: S<f64>,
+    // hillshade
+    altitude: S<f64>,
+    zfactor: S<f64>,
+    alg: S<RawAlg>,
+    mode: S<RawShadeMode>,
+    // slope
+    max_deg: S<f64>,
+    // elevation
+    min: S<f64>,
+    max: S<f64>,
+    // constant
+    value: S<f64>,
+}
+
+impl RawLayer {
+    /// Spans of the kind-specific keys that are present.
+    fn specific_keys(&self) -> Vec<(&'static str, Range<usize>)> {
+        let all = [
+            ("radius", sp(&self.radius)),
+            ("rays", sp(&self.rays)),
+            ("aperture", sp(&self.aperture)),
+            ("azimuth", sp(&self.azimuth)),
+            ("step", sp(&self.step)),
+            ("flat", sp(&self.flat)),
+            ("flat_gradient", sp(&self.flat_gradient)),
+            ("flat_distance", sp(&self.flat_distance)),
+            ("falloff", sp(&self.falloff)),
+            ("quality", sp(&self.quality)),
+            ("details", sp(&self.details)),
+            ("altitude", sp(&self.altitude)),
+            ("zfactor", sp(&self.zfactor)),
+            ("alg", sp(&self.alg)),
+            ("mode", sp(&self.mode)),
+            ("max_deg", sp(&self.max_deg)),
+            ("min", sp(&self.min)),
+            ("max", sp(&self.max)),
+            ("value", sp(&self.value)),
+        ];
+        all.into_iter()
+            .filter_map(|(k, s)| s.map(|s| (k, s)))
+            .collect()
+    }
+}
+
+#[derive(Deserialize, Clone, Copy, PartialEq)]
+#[serde(rename_all = "lowercase")]
+enum RawMaskSource {
+    Elevation,
+    Slope,
+    Raster,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawMask {
+    source: S<RawMaskSource>,
+    path: S<String>,
+    from: S<f64>,
+    to: S<f64>,
+    invert: S<bool>,
+    blur: S<f64>,
+    curve: S<Vec<[f64; 2]>>,
+    levels: S<RawLevels>,
+}
+
+fn sp<T>(v: &S<T>) -> Option<Range<usize>> {
+    v.as_ref().map(Spanned::span)
+}
+
+fn val<T: Copy>(v: &S<T>) -> Option<T> {
+    v.as_ref().map(|s| *s.get_ref())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Conversion and validation.
+
+/// The text being parsed, for turning spans into lines.
+struct Ctx<'a> {
+    text: &'a str,
+    origin: &'a str,
+}
+
+impl Ctx<'_> {
+    fn line_of(&self, offset: usize) -> usize {
+        let end = offset.min(self.text.len());
+        self.text.as_bytes()[..end]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count()
+            + 1
+    }
+
+    fn invalid(&self, span: Option<Range<usize>>, key: &str, message: String) -> RecipeError {
+        RecipeError::Invalid {
+            origin: self.origin.to_string(),
+            line: span.map(|s| self.line_of(s.start)),
+            key: key.to_string(),
+            message,
+        }
+    }
+
+    /// Rephrases an error of the TOML parser or of serde, naming the table and the key.
+    fn syntax(&self, e: &toml::de::Error) -> RecipeError {
+        let msg = e.message().trim().replace('\n', " ");
+        let Some(span) = e.span() else {
+            return RecipeError::Syntax {
+                origin: self.origin.to_string(),
+                line: None,
+                key: None,
+                message: msg,
+            };
+        };
+        let at = span.start.min(self.text.len());
+        let section = section_at(self.text, at);
+        let unknown = msg
+            .strip_prefix("unknown field `")
+            .and_then(|rest| rest.split_once('`'));
+        let (key, message) = match unknown {
+            Some((name, tail)) => {
+                let tail = tail.trim_start_matches(',').trim();
+                (
+                    Some(name.to_string()),
+                    format!("unknown key `{name}` in {section} ({tail})"),
+                )
+            }
+            None => match key_at(self.text, at) {
+                Some(k) => {
+                    let m = format!("key `{k}` in {section}: {msg}");
+                    (Some(k), m)
+                }
+                None => (None, format!("in {section}: {msg}")),
+            },
+        };
+        RecipeError::Syntax {
+            origin: self.origin.to_string(),
+            line: Some(self.line_of(at)),
+            key,
+            message,
+        }
+    }
+}
+
+/// Parses a table header line (`[a.b]` or `[[a]]`, a trailing comment allowed): the dotted
+/// name and whether it is an array of tables. Lines of a multi-line array such as `[0, 1],` or
+/// `[1, 1]]` are not headers.
+fn header(line: &str) -> Option<(String, bool)> {
+    let t = line.trim();
+    let (inner, rest, array) = if let Some(r) = t.strip_prefix("[[") {
+        let (inner, rest) = r.split_once("]]")?;
+        (inner, rest, true)
+    } else {
+        let r = t.strip_prefix('[')?;
+        let (inner, rest) = r.split_once(']')?;
+        (inner, rest, false)
+    };
+    let rest = rest.trim();
+    if !(rest.is_empty() || rest.starts_with('#')) {
+        return None;
+    }
+    let ok = |c: char| c.is_ascii_alphanumeric() || "_-. \t\"'".contains(c);
+    if inner.trim().is_empty() || !inner.chars().all(ok) {
+        return None;
+    }
+    let name = inner
+        .split('.')
+        .map(|p| p.trim().trim_matches(|c| c == '"' || c == '\''))
+        .collect::<Vec<_>>()
+        .join(".");
+    Some((name, array))
+}
+
+/// The table the byte `offset` of `text` lies in, as shown in messages (`[[layer]] 2`,
+/// `[layer.mask] of [[layer]] 2`, `[output]`, `the top level`), from the headers above it.
+fn section_at(text: &str, offset: usize) -> String {
+    let end = text[offset..].find('\n').map_or(text.len(), |i| offset + i);
+    let mut layers = 0usize;
+    let mut current: Option<(String, bool)> = None;
+    for line in text[..end].lines() {
+        if let Some((name, array)) = header(line) {
+            if array && name == "layer" {
+                layers += 1;
+            }
+            current = Some((name, array));
+        }
+    }
+    match current {
+        None => "the top level".to_string(),
+        Some((name, true)) if name == "layer" => format!("[[layer]] {layers}"),
+        Some((name, false)) if name.starts_with("layer.") && layers > 0 => {
+            format!("[{name}] of [[layer]] {layers}")
+        }
+        Some((name, true)) => format!("[[{name}]]"),
+        Some((name, false)) => format!("[{name}]"),
+    }
+}
+
+/// The key whose value holds the byte `offset`: the last `key =` before it on its line, or
+/// else the nearest line above (within the same table) that starts with `key =` (for values
+/// that span lines).
+fn key_at(text: &str, offset: usize) -> Option<String> {
+    let is_key = |c: char| c.is_ascii_alphanumeric() || c == '_' || c == '-';
+    let key_before_eq = |s: &str| -> Option<String> {
+        let (before, _) = s.rsplit_once('=')?;
+        let before = before.trim_end();
+        let start = before
+            .char_indices()
+            .rev()
+            .take_while(|&(_, c)| is_key(c))
+            .last()
+            .map(|(i, _)| i)?;
+        Some(before[start..].to_string())
+    };
+    let line_start = text[..offset].rfind('\n').map_or(0, |i| i + 1);
+    if let Some(k) = key_before_eq(&text[line_start..offset]) {
+        return Some(k);
+    }
+    for line in text[..line_start].lines().rev() {
+        if header(line).is_some() {
+            return None;
+        }
+        let t = line.trim_start();
+        let k: String = t.chars().take_while(|&c| is_key(c)).collect();
+        if !k.is_empty() && t[k.len()..].trim_start().starts_with('=') {
+            return Some(k);
+        }
+    }
+    None
+}
+
+/// A finite value in `[lo, hi]`, or an error naming the key.
+fn in_range(
+    ctx: &Ctx<'_>,
+    v: &Spanned<f64>,
+    key: &str,
+    section: &str,
+    lo: f64,
+    hi: f64,
+) -> Result<f64, RecipeError> {
+    let x = *v.get_ref();
+    if x.is_finite() && (lo..=hi).contains(&x) {
+        Ok(x)
+    } else {
+        Err(ctx.invalid(
+            Some(v.span()),
+            key,
+            format!("`{key}` in {section}: {x} is outside [{lo}, {hi}]"),
+        ))
+    }
+}
+
+fn finite(ctx: &Ctx<'_>, v: &Spanned<f64>, key: &str, section: &str) -> Result<f64, RecipeError> {
+    let x = *v.get_ref();
+    if x.is_finite() {
+        Ok(x)
+    } else {
+        Err(ctx.invalid(
+            Some(v.span()),
+            key,
+            format!("`{key}` in {section}: {x} is not a finite number"),
+        ))
+    }
+}
+
+fn missing(
+    ctx: &Ctx<'_>,
+    header: &Range<usize>,
+    key: &str,
+    section: &str,
+    why: &str,
+) -> RecipeError {
+    ctx.invalid(
+        Some(header.clone()),
+        key,
+        format!("missing key `{key}` in {section}: {why}"),
+    )
+}
+
+/// The tone of a table from its `curve` or `levels` key (at most one of them).
+fn tone(
+    ctx: &Ctx<'_>,
+    section: &str,
+    curve: Option<Spanned<Vec<[f64; 2]>>>,
+    levels: Option<Spanned<RawLevels>>,
+) -> Result<Tone, RecipeError> {
+    match (curve, levels) {
+        (Some(c), Some(l)) => {
+            let (key, span) = if l.span().start > c.span().start {
+                ("levels", l.span())
+            } else {
+                ("curve", c.span())
+            };
+            Err(ctx.invalid(
+                Some(span),
+                key,
+                format!("`curve` and `levels` both given in {section}; use one of them"),
+            ))
+        }
+        (Some(c), None) => {
+            let points: Vec<(f64, f64)> = c.get_ref().iter().map(|p| (p[0], p[1])).collect();
+            match Curve::new(&points) {
+                Ok(curve) if curve == Curve::identity() => Ok(Tone::Identity),
+                Ok(curve) => Ok(Tone::Curve(curve)),
+                Err(e) => Err(ctx.invalid(
+                    Some(c.span()),
+                    "curve",
+                    format!("`curve` in {section}: {e}"),
+                )),
+            }
+        }
+        (None, Some(l)) => {
+            let span = l.span();
+            let l = l.into_inner();
+            let d = Levels::default();
+            let built = Levels::new(
+                l.black.unwrap_or(d.black),
+                l.white.unwrap_or(d.white),
+                l.gamma.unwrap_or(d.gamma),
+            );
+            match built {
+                Ok(levels) => Ok(Tone::Levels(levels)),
+                Err(e) => {
+                    let what = match e {
+                        CurveError::Levels { message } => message,
+                        other => other.to_string(),
+                    };
+                    Err(ctx.invalid(
+                        Some(span),
+                        "levels",
+                        format!("`levels` in {section}: {what}"),
+                    ))
+                }
+            }
+        }
+        (None, None) => Ok(Tone::Identity),
+    }
+}
+
+/// Maps a kernel validator's error (which names a command-line flag) to the recipe key.
+fn param_error(
+    ctx: &Ctx<'_>,
+    e: Error,
+    section: &str,
+    keys: &[(&'static str, Range<usize>)],
+    header: &Range<usize>,
+) -> RecipeError {
+    match e {
+        Error::InvalidParameter { name, message } => {
+            let key = name.replace('-', "_");
+            let span = keys
+                .iter()
+                .find(|(k, _)| *k == key)
+                .map_or_else(|| header.clone(), |(_, s)| s.clone());
+            let message = format!("`{key}` in {section}: {message}");
+            ctx.invalid(Some(span), &key, message)
+        }
+        other => ctx.invalid(
+            Some(header.clone()),
+            "kind",
+            format!("{section}: {other}"),
+        ),
+    }
+}
+
+fn output(ctx: &Ctx<'_>, raw: Option<Spanned<RawOutput>>) -> Result<OutputSettings, RecipeError> {
+    let Some(raw) = raw else {
+        return Ok(OutputSettings::default());
+    };
+    let section = "[output]";
+    let raw = raw.into_inner();
+    let rgb = val(&raw.mode) == Some(RawOutputMode::Rgb);
+    if !rgb {
+        for (key, span) in [("light", sp(&raw.light)), ("shadow", sp(&raw.shadow))] {
+            if let Some(span) = span {
+                return Err(ctx.invalid(
+                    Some(span),
+                    key,
+                    format!("`{key}` in {section} applies only to mode = \"rgb\""),
+                ));
+            }
+        }
+    }
+    let mode = if rgb {
+        OutputMode::Rgb {
+            light: val(&raw.light).unwrap_or([255, 255, 255]),
+            shadow: val(&raw.shadow).unwrap_or([0, 0, 0]),
+        }
+    } else {
+        OutputMode::Grey
+    };
+    let tone = tone(ctx, section, raw.curve, raw.levels)?;
+    Ok(OutputSettings { mode, tone })
+}
+
+fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, RecipeError> {
+    let section = format!("[layer.mask] of [[layer]] {index}");
+    let header = raw.span();
+    let raw = raw.into_inner();
+    let Some(kind) = val(&raw.source) else {
+        return Err(missing(
+            ctx,
+            &header,
+            "source",
+            &section,
+            "expected \"elevation\", \"slope\" or \"raster\"",
+        ));
+    };
+    let source = match kind {
+        RawMaskSource::Elevation | RawMaskSource::Slope => {
+            if let Some(p) = &raw.path {
+                return Err(ctx.invalid(
+                    Some(p.span()),
+                    "path",
+                    format!("`path` in {section} applies only to source = \"raster\""),
+                ));
+            }
+            if kind == RawMaskSource::Elevation {
+                MaskSource::Elevation
+            } else {
+                MaskSource::SlopeDeg
+            }
+        }
+        RawMaskSource::Raster => match &raw.path {
+            Some(p) if !p.get_ref().trim().is_empty() => {
+                MaskSource::Raster(PathBuf::from(p.get_ref()))
+            }
+            Some(p) => {
+                return Err(ctx.invalid(
+                    Some(p.span()),
+                    "path",
+                    format!("`path` in {section} is empty"),
+                ))
+            }
+            None => {
+                return Err(missing(
+                    ctx,
+                    &header,
+                    "path",
+                    &section,
+                    "source = \"raster\" needs `path = \"file.tif\"` (a raster on the DEM's grid, band 1)",
+                ))
+            }
+        },
+    };
+    // Raster masks default to their values as stored in [0, 1].
+    let default = |v: f64| (kind == RawMaskSource::Raster).then_some(v);
+    let why = "the source value mapped to mask 0 (`from`) and to 1 (`to`) are required";
+    let from = match &raw.from {
+        Some(v) => finite(ctx, v, "from", &section)?,
+        None => default(0.0).ok_or_else(|| missing(ctx, &header, "from", &section, why))?,
+    };
+    let to = match &raw.to {
+        Some(v) => finite(ctx, v, "to", &section)?,
+        None => default(1.0).ok_or_else(|| missing(ctx, &header, "to", &section, why))?,
+    };
+    if from == to {
+        let span = sp(&raw.to).or_else(|| sp(&raw.from)).unwrap_or(header);
+        return Err(ctx.invalid(
+            Some(span),
+            "to",
+            format!("`from` and `to` in {section} are both {from}; the ramp needs two different values"),
+        ));
+    }
+    let blur_cells = match &raw.blur {
+        Some(v) => in_range(ctx, v, "blur", &section, 0.0, MAX_MASK_BLUR_CELLS)?,
+        None => 0.0,
+    };
+    let invert = val(&raw.invert).unwrap_or(false);
+    let tone = tone(ctx, &section, raw.curve, raw.levels)?;
+    Ok(MaskSpec {
+        source,
+        from,
+        to,
+        invert,
+        blur_cells,
+        tone,
+    })
+}
+
+fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, RecipeError> {
+    let section = format!("[[layer]] {index}");
+    let header = raw.span();
+    let raw = raw.into_inner();
+    let Some(kind) = val(&raw.kind) else {
+        return Err(missing(
+            ctx,
+            &header,
+            "kind",
+            &section,
+            "expected one of \"ao\", \"hillshade\", \"slope\", \"elevation\", \"constant\"",
+        ));
+    };
+    let keys = raw.specific_keys();
+    let allowed = kind.keys();
+    for (key, span) in &keys {
+        if !allowed.contains(key) {
+            let list = allowed
+                .iter()
+                .map(|k| format!("`{k}`"))
+                .collect::<Vec<_>>()
+                .join(", ");
+            return Err(ctx.invalid(
+                Some(span.clone()),
+                key,
+                format!(
+                    "key `{key}` in {section} does not apply to kind = \"{}\" (it takes {list})",
+                    kind.name()
+                ),
+            ));
+        }
+    }
+
+    let layer_kind = match kind {
+        RawKind::Ao => {
+            let d = AoParams::default();
+            let params = AoParams {
+                radius_cells: val(&raw.radius).unwrap_or(d.radius_cells),
+                rays: val(&raw.rays).unwrap_or(d.rays),
+                aperture_deg: val(&raw.aperture).unwrap_or(d.aperture_deg),
+                azimuth_deg: val(&raw.azimuth).unwrap_or(d.azimuth_deg),
+                step_cells: val(&raw.step).unwrap_or(d.step_cells),
+                flat: val(&raw.flat).unwrap_or(d.flat),
+                flat_gradient: val(&raw.flat_gradient),
+                flat_distance_cells: val(&raw.flat_distance),
+                falloff: match val(&raw.falloff) {
+                    None => d.falloff,
+                    Some(RawFalloff::Quadratic) => Falloff::Quadratic,
+                    Some(RawFalloff::Off) => Falloff::None,
+                },
+            };
+            params
+                .validate()
+                .map_err(|e| param_error(ctx, e, &section, &keys, &header))?;
+            let quality = match val(&raw.quality) {
+                None | Some(RawQuality::Exact) => Quality::Exact,
+                Some(RawQuality::High) => Quality::High,
+                Some(RawQuality::Balanced) => Quality::Balanced,
+                Some(RawQuality::Fast) => Quality::Fast,
+                Some(RawQuality::Draft) => Quality::Draft,
+            };
+            let details = match &raw.details {
+                Some(v) => in_range(ctx, v, "details", &section, 0.0, 1.0)?,
+                None => 1.0,
+            };
+            LayerKind::Ao {
+                params,
+                quality,
+                details,
+            }
+        }
+        RawKind::Hillshade => {
+            let d = HillshadeParams::default();
+            let params = HillshadeParams {
+                azimuth_deg: val(&raw.azimuth).unwrap_or(d.azimuth_deg),
+                altitude_deg: val(&raw.altitude).unwrap_or(d.altitude_deg),
+                zfactor: val(&raw.zfactor).unwrap_or(d.zfactor),
+                alg: match val(&raw.alg) {
+                    None => d.alg,
+                    Some(RawAlg::Horn) => GradientAlg::Horn,
+                    Some(RawAlg::Zevenbergen) => GradientAlg::ZevenbergenThorne,
+                },
+                mode: match val(&raw.mode) {
+                    None => d.mode,
+                    Some(RawShadeMode::Single) => ShadeMode::Single,
+                    Some(RawShadeMode::Multidirectional) => ShadeMode::Multidirectional,
+                    Some(RawShadeMode::Combined) => ShadeMode::Combined,
+                },
+                orientation: d.orientation,
+            };
+            params
+                .validate()
+                .map_err(|e| param_error(ctx, e, &section, &keys, &header))?;
+            LayerKind::Hillshade(params)
+        }
+        RawKind::Slope => {
+            let max_deg = match &raw.max_deg {
+                Some(v) => {
+                    let x = in_range(ctx, v, "max_deg", &section, 0.0, 90.0)?;
+                    if x == 0.0 {
+                        return Err(ctx.invalid(
+                            Some(v.span()),
+                            "max_deg",
+                            format!("`max_deg` in {section}: it must be > 0 degrees"),
+                        ));
+                    }
+                    x
+                }
+                None => 90.0,
+            };
+            LayerKind::Slope { max_deg }
+        }
+        RawKind::Elevation => {
+            let why = "kind = \"elevation\" needs `min` and `max` (metres mapped to 0 and 1)";
+            let min = match &raw.min {
+                Some(v) => finite(ctx, v, "min", &section)?,
+                None => return Err(missing(ctx, &header, "min", &section, why)),
+            };
+            let max = match &raw.max {
+                Some(v) => finite(ctx, v, "max", &section)?,
+                None => return Err(missing(ctx, &header, "max", &section, why)),
+            };
+            if min == max {
+                return Err(ctx.invalid(
+                    sp(&raw.max),
+                    "max",
+                    format!("`min` and `max` in {section} are both {min} m; they must differ"),
+                ));
+            }
+            LayerKind::Elevation { min, max }
+        }
+        RawKind::Constant => match &raw.value {
+            Some(v) => LayerKind::Constant(in_range(ctx, v, "value", &section, 0.0, 1.0)? as f32),
+            None => {
+                return Err(missing(
+                    ctx,
+                    &header,
+                    "value",
+                    &section,
+                    "kind = \"constant\" needs `value` in [0, 1]",
+                ))
+            }
+        },
+    };
+
+    let blend = match &raw.blend {
+        None => BlendMode::Normal,
+        Some(s) => s.get_ref().parse::<BlendMode>().map_err(|e| {
+            let what = match e {
+                Error::InvalidParameter { message, .. } => message,
+                other => other.to_string(),
+            };
+            ctx.invalid(
+                Some(s.span()),
+                "blend",
+                format!("`blend` in {section}: {what}"),
+            )
+        })?,
+    };
+    let opacity = match &raw.opacity {
+        Some(v) => in_range(ctx, v, "opacity", &section, 0.0, 1.0)? as f32,
+        None => 1.0,
+    };
+    let tone = tone(ctx, &section, raw.curve, raw.levels)?;
+    let mask = raw.mask.map(|m| mask(ctx, index, m)).transpose()?;
+    Ok(Layer {
+        kind: layer_kind,
+        blend,
+        opacity,
+        tone,
+        mask,
+    })
+}
+
+impl Recipe {
+    /// Parses and validates a recipe. `origin` names the text in error messages (usually the
+    /// file name); raster mask paths are kept as written.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Recipe, RecipeError> {
+        let ctx = Ctx { text, origin };
+        let raw: RawRecipe = toml::from_str(text).map_err(|e| ctx.syntax(&e))?;
+        let output = output(&ctx, raw.output)?;
+        let (span, layers) = match raw.layer {
+            Some(l) => {
+                let span = l.span();
+                (Some(span), l.into_inner())
+            }
+            None => (None, Vec::new()),
+        };
+        if layers.is_empty() {
+            return Err(ctx.invalid(
+                span,
+                "layer",
+                "no [[layer]] table; a recipe needs at least one layer".to_string(),
+            ));
+        }
+        let layers = layers
+            .into_iter()
+            .enumerate()
+            .map(|(i, l)| layer(&ctx, i + 1, l))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Recipe { layers, output })
+    }
+
+    /// Reads, parses and validates the recipe file at `path`. Relative raster mask paths are
+    /// resolved against the recipe's directory.
+    pub fn load(path: impl AsRef<Path>) -> Result<Recipe, RecipeError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|cause| RecipeError::Read {
+            path: path.to_path_buf(),
+            cause,
+        })?;
+        let mut recipe = Recipe::from_toml(&text, &path.display().to_string())?;
+        if let Some(dir) = path.parent() {
+            for layer in &mut recipe.layers {
+                if let Some(MaskSpec {
+                    source: MaskSource::Raster(p),
+                    ..
+                }) = &mut layer.mask
+                {
+                    if p.is_relative() {
+                        *p = dir.join(&*p);
+                    }
+                }
+            }
+        }
+        Ok(recipe)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Recipe, RecipeError> {
+        Recipe::from_toml(text, "recipe.toml")
+    }
+
+    /// Parses `text`, expecting an error whose message has `line N` and every one of `words`.
+    fn fails(text: &str, line: usize, words: &[&str]) -> RecipeError {
+        let e = match parse(text) {
+            Ok(r) => panic!("expected an error, got {r:?}"),
+            Err(e) => e,
+        };
+        let m = e.to_string();
+        assert!(
+            m.starts_with(&format!("recipe.toml line {line}: ")),
+            "wrong line: {m}"
+        );
+        assert_eq!(e.line(), Some(line), "{m}");
+        for w in words {
+            assert!(m.contains(w), "{m:?} does not contain {w:?}");
+        }
+        assert!(!m.contains('\n'), "{m}");
+        e
+    }
+
+    const EVERY_KEY: &str = r#"
+[output]
+mode = "rgb"
+light = [250, 245, 230]
+shadow = [20, 30, 60]
+levels = { black = 0.05, white = 0.95, gamma = 1.2 }
+
+[[layer]]
+kind = "hillshade"
+blend = "normal"
+opacity = 0.9
+azimuth = 300
+altitude = 40
+zfactor = 2.5
+alg = "zevenbergen"
+mode = "combined"
+levels = { black = 0.1, white = 1.0, gamma = 0.8 }
+
+[[layer]]
+kind = "ao"
+blend = "multiply"
+opacity = 0.75
+curve = [[0.0, 0.1], [0.5, 0.6], [1.0, 1.0]]
+radius = 40
+rays = 32
+aperture = 135
+azimuth = 315
+step = 0.5
+flat = 3
+flat_gradient = 1.2
+flat_distance = 15
+falloff = "none"
+quality = "balanced"
+details = 0.5
+
+[layer.mask]
+source = "raster"
+path = "masks/valleys.tif"
+from = 0.2
+to = 0.8
+invert = true
+blur = 2.5
+curve = [[0, 0], [0.5, 0.3], [1, 1]]
+
+[[layer]]
+kind = "slope"
+blend = "soft-light"
+max_deg = 60
+
+[layer.mask]
+source = "elevation"
+from = 2500.0
+to = 500.0
+levels = { gamma = 2.0 }
+
+[[layer]]
+kind = "elevation"
+blend = "screen"
+min = -10.5
+max = 3000
+
+[[layer]]
+kind = "constant"
+blend = "overlay"
+value = 0.6
+
+[layer.mask]
+source = "slope"
+from = 5
+to = 30
+"#;
+
+    #[test]
+    fn every_key_parses() {
+        let r = parse(EVERY_KEY).unwrap();
+        assert_eq!(
+            r.output.mode,
+            OutputMode::Rgb {
+                light: [250, 245, 230],
+                shadow: [20, 30, 60]
+            }
+        );
+        assert_eq!(r.output.mode.channels(), 3);
+        assert_eq!(r.output.tone, Curve::levels(0.05, 0.95, 1.2).unwrap());
+        assert_eq!(r.layers.len(), 5);
+
+        let hs = &r.layers[0];
+        assert_eq!(hs.blend, BlendMode::Normal);
+        assert_eq!(hs.opacity, 0.9);
+        assert_eq!(hs.tone, Curve::levels(0.1, 1.0, 0.8).unwrap());
+        assert_eq!(
+            hs.kind,
+            LayerKind::Hillshade(HillshadeParams {
+                azimuth_deg: 300.0,
+                altitude_deg: 40.0,
+                zfactor: 2.5,
+                alg: GradientAlg::ZevenbergenThorne,
+                mode: ShadeMode::Combined,
+                ..Default::default()
+            })
+        );
+        assert!(hs.mask.is_none());
+
+        let ao = &r.layers[1];
+        assert_eq!(ao.blend, BlendMode::Multiply);
+        assert_eq!(ao.opacity, 0.75);
+        assert_eq!(
+            ao.tone,
+            Tone::Curve(Curve::new(&[(0.0, 0.1), (0.5, 0.6), (1.0, 1.0)]).unwrap())
+        );
+        assert_eq!(
+            ao.kind,
+            LayerKind::Ao {
+                params: AoParams {
+                    radius_cells: 40.0,
+                    rays: 32,
+                    aperture_deg: 135.0,
+                    azimuth_deg: 315.0,
+                    step_cells: 0.5,
+                    flat: 3.0,
+                    flat_gradient: Some(1.2),
+                    flat_distance_cells: Some(15.0),
+                    falloff: Falloff::None,
+                },
+                quality: Quality::Balanced,
+                details: 0.5,
+            }
+        );
+        let m = ao.mask.as_ref().unwrap();
+        assert_eq!(
+            m.source,
+            MaskSource::Raster(PathBuf::from("masks/valleys.tif"))
+        );
+        assert_eq!((m.from, m.to, m.invert, m.blur_cells), (0.2, 0.8, true, 2.5));
+        assert_eq!(
+            m.tone,
+            Tone::Curve(Curve::new(&[(0.0, 0.0), (0.5, 0.3), (1.0, 1.0)]).unwrap())
+        );
+
+        let slope = &r.layers[2];
+        assert_eq!(slope.kind, LayerKind::Slope { max_deg: 60.0 });
+        assert_eq!(slope.blend, BlendMode::SoftLight);
+        let m = slope.mask.as_ref().unwrap();
+        assert_eq!(m.source, MaskSource::Elevation);
+        assert_eq!((m.from, m.to, m.invert, m.blur_cells), (2500.0, 500.0, false, 0.0));
+        assert_eq!(m.tone, Curve::levels(0.0, 1.0, 2.0).unwrap());
+
+        assert_eq!(
+            r.layers[3].kind,
+            LayerKind::Elevation {
+                min: -10.5,
+                max: 3000.0
+            }
+        );
+        assert_eq!(r.layers[3].blend, BlendMode::Screen);
+        assert_eq!(r.layers[4].kind, LayerKind::Constant(0.6));
+        assert_eq!(
+            r.layers[4].mask.as_ref().unwrap().source,
+            MaskSource::SlopeDeg
+        );
+    }
+
+    #[test]
+    fn defaults() {
+        let r = parse("[[layer]]\nkind = \"ao\"\n").unwrap();
+        assert_eq!(r, Recipe::default());
+        assert_eq!(r.output.mode.channels(), 1);
+        // An identity curve is the identity tone.
+        let r = parse("[[layer]]\nkind = \"ao\"\ncurve = [[0, 0], [1, 1]]\n").unwrap();
+        assert_eq!(r.layers[0].tone, Tone::Identity);
+        let r = parse("[output]\nmode = \"rgb\"\n[[layer]]\nkind = \"slope\"\n").unwrap();
+        assert_eq!(
+            r.output.mode,
+            OutputMode::Rgb {
+                light: [255; 3],
+                shadow: [0; 3]
+            }
+        );
+        assert_eq!(r.layers[0].kind, LayerKind::Slope { max_deg: 90.0 });
+        let r = parse("[[layer]]\nkind = \"hillshade\"\n").unwrap();
+        assert_eq!(r.layers[0].kind, LayerKind::Hillshade(HillshadeParams::default()));
+        // Raster masks default to their stored values in [0, 1].
+        let r = parse(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"raster\"\npath = \"m.tif\"\n",
+        )
+        .unwrap();
+        let m = r.layers[0].mask.as_ref().unwrap();
+        assert_eq!((m.from, m.to), (0.0, 1.0));
+    }
+
+    #[test]
+    fn unknown_keys_name_line_key_and_layer() {
+        let text = "\
+[[layer]]
+kind = \"hillshade\"
+
+[[layer]]
+kind = \"ao\"
+blend = \"multiply\"
+opactiy = 0.5
+";
+        let e = fails(
+            text,
+            7,
+            &["unknown key `opactiy` in [[layer]] 2", "expected one of", "`opacity`"],
+        );
+        assert_eq!(e.key(), Some("opactiy"));
+        assert!(matches!(e, RecipeError::Syntax { .. }));
+
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"slope\"\nform = 3\n",
+            5,
+            &["unknown key `form` in [layer.mask] of [[layer]] 1"],
+        );
+        fails(
+            "[output]\nmod = \"rgb\"\n[[layer]]\nkind = \"ao\"\n",
+            2,
+            &["unknown key `mod` in [output]"],
+        );
+        fails(
+            "title = \"x\"\n[[layer]]\nkind = \"ao\"\n",
+            1,
+            &["unknown key `title` in the top level"],
+        );
+        // A multi-line curve above does not confuse the header scan.
+        fails(
+            "[[layer]]\nkind = \"ao\"\ncurve = [\n  [0, 0],\n  [1, 1]]\n\n[[layer]]\nkind = \"slope\"\nmaxdeg = 3\n",
+            9,
+            &["unknown key `maxdeg` in [[layer]] 2"],
+        );
+    }
+
+    #[test]
+    fn wrong_types_and_names() {
+        fails(
+            "[[layer]]\nkind = 3\n",
+            2,
+            &["key `kind` in [[layer]] 1", "invalid type"],
+        );
+        fails(
+            "[[layer]]\nkind = \"occlusion\"\n",
+            2,
+            &["key `kind` in [[layer]] 1", "`hillshade`"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nfalloff = \"cubic\"\n",
+            3,
+            &["key `falloff` in [[layer]] 1", "`quadratic`"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nrays = -3\n",
+            3,
+            &["key `rays`"],
+        );
+        fails(
+            "[output]\nmode = \"rgb\"\nlight = [255, 300, 0]\n[[layer]]\nkind = \"ao\"\n",
+            3,
+            &["key `light` in [output]"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\ncurve = [\n  [0, 0],\n  [1, \"x\"]]\n",
+            5,
+            &["key `curve` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nblend = \"burn\"\n",
+            3,
+            &["`blend` in [[layer]] 1", "unknown blend mode", "soft-light"],
+        );
+        // TOML syntax errors keep the parser's message.
+        fails("[[layer]]\nkind = \"ao\n", 2, &["[[layer]] 1"]);
+    }
+
+    #[test]
+    fn curves_must_be_monotone() {
+        let text = "\
+[[layer]]
+kind = \"hillshade\"
+
+[[layer]]
+kind = \"ao\"
+blend = \"multiply\"
+curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
+";
+        let e = fails(
+            text,
+            7,
+            &["`curve` in [[layer]] 2", "point 2 (0.7, 0.3)", "monotone"],
+        );
+        assert_eq!(e.key(), Some("curve"));
+        assert!(matches!(e, RecipeError::Invalid { .. }));
+        fails(
+            "[output]\ncurve = [[0, 0], [0.5, 0.7], [0.4, 1]]\n[[layer]]\nkind = \"ao\"\n",
+            2,
+            &["`curve` in [output]", "strictly increase"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"slope\"\nfrom = 0\nto = 30\ncurve = [[0, 1], [0.5, 0.2], [1, 0.4]]\n",
+            7,
+            &["`curve` in [layer.mask] of [[layer]] 1", "monotone"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nlevels = { black = 0.6, white = 0.4 }\n",
+            3,
+            &["`levels` in [[layer]] 1", "black point 0.6"],
+        );
+    }
+
+    #[test]
+    fn curve_and_levels_exclude_each_other() {
+        fails(
+            "[[layer]]\nkind = \"ao\"\ncurve = [[0, 0], [1, 1]]\nlevels = { gamma = 2 }\n",
+            4,
+            &["`curve` and `levels`", "[[layer]] 1"],
+        );
+        fails(
+            "[output]\nlevels = { gamma = 2 }\ncurve = [[0, 0], [1, 1]]\n[[layer]]\nkind = \"ao\"\n",
+            3,
+            &["`curve` and `levels`", "[output]"],
+        );
+    }
+
+    #[test]
+    fn opacity_and_ranges() {
+        let e = fails(
+            "[[layer]]\nkind = \"ao\"\n\nopacity = 1.5\n",
+            4,
+            &["`opacity` in [[layer]] 1", "1.5 is outside [0, 1]"],
+        );
+        assert_eq!(e.key(), Some("opacity"));
+        fails(
+            "[[layer]]\nkind = \"ao\"\nopacity = nan\n",
+            3,
+            &["`opacity`"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\ndetails = 2\n",
+            3,
+            &["`details` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"constant\"\nvalue = -0.5\n",
+            3,
+            &["`value`"],
+        );
+        fails(
+            "[[layer]]\nkind = \"slope\"\nmax_deg = 0\n",
+            3,
+            &["`max_deg`", "> 0"],
+        );
+        fails(
+            "[[layer]]\nkind = \"elevation\"\nmin = 100\nmax = 100\n",
+            4,
+            &["`min` and `max`", "differ"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"slope\"\nfrom = 0\nto = 30\nblur = -1\n",
+            7,
+            &["`blur` in [layer.mask] of [[layer]] 1"],
+        );
+    }
+
+    #[test]
+    fn missing_required_keys() {
+        let e = fails(
+            "[[layer]]\nkind = \"ao\"\n\n[[layer]]\nkind = \"elevation\"\nmin = 0\n",
+            4,
+            &["missing key `max` in [[layer]] 2"],
+        );
+        assert_eq!(e.key(), Some("max"));
+        fails(
+            "[[layer]]\nblend = \"multiply\"\n",
+            1,
+            &["missing key `kind` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"constant\"\n",
+            1,
+            &["missing key `value` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nfrom = 1\nto = 2\n",
+            3,
+            &["missing key `source` in [layer.mask] of [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"elevation\"\nto = 2\n",
+            3,
+            &["missing key `from` in [layer.mask] of [[layer]] 1"],
+        );
+        match parse("[output]\nmode = \"grey\"\n") {
+            Err(e @ RecipeError::Invalid { line: None, .. }) => {
+                assert_eq!(e.key(), Some("layer"));
+                assert!(e.to_string().starts_with("recipe.toml: no [[layer]]"), "{e}");
+            }
+            other => panic!("expected a missing-layer error, got {other:?}"),
+        }
+        fails("layer = []\n", 1, &["no [[layer]]"]);
+    }
+
+    #[test]
+    fn kernel_validation_names_the_key() {
+        let text = "\
+[[layer]]
+kind = \"hillshade\"
+
+[[layer]]
+kind = \"ao\"
+rays = 20
+radius = 0.5
+";
+        let e = fails(text, 7, &["`radius` in [[layer]] 2", "at least 1"]);
+        assert_eq!(e.key(), Some("radius"));
+        fails(
+            "[[layer]]\nkind = \"ao\"\nrays = 0\n",
+            3,
+            &["`rays` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\naperture = 400\n",
+            3,
+            &["`aperture` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nflat = 0.5\n",
+            3,
+            &["`flat` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nflat = 3\nflat_gradient = -1\n",
+            4,
+            &["`flat_gradient` in [[layer]] 1"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nflat_distance = 0\n",
+            3,
+            &["`flat_distance` in [[layer]] 1"],
+        );
+        // A step larger than the radius is reported at `step`.
+        fails(
+            "[[layer]]\nkind = \"ao\"\nradius = 2\nstep = 3\n",
+            4,
+            &["`step` in [[layer]] 1", "larger than the radius"],
+        );
+        fails(
+            "[[layer]]\nkind = \"hillshade\"\n\naltitude = 95\n",
+            4,
+            &["`altitude` in [[layer]] 1", "[0, 90]"],
+        );
+        fails(
+            "[[layer]]\nkind = \"hillshade\"\nzfactor = 0\n",
+            3,
+            &["`zfactor` in [[layer]] 1"],
+        );
+    }
+
+    #[test]
+    fn keys_of_other_kinds_are_rejected() {
+        fails(
+            "[[layer]]\nkind = \"ao\"\naltitude = 30\n",
+            3,
+            &["`altitude` in [[layer]] 1 does not apply to kind = \"ao\"", "`radius`"],
+        );
+        fails(
+            "[[layer]]\nkind = \"hillshade\"\nradius = 30\n",
+            3,
+            &["`radius`", "kind = \"hillshade\"", "`altitude`"],
+        );
+        fails(
+            "[output]\nlight = [1, 2, 3]\n[[layer]]\nkind = \"ao\"\n",
+            2,
+            &["`light` in [output] applies only to mode = \"rgb\""],
+        );
+    }
+
+    #[test]
+    fn mask_rules() {
+        let e = fails(
+            "[[layer]]\nkind = \"ao\"\n\n[layer.mask]\nsource = \"raster\"\nfrom = 0\n",
+            4,
+            &["missing key `path` in [layer.mask] of [[layer]] 1"],
+        );
+        assert_eq!(e.key(), Some("path"));
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"elevation\"\npath = \"a.tif\"\nfrom = 0\nto = 1\n",
+            5,
+            &["`path`", "only to source = \"raster\""],
+        );
+        let e = fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"elevation\"\nfrom = 500\nto = 500.0\n",
+            6,
+            &["`from` and `to` in [layer.mask] of [[layer]] 1", "500"],
+        );
+        assert_eq!(e.key(), Some("to"));
+        // Inline mask tables work too.
+        let r = parse(
+            "[[layer]]\nkind = \"ao\"\nmask = { source = \"slope\", from = 30, to = 5, invert = true }\n",
+        )
+        .unwrap();
+        let m = r.layers[0].mask.as_ref().unwrap();
+        assert_eq!((m.from, m.to, m.invert), (30.0, 5.0, true));
+    }
+
+    #[test]
+    fn converts_to_the_crate_error_and_loads_files() {
+        let e: Error = parse("[[layer]]\nkind = \"ao\"\nopacity = 2\n")
+            .unwrap_err()
+            .into();
+        match &e {
+            Error::InvalidParameter { name, message } => {
+                assert_eq!(*name, "recipe");
+                assert!(message.starts_with("recipe.toml line 3: "), "{message}");
+            }
+            other => panic!("{other:?}"),
+        }
+
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.toml");
+        std::fs::write(
+            &path,
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"raster\"\npath = \"m.tif\"\n",
+        )
+        .unwrap();
+        let r = Recipe::load(&path).unwrap();
+        assert_eq!(
+            r.layers[0].mask.as_ref().unwrap().source,
+            MaskSource::Raster(dir.path().join("m.tif"))
+        );
+        std::fs::write(&path, "[[layer]]\nkind = \"ao\"\nradius = 0\n").unwrap();
+        let m = Recipe::load(&path).unwrap_err().to_string();
+        assert!(m.starts_with(&format!("{} line 3: ", path.display())), "{m}");
+        let missing = dir.path().join("none.toml");
+        let e: Error = Recipe::load(&missing).unwrap_err().into();
+        assert!(matches!(e, Error::Io { .. }), "{e:?}");
+    }
+
+    #[test]
+    fn example_recipes_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
+        let plain = Recipe::load(dir.join("plain-ao.toml")).unwrap();
+        assert_eq!(plain, Recipe::default());
+
+        let fig5 = Recipe::load(dir.join("figure5.toml")).unwrap();
+        assert_eq!(fig5.layers.len(), 2);
+        assert!(matches!(fig5.layers[0].kind, LayerKind::Hillshade(_)));
+        assert_eq!(fig5.layers[0].blend, BlendMode::Normal);
+        match &fig5.layers[1].kind {
+            LayerKind::Ao { params, .. } => {
+                assert_eq!(params.aperture_deg, 135.0);
+                assert_eq!(params.azimuth_deg, 315.0);
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(fig5.layers[1].blend, BlendMode::Multiply);
+        // The output curve lifts the mid-tones.
+        assert!(fig5.output.tone.eval(0.5) > 0.55);
+
+        let valleys = Recipe::load(dir.join("flat-valleys.toml")).unwrap();
+        assert_eq!(valleys.layers.len(), 2);
+        match &valleys.layers[0].kind {
+            LayerKind::Hillshade(p) => assert_eq!(p.mode, ShadeMode::Multidirectional),
+            other => panic!("{other:?}"),
+        }
+        let ao = &valleys.layers[1];
+        assert_eq!(ao.blend, BlendMode::Multiply);
+        match &ao.kind {
+            LayerKind::Ao { params, .. } => assert_eq!(params.flat, 3.0),
+            other => panic!("{other:?}"),
+        }
+        let m = ao.mask.as_ref().unwrap();
+        assert_eq!(m.source, MaskSource::Elevation);
+        assert!(m.from < m.to, "high terrain must get the full AO");
+    }
+}
