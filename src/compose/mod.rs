@@ -17,6 +17,8 @@
 pub mod blend;
 pub mod curve;
 pub mod mask;
+pub mod recipe;
+pub mod stack;
 
 pub use blend::{blend, composite, BlendMode};
 pub use curve::{Curve, CurveError, Levels, Tone};

@@ -808,11 +808,7 @@ fn param_error(
             let message = format!("`{key}` in {section}: {message}");
             ctx.invalid(Some(span), &key, message)
         }
-        other => ctx.invalid(
-            Some(header.clone()),
-            "kind",
-            format!("{section}: {other}"),
-        ),
+        other => ctx.invalid(Some(header.clone()), "kind", format!("{section}: {other}")),
     }
 }
 
@@ -912,7 +908,9 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
         return Err(ctx.invalid(
             Some(span),
             "to",
-            format!("`from` and `to` in {section} are both {from}; the ramp needs two different values"),
+            format!(
+                "`from` and `to` in {section} are both {from}; the ramp needs two different values"
+            ),
         ));
     }
     let blur_cells = match &raw.blur {
@@ -1320,7 +1318,10 @@ to = 30
             m.source,
             MaskSource::Raster(PathBuf::from("masks/valleys.tif"))
         );
-        assert_eq!((m.from, m.to, m.invert, m.blur_cells), (0.2, 0.8, true, 2.5));
+        assert_eq!(
+            (m.from, m.to, m.invert, m.blur_cells),
+            (0.2, 0.8, true, 2.5)
+        );
         assert_eq!(
             m.tone,
             Tone::Curve(Curve::new(&[(0.0, 0.0), (0.5, 0.3), (1.0, 1.0)]).unwrap())
@@ -1331,7 +1332,10 @@ to = 30
         assert_eq!(slope.blend, BlendMode::SoftLight);
         let m = slope.mask.as_ref().unwrap();
         assert_eq!(m.source, MaskSource::Elevation);
-        assert_eq!((m.from, m.to, m.invert, m.blur_cells), (2500.0, 500.0, false, 0.0));
+        assert_eq!(
+            (m.from, m.to, m.invert, m.blur_cells),
+            (2500.0, 500.0, false, 0.0)
+        );
         assert_eq!(m.tone, Curve::levels(0.0, 1.0, 2.0).unwrap());
 
         assert_eq!(
@@ -1367,7 +1371,10 @@ to = 30
         );
         assert_eq!(r.layers[0].kind, LayerKind::Slope { max_deg: 90.0 });
         let r = parse("[[layer]]\nkind = \"hillshade\"\n").unwrap();
-        assert_eq!(r.layers[0].kind, LayerKind::Hillshade(HillshadeParams::default()));
+        assert_eq!(
+            r.layers[0].kind,
+            LayerKind::Hillshade(HillshadeParams::default())
+        );
         // Raster masks default to their stored values in [0, 1].
         let r = parse(
             "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"raster\"\npath = \"m.tif\"\n",
@@ -1391,7 +1398,11 @@ opactiy = 0.5
         let e = fails(
             text,
             7,
-            &["unknown key `opactiy` in [[layer]] 2", "expected one of", "`opacity`"],
+            &[
+                "unknown key `opactiy` in [[layer]] 2",
+                "expected one of",
+                "`opacity`",
+            ],
         );
         assert_eq!(e.key(), Some("opactiy"));
         assert!(matches!(e, RecipeError::Syntax { .. }));
@@ -1436,11 +1447,7 @@ opactiy = 0.5
             3,
             &["key `falloff` in [[layer]] 1", "`quadratic`"],
         );
-        fails(
-            "[[layer]]\nkind = \"ao\"\nrays = -3\n",
-            3,
-            &["key `rays`"],
-        );
+        fails("[[layer]]\nkind = \"ao\"\nrays = -3\n", 3, &["key `rays`"]);
         fails(
             "[output]\nmode = \"rgb\"\nlight = [255, 300, 0]\n[[layer]]\nkind = \"ao\"\n",
             3,
@@ -1580,7 +1587,10 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
         match parse("[output]\nmode = \"grey\"\n") {
             Err(e @ RecipeError::Invalid { line: None, .. }) => {
                 assert_eq!(e.key(), Some("layer"));
-                assert!(e.to_string().starts_with("recipe.toml: no [[layer]]"), "{e}");
+                assert!(
+                    e.to_string().starts_with("recipe.toml: no [[layer]]"),
+                    "{e}"
+                );
             }
             other => panic!("expected a missing-layer error, got {other:?}"),
         }
@@ -1648,7 +1658,10 @@ radius = 0.5
         fails(
             "[[layer]]\nkind = \"ao\"\naltitude = 30\n",
             3,
-            &["`altitude` in [[layer]] 1 does not apply to kind = \"ao\"", "`radius`"],
+            &[
+                "`altitude` in [[layer]] 1 does not apply to kind = \"ao\"",
+                "`radius`",
+            ],
         );
         fails(
             "[[layer]]\nkind = \"hillshade\"\nradius = 30\n",
@@ -1717,7 +1730,10 @@ radius = 0.5
         );
         std::fs::write(&path, "[[layer]]\nkind = \"ao\"\nradius = 0\n").unwrap();
         let m = Recipe::load(&path).unwrap_err().to_string();
-        assert!(m.starts_with(&format!("{} line 3: ", path.display())), "{m}");
+        assert!(
+            m.starts_with(&format!("{} line 3: ", path.display())),
+            "{m}"
+        );
         let missing = dir.path().join("none.toml");
         let e: Error = Recipe::load(&missing).unwrap_err().into();
         assert!(matches!(e, Error::Io { .. }), "{e:?}");

@@ -267,8 +267,19 @@ impl AoKernel {
         let levels = map_levels(&self.plan.levels[1..], &level);
         // Checking costs about 5 %; below MIN_EXIT_STEPS samples per ray a ray rarely gets far
         // enough for a stop to pay (measured: no gain at radius 30, 1.6x at radius 300).
-        let tiles = (self.fast.early_exit && self.plan.steps.len() >= MIN_EXIT_STEPS)
-            .then(|| TileMax::new(dem.data(), dem.width(), dem.height()));
+        // The bound is taken over exactly what the samples read: every level, padding
+        // included, so it needs no margin.
+        let tiles = (self.fast.early_exit && self.plan.steps.len() >= MIN_EXIT_STEPS).then(|| {
+            let mut top = z.to_vec();
+            for l in &levels {
+                for (t, v) in top.iter_mut().zip(l) {
+                    if *v > *t || t.is_nan() {
+                        *t = *v;
+                    }
+                }
+            }
+            TileMax::new(&top, dem.width(), dem.height())
+        });
         Prepared {
             base,
             levels,
@@ -373,7 +384,7 @@ impl AoKernel {
             slope: slope.as_deref(),
             levels,
             tiles: prep.tiles.as_ref(),
-            bound_margin: (self.plan.max_level_radius() + self.smoothing_radius()) as isize,
+            bound_margin: 0,
             interleave: self.fast.interleave,
         };
         match self.backend {
@@ -420,7 +431,8 @@ struct Job<'a> {
     levels: Vec<&'a [f32]>,
     /// Tile maxima for the early exit (`None`: no early exit).
     tiles: Option<&'a TileMax>,
-    /// Cells the filters may reach beyond a sample's corners (for the early-exit bound).
+    /// Cells beyond a sample's corners the early-exit bound must cover (0: the tile maxima
+    /// are taken over the levels themselves).
     bound_margin: isize,
     /// Ray subsets taking turns row by row.
     interleave: usize,
