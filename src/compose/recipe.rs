@@ -556,7 +556,12 @@ impl Ctx<'_> {
 
     /// Rephrases an error of the TOML parser or of serde, naming the table and the key.
     fn syntax(&self, e: &toml::de::Error) -> RecipeError {
-        let msg = e.message().trim().replace('\n', " ");
+        let msg = e
+            .message()
+            .trim()
+            .replace('\n', " ")
+            .replace("wanted string or table", "expected a quoted name")
+            .replace("unknown variant `", "unknown value `");
         let Some(span) = e.span() else {
             return RecipeError::Syntax {
                 origin: self.origin.to_string(),
@@ -565,7 +570,10 @@ impl Ctx<'_> {
                 message: msg,
             };
         };
-        let at = span.start.min(self.text.len());
+        let mut at = span.start.min(self.text.len());
+        while !self.text.is_char_boundary(at) {
+            at -= 1;
+        }
         let section = section_at(self.text, at);
         let unknown = msg
             .strip_prefix("unknown field `")
@@ -1032,7 +1040,7 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
                         return Err(ctx.invalid(
                             Some(v.span()),
                             "max_deg",
-                            format!("`max_deg` in {section}: it must be > 0 degrees"),
+                            format!("`max_deg` in {section}: {x}; it must be > 0 degrees"),
                         ));
                     }
                     x
@@ -1435,12 +1443,16 @@ opactiy = 0.5
         fails(
             "[[layer]]\nkind = 3\n",
             2,
-            &["key `kind` in [[layer]] 1", "invalid type"],
+            &["key `kind` in [[layer]] 1", "expected a quoted name"],
         );
         fails(
             "[[layer]]\nkind = \"occlusion\"\n",
             2,
-            &["key `kind` in [[layer]] 1", "`hillshade`"],
+            &[
+                "key `kind` in [[layer]] 1",
+                "unknown value `occlusion`",
+                "`hillshade`",
+            ],
         );
         fails(
             "[[layer]]\nkind = \"ao\"\nfalloff = \"cubic\"\n",
@@ -1462,6 +1474,12 @@ opactiy = 0.5
             "[[layer]]\nkind = \"ao\"\nblend = \"burn\"\n",
             3,
             &["`blend` in [[layer]] 1", "unknown blend mode", "soft-light"],
+        );
+        // Non-ASCII text before the error.
+        fails(
+            "# Höhenrelief, Zürich\n[[layer]]\nkind = \"ao\"\nnote = \"é\"\n",
+            4,
+            &["unknown key `note` in [[layer]] 1"],
         );
         // TOML syntax errors keep the parser's message.
         fails("[[layer]]\nkind = \"ao\n", 2, &["[[layer]] 1"]);

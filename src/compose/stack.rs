@@ -197,7 +197,7 @@ mod tests {
         let r = recipe(
             "[[layer]]\nkind = \"hillshade\"\n[[layer]]\nkind = \"ao\"\nblend = \"multiply\"\nopacity = 0.6\n",
         );
-        let hs = [0.0f32, 0.3, 0.7071, 1.0, 0.5];
+        let hs = [0.0f32, 0.3, 0.7, 1.0, 0.5];
         let ao = [1.0f32, 0.8, 0.25, 0.0, 0.5];
         let mut out = [0.0f32; 5];
         let layers = [

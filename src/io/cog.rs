@@ -1,6 +1,6 @@
 //! The output file, from first tile to finished COG. Owned by exactly one writer thread.
 //!
-//! 1. **Staging**: a tiled (512 x 512), compressed, sparse GeoTIFF `OUT.partial.tif` receives
+//! 1. **Staging**: a tiled (512 x 512), ZSTD-1-compressed, sparse GeoTIFF `OUT.partial.tif` receives
 //!    each finished block as it arrives (blocks need not align with tiles: GDAL merges partial
 //!    tiles). Integer outputs get an internal per-dataset mask band; `f32` gets NaN nodata.
 //!    Blocks whose core is all nodata are never written: sparse tiles read back as nodata.
@@ -192,27 +192,20 @@ impl Staging {
         let driver =
             DriverManager::get_driver_by_name("GTiff").map_err(|e| werr(gdal_message(e)))?;
         let mut opts = RasterCreationOptions::new();
-        let (compress, predictor) = match (spec.compression, spec.output_type) {
-            (Compression::None, _) => ("NONE", None),
-            (c, t) => (
-                if c == Compression::Zstd {
-                    "ZSTD"
-                } else {
-                    "DEFLATE"
-                },
-                Some(if t == OutputType::F32 { "3" } else { "2" }),
-            ),
-        };
+        // The staging file is an intermediate (the COG is compressed as asked): the cheapest
+        // codec that still keeps it small, ZSTD level 1 with a predictor.
+        let predictor = if spec.output_type == OutputType::F32 { "3" } else { "2" };
         let mut kv = vec![
             ("TILED", "YES"),
             ("BLOCKXSIZE", "512"),
             ("BLOCKYSIZE", "512"),
-            ("COMPRESS", compress),
             ("SPARSE_OK", "TRUE"),
             ("BIGTIFF", "IF_SAFER"),
         ];
-        if let Some(p) = predictor {
-            kv.push(("PREDICTOR", p));
+        if spec.compression == Compression::None {
+            kv.push(("COMPRESS", "NONE"));
+        } else {
+            kv.extend([("COMPRESS", "ZSTD"), ("ZSTD_LEVEL", "1"), ("PREDICTOR", predictor)]);
         }
         for (k, v) in kv {
             opts.add_name_value(k, v)
