@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
+use terrain_ao::compose::recipe::{OutputMode, Recipe};
 use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType};
 use terrain_ao::io::source::MAX_ZFACTOR;
@@ -33,6 +34,8 @@ enum Command {
     Ao(Box<AoArgs>),
     /// Render Lambertian shaded relief (gdaldem's conventions) into a COG.
     Hillshade(Box<HillshadeArgs>),
+    /// Render a finished relief image from a recipe (layers, blend modes, curves, masks).
+    Render(Box<RenderArgs>),
     /// Assemble the parts of a sharded render (`ao --shard`) into one COG.
     Assemble(AssembleArgs),
 }
@@ -241,6 +244,24 @@ struct HillshadeArgs {
     engine: EngineArgs,
 }
 
+#[derive(Debug, clap::Args)]
+struct RenderArgs {
+    /// The recipe (TOML): layers, blend modes, opacities, curves, masks, output.
+    recipe: PathBuf,
+    /// Input DEM (any GDAL-readable raster).
+    dem: PathBuf,
+    /// Output GeoTIFF (COG layout): 8-bit grey or RGB as the recipe says.
+    out: PathBuf,
+    /// Also write a downsampled PNG for a quick look.
+    #[arg(long, value_name = "PNG")]
+    preview: Option<PathBuf>,
+    /// Longer side of the preview, in pixels.
+    #[arg(long, default_value_t = 1600, value_name = "PIXELS")]
+    preview_size: usize,
+    #[command(flatten)]
+    engine: EngineArgs,
+}
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum AlgArg {
     Horn,
@@ -425,6 +446,34 @@ impl AoArgs {
     }
 }
 
+impl RenderArgs {
+    /// Second stage for `render`: the recipe is read and checked before any raster I/O.
+    fn into_config(self) -> Result<(Config, Option<(PathBuf, usize)>)> {
+        let recipe = Recipe::load(&self.recipe).map_err(terrain_ao::Error::from)?;
+        if self.preview_size < 16 || self.preview_size > 65536 {
+            anyhow::bail!(
+                "invalid parameter --preview-size: {}; it must be between 16 and 65536",
+                self.preview_size
+            );
+        }
+        let mode = recipe.output.mode;
+        let mut cfg =
+            self.engine
+                .into_job(self.dem, self.out, Product::Recipe(Box::new(recipe)))?;
+        if let OutputMode::Rgb { light, shadow } = mode {
+            if cfg.job.output_type != OutputType::U8 {
+                anyhow::bail!("invalid parameter --output-type: an RGB recipe writes 8-bit colour");
+            }
+            cfg.job.output_type = OutputType::Rgb { light, shadow };
+        }
+        if self.preview.is_some() && cfg.job.output_type == OutputType::F32 {
+            anyhow::bail!("invalid parameter --preview: previews need an 8-bit output");
+        }
+        let preview = self.preview.map(|p| (p, self.preview_size));
+        Ok((cfg, preview))
+    }
+}
+
 impl HillshadeArgs {
     /// Second stage for `hillshade`.
     fn into_config(self) -> Result<Config> {
@@ -468,6 +517,17 @@ pub fn run() -> Result<()> {
     match cli.command {
         Command::Ao(args) => run_product(args.into_config()?),
         Command::Hillshade(args) => run_product(args.into_config()?),
+        Command::Render(args) => {
+            let (cfg, preview) = args.into_config()?;
+            let out = cfg.job.output.clone();
+            let sharded = cfg.job.shard.is_some();
+            run_product(cfg)?;
+            if let (Some((png, size)), false) = (preview, sharded) {
+                terrain_ao::io::preview::write_preview(&out, &png, size)
+                    .with_context(|| format!("writing the preview {}", png.display()))?;
+            }
+            Ok(())
+        }
         Command::Assemble(args) => run_assemble(args),
     }
 }

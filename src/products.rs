@@ -11,9 +11,12 @@
 
 use rayon::prelude::*;
 
-use crate::error::Result;
+use crate::compose::mask::{self, MaskSource};
+use crate::compose::recipe::{LayerKind, MaskSpec, Recipe};
+use crate::compose::stack::{self, LayerData};
+use crate::error::{Error, Result};
 use crate::grid::CellSize;
-use crate::kernel::shade::{self, HillshadeParams, SHADE_HALO};
+use crate::kernel::shade::{self, GradientAlg, HillshadeParams, SHADE_HALO};
 use crate::kernel::{AoKernel, AoParams, DemBlock, FastOptions};
 use crate::render::compute_block;
 use crate::units::Georef;
@@ -30,6 +33,8 @@ pub enum Product {
     },
     /// Shaded relief.
     Hillshade(HillshadeParams),
+    /// A layer stack from a recipe.
+    Recipe(Box<Recipe>),
 }
 
 impl Default for Product {
@@ -54,8 +59,14 @@ pub trait BlockKernel: Sync {
 }
 
 impl Product {
-    /// Binds the product to a raster.
-    pub fn bind(&self, georef: &Georef) -> Result<Box<dyn BlockKernel>> {
+    /// Binds the product to a raster (`origin_m`: the elevation origin the source subtracted,
+    /// see [`crate::io::source::DemSource::origin_m`]; `size`: the raster's width and height).
+    pub fn bind(
+        &self,
+        georef: &Georef,
+        origin_m: f64,
+        size: (usize, usize),
+    ) -> Result<Box<dyn BlockKernel>> {
         Ok(match self {
             Product::Ao { params, fast } => Box::new(AoProduct(AoKernel::with_fast(
                 params,
@@ -69,6 +80,7 @@ impl Product {
                 p.orientation = georef.orientation();
                 Box::new(ShadeProduct(p))
             }
+            Product::Recipe(r) => Box::new(RecipeProduct::new(r, georef, origin_m, size)?),
         })
     }
 
@@ -119,4 +131,306 @@ impl BlockKernel for ShadeProduct {
             });
         Ok(())
     }
+}
+
+/// A recipe bound to a raster: one kernel per layer, masks, the stack.
+struct RecipeProduct {
+    recipe: Recipe,
+    layers: Vec<BoundLayer>,
+    georef: Georef,
+    origin_m: f64,
+}
+
+enum BoundLayer {
+    Ao(AoKernel),
+    Hillshade(HillshadeParams),
+    Slope,
+    Elevation,
+    Constant,
+}
+
+impl RecipeProduct {
+    fn new(recipe: &Recipe, georef: &Georef, origin_m: f64, size: (usize, usize)) -> Result<Self> {
+        let mut layers = Vec::new();
+        for layer in &recipe.layers {
+            layers.push(match &layer.kind {
+                LayerKind::Ao {
+                    params,
+                    quality,
+                    details,
+                } => {
+                    let mut fast = quality.options();
+                    fast.smoothing_cells = (1.0 - details) * params.radius_cells / 10.0;
+                    fast.interleave = fast.interleave.min(params.rays);
+                    BoundLayer::Ao(AoKernel::with_fast(
+                        params,
+                        georef.reference_cell_m(),
+                        georef.orientation(),
+                        fast,
+                    )?)
+                }
+                LayerKind::Hillshade(p) => {
+                    let mut p = *p;
+                    p.orientation = georef.orientation();
+                    BoundLayer::Hillshade(p)
+                }
+                LayerKind::Slope { .. } => BoundLayer::Slope,
+                LayerKind::Elevation { .. } => BoundLayer::Elevation,
+                LayerKind::Constant(_) => BoundLayer::Constant,
+            });
+            if let Some(MaskSpec {
+                source: MaskSource::Raster(path),
+                ..
+            }) = &layer.mask
+            {
+                check_coregistered(path, georef, size)?;
+            }
+        }
+        Ok(Self {
+            recipe: recipe.clone(),
+            layers,
+            georef: *georef,
+            origin_m,
+        })
+    }
+
+    /// Cells of context a layer's mask needs around the core.
+    fn mask_margin(spec: &MaskSpec) -> usize {
+        let blur = if spec.blur_cells > 0.0 {
+            (3.0 * spec.blur_cells).ceil() as usize
+        } else {
+            0
+        };
+        blur + matches!(spec.source, MaskSource::SlopeDeg) as usize
+    }
+
+    /// The mask source values over the core grown by the blur radius, blurred, cropped to
+    /// the core.
+    fn mask(&self, spec: &MaskSpec, dem: &DemBlock) -> Result<Vec<f32>> {
+        let blur = if spec.blur_cells > 0.0 {
+            (3.0 * spec.blur_cells).ceil() as usize
+        } else {
+            0
+        };
+        let grown = dem.with_core_grown(blur);
+        let g = grown.core();
+        let values: Vec<f32> = match &spec.source {
+            MaskSource::Elevation => {
+                let mut v = Vec::with_capacity(g.cells());
+                for r in g.row..g.row_end() {
+                    for c in g.col..g.col_end() {
+                        v.push((dem.at(c, r) as f64 + self.origin_m) as f32);
+                    }
+                }
+                v
+            }
+            MaskSource::SlopeDeg => {
+                let gr = grown.core_in_raster();
+                let cells: Vec<CellSize> = (gr.row..gr.row_end())
+                    .map(|r| self.georef.cell_size(r))
+                    .collect();
+                let mut v = vec![0.0f32; g.cells()];
+                shade::slope_rows(&grown, &cells, 0..g.height, GradientAlg::Horn, &mut v);
+                v
+            }
+            MaskSource::Raster(path) => {
+                // The grown core in raster coordinates; it may start before the raster.
+                let c = dem.core_in_raster();
+                let (dc, dr) = (dem.core().col - g.col, dem.core().row - g.row);
+                read_clamped(
+                    path,
+                    c.col as isize - dc as isize,
+                    c.row as isize - dr as isize,
+                    g.width,
+                    g.height,
+                )?
+            }
+        };
+        let blurred = if blur > 0 {
+            mask::gaussian_blur(&values, g.width, g.height, spec.blur_cells)
+        } else {
+            values
+        };
+        // Crop to the core.
+        let core = dem.core();
+        let (dc, dr) = (core.col - g.col, core.row - g.row);
+        let mut out = Vec::with_capacity(core.cells());
+        for r in 0..core.height {
+            let s = (dr + r) * g.width + dc;
+            out.extend_from_slice(&blurred[s..s + core.width]);
+        }
+        Ok(out)
+    }
+}
+
+impl BlockKernel for RecipeProduct {
+    fn halo_for(&self, cells: &mut dyn Iterator<Item = CellSize>) -> usize {
+        let cells: Vec<CellSize> = cells.collect();
+        let mut halo = 0;
+        for (layer, bound) in self.recipe.layers.iter().zip(&self.layers) {
+            let h = match bound {
+                BoundLayer::Ao(k) => k.halo_for(cells.iter().copied()),
+                BoundLayer::Hillshade(_) | BoundLayer::Slope => SHADE_HALO,
+                BoundLayer::Elevation | BoundLayer::Constant => 0,
+            };
+            let m = layer.mask.as_ref().map_or(0, Self::mask_margin);
+            halo = halo.max(h).max(m);
+        }
+        halo
+    }
+
+    fn compute(&self, dem: &DemBlock, cells: &[CellSize], out: &mut [f32]) -> Result<()> {
+        let core = dem.core();
+        let n = core.cells();
+        let width = core.width;
+        let mut values: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
+        let mut masks: Vec<Option<Vec<f32>>> = Vec::with_capacity(self.layers.len());
+        for (layer, bound) in self.recipe.layers.iter().zip(&self.layers) {
+            let v = match bound {
+                BoundLayer::Ao(k) => {
+                    let mut v = vec![0.0f32; n];
+                    compute_block(k, dem, cells, &mut v)?;
+                    v
+                }
+                BoundLayer::Hillshade(p) => {
+                    let mut v = vec![0.0f32; n];
+                    v.par_chunks_mut(SHADE_ROWS_PER_TASK * width)
+                        .enumerate()
+                        .for_each(|(i, chunk)| {
+                            let r0 = i * SHADE_ROWS_PER_TASK;
+                            shade::hillshade_rows(
+                                dem,
+                                cells,
+                                r0..r0 + chunk.len() / width,
+                                p,
+                                chunk,
+                            );
+                        });
+                    v
+                }
+                BoundLayer::Slope => {
+                    let mut v = vec![0.0f32; n];
+                    shade::slope_rows(dem, cells, 0..core.height, GradientAlg::Horn, &mut v);
+                    v
+                }
+                BoundLayer::Elevation => {
+                    let mut v = Vec::with_capacity(n);
+                    for r in core.row..core.row_end() {
+                        for c in core.col..core.col_end() {
+                            v.push((dem.at(c, r) as f64 + self.origin_m) as f32);
+                        }
+                    }
+                    v
+                }
+                BoundLayer::Constant => Vec::new(),
+            };
+            values.push(v);
+            masks.push(match &layer.mask {
+                Some(spec) => Some(self.mask(spec, dem)?),
+                None => None,
+            });
+        }
+        let data: Vec<LayerData<'_>> = values
+            .iter()
+            .zip(&masks)
+            .map(|(v, m)| LayerData {
+                values: v,
+                mask: m.as_deref(),
+            })
+            .collect();
+        stack::composite_cells(&self.recipe, &data, out);
+        // Cells that are nodata in the DEM stay nodata even under constant-only stacks.
+        for (r, row) in out.chunks_mut(width).enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                if dem.at(core.col + c, core.row + r).is_nan() {
+                    *v = f32::NAN;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A mask raster must be on the DEM's grid: same size and geotransform.
+fn check_coregistered(path: &std::path::Path, georef: &Georef, size: (usize, usize)) -> Result<()> {
+    let bad = |message: String| Error::InvalidParameter {
+        name: "recipe",
+        message: format!("mask raster {}: {message}", path.display()),
+    };
+    let ds = gdal::Dataset::open(path).map_err(|e| bad(crate::io::gdal_message(e)))?;
+    if ds.raster_size() != size {
+        return Err(bad(format!(
+            "is {:?} cells, the DEM is {size:?}: it must be on the DEM's grid",
+            ds.raster_size()
+        )));
+    }
+    let gt = ds
+        .geo_transform()
+        .map_err(|e| bad(crate::io::gdal_message(e)))?;
+    let mine = georef.geotransform.0;
+    let close = gt
+        .iter()
+        .zip(mine)
+        .all(|(a, b)| (a - b).abs() <= 1e-9 * (1.0 + b.abs()));
+    if !close {
+        return Err(bad(format!(
+            "has geotransform {gt:?}, the DEM has {mine:?}: it must be on the DEM's grid"
+        )));
+    }
+    Ok(())
+}
+
+/// Band 1 of `path` over the `width x height` window at (`col`, `row`) in raster coordinates;
+/// the window may leave the raster, whose edge cells are then repeated (the edge rule). NaN
+/// where the band's nodata value says so.
+fn read_clamped(
+    path: &std::path::Path,
+    col: isize,
+    row: isize,
+    width: usize,
+    height: usize,
+) -> Result<Vec<f32>> {
+    let ds = gdal::Dataset::open(path).map_err(|e| Error::Open {
+        path: path.to_path_buf(),
+        message: crate::io::gdal_message(e),
+    })?;
+    let (w, h) = ds.raster_size();
+    let c0 = col.clamp(0, w as isize - 1) as usize;
+    let r0 = row.clamp(0, h as isize - 1) as usize;
+    let c1 = ((col + width as isize).clamp(1, w as isize)) as usize;
+    let r1 = ((row + height as isize).clamp(1, h as isize)) as usize;
+    let (c1, r1) = (c1.max(c0 + 1), r1.max(r0 + 1));
+    let clip = crate::grid::Window::new(c0, r0, c1 - c0, r1 - r0);
+    let err = |message: String| Error::Read {
+        path: path.to_path_buf(),
+        window: clip,
+        message,
+    };
+    let band = ds
+        .rasterband(1)
+        .map_err(|e| err(crate::io::gdal_message(e)))?;
+    let mut raw = vec![0.0f32; clip.cells()];
+    band.read_into_slice::<f32>(
+        (c0 as isize, r0 as isize),
+        (clip.width, clip.height),
+        (clip.width, clip.height),
+        &mut raw,
+        None,
+    )
+    .map_err(|e| err(crate::io::gdal_message(e)))?;
+    let nodata = band.no_data_value().map(|v| v as f32);
+    let mut out = Vec::with_capacity(width * height);
+    for r in row..row + height as isize {
+        let rr = r.clamp(r0 as isize, r1 as isize - 1) as usize - r0;
+        for c in col..col + width as isize {
+            let cc = c.clamp(c0 as isize, c1 as isize - 1) as usize - c0;
+            let v = raw[rr * clip.width + cc];
+            out.push(if nodata.is_some_and(|nd| nd == v) {
+                f32::NAN
+            } else {
+                v
+            });
+        }
+    }
+    Ok(out)
 }

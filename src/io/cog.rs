@@ -194,7 +194,11 @@ impl Staging {
         let mut opts = RasterCreationOptions::new();
         // The staging file is an intermediate (the COG is compressed as asked): the cheapest
         // codec that still keeps it small, ZSTD level 1 with a predictor.
-        let predictor = if spec.output_type == OutputType::F32 { "3" } else { "2" };
+        let predictor = if spec.output_type == OutputType::F32 {
+            "3"
+        } else {
+            "2"
+        };
         let mut kv = vec![
             ("TILED", "YES"),
             ("BLOCKXSIZE", "512"),
@@ -205,7 +209,11 @@ impl Staging {
         if spec.compression == Compression::None {
             kv.push(("COMPRESS", "NONE"));
         } else {
-            kv.extend([("COMPRESS", "ZSTD"), ("ZSTD_LEVEL", "1"), ("PREDICTOR", predictor)]);
+            kv.extend([
+                ("COMPRESS", "ZSTD"),
+                ("ZSTD_LEVEL", "1"),
+                ("PREDICTOR", predictor),
+            ]);
         }
         for (k, v) in kv {
             opts.add_name_value(k, v)

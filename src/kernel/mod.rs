@@ -588,6 +588,26 @@ impl DemBlock {
     pub fn core_in_raster(&self) -> Window {
         self.core_in_raster
     }
+    /// The same block with its core grown by `cells` on every side (clamped to the buffer):
+    /// for products that need values around the core, such as blurred masks.
+    pub fn with_core_grown(&self, cells: usize) -> DemBlock {
+        let c = self.core;
+        let col = c.col.saturating_sub(cells);
+        let row = c.row.saturating_sub(cells);
+        let col_end = (c.col_end() + cells).min(self.width);
+        let row_end = (c.row_end() + cells).min(self.height);
+        let mut b = self.clone();
+        b.core = Window::new(col, row, col_end - col, row_end - row);
+        let dc = c.col - col;
+        let dr = c.row - row;
+        b.core_in_raster = Window::new(
+            self.core_in_raster.col.saturating_sub(dc),
+            self.core_in_raster.row.saturating_sub(dr),
+            b.core.width,
+            b.core.height,
+        );
+        b
+    }
     /// Which sides of [`DemBlock::raster`] are edges of the whole raster.
     pub fn edges(&self) -> RasterEdges {
         self.edges
