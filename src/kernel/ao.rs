@@ -488,11 +488,19 @@ impl Job<'_> {
                 }
             }
             let mut c0 = 0;
+            // The exact contract needs neither levels nor exit checks in its hot loop.
+            let plain = self.levels.len() == 1 && self.tiles.is_none();
             // Pairs of vectors where every sample stays inside the buffer.
             while c0 + 2 * L::LANES <= width && self.is_interior(&taps, r, c0, 2 * L::LANES) {
                 match flat {
-                    Some(f) => self.strip_pair::<L, true>(&taps, r, c0, &g, f, out_row),
-                    None => self.strip_pair::<L, false>(&taps, r, c0, &g, NO_FLAT, out_row),
+                    Some(f) if plain => {
+                        self.strip_pair::<L, true, false>(&taps, r, c0, &g, f, out_row)
+                    }
+                    Some(f) => self.strip_pair::<L, true, true>(&taps, r, c0, &g, f, out_row),
+                    None if plain => {
+                        self.strip_pair::<L, false, false>(&taps, r, c0, &g, NO_FLAT, out_row)
+                    }
+                    None => self.strip_pair::<L, false, true>(&taps, r, c0, &g, NO_FLAT, out_row),
                 }
                 c0 += 2 * L::LANES;
             }
@@ -587,7 +595,7 @@ impl Job<'_> {
     /// Computes cells `start .. start + 2 LANES` of core row `r`, all of whose samples lie
     /// inside the buffer, with two vectors in flight. Same arithmetic as [`Job::strip`].
     #[inline(always)]
-    fn strip_pair<L: Lanes, const FLAT: bool>(
+    fn strip_pair<L: Lanes, const FLAT: bool, const FAST: bool>(
         &self,
         taps: &RowTaps,
         r: usize,
@@ -621,10 +629,12 @@ impl Job<'_> {
         let av = L::splat(flat.a);
         let am1 = L::splat(flat.a_minus_1);
         for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
-            self.exit_suffix(taps, j, r, start, 2 * n, &mut suffix);
+            if FAST {
+                self.exit_suffix(taps, j, r, start, 2 * n, &mut suffix);
+            }
             let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
             for (k, tap) in ray.iter().enumerate() {
-                if k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
+                if FAST && k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
                     let top = suffix[k / EXIT_CHUNK];
                     if Self::can_stop::<L>(Self::exit_h2::<L>(top, z0a), sa, tap.d2)
                         && Self::can_stop::<L>(Self::exit_h2::<L>(top, z0b), sb, tap.d2)
@@ -635,7 +645,11 @@ impl Job<'_> {
                 let off = base as isize + tap.off;
                 let fx = L::splat(tap.fx);
                 let fy = L::splat(tap.fy);
-                let p = self.levels[tap.level as usize].as_ptr();
+                let p = if FAST {
+                    self.levels[tap.level as usize].as_ptr()
+                } else {
+                    base_z.as_ptr()
+                };
                 let (za, zb);
                 // SAFETY: the caller checked with `is_interior` that rows by+iy .. by+iy+1
                 // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap, and every

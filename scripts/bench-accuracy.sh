@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The speed-for-accuracy trade of every --quality preset, measured: runs
+# `cargo bench --bench accuracy` (three real DEMs from ../shared/dem plus the synthetic
+# 5000 x 5000 mountains, radius 10/30/100/300) and writes its markdown tables into README.md
+# between the <!-- accuracy-table --> markers. TERRAIN_AO_BENCH_SIZE / TERRAIN_AO_BENCH_RADII
+# shorten a trial run (then pass --no-readme to leave the README alone).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/setup.sh
+out=$(mktemp)
+trap 'rm -f "$out"' EXIT
+lscpu | grep -E 'Model name|^CPU\(s\)' | sed 's/  */ /g' >&2 || true
+cargo bench --quiet --bench accuracy | tee "$out"
+if [ "${1:-}" != "--no-readme" ]; then
+  python3 - "$out" <<'PY'
+import re, sys
+table = open(sys.argv[1]).read().strip()
+readme = open("README.md").read()
+start, end = "<!-- accuracy-table -->", "<!-- /accuracy-table -->"
+i, j = readme.index(start) + len(start), readme.index(end)
+open("README.md", "w").write(readme[:i] + "\n" + table + "\n" + readme[j:])
+PY
+  echo "README.md updated" >&2
+fi
