@@ -13,7 +13,9 @@
 //!
 //! Per-sample arithmetic, in this order (the contract's rules 4 to 7):
 //! `dz = bilinear(corners - z0)`, `sin = dz / sqrt(dz^2 + d^2)`, and where `sin > S`:
-//! `WAO += W(d) (sin - S) / f`, `S = sin`; finally `A = clamp(1 - WAO / N, 0, 1)`.
+//! `WAO += W(d) (sin - S) / f`, `S = sin`; finally `A = clamp(1 - WAO / N, 0, 1)`. The loop
+//! carries doubled sines and halved weights (`(2 sin - 2 S) W/2` is exactly `(sin - S) W`),
+//! which saves a multiply in the refined reciprocal square root.
 
 use std::ops::Range;
 
@@ -37,7 +39,7 @@ struct Tap {
     /// Column and row fractions.
     fx: f32,
     fy: f32,
-    /// Falloff weight W(d_k).
+    /// Half the falloff weight, W(d_k) / 2 (the kernel tracks doubled sines).
     weight: f32,
     /// d_k^2 (square metres).
     d2: f32,
@@ -63,7 +65,7 @@ struct RowTaps {
     fx: Vec<f32>,
     /// Row fraction in [0, 1).
     fy: Vec<f32>,
-    /// Falloff weight W(d_k).
+    /// Half the falloff weight, W(d_k) / 2 (the kernel tracks doubled sines).
     weight: Vec<f32>,
     /// d_k^2 (square metres).
     d2: Vec<f32>,
@@ -130,7 +132,8 @@ impl RowTaps {
                 self.iy.push(iy);
                 self.fx.push(fx as f32);
                 self.fy.push(fy as f32);
-                self.weight.push(step.weight as f32);
+                // Halved: the kernel tracks doubled sines (see `Lanes::sine2`).
+                self.weight.push(step.weight as f32 * 0.5);
                 self.d2.push((step.d_m * step.d_m) as f32);
                 let dn = plan.flat.map_or(1.0, |f| (step.d_m / f.dmax_m).min(1.0));
                 self.dn2.push((dn * dn) as f32);
@@ -636,8 +639,13 @@ impl Job<'_> {
             for (k, tap) in ray.iter().enumerate() {
                 if FAST && k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
                     let top = suffix[k / EXIT_CHUNK];
-                    if Self::can_stop::<L>(Self::exit_h2::<L>(top, z0a), sa, tap.d2)
-                        && Self::can_stop::<L>(Self::exit_h2::<L>(top, z0b), sb, tap.d2)
+                    let half = L::splat(0.5);
+                    if Self::can_stop::<L>(Self::exit_h2::<L>(top, z0a), L::mul(sa, half), tap.d2)
+                        && Self::can_stop::<L>(
+                            Self::exit_h2::<L>(top, z0b),
+                            L::mul(sb, half),
+                            tap.d2,
+                        )
                     {
                         break;
                     }
@@ -688,8 +696,8 @@ impl Job<'_> {
                 }
                 let d2 = L::splat(tap.d2);
                 let weight = L::splat(tap.weight);
-                let sina = L::mul(za, L::rsqrt(L::mul_add(za, za, d2)));
-                let sinb = L::mul(zb, L::rsqrt(L::mul_add(zb, zb, d2)));
+                let sina = L::sine2(za, L::mul_add(za, za, d2));
+                let sinb = L::sine2(zb, L::mul_add(zb, zb, d2));
                 if FLAT && tap.dn2 < 1.0 {
                     let dn2 = L::splat(tap.dn2);
                     let fa = flat_factor::<L>(g2a, dn2, av, am1, one, weight);
@@ -764,7 +772,7 @@ impl Job<'_> {
                 let t = j * n_steps + k;
                 if k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
                     let h2 = Self::exit_h2::<L>(suffix[k / EXIT_CHUNK], z0);
-                    if Self::can_stop::<L>(h2, s, taps.d2[t]) {
+                    if Self::can_stop::<L>(h2, L::mul(s, L::splat(0.5)), taps.d2[t]) {
                         break;
                     }
                 }
@@ -802,7 +810,7 @@ impl Job<'_> {
                     }
                 }
                 let dz = bilinear_rel::<L>(a, b, c, d, z0, fx, fy);
-                let sin = L::mul(dz, L::rsqrt(L::mul_add(dz, dz, L::splat(taps.d2[t]))));
+                let sin = L::sine2(dz, L::mul_add(dz, dz, L::splat(taps.d2[t])));
                 let weight = L::splat(taps.weight[t]);
                 let factor = if FLAT && taps.dn2[t] < 1.0 {
                     flat_factor::<L>(

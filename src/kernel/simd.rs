@@ -51,6 +51,10 @@ pub trait Lanes: Copy + 'static {
     fn any_gt(a: Self::V, b: Self::V) -> bool;
     /// `1 / sqrt(a)` for `a > 0`, accurate to a few `f32` ulps.
     fn rsqrt(a: Self::V) -> Self::V;
+    /// `2 dz / sqrt(h)` for `h > 0`: twice the sine of a sample (`h = dz^2 + d^2`). The
+    /// doubled sine saves one multiply in the refinement of the reciprocal square root; the
+    /// kernel tracks doubled horizons and halves its weights instead, which is exact.
+    fn sine2(dz: Self::V, h: Self::V) -> Self::V;
     /// The horizon update of the contract (rule 5): in every lane where `sin > s` (false when
     /// `sin` is NaN), `acc += (sin - s) * factor` and `s = sin`. Computed branch-free as
     /// `s' = max(sin, s)` (NaN picks `s`), `acc += (s' - s) * factor` (adds exactly 0 where
@@ -199,6 +203,10 @@ impl Lanes for Scalar {
         1.0 / a.sqrt()
     }
     #[inline(always)]
+    fn sine2(dz: f32, h: f32) -> f32 {
+        2.0 * (dz / h.sqrt())
+    }
+    #[inline(always)]
     fn horizon_step(s: &mut f32, acc: &mut f32, sin: f32, factor: f32) {
         let ns = if sin > *s { sin } else { *s };
         *acc += (ns - *s) * factor;
@@ -298,6 +306,16 @@ mod x86 {
             }
         }
         #[inline(always)]
+        fn sine2(dz: __m256, h: __m256) -> __m256 {
+            // SAFETY: see the impl comment.
+            unsafe {
+                // y0 = rsqrt estimate; 2 dz / sqrt(h) ~ dz y0 (3 - h y0^2) (one Newton step).
+                let y = _mm256_rsqrt_ps(h);
+                let e = _mm256_fnmadd_ps(_mm256_mul_ps(h, y), y, _mm256_set1_ps(3.0));
+                _mm256_mul_ps(_mm256_mul_ps(dz, y), e)
+            }
+        }
+        #[inline(always)]
         fn horizon_step(s: &mut __m256, acc: &mut __m256, sin: __m256, factor: __m256) {
             // SAFETY: see the impl comment.
             // `max_ps(sin, s)` returns its second operand, `s`, when `sin` is NaN.
@@ -390,6 +408,16 @@ mod x86 {
                 let half_a = _mm512_mul_ps(a, _mm512_set1_ps(0.5));
                 let t = _mm512_fnmadd_ps(_mm512_mul_ps(half_a, y), y, _mm512_set1_ps(1.5));
                 _mm512_mul_ps(y, t)
+            }
+        }
+        #[inline(always)]
+        fn sine2(dz: __m512, h: __m512) -> __m512 {
+            // SAFETY: see the impl comment.
+            unsafe {
+                // y0 = rsqrt estimate; 2 dz / sqrt(h) ~ dz y0 (3 - h y0^2) (one Newton step).
+                let y = _mm512_rsqrt14_ps(h);
+                let e = _mm512_fnmadd_ps(_mm512_mul_ps(h, y), y, _mm512_set1_ps(3.0));
+                _mm512_mul_ps(_mm512_mul_ps(dz, y), e)
             }
         }
         #[inline(always)]
