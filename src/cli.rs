@@ -637,9 +637,23 @@ fn run_product(cfg: Config) -> Result<()> {
     })?;
     if !cfg.quiet {
         let secs = report.kernel_time.as_secs_f64().max(1e-9);
+        let what = match job.shard {
+            Some(sh) => format!(
+                "shard {}/{} into {}",
+                sh.index,
+                sh.count,
+                job.output.display()
+            ),
+            None => job.output.display().to_string(),
+        };
+        let rate = if report.samples > 0 {
+            format!(" ({:.2} G samples/s)", report.samples as f64 / secs / 1e9)
+        } else {
+            String::new()
+        };
         eprintln!(
-            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s ({:.2} G samples/s)",
-            job.output.display(),
+            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s{rate}",
+            what,
             report.width,
             report.height,
             report.blocks,
@@ -648,7 +662,6 @@ fn run_product(cfg: Config) -> Result<()> {
             report.resumed,
             report.total_time.as_secs_f64(),
             secs,
-            report.samples as f64 / secs / 1e9
         );
     }
     Ok(())
