@@ -20,7 +20,7 @@ use crate::io::cog::{read_tile, staging_path, Staging};
 use crate::io::gdal_message;
 use crate::io::journal::{self, Contents};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
-use crate::pipeline::part_stem;
+use crate::pipeline::{finish_cog, part_stem};
 use crate::plan::{BlockPlan, Shard};
 use crate::render::Progress;
 
@@ -270,16 +270,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         }
     }
     progress.finish();
-    progress.start("writing COG", 1000, "permille");
-    let mut done = 0u64;
-    staging.finish(&mut |f| {
-        let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
-        if now > done {
-            progress.advance(now - done, 0);
-            done = now;
-        }
-    })?;
-    progress.finish();
+    finish_cog(staging, progress)?;
     Ok(AssembleReport {
         shards: n,
         blocks: plan.len(),

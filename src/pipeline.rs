@@ -746,6 +746,12 @@ fn write_tiles(
         // A shard: its part file and journal stay for `assemble`.
         return Ok(());
     }
+    finish_cog(staging, progress)?;
+    journal.remove()
+}
+
+/// Turns a complete staging file into the COG, as a progress phase of its own.
+pub(crate) fn finish_cog(staging: Staging, progress: &dyn Progress) -> Result<()> {
     progress.start("writing COG", 1000, "permille");
     let mut done = 0u64;
     staging.finish(&mut |f| {
@@ -755,5 +761,6 @@ fn write_tiles(
             done = now;
         }
     })?;
-    journal.remove()
+    progress.finish();
+    Ok(())
 }
