@@ -39,8 +39,14 @@ fn main() {
     let z = synth::mountains(n, n, 1);
     {
         let drv = DriverManager::get_driver_by_name("GTiff").unwrap();
-        let opts =
-            RasterCreationOptions::from_iter(["TILED=YES", "COMPRESS=DEFLATE", "PREDICTOR=3"]);
+        // TERRAIN_AO_BENCH_COMPRESS=NONE writes the input uncompressed (reads then cost little).
+        let compress =
+            std::env::var("TERRAIN_AO_BENCH_COMPRESS").unwrap_or_else(|_| "DEFLATE".into());
+        let opts = RasterCreationOptions::from_iter([
+            "TILED=YES".to_string(),
+            format!("COMPRESS={compress}"),
+            "PREDICTOR=3".to_string(),
+        ]);
         let mut ds = drv
             .create_with_band_type_with_options::<f32, _>(&dem, n, n, 1, &opts)
             .unwrap();

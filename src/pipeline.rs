@@ -37,7 +37,7 @@ use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
 use crate::io::source::DemSource;
 use crate::kernel::{clipped_window, DemBlock};
-use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard};
+use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard, TILE_SIZE};
 use crate::products::{BlockKernel, Product};
 use crate::render::Progress;
 
@@ -186,6 +186,9 @@ pub struct RenderReport {
     /// Ray samples evaluated (cells x rays x samples per ray).
     pub samples: u64,
 }
+
+/// Cells written between flushes of the staging file when blocks do not align with tiles.
+const FLUSH_CELLS: usize = 8 << 20;
 
 /// Memory set aside for everything but blocks and GDAL's cache.
 const FIXED_OVERHEAD_MIB: usize = 48;
@@ -471,6 +474,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                 job.checkpoint,
                 paths.cog.as_deref(),
                 job.output_type,
+                job.block_size.is_multiple_of(TILE_SIZE),
                 progress,
             )
         });
@@ -700,6 +704,7 @@ fn compute_stage(
 }
 
 /// Writer stage: owns staging file and journal; commits every `checkpoint`; then the COG.
+#[allow(clippy::too_many_arguments)]
 fn write_tiles(
     mut staging: Staging,
     mut journal: Journal,
@@ -707,17 +712,28 @@ fn write_tiles(
     checkpoint: Duration,
     cog: Option<&std::path::Path>,
     output_type: OutputType,
+    aligned: bool,
     progress: &dyn Progress,
 ) -> Result<()> {
     let mut pending: Vec<(usize, u64)> = Vec::new();
     let mut last = Instant::now();
+    let mut unflushed = 0usize;
     let mut complete = false;
     for msg in rx {
         match msg {
             WriteMsg::Tile(index, tile) => {
                 let crc = tile.checksum();
+                let cells = tile.window.cells();
                 staging.write(tile)?;
                 pending.push((index, crc));
+                // Compress as we go, not all at the next commit. Blocks aligned to the 512
+                // tiles complete their tiles, so flushing after each is free; otherwise flush
+                // now and then, since a flushed partial tile is written again later.
+                unflushed += cells;
+                if aligned || unflushed >= FLUSH_CELLS {
+                    staging.flush()?;
+                    unflushed = 0;
+                }
             }
             WriteMsg::Skip(index, window) => {
                 let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);

@@ -313,6 +313,18 @@ impl Staging {
         Ok(())
     }
 
+    /// Lets GDAL compress and write the tiles it holds now, on this (the writer's) thread,
+    /// while the workers compute, instead of all at the next commit. Never a commit: nothing
+    /// is journaled on the strength of it (GDAL's `FlushCache` does not make a file durable).
+    pub fn flush(&mut self) -> Result<()> {
+        let r = self
+            .ds
+            .as_mut()
+            .expect("open staging dataset")
+            .flush_cache();
+        r.map_err(|e| self.err(gdal_message(e)))
+    }
+
     /// Writes a tile into the staging file (not yet durable: see [`Staging::commit`]).
     pub fn write(&mut self, tile: Tile) -> Result<()> {
         let w = tile.window;
