@@ -135,6 +135,15 @@ struct AoArgs {
         allow_negative_numbers = true
     )]
     details: f64,
+    /// Anti-aliasing: rays start from N x N points inside each cell and A is their mean
+    /// (smooths jagged transitions at steep breaks; costs N^2). 1 = off.
+    #[arg(
+        long,
+        default_value_t = 1,
+        value_name = "N",
+        allow_negative_numbers = true
+    )]
+    antialias: usize,
     #[command(flatten)]
     engine: EngineArgs,
 }
@@ -441,6 +450,13 @@ impl AoArgs {
         .options();
         fast.smoothing_cells = (1.0 - self.details) * self.radius / 10.0;
         fast.interleave = fast.interleave.min(self.rays);
+        if !(1..=8).contains(&self.antialias) {
+            anyhow::bail!(
+                "invalid parameter --antialias: {}; it must be between 1 and 8",
+                self.antialias
+            );
+        }
+        fast.antialias = self.antialias;
         self.engine
             .into_job(self.dem, self.out, Product::Ao { params, fast })
     }

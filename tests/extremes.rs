@@ -26,6 +26,10 @@ const PRESETS: [Quality; 5] = [
 fn run(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams, q: Quality) -> Vec<f32> {
     let mut fast = q.options();
     fast.interleave = fast.interleave.min(p.rays);
+    // The faster presets run with anti-aliasing too, so every path meets the extremes.
+    if matches!(q, Quality::Fast | Quality::Draft) {
+        fast.antialias = 2;
+    }
     let k = AoKernel::with_fast(p, cell, Orientation::default(), fast).unwrap();
     let cells = vec![CellSize { dx: cell, dy: cell }; h];
     ao_in_memory(&k, z, w, h, &cells, &NoProgress).unwrap().0

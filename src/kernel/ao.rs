@@ -83,8 +83,8 @@ struct RowTaps {
     /// Per ray, per chunk of [`EXIT_CHUNK`] taps: the chunk's `[min ix, max ix + 1, min iy,
     /// max iy + 1]`, the corners its samples can touch (for the early-exit bound).
     chunks: Vec<[isize; 4]>,
-    /// The cell size and interleave phase the table was built for.
-    key: Option<(CellSize, usize)>,
+    /// The cell size, interleave phase and origin shift (bits) the table was built for.
+    key: Option<(CellSize, usize, u64, u64)>,
 }
 
 impl RowTaps {
@@ -97,8 +97,10 @@ impl RowTaps {
         buffer_width: usize,
         phase: usize,
         interleave: usize,
+        shift: (f64, f64),
     ) {
-        if self.key == Some((cell, phase)) && self.packed_width == buffer_width {
+        let key = (cell, phase, shift.0.to_bits(), shift.1.to_bits());
+        if self.key == Some(key) && self.packed_width == buffer_width {
             return;
         }
         let n = plan.rays.len() * plan.steps.len();
@@ -121,8 +123,8 @@ impl RowTaps {
             self.rays += 1;
             for step in &plan.steps {
                 let (ox, oy) = plan.offset(ray, step.d_m, cell);
-                let (ix, fx) = split_offset(ox);
-                let (iy, fy) = split_offset(oy);
+                let (ix, fx) = split_offset(ox + shift.0);
+                let (iy, fy) = split_offset(oy + shift.1);
                 let (ix, iy) = (ix as isize, iy as isize);
                 min_ix = min_ix.min(ix);
                 max_ix1 = max_ix1.max(ix + (fx > 0.0) as isize);
@@ -170,7 +172,7 @@ impl RowTaps {
         self.max_ix1 = max_ix1;
         self.min_iy = min_iy;
         self.max_iy1 = max_iy1;
-        self.key = Some((cell, phase));
+        self.key = Some(key);
     }
 }
 
@@ -219,6 +221,12 @@ impl AoKernel {
                     "interleaving {} ray sets needs at least as many rays (have {})",
                     fast.interleave, params.rays
                 ),
+            });
+        }
+        if fast.antialias < 1 || fast.antialias > 8 {
+            return Err(Error::InvalidParameter {
+                name: "antialias",
+                message: format!("{}; it must be between 1 and 8", fast.antialias),
             });
         }
         if !(fast.smoothing_cells.is_finite() && fast.smoothing_cells >= 0.0) {
@@ -325,7 +333,8 @@ impl AoKernel {
             .into_iter()
             .map(|c| self.plan.reach_cells(c))
             .fold(0.0, f64::max);
-        (reach.ceil() as usize + 2 + self.plan.max_level_radius() + self.smoothing_radius())
+        let aa = (self.fast.antialias > 1) as usize;
+        (reach.ceil() as usize + 2 + aa + self.plan.max_level_radius() + self.smoothing_radius())
             .max(FLAT_HALO)
     }
 
@@ -389,6 +398,7 @@ impl AoKernel {
             tiles: prep.tiles.as_ref(),
             bound_margin: 0,
             interleave: self.fast.interleave,
+            antialias: self.fast.antialias,
         };
         match self.backend {
             Backend::Scalar => job.run::<Scalar>(out),
@@ -439,6 +449,8 @@ struct Job<'a> {
     bound_margin: isize,
     /// Ray subsets taking turns row by row.
     interleave: usize,
+    /// Ray origins per cell side (N x N per cell; 1 = the centre).
+    antialias: usize,
 }
 
 /// Flat-reduction constants as `f32` lanes inputs.
@@ -473,15 +485,11 @@ impl Job<'_> {
         let mut taps = RowTaps::default();
         let flat = self.plan.flat.map(FlatConsts::from);
         let mut g = vec![0.0f32; width];
+        let subs = self.sub_origins();
+        let mut z0_row = vec![0.0f32; width];
+        let mut sub_out = vec![0.0f32; width];
         for (ri, r) in self.rows.clone().enumerate() {
             let global_row = self.dem.core_in_raster().row + r;
-            taps.build(
-                self.plan,
-                self.cells[r],
-                self.dem.width(),
-                global_row % self.interleave,
-                self.interleave,
-            );
             let out_row = &mut out[ri * width..(ri + 1) * width];
             // Normalised gradient g = min(G / Gmax, 1), squared.
             if let (Some(slope), Some(f)) = (self.slope, flat) {
@@ -490,38 +498,132 @@ impl Job<'_> {
                     *gi = v * v;
                 }
             }
-            let mut c0 = 0;
-            // The exact contract needs neither levels nor exit checks in its hot loop.
-            let plain = self.levels.len() == 1 && self.tiles.is_none();
-            // Pairs of vectors where every sample stays inside the buffer.
-            while c0 + 2 * L::LANES <= width && self.is_interior(&taps, r, c0, 2 * L::LANES) {
-                match flat {
-                    Some(f) if plain => {
-                        self.strip_pair::<L, true, false>(&taps, r, c0, &g, f, out_row)
+            for (si, &shift) in subs.iter().enumerate() {
+                taps.build(
+                    self.plan,
+                    self.cells[r],
+                    self.dem.width(),
+                    global_row % self.interleave,
+                    self.interleave,
+                    shift,
+                );
+                self.origin_row(r, shift, &mut z0_row);
+                let target: &mut [f32] = if si == 0 { out_row } else { &mut sub_out };
+                self.row::<L>(&taps, r, &z0_row, &g, flat, target);
+                if si > 0 {
+                    for (o, v) in out_row.iter_mut().zip(&sub_out) {
+                        *o += v;
                     }
-                    Some(f) => self.strip_pair::<L, true, true>(&taps, r, c0, &g, f, out_row),
-                    None if plain => {
-                        self.strip_pair::<L, false, false>(&taps, r, c0, &g, NO_FLAT, out_row)
-                    }
-                    None => self.strip_pair::<L, false, true>(&taps, r, c0, &g, NO_FLAT, out_row),
                 }
-                c0 += 2 * L::LANES;
             }
-            while c0 < width {
-                let (start, lanes) = if c0 + L::LANES <= width {
-                    (c0, L::LANES)
-                } else if width >= L::LANES {
-                    // Last strip overlaps the previous one; cells are recomputed identically.
-                    (width - L::LANES, L::LANES)
+            if subs.len() > 1 {
+                let n = subs.len() as f32;
+                for v in out_row.iter_mut() {
+                    *v /= n;
+                }
+            }
+        }
+    }
+
+    /// Ray origins within a cell, in cells from its centre: the centre, or an N x N grid
+    /// (anti-aliasing).
+    fn sub_origins(&self) -> Vec<(f64, f64)> {
+        let n = self.antialias.max(1);
+        if n == 1 {
+            return vec![(0.0, 0.0)];
+        }
+        let at = |i: usize| (i as f64 + 0.5) / n as f64 - 0.5;
+        (0..n)
+            .flat_map(|j| (0..n).map(move |i| (at(i), at(j))))
+            .collect()
+    }
+
+    /// Centre elevations of core row `r` for rays starting `shift` cells from the cell
+    /// centres: the base level interpolated there (clamped to the raster; nodata corners take
+    /// the cell's own value), or the base row itself without a shift.
+    fn origin_row(&self, r: usize, shift: (f64, f64), z0_row: &mut [f32]) {
+        let dem = self.dem;
+        let core = dem.core();
+        let w = dem.width();
+        let base = self.levels[0];
+        let by = core.row + r;
+        if shift == (0.0, 0.0) {
+            z0_row.copy_from_slice(&base[by * w + core.col..by * w + core.col + core.width]);
+            return;
+        }
+        let ras = dem.raster();
+        let (y, fy) = ((by as f64 + shift.1).floor(), (by as f64 + shift.1).fract());
+        let (yi, fy) = (y as isize, fy as f32);
+        let cy = |y: isize| y.clamp(ras.row as isize, ras.row_end() as isize - 1) as usize;
+        let (y0, y1) = (cy(yi), cy(yi + 1));
+        for (c, z0) in z0_row.iter_mut().enumerate() {
+            let bx = core.col + c;
+            let own = base[by * w + bx];
+            let xf = bx as f64 + shift.0;
+            let (xi, fx) = (xf.floor() as isize, xf.fract() as f32);
+            let cx = |x: isize| x.clamp(ras.col as isize, ras.col_end() as isize - 1) as usize;
+            let (x0, x1) = (cx(xi), cx(xi + 1));
+            let v = |x: usize, y: usize| {
+                let z = base[y * w + x];
+                if z.is_nan() {
+                    own
                 } else {
-                    (c0, width - c0)
-                };
-                match flat {
-                    Some(f) => self.strip::<L, true>(&taps, r, start, lanes, &g, f, out_row),
-                    None => self.strip::<L, false>(&taps, r, start, lanes, &g, NO_FLAT, out_row),
+                    z
                 }
-                c0 = start + lanes;
+            };
+            let top = v(x0, y0) + fx * (v(x1, y0) - v(x0, y0));
+            let bot = v(x0, y1) + fx * (v(x1, y1) - v(x0, y1));
+            *z0 = if own.is_nan() {
+                f32::NAN
+            } else {
+                top + fy * (bot - top)
+            };
+        }
+    }
+
+    /// One core row for one ray table and origin row.
+    #[inline(always)]
+    fn row<L: Lanes>(
+        &self,
+        taps: &RowTaps,
+        r: usize,
+        z0_row: &[f32],
+        g: &[f32],
+        flat: Option<FlatConsts>,
+        out_row: &mut [f32],
+    ) {
+        let width = self.dem.core().width;
+        let mut c0 = 0;
+        // The exact contract needs neither levels nor exit checks in its hot loop.
+        let plain = self.levels.len() == 1 && self.tiles.is_none();
+        // Pairs of vectors where every sample stays inside the buffer.
+        while c0 + 2 * L::LANES <= width && self.is_interior(taps, r, c0, 2 * L::LANES) {
+            match flat {
+                Some(f) if plain => {
+                    self.strip_pair::<L, true, false>(taps, r, c0, z0_row, g, f, out_row)
+                }
+                Some(f) => self.strip_pair::<L, true, true>(taps, r, c0, z0_row, g, f, out_row),
+                None if plain => {
+                    self.strip_pair::<L, false, false>(taps, r, c0, z0_row, g, NO_FLAT, out_row)
+                }
+                None => self.strip_pair::<L, false, true>(taps, r, c0, z0_row, g, NO_FLAT, out_row),
             }
+            c0 += 2 * L::LANES;
+        }
+        while c0 < width {
+            let (start, lanes) = if c0 + L::LANES <= width {
+                (c0, L::LANES)
+            } else if width >= L::LANES {
+                // Last strip overlaps the previous one; cells are recomputed identically.
+                (width - L::LANES, L::LANES)
+            } else {
+                (c0, width - c0)
+            };
+            match flat {
+                Some(f) => self.strip::<L, true>(taps, r, start, lanes, z0_row, g, f, out_row),
+                None => self.strip::<L, false>(taps, r, start, lanes, z0_row, g, NO_FLAT, out_row),
+            }
+            c0 = start + lanes;
         }
     }
 
@@ -598,11 +700,13 @@ impl Job<'_> {
     /// Computes cells `start .. start + 2 LANES` of core row `r`, all of whose samples lie
     /// inside the buffer, with two vectors in flight. Same arithmetic as [`Job::strip`].
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn strip_pair<L: Lanes, const FLAT: bool, const FAST: bool>(
         &self,
         taps: &RowTaps,
         r: usize,
         start: usize,
+        z0_row: &[f32],
         g2: &[f32],
         flat: FlatConsts,
         out_row: &mut [f32],
@@ -614,14 +718,14 @@ impl Job<'_> {
         let n = L::LANES;
         let base_z = self.levels[0];
         let base = (core.row + r) * dem.width() + core.col + start;
-        assert!(start + 2 * n <= g2.len() && base + 2 * n <= base_z.len());
+        assert!(start + 2 * n <= g2.len() && start + 2 * n <= z0_row.len());
+        assert!(base + 2 * n <= base_z.len());
         assert!(self.levels.iter().all(|l| l.len() == base_z.len()));
-        // SAFETY: `base .. base + 2n` lies in core row r and `start .. start + 2n` in `g2`
-        // (asserted above).
+        // SAFETY: `start .. start + 2n` lies in `z0_row` and `g2` (asserted above).
         let (z0a, z0b, g2a, g2b) = unsafe {
             (
-                L::load(base_z.as_ptr().add(base)),
-                L::load(base_z.as_ptr().add(base + n)),
+                L::load(z0_row.as_ptr().add(start)),
+                L::load(z0_row.as_ptr().add(start + n)),
                 L::load(g2.as_ptr().add(start)),
                 L::load(g2.as_ptr().add(start + n)),
             )
@@ -728,6 +832,7 @@ impl Job<'_> {
         r: usize,
         start: usize,
         lanes: usize,
+        z0_row: &[f32],
         g2: &[f32],
         flat: FlatConsts,
         out_row: &mut [f32],
@@ -741,23 +846,22 @@ impl Job<'_> {
         let n_steps = self.plan.steps.len();
         let n_rays = taps.rays;
         let mut acc = L::splat(0.0);
-        let data = self.levels[0];
         let base = (by * w + bx) as usize;
         let mut z0buf = [0.0f32; 16];
         let mut g2buf = [0.0f32; 16];
         let (z0, g2v) = if lanes == L::LANES {
-            // SAFETY: `base .. base + LANES` lies in core row `r` (start + LANES <= width),
-            // and `start .. start + LANES` in `g2` (length width).
+            assert!(start + L::LANES <= z0_row.len() && start + L::LANES <= g2.len());
+            // SAFETY: `start .. start + LANES` lies in `z0_row` and `g2` (asserted above).
             unsafe {
                 (
-                    L::load(data.as_ptr().add(base)),
+                    L::load(z0_row.as_ptr().add(start)),
                     L::load(g2.as_ptr().add(start)),
                 )
             }
         } else {
             for l in 0..L::LANES {
                 let c = start + l.min(lanes - 1);
-                z0buf[l] = data[(core.row + r) * dem.width() + core.col + c];
+                z0buf[l] = z0_row[c];
                 g2buf[l] = g2[c];
             }
             // SAFETY: the buffers hold 16 >= LANES floats.

@@ -101,8 +101,11 @@ pub struct FastOptions {
     /// Each row uses every `interleave`-th ray only, rows taking turns (1 = all rays).
     pub interleave: usize,
     /// Pre-smoothing of the DEM before AO, Gaussian sigma in cells (0 = full detail):
-    /// Eduard's "amount of terrain details", see `docs/contract.md`.
+    /// Eduard's "amount of terrain details", see `docs/fast-paths.md`.
     pub smoothing_cells: f64,
+    /// Anti-aliasing: rays start from an N x N grid of points inside each cell and A is their
+    /// mean (1 = from the centre only, the contract). Costs N^2.
+    pub antialias: usize,
 }
 
 impl Default for FastOptions {
@@ -112,6 +115,7 @@ impl Default for FastOptions {
             sampling: Sampling::Uniform,
             interleave: 1,
             smoothing_cells: 0.0,
+            antialias: 1,
         }
     }
 }
