@@ -101,7 +101,9 @@ impl BlockKernel for AoProduct {
         compute_block(&self.0, dem, cells, out)
     }
     fn samples_per_cell(&self) -> u64 {
-        (self.0.plan().rays.len() * self.0.plan().steps.len()) as u64
+        let f = self.0.fast();
+        let rays = self.0.plan().rays.len().div_ceil(f.interleave.max(1));
+        (rays * self.0.plan().steps.len() * f.antialias * f.antialias) as u64
     }
 }
 
