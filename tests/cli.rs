@@ -3,6 +3,8 @@
 
 mod common;
 
+use common::{render, run_ao};
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -10,44 +12,6 @@ use common::dem_path;
 use gdal::Dataset;
 
 const VALIDATOR: &str = "/usr/share/doc/python3-gdal/examples/validate_cloud_optimized_geotiff.py";
-
-fn bin() -> &'static str {
-    env!("CARGO_BIN_EXE_terrain-ao")
-}
-
-/// Runs `terrain-ao ao DEM OUT ARGS...` with backtraces enabled, so that a panic could not
-/// pass for a one-line error.
-fn run_ao(dem: &Path, out: &Path, args: &[&str]) -> Output {
-    Command::new(bin())
-        .arg("ao")
-        .arg(dem)
-        .arg(out)
-        .args(args)
-        .env("RUST_BACKTRACE", "1")
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run terrain-ao")
-}
-
-/// Runs the binary and asserts it succeeded and printed nothing (all runs here use --quiet).
-fn render(dem: &Path, out: &Path, args: &[&str]) {
-    let mut all = vec!["--quiet"];
-    all.extend_from_slice(args);
-    let o = run_ao(dem, out, &all);
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        o.status.success(),
-        "terrain-ao ao {} {} {all:?} failed ({}): {stderr}",
-        dem.display(),
-        out.display(),
-        o.status
-    );
-    assert!(
-        stderr.trim().is_empty(),
-        "--quiet run printed on stderr: {stderr}"
-    );
-    assert!(out.is_file(), "{} was not written", out.display());
-}
 
 /// Files in `dir` whose name ends with `.partial.tif`.
 fn partial_files(dir: &Path) -> Vec<PathBuf> {

@@ -9,8 +9,10 @@
 
 mod common;
 
+use common::{render, run_ao};
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 use common::{dem_path, have_shared};
 use gdal::Dataset;
@@ -20,45 +22,6 @@ const PYTHON: &str = "/usr/bin/python3";
 
 /// Output tile size of the COG.
 const TILE: usize = 512;
-
-fn bin() -> &'static str {
-    env!("CARGO_BIN_EXE_terrain-ao")
-}
-
-// ---- running the binary ----------------------------------------------------------------
-
-/// Runs `terrain-ao ao DEM OUT ARGS...`.
-fn run_ao(dem: &Path, out: &Path, args: &[&str]) -> Output {
-    Command::new(bin())
-        .arg("ao")
-        .arg(dem)
-        .arg(out)
-        .args(args)
-        .env("RUST_BACKTRACE", "1")
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run terrain-ao")
-}
-
-/// Runs the binary with `--quiet`, asserting success, an empty stderr and an output file.
-fn render(dem: &Path, out: &Path, args: &[&str]) {
-    let mut all = vec!["--quiet"];
-    all.extend_from_slice(args);
-    let o = run_ao(dem, out, &all);
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        o.status.success(),
-        "terrain-ao ao {} {} {all:?} failed ({}): {stderr}",
-        dem.display(),
-        out.display(),
-        o.status
-    );
-    assert!(
-        stderr.trim().is_empty(),
-        "--quiet run printed on stderr: {stderr}"
-    );
-    assert!(out.is_file(), "{} was not written", out.display());
-}
 
 /// The final summary line of a run without `--quiet`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -103,3 +103,42 @@ pub fn compare(fast: &[f32], reference: &[f64]) -> (f64, f64) {
     }
     (max, sum / n.max(1) as f64)
 }
+
+/// The binary under test.
+pub fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_terrain-ao")
+}
+
+/// Runs `terrain-ao ao DEM OUT ARGS...` with backtraces enabled (so a panic cannot pass for
+/// a one-line error) and without GDAL sidecar files.
+pub fn run_ao(dem: &Path, out: &Path, args: &[&str]) -> std::process::Output {
+    std::process::Command::new(bin())
+        .arg("ao")
+        .arg(dem)
+        .arg(out)
+        .args(args)
+        .env("RUST_BACKTRACE", "1")
+        .env("GDAL_PAM_ENABLED", "NO")
+        .output()
+        .expect("run terrain-ao")
+}
+
+/// Runs the binary with `--quiet`, asserting success, an empty stderr and an output file.
+pub fn render(dem: &Path, out: &Path, args: &[&str]) {
+    let mut all = vec!["--quiet"];
+    all.extend_from_slice(args);
+    let o = run_ao(dem, out, &all);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success(),
+        "terrain-ao ao {} {} {all:?} failed ({}): {stderr}",
+        dem.display(),
+        out.display(),
+        o.status
+    );
+    assert!(
+        stderr.trim().is_empty(),
+        "--quiet run printed on stderr: {stderr}"
+    );
+    assert!(out.is_file(), "{} was not written", out.display());
+}
