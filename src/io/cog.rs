@@ -103,34 +103,42 @@ impl Tile {
     /// FNV-1a 64 checksum of the encoded samples (and mask), as the journal records it, so a
     /// resumed render can verify that a block really is in the partial file.
     pub fn checksum(&self) -> u64 {
+        // FNV-1a over 64-bit words (eight bytes at a time, the tail zero-padded): a checksum
+        // against lost or torn writes, not a cryptographic hash.
         let mut h: u64 = 0xcbf2_9ce4_8422_2325;
         let mut eat = |bytes: &[u8]| {
-            for &b in bytes {
-                h ^= b as u64;
+            let mut chunks = bytes.chunks_exact(8);
+            for c in &mut chunks {
+                let mut w = [0u8; 8];
+                w.copy_from_slice(c);
+                h ^= u64::from_le_bytes(w);
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+            let rest = chunks.remainder();
+            if !rest.is_empty() {
+                let mut w = [0u8; 8];
+                w[..rest.len()].copy_from_slice(rest);
+                h ^= u64::from_le_bytes(w);
                 h = h.wrapping_mul(0x0000_0100_0000_01b3);
             }
         };
         match &self.data {
-            TileData::U8(v, m) => {
+            TileData::U8(v, m) | TileData::Rgb(v, m) => {
                 eat(v);
                 eat(m);
             }
             TileData::U16(v, m) => {
-                for x in v {
-                    eat(&x.to_le_bytes());
-                }
+                let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+                eat(&bytes);
                 eat(m);
             }
             TileData::F32(v) => {
-                for x in v {
-                    // All NaNs hash alike (GDAL may not keep a NaN's payload).
-                    let x = if x.is_nan() { f32::NAN } else { *x };
-                    eat(&x.to_le_bytes());
-                }
-            }
-            TileData::Rgb(v, m) => {
-                eat(v);
-                eat(m);
+                // All NaNs hash alike (GDAL may not keep a NaN's payload).
+                let bytes: Vec<u8> = v
+                    .iter()
+                    .flat_map(|x| if x.is_nan() { f32::NAN } else { *x }.to_le_bytes())
+                    .collect();
+                eat(&bytes);
             }
         }
         h
