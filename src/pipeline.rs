@@ -686,7 +686,7 @@ fn compute_stage(
                 report.computed += 1;
                 report.samples += core.cells() as u64 * samples_per_cell;
                 drop(dem);
-                let tile = Tile::encode(pb.output_window(&window), a, output_type);
+                let tile = pool.install(|| Tile::encode(pb.output_window(&window), a, output_type));
                 tx.send(WriteMsg::Tile(pb.index, tile))
                     .map_err(|_| writer_gone())?;
                 progress.advance(1, core.cells() as u64);

@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
+use rayon::prelude::*;
 
 use super::sink::{quantise, Compression, OutputSpec, OutputType};
 use super::{fsync_dir_of, fsync_path, gdal_message};
@@ -48,8 +49,9 @@ pub enum TileData {
 impl Tile {
     /// Encodes A values (NaN = nodata) of `window` for `output_type`.
     pub fn encode(window: Window, a: Vec<f32>, output_type: OutputType) -> Tile {
-        let mask = || {
-            a.iter()
+        // Rows in parallel on the current rayon pool (the caller's worker threads).
+        let mask = || -> Vec<u8> {
+            a.par_iter()
                 .map(|v| if v.is_nan() { 0u8 } else { 255 })
                 .collect()
         };
@@ -57,7 +59,7 @@ impl Tile {
             OutputType::F32 => TileData::F32(a),
             OutputType::U8 => {
                 let v = a
-                    .iter()
+                    .par_iter()
                     .map(|&x| {
                         if x.is_nan() {
                             0
@@ -70,7 +72,7 @@ impl Tile {
             }
             OutputType::U16 => {
                 let v = a
-                    .iter()
+                    .par_iter()
                     .map(|&x| {
                         if x.is_nan() {
                             0
@@ -84,15 +86,13 @@ impl Tile {
             OutputType::Rgb { light, shadow } => {
                 let n = a.len();
                 let mut planes = vec![0u8; 3 * n];
-                for (i, &x) in a.iter().enumerate() {
-                    if x.is_nan() {
-                        continue;
-                    }
-                    let x = x.clamp(0.0, 1.0) as f64;
-                    for ch in 0..3 {
-                        let (s0, l0) = (shadow[ch] as f64, light[ch] as f64);
-                        planes[ch * n + i] = (s0 + x * (l0 - s0)).round() as u8;
-                    }
+                for (ch, plane) in planes.chunks_mut(n).enumerate() {
+                    let (s0, l0) = (shadow[ch] as f64, light[ch] as f64);
+                    plane.par_iter_mut().zip(&a).for_each(|(p, &x)| {
+                        if !x.is_nan() {
+                            *p = (s0 + x.clamp(0.0, 1.0) as f64 * (l0 - s0)).round() as u8;
+                        }
+                    });
                 }
                 TileData::Rgb(planes, mask())
             }
