@@ -458,3 +458,48 @@ fn geographic_and_projected_dems_of_the_same_terrain_agree() {
         "isotropic cells: {wrong_mean} vs {mean}"
     );
 }
+
+#[test]
+fn us_survey_feet_dem_matches_its_metric_twin() {
+    // The Oso landslide lidar grid published twice: 6 US-survey-foot cells with elevations in
+    // feet (CRS in ftUS, no band unit), and 1.8288 m cells in metres. Same terrain, same grid:
+    // once units are handled, the same AO.
+    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/dem");
+    let (m, ft) = (
+        shared.join("oso_landslide_1p8m.tif"),
+        shared.join("oso_landslide_6ft_usft.tif"),
+    );
+    if !m.exists() || !ft.exists() {
+        eprintln!("skipping: shared DEMs not present");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (om, oft) = (dir.path().join("m.tif"), dir.path().join("ft.tif"));
+    ao_cli(&m, &om, &["--radius", "15", "--flat", "2"]);
+    ao_cli(&ft, &oft, &["--radius", "15", "--flat", "2"]);
+    let (a, b) = (read_f32(&om), read_f32(&oft));
+    assert_eq!(a.len(), b.len());
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "feet vs metres: {worst}");
+    // And a unit error would show: treating the feet file's elevations as metres changes A.
+    let wrong = dir.path().join("wrong.tif");
+    ao_cli(
+        &ft,
+        &wrong,
+        &["--radius", "15", "--flat", "2", "--zfactor", "3.2808333"],
+    );
+    let c = read_f32(&wrong);
+    let off = a
+        .iter()
+        .zip(&c)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        off > 0.01,
+        "a 3.28x elevation error should be visible: {off}"
+    );
+}
