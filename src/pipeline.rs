@@ -559,10 +559,11 @@ fn open_output(
                     let journal = Journal::append_to(jpath)?;
                     return Ok((staging, journal, verified));
                 }
-                Err(e) if job.resume == ResumeMode::Required => {
-                    return Err(refuse(format!("the partial output is unreadable ({e})")))
-                }
-                Err(_) => progress.note("the partial output is unreadable; starting over"),
+                // A kill during a write can leave the staging file unreadable; the journal's
+                // render is still the same, so even --resume starts over rather than fail.
+                Err(e) => progress.note(&format!(
+                    "the partial output is unreadable ({e}); starting over"
+                )),
             }
         }
         Existing::Matches(_) if job.resume == ResumeMode::Required => {

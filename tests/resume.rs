@@ -446,7 +446,18 @@ fn spawn_and_kill(dem: &Path, out: &Path, args: &[&str], when: Kill) -> Killed {
 
 /// The state a kill must leave: no final output; a journal only next to a staging file, with
 /// only blocks that the staging file really holds.
-fn check_killed_state(what: &str, out: &Path, k: &Killed, block: usize, reference: &Raster) {
+/// Checks the state a kill left and returns how a journaled block fails to read back, if one
+/// does. That can happen only where blocks share a 512 x 512 tile (blocks not aligned to the
+/// tiles): a later block's write into the shared tile, cut short by the kill, can damage the
+/// tile after the earlier block was committed. The journal's checksums exist for exactly this:
+/// the resume must detect such blocks and compute them again (checked by the caller).
+fn check_killed_state(
+    what: &str,
+    out: &Path,
+    k: &Killed,
+    block: usize,
+    reference: &Raster,
+) -> Option<String> {
     assert!(
         !out.exists(),
         "{what}: the killed run left {} under the final name",
@@ -459,9 +470,15 @@ fn check_killed_state(what: &str, out: &Path, k: &Killed, block: usize, referenc
             staging_of(out).display()
         );
     }
-    if let Some(msg) = journal_promise_broken(out, block, reference) {
-        panic!("{what}: journal ahead of the file: {msg}");
+    let broken = journal_promise_broken(out, block, reference);
+    if let Some(msg) = &broken {
+        assert!(
+            block % 512 != 0,
+            "{what}: journal ahead of the file with tile-aligned blocks: {msg}"
+        );
+        eprintln!("{what}: a journaled block was damaged by the kill (shared tile): {msg}");
     }
+    broken
 }
 
 // ---- fixtures -----------------------------------------------------------------------------
@@ -554,6 +571,7 @@ fn killed_render_resumes_to_the_clean_result() {
         let out = dir.path().join("ao.tif");
         let mut last: Option<Killed> = None;
         let mut finished = false;
+        let mut damaged = false;
         for (j, &when) in kills.iter().enumerate() {
             let what = format!("{name}: kill {} at {when:?}", j + 1);
             let k = spawn_and_kill(&dem, &out, &args, when);
@@ -562,7 +580,7 @@ fn killed_render_resumes_to_the_clean_result() {
                 finished = true;
                 break;
             }
-            check_killed_state(&what, &out, &k, block, &clean.raster);
+            damaged = check_killed_state(&what, &out, &k, block, &clean.raster).is_some();
             if let Kill::Done(want) = when {
                 let have = k.done.as_ref().map_or(0, |d| d.len());
                 assert!(have >= want, "{what}: journal has {have} done blocks");
@@ -603,11 +621,20 @@ fn killed_render_resumes_to_the_clean_result() {
         }
         let (s, stderr) = render_ok(&format!("{name}: resume {rerun:?}"), &dem, &out, &rerun);
         eprintln!("{name}: journal had {journaled} done blocks; {stderr}");
-        assert_eq!(
-            s.resumed, journaled,
-            "{name}: the journal listed {journaled} done blocks, the resumed run skipped {}: {stderr}",
-            s.resumed
-        );
+        if damaged {
+            // Damaged blocks fail verification and are computed again; the others resume.
+            assert!(
+                s.resumed < journaled
+                    && (stderr.contains("failed verification") || stderr.contains("starting over")),
+                "{name}: damaged journaled blocks must be re-verified and recomputed: {stderr}"
+            );
+        } else {
+            assert_eq!(
+                s.resumed, journaled,
+                "{name}: the journal listed {journaled} done blocks, the resumed run skipped {}: {stderr}",
+                s.resumed
+            );
+        }
         assert_eq!(s.blocks, n);
         max_resumed = max_resumed.max(s.resumed);
         assert_same(
@@ -646,7 +673,7 @@ fn resume_refuses_changed_render_and_missing_journal() {
 
     let k = spawn_and_kill(&input, &out, &args, Kill::Done((n / 4).max(1)));
     assert!(!k.finished, "the render finished before the kill");
-    check_killed_state("kill at n/4", &out, &k, block, &clean.raster);
+    let _ = check_killed_state("kill at n/4", &out, &k, block, &clean.raster);
     let journal_before = std::fs::read(journal_of(&out)).expect("journal");
     let staging_before = std::fs::read(staging_of(&out)).expect("staging");
     let untouched = |what: &str| {

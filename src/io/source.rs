@@ -279,25 +279,21 @@ impl DemSource {
         );
         let nodata = self.nodata;
         let (scale, offset) = (self.raw_scale, self.raw_offset);
-        let convert = |raw: f64| -> f32 {
-            let is_nodata = raw.is_nan() || nodata.is_some_and(|nd| raw == nd);
-            if is_nodata {
+        // Raw value to kernel elevation; nodata, non-finite and absurd values become NaN.
+        let convert = |raw: f64, nodata_hit: bool| -> f32 {
+            let z = raw * scale + offset;
+            if nodata_hit || raw.is_nan() || z.abs() > MAX_ABS_ELEVATION_M {
                 f32::NAN
             } else {
-                let v = raw * scale + offset;
-                if v.abs() <= MAX_ABS_ELEVATION_M {
-                    v as f32
-                } else {
-                    f32::NAN
-                }
+                z as f32
             }
         };
         if wide {
             let mut raw = vec![0.0f64; cells];
             rb.read_into_slice::<f64>(pos, wsize, size, &mut raw, None)
                 .map_err(|e| err(gdal_message(e)))?;
-            for (o, r) in buf.iter_mut().zip(&raw) {
-                *o = convert(*r);
+            for (o, &r) in buf.iter_mut().zip(&raw) {
+                *o = convert(r, nodata.is_some_and(|nd| r == nd));
             }
         } else {
             rb.read_into_slice::<f32>(pos, wsize, size, buf, None)
@@ -306,17 +302,7 @@ impl DemSource {
             let nd32 = nodata.map(|v| v as f32);
             for v in buf.iter_mut() {
                 let raw = *v;
-                let is_nodata = raw.is_nan() || nd32.is_some_and(|nd| raw == nd);
-                *v = if is_nodata {
-                    f32::NAN
-                } else {
-                    let z = raw as f64 * scale + offset;
-                    if z.abs() <= MAX_ABS_ELEVATION_M {
-                        z as f32
-                    } else {
-                        f32::NAN
-                    }
-                };
+                *v = convert(raw as f64, nd32.is_some_and(|nd| raw == nd));
             }
         }
         if self.use_mask {
