@@ -473,7 +473,7 @@ fn check_killed_state(
     let broken = journal_promise_broken(out, block, reference);
     if let Some(msg) = &broken {
         assert!(
-            block % 512 != 0,
+            !block.is_multiple_of(512),
             "{what}: journal ahead of the file with tile-aligned blocks: {msg}"
         );
         eprintln!("{what}: a journaled block was damaged by the kill (shared tile): {msg}");
