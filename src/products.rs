@@ -182,10 +182,19 @@ impl RecipeProduct {
             });
             if let Some(MaskSpec {
                 source: MaskSource::Raster(path),
+                path_location,
                 ..
             }) = &layer.mask
             {
-                check_coregistered(path, georef, size)?;
+                check_coregistered(path, georef, size).map_err(|e| match (e, path_location) {
+                    (Error::InvalidParameter { message, .. }, Some(at)) => {
+                        Error::InvalidParameter {
+                            name: "recipe",
+                            message: format!("{at}: {message}"),
+                        }
+                    }
+                    (e, _) => e,
+                })?;
             }
         }
         Ok(Self {

@@ -196,6 +196,9 @@ pub struct MaskSpec {
     pub blur_cells: f64,
     /// Tone mapping of the mask, last.
     pub tone: Tone,
+    /// Where a raster mask's `path` stands in the recipe ("recipe.toml line 12: key `path`
+    /// in [layer.mask] of [[layer]] 2"), for errors found later (a file on another grid).
+    pub path_location: Option<String>,
 }
 
 /// How the final value in `[0, 1]` is encoded.
@@ -863,6 +866,7 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
             "expected \"elevation\", \"slope\" or \"raster\"",
         ));
     };
+    let mut path_location = None;
     let source = match kind {
         RawMaskSource::Elevation | RawMaskSource::Slope => {
             if let Some(p) = &raw.path {
@@ -880,6 +884,11 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
         }
         RawMaskSource::Raster => match &raw.path {
             Some(p) if !p.get_ref().trim().is_empty() => {
+                path_location = Some(format!(
+                    "{} line {}: key `path` in {section}",
+                    ctx.origin,
+                    ctx.line_of(p.span().start)
+                ));
                 MaskSource::Raster(PathBuf::from(p.get_ref()))
             }
             Some(p) => {
@@ -929,6 +938,7 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
     let tone = tone(ctx, &section, raw.curve, raw.levels)?;
     Ok(MaskSpec {
         source,
+        path_location,
         from,
         to,
         invert,

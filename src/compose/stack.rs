@@ -279,6 +279,7 @@ mod tests {
             invert,
             blur_cells: 0.0,
             tone,
+            path_location: None,
         };
         let z = [0.0f32, 500.0, 1000.0, 1500.0, 2500.0, 4000.0];
         let plain: Vec<f32> = z
