@@ -11,8 +11,6 @@ use std::process::{Command, Output};
 use common::dem_path;
 use gdal::Dataset;
 
-const VALIDATOR: &str = "/usr/share/doc/python3-gdal/examples/validate_cloud_optimized_geotiff.py";
-
 /// Files in `dir` whose name ends with `.partial.tif`.
 fn partial_files(dir: &Path) -> Vec<PathBuf> {
     std::fs::read_dir(dir)
@@ -250,12 +248,12 @@ fn check_cog_like_input(name: &str) {
         "{name}: IMAGE_STRUCTURE lacks LAYOUT=COG: {is}"
     );
 
-    if !Path::new(VALIDATOR).exists() {
-        eprintln!("skipping the COG validator: {VALIDATOR} is absent");
+    let Some(validator) = common::cog_validator() else {
+        eprintln!("skipping the COG validator: not installed");
         return;
-    }
+    };
     let v = Command::new("/usr/bin/python3")
-        .arg(VALIDATOR)
+        .arg(validator)
         .arg(&out)
         .env("GDAL_PAM_ENABLED", "NO")
         .output()

@@ -17,7 +17,6 @@ use std::process::Command;
 use common::{dem_path, have_shared};
 use gdal::Dataset;
 
-const VALIDATOR: &str = "/usr/share/doc/python3-gdal/examples/validate_cloud_optimized_geotiff.py";
 const PYTHON: &str = "/usr/bin/python3";
 
 /// Output tile size of the COG.
@@ -481,9 +480,9 @@ fn check_cog(input: &Path, out: &Path, f32_output: bool) {
         if f32_output { "f32" } else { "u8" }
     );
     // The validator.
-    if Path::new(VALIDATOR).exists() {
+    if let Some(validator) = common::cog_validator() {
         let o = Command::new(PYTHON)
-            .arg(VALIDATOR)
+            .arg(validator)
             .arg(out)
             .env("GDAL_PAM_ENABLED", "NO")
             .output()
@@ -496,7 +495,7 @@ fn check_cog(input: &Path, out: &Path, f32_output: bool) {
             String::from_utf8_lossy(&o.stderr)
         );
     } else {
-        eprintln!("skipping the COG validator: {VALIDATOR} is absent");
+        eprintln!("skipping the COG validator: not installed");
     }
 
     let ii = gdalinfo(input);

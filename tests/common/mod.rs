@@ -142,3 +142,17 @@ pub fn render(dem: &Path, out: &Path, args: &[&str]) {
     );
     assert!(out.is_file(), "{} was not written", out.display());
 }
+
+/// GDAL's COG validator script (python3-gdal ships it in one of two places), or `None` when
+/// absent. In CI (`CI` set) a missing validator is a failure, not a skip.
+pub fn cog_validator() -> Option<&'static str> {
+    const PLACES: [&str; 2] = [
+        "/usr/share/doc/python3-gdal/examples/validate_cloud_optimized_geotiff.py",
+        "/usr/lib/python3/dist-packages/osgeo_utils/samples/validate_cloud_optimized_geotiff.py",
+    ];
+    let found = PLACES.into_iter().find(|p| Path::new(p).exists());
+    if found.is_none() && std::env::var_os("CI").is_some() {
+        panic!("the COG validator of python3-gdal is missing (looked in {PLACES:?})");
+    }
+    found
+}
