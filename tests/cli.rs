@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{render, run_ao};
+use common::{read_raster, render, run_ao};
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -277,43 +277,6 @@ fn bigtujunga_renders_a_valid_cog_with_the_input_georeferencing() {
 }
 
 // ---- reading outputs back ---------------------------------------------------------------
-
-struct Raster {
-    width: usize,
-    height: usize,
-    data: Vec<f32>,
-    /// Mask band values (all 255 when the band has no mask).
-    mask: Vec<u8>,
-    geotransform: [f64; 6],
-    epsg: Option<i32>,
-}
-
-fn read_raster(path: &Path) -> Raster {
-    let ds = Dataset::open(path).expect("open output");
-    let (width, height) = ds.raster_size();
-    let band = ds.rasterband(1).expect("band 1");
-    let size = (width, height);
-    let data = band
-        .read_as::<f32>((0, 0), size, size, None)
-        .expect("read band")
-        .into_shape_and_vec()
-        .1;
-    let mask = band
-        .open_mask_band()
-        .expect("mask band")
-        .read_as::<u8>((0, 0), size, size, None)
-        .expect("read mask")
-        .into_shape_and_vec()
-        .1;
-    Raster {
-        width,
-        height,
-        data,
-        mask,
-        geotransform: ds.geo_transform().expect("geotransform"),
-        epsg: ds.spatial_ref().ok().and_then(|s| s.auth_code().ok()),
-    }
-}
 
 /// Input nodata cells: NaN or equal to the band's nodata value (read as f64, so that large
 /// sentinels compare exactly).

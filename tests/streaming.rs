@@ -9,7 +9,7 @@
 
 mod common;
 
-use common::{render, run_ao};
+use common::{read_raster, render, run_ao, Raster};
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -108,51 +108,6 @@ fn usize_arg(v: usize) -> String {
 }
 
 // ---- reading rasters ---------------------------------------------------------------------
-
-/// Band 1 of a raster as f32, its mask, and its georeferencing.
-struct Raster {
-    width: usize,
-    height: usize,
-    data: Vec<f32>,
-    mask: Vec<u8>,
-    geotransform: [f64; 6],
-}
-
-impl Raster {
-    /// The window `col, row, w, h` of this raster.
-    fn crop(&self, col: usize, row: usize, w: usize, h: usize) -> Vec<f32> {
-        assert!(col + w <= self.width && row + h <= self.height);
-        (row..row + h)
-            .flat_map(|r| self.data[r * self.width + col..r * self.width + col + w].to_vec())
-            .collect()
-    }
-}
-
-fn read_raster(path: &Path) -> Raster {
-    let ds = Dataset::open(path).unwrap_or_else(|e| panic!("open {}: {e}", path.display()));
-    let (width, height) = ds.raster_size();
-    let band = ds.rasterband(1).expect("band 1");
-    let size = (width, height);
-    let data = band
-        .read_as::<f32>((0, 0), size, size, None)
-        .expect("read band")
-        .into_shape_and_vec()
-        .1;
-    let mask = band
-        .open_mask_band()
-        .expect("mask band")
-        .read_as::<u8>((0, 0), size, size, None)
-        .expect("read mask")
-        .into_shape_and_vec()
-        .1;
-    Raster {
-        width,
-        height,
-        data,
-        mask,
-        geotransform: ds.geo_transform().expect("geotransform"),
-    }
-}
 
 /// Nodata cells of an input DEM window: NaN or equal to the band's nodata value.
 fn input_nodata(path: &Path, col: usize, row: usize, w: usize, h: usize) -> Vec<bool> {

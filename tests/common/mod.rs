@@ -156,3 +156,53 @@ pub fn cog_validator() -> Option<&'static str> {
     }
     found
 }
+
+/// A decoded single-band output: values, mask and georeferencing.
+#[derive(Debug, Clone)]
+pub struct Raster {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+    /// Mask band values (all 255 when the band has no mask).
+    pub mask: Vec<u8>,
+    pub geotransform: [f64; 6],
+    pub epsg: Option<i32>,
+}
+
+impl Raster {
+    /// The window `col, row, w, h` of this raster.
+    pub fn crop(&self, col: usize, row: usize, w: usize, h: usize) -> Vec<f32> {
+        assert!(col + w <= self.width && row + h <= self.height);
+        (row..row + h)
+            .flat_map(|r| self.data[r * self.width + col..r * self.width + col + w].to_vec())
+            .collect()
+    }
+}
+
+/// Reads band 1 (as f32) and its mask band of `path`.
+pub fn read_raster(path: &Path) -> Raster {
+    let ds = gdal::Dataset::open(path).unwrap_or_else(|e| panic!("open {}: {e}", path.display()));
+    let (width, height) = ds.raster_size();
+    let band = ds.rasterband(1).expect("band 1");
+    let size = (width, height);
+    let data = band
+        .read_as::<f32>((0, 0), size, size, None)
+        .expect("read band")
+        .into_shape_and_vec()
+        .1;
+    let mask = band
+        .open_mask_band()
+        .expect("mask band")
+        .read_as::<u8>((0, 0), size, size, None)
+        .expect("read mask")
+        .into_shape_and_vec()
+        .1;
+    Raster {
+        width,
+        height,
+        data,
+        mask,
+        geotransform: ds.geo_transform().expect("geotransform"),
+        epsg: ds.spatial_ref().ok().and_then(|s| s.auth_code().ok()),
+    }
+}
