@@ -8,7 +8,9 @@
 //! preset, the cost growth from radius 30 to radius 300.
 //!
 //! `TERRAIN_AO_BENCH_SIZE` sets the synthetic raster's side (default 5000);
-//! `TERRAIN_AO_BENCH_RADII` a comma-separated list of radii.
+//! `TERRAIN_AO_BENCH_RADII` a comma-separated list of radii; `TERRAIN_AO_BENCH_PRESETS` a
+//! comma-separated list of presets (errors are against `exact`, so keep it first if wanted);
+//! `TERRAIN_AO_BENCH_REPS` the runs per entry (default 3; times are medians).
 
 use std::path::Path;
 use std::time::Instant;
@@ -104,15 +106,28 @@ fn main() {
         .ok()
         .map(|s| s.split(',').filter_map(|r| r.trim().parse().ok()).collect())
         .unwrap_or_else(|| vec![10.0, 30.0, 100.0, 300.0]);
-    let presets = [
+    let wanted = std::env::var("TERRAIN_AO_BENCH_PRESETS").ok();
+    let reps: usize = std::env::var("TERRAIN_AO_BENCH_REPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3)
+        .max(1);
+    let presets: Vec<(&str, Quality)> = [
         ("exact", Quality::Exact),
         ("high", Quality::High),
         ("balanced", Quality::Balanced),
         ("fast", Quality::Fast),
         ("draft", Quality::Draft),
-    ];
+    ]
+    .into_iter()
+    .filter(|(name, _)| {
+        wanted
+            .as_ref()
+            .is_none_or(|w| w.split(',').any(|x| x.trim() == *name))
+    })
+    .collect();
     println!(
-        "| DEM | radius | preset | time (s) | speed-up vs exact | mean abs (grey) | p99 (grey) | max (grey) |"
+        "| DEM | radius | preset | time (s, median) | speed-up vs exact | mean abs (grey) | p99 (grey) | max (grey) |"
     );
     println!("|---|---|---|---|---|---|---|---|");
     // time[preset][radius] summed over DEMs, for the growth rows.
@@ -132,11 +147,18 @@ fn main() {
                     q.options(),
                 )
                 .expect("kernel");
-                let t = Instant::now();
-                let (a, _) =
-                    ao_in_memory(&k, &dem.z, dem.width, dem.height, &dem.cells, &NoProgress)
-                        .expect("ao");
-                let secs = t.elapsed().as_secs_f64();
+                // Median of `reps` runs (the machine is shared and noisy).
+                let mut times = Vec::new();
+                let mut a = Vec::new();
+                for _ in 0..reps {
+                    let t = Instant::now();
+                    (a, _) =
+                        ao_in_memory(&k, &dem.z, dem.width, dem.height, &dem.cells, &NoProgress)
+                            .expect("ao");
+                    times.push(t.elapsed().as_secs_f64());
+                }
+                times.sort_by(f64::total_cmp);
+                let secs = times[times.len() / 2];
                 totals[pi][ri] += secs;
                 let (e, exact_secs) = exact.get_or_insert_with(|| (a.clone(), secs));
                 let (mean, p99, max) = errors(&a, e);

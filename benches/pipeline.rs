@@ -3,7 +3,10 @@
 //! Writes the deterministic synthetic mountains (default 5000 x 5000, 10 m cells) as a tiled
 //! float32 GeoTIFF, then, in one run, times (a) the kernel alone on the whole raster in memory
 //! and (b) the full `ao` pipeline (read, blocks, kernel, staging writes and commits), reporting
-//! the AO phase and the COG phase separately. `TERRAIN_AO_BENCH_SIZE` overrides the size.
+//! the AO phase and the COG phase separately, and (c) reading and decoding the input alone.
+//! Rounds alternate the runs; figures are medians. `TERRAIN_AO_BENCH_SIZE` overrides the
+//! size, `TERRAIN_AO_BENCH_REPS` the rounds (3), `TERRAIN_AO_BENCH_COMPRESS` the input's
+//! compression (DEFLATE; NONE isolates the pipeline from decoding).
 
 use std::time::Instant;
 
@@ -37,11 +40,11 @@ fn main() {
     let dir = tempfile::tempdir().unwrap();
     let dem = dir.path().join("synth.tif");
     let z = synth::mountains(n, n, 1);
+    // TERRAIN_AO_BENCH_COMPRESS=NONE writes the input uncompressed (reads then cost little).
+    let compress = std::env::var("TERRAIN_AO_BENCH_COMPRESS").unwrap_or_else(|_| "DEFLATE".into());
     {
         let drv = DriverManager::get_driver_by_name("GTiff").unwrap();
-        // TERRAIN_AO_BENCH_COMPRESS=NONE writes the input uncompressed (reads then cost little).
-        let compress =
-            std::env::var("TERRAIN_AO_BENCH_COMPRESS").unwrap_or_else(|_| "DEFLATE".into());
+        let compress = compress.clone();
         let opts = RasterCreationOptions::from_iter([
             "TILED=YES".to_string(),
             format!("COMPRESS={compress}"),
@@ -61,41 +64,105 @@ fn main() {
     let params = AoParams::default();
     let kernel = AoKernel::new(&params, cell, Orientation::default()).unwrap();
     let cells = vec![CellSize { dx: cell, dy: cell }; n];
-
-    let t = Instant::now();
-    let out = ao_in_memory(&kernel, &z, n, n, &cells, &NoProgress).unwrap();
-    let kernel_only = t.elapsed().as_secs_f64();
-    drop(out);
-    drop(z);
-
+    let reps: usize = std::env::var("TERRAIN_AO_BENCH_REPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3)
+        .max(1);
+    let blocks = [1024usize, 512];
+    // Rounds alternate the runs, so a slow spell of the shared machine hits all of them;
+    // each figure is the median over the rounds.
+    let mut kernel_only = Vec::new();
+    let mut decode = Vec::new();
+    let mut blocked = Vec::new();
+    let mut runs: Vec<Vec<(f64, f64, f64)>> = vec![Vec::new(); blocks.len()];
+    for _ in 0..reps {
+        let t = Instant::now();
+        let out = ao_in_memory(&kernel, &z, n, n, &cells, &NoProgress).unwrap();
+        kernel_only.push(t.elapsed().as_secs_f64());
+        drop(out);
+        // The kernel alone on the same 1024 blocks (with their halos), in memory, one after
+        // the other: what the block layout costs without any I/O.
+        let t = Instant::now();
+        let halo = terrain_ao::render::halo_for_raster(&kernel, &cells, n, n);
+        for row in (0..n).step_by(1024) {
+            for col in (0..n).step_by(1024) {
+                let core =
+                    terrain_ao::grid::Window::new(col, row, 1024.min(n - col), 1024.min(n - row));
+                let block = terrain_ao::grid::Block { core, halo };
+                let clip = terrain_ao::kernel::clipped_window(&block, n, n);
+                let part: Vec<f32> = (clip.row..clip.row_end())
+                    .flat_map(|r| z[r * n + clip.col..r * n + clip.col_end()].iter().copied())
+                    .collect();
+                let dem = terrain_ao::kernel::DemBlock::from_raster_part(&block, n, n, &part);
+                let mut a = vec![0.0f32; core.cells()];
+                terrain_ao::render::compute_block(
+                    &kernel,
+                    &dem,
+                    &cells[row..row + core.height],
+                    &mut a,
+                )
+                .unwrap();
+            }
+        }
+        blocked.push(t.elapsed().as_secs_f64());
+        // Reading and decoding the input alone (one thread, like the pipeline's reader).
+        let t = Instant::now();
+        let src = terrain_ao::io::source::DemSource::open(&dem, 1, 1.0).unwrap();
+        let whole = src
+            .read_window(terrain_ao::grid::Window::new(0, 0, n, n))
+            .unwrap();
+        decode.push(t.elapsed().as_secs_f64());
+        drop((whole, src));
+        for (bi, &block) in blocks.iter().enumerate() {
+            let mut job = RenderJob::new(&dem, dir.path().join(format!("ao_{block}.tif")));
+            job.block_size = block;
+            job.product = terrain_ao::products::Product::Ao {
+                params,
+                fast: Default::default(),
+            };
+            let clock = PhaseClock {
+                cog_start: Default::default(),
+            };
+            let t = Instant::now();
+            let report = render_ao(&job, &clock).unwrap();
+            let total = t.elapsed().as_secs_f64();
+            let cog_at = clock
+                .cog_start
+                .lock()
+                .unwrap()
+                .map_or(total, |c| (c - t).as_secs_f64());
+            runs[bi].push((cog_at, total - cog_at, report.kernel_time.as_secs_f64()));
+            std::fs::remove_file(dir.path().join(format!("ao_{block}.tif"))).unwrap();
+        }
+    }
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let k = median(kernel_only);
+    println!("medians of {reps} rounds; input {compress}, {n} x {n} float32, radius 30, 20 rays");
     println!("| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only |");
     println!("|---|---|---|---|---|");
+    println!("| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 |");
+    let b = median(blocked);
     println!(
-        "| kernel only, in memory, one block | {kernel_only:.2} | - | {kernel_only:.2} | 1.00 |"
+        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {:.2} |",
+        b / k
     );
-    for block in [1024usize, 512] {
-        let mut job = RenderJob::new(&dem, dir.path().join(format!("ao_{block}.tif")));
-        job.block_size = block;
-        job.product = terrain_ao::products::Product::Ao {
-            params,
-            fast: Default::default(),
-        };
-        let clock = PhaseClock {
-            cog_start: Default::default(),
-        };
-        let t = Instant::now();
-        let report = render_ao(&job, &clock).unwrap();
-        let total = t.elapsed().as_secs_f64();
-        let cog_at = clock
-            .cog_start
-            .lock()
-            .unwrap()
-            .map_or(total, |c| (c - t).as_secs_f64());
+    for (bi, block) in blocks.iter().enumerate() {
+        let r = &runs[bi];
+        let ao = median(r.iter().map(|x| x.0).collect());
+        let cog = median(r.iter().map(|x| x.1).collect());
+        let kt = median(r.iter().map(|x| x.2).collect());
         println!(
-            "| pipeline, --block {block} | {cog_at:.2} | {:.2} | {:.2} | {:.2} |",
-            total - cog_at,
-            report.kernel_time.as_secs_f64(),
-            cog_at / kernel_only
+            "| pipeline, --block {block} | {ao:.2} | {cog:.2} | {kt:.2} | {:.2} |",
+            ao / k
         );
     }
+    println!(
+        "| reading + decoding the input alone (one thread) | {:.2} | - | - | {:.2} |",
+        median(decode.clone()),
+        median(decode) / k
+    );
 }

@@ -2,7 +2,7 @@
 //! with bounded memory.
 //!
 //! ```text
-//!  reader thread ──(bounded)──► compute (rayon pool, rows of a block) ──(bounded)──► writer
+//!  reader thread ──(bounded)──► compute (rayon pool, 2 blocks) ───────(bounded)──► writer
 //!  own DemSource                 kernel::run_rows                                    thread
 //!  reusable buffer                                                                  Staging + Journal
 //! ```
@@ -11,8 +11,10 @@
 //!   (resume) are skipped, blocks whose core is all nodata are journaled without computing.
 //! - One reader thread owns its own GDAL dataset, reads each block's window (core plus halo,
 //!   clipped to the raster) into a reusable buffer and pads it by edge replication.
-//! - The compute stage runs the kernel on one block at a time with all worker threads, so even
-//!   a one-block render uses every core, while the reader prefetches the next block.
+//! - The compute stage runs up to [`COMPUTE_BLOCKS`] blocks at a time as tasks on the pool,
+//!   each splitting its rows over all workers, so even a one-block render uses every core,
+//!   no worker idles while a block's last rows finish, and encoding overlaps the kernel;
+//!   meanwhile the reader prefetches the next block.
 //! - Exactly one writer thread owns the output: staging GeoTIFF, periodic commits (close,
 //!   fsync, reopen) followed by journal appends, and finally the COG.
 //!
@@ -20,9 +22,10 @@
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
 //! blocks in flight: each costs its padded input (4 bytes per cell), the reader's raw window
 //! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
-//! per core cell). Queues between the stages are sized from what remains (at least one block
-//! in each); a budget that cannot hold three blocks is an error that suggests a smaller
-//! `--block`. Not covered: GDAL's own overhead outside its cache (drivers, VRT source handles)
+//! per core cell), plus the product's scratch (the fast paths' coarse levels: 12 bytes per
+//! cell; the pre-smoothed copy: 20). One block is being read, [`COMPUTE_BLOCKS`] computed and
+//! one written; queues between the stages are sized from what remains (at least one block in
+//! each); a budget that cannot hold that is an error that suggests a smaller `--block`. Not covered: GDAL's own overhead outside its cache (drivers, VRT source handles)
 //! and the COG driver's temporary overview file, which lives on disk.
 
 use std::path::PathBuf;
@@ -177,7 +180,7 @@ pub struct RenderReport {
     pub empty: usize,
     /// Blocks found done in the journal.
     pub resumed: usize,
-    /// Time spent in the kernel (compute stage).
+    /// Wall time during which the kernel ran on at least one block (compute stage).
     pub kernel_time: Duration,
     /// Time spent turning the staging file into the COG.
     pub finish_time: Duration,
@@ -206,24 +209,31 @@ pub struct MemoryPlan {
 
 impl MemoryPlan {
     /// Splits `memory_mib` for a plan whose largest block buffer has `buffer_cells` cells and
-    /// largest core `core_cells` cells.
-    pub fn new(memory_mib: usize, buffer_cells: usize, core_cells: usize) -> Result<Self> {
+    /// largest core `core_cells` cells, for a product whose computation allocates
+    /// `scratch_per_cell` bytes per buffer cell besides.
+    pub fn new(
+        memory_mib: usize,
+        buffer_cells: usize,
+        core_cells: usize,
+        scratch_per_cell: usize,
+    ) -> Result<Self> {
         let budget = memory_mib << 20;
         let gdal_cache = (budget / 4).clamp(16 << 20, 256 << 20);
-        let per_block = buffer_cells * 8 + core_cells * 9;
+        let per_block = buffer_cells * (8 + scratch_per_cell) + core_cells * 9;
         let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20));
-        // One block being read, one computed, one written, plus the queues.
+        // One block being read, COMPUTE_BLOCKS computed, one written, plus the queues.
         let in_flight = rest / per_block.max(1);
-        if in_flight < 5 {
+        if in_flight < COMPUTE_BLOCKS + 4 {
             return Err(Error::InvalidParameter {
                 name: "memory",
                 message: format!(
-                    "{memory_mib} MiB cannot hold 5 blocks of {:.1} MiB in flight; raise --memory or lower --block",
+                    "{memory_mib} MiB cannot hold {} blocks of {:.1} MiB in flight; raise --memory or lower --block",
+                    COMPUTE_BLOCKS + 4,
                     per_block as f64 / (1 << 20) as f64
                 ),
             });
         }
-        let queues = (in_flight - 3).min(8);
+        let queues = (in_flight - COMPUTE_BLOCKS - 2).min(8);
         let read_queue = (queues / 2).max(1);
         let write_queue = (queues - read_queue).max(1);
         Ok(Self {
@@ -402,7 +412,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         .map(|b| b.block.core.cells())
         .max()
         .unwrap_or(0);
-    let mem = MemoryPlan::new(job.memory_mib, plan.max_buffer_cells(), max_core)?;
+    let mem = MemoryPlan::new(
+        job.memory_mib,
+        plan.max_buffer_cells(),
+        max_core,
+        kernel.scratch_bytes_per_cell(),
+    )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
 
     let spec = OutputSpec {
@@ -646,7 +661,19 @@ fn read_blocks(
     Ok(())
 }
 
-/// Compute stage (calling thread): the kernel per block on the pool, encode, hand over.
+/// Blocks the compute stage works on at once: while one block's last row tasks finish, the
+/// next one's keep every worker busy (and its encoding overlaps the other's kernel).
+pub const COMPUTE_BLOCKS: usize = 2;
+
+/// What one block's compute task reports back.
+struct Computed {
+    started: Instant,
+    ended: Instant,
+    samples: u64,
+}
+
+/// Compute stage (calling thread): up to [`COMPUTE_BLOCKS`] blocks at a time as tasks on the
+/// pool (the kernel's row tasks nest inside), each encoded and handed to the writer.
 #[allow(clippy::too_many_arguments)]
 fn compute_stage(
     kernel: &dyn BlockKernel,
@@ -665,34 +692,74 @@ fn compute_stage(
         path: PathBuf::from("writer"),
         message: "the writer stopped".into(),
     };
+    let (done_tx, done_rx) = bounded::<Result<Computed>>(COMPUTE_BLOCKS);
+    let mut spans: Vec<(Instant, Instant)> = Vec::new();
+    let mut in_flight = 0;
     let mut handled = 0;
-    for msg in rx {
-        handled += 1;
-        match msg? {
-            ReadMsg::Empty(pb) => {
-                report.empty += 1;
-                tx.send(WriteMsg::Skip(pb.index, pb.output_window(&window)))
-                    .map_err(|_| writer_gone())?;
-                progress.advance(1, pb.block.core.cells() as u64);
-            }
-            ReadMsg::Block(pb, dem) => {
-                let core = pb.block.core;
-                let cells: Vec<CellSize> = (core.row..core.row_end())
-                    .map(|r| georef.cell_size(r))
-                    .collect();
-                let mut a = vec![0.0f32; core.cells()];
-                let t = Instant::now();
-                pool.install(|| kernel.compute(&dem, &cells, &mut a))?;
-                report.kernel_time += t.elapsed();
-                report.computed += 1;
-                report.samples += core.cells() as u64 * samples_per_cell;
-                drop(dem);
-                let tile = pool.install(|| Tile::encode(pb.output_window(&window), a, output_type));
-                tx.send(WriteMsg::Tile(pb.index, tile))
-                    .map_err(|_| writer_gone())?;
-                progress.advance(1, core.cells() as u64);
+    let mut collect = |r: Result<Computed>, report: &mut RenderReport| -> Result<()> {
+        let c = r?;
+        report.computed += 1;
+        report.samples += c.samples;
+        spans.push((c.started, c.ended));
+        Ok(())
+    };
+    let outcome = pool.in_place_scope(|scope| -> Result<()> {
+        for msg in rx {
+            handled += 1;
+            match msg? {
+                ReadMsg::Empty(pb) => {
+                    report.empty += 1;
+                    tx.send(WriteMsg::Skip(pb.index, pb.output_window(&window)))
+                        .map_err(|_| writer_gone())?;
+                    progress.advance(1, pb.block.core.cells() as u64);
+                }
+                ReadMsg::Block(pb, dem) => {
+                    if in_flight == COMPUTE_BLOCKS {
+                        let r = done_rx.recv().map_err(|_| panicked("compute task"))?;
+                        in_flight -= 1;
+                        collect(r, report)?;
+                    }
+                    in_flight += 1;
+                    let done_tx = done_tx.clone();
+                    scope.spawn(move |_| {
+                        let run = || -> Result<Computed> {
+                            let core = pb.block.core;
+                            let cells: Vec<CellSize> = (core.row..core.row_end())
+                                .map(|r| georef.cell_size(r))
+                                .collect();
+                            let mut a = vec![0.0f32; core.cells()];
+                            let started = Instant::now();
+                            kernel.compute(&dem, &cells, &mut a)?;
+                            let ended = Instant::now();
+                            drop(dem);
+                            let tile = Tile::encode(pb.output_window(&window), a, output_type);
+                            tx.send(WriteMsg::Tile(pb.index, tile))
+                                .map_err(|_| writer_gone())?;
+                            progress.advance(1, core.cells() as u64);
+                            Ok(Computed {
+                                started,
+                                ended,
+                                samples: core.cells() as u64 * samples_per_cell,
+                            })
+                        };
+                        let _ = done_tx.send(run());
+                    });
+                }
             }
         }
+        Ok(())
+    });
+    // Every spawned task has ended (the scope waits); collect what they reported.
+    drop(done_tx);
+    let mut first_error = outcome.err();
+    for r in done_rx.iter() {
+        if let Err(e) = collect(r, report) {
+            first_error.get_or_insert(e);
+        }
+    }
+    report.kernel_time += busy_time(&mut spans);
+    if let Some(e) = first_error {
+        return Err(e);
     }
     if handled != expected {
         return Err(Error::Write {
@@ -702,6 +769,27 @@ fn compute_stage(
     }
     tx.send(WriteMsg::Done).map_err(|_| writer_gone())?;
     Ok(())
+}
+
+/// Wall time covered by at least one of the (possibly overlapping) intervals.
+fn busy_time(spans: &mut [(Instant, Instant)]) -> Duration {
+    spans.sort_by_key(|s| s.0);
+    let mut total = Duration::ZERO;
+    let mut current: Option<(Instant, Instant)> = None;
+    for &(a, b) in spans.iter() {
+        match current {
+            Some((ca, cb)) if a <= cb => current = Some((ca, cb.max(b))),
+            Some((ca, cb)) => {
+                total += cb - ca;
+                current = Some((a, b));
+            }
+            None => current = Some((a, b)),
+        }
+    }
+    if let Some((ca, cb)) = current {
+        total += cb - ca;
+    }
+    total
 }
 
 /// Writer stage: owns staging file and journal; commits every `checkpoint`; then the COG.

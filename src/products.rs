@@ -56,6 +56,11 @@ pub trait BlockKernel: Sync {
     fn samples_per_cell(&self) -> u64 {
         0
     }
+    /// Scratch bytes per buffer cell that `compute` allocates besides the block and its output
+    /// (an upper bound, for the memory plan).
+    fn scratch_bytes_per_cell(&self) -> usize {
+        0
+    }
 }
 
 impl Product {
@@ -104,6 +109,9 @@ impl BlockKernel for AoProduct {
         let f = self.0.fast();
         let rays = self.0.plan().rays.len().div_ceil(f.interleave.max(1));
         (rays * self.0.plan().steps.len() * f.antialias * f.antialias) as u64
+    }
+    fn scratch_bytes_per_cell(&self) -> usize {
+        self.0.scratch_bytes_per_cell()
     }
 }
 
@@ -275,6 +283,20 @@ impl RecipeProduct {
 }
 
 impl BlockKernel for RecipeProduct {
+    fn scratch_bytes_per_cell(&self) -> usize {
+        // Every layer's values and mask are kept until the blend (8 bytes per cell each), and
+        // one AO layer prepares at a time.
+        let ao = self
+            .layers
+            .iter()
+            .map(|l| match l {
+                BoundLayer::Ao(k) => k.scratch_bytes_per_cell(),
+                _ => 0,
+            })
+            .max()
+            .unwrap_or(0);
+        ao + 8 * self.layers.len()
+    }
     fn halo_for(&self, cells: &mut dyn Iterator<Item = CellSize>) -> usize {
         let cells: Vec<CellSize> = cells.collect();
         let mut halo = 0;

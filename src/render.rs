@@ -6,7 +6,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::grid::CellSize;
-use crate::kernel::{AoKernel, DemBlock};
+use crate::kernel::{AoKernel, DemBlock, RowLoop};
 
 /// Receives progress events. Implementations must be cheap and thread-safe.
 pub trait Progress: Sync {
@@ -25,6 +25,22 @@ pub trait Progress: Sync {
 pub struct NoProgress;
 impl Progress for NoProgress {}
 
+/// [`RowLoop`] on the current rayon pool.
+struct Parallel;
+
+impl RowLoop for Parallel {
+    fn for_chunks<T: Send>(
+        &self,
+        data: &mut [T],
+        chunk_len: usize,
+        f: &(dyn Fn(usize, &mut [T]) + Sync),
+    ) {
+        data.par_chunks_mut(chunk_len.max(1))
+            .enumerate()
+            .for_each(|(i, c)| f(i, c));
+    }
+}
+
 /// Rows per unit of parallel work inside a block.
 const ROWS_PER_TASK: usize = 16;
 
@@ -37,9 +53,7 @@ pub fn compute_block(
     out: &mut [f32],
 ) -> Result<()> {
     let width = dem.core().width;
-    let prep = kernel.prepare_with(dem, |radii, level| {
-        radii.par_iter().map(|&r| level(r)).collect()
-    });
+    let prep = kernel.prepare_with(dem, &Parallel);
     out.par_chunks_mut(ROWS_PER_TASK * width)
         .enumerate()
         .try_for_each(|(i, chunk)| {

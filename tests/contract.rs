@@ -7,7 +7,7 @@ use common::{compare, have_shared, Crop};
 use terrain_ao::grid::{CellSize, Orientation, Window};
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::simd::Backend;
-use terrain_ao::kernel::{AoKernel, AoParams, Falloff};
+use terrain_ao::kernel::{AoKernel, AoParams, Falloff, Quality};
 use terrain_ao::render::{ao_in_memory, NoProgress};
 
 /// Fast-path AO of a synthetic raster with square cells of `cell` metres.
@@ -358,6 +358,64 @@ fn early_exit_preserves_the_exact_result() {
                 worst <= 1e-6,
                 "{name} {p:?}: early exit changed A by {worst}"
             );
+        }
+    }
+}
+
+/// Every vector back-end gives the scalar back-end's result on the fast presets too (coarse
+/// levels, early exit, interleaving), on the interior path (a wide crop) and the gathered
+/// one (a crop narrower than a vector, and a halo capped at the raster size).
+#[test]
+fn fast_presets_agree_across_backends() {
+    for (name, window) in [
+        ("slovenia_lidar_1m.tif", Window::new(300, 200, 150, 120)),
+        ("N44E005.hgt", Window::new(500, 500, 12, 90)),
+    ] {
+        if !have_shared(name) {
+            eprintln!("skipping {name}: not present");
+            continue;
+        }
+        let crop = Crop::load(name, Some(window));
+        for q in [
+            Quality::High,
+            Quality::Balanced,
+            Quality::Fast,
+            Quality::Draft,
+        ] {
+            for radius in [20.0, 80.0] {
+                let p = AoParams {
+                    radius_cells: radius,
+                    ..AoParams::default()
+                };
+                let run = |backend: Backend| {
+                    let k = AoKernel::with_fast(
+                        &p,
+                        crop.reference_cell_m,
+                        crop.georef.orientation(),
+                        q.options(),
+                    )
+                    .unwrap()
+                    .with_backend(backend);
+                    ao_in_memory(
+                        &k,
+                        &crop.z,
+                        crop.width,
+                        crop.height,
+                        &crop.cells,
+                        &NoProgress,
+                    )
+                    .unwrap()
+                    .0
+                };
+                let scalar: Vec<f64> = run(Backend::Scalar).iter().map(|&v| v as f64).collect();
+                for backend in Backend::available() {
+                    let (max, _) = compare(&run(backend), &scalar);
+                    assert!(
+                        max <= 1e-5,
+                        "{name} {q:?} r {radius} {backend:?}: max {max:e}"
+                    );
+                }
+            }
         }
     }
 }

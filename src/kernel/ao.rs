@@ -19,9 +19,11 @@
 
 use std::ops::Range;
 
-use super::prefilter::{self, TileMax};
+use super::prefilter::{self, CoarseLevel, TileMax};
 use super::simd::{Backend, Lanes, Scalar};
-use super::{flat, split_offset, AoParams, DemBlock, FastOptions, FlatPlan, RayPlan, FLAT_HALO};
+use super::{
+    flat, split_offset, AoParams, DemBlock, FastOptions, FlatPlan, RayPlan, RowLoop, FLAT_HALO,
+};
 use crate::error::{Error, Result};
 use crate::grid::{CellSize, Orientation};
 
@@ -30,6 +32,10 @@ const EXIT_CHUNK: usize = 8;
 
 /// Samples per ray from which the early exit is used at all.
 const MIN_EXIT_STEPS: usize = 40;
+
+/// Cells of a row that share one set of early-exit bounds (computed over the group's
+/// footprint, so conservative for each strip in it): fewer tile-maxima lookups per sample.
+const EXIT_GROUP: usize = 128;
 
 /// One (ray, step) sample of a row, packed for the interior loop.
 #[derive(Debug, Clone, Copy, Default)]
@@ -78,6 +84,15 @@ struct RowTaps {
     max_iy1: isize,
     /// Level per tap.
     level: Vec<u8>,
+    /// Row offset before splitting (cells, origin shift included), for coarse levels.
+    oy: Vec<f64>,
+    /// Taps that read a coarse level.
+    coarse: Vec<usize>,
+    /// Per tap, for the current row (coarse taps only): stored coarse row and fraction.
+    crow: Vec<isize>,
+    cfy: Vec<f32>,
+    /// Whether every coarse tap of the current row reads stored coarse rows.
+    coarse_ok: bool,
     /// Rays in the table (all rays, or one interleaved subset).
     rays: usize,
     /// Per ray, per chunk of [`EXIT_CHUNK`] taps: the chunk's `[min ix, max ix + 1, min iy,
@@ -112,6 +127,8 @@ impl RowTaps {
         self.d2.clear();
         self.dn2.clear();
         self.level.clear();
+        self.oy.clear();
+        self.coarse.clear();
         self.chunks.clear();
         self.ix.reserve(n);
         self.rays = 0;
@@ -140,16 +157,24 @@ impl RowTaps {
                 let dn = plan.flat.map_or(1.0, |f| (step.d_m / f.dmax_m).min(1.0));
                 self.dn2.push((dn * dn) as f32);
                 self.level.push(step.level as u8);
+                self.oy.push(oy + shift.1);
+                if step.level > 0 {
+                    self.coarse.push(self.ix.len() - 1);
+                }
             }
             let first = self.ix.len() - plan.steps.len();
             for c in (first..self.ix.len()).step_by(EXIT_CHUNK) {
                 let end = (c + EXIT_CHUNK).min(self.ix.len());
                 let mut b = [isize::MAX, isize::MIN, isize::MAX, isize::MIN];
                 for t in c..end {
-                    b[0] = b[0].min(self.ix[t]);
-                    b[1] = b[1].max(self.ix[t] + (self.fx[t] > 0.0) as isize);
-                    b[2] = b[2].min(self.iy[t]);
-                    b[3] = b[3].max(self.iy[t] + (self.fy[t] > 0.0) as isize);
+                    // A coarse sample averages cells up to 1.5 coarse cells (plus one cell of
+                    // interpolation) from its position: widen its footprint by two.
+                    let f = plan.levels[self.level[t] as usize];
+                    let m = if f > 1 { 2 * f as isize + 2 } else { 0 };
+                    b[0] = b[0].min(self.ix[t] - m);
+                    b[1] = b[1].max(self.ix[t] + (self.fx[t] > 0.0) as isize + m);
+                    b[2] = b[2].min(self.iy[t] - m);
+                    b[3] = b[3].max(self.iy[t] + (self.fy[t] > 0.0) as isize + m);
                 }
                 self.chunks.push(b);
             }
@@ -172,8 +197,42 @@ impl RowTaps {
         self.max_ix1 = max_ix1;
         self.min_iy = min_iy;
         self.max_iy1 = max_iy1;
+        self.crow = vec![0; self.ix.len()];
+        self.cfy = vec![0.0; self.ix.len()];
+        self.coarse_ok = true;
         self.key = Some(key);
     }
+
+    /// Points the coarse taps at buffer row `by` (raster row `gy`): the coarse rows around
+    /// each sample and the packed offsets into the level's upsampled rows, so the interior
+    /// loop reads `level + (by * width + bx) + off` as for the elevations.
+    fn set_row(&mut self, levels: &[Level<'_>], by: isize, gy: isize) {
+        let w = self.packed_width as isize;
+        let mut ok = true;
+        for &t in &self.coarse {
+            let Some(c) = levels[self.level[t] as usize].coarse else {
+                continue;
+            };
+            let (row, fy) = c.row_of(gy as f64 + self.oy[t]);
+            self.crow[t] = row;
+            self.cfy[t] = fy;
+            let lower = (fy > 0.0) as isize;
+            ok &= row >= 0 && row + lower < c.rows as isize;
+            let p = &mut self.packed[t];
+            p.off = (row - by) * w + self.ix[t];
+            p.fy = fy;
+            p.kind = (p.kind & 1) | ((lower as u8) << 1);
+        }
+        self.coarse_ok = ok;
+    }
+}
+
+/// A level as the kernel reads it: the elevations (level 0) or a coarse level's upsampled
+/// rows, both with the buffer's row length.
+#[derive(Debug, Clone, Copy)]
+struct Level<'a> {
+    data: &'a [f32],
+    coarse: Option<&'a CoarseLevel>,
 }
 
 /// The AO kernel for one raster: the ray plan, the fast-path options and the vector back-end.
@@ -185,13 +244,13 @@ pub struct AoKernel {
 }
 
 /// What a block needs besides its elevations for the chosen fast paths (see
-/// [`AoKernel::prepare`]): smoothed base elevations, prefiltered levels and tile maxima.
+/// [`AoKernel::prepare`]): smoothed base elevations, coarse levels and tile maxima.
 #[derive(Debug, Clone, Default)]
 pub struct Prepared {
     /// Smoothed elevations (details < full), else `None`: the block's own.
     base: Option<Vec<f32>>,
-    /// Levels 1.. (box means of the base), same layout as the block.
-    levels: Vec<Vec<f32>>,
+    /// Levels 1.. (coarse means of the base), in the plan's order.
+    levels: Vec<CoarseLevel>,
     /// Tile maxima of the block's elevations, for the early exit.
     tiles: Option<TileMax>,
 }
@@ -256,41 +315,27 @@ impl AoKernel {
         }
     }
 
-    /// Builds what `dem` needs for the chosen fast paths (nothing for the exact contract).
-    /// `map_levels(radii, level)` computes the prefiltered levels, one call of `level(radius)`
-    /// per radius, in order; the caller may run them in parallel.
-    pub fn prepare_with(
-        &self,
-        dem: &DemBlock,
-        map_levels: impl FnOnce(&[usize], &(dyn Fn(usize) -> Vec<f32> + Sync)) -> Vec<Vec<f32>>,
-    ) -> Prepared {
+    /// Builds what `dem` needs for the chosen fast paths (nothing for the exact contract),
+    /// on the calling thread.
+    pub fn prepare(&self, dem: &DemBlock) -> Prepared {
+        self.prepare_with(dem, &super::Serial)
+    }
+
+    /// [`AoKernel::prepare`] with the row loops of the coarse levels run by `rows`.
+    pub fn prepare_with(&self, dem: &DemBlock, rows: &impl RowLoop) -> Prepared {
         let base = (self.fast.smoothing_cells > 0.0).then(|| {
             let mut b = prefilter::gaussian(dem, self.fast.smoothing_cells);
             prefilter::replicate_padding(dem, &mut b);
             b
         });
         let z = base.as_deref().unwrap_or(dem.data());
-        let level = |r: usize| {
-            let mut l = prefilter::box_mean(dem, z, r);
-            prefilter::replicate_padding(dem, &mut l);
-            l
-        };
-        let levels = map_levels(&self.plan.levels[1..], &level);
+        let levels = prefilter::coarse_levels(dem, z, &self.plan.levels[1..], rows);
         // Checking costs about 5 %; below MIN_EXIT_STEPS samples per ray a ray rarely gets far
         // enough for a stop to pay (measured: no gain at radius 30, 1.6x at radius 300).
-        // The bound is taken over exactly what the samples read: every level, padding
-        // included, so it needs no margin.
-        let tiles = (self.fast.early_exit && self.plan.steps.len() >= MIN_EXIT_STEPS).then(|| {
-            let mut top = z.to_vec();
-            for l in &levels {
-                for (t, v) in top.iter_mut().zip(l) {
-                    if *v > *t || t.is_nan() {
-                        *t = *v;
-                    }
-                }
-            }
-            TileMax::new(&top, dem.width(), dem.height())
-        });
+        // Every level's value is a mean of base cells, so the base's maxima bound them all
+        // (the footprints of coarse samples are widened accordingly, see `RowTaps::build`).
+        let tiles = (self.fast.early_exit && self.plan.steps.len() >= MIN_EXIT_STEPS)
+            .then(|| TileMax::new(z, dem.width(), dem.height()));
         Prepared {
             base,
             levels,
@@ -298,11 +343,23 @@ impl AoKernel {
         }
     }
 
-    /// [`AoKernel::prepare_with`], levels one after the other.
-    pub fn prepare(&self, dem: &DemBlock) -> Prepared {
-        self.prepare_with(dem, |radii, level| {
-            radii.iter().map(|&r| level(r)).collect()
-        })
+    /// Bytes of scratch per buffer cell that [`AoKernel::prepare`] allocates for a block (the
+    /// smoothed copy, the coarse levels and their construction), an upper bound.
+    pub fn scratch_bytes_per_cell(&self) -> usize {
+        let smoothing = if self.fast.smoothing_cells > 0.0 {
+            4 + 16
+        } else {
+            0
+        };
+        // Pyramid sums + counts (16 bytes per coarse cell: a quarter of the cells at factor 2,
+        // kept while factor 4 is built), means (under 2 bytes per cell over all factors) and
+        // upsampled rows (at most 4 bytes per cell over all levels).
+        let levels = if self.plan.levels.len() > 1 {
+            5 + 2 + 4 + 1
+        } else {
+            0
+        };
+        smoothing + levels
     }
 
     /// The same kernel on another back-end (falls back to scalar if the CPU lacks it).
@@ -334,8 +391,11 @@ impl AoKernel {
             .map(|c| self.plan.reach_cells(c))
             .fold(0.0, f64::max);
         let aa = (self.fast.antialias > 1) as usize;
-        (reach.ceil() as usize + 2 + aa + self.plan.max_level_radius() + self.smoothing_radius())
-            .max(FLAT_HALO)
+        // A coarse sample reads coarse cells up to 1.5 of them away; those must lie wholly in
+        // the buffer.
+        let f = self.plan.max_level_factor();
+        let coarse = if f > 1 { 2 * f + 2 } else { 0 };
+        (reach.ceil() as usize + 2 + aa + coarse + self.smoothing_radius()).max(FLAT_HALO)
     }
 
     /// Computes A for the core rows `rows` of `dem` into `out` (row-major,
@@ -386,8 +446,14 @@ impl AoKernel {
             .flat
             .map(|_| flat::gradient_rows(dem, cells, rows.clone()));
         let base = prep.base.as_deref().unwrap_or(dem.data());
-        let mut levels: Vec<&[f32]> = vec![base];
-        levels.extend(prep.levels.iter().map(|l| l.as_slice()));
+        let mut levels = vec![Level {
+            data: base,
+            coarse: None,
+        }];
+        levels.extend(prep.levels.iter().map(|l| Level {
+            data: &l.upsampled,
+            coarse: Some(l),
+        }));
         let job = Job {
             dem,
             plan: &self.plan,
@@ -440,8 +506,8 @@ struct Job<'a> {
     rows: Range<usize>,
     /// Gradient G per cell of `rows`, when the flat reduction is on.
     slope: Option<&'a [f32]>,
-    /// Level 0 (the base elevations: the block's, or smoothed) and the prefiltered levels.
-    levels: Vec<&'a [f32]>,
+    /// Level 0 (the base elevations: the block's, or smoothed) and the coarse levels.
+    levels: Vec<Level<'a>>,
     /// Tile maxima for the early exit (`None`: no early exit).
     tiles: Option<&'a TileMax>,
     /// Cells beyond a sample's corners the early-exit bound must cover (0: the tile maxima
@@ -482,10 +548,13 @@ impl Job<'_> {
     fn run<L: Lanes>(&self, out: &mut [f32]) {
         let core = self.dem.core();
         let width = core.width;
-        let mut taps = RowTaps::default();
+        let subs = self.sub_origins();
+        // One table per interleaved ray subset (tables depend on the subset, the origin shift
+        // and the rows' cell size); with several origins one table is rebuilt as needed.
+        let tables = if subs.len() == 1 { self.interleave } else { 1 };
+        let mut tables: Vec<RowTaps> = (0..tables).map(|_| RowTaps::default()).collect();
         let flat = self.plan.flat.map(FlatConsts::from);
         let mut g = vec![0.0f32; width];
-        let subs = self.sub_origins();
         let mut z0_row = vec![0.0f32; width];
         let mut sub_out = vec![0.0f32; width];
         for (ri, r) in self.rows.clone().enumerate() {
@@ -498,18 +567,25 @@ impl Job<'_> {
                     *gi = v * v;
                 }
             }
+            let phase = global_row % self.interleave;
+            let n_tables = tables.len();
+            let taps = &mut tables[phase % n_tables];
             for (si, &shift) in subs.iter().enumerate() {
                 taps.build(
                     self.plan,
                     self.cells[r],
                     self.dem.width(),
-                    global_row % self.interleave,
+                    phase,
                     self.interleave,
                     shift,
                 );
+                if !taps.coarse.is_empty() {
+                    let by = (self.dem.core().row + r) as isize;
+                    taps.set_row(&self.levels, by, global_row as isize);
+                }
                 self.origin_row(r, shift, &mut z0_row);
                 let target: &mut [f32] = if si == 0 { out_row } else { &mut sub_out };
-                self.row::<L>(&taps, r, &z0_row, &g, flat, target);
+                self.row::<L>(taps, r, &z0_row, &g, flat, target);
                 if si > 0 {
                     for (o, v) in out_row.iter_mut().zip(&sub_out) {
                         *o += v;
@@ -545,7 +621,7 @@ impl Job<'_> {
         let dem = self.dem;
         let core = dem.core();
         let w = dem.width();
-        let base = self.levels[0];
+        let base = self.levels[0].data;
         let by = core.row + r;
         if shift == (0.0, 0.0) {
             z0_row.copy_from_slice(&base[by * w + core.col..by * w + core.col + core.width]);
@@ -596,17 +672,26 @@ impl Job<'_> {
         let mut c0 = 0;
         // The exact contract needs neither levels nor exit checks in its hot loop.
         let plain = self.levels.len() == 1 && self.tiles.is_none();
+        let (mut bounds, mut bounds_end) = (Vec::new(), 0);
         // Pairs of vectors where every sample stays inside the buffer.
         while c0 + 2 * L::LANES <= width && self.is_interior(taps, r, c0, 2 * L::LANES) {
+            if self.tiles.is_some() && c0 + 2 * L::LANES > bounds_end {
+                let n = EXIT_GROUP.max(2 * L::LANES).min(width - c0);
+                self.exit_bounds(taps, r, c0, n, &mut bounds);
+                bounds_end = c0 + n;
+            }
+            let b = &bounds;
             match flat {
                 Some(f) if plain => {
-                    self.strip_pair::<L, true, false>(taps, r, c0, z0_row, g, f, out_row)
+                    self.strip_pair::<L, true, false>(taps, r, c0, z0_row, g, b, f, out_row)
                 }
-                Some(f) => self.strip_pair::<L, true, true>(taps, r, c0, z0_row, g, f, out_row),
+                Some(f) => self.strip_pair::<L, true, true>(taps, r, c0, z0_row, g, b, f, out_row),
                 None if plain => {
-                    self.strip_pair::<L, false, false>(taps, r, c0, z0_row, g, NO_FLAT, out_row)
+                    self.strip_pair::<L, false, false>(taps, r, c0, z0_row, g, b, NO_FLAT, out_row)
                 }
-                None => self.strip_pair::<L, false, true>(taps, r, c0, z0_row, g, NO_FLAT, out_row),
+                None => {
+                    self.strip_pair::<L, false, true>(taps, r, c0, z0_row, g, b, NO_FLAT, out_row)
+                }
             }
             c0 += 2 * L::LANES;
         }
@@ -638,6 +723,7 @@ impl Job<'_> {
             && bx + n as isize - 1 + taps.max_ix1 < w
             && by + taps.min_iy >= 0
             && by + taps.max_iy1 < h
+            && taps.coarse_ok
     }
 
     /// For ray `j` of the table and a strip of `n` cells at core row `r`, column `start`:
@@ -671,6 +757,17 @@ impl Job<'_> {
                 by + b[3] + m,
             );
             suffix[c] = top.max(suffix[c + 1]);
+        }
+    }
+
+    /// [`Job::exit_suffix`] for every ray of the table, concatenated (`per_ray + 1` values per
+    /// ray), for the cells `start .. start + n`. Empty without early exit.
+    fn exit_bounds(&self, taps: &RowTaps, r: usize, start: usize, n: usize, out: &mut Vec<f32>) {
+        out.clear();
+        let mut one = Vec::new();
+        for j in 0..taps.rays {
+            self.exit_suffix(taps, j, r, start, n, &mut one);
+            out.extend_from_slice(&one);
         }
     }
 
@@ -708,6 +805,7 @@ impl Job<'_> {
         start: usize,
         z0_row: &[f32],
         g2: &[f32],
+        bounds: &[f32],
         flat: FlatConsts,
         out_row: &mut [f32],
     ) {
@@ -716,11 +814,15 @@ impl Job<'_> {
         let w = dem.width() as isize;
         let n_steps = self.plan.steps.len();
         let n = L::LANES;
-        let base_z = self.levels[0];
+        let per_ray = n_steps.div_ceil(EXIT_CHUNK) + 1;
+        let base_z = self.levels[0].data;
         let base = (core.row + r) * dem.width() + core.col + start;
         assert!(start + 2 * n <= g2.len() && start + 2 * n <= z0_row.len());
         assert!(base + 2 * n <= base_z.len());
-        assert!(self.levels.iter().all(|l| l.len() == base_z.len()));
+        assert!(self
+            .levels
+            .iter()
+            .all(|l| l.data.len() == l.coarse.map_or(dem.height(), |c| c.rows) * dem.width()));
         // SAFETY: `start .. start + 2n` lies in `z0_row` and `g2` (asserted above).
         let (z0a, z0b, g2a, g2b) = unsafe {
             (
@@ -730,15 +832,16 @@ impl Job<'_> {
                 L::load(g2.as_ptr().add(start + n)),
             )
         };
-        let mut suffix = Vec::new();
         let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
         let one = L::splat(1.0);
         let av = L::splat(flat.a);
         let am1 = L::splat(flat.a_minus_1);
         for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
-            if FAST {
-                self.exit_suffix(taps, j, r, start, 2 * n, &mut suffix);
-            }
+            let suffix: &[f32] = if FAST && !bounds.is_empty() {
+                &bounds[j * per_ray..(j + 1) * per_ray]
+            } else {
+                &[]
+            };
             let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
             for (k, tap) in ray.iter().enumerate() {
                 if FAST && k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
@@ -758,15 +861,17 @@ impl Job<'_> {
                 let fx = L::splat(tap.fx);
                 let fy = L::splat(tap.fy);
                 let p = if FAST {
-                    self.levels[tap.level as usize].as_ptr()
+                    self.levels[tap.level as usize].data.as_ptr()
                 } else {
                     base_z.as_ptr()
                 };
                 let (za, zb);
                 // SAFETY: the caller checked with `is_interior` that rows by+iy .. by+iy+1
-                // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap, and every
-                // level has the buffer's size (asserted above), so each load reads n floats
-                // within the level.
+                // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap of level 0,
+                // and (`coarse_ok`) that every coarse tap's rows `row .. row + 1` are stored
+                // rows of its level, whose rows have the buffer's width (asserted above);
+                // `off` points there (`RowTaps::set_row`), so each load reads n floats within
+                // the level.
                 // Degenerate corners skip the interpolation terms that would add exactly 0
                 // (`bilinear_rel` with equal corners gives the same bits).
                 unsafe {
@@ -883,12 +988,19 @@ impl Job<'_> {
                 let level = self.levels[taps.level[t] as usize];
                 let (a, b, c, d, fx, fy);
                 if interior {
-                    let off = base as isize + taps.iy[t] * w + taps.ix[t];
-                    let p = level.as_ptr();
-                    let (hx, hy) = (taps.fx[t] > 0.0, taps.fy[t] > 0.0);
+                    let tap = taps.packed[t];
+                    let off = base as isize + tap.off;
+                    let p = level.data.as_ptr();
+                    let (hx, hy) = (tap.kind & 1 != 0, tap.kind & 2 != 0);
+                    assert_eq!(
+                        level.data.len(),
+                        level.coarse.map_or(dem.height(), |c| c.rows) * dem.width()
+                    );
                     // SAFETY: `interior` guarantees that rows by+iy .. by+iy+hy and columns
-                    // bx+ix .. bx+LANES-1+ix+hx lie inside the buffer, so every load below
-                    // reads LANES floats within `data`.
+                    // bx+ix .. bx+LANES-1+ix+hx lie inside the buffer (for a coarse tap: that
+                    // its stored rows `row .. row + hy` exist, `off` pointing there), and each
+                    // level's rows have the buffer's width (asserted above), so every load
+                    // below reads LANES floats within the level.
                     unsafe {
                         a = L::load(p.offset(off));
                         b = if hx { L::load(p.offset(off + 1)) } else { a };
@@ -899,10 +1011,15 @@ impl Job<'_> {
                             (false, _) => c,
                         };
                     }
-                    fx = L::splat(taps.fx[t]);
-                    fy = L::splat(taps.fy[t]);
+                    fx = L::splat(tap.fx);
+                    fy = L::splat(tap.fy);
                 } else {
-                    self.gather(level, taps, t, by, bx, lanes, L::LANES, &mut corner);
+                    match level.coarse {
+                        None => {
+                            self.gather(level.data, taps, t, by, bx, lanes, L::LANES, &mut corner)
+                        }
+                        Some(c) => self.gather_coarse(c, taps, t, bx, lanes, L::LANES, &mut corner),
+                    }
                     // SAFETY: each gathered buffer holds 16 >= LANES floats.
                     unsafe {
                         a = L::load(corner[0].as_ptr());
@@ -978,6 +1095,55 @@ impl Job<'_> {
             let c = if fy > 0.0 { at(x0, y1) } else { a };
             let d = match (fx > 0.0, fy > 0.0) {
                 (true, true) => at(x1, y1),
+                (true, false) => b,
+                (false, _) => c,
+            };
+            for (slot, v) in corner.iter_mut().zip([a, b, c, d, fx, fy]) {
+                slot[l] = v;
+            }
+        }
+    }
+
+    /// [`Job::gather`] for a coarse level: the same corners the interior loop loads (the
+    /// level's rows along x at the samples' columns, the current row's coarse rows), taken
+    /// from the coarse means with rows and columns clamped to the stored ones, which on the
+    /// raster's edges is the edge replication. Lanes past `lanes` repeat the last cell.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn gather_coarse(
+        &self,
+        level: &CoarseLevel,
+        taps: &RowTaps,
+        t: usize,
+        bx: isize,
+        lanes: usize,
+        vec_lanes: usize,
+        corner: &mut [[f32; 16]; 6],
+    ) {
+        let last = level.rows as isize - 1;
+        let (row, fy) = (taps.crow[t], taps.cfy[t]);
+        let (r0, r1, fy) = if row < 0 {
+            (0, 0, 0.0)
+        } else if row > last || (row == last && fy > 0.0) {
+            (last, last, 0.0)
+        } else if fy > 0.0 {
+            (row, row + 1, fy)
+        } else {
+            (row, row, 0.0)
+        };
+        let (r0, r1) = (r0 as usize, r1 as usize);
+        let fx = taps.fx[t];
+        for l in 0..vec_lanes {
+            let gx = level.gx0 + bx + l.min(lanes - 1) as isize + taps.ix[t];
+            let a = level.along_row(r0, gx);
+            let b = if fx > 0.0 {
+                level.along_row(r0, gx + 1)
+            } else {
+                a
+            };
+            let c = if fy > 0.0 { level.along_row(r1, gx) } else { a };
+            let d = match (fx > 0.0, fy > 0.0) {
+                (true, true) => level.along_row(r1, gx + 1),
                 (true, false) => b,
                 (false, _) => c,
             };

@@ -23,6 +23,37 @@ use crate::grid::{Block, CellSize, Orientation, Window};
 
 pub use ao::AoKernel;
 
+/// How a block's preparation runs its independent loops over rows: one after the other
+/// ([`Serial`]) or in parallel, as the caller chooses (the renderer passes a rayon-backed
+/// one). Keeps threads out of the kernels.
+pub trait RowLoop: Sync {
+    /// Calls `f(i, chunk)` for the `i`-th piece of `chunk_len` elements of `data`, for every
+    /// piece, in any order.
+    fn for_chunks<T: Send>(
+        &self,
+        data: &mut [T],
+        chunk_len: usize,
+        f: &(dyn Fn(usize, &mut [T]) + Sync),
+    );
+}
+
+/// [`RowLoop`] on the calling thread.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Serial;
+
+impl RowLoop for Serial {
+    fn for_chunks<T: Send>(
+        &self,
+        data: &mut [T],
+        chunk_len: usize,
+        f: &(dyn Fn(usize, &mut [T]) + Sync),
+    ) {
+        for (i, c) in data.chunks_mut(chunk_len.max(1)).enumerate() {
+            f(i, c);
+        }
+    }
+}
+
 /// Distance falloff `W(d)` applied to each rise of the horizon.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Falloff {
@@ -80,7 +111,7 @@ pub enum Sampling {
     #[default]
     Uniform,
     /// Uniform steps up to `near_cells`, then each step `growth` times the distance so far
-    /// (at least one step), read from a box-prefiltered level whose width matches the spacing:
+    /// (at least one step), read from a coarse level whose cells match the spacing:
     /// cost grows with log(radius) instead of radius.
     Adaptive {
         /// Distance (cells) up to which steps stay uniform.
@@ -154,7 +185,7 @@ impl Quality {
             },
             Quality::Fast => FastOptions {
                 early_exit: true,
-                sampling: adaptive(6.0, 0.15),
+                sampling: adaptive(4.0, 0.2),
                 interleave: 2,
                 ..FastOptions::default()
             },
@@ -167,6 +198,9 @@ impl Quality {
         }
     }
 }
+
+/// Largest sampling level: coarse cells of 2^6 = 64 cells.
+const MAX_LEVEL_LOG2: u32 = 6;
 
 /// Largest radius accepted, in cells.
 pub const MAX_RADIUS_CELLS: f64 = 10_000.0;
@@ -323,7 +357,8 @@ pub struct RayPlan {
     pub flat: Option<FlatPlan>,
     /// Axis directions of the raster.
     pub orientation: Orientation,
-    /// Box radius (cells) of each prefiltered level; `levels[0] = 0`.
+    /// Coarse-cell side (cells, a power of two) of each sampling level; `levels[0] = 1` is
+    /// the elevations themselves (see [`prefilter::CoarseLevel`]).
     pub levels: Vec<usize>,
 }
 
@@ -354,7 +389,7 @@ impl RayPlan {
             Falloff::Quadratic => (1.0 - (d_m / radius_m).powi(2)).max(0.0),
             Falloff::None => 1.0,
         };
-        let mut levels = vec![0usize];
+        let mut levels = vec![1usize];
         let steps: Vec<StepDist> = match sampling {
             Sampling::Uniform => (1..=k)
                 .map(|i| {
@@ -377,17 +412,18 @@ impl RayPlan {
                     } else {
                         (growth * d_m).max(step_m)
                     };
-                    // Box radius ~ half the spacing, as a power of two, in reference cells.
+                    // Coarse cells of about half the spacing, as a power of two, in reference
+                    // cells (spacing under 4 cells reads the elevations themselves).
                     let half = spacing / reference_cell_m / 2.0;
-                    let radius = if half >= 1.0 {
-                        1usize << (half.log2().floor() as u32).min(6)
+                    let factor = if half >= 2.0 {
+                        1usize << (half.log2().floor() as u32).min(MAX_LEVEL_LOG2)
                     } else {
-                        0
+                        1
                     };
-                    let level = match levels.iter().position(|&r| r == radius) {
+                    let level = match levels.iter().position(|&f| f == factor) {
                         Some(l) => l,
                         None => {
-                            levels.push(radius);
+                            levels.push(factor);
                             levels.len() - 1
                         }
                     };
@@ -433,9 +469,9 @@ impl RayPlan {
         })
     }
 
-    /// Largest box radius (cells) of the prefiltered levels.
-    pub fn max_level_radius(&self) -> usize {
-        self.levels.iter().copied().max().unwrap_or(0)
+    /// Largest coarse-cell side (cells) of the sampling levels (1: none).
+    pub fn max_level_factor(&self) -> usize {
+        self.levels.iter().copied().max().unwrap_or(1)
     }
 
     /// Sample offset in cells `(col, row)` of distance `d_m` along `ray`, for cells of size

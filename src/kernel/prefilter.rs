@@ -2,108 +2,269 @@
 //! distance-adaptive sampling reads, the detail-reducing pre-smoothing, and the tile maxima
 //! behind the exact early exit. Pure functions over a [`DemBlock`]'s buffer.
 //!
-//! All filters work at full resolution (same buffer layout as the block, so the kernel's
-//! shared-offset loads still apply), clamp indices to the raster window (the edge rule), skip
-//! nodata cells and renormalise, and give NaN wherever the centre cell is nodata. Sums are
-//! accumulated in `f64` in a fixed order, so a cell's value does not depend on the block layout.
+//! The filters clamp indices to the raster window (the edge rule), skip nodata cells and
+//! renormalise. Sums are accumulated in `f64` in a fixed order, so a value does not depend on
+//! the block layout.
 
-use super::DemBlock;
+use super::{DemBlock, RowLoop};
 
-/// Mean over the `(2r+1) x (2r+1)` box around every buffer cell of `z` (a buffer of the
-/// block's size), indices clamped to the block's raster window, nodata skipped; NaN where `z`
-/// is nodata. Running sums in `f64`: exact for elevation data (sums of `f32` values far from
-/// 2^53 ulps), so the result equals direct summation and does not depend on the block layout.
-pub fn box_mean(dem: &DemBlock, z: &[f32], r: usize) -> Vec<f32> {
-    let (w, h) = (dem.width(), dem.height());
-    let ras = dem.raster();
-    let (x0, x1) = (ras.col as isize, ras.col_end() as isize - 1);
-    let (y0, y1) = (ras.row as isize, ras.row_end() as isize - 1);
-    let ri = r as isize;
-    let span = 2 * r + 1;
-    // Without nodata every window holds (2r+1)^2 cells (clamping repeats edge cells), so the
-    // counts are not needed.
-    let any_nan = z.iter().any(|v| v.is_nan());
-    // Horizontal pass: running sums (and counts) along each row over a copy of the row padded
-    // by clamping; rows go in groups of four so the four dependency chains overlap.
-    let mut hs = vec![0.0f64; w * h];
-    let mut hc = if any_nan {
-        vec![0.0f64; w * h]
-    } else {
-        Vec::new()
+/// One level of distance-adaptive sampling: the elevations averaged over `factor x factor`
+/// cells aligned to the whole raster (coarse cell `c` covers raster cells
+/// `c * factor .. (c + 1) * factor` on each axis), stored two ways:
+///
+/// - `means`: the coarse cells themselves (mean of the valid cells, NaN if none), for the
+///   coarse rows and columns that touch the block's buffer plus one more on every side;
+/// - `upsampled`: every coarse row interpolated linearly along x (between coarse cell
+///   centres) at every column of the block's buffer, so a row of samples is still a
+///   contiguous load and the kernel's shared-offset interpolation applies unchanged.
+///
+/// A sample at raster position `(x, y)` (cells, fractional) interpolates bilinearly between
+/// the upsampled values at columns `floor(x)`, `floor(x) + 1` and the coarse rows around
+/// `(y + 0.5) / factor - 0.5`. Positions outside the raster see the raster's edge
+/// replication (the contract's clamping), so every block computes the same value for the
+/// same position: seamless. Levels are `1 / factor` of the buffer's height, which keeps far
+/// samples in cache and makes the levels cheap to build.
+#[derive(Debug, Clone)]
+pub struct CoarseLevel {
+    /// Cells per coarse cell side (a power of two, at least 2).
+    pub factor: usize,
+    /// Coarse row (of the whole raster) of the first stored row.
+    pub row0: isize,
+    /// Stored coarse rows.
+    pub rows: usize,
+    /// Coarse column (of the whole raster) of the first column of `means`.
+    pub col0: isize,
+    /// Columns of `means`.
+    pub cols: usize,
+    /// Coarse means, `rows x cols`.
+    pub means: Vec<f32>,
+    /// Raster column of buffer column 0.
+    pub gx0: isize,
+    /// Buffer width: the row length of `upsampled`.
+    pub width: usize,
+    /// `rows x width`: coarse rows interpolated at every buffer column.
+    pub upsampled: Vec<f32>,
+}
+
+impl CoarseLevel {
+    /// Stored coarse row `i` at raster column `gx` (any integer: coarse columns clamp to the
+    /// stored ones, whose outermost lie wholly beyond the raster on its edges, so clamping
+    /// gives the edge replication). The upsampled buffer holds exactly these values.
+    #[inline]
+    pub fn along_row(&self, i: usize, gx: isize) -> f32 {
+        let u = (gx as f64 + 0.5) / self.factor as f64 - 0.5;
+        let c = u.floor();
+        let t = (u - c) as f32;
+        let last = self.cols as isize - 1;
+        let c = c as isize - self.col0;
+        let row = &self.means[i * self.cols..(i + 1) * self.cols];
+        let a = row[c.clamp(0, last) as usize];
+        if t == 0.0 {
+            return a;
+        }
+        let b = row[(c + 1).clamp(0, last) as usize];
+        a + t * (b - a)
+    }
+
+    /// Stored row index (may lie outside `0..rows`) and fraction of raster row position `y`.
+    #[inline]
+    pub fn row_of(&self, y: f64) -> (isize, f32) {
+        let v = (y + 0.5) / self.factor as f64 - 0.5;
+        let c = v.floor();
+        (c as isize - self.row0, (v - c) as f32)
+    }
+}
+
+/// Floor division for a positive divisor.
+fn floor_div(a: isize, b: usize) -> isize {
+    a.div_euclid(b as isize)
+}
+
+/// Sum and number of valid cells of one coarse cell.
+#[derive(Debug, Clone, Copy, Default)]
+struct Acc {
+    sum: f64,
+    count: u32,
+}
+
+/// Sums and valid counts of one pyramid level over a range of coarse cells.
+struct Sums {
+    row0: isize,
+    rows: usize,
+    col0: isize,
+    cols: usize,
+    acc: Vec<Acc>,
+}
+
+/// Rows per parallel piece for rows of `len` elements (pieces of about 16k elements).
+fn rows_per_piece(len: usize) -> usize {
+    (16_384 / len.max(1)).max(1)
+}
+
+impl Sums {
+    /// The coarse cells of factor `f` touching buffer rows `gy0 .. gy0 + h` and columns
+    /// `gx0 .. gx0 + w` (raster coordinates), plus one on every side.
+    fn empty(f: usize, gx0: isize, gy0: isize, w: usize, h: usize) -> Self {
+        let row0 = floor_div(gy0, f) - 1;
+        let col0 = floor_div(gx0, f) - 1;
+        let rows = (floor_div(gy0 + h as isize - 1, f) + 1 - row0 + 1) as usize;
+        let cols = (floor_div(gx0 + w as isize - 1, f) + 1 - col0 + 1) as usize;
+        Self {
+            row0,
+            rows,
+            col0,
+            cols,
+            acc: vec![Acc::default(); rows * cols],
+        }
+    }
+}
+
+/// The coarse levels of `factors` (powers of two, at least 2, in any order) for the block's
+/// buffer `z` (the block's elevations or a smoothed copy with the same edge replication).
+///
+/// Built as a pyramid: factor 2 sums the 2 x 2 raster cells (buffer indices clamped, which
+/// is the edge replication where the buffer's side is a raster edge), each further factor
+/// sums the 4 cells of the one below in a fixed order, in `f64` with valid counts (nodata
+/// skipped). A coarse cell therefore gets the same bits in every block whose buffer holds
+/// it; cells cut by a buffer side inside the raster are wrong but never sampled, because the
+/// halo covers the ray reach plus two coarse cells ([`super::AoKernel::halo_for`]).
+pub fn coarse_levels(
+    dem: &DemBlock,
+    z: &[f32],
+    factors: &[usize],
+    rows: &impl RowLoop,
+) -> Vec<CoarseLevel> {
+    let Some(&top) = factors.iter().max() else {
+        return Vec::new();
     };
-    const G: usize = 4;
-    let pw = w + span;
-    let mut pv = vec![0.0f64; G * pw];
-    let mut pc = vec![0.0f64; if any_nan { G * pw } else { 0 }];
-    for y0g in (0..h).step_by(G) {
-        let rows = G.min(h - y0g);
-        for g in 0..rows {
-            let row = &z[(y0g + g) * w..(y0g + g + 1) * w];
-            for i in 0..pw {
-                let e = row[(i as isize - ri).clamp(x0, x1) as usize];
-                let nan = e.is_nan();
-                pv[g * pw + i] = if nan { 0.0 } else { e as f64 };
-                if any_nan {
-                    pc[g * pw + i] = if nan { 0.0 } else { 1.0 };
+    assert!(
+        factors.iter().all(|f| f.is_power_of_two() && *f >= 2),
+        "level factors must be powers of two >= 2"
+    );
+    let (w, h) = (dem.width(), dem.height());
+    assert_eq!(z.len(), w * h, "level source has the block's size");
+    let core = dem.core();
+    let cr = dem.core_in_raster();
+    let gx0 = cr.col as isize - core.col as isize;
+    let gy0 = cr.row as isize - core.row as isize;
+    let mut out: Vec<Option<CoarseLevel>> = vec![None; factors.len()];
+    let mut prev: Option<Sums> = None;
+    let mut f = 2;
+    while f <= top {
+        let mut s = Sums::empty(f, gx0, gy0, w, h);
+        // The two children of every stored coarse row and column: buffer rows/columns for
+        // factor 2, stored cells of the level below otherwise; clamped.
+        let (base_r, base_c, lim_r, lim_c) = match &prev {
+            None => (gy0, gx0, h, w),
+            Some(p) => (p.row0, p.col0, p.rows, p.cols),
+        };
+        let child = |c: isize, d: isize, base: isize, lim: usize| {
+            (2 * c + d - base).clamp(0, lim as isize - 1) as usize
+        };
+        let ccols: Vec<[usize; 2]> = (0..s.cols)
+            .map(|j| {
+                let c = s.col0 + j as isize;
+                [child(c, 0, base_c, lim_c), child(c, 1, base_c, lim_c)]
+            })
+            .collect();
+        let (row0, cols) = (s.row0, s.cols);
+        let per = rows_per_piece(cols);
+        let prev_ref = prev.as_ref();
+        rows.for_chunks(&mut s.acc, per * cols, &|piece, chunk| {
+            for (k, out_row) in chunk.chunks_exact_mut(cols).enumerate() {
+                let c = row0 + (piece * per + k) as isize;
+                let (r0, r1) = (child(c, 0, base_r, lim_r), child(c, 1, base_r, lim_r));
+                match prev_ref {
+                    None => {
+                        let (a, b) = (&z[r0 * w..(r0 + 1) * w], &z[r1 * w..(r1 + 1) * w]);
+                        for (acc, &[x0, x1]) in out_row.iter_mut().zip(&ccols) {
+                            let mut t = Acc::default();
+                            for v in [a[x0], a[x1], b[x0], b[x1]] {
+                                if !v.is_nan() {
+                                    t.sum += v as f64;
+                                    t.count += 1;
+                                }
+                            }
+                            *acc = t;
+                        }
+                    }
+                    Some(p) => {
+                        let (a, b) = (r0 * p.cols, r1 * p.cols);
+                        for (acc, &[x0, x1]) in out_row.iter_mut().zip(&ccols) {
+                            let q = [p.acc[a + x0], p.acc[a + x1], p.acc[b + x0], p.acc[b + x1]];
+                            *acc = Acc {
+                                sum: q[0].sum + q[1].sum + q[2].sum + q[3].sum,
+                                count: q[0].count + q[1].count + q[2].count + q[3].count,
+                            };
+                        }
+                    }
                 }
             }
+        });
+        for (slot, _) in out.iter_mut().zip(factors).filter(|(_, &g)| g == f) {
+            *slot = Some(finish_level(&s, f, gx0, w, rows));
         }
-        let mut s = [0.0f64; G];
-        let mut c = [0.0f64; G];
-        for g in 0..rows {
-            for i in 0..span {
-                s[g] += pv[g * pw + i];
-                if any_nan {
-                    c[g] += pc[g * pw + i];
-                }
-            }
-        }
-        for x in 0..w {
-            for g in 0..rows {
-                let o = (y0g + g) * w + x;
-                hs[o] = s[g];
-                s[g] += pv[g * pw + x + span] - pv[g * pw + x];
-                if any_nan {
-                    hc[o] = c[g];
-                    c[g] += pc[g * pw + x + span] - pc[g * pw + x];
-                }
-            }
-        }
+        prev = Some(s);
+        f *= 2;
     }
-    // Vertical pass over the row sums, running along each column, all columns at once.
-    let mut out = vec![f32::NAN; w * h];
-    let row_of = |y: isize| y.clamp(y0, y1) as usize * w;
-    let mut s = vec![0.0f64; w];
-    let mut c = vec![0.0f64; if any_nan { w } else { 0 }];
-    for dy in -ri..=ri {
-        let o = row_of(dy);
-        for x in 0..w {
-            s[x] += hs[o + x];
-        }
-        if any_nan {
-            for x in 0..w {
-                c[x] += hc[o + x];
+    out.into_iter().flatten().collect()
+}
+
+/// Means and upsampled rows of one pyramid level.
+fn finish_level(s: &Sums, f: usize, gx0: isize, w: usize, rows: &impl RowLoop) -> CoarseLevel {
+    let means = s
+        .acc
+        .iter()
+        .map(|a| {
+            if a.count == 0 {
+                f32::NAN
+            } else {
+                (a.sum / a.count as f64) as f32
+            }
+        })
+        .collect();
+    let mut level = CoarseLevel {
+        factor: f,
+        row0: s.row0,
+        rows: s.rows,
+        col0: s.col0,
+        cols: s.cols,
+        means,
+        gx0,
+        width: w,
+        upsampled: Vec::new(),
+    };
+    // Per buffer column: the two coarse columns and the fraction `along_row` uses (the same
+    // for every row), then the same arithmetic.
+    let last = s.cols as isize - 1;
+    let cols: Vec<(usize, usize, f32)> = (0..w)
+        .map(|bx| {
+            let u = ((gx0 + bx as isize) as f64 + 0.5) / f as f64 - 0.5;
+            let c = u.floor();
+            let t = (u - c) as f32;
+            let c = c as isize - s.col0;
+            (
+                c.clamp(0, last) as usize,
+                (c + 1).clamp(0, last) as usize,
+                t,
+            )
+        })
+        .collect();
+    let mut up = vec![0.0f32; s.rows * w];
+    let per = rows_per_piece(w);
+    let means = &level.means;
+    rows.for_chunks(&mut up, per * w, &|piece, chunk| {
+        for (k, row) in chunk.chunks_exact_mut(w).enumerate() {
+            let i = piece * per + k;
+            let m = &means[i * s.cols..(i + 1) * s.cols];
+            for (v, &(ca, cb, t)) in row.iter_mut().zip(&cols) {
+                let a = m[ca];
+                *v = if t == 0.0 { a } else { a + t * (m[cb] - a) };
             }
         }
-    }
-    let full = (span * span) as f64;
-    for y in 0..h as isize {
-        let o = y as usize * w;
-        let (oin, oout) = (row_of(y + ri + 1), row_of(y - ri));
-        for x in 0..w {
-            if !z[o + x].is_nan() {
-                let n = if any_nan { c[x].max(1.0) } else { full };
-                out[o + x] = (s[x] / n) as f32;
-            }
-            s[x] += hs[oin + x] - hs[oout + x];
-        }
-        if any_nan {
-            for x in 0..w {
-                c[x] += hc[oin + x] - hc[oout + x];
-            }
-        }
-    }
-    out
+    });
+    level.upsampled = up;
+    level
 }
 
 /// Gaussian smoothing of the block's elevations with `sigma` cells (taps to 3 sigma),
@@ -223,17 +384,70 @@ mod tests {
     use super::*;
 
     #[test]
-    fn box_mean_and_tile_max() {
+    fn coarse_levels_and_tile_max() {
         let z: Vec<f32> = (0..36).map(|v| v as f32).collect(); // 6 x 6
-        let b = DemBlock::whole(&z, 6, 6, 0);
-        let m = box_mean(&b, b.data(), 1);
-        // Interior cell (2, 2) = mean of 3x3 around 14.
-        assert!((m[2 * 6 + 2] - 14.0).abs() < 1e-6);
-        // Corner (0, 0): clamped window {0,0,1;0,0,1;6,6,7} mean = 21/9.
-        assert!((m[0] - 21.0 / 9.0).abs() < 1e-6);
+        let b = DemBlock::whole(&z, 6, 6, 4);
+        let levels = coarse_levels(&b, b.data(), &[4, 2], &super::super::Serial);
+        assert_eq!(levels.len(), 2);
+        let l2 = &levels[1];
+        assert_eq!(l2.factor, 2);
+        // Coarse cell (0, 0) is the mean of raster cells 0, 1, 6, 7 (3.5), centred at x = 0.5;
+        // column 0 lies between it and coarse column -1 (replicated column 0: mean 3).
+        let (i, fy) = l2.row_of(0.5);
+        assert_eq!(fy, 0.0);
+        assert_eq!(l2.along_row(i as usize, 0), 3.0 + 0.75 * 0.5);
+        // Beyond the top-left corner everything is cell (0, 0)'s replication.
+        let (i, _) = l2.row_of(-10.0);
+        assert_eq!(l2.along_row(i.max(0) as usize, -9), 0.0);
+        // Factor 4: coarse cell (0, 0) (rows/cols 0..4) has mean 10.5, its left neighbour
+        // (replicated column 0, rows 0..4) 9; column 1 lies 7/8 of the way between them.
+        let l4 = &levels[0];
+        let (i, fy) = l4.row_of(1.5);
+        assert_eq!(fy, 0.0);
+        assert_eq!(l4.along_row(i as usize, 1), 9.0 + 0.875 * 1.5);
+        // The upsampled rows are along_row at every buffer column.
+        for i in 0..l4.rows {
+            for bx in 0..l4.width {
+                let v = l4.upsampled[i * l4.width + bx];
+                assert_eq!(v.to_bits(), l4.along_row(i, l4.gx0 + bx as isize).to_bits());
+            }
+        }
         let t = TileMax::new(&z, 6, 6);
         assert_eq!(t.max_in(0, 5, 0, 5), 35.0);
         let g = gaussian(&b, 1.0);
-        assert!((g[2 * 6 + 2] - 14.0).abs() < 0.6);
+        let c = b.core();
+        assert!((g[(c.row + 2) * b.width() + c.col + 2] - 14.0).abs() < 0.6);
+    }
+
+    #[test]
+    fn coarse_levels_do_not_depend_on_the_block() {
+        // The same coarse sample from a whole-raster block and from a block cut out of it.
+        let (w, h) = (40usize, 30usize);
+        let z: Vec<f32> = (0..w * h)
+            .map(|i| ((i % w) as f32 * 0.7).sin() * 10.0 + (i / w) as f32)
+            .collect();
+        let whole = DemBlock::whole(&z, w, h, 8);
+        let lw = coarse_levels(&whole, whole.data(), &[4], &super::super::Serial);
+        let block = crate::grid::Block {
+            core: crate::grid::Window::new(16, 12, 8, 8),
+            halo: 9,
+        };
+        let clip = super::super::clipped_window(&block, w, h);
+        let part: Vec<f32> = (clip.row..clip.row_end())
+            .flat_map(|r| z[r * w + clip.col..r * w + clip.col_end()].to_vec())
+            .collect();
+        let cut = DemBlock::from_raster_part(&block, w, h, &part);
+        let lc = coarse_levels(&cut, cut.data(), &[4], &super::super::Serial);
+        for y in 14..26 {
+            for x in 14..26isize {
+                let (iw, _) = lw[0].row_of(y as f64);
+                let (ic, _) = lc[0].row_of(y as f64);
+                assert_eq!(
+                    lw[0].along_row(iw as usize, x).to_bits(),
+                    lc[0].along_row(ic as usize, x).to_bits(),
+                    "({x}, {y})"
+                );
+            }
+        }
     }
 }
