@@ -18,17 +18,39 @@ use terrain_ao::pipeline::{render_ao, RenderJob};
 use terrain_ao::render::{ao_in_memory, NoProgress, Progress};
 use terrain_ao::synth;
 
-/// Records when the AO phase ends (the COG phase starts).
+/// Records when the AO phase ends (the COG phase starts), and the process CPU time then.
 struct PhaseClock {
     cog_start: std::sync::Mutex<Option<Instant>>,
+    ao_cpu: std::sync::Mutex<Option<f64>>,
 }
 
 impl Progress for PhaseClock {
     fn start(&self, phase: &'static str, _total: u64, _unit: &'static str) {
         if phase.contains("COG") {
             *self.cog_start.lock().unwrap() = Some(Instant::now());
+            *self.ao_cpu.lock().unwrap() = Some(cpu_secs());
         }
     }
+}
+
+/// CPU seconds (user + system) of this process so far, from /proc (NaN where unavailable).
+fn cpu_secs() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    let fields: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let tick = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (tick(11) + tick(12)) / 100.0
 }
 
 fn main() {
@@ -75,15 +97,16 @@ fn main() {
     let mut kernel_only = Vec::new();
     let mut decode = Vec::new();
     let mut blocked = Vec::new();
-    let mut runs: Vec<Vec<(f64, f64, f64)>> = vec![Vec::new(); blocks.len()];
+    // Per round: (AO phase wall, COG phase wall, kernel wall, AO phase CPU seconds).
+    let mut runs: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); blocks.len()];
     for _ in 0..reps {
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), cpu_secs());
         let out = ao_in_memory(&kernel, &z, n, n, &cells, &NoProgress).unwrap();
-        kernel_only.push(t.elapsed().as_secs_f64());
+        kernel_only.push((t.elapsed().as_secs_f64(), cpu_secs() - c));
         drop(out);
         // The kernel alone on the same 1024 blocks (with their halos), in memory, one after
-        // the other: what the block layout costs without any I/O.
-        let t = Instant::now();
+        // the other (timing only the kernel calls): what the block layout costs without I/O.
+        let mut in_kernel = 0.0;
         let halo = terrain_ao::render::halo_for_raster(&kernel, &cells, n, n);
         for row in (0..n).step_by(1024) {
             for col in (0..n).step_by(1024) {
@@ -96,16 +119,13 @@ fn main() {
                     .collect();
                 let dem = terrain_ao::kernel::DemBlock::from_raster_part(&block, n, n, &part);
                 let mut a = vec![0.0f32; core.cells()];
-                terrain_ao::render::compute_block(
-                    &kernel,
-                    &dem,
-                    &cells[row..row + core.height],
-                    &mut a,
-                )
-                .unwrap();
+                let cells = &cells[row..row + core.height];
+                let t = Instant::now();
+                terrain_ao::render::compute_block(&kernel, &dem, cells, &mut a).unwrap();
+                in_kernel += t.elapsed().as_secs_f64();
             }
         }
-        blocked.push(t.elapsed().as_secs_f64());
+        blocked.push(in_kernel);
         // Reading and decoding the input alone (one thread, like the pipeline's reader).
         let t = Instant::now();
         let src = terrain_ao::io::source::DemSource::open(&dem, 1, 1.0).unwrap();
@@ -123,16 +143,23 @@ fn main() {
             };
             let clock = PhaseClock {
                 cog_start: Default::default(),
+                ao_cpu: Default::default(),
             };
-            let t = Instant::now();
+            let (t, c) = (Instant::now(), cpu_secs());
             let report = render_ao(&job, &clock).unwrap();
+            let ao_cpu = clock.ao_cpu.lock().unwrap().map_or(f64::NAN, |x| x - c);
             let total = t.elapsed().as_secs_f64();
             let cog_at = clock
                 .cog_start
                 .lock()
                 .unwrap()
                 .map_or(total, |c| (c - t).as_secs_f64());
-            runs[bi].push((cog_at, total - cog_at, report.kernel_time.as_secs_f64()));
+            runs[bi].push((
+                cog_at,
+                total - cog_at,
+                report.kernel_time.as_secs_f64(),
+                ao_cpu,
+            ));
             std::fs::remove_file(dir.path().join(format!("ao_{block}.tif"))).unwrap();
         }
     }
@@ -140,29 +167,46 @@ fn main() {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let k = median(kernel_only);
+    let k = median(kernel_only.iter().map(|x| x.0).collect());
+    let kc = median(kernel_only.iter().map(|x| x.1).collect());
     println!("medians of {reps} rounds; input {compress}, {n} x {n} float32, radius 30, 20 rays");
-    println!("| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only |");
-    println!("|---|---|---|---|---|");
-    println!("| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 |");
-    let b = median(blocked);
+    println!("(ratio = median over rounds of the run / the kernel-only run of the same round; CPU = process user + system seconds)");
     println!(
-        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {:.2} |",
-        b / k
+        "| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only, wall | CPU |"
+    );
+    println!("|---|---|---|---|---|---|");
+    println!("| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 | {kc:.2} CPU-s |");
+    let b = median(blocked.clone());
+    let br = median(
+        blocked
+            .iter()
+            .zip(&kernel_only)
+            .map(|(b, k)| b / k.0)
+            .collect(),
+    );
+    println!(
+        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {br:.2} | - |"
     );
     for (bi, block) in blocks.iter().enumerate() {
         let r = &runs[bi];
         let ao = median(r.iter().map(|x| x.0).collect());
         let cog = median(r.iter().map(|x| x.1).collect());
         let kt = median(r.iter().map(|x| x.2).collect());
+        let wall = median(r.iter().zip(&kernel_only).map(|(x, k)| x.0 / k.0).collect());
+        let cpu = median(r.iter().zip(&kernel_only).map(|(x, k)| x.3 / k.1).collect());
         println!(
-            "| pipeline, --block {block} | {ao:.2} | {cog:.2} | {kt:.2} | {:.2} |",
-            ao / k
+            "| pipeline, --block {block} | {ao:.2} | {cog:.2} | {kt:.2} | {wall:.2} | {cpu:.2} |"
         );
     }
+    let d = median(decode.clone());
     println!(
-        "| reading + decoding the input alone (one thread) | {:.2} | - | - | {:.2} |",
-        median(decode.clone()),
-        median(decode) / k
+        "| reading + decoding the input alone (one thread) | {d:.2} | - | - | {:.2} | - |",
+        median(
+            decode
+                .iter()
+                .zip(&kernel_only)
+                .map(|(d, k)| d / k.0)
+                .collect()
+        )
     );
 }

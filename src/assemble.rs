@@ -237,6 +237,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         projection_wkt: first_ds.projection(),
         output_type,
         compression,
+        staging: Default::default(),
     };
     drop(first_ds);
     let mut staging = Staging::create(&spec, &staging_path(output))?;

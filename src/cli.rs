@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use terrain_ao::compose::recipe::{OutputMode, Recipe};
 use terrain_ao::grid::Window;
-use terrain_ao::io::sink::{Compression, OutputType};
+use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
 use terrain_ao::io::source::MAX_ZFACTOR;
 use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
 use terrain_ao::kernel::{AoParams, Falloff, Quality};
@@ -210,6 +210,12 @@ struct EngineArgs {
     /// Number of shards for `--shard auto` with Kubernetes Indexed Jobs or AWS Batch arrays.
     #[arg(long, value_name = "N")]
     shard_count: Option<usize>,
+    /// Storage of the partial output while rendering: `auto` leaves it uncompressed when that
+    /// fits in a quarter of the free disk space (saves the CPU the kernel would lose to
+    /// compressing it), `zstd` always compresses it (small disks, slow shared file systems),
+    /// `none` never does.
+    #[arg(long, value_enum, default_value_t = StagingArg::Auto, value_name = "CODEC")]
+    staging: StagingArg,
     /// Seconds between durable commits of the partial output (resume granularity).
     #[arg(long, default_value_t = 5.0, value_name = "SECONDS", hide = true)]
     checkpoint_secs: f64,
@@ -306,6 +312,13 @@ enum CompressArg {
     None,
 }
 
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum StagingArg {
+    Auto,
+    Zstd,
+    None,
+}
+
 /// The validated configuration of one product run.
 struct Config {
     job: RenderJob,
@@ -398,6 +411,11 @@ impl EngineArgs {
                     CompressArg::Deflate => Compression::Deflate,
                     CompressArg::Zstd => Compression::Zstd,
                     CompressArg::None => Compression::None,
+                },
+                staging: match self.staging {
+                    StagingArg::Auto => StagingCodec::Auto,
+                    StagingArg::Zstd => StagingCodec::Zstd,
+                    StagingArg::None => StagingCodec::None,
                 },
                 threads: self.threads,
                 block_size: self.block,

@@ -37,7 +37,7 @@ use crate::error::{Error, Result};
 use crate::grid::{CellSize, Window};
 use crate::io::cog::{staging_path, Staging, Tile};
 use crate::io::journal::{self, Existing, Fingerprint, Journal};
-use crate::io::sink::{self, Compression, OutputSpec, OutputType};
+use crate::io::sink::{self, Compression, OutputSpec, OutputType, StagingCodec};
 use crate::io::source::DemSource;
 use crate::kernel::{clipped_window, DemBlock};
 use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard, TILE_SIZE};
@@ -92,6 +92,8 @@ pub struct RenderJob {
     pub output_type: OutputType,
     /// Output compression.
     pub compression: Compression,
+    /// Storage of the staging file.
+    pub staging: StagingCodec,
     /// Worker threads (`None` = all cores).
     pub threads: Option<usize>,
     /// Block side in cells.
@@ -119,6 +121,7 @@ impl RenderJob {
             product: Product::default(),
             output_type: OutputType::U8,
             compression: Compression::Deflate,
+            staging: StagingCodec::Auto,
             threads: None,
             block_size: 1024,
             memory_mib: 1024,
@@ -428,6 +431,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         projection_wkt: src.projection_wkt().to_string(),
         output_type: job.output_type,
         compression: job.compression,
+        staging: job.staging,
     };
     let mut fp = fingerprint(job, &src, &plan);
     // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.

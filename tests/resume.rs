@@ -539,7 +539,18 @@ fn n_blocks(r: &Raster, block: usize) -> usize {
 /// (with or without `--resume`) skips exactly the journaled blocks and gives the clean result.
 #[test]
 fn killed_render_resumes_to_the_clean_result() {
-    let (dem, args, block) = kill_fixture();
+    kill_and_resume("none");
+}
+
+/// The same with the compressed staging file (what `--staging auto` picks on small disks).
+#[test]
+fn killed_render_resumes_to_the_clean_result_with_compressed_staging() {
+    kill_and_resume("zstd");
+}
+
+fn kill_and_resume(staging: &'static str) {
+    let (dem, mut args, block) = kill_fixture();
+    args.extend(["--staging", staging]);
     let clean = reference(&dem, &args);
     let n = n_blocks(&clean.raster, block);
     let t = clean.secs;

@@ -964,3 +964,49 @@ fn summary_parser_reads_the_documented_line() {
     );
     assert_eq!(parse_summary("wrote nothing"), None);
 }
+
+/// The staging file's codec (`--staging`) changes how the partial output is stored, never the
+/// result: zstd, none and auto give the same cells and mask, with blocks that share tiles.
+#[test]
+fn staging_codec_does_not_change_the_output() {
+    let dem = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().unwrap();
+    let mut outputs = Vec::new();
+    for codec in ["zstd", "none", "auto"] {
+        for out_type in ["u8", "f32"] {
+            let out = dir.path().join(format!("{codec}_{out_type}.tif"));
+            let o = run_ao(
+                &dem,
+                &out,
+                &[
+                    "--staging",
+                    codec,
+                    "--output-type",
+                    out_type,
+                    "--block",
+                    "200",
+                    "-q",
+                ],
+            );
+            assert!(
+                o.status.success(),
+                "{codec}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            outputs.push((codec, out_type, read_raster(&out)));
+        }
+    }
+    for (codec, out_type, r) in &outputs[2..] {
+        let (_, _, first) = outputs.iter().find(|(_, t, _)| t == out_type).unwrap();
+        assert_eq!(r.mask, first.mask, "{codec} {out_type}: mask");
+        let same = r
+            .data
+            .iter()
+            .zip(&first.data)
+            .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()));
+        assert!(
+            same,
+            "{codec} {out_type}: cells differ from the zstd staging run"
+        );
+    }
+}

@@ -1,9 +1,12 @@
 //! The output file, from first tile to finished COG. Owned by exactly one writer thread.
 //!
-//! 1. **Staging**: a tiled (512 x 512), ZSTD-1-compressed, sparse GeoTIFF `OUT.partial.tif` receives
-//!    each finished block as it arrives (blocks need not align with tiles: GDAL merges partial
-//!    tiles). Integer outputs get an internal per-dataset mask band; `f32` gets NaN nodata.
-//!    Blocks whose core is all nodata are never written: sparse tiles read back as nodata.
+//! 1. **Staging**: a tiled (512 x 512), sparse GeoTIFF `OUT.partial.tif` receives each finished
+//!    block as it arrives (blocks need not align with tiles: GDAL merges partial tiles).
+//!    Integer outputs get an internal per-dataset mask band; `f32` gets NaN nodata. Blocks
+//!    whose core is all nodata are never written: sparse tiles read back as nodata. The
+//!    staging file is uncompressed when its full size fits in a quarter of the free space of
+//!    its file system ([`staging_compressed`]), else ZSTD level 1: compressing it cost the
+//!    writer thread 0.6 CPU-s per 25 M cells on the 2-core test machine, taken from the kernel.
 //! 2. **Commit** ([`Staging::commit`]): close the dataset (this, not `FlushCache`, is what
 //!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
 //!    commit may the journal record the blocks written before it.
@@ -19,7 +22,7 @@ use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 use rayon::prelude::*;
 
-use super::sink::{quantise, Compression, OutputSpec, OutputType};
+use super::sink::{quantise, Compression, OutputSpec, OutputType, StagingCodec};
 use super::{fsync_dir_of, fsync_path, gdal_message};
 use crate::error::{Error, Result};
 use crate::grid::Window;
@@ -214,7 +217,7 @@ impl Staging {
             ("SPARSE_OK", "TRUE"),
             ("BIGTIFF", "IF_SAFER"),
         ];
-        if spec.compression == Compression::None {
+        if !staging_compressed(spec, &path) {
             kv.push(("COMPRESS", "NONE"));
         } else {
             kv.extend([
@@ -472,6 +475,42 @@ fn last_gdal_failure() -> Option<String> {
     }
 }
 
+/// Bytes per cell of a staging file for `output_type`: the samples and, for integer types,
+/// the mask.
+fn staging_bytes_per_cell(output_type: OutputType) -> u64 {
+    match output_type {
+        OutputType::U8 => 2,
+        OutputType::U16 => 3,
+        OutputType::F32 => 4,
+        OutputType::Rgb { .. } => 4,
+    }
+}
+
+/// Whether the staging file for `spec` at `path` is compressed. [`StagingCodec::Auto`]: not
+/// for uncompressed outputs, nor when the whole file uncompressed takes at most a quarter of
+/// the free space where it lives (compression only saves disk; it costs CPU the kernel would
+/// use); unknown free space means compressed.
+pub fn staging_compressed(spec: &OutputSpec, path: &Path) -> bool {
+    match spec.staging {
+        StagingCodec::Zstd => return true,
+        StagingCodec::None => return false,
+        StagingCodec::Auto if spec.compression == Compression::None => return false,
+        StagingCodec::Auto => {}
+    }
+    let raw = spec.width as u64 * spec.height as u64 * staging_bytes_per_cell(spec.output_type);
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let Ok(c) = CString::new(dir.to_string_lossy().as_bytes()) else {
+        return true;
+    };
+    // SAFETY: `c` is a valid NUL-terminated string that outlives the call; the function only
+    // reads it and returns a number (negative when unknown).
+    let free = unsafe { gdal_sys::VSIGetDiskFreeSpace(c.as_ptr()) };
+    free < 0 || raw.saturating_mul(4) > free as u64
+}
+
 /// GDAL 3.6 puts a GeoTIFF's dataset mask in an external `.msk` file by default; the staging
 /// file keeps it inside, so one file (one fsync, one rename) holds everything.
 fn internal_masks() -> Result<()> {
@@ -601,4 +640,53 @@ fn create_copy_with_progress(
         return Err("GDAL failed while closing the COG".into());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::GeoTransform;
+
+    fn spec(width: usize, compression: Compression) -> OutputSpec {
+        OutputSpec {
+            path: PathBuf::from("out.tif"),
+            width,
+            height: width,
+            geotransform: GeoTransform([0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
+            projection_wkt: String::new(),
+            output_type: OutputType::U8,
+            compression,
+            staging: StagingCodec::Auto,
+        }
+    }
+
+    #[test]
+    fn staging_is_compressed_only_when_space_is_short() {
+        let dir = std::env::temp_dir();
+        let at = dir.join("x.partial.tif");
+        // Uncompressed outputs never get a compressed staging file.
+        assert!(!staging_compressed(
+            &spec(10_000_000, Compression::None),
+            &at
+        ));
+        // A small raster fits a quarter of any working disk: uncompressed.
+        assert!(!staging_compressed(&spec(100, Compression::Deflate), &at));
+        // 10^7 x 10^7 cells (200 TB uncompressed) does not: compressed.
+        assert!(staging_compressed(
+            &spec(10_000_000, Compression::Deflate),
+            &at
+        ));
+        // Free space unknown (no such directory): compressed.
+        assert!(staging_compressed(
+            &spec(100, Compression::Zstd),
+            Path::new("/nonexistent-dir-terrain-ao/x.tif")
+        ));
+        // Explicit choices win.
+        let mut s = spec(100, Compression::Deflate);
+        s.staging = StagingCodec::Zstd;
+        assert!(staging_compressed(&s, &at));
+        let mut s = spec(10_000_000, Compression::Deflate);
+        s.staging = StagingCodec::None;
+        assert!(!staging_compressed(&s, &at));
+    }
 }

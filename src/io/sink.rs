@@ -56,6 +56,18 @@ pub enum Compression {
     None,
 }
 
+/// How the staging file (the intermediate tiled GeoTIFF, see [`crate::io::cog`]) is stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum StagingCodec {
+    /// Uncompressed when it fits in a quarter of the free disk space, else ZSTD level 1.
+    #[default]
+    Auto,
+    /// Always ZSTD level 1 (least disk, costs CPU: slow shared file systems, small disks).
+    Zstd,
+    /// Always uncompressed (least CPU; 2 bytes per cell for u8, 4 for f32 and RGB).
+    None,
+}
+
 /// What to write and where.
 #[derive(Debug, Clone)]
 pub struct OutputSpec {
@@ -73,6 +85,8 @@ pub struct OutputSpec {
     pub output_type: OutputType,
     /// Tile compression.
     pub compression: Compression,
+    /// Storage of the staging file.
+    pub staging: StagingCodec,
 }
 
 /// The temporary name a run writes before the final rename.

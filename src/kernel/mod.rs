@@ -185,13 +185,13 @@ impl Quality {
             },
             Quality::Fast => FastOptions {
                 early_exit: true,
-                sampling: adaptive(4.0, 0.2),
+                sampling: adaptive(3.0, 0.35),
                 interleave: 2,
                 ..FastOptions::default()
             },
             Quality::Draft => FastOptions {
                 early_exit: true,
-                sampling: adaptive(3.0, 0.3),
+                sampling: adaptive(3.0, 0.5),
                 interleave: 4,
                 ..FastOptions::default()
             },
