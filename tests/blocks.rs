@@ -212,3 +212,43 @@ fn fast_presets_are_seamless_too() {
         }
     }
 }
+
+/// The coarse levels at a large radius on a geographic DEM: levels up to 32 cells, halos
+/// capped at the crop's size (so samples beyond the buffer take the gathered path in some
+/// layouts and the interior one in others), per-row cell sizes.
+#[test]
+fn coarse_levels_are_seamless_on_a_geographic_dem() {
+    use terrain_ao::kernel::Quality;
+    if !have_shared("N44E005.hgt") {
+        eprintln!("skipping: N44E005.hgt not present");
+        return;
+    }
+    let crop = Crop::load("N44E005.hgt", Some(Window::new(300, 400, 150, 120)));
+    for q in [Quality::Balanced, Quality::Fast, Quality::Draft] {
+        let p = AoParams {
+            radius_cells: 120.0,
+            ..AoParams::default()
+        };
+        let kernel = AoKernel::with_fast(
+            &p,
+            crop.reference_cell_m,
+            crop.georef.orientation(),
+            q.options(),
+        )
+        .unwrap();
+        let whole = ao_in_memory(
+            &kernel,
+            &crop.z,
+            crop.width,
+            crop.height,
+            &crop.cells,
+            &NoProgress,
+        )
+        .unwrap()
+        .0;
+        for (bw, bh) in [(13, 11), (64, 37), (150, 1)] {
+            let tiled = by_blocks(&crop, &kernel, bw, bh);
+            assert_bitwise_equal(&whole, &tiled, &format!("{q:?} {bw}x{bh}"));
+        }
+    }
+}

@@ -974,6 +974,10 @@ impl Job<'_> {
         };
         let mut corner = [[0.0f32; 16]; 6];
         let mut suffix = Vec::new();
+        assert!(self
+            .levels
+            .iter()
+            .all(|l| l.data.len() == l.coarse.map_or(dem.height(), |c| c.rows) * dem.width()));
         for j in 0..n_rays {
             self.exit_suffix(taps, j, r, start, lanes, &mut suffix);
             let mut s = L::splat(0.0);
@@ -992,15 +996,11 @@ impl Job<'_> {
                     let off = base as isize + tap.off;
                     let p = level.data.as_ptr();
                     let (hx, hy) = (tap.kind & 1 != 0, tap.kind & 2 != 0);
-                    assert_eq!(
-                        level.data.len(),
-                        level.coarse.map_or(dem.height(), |c| c.rows) * dem.width()
-                    );
                     // SAFETY: `interior` guarantees that rows by+iy .. by+iy+hy and columns
                     // bx+ix .. bx+LANES-1+ix+hx lie inside the buffer (for a coarse tap: that
                     // its stored rows `row .. row + hy` exist, `off` pointing there), and each
-                    // level's rows have the buffer's width (asserted above), so every load
-                    // below reads LANES floats within the level.
+                    // level's rows have the buffer's width (asserted before the loop), so
+                    // every load below reads LANES floats within the level.
                     unsafe {
                         a = L::load(p.offset(off));
                         b = if hx { L::load(p.offset(off + 1)) } else { a };
