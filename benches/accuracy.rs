@@ -10,7 +10,8 @@
 //! `TERRAIN_AO_BENCH_SIZE` sets the synthetic raster's side (default 5000);
 //! `TERRAIN_AO_BENCH_RADII` a comma-separated list of radii; `TERRAIN_AO_BENCH_PRESETS` a
 //! comma-separated list of presets (errors are against `exact`, so keep it first if wanted);
-//! `TERRAIN_AO_BENCH_REPS` the runs per entry (default 3; times are medians).
+//! `TERRAIN_AO_BENCH_REPS` the rounds (default 3): each round runs every preset once, times
+//! are medians over the rounds and speed-ups medians of the rounds' ratios.
 
 use std::path::Path;
 use std::time::Instant;
@@ -127,7 +128,7 @@ fn main() {
     })
     .collect();
     println!(
-        "| DEM | radius | preset | time (s, median) | speed-up vs exact | mean abs (grey) | p99 (grey) | max (grey) |"
+        "| DEM | radius | preset | time (s, median) | speed-up vs exact (median of rounds) | mean abs (grey) | p99 (grey) | max (grey) |"
     );
     println!("|---|---|---|---|---|---|---|---|");
     // time[preset][radius] summed over DEMs, for the growth rows.
@@ -138,34 +139,48 @@ fn main() {
                 radius_cells: radius,
                 ..AoParams::default()
             };
-            let mut exact: Option<(Vec<f32>, f64)> = None;
-            for (pi, (name, q)) in presets.iter().enumerate() {
-                let k = AoKernel::with_fast(
-                    &params,
-                    dem.reference_cell_m,
-                    dem.orientation,
-                    q.options(),
-                )
-                .expect("kernel");
-                // Median of `reps` runs (the machine is shared and noisy).
-                let mut times = Vec::new();
-                let mut a = Vec::new();
-                for _ in 0..reps {
+            let kernels: Vec<AoKernel> = presets
+                .iter()
+                .map(|(_, q)| {
+                    AoKernel::with_fast(&params, dem.reference_cell_m, dem.orientation, q.options())
+                        .expect("kernel")
+                })
+                .collect();
+            // Rounds run every preset once, one after the other, so a slow spell of the shared
+            // machine hits a round's runs alike; times are medians over the rounds and each
+            // speed-up the median of the rounds' exact / preset ratios.
+            let mut times = vec![Vec::new(); presets.len()];
+            let mut outputs: Vec<Vec<f32>> = vec![Vec::new(); presets.len()];
+            for round in 0..reps {
+                for (pi, k) in kernels.iter().enumerate() {
                     let t = Instant::now();
-                    (a, _) =
-                        ao_in_memory(&k, &dem.z, dem.width, dem.height, &dem.cells, &NoProgress)
+                    let (a, _) =
+                        ao_in_memory(k, &dem.z, dem.width, dem.height, &dem.cells, &NoProgress)
                             .expect("ao");
-                    times.push(t.elapsed().as_secs_f64());
+                    times[pi].push(t.elapsed().as_secs_f64());
+                    if round == 0 {
+                        outputs[pi] = a;
+                    }
                 }
-                times.sort_by(f64::total_cmp);
-                let secs = times[times.len() / 2];
+            }
+            let median = |mut v: Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            for (pi, (name, _)) in presets.iter().enumerate() {
+                let secs = median(times[pi].clone());
                 totals[pi][ri] += secs;
-                let (e, exact_secs) = exact.get_or_insert_with(|| (a.clone(), secs));
-                let (mean, p99, max) = errors(&a, e);
+                let speedup = median(
+                    times[0]
+                        .iter()
+                        .zip(&times[pi])
+                        .map(|(e, t)| e / t)
+                        .collect(),
+                );
+                let (mean, p99, max) = errors(&outputs[pi], &outputs[0]);
                 println!(
-                    "| {} | {radius} | {name} | {secs:.3} | {:.1}x | {mean:.3} | {p99} | {max} |",
-                    dem.name,
-                    *exact_secs / secs
+                    "| {} | {radius} | {name} | {secs:.3} | {speedup:.1}x | {mean:.3} | {p99} | {max} |",
+                    dem.name
                 );
             }
         }

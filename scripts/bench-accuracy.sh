@@ -3,7 +3,8 @@
 # `cargo bench --bench accuracy` (three real DEMs from ../shared/dem plus the synthetic
 # 5000 x 5000 mountains, radius 10/30/100/300) and writes its markdown tables into README.md
 # between the <!-- accuracy-table --> markers. TERRAIN_AO_BENCH_SIZE / TERRAIN_AO_BENCH_RADII
-# shorten a trial run (then pass --no-readme to leave the README alone).
+# shorten a trial run (then pass --no-readme to leave the README alone);
+# TERRAIN_AO_BENCH_REPS sets the rounds (3; the README's table used 5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh

@@ -362,6 +362,64 @@ fn early_exit_preserves_the_exact_result() {
     }
 }
 
+/// With the approximate sines the early exit still never skips a rise (its bound is widened by
+/// their error), and the approximate sines move A by at most twice their relative error.
+#[test]
+fn approximate_sines_keep_the_exit_exact_and_stay_within_their_bound() {
+    use terrain_ao::kernel::simd::APPROX_SINE_REL_ERR;
+    use terrain_ao::kernel::FastOptions;
+    let name = "bigtujunga_30m.tif";
+    if !have_shared(name) {
+        return;
+    }
+    let crop = Crop::load(name, Some(Window::new(300, 150, 160, 130)));
+    let p = AoParams {
+        radius_cells: 60.0,
+        ..AoParams::default()
+    };
+    let run = |fast: FastOptions| {
+        let k = AoKernel::with_fast(&p, crop.reference_cell_m, crop.georef.orientation(), fast)
+            .unwrap();
+        ao_in_memory(
+            &k,
+            &crop.z,
+            crop.width,
+            crop.height,
+            &crop.cells,
+            &NoProgress,
+        )
+        .unwrap()
+        .0
+    };
+    let worst = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .filter(|(x, y)| !(x.is_nan() && y.is_nan()))
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let exact = run(FastOptions::default());
+    let approx = run(FastOptions {
+        approx_sine: true,
+        ..FastOptions::default()
+    });
+    let approx_exit = run(FastOptions {
+        approx_sine: true,
+        early_exit: true,
+        ..FastOptions::default()
+    });
+    let w = worst(&approx, &approx_exit);
+    assert!(
+        w <= 1e-6,
+        "early exit with approximate sines changed A by {w}"
+    );
+    let w = worst(&approx, &exact);
+    assert!(
+        w <= 2.0 * APPROX_SINE_REL_ERR,
+        "approximate sines moved A by {w}"
+    );
+}
+
 /// Every vector back-end gives the scalar back-end's result on the fast presets too (coarse
 /// levels, early exit, interleaving), on the interior path (a wide crop) and the gathered
 /// one (a crop narrower than a vector, and a halo capped at the raster size).
@@ -408,11 +466,20 @@ fn fast_presets_agree_across_backends() {
                     .0
                 };
                 let scalar: Vec<f64> = run(Backend::Scalar).iter().map(|&v| v as f64).collect();
+                // With `approx_sine` (fast, draft) the vector back-ends use the unrefined
+                // reciprocal square root, the scalar one the exact one: every sine is off by
+                // at most APPROX_SINE_REL_ERR, and A (a weighted sum of horizon rises, the
+                // rises of one ray adding up to its final horizon) by at most twice that.
+                let bound = if q.options().approx_sine {
+                    2.0 * terrain_ao::kernel::simd::APPROX_SINE_REL_ERR as f64
+                } else {
+                    1e-5
+                };
                 for backend in Backend::available() {
                     let (max, _) = compare(&run(backend), &scalar);
                     assert!(
-                        max <= 1e-5,
-                        "{name} {q:?} r {radius} {backend:?}: max {max:e}"
+                        max <= bound,
+                        "{name} {q:?} r {radius} {backend:?}: max {max:e} > {bound:e}"
                     );
                 }
             }

@@ -465,6 +465,7 @@ impl AoKernel {
             bound_margin: 0,
             interleave: self.fast.interleave,
             antialias: self.fast.antialias,
+            approx: self.fast.approx_sine,
         };
         match self.backend {
             Backend::Scalar => job.run::<Scalar>(out),
@@ -517,6 +518,8 @@ struct Job<'a> {
     interleave: usize,
     /// Ray origins per cell side (N x N per cell; 1 = the centre).
     antialias: usize,
+    /// Sines from the unrefined reciprocal square root (`FastOptions::approx_sine`).
+    approx: bool,
 }
 
 /// Flat-reduction constants as `f32` lanes inputs.
@@ -681,17 +684,31 @@ impl Job<'_> {
                 bounds_end = c0 + n;
             }
             let b = &bounds;
-            match flat {
-                Some(f) if plain => {
-                    self.strip_pair::<L, true, false>(taps, r, c0, z0_row, g, b, f, out_row)
+            match (flat, plain, self.approx) {
+                (Some(f), true, false) => {
+                    self.strip_pair::<L, true, false, false>(taps, r, c0, z0_row, g, b, f, out_row)
                 }
-                Some(f) => self.strip_pair::<L, true, true>(taps, r, c0, z0_row, g, b, f, out_row),
-                None if plain => {
-                    self.strip_pair::<L, false, false>(taps, r, c0, z0_row, g, b, NO_FLAT, out_row)
+                (Some(f), true, true) => {
+                    self.strip_pair::<L, true, false, true>(taps, r, c0, z0_row, g, b, f, out_row)
                 }
-                None => {
-                    self.strip_pair::<L, false, true>(taps, r, c0, z0_row, g, b, NO_FLAT, out_row)
+                (Some(f), false, false) => {
+                    self.strip_pair::<L, true, true, false>(taps, r, c0, z0_row, g, b, f, out_row)
                 }
+                (Some(f), false, true) => {
+                    self.strip_pair::<L, true, true, true>(taps, r, c0, z0_row, g, b, f, out_row)
+                }
+                (None, true, false) => self.strip_pair::<L, false, false, false>(
+                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
+                ),
+                (None, true, true) => self.strip_pair::<L, false, false, true>(
+                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
+                ),
+                (None, false, false) => self.strip_pair::<L, false, true, false>(
+                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
+                ),
+                (None, false, true) => self.strip_pair::<L, false, true, true>(
+                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
+                ),
             }
             c0 += 2 * L::LANES;
         }
@@ -784,6 +801,19 @@ impl Job<'_> {
         L::mul(L::mul(h, h), L::splat(1.0 + 1e-5))
     }
 
+    /// The factor that turns the tracked (doubled) horizon into the one the exit compares with
+    /// the bound: 1/2, shrunk by the approximate sines' error bound when they are in use (a
+    /// remaining approximate sine is at most the bound times `1 + APPROX_SINE_REL_ERR`), so
+    /// the exit still never skips a sample that would raise the horizon.
+    #[inline(always)]
+    fn exit_half(approx: bool) -> f32 {
+        if approx {
+            0.5 / (1.0 + super::simd::APPROX_SINE_REL_ERR)
+        } else {
+            0.5
+        }
+    }
+
     /// Whether no remaining sample (distances >= sqrt(d2)) can raise any lane's horizon:
     /// `H^2 (1 - S^2) <= S^2 d^2` in every lane, i.e. `H / sqrt(H^2 + d^2) <= S`.
     #[inline(always)]
@@ -798,7 +828,7 @@ impl Job<'_> {
     /// inside the buffer, with two vectors in flight. Same arithmetic as [`Job::strip`].
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn strip_pair<L: Lanes, const FLAT: bool, const FAST: bool>(
+    fn strip_pair<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
         &self,
         taps: &RowTaps,
         r: usize,
@@ -846,7 +876,7 @@ impl Job<'_> {
             for (k, tap) in ray.iter().enumerate() {
                 if FAST && k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
                     let top = suffix[k / EXIT_CHUNK];
-                    let half = L::splat(0.5);
+                    let half = L::splat(Self::exit_half(APPROX));
                     if Self::can_stop::<L>(Self::exit_h2::<L>(top, z0a), L::mul(sa, half), tap.d2)
                         && Self::can_stop::<L>(
                             Self::exit_h2::<L>(top, z0b),
@@ -905,8 +935,17 @@ impl Job<'_> {
                 }
                 let d2 = L::splat(tap.d2);
                 let weight = L::splat(tap.weight);
-                let sina = L::sine2(za, L::mul_add(za, za, d2));
-                let sinb = L::sine2(zb, L::mul_add(zb, zb, d2));
+                let (sina, sinb) = if APPROX {
+                    (
+                        L::sine2_approx(za, L::mul_add(za, za, d2)),
+                        L::sine2_approx(zb, L::mul_add(zb, zb, d2)),
+                    )
+                } else {
+                    (
+                        L::sine2(za, L::mul_add(za, za, d2)),
+                        L::sine2(zb, L::mul_add(zb, zb, d2)),
+                    )
+                };
                 if FLAT && tap.dn2 < 1.0 {
                     let dn2 = L::splat(tap.dn2);
                     let fa = flat_factor::<L>(g2a, dn2, av, am1, one, weight);
@@ -985,7 +1024,8 @@ impl Job<'_> {
                 let t = j * n_steps + k;
                 if k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
                     let h2 = Self::exit_h2::<L>(suffix[k / EXIT_CHUNK], z0);
-                    if Self::can_stop::<L>(h2, L::mul(s, L::splat(0.5)), taps.d2[t]) {
+                    let half = L::splat(Self::exit_half(self.approx));
+                    if Self::can_stop::<L>(h2, L::mul(s, half), taps.d2[t]) {
                         break;
                     }
                 }
@@ -1031,7 +1071,12 @@ impl Job<'_> {
                     }
                 }
                 let dz = bilinear_rel::<L>(a, b, c, d, z0, fx, fy);
-                let sin = L::sine2(dz, L::mul_add(dz, dz, L::splat(taps.d2[t])));
+                let h = L::mul_add(dz, dz, L::splat(taps.d2[t]));
+                let sin = if self.approx {
+                    L::sine2_approx(dz, h)
+                } else {
+                    L::sine2(dz, h)
+                };
                 let weight = L::splat(taps.weight[t]);
                 let factor = if FLAT && taps.dn2[t] < 1.0 {
                     flat_factor::<L>(

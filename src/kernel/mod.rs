@@ -137,6 +137,10 @@ pub struct FastOptions {
     /// Anti-aliasing: rays start from an N x N grid of points inside each cell and A is their
     /// mean (1 = from the centre only, the contract). Costs N^2.
     pub antialias: usize,
+    /// Sines from the CPU's reciprocal-square-root estimate without refinement (relative
+    /// error below [`simd::APPROX_SINE_REL_ERR`], so A moves by less than 1e-3; back-ends then
+    /// differ by that much). About a quarter of the per-sample work.
+    pub approx_sine: bool,
 }
 
 impl Default for FastOptions {
@@ -147,6 +151,7 @@ impl Default for FastOptions {
             interleave: 1,
             smoothing_cells: 0.0,
             antialias: 1,
+            approx_sine: false,
         }
     }
 }
@@ -187,12 +192,14 @@ impl Quality {
                 early_exit: true,
                 sampling: adaptive(3.0, 0.35),
                 interleave: 2,
+                approx_sine: true,
                 ..FastOptions::default()
             },
             Quality::Draft => FastOptions {
                 early_exit: true,
                 sampling: adaptive(3.0, 0.5),
                 interleave: 4,
+                approx_sine: true,
                 ..FastOptions::default()
             },
         }

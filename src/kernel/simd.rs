@@ -55,12 +55,20 @@ pub trait Lanes: Copy + 'static {
     /// doubled sine saves one multiply in the refinement of the reciprocal square root; the
     /// kernel tracks doubled horizons and halves its weights instead, which is exact.
     fn sine2(dz: Self::V, h: Self::V) -> Self::V;
+    /// [`Lanes::sine2`] from the CPU's reciprocal-square-root estimate alone, without the
+    /// Newton step: relative error at most [`APPROX_SINE_REL_ERR`] (exact on the scalar
+    /// back-end). For the fast presets only.
+    fn sine2_approx(dz: Self::V, h: Self::V) -> Self::V;
     /// The horizon update of the contract (rule 5): in every lane where `sin > s` (false when
     /// `sin` is NaN), `acc += (sin - s) * factor` and `s = sin`. Computed branch-free as
     /// `s' = max(sin, s)` (NaN picks `s`), `acc += (s' - s) * factor` (adds exactly 0 where
     /// the horizon did not rise), `s = s'`.
     fn horizon_step(s: &mut Self::V, acc: &mut Self::V, sin: Self::V, factor: Self::V);
 }
+
+/// Bound on the relative error of [`Lanes::sine2_approx`]: AVX2's `rsqrt` estimate is within
+/// 1.5 x 2^-12 (3.7e-4), AVX-512's `rsqrt14` within 2^-14, plus a rounding or two.
+pub const APPROX_SINE_REL_ERR: f32 = 4e-4;
 
 /// Which back-end runs the kernel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -207,6 +215,10 @@ impl Lanes for Scalar {
         2.0 * (dz / h.sqrt())
     }
     #[inline(always)]
+    fn sine2_approx(dz: f32, h: f32) -> f32 {
+        Self::sine2(dz, h)
+    }
+    #[inline(always)]
     fn horizon_step(s: &mut f32, acc: &mut f32, sin: f32, factor: f32) {
         let ns = if sin > *s { sin } else { *s };
         *acc += (ns - *s) * factor;
@@ -316,6 +328,11 @@ mod x86 {
             }
         }
         #[inline(always)]
+        fn sine2_approx(dz: __m256, h: __m256) -> __m256 {
+            // SAFETY: see the impl comment.
+            unsafe { _mm256_mul_ps(_mm256_add_ps(dz, dz), _mm256_rsqrt_ps(h)) }
+        }
+        #[inline(always)]
         fn horizon_step(s: &mut __m256, acc: &mut __m256, sin: __m256, factor: __m256) {
             // SAFETY: see the impl comment.
             // `max_ps(sin, s)` returns its second operand, `s`, when `sin` is NaN.
@@ -419,6 +436,11 @@ mod x86 {
                 let e = _mm512_fnmadd_ps(_mm512_mul_ps(h, y), y, _mm512_set1_ps(3.0));
                 _mm512_mul_ps(_mm512_mul_ps(dz, y), e)
             }
+        }
+        #[inline(always)]
+        fn sine2_approx(dz: __m512, h: __m512) -> __m512 {
+            // SAFETY: see the impl comment.
+            unsafe { _mm512_mul_ps(_mm512_add_ps(dz, dz), _mm512_rsqrt14_ps(h)) }
         }
         #[inline(always)]
         fn horizon_step(s: &mut __m512, acc: &mut __m512, sin: __m512, factor: __m512) {
