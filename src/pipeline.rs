@@ -222,21 +222,27 @@ impl MemoryPlan {
     ) -> Result<Self> {
         let budget = memory_mib << 20;
         let gdal_cache = (budget / 4).clamp(16 << 20, 256 << 20);
-        let per_block = buffer_cells * (8 + scratch_per_cell) + core_cells * 9;
-        let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20));
-        // One block being read, COMPUTE_BLOCKS computed, one written, plus the queues.
+        let per_block = buffer_cells * 8 + core_cells * 9;
+        // Only the blocks being computed hold the product's scratch.
+        let scratch = COMPUTE_BLOCKS * buffer_cells * scratch_per_cell;
+        let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20) + scratch);
+        // One block being read, one received and waiting for a compute slot, COMPUTE_BLOCKS
+        // computed, one written, plus at least one in each queue.
+        let fixed = COMPUTE_BLOCKS + 3;
         let in_flight = rest / per_block.max(1);
-        if in_flight < COMPUTE_BLOCKS + 4 {
+        if in_flight < fixed + 2 {
             return Err(Error::InvalidParameter {
                 name: "memory",
                 message: format!(
-                    "{memory_mib} MiB cannot hold {} blocks of {:.1} MiB in flight; raise --memory or lower --block",
-                    COMPUTE_BLOCKS + 4,
-                    per_block as f64 / (1 << 20) as f64
+                    "{memory_mib} MiB cannot hold {} blocks of {:.1} MiB in flight ({:.1} MiB more for \
+                     the {COMPUTE_BLOCKS} being computed); raise --memory or lower --block",
+                    fixed + 2,
+                    per_block as f64 / (1 << 20) as f64,
+                    (buffer_cells * scratch_per_cell) as f64 / (1 << 20) as f64
                 ),
             });
         }
-        let queues = (in_flight - COMPUTE_BLOCKS - 2).min(8);
+        let queues = (in_flight - fixed).min(8);
         let read_queue = (queues / 2).max(1);
         let write_queue = (queues - read_queue).max(1);
         Ok(Self {
@@ -746,7 +752,10 @@ fn compute_stage(
                                 samples: core.cells() as u64 * samples_per_cell,
                             })
                         };
-                        let _ = done_tx.send(run());
+                        // A panic must reach the stage as an error, not leave its slot taken.
+                        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(run))
+                            .unwrap_or_else(|_| Err(panicked("compute task")));
+                        let _ = done_tx.send(result);
                     });
                 }
             }
@@ -872,4 +881,34 @@ pub(crate) fn finish_cog(staging: Staging, progress: &dyn Progress) -> Result<()
     })?;
     progress.finish();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn memory_plan_charges_scratch_to_the_blocks_being_computed_only() {
+        let (buf, core) = (1200 * 1200, 1024 * 1024);
+        let plain = MemoryPlan::new(1024, buf, core, 0).unwrap();
+        let fast = MemoryPlan::new(1024, buf, core, 12).unwrap();
+        // Scratch for COMPUTE_BLOCKS blocks (2 x 17 MB) costs less than one queue slot here.
+        assert!(fast.read_queue + fast.write_queue >= plain.read_queue + plain.write_queue - 1);
+        assert!(fast.read_queue >= 1 && fast.write_queue >= 1);
+        // A budget that cannot hold the fixed blocks plus a slot per queue is refused.
+        let tiny = FIXED_OVERHEAD_MIB + 16 + 1;
+        match MemoryPlan::new(tiny, buf, core, 12) {
+            Err(Error::InvalidParameter { name, .. }) => assert_eq!(name, "memory"),
+            other => panic!("expected a memory error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn busy_time_merges_overlapping_spans() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut spans = vec![(at(50), at(70)), (at(0), at(30)), (at(20), at(40))];
+        assert_eq!(busy_time(&mut spans), Duration::from_millis(60));
+        assert_eq!(busy_time(&mut []), Duration::ZERO);
+    }
 }

@@ -502,7 +502,7 @@ pub fn staging_compressed(spec: &OutputSpec, path: &Path) -> bool {
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    let Ok(c) = CString::new(dir.to_string_lossy().as_bytes()) else {
+    let Ok(c) = CString::new(dir.as_os_str().as_encoded_bytes()) else {
         return true;
     };
     // SAFETY: `c` is a valid NUL-terminated string that outlives the call; the function only

@@ -20,9 +20,10 @@ use super::{DemBlock, RowLoop};
 ///
 /// A sample at raster position `(x, y)` (cells, fractional) interpolates bilinearly between
 /// the upsampled values at columns `floor(x)`, `floor(x) + 1` and the coarse rows around
-/// `(y + 0.5) / factor - 0.5`. Positions outside the raster see the raster's edge
-/// replication (the contract's clamping), so every block computes the same value for the
-/// same position: seamless. Levels are `1 / factor` of the buffer's height, which keeps far
+/// `(y + 0.5) / factor - 0.5`. Beyond the raster the coarse cells average the raster's edge
+/// replication (replicate, then average; not the coarse value at the clamped position), the
+/// same in every block, so every block computes the same value for the same position:
+/// seamless. Levels are `1 / factor` of the buffer's height, which keeps far
 /// samples in cache and makes the levels cheap to build.
 #[derive(Debug, Clone)]
 pub struct CoarseLevel {
