@@ -193,19 +193,8 @@ fn fast_presets_are_seamless_too() {
             radius_cells: 45.0,
             ..AoParams::default()
         };
-        let kernel =
-            AoKernel::with_fast(&p, crop.reference_cell_m, crop.georef.orientation(), fast)
-                .unwrap();
-        let whole = ao_in_memory(
-            &kernel,
-            &crop.z,
-            crop.width,
-            crop.height,
-            &crop.cells,
-            &NoProgress,
-        )
-        .unwrap()
-        .0;
+        let kernel = crop.kernel(&p, fast);
+        let whole = crop.run(&kernel);
         for (bw, bh) in [(13, 11), (64, 37)] {
             let tiled = by_blocks(&crop, &kernel, bw, bh);
             assert_bitwise_equal(&whole, &tiled, &format!("{q:?} {bw}x{bh}"));
@@ -229,23 +218,8 @@ fn coarse_levels_are_seamless_on_a_geographic_dem() {
             radius_cells: 120.0,
             ..AoParams::default()
         };
-        let kernel = AoKernel::with_fast(
-            &p,
-            crop.reference_cell_m,
-            crop.georef.orientation(),
-            q.options(),
-        )
-        .unwrap();
-        let whole = ao_in_memory(
-            &kernel,
-            &crop.z,
-            crop.width,
-            crop.height,
-            &crop.cells,
-            &NoProgress,
-        )
-        .unwrap()
-        .0;
+        let kernel = crop.kernel(&p, q.options());
+        let whole = crop.run(&kernel);
         for (bw, bh) in [(13, 11), (64, 37), (150, 1)] {
             let tiled = by_blocks(&crop, &kernel, bw, bh);
             assert_bitwise_equal(&whole, &tiled, &format!("{q:?} {bw}x{bh}"));

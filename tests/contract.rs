@@ -3,11 +3,11 @@
 
 mod common;
 
-use common::{compare, have_shared, Crop};
+use common::{compare, have_shared, max_abs_diff, Crop};
 use terrain_ao::grid::{CellSize, Orientation, Window};
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::simd::Backend;
-use terrain_ao::kernel::{AoKernel, AoParams, Falloff, Quality};
+use terrain_ao::kernel::{AoKernel, AoParams, Falloff, FastOptions, Quality};
 use terrain_ao::render::{ao_in_memory, NoProgress};
 
 /// Fast-path AO of a synthetic raster with square cells of `cell` metres.
@@ -247,19 +247,11 @@ fn check_crop(name: &str, window: Window) {
     for p in parameter_sets() {
         let r = crop.reference(&p);
         for backend in Backend::available() {
-            let k = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation())
-                .unwrap()
-                .with_backend(backend);
-            let f = ao_in_memory(
-                &k,
-                &crop.z,
-                crop.width,
-                crop.height,
-                &crop.cells,
-                &NoProgress,
-            )
-            .unwrap()
-            .0;
+            let f = crop.run(
+                &crop
+                    .kernel(&p, FastOptions::default())
+                    .with_backend(backend),
+            );
             let (max, mean) = compare(&f, &r);
             assert!(
                 max <= BOUND_MAX && mean <= BOUND_MEAN,
@@ -305,7 +297,6 @@ fn fast_matches_reference_small_nodata_masks() {
 
 #[test]
 fn early_exit_preserves_the_exact_result() {
-    use terrain_ao::kernel::FastOptions;
     for (name, window) in [
         ("bigtujunga_30m.tif", Window::new(300, 150, 160, 130)),
         ("slovenia_lidar_1m_nan.tif", Window::new(0, 0, 150, 140)),
@@ -328,32 +319,14 @@ fn early_exit_preserves_the_exact_result() {
             },
         ] {
             let exact = crop.fast(&p);
-            let k = AoKernel::with_fast(
+            let early = crop.run(&crop.kernel(
                 &p,
-                crop.reference_cell_m,
-                crop.georef.orientation(),
                 FastOptions {
                     early_exit: true,
                     ..FastOptions::default()
                 },
-            )
-            .unwrap();
-            let early = ao_in_memory(
-                &k,
-                &crop.z,
-                crop.width,
-                crop.height,
-                &crop.cells,
-                &NoProgress,
-            )
-            .unwrap()
-            .0;
-            let worst = exact
-                .iter()
-                .zip(&early)
-                .filter(|(a, b)| !(a.is_nan() && b.is_nan()))
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
+            ));
+            let worst = max_abs_diff(&exact, &early);
             assert!(
                 worst <= 1e-6,
                 "{name} {p:?}: early exit changed A by {worst}"
@@ -367,7 +340,6 @@ fn early_exit_preserves_the_exact_result() {
 #[test]
 fn approximate_sines_keep_the_exit_exact_and_stay_within_their_bound() {
     use terrain_ao::kernel::simd::APPROX_SINE_REL_ERR;
-    use terrain_ao::kernel::FastOptions;
     let name = "bigtujunga_30m.tif";
     if !have_shared(name) {
         return;
@@ -377,27 +349,8 @@ fn approximate_sines_keep_the_exit_exact_and_stay_within_their_bound() {
         radius_cells: 60.0,
         ..AoParams::default()
     };
-    let run = |fast: FastOptions| {
-        let k = AoKernel::with_fast(&p, crop.reference_cell_m, crop.georef.orientation(), fast)
-            .unwrap();
-        ao_in_memory(
-            &k,
-            &crop.z,
-            crop.width,
-            crop.height,
-            &crop.cells,
-            &NoProgress,
-        )
-        .unwrap()
-        .0
-    };
-    let worst = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .filter(|(x, y)| !(x.is_nan() && y.is_nan()))
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max)
-    };
+    let run = |fast: FastOptions| crop.run(&crop.kernel(&p, fast));
+    let worst = max_abs_diff;
     let exact = run(FastOptions::default());
     let approx = run(FastOptions {
         approx_sine: true,
@@ -446,24 +399,7 @@ fn fast_presets_agree_across_backends() {
                     ..AoParams::default()
                 };
                 let run = |backend: Backend| {
-                    let k = AoKernel::with_fast(
-                        &p,
-                        crop.reference_cell_m,
-                        crop.georef.orientation(),
-                        q.options(),
-                    )
-                    .unwrap()
-                    .with_backend(backend);
-                    ao_in_memory(
-                        &k,
-                        &crop.z,
-                        crop.width,
-                        crop.height,
-                        &crop.cells,
-                        &NoProgress,
-                    )
-                    .unwrap()
-                    .0
+                    crop.run(&crop.kernel(&p, q.options()).with_backend(backend))
                 };
                 let scalar: Vec<f64> = run(Backend::Scalar).iter().map(|&v| v as f64).collect();
                 // With `approx_sine` (fast, draft) the vector back-ends use the unrefined

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use terrain_ao::grid::{CellSize, Window};
 use terrain_ao::io::source::DemSource;
 use terrain_ao::kernel::reference::{self, RasterRef};
-use terrain_ao::kernel::{AoKernel, AoParams};
+use terrain_ao::kernel::{AoKernel, AoParams, FastOptions};
 use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::units::Georef;
 
@@ -65,9 +65,24 @@ impl Crop {
     }
 
     pub fn fast(&self, params: &AoParams) -> Vec<f32> {
-        let k = AoKernel::new(params, self.reference_cell_m, self.georef.orientation()).unwrap();
+        self.run(&self.kernel(params, FastOptions::default()))
+    }
+
+    /// A kernel for this crop's reference cell size and orientation.
+    pub fn kernel(&self, params: &AoParams, fast: FastOptions) -> AoKernel {
+        AoKernel::with_fast(
+            params,
+            self.reference_cell_m,
+            self.georef.orientation(),
+            fast,
+        )
+        .unwrap()
+    }
+
+    /// The whole crop through `kernel` in memory, as one block.
+    pub fn run(&self, kernel: &AoKernel) -> Vec<f32> {
         ao_in_memory(
-            &k,
+            kernel,
             &self.z,
             self.width,
             self.height,
@@ -81,6 +96,15 @@ impl Crop {
     pub fn reference(&self, params: &AoParams) -> Vec<f64> {
         reference::ambient_occlusion(&self.raster_ref(), params).unwrap()
     }
+}
+
+/// Largest absolute difference over cells that are not nodata in both.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .filter(|(x, y)| !(x.is_nan() && y.is_nan()))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max)
 }
 
 /// Max and mean absolute difference over cells valid in both; panics if nodata differs.
