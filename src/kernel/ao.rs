@@ -462,7 +462,6 @@ impl AoKernel {
             slope: slope.as_deref(),
             levels,
             tiles: prep.tiles.as_ref(),
-            bound_margin: 0,
             interleave: self.fast.interleave,
             antialias: self.fast.antialias,
             approx: self.fast.approx_sine,
@@ -511,9 +510,6 @@ struct Job<'a> {
     levels: Vec<Level<'a>>,
     /// Tile maxima for the early exit (`None`: no early exit).
     tiles: Option<&'a TileMax>,
-    /// Cells beyond a sample's corners the early-exit bound must cover (0: the tile maxima
-    /// are taken over the levels themselves).
-    bound_margin: isize,
     /// Ray subsets taking turns row by row.
     interleave: usize,
     /// Ray origins per cell side (N x N per cell; 1 = the centre).
@@ -743,48 +739,27 @@ impl Job<'_> {
             && taps.coarse_ok
     }
 
-    /// For ray `j` of the table and a strip of `n` cells at core row `r`, column `start`:
-    /// `suffix[c]` = the highest elevation any sample of chunks `c..` can reach (tile maxima
-    /// over each chunk's footprint, widened by the filters' reach). Empty without early exit.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn exit_suffix(
-        &self,
-        taps: &RowTaps,
-        j: usize,
-        r: usize,
-        start: usize,
-        n: usize,
-        suffix: &mut Vec<f32>,
-    ) {
-        suffix.clear();
+    /// Early-exit bounds for the cells `start .. start + n` of core row `r`, every ray of the
+    /// table, concatenated (`per_ray + 1` values per ray): `out[j (per_ray + 1) + c]` is the
+    /// highest elevation any sample of ray `j`'s chunks `c..` can reach (tile maxima over each
+    /// chunk's footprint, widened for coarse samples), the last value of each ray -inf.
+    /// Empty without early exit.
+    fn exit_bounds(&self, taps: &RowTaps, r: usize, start: usize, n: usize, out: &mut Vec<f32>) {
+        out.clear();
         let Some(tiles) = self.tiles else { return };
         let core = self.dem.core();
         let by = (core.row + r) as isize;
         let bx = (core.col + start) as isize;
-        let m = self.bound_margin;
         let per_ray = self.plan.steps.len().div_ceil(EXIT_CHUNK);
-        let chunks = &taps.chunks[j * per_ray..(j + 1) * per_ray];
-        suffix.resize(per_ray + 1, f32::NEG_INFINITY);
-        for (c, b) in chunks.iter().enumerate().rev() {
-            let top = tiles.max_in(
-                bx + b[0] - m,
-                bx + n as isize - 1 + b[1] + m,
-                by + b[2] - m,
-                by + b[3] + m,
-            );
-            suffix[c] = top.max(suffix[c + 1]);
-        }
-    }
-
-    /// [`Job::exit_suffix`] for every ray of the table, concatenated (`per_ray + 1` values per
-    /// ray), for the cells `start .. start + n`. Empty without early exit.
-    fn exit_bounds(&self, taps: &RowTaps, r: usize, start: usize, n: usize, out: &mut Vec<f32>) {
-        out.clear();
-        let mut one = Vec::new();
-        for j in 0..taps.rays {
-            self.exit_suffix(taps, j, r, start, n, &mut one);
-            out.extend_from_slice(&one);
+        out.resize(taps.rays * (per_ray + 1), f32::NEG_INFINITY);
+        for (suffix, chunks) in out
+            .chunks_exact_mut(per_ray + 1)
+            .zip(taps.chunks.chunks_exact(per_ray))
+        {
+            for (c, b) in chunks.iter().enumerate().rev() {
+                let top = tiles.max_in(bx + b[0], bx + n as isize - 1 + b[1], by + b[2], by + b[3]);
+                suffix[c] = top.max(suffix[c + 1]);
+            }
         }
     }
 
@@ -1012,13 +987,19 @@ impl Job<'_> {
             unsafe { (L::load(z0buf.as_ptr()), L::load(g2buf.as_ptr())) }
         };
         let mut corner = [[0.0f32; 16]; 6];
-        let mut suffix = Vec::new();
+        let mut bounds = Vec::new();
+        self.exit_bounds(taps, r, start, lanes, &mut bounds);
+        let per_ray = n_steps.div_ceil(EXIT_CHUNK) + 1;
         assert!(self
             .levels
             .iter()
             .all(|l| l.data.len() == l.coarse.map_or(dem.height(), |c| c.rows) * dem.width()));
         for j in 0..n_rays {
-            self.exit_suffix(taps, j, r, start, lanes, &mut suffix);
+            let suffix: &[f32] = if bounds.is_empty() {
+                &[]
+            } else {
+                &bounds[j * per_ray..(j + 1) * per_ray]
+            };
             let mut s = L::splat(0.0);
             for k in 0..n_steps {
                 let t = j * n_steps + k;

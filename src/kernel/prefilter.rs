@@ -53,18 +53,24 @@ impl CoarseLevel {
     /// gives the edge replication). The upsampled buffer holds exactly these values.
     #[inline]
     pub fn along_row(&self, i: usize, gx: isize) -> f32 {
+        let row = &self.means[i * self.cols..(i + 1) * self.cols];
+        blend(row, self.columns_at(gx))
+    }
+
+    /// The stored coarse columns on either side of raster column `gx` (clamped) and the
+    /// weight of the second.
+    #[inline]
+    fn columns_at(&self, gx: isize) -> (usize, usize, f32) {
         let u = (gx as f64 + 0.5) / self.factor as f64 - 0.5;
         let c = u.floor();
         let t = (u - c) as f32;
         let last = self.cols as isize - 1;
         let c = c as isize - self.col0;
-        let row = &self.means[i * self.cols..(i + 1) * self.cols];
-        let a = row[c.clamp(0, last) as usize];
-        if t == 0.0 {
-            return a;
-        }
-        let b = row[(c + 1).clamp(0, last) as usize];
-        a + t * (b - a)
+        (
+            c.clamp(0, last) as usize,
+            (c + 1).clamp(0, last) as usize,
+            t,
+        )
     }
 
     /// Stored row index (may lie outside `0..rows`) and fraction of raster row position `y`.
@@ -73,6 +79,18 @@ impl CoarseLevel {
         let v = (y + 0.5) / self.factor as f64 - 0.5;
         let c = v.floor();
         (c as isize - self.row0, (v - c) as f32)
+    }
+}
+
+/// Linear interpolation between `row[a]` and `row[b]` with weight `t` on `b` (`row[a]` itself
+/// when `t` is 0, so a nodata neighbour with no weight is not read).
+#[inline]
+fn blend(row: &[f32], (a, b, t): (usize, usize, f32)) -> f32 {
+    let v = row[a];
+    if t == 0.0 {
+        v
+    } else {
+        v + t * (row[b] - v)
     }
 }
 
@@ -235,21 +253,10 @@ fn finish_level(s: &Sums, f: usize, gx0: isize, w: usize, rows: &impl RowLoop) -
         width: w,
         upsampled: Vec::new(),
     };
-    // Per buffer column: the two coarse columns and the fraction `along_row` uses (the same
-    // for every row), then the same arithmetic.
-    let last = s.cols as isize - 1;
+    // Per buffer column: the two coarse columns and the weight `along_row` uses (the same
+    // for every row), then the same interpolation.
     let cols: Vec<(usize, usize, f32)> = (0..w)
-        .map(|bx| {
-            let u = ((gx0 + bx as isize) as f64 + 0.5) / f as f64 - 0.5;
-            let c = u.floor();
-            let t = (u - c) as f32;
-            let c = c as isize - s.col0;
-            (
-                c.clamp(0, last) as usize,
-                (c + 1).clamp(0, last) as usize,
-                t,
-            )
-        })
+        .map(|bx| level.columns_at(gx0 + bx as isize))
         .collect();
     let mut up = vec![0.0f32; s.rows * w];
     let per = rows_per_piece(w);
@@ -258,9 +265,8 @@ fn finish_level(s: &Sums, f: usize, gx0: isize, w: usize, rows: &impl RowLoop) -
         for (k, row) in chunk.chunks_exact_mut(w).enumerate() {
             let i = piece * per + k;
             let m = &means[i * s.cols..(i + 1) * s.cols];
-            for (v, &(ca, cb, t)) in row.iter_mut().zip(&cols) {
-                let a = m[ca];
-                *v = if t == 0.0 { a } else { a + t * (m[cb] - a) };
+            for (v, &c) in row.iter_mut().zip(&cols) {
+                *v = blend(m, c);
             }
         }
     });
