@@ -22,7 +22,7 @@
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
 //! blocks in flight: each costs its padded input (4 bytes per cell), the reader's raw window
 //! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
-//! per core cell), plus the product's scratch (the fast paths' coarse levels: 12 bytes per
+//! per core cell), plus the product's scratch (the fast paths' coarse levels: 8 bytes per
 //! cell; the pre-smoothed copy: 20). One block is being read, [`COMPUTE_BLOCKS`] computed and
 //! one written; queues between the stages are sized from what remains (at least one block in
 //! each); a budget that cannot hold that is an error that suggests a smaller `--block`. Not covered: GDAL's own overhead outside its cache (drivers, VRT source handles)

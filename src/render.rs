@@ -53,7 +53,7 @@ pub fn compute_block(
     out: &mut [f32],
 ) -> Result<()> {
     let width = dem.core().width;
-    let prep = kernel.prepare_with(dem, &Parallel);
+    let prep = kernel.prepare_with(dem, cells, &Parallel);
     out.par_chunks_mut(ROWS_PER_TASK * width)
         .enumerate()
         .try_for_each(|(i, chunk)| {

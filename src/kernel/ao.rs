@@ -19,7 +19,7 @@
 
 use std::ops::Range;
 
-use super::prefilter::{self, CoarseLevel, TileMax};
+use super::prefilter::{self, CoarseLevel, LevelSpec, TileMax};
 use super::simd::{Backend, Lanes, Scalar};
 use super::{
     flat, split_offset, AoParams, DemBlock, FastOptions, FlatPlan, RayPlan, RowLoop, FLAT_HALO,
@@ -251,6 +251,8 @@ pub struct Prepared {
     base: Option<Vec<f32>>,
     /// Levels 1.. (coarse means of the base), in the plan's order.
     levels: Vec<CoarseLevel>,
+    /// What each level was built to serve (rows it reaches beyond the core's).
+    specs: Vec<LevelSpec>,
     /// Tile maxima of the block's elevations, for the early exit.
     tiles: Option<TileMax>,
 }
@@ -316,20 +318,28 @@ impl AoKernel {
     }
 
     /// Builds what `dem` needs for the chosen fast paths (nothing for the exact contract),
-    /// on the calling thread.
-    pub fn prepare(&self, dem: &DemBlock) -> Prepared {
-        self.prepare_with(dem, &super::Serial)
+    /// on the calling thread. `cells[r]` is the cell size of core row `r`, as for
+    /// [`AoKernel::run_rows`].
+    pub fn prepare(&self, dem: &DemBlock, cells: &[CellSize]) -> Prepared {
+        self.prepare_with(dem, cells, &super::Serial)
     }
 
     /// [`AoKernel::prepare`] with the row loops of the coarse levels run by `rows`.
-    pub fn prepare_with(&self, dem: &DemBlock, rows: &impl RowLoop) -> Prepared {
+    pub fn prepare_with(
+        &self,
+        dem: &DemBlock,
+        cells: &[CellSize],
+        rows: &impl RowLoop,
+    ) -> Prepared {
         let base = (self.fast.smoothing_cells > 0.0).then(|| {
             let mut b = prefilter::gaussian(dem, self.fast.smoothing_cells);
             prefilter::replicate_padding(dem, &mut b);
             b
         });
         let z = base.as_deref().unwrap_or(dem.data());
-        let levels = prefilter::coarse_levels(dem, z, &self.plan.levels[1..], rows);
+        let height = dem.core().height.min(cells.len());
+        let specs = self.level_specs(&cells[..height]);
+        let levels = prefilter::coarse_levels(dem, z, &specs, rows);
         // Checking costs about 5 %; below MIN_EXIT_STEPS samples per ray a ray rarely gets far
         // enough for a stop to pay (measured: no gain at radius 30, 1.6x at radius 300).
         // Every level's value is a mean of base cells, so the base's maxima bound them all
@@ -339,8 +349,45 @@ impl AoKernel {
         Prepared {
             base,
             levels,
+            specs,
             tiles,
         }
+    }
+
+    /// Per coarse level (the plan's levels 1..): its factor and how many raster rows beyond
+    /// rows of these cell sizes its samples reach (half a cell of anti-aliasing shift and a
+    /// cell of margin included); every row if a cell size is unusable.
+    fn level_specs(&self, cells: &[CellSize]) -> Vec<LevelSpec> {
+        let min_dy = cells.iter().map(|c| c.dy).fold(f64::INFINITY, f64::min);
+        let plan = &self.plan;
+        plan.levels
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(l, &factor)| {
+                let d = plan
+                    .steps
+                    .iter()
+                    .filter(|s| s.level == l)
+                    .map(|s| s.d_m)
+                    .fold(0.0, f64::max);
+                let cell = CellSize {
+                    dx: 1.0,
+                    dy: min_dy,
+                };
+                let reach = plan
+                    .rays
+                    .iter()
+                    .map(|r| plan.offset(r, d, cell).1.abs())
+                    .fold(0.0, f64::max);
+                let reach_rows = if min_dy > 0.0 && reach.is_finite() && reach < 1e9 {
+                    reach.ceil() as usize + 1
+                } else {
+                    usize::MAX
+                };
+                LevelSpec { factor, reach_rows }
+            })
+            .collect()
     }
 
     /// Bytes of scratch per buffer cell that [`AoKernel::prepare`] allocates for a block (the
@@ -351,11 +398,12 @@ impl AoKernel {
         } else {
             0
         };
-        // Pyramid sums + counts (16 bytes per coarse cell: a quarter of the cells at factor 2,
-        // kept while factor 4 is built), means (under 2 bytes per cell over all factors) and
-        // upsampled rows (at most 4 bytes per cell over all levels).
+        // Pyramid sums + counts (16 bytes per coarse cell from factor 4 on, a sixteenth of the
+        // cells, kept while the next factor is built: under 2 bytes per cell), means (under 2
+        // bytes per cell over all factors) and upsampled rows (at most 4 bytes per cell over
+        // all levels); factor 2's sums are made a row at a time.
         let levels = if self.plan.levels.len() > 1 {
-            5 + 2 + 4 + 1
+            2 + 2 + 4
         } else {
             0
         };
@@ -413,7 +461,7 @@ impl AoKernel {
         rows: Range<usize>,
         out: &mut [f32],
     ) -> Result<()> {
-        self.run_prepared(dem, &self.prepare(dem), cells, rows, out)
+        self.run_prepared(dem, &self.prepare(dem, cells), cells, rows, out)
     }
 
     /// [`AoKernel::run_rows`] with the block's preparation done once by the caller (so that
@@ -441,6 +489,15 @@ impl AoKernel {
                 need,
             });
         }
+        // The levels store only the rows their samples reach from rows of the cell sizes
+        // they were prepared for; these rows must not reach farther.
+        assert!(
+            self.level_specs(&cells[rows.clone()])
+                .iter()
+                .zip(&prep.specs)
+                .all(|(need, have)| need.reach_rows <= have.reach_rows),
+            "prepared for other cell sizes"
+        );
         let slope = self
             .plan
             .flat

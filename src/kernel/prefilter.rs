@@ -106,24 +106,20 @@ struct Acc {
     count: u32,
 }
 
-/// Sums and valid counts of one pyramid level over a range of coarse cells.
-struct Sums {
+/// A range of coarse cells of one factor: rows `row0 .. row0 + rows` and columns
+/// `col0 .. col0 + cols` (coarse indices of the whole raster).
+#[derive(Debug, Clone, Copy)]
+struct Extent {
     row0: isize,
     rows: usize,
     col0: isize,
     cols: usize,
-    acc: Vec<Acc>,
 }
 
-/// Rows per parallel piece for rows of `len` elements (pieces of about 16k elements).
-fn rows_per_piece(len: usize) -> usize {
-    (16_384 / len.max(1)).max(1)
-}
-
-impl Sums {
+impl Extent {
     /// The coarse cells of factor `f` touching buffer rows `gy0 .. gy0 + h` and columns
     /// `gx0 .. gx0 + w` (raster coordinates), plus one on every side.
-    fn empty(f: usize, gx0: isize, gy0: isize, w: usize, h: usize) -> Self {
+    fn of_buffer(f: usize, gx0: isize, gy0: isize, w: usize, h: usize) -> Self {
         let row0 = floor_div(gy0, f) - 1;
         let col0 = floor_div(gx0, f) - 1;
         let rows = (floor_div(gy0 + h as isize - 1, f) + 1 - row0 + 1) as usize;
@@ -133,13 +129,79 @@ impl Sums {
             rows,
             col0,
             cols,
-            acc: vec![Acc::default(); rows * cols],
         }
+    }
+
+    /// Index (into this extent's rows or columns, clamped) of child `d` (0 or 1) of coarse
+    /// index `c` of the factor twice as large.
+    #[inline]
+    fn child(c: isize, d: isize, base: isize, lim: usize) -> usize {
+        (2 * c + d - base).clamp(0, lim as isize - 1) as usize
     }
 }
 
-/// The coarse levels of `factors` (powers of two, at least 2, in any order) for the block's
-/// buffer `z` (the block's elevations or a smoothed copy with the same edge replication).
+/// Sums and valid counts of one pyramid level over an extent of coarse cells.
+struct Sums {
+    ext: Extent,
+    acc: Vec<Acc>,
+}
+
+/// Rows per parallel piece for rows of `len` elements (pieces of about 16k elements).
+fn rows_per_piece(len: usize) -> usize {
+    (16_384 / len.max(1)).max(1)
+}
+
+/// What one coarse level must serve: its factor and how far its samples reach, in raster
+/// rows beyond the block's core on either side (fractions and origin shifts included).
+/// Only the coarse rows those samples interpolate between are stored; a reach past the
+/// buffer stores every row the buffer touches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LevelSpec {
+    /// Cells per coarse cell side (a power of two, at least 2).
+    pub factor: usize,
+    /// Raster rows beyond the core, on either side, that samples of the level reach.
+    pub reach_rows: usize,
+}
+
+/// The factor-2 sums of one coarse row: the 2 x 2 cells of buffer `z` (`w` wide, `h` high,
+/// raster row of buffer row 0 `gy0`) under coarse row `c` and the coarse columns `ccols`
+/// (their two buffer columns each, clamped), in a fixed order, nodata skipped.
+fn pair_sums(
+    z: &[f32],
+    w: usize,
+    h: usize,
+    gy0: isize,
+    c: isize,
+    ccols: &[[usize; 2]],
+    out: &mut [Acc],
+) {
+    let (r0, r1) = (Extent::child(c, 0, gy0, h), Extent::child(c, 1, gy0, h));
+    let (a, b) = (&z[r0 * w..(r0 + 1) * w], &z[r1 * w..(r1 + 1) * w]);
+    for (acc, &[x0, x1]) in out.iter_mut().zip(ccols) {
+        let mut t = Acc::default();
+        for v in [a[x0], a[x1], b[x0], b[x1]] {
+            if !v.is_nan() {
+                t.sum += v as f64;
+                t.count += 1;
+            }
+        }
+        *acc = t;
+    }
+}
+
+/// The mean of a coarse cell's valid cells, NaN if it has none.
+#[inline]
+fn mean(a: Acc) -> f32 {
+    if a.count == 0 {
+        f32::NAN
+    } else {
+        (a.sum / a.count as f64) as f32
+    }
+}
+
+/// The coarse levels of `specs` (factors powers of two, at least 2, in any order) for the
+/// block's buffer `z` (the block's elevations or a smoothed copy with the same edge
+/// replication), in the order of `specs`.
 ///
 /// Built as a pyramid: factor 2 sums the 2 x 2 raster cells (buffer indices clamped, which
 /// is the edge replication where the buffer's side is a raster edge), each further factor
@@ -147,17 +209,23 @@ impl Sums {
 /// skipped). A coarse cell therefore gets the same bits in every block whose buffer holds
 /// it; cells cut by a buffer side inside the raster are wrong but never sampled, because the
 /// halo covers the ray reach plus two coarse cells ([`super::AoKernel::halo_for`]).
+///
+/// Factor 2, the largest level, is never stored whole: its sums are made row by row where
+/// factor 4 needs them and where its own samples reach, and each level keeps only the rows
+/// its own samples reach ([`LevelSpec::reach_rows`]).
 pub fn coarse_levels(
     dem: &DemBlock,
     z: &[f32],
-    factors: &[usize],
+    specs: &[LevelSpec],
     rows: &impl RowLoop,
 ) -> Vec<CoarseLevel> {
-    let Some(&top) = factors.iter().max() else {
+    let Some(top) = specs.iter().map(|s| s.factor).max() else {
         return Vec::new();
     };
     assert!(
-        factors.iter().all(|f| f.is_power_of_two() && *f >= 2),
+        specs
+            .iter()
+            .all(|s| s.factor.is_power_of_two() && s.factor >= 2),
         "level factors must be powers of two >= 2"
     );
     let (w, h) = (dem.width(), dem.height());
@@ -166,62 +234,109 @@ pub fn coarse_levels(
     let cr = dem.core_in_raster();
     let gx0 = cr.col as isize - core.col as isize;
     let gy0 = cr.row as isize - core.row as isize;
-    let mut out: Vec<Option<CoarseLevel>> = vec![None; factors.len()];
-    let mut prev: Option<Sums> = None;
-    let mut f = 2;
-    while f <= top {
-        let mut s = Sums::empty(f, gx0, gy0, w, h);
-        // The two children of every stored coarse row and column: buffer rows/columns for
-        // factor 2, stored cells of the level below otherwise; clamped.
-        let (base_r, base_c, lim_r, lim_c) = match &prev {
-            None => (gy0, gx0, h, w),
-            Some(p) => (p.row0, p.col0, p.rows, p.cols),
-        };
-        let child = |c: isize, d: isize, base: isize, lim: usize| {
-            (2 * c + d - base).clamp(0, lim as isize - 1) as usize
-        };
-        let ccols: Vec<[usize; 2]> = (0..s.cols)
-            .map(|j| {
-                let c = s.col0 + j as isize;
-                [child(c, 0, base_c, lim_c), child(c, 1, base_c, lim_c)]
-            })
-            .collect();
-        let (row0, cols) = (s.row0, s.cols);
-        let per = rows_per_piece(cols);
-        let prev_ref = prev.as_ref();
-        rows.for_chunks(&mut s.acc, per * cols, &|piece, chunk| {
-            for (k, out_row) in chunk.chunks_exact_mut(cols).enumerate() {
-                let c = row0 + (piece * per + k) as isize;
-                let (r0, r1) = (child(c, 0, base_r, lim_r), child(c, 1, base_r, lim_r));
-                match prev_ref {
-                    None => {
-                        let (a, b) = (&z[r0 * w..(r0 + 1) * w], &z[r1 * w..(r1 + 1) * w]);
-                        for (acc, &[x0, x1]) in out_row.iter_mut().zip(&ccols) {
-                            let mut t = Acc::default();
-                            for v in [a[x0], a[x1], b[x0], b[x1]] {
-                                if !v.is_nan() {
-                                    t.sum += v as f64;
-                                    t.count += 1;
-                                }
-                            }
-                            *acc = t;
-                        }
-                    }
-                    Some(p) => {
-                        let (a, b) = (r0 * p.cols, r1 * p.cols);
-                        for (acc, &[x0, x1]) in out_row.iter_mut().zip(&ccols) {
-                            let q = [p.acc[a + x0], p.acc[a + x1], p.acc[b + x0], p.acc[b + x1]];
-                            *acc = Acc {
-                                sum: q[0].sum + q[1].sum + q[2].sum + q[3].sum,
-                                count: q[0].count + q[1].count + q[2].count + q[3].count,
-                            };
-                        }
-                    }
+    // Coarse rows (indices into `ext`'s rows) a level of factor `f` must store: those the
+    // samples within `reach` rows of the core interpolate between, plus one on each side.
+    let kept = |f: usize, reach: usize, ext: &Extent| {
+        let reach = reach.min(w + h) as isize;
+        let lo = floor_div(cr.row as isize - reach - 1, f) - 1 - ext.row0;
+        let hi = floor_div(cr.row_end() as isize + reach, f) + 2 - ext.row0;
+        lo.clamp(0, ext.rows as isize) as usize..hi.clamp(0, ext.rows as isize) as usize
+    };
+    let mut out: Vec<Option<CoarseLevel>> = vec![None; specs.len()];
+    let e2 = Extent::of_buffer(2, gx0, gy0, w, h);
+    let ccols2: Vec<[usize; 2]> = (0..e2.cols)
+        .map(|j| {
+            let c = e2.col0 + j as isize;
+            [Extent::child(c, 0, gx0, w), Extent::child(c, 1, gx0, w)]
+        })
+        .collect();
+    for (slot, spec) in out.iter_mut().zip(specs).filter(|(_, s)| s.factor == 2) {
+        let keep = kept(2, spec.reach_rows, &e2);
+        let mut means = vec![0.0f32; keep.len() * e2.cols];
+        let per = rows_per_piece(e2.cols);
+        let first = keep.start;
+        rows.for_chunks(&mut means, per * e2.cols, &|piece, chunk| {
+            let mut acc = vec![Acc::default(); e2.cols];
+            for (k, m) in chunk.chunks_exact_mut(e2.cols).enumerate() {
+                let c = e2.row0 + (first + piece * per + k) as isize;
+                pair_sums(z, w, h, gy0, c, &ccols2, &mut acc);
+                for (v, a) in m.iter_mut().zip(&acc) {
+                    *v = mean(*a);
                 }
             }
         });
-        for (slot, _) in out.iter_mut().zip(factors).filter(|(_, &g)| g == f) {
-            *slot = Some(finish_level(&s, f, gx0, w, rows));
+        let ext = Extent {
+            row0: e2.row0 + keep.start as isize,
+            rows: keep.len(),
+            ..e2
+        };
+        *slot = Some(level_from_means(2, ext, means, gx0, w, rows));
+    }
+    let mut prev: Option<Sums> = None;
+    let mut f = 4;
+    while f <= top {
+        let ext = Extent::of_buffer(f, gx0, gy0, w, h);
+        let mut acc = vec![Acc::default(); ext.rows * ext.cols];
+        // The two children of every coarse row and column: in factor 2's extent for factor 4
+        // (whose rows are made here), in the stored level below otherwise; clamped.
+        let below = prev.as_ref().map_or(e2, |p| p.ext);
+        let ccols: Vec<[usize; 2]> = (0..ext.cols)
+            .map(|j| {
+                let c = ext.col0 + j as isize;
+                [
+                    Extent::child(c, 0, below.col0, below.cols),
+                    Extent::child(c, 1, below.col0, below.cols),
+                ]
+            })
+            .collect();
+        let per = rows_per_piece(ext.cols);
+        let prev_ref = prev.as_ref();
+        let ccols2 = &ccols2;
+        rows.for_chunks(&mut acc, per * ext.cols, &|piece, chunk| {
+            let mut pair = match prev_ref {
+                None => vec![Acc::default(); 2 * below.cols],
+                Some(_) => Vec::new(),
+            };
+            for (k, out_row) in chunk.chunks_exact_mut(ext.cols).enumerate() {
+                let c = ext.row0 + (piece * per + k) as isize;
+                let (r0, r1) = (
+                    Extent::child(c, 0, below.row0, below.rows),
+                    Extent::child(c, 1, below.row0, below.rows),
+                );
+                let (a, b): (&[Acc], &[Acc]) = match prev_ref {
+                    None => {
+                        let (pa, pb) = pair.split_at_mut(below.cols);
+                        pair_sums(z, w, h, gy0, below.row0 + r0 as isize, ccols2, pa);
+                        pair_sums(z, w, h, gy0, below.row0 + r1 as isize, ccols2, pb);
+                        (&pair[..below.cols], &pair[below.cols..])
+                    }
+                    Some(p) => (
+                        &p.acc[r0 * below.cols..(r0 + 1) * below.cols],
+                        &p.acc[r1 * below.cols..(r1 + 1) * below.cols],
+                    ),
+                };
+                for (acc, &[x0, x1]) in out_row.iter_mut().zip(&ccols) {
+                    let q = [a[x0], a[x1], b[x0], b[x1]];
+                    *acc = Acc {
+                        sum: q[0].sum + q[1].sum + q[2].sum + q[3].sum,
+                        count: q[0].count + q[1].count + q[2].count + q[3].count,
+                    };
+                }
+            }
+        });
+        let s = Sums { ext, acc };
+        for (slot, spec) in out.iter_mut().zip(specs).filter(|(_, sp)| sp.factor == f) {
+            let keep = kept(f, spec.reach_rows, &s.ext);
+            let means = s.acc[keep.start * ext.cols..keep.end * ext.cols]
+                .iter()
+                .map(|a| mean(*a))
+                .collect();
+            let kext = Extent {
+                row0: ext.row0 + keep.start as isize,
+                rows: keep.len(),
+                ..ext
+            };
+            *slot = Some(level_from_means(f, kext, means, gx0, w, rows));
         }
         prev = Some(s);
         f *= 2;
@@ -229,25 +344,22 @@ pub fn coarse_levels(
     out.into_iter().flatten().collect()
 }
 
-/// Means and upsampled rows of one pyramid level.
-fn finish_level(s: &Sums, f: usize, gx0: isize, w: usize, rows: &impl RowLoop) -> CoarseLevel {
-    let means = s
-        .acc
-        .iter()
-        .map(|a| {
-            if a.count == 0 {
-                f32::NAN
-            } else {
-                (a.sum / a.count as f64) as f32
-            }
-        })
-        .collect();
+/// A level from its stored coarse means (`ext.rows x ext.cols`): the means and the rows
+/// upsampled at every buffer column (`w` of them, raster column of the first `gx0`).
+fn level_from_means(
+    f: usize,
+    ext: Extent,
+    means: Vec<f32>,
+    gx0: isize,
+    w: usize,
+    rows: &impl RowLoop,
+) -> CoarseLevel {
     let mut level = CoarseLevel {
         factor: f,
-        row0: s.row0,
-        rows: s.rows,
-        col0: s.col0,
-        cols: s.cols,
+        row0: ext.row0,
+        rows: ext.rows,
+        col0: ext.col0,
+        cols: ext.cols,
         means,
         gx0,
         width: w,
@@ -258,13 +370,13 @@ fn finish_level(s: &Sums, f: usize, gx0: isize, w: usize, rows: &impl RowLoop) -
     let cols: Vec<(usize, usize, f32)> = (0..w)
         .map(|bx| level.columns_at(gx0 + bx as isize))
         .collect();
-    let mut up = vec![0.0f32; s.rows * w];
+    let mut up = vec![0.0f32; ext.rows * w];
     let per = rows_per_piece(w);
     let means = &level.means;
     rows.for_chunks(&mut up, per * w, &|piece, chunk| {
         for (k, row) in chunk.chunks_exact_mut(w).enumerate() {
             let i = piece * per + k;
-            let m = &means[i * s.cols..(i + 1) * s.cols];
+            let m = &means[i * ext.cols..(i + 1) * ext.cols];
             for (v, &c) in row.iter_mut().zip(&cols) {
                 *v = blend(m, c);
             }
@@ -390,11 +502,22 @@ impl TileMax {
 mod tests {
     use super::*;
 
+    /// Levels of these factors storing every row their buffer touches.
+    fn whole_levels(factors: &[usize]) -> Vec<LevelSpec> {
+        factors
+            .iter()
+            .map(|&factor| LevelSpec {
+                factor,
+                reach_rows: usize::MAX,
+            })
+            .collect()
+    }
+
     #[test]
     fn coarse_levels_and_tile_max() {
         let z: Vec<f32> = (0..36).map(|v| v as f32).collect(); // 6 x 6
         let b = DemBlock::whole(&z, 6, 6, 4);
-        let levels = coarse_levels(&b, b.data(), &[4, 2], &super::super::Serial);
+        let levels = coarse_levels(&b, b.data(), &whole_levels(&[4, 2]), &super::super::Serial);
         assert_eq!(levels.len(), 2);
         let l2 = &levels[1];
         assert_eq!(l2.factor, 2);
@@ -427,6 +550,67 @@ mod tests {
     }
 
     #[test]
+    fn levels_keep_only_the_rows_their_samples_reach() {
+        let (w, h) = (40usize, 30usize);
+        let z: Vec<f32> = (0..w * h)
+            .map(|i| ((i % w) as f32 * 0.7).sin() * 10.0 + (i / w) as f32 * 0.3)
+            .collect();
+        let b = DemBlock::whole(&z, w, h, 40);
+        let all = coarse_levels(
+            &b,
+            b.data(),
+            &whole_levels(&[2, 4, 8]),
+            &super::super::Serial,
+        );
+        let reach = [3usize, 7, 12];
+        let specs: Vec<LevelSpec> = [2usize, 4, 8]
+            .iter()
+            .zip(reach)
+            .map(|(&factor, reach_rows)| LevelSpec { factor, reach_rows })
+            .collect();
+        let near = coarse_levels(&b, b.data(), &specs, &super::super::Serial);
+        for ((a, n), r) in all.iter().zip(&near).zip(reach) {
+            assert_eq!(a.factor, n.factor);
+            assert!(
+                n.rows < a.rows,
+                "factor {}: {} of {} rows",
+                n.factor,
+                n.rows,
+                a.rows
+            );
+            assert_eq!(n.upsampled.len(), n.rows * n.width);
+            // Every sample within reach of the core rows finds both its coarse rows stored,
+            // with the same values as in the level that stores every row.
+            let r = r as f64;
+            let mut y = -r;
+            while y <= h as f64 - 1.0 + r {
+                let ((ia, fa), (i, f)) = (a.row_of(y), n.row_of(y));
+                assert_eq!(fa, f);
+                assert!(
+                    i >= 0 && i + 1 < n.rows as isize,
+                    "y {y}: row {i} of {}",
+                    n.rows
+                );
+                for d in 0..2 {
+                    for x in -45..w as isize + 45 {
+                        let (va, v) = (
+                            a.along_row((ia + d) as usize, x),
+                            n.along_row((i + d) as usize, x),
+                        );
+                        assert_eq!(va.to_bits(), v.to_bits(), "({x}, {y})");
+                    }
+                    let bx = 45usize;
+                    assert_eq!(
+                        n.upsampled[(i + d) as usize * n.width + bx].to_bits(),
+                        n.along_row((i + d) as usize, n.gx0 + bx as isize).to_bits()
+                    );
+                }
+                y += 0.25;
+            }
+        }
+    }
+
+    #[test]
     fn coarse_levels_do_not_depend_on_the_block() {
         // The same coarse sample from a whole-raster block and from a block cut out of it.
         let (w, h) = (40usize, 30usize);
@@ -434,7 +618,12 @@ mod tests {
             .map(|i| ((i % w) as f32 * 0.7).sin() * 10.0 + (i / w) as f32)
             .collect();
         let whole = DemBlock::whole(&z, w, h, 8);
-        let lw = coarse_levels(&whole, whole.data(), &[4], &super::super::Serial);
+        let lw = coarse_levels(
+            &whole,
+            whole.data(),
+            &whole_levels(&[4]),
+            &super::super::Serial,
+        );
         let block = crate::grid::Block {
             core: crate::grid::Window::new(16, 12, 8, 8),
             halo: 9,
@@ -444,7 +633,7 @@ mod tests {
             .flat_map(|r| z[r * w + clip.col..r * w + clip.col_end()].to_vec())
             .collect();
         let cut = DemBlock::from_raster_part(&block, w, h, &part);
-        let lc = coarse_levels(&cut, cut.data(), &[4], &super::super::Serial);
+        let lc = coarse_levels(&cut, cut.data(), &whole_levels(&[4]), &super::super::Serial);
         for y in 14..26 {
             for x in 14..26isize {
                 let (iw, _) = lw[0].row_of(y as f64);
