@@ -53,6 +53,23 @@ fn cpu_secs() -> f64 {
     (tick(11) + tick(12)) / 100.0
 }
 
+/// One pipeline run of a round (seconds).
+#[derive(Debug, Clone, Copy)]
+struct Round {
+    /// AO phase wall.
+    ao: f64,
+    /// COG phase wall.
+    cog: f64,
+    /// Kernel busy time the report gives.
+    kernel: f64,
+    /// Process CPU over the AO phase.
+    cpu: f64,
+    /// Reader thread CPU.
+    reader: f64,
+    /// Writer thread CPU in the AO phase.
+    writer: f64,
+}
+
 fn main() {
     let n: usize = std::env::var("TERRAIN_AO_BENCH_SIZE")
         .ok()
@@ -97,8 +114,7 @@ fn main() {
     let mut kernel_only = Vec::new();
     let mut decode = Vec::new();
     let mut blocked = Vec::new();
-    // Per round: (AO phase wall, COG phase wall, kernel wall, AO phase CPU seconds).
-    let mut runs: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); blocks.len()];
+    let mut runs: Vec<Vec<Round>> = vec![Vec::new(); blocks.len()];
     for _ in 0..reps {
         let (t, c) = (Instant::now(), cpu_secs());
         let out = ao_in_memory(&kernel, &z, n, n, &cells, &NoProgress).unwrap();
@@ -154,12 +170,14 @@ fn main() {
                 .lock()
                 .unwrap()
                 .map_or(total, |c| (c - t).as_secs_f64());
-            runs[bi].push((
-                cog_at,
-                total - cog_at,
-                report.kernel_time.as_secs_f64(),
-                ao_cpu,
-            ));
+            runs[bi].push(Round {
+                ao: cog_at,
+                cog: total - cog_at,
+                kernel: report.kernel_time.as_secs_f64(),
+                cpu: ao_cpu,
+                reader: report.reader_cpu.map_or(f64::NAN, |d| d.as_secs_f64()),
+                writer: report.writer_cpu.map_or(f64::NAN, |d| d.as_secs_f64()),
+            });
             std::fs::remove_file(dir.path().join(format!("ao_{block}.tif"))).unwrap();
         }
     }
@@ -172,10 +190,12 @@ fn main() {
     println!("medians of {reps} rounds; input {compress}, {n} x {n} float32, radius 30, 20 rays");
     println!("(ratio = median over rounds of the run / the kernel-only run of the same round; CPU = process user + system seconds)");
     println!(
-        "| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only, wall | CPU |"
+        "| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only, wall | CPU | reader, writer threads (CPU-s) |"
     );
-    println!("|---|---|---|---|---|---|");
-    println!("| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 | {kc:.2} CPU-s |");
+    println!("|---|---|---|---|---|---|---|");
+    println!(
+        "| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 | {kc:.2} CPU-s | - |"
+    );
     let b = median(blocked.clone());
     let br = median(
         blocked
@@ -185,22 +205,34 @@ fn main() {
             .collect(),
     );
     println!(
-        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {br:.2} | - |"
+        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {br:.2} | - | - |"
     );
     for (bi, block) in blocks.iter().enumerate() {
         let r = &runs[bi];
-        let ao = median(r.iter().map(|x| x.0).collect());
-        let cog = median(r.iter().map(|x| x.1).collect());
-        let kt = median(r.iter().map(|x| x.2).collect());
-        let wall = median(r.iter().zip(&kernel_only).map(|(x, k)| x.0 / k.0).collect());
-        let cpu = median(r.iter().zip(&kernel_only).map(|(x, k)| x.3 / k.1).collect());
+        let ao = median(r.iter().map(|x| x.ao).collect());
+        let cog = median(r.iter().map(|x| x.cog).collect());
+        let kt = median(r.iter().map(|x| x.kernel).collect());
+        let wall = median(
+            r.iter()
+                .zip(&kernel_only)
+                .map(|(x, k)| x.ao / k.0)
+                .collect(),
+        );
+        let cpu = median(
+            r.iter()
+                .zip(&kernel_only)
+                .map(|(x, k)| x.cpu / k.1)
+                .collect(),
+        );
+        let rc = median(r.iter().map(|x| x.reader).collect());
+        let wc = median(r.iter().map(|x| x.writer).collect());
         println!(
-            "| pipeline, --block {block} | {ao:.2} | {cog:.2} | {kt:.2} | {wall:.2} | {cpu:.2} |"
+            "| pipeline, --block {block} | {ao:.2} | {cog:.2} | {kt:.2} | {wall:.2} | {cpu:.2} | {rc:.2}, {wc:.2} |"
         );
     }
     let d = median(decode.clone());
     println!(
-        "| reading + decoding the input alone (one thread) | {d:.2} | - | - | {:.2} | - |",
+        "| reading + decoding the input alone (one thread) | {d:.2} | - | - | {:.2} | - | - |",
         median(
             decode
                 .iter()

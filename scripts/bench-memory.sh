@@ -155,11 +155,13 @@ summary=$(grep '^wrote ' "$WORK/stderr.txt" | tail -1)
 total=$(sed -n 's/.* in \([0-9.]*\) s; kernel .*/\1/p' <<<"$summary")
 kernel=$(sed -n 's/.*; kernel \([0-9.]*\) s .*/\1/p' <<<"$summary")
 rate=$(sed -n 's/.*(\([0-9.]*\) G samples\/s).*/\1/p' <<<"$summary")
+reader=$(sed -n 's/.*; reader \([0-9.]*\) CPU-s.*/\1/p' <<<"$summary")
+writer=$(sed -n 's/.*, writer \([0-9.]*\) CPU-s.*/\1/p' <<<"$summary")
 ao_wall=$(awk -v a="$t0" -v b="$(cat "$WORK/cog_start" 2>/dev/null || echo 0)" \
   'BEGIN { if (b > a) printf "%.2f", b - a; else print "" }')
 
 awk -v rss="$rss_kb" -v wall="$wall_txt" -v total="$total" -v kernel="$kernel" \
-  -v rate="$rate" -v ao="$ao_wall" -v budget="$BUDGET_MIB" -v size="$SIZE" '
+  -v rate="$rate" -v ao="$ao_wall" -v reader="$reader" -v writer="$writer" -v budget="$BUDGET_MIB" -v size="$SIZE" '
 function secs(t,   n, p, s, i) {
   n = split(t, p, ":"); s = 0
   for (i = 1; i <= n; i++) s = s * 60 + p[i]
@@ -172,6 +174,7 @@ BEGIN {
   printf "wall time:            %.2f s (/usr/bin/time)\n", w
   printf "summary total:        %.2f s (AO phase + COG phase)\n", total
   printf "kernel time:          %.2f s (%s G samples/s)\n", kernel, rate
+  if (reader != "") printf "reader, writer:       %s, %s CPU-s (their threads, AO phase)\n", reader, writer
   if (ao != "") {
     printf "AO phase wall:        %.2f s\n", ao
     printf "COG phase wall:       %.2f s\n", w - ao

@@ -685,8 +685,16 @@ fn run_product(cfg: Config) -> Result<()> {
         } else {
             String::new()
         };
+        let threads = match (report.reader_cpu, report.writer_cpu) {
+            (Some(r), Some(w)) => format!(
+                "; reader {:.2} CPU-s, writer {:.2} CPU-s",
+                r.as_secs_f64(),
+                w.as_secs_f64()
+            ),
+            _ => String::new(),
+        };
         eprintln!(
-            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s{rate}",
+            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s{rate}{threads}",
             what,
             report.width,
             report.height,

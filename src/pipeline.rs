@@ -191,6 +191,24 @@ pub struct RenderReport {
     pub total_time: Duration,
     /// Ray samples evaluated (cells x rays x samples per ray).
     pub samples: u64,
+    /// CPU time of the reader thread (reading and decoding the input, padding blocks), where
+    /// the platform reports it (Linux).
+    pub reader_cpu: Option<Duration>,
+    /// CPU time of the writer thread in the AO phase (staging writes, commits, journal; not
+    /// the COG), where reported.
+    pub writer_cpu: Option<Duration>,
+}
+
+/// CPU time (user + system) of the calling thread so far, from `/proc/thread-self/stat`
+/// (clock ticks of 1/100 s, Linux's USER_HZ); `None` where that is unavailable.
+fn thread_cpu() -> Option<Duration> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')')?.1;
+    let mut fields = rest.split_whitespace().skip(11);
+    let utime: u64 = fields.next()?.parse().ok()?;
+    let stime: u64 = fields.next()?.parse().ok()?;
+    Some(Duration::from_millis((utime + stime) * 10))
 }
 
 /// Cells written between flushes of the staging file when blocks do not align with tiles.
@@ -479,30 +497,48 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
 
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(job.threads.unwrap_or(0))
+        .thread_name(|i| format!("terrain-ao-{i}"))
         .build()
         .map_err(|e| Error::InvalidParameter {
             name: "threads",
             message: e.to_string(),
         })?;
-    let (read_tx, read_rx) = bounded::<Result<ReadMsg>>(mem.read_queue);
-    let (write_tx, write_rx) = bounded::<WriteMsg>(mem.write_queue);
     let samples_per_cell = kernel.samples_per_cell();
 
     progress.start("ambient occlusion", pending.len() as u64, "blocks");
     let outcome = std::thread::scope(|scope| {
-        let reader = scope.spawn(|| read_blocks(job, rw, rh, &pending, read_tx));
-        let writer = scope.spawn(|| {
-            write_tiles(
-                staging,
-                journal,
-                write_rx,
-                job.checkpoint,
-                paths.cog.as_deref(),
-                job.output_type,
-                job.block_size.is_multiple_of(TILE_SIZE),
-                progress,
-            )
-        });
+        // The channels live in this closure: if a stage cannot start, returning drops them
+        // and a stage already running sees its peer gone and ends.
+        let (read_tx, read_rx) = bounded::<Result<ReadMsg>>(mem.read_queue);
+        let (write_tx, write_rx) = bounded::<WriteMsg>(mem.write_queue);
+        let spawn_failed = |what: &str, cause: std::io::Error| Error::Io {
+            path: PathBuf::from(format!("({what} thread)")),
+            cause,
+        };
+        let pending = &pending;
+        let reader = std::thread::Builder::new()
+            .name("terrain-ao-read".into())
+            .spawn_scoped(scope, move || {
+                let r = read_blocks(job, rw, rh, pending, read_tx);
+                (r, thread_cpu())
+            })
+            .map_err(|e| spawn_failed("reader", e))?;
+        let paths = &paths;
+        let writer = std::thread::Builder::new()
+            .name("terrain-ao-write".into())
+            .spawn_scoped(scope, move || {
+                write_tiles(
+                    staging,
+                    journal,
+                    write_rx,
+                    job.checkpoint,
+                    paths.cog.as_deref(),
+                    job.output_type,
+                    job.block_size.is_multiple_of(TILE_SIZE),
+                    progress,
+                )
+            })
+            .map_err(|e| spawn_failed("writer", e))?;
         let computed = compute_stage(
             kernel.as_ref(),
             &georef,
@@ -518,8 +554,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         );
         drop(write_tx);
         drop(read_rx);
-        let read_result = reader.join().unwrap_or_else(|_| Err(panicked("reader")));
+        let (read_result, reader_cpu) = reader
+            .join()
+            .unwrap_or_else(|_| (Err(panicked("reader")), None));
         let write_result = writer.join().unwrap_or_else(|_| Err(panicked("writer")));
+        report.reader_cpu = reader_cpu;
+        report.writer_cpu = write_result.as_ref().ok().copied().flatten();
+        let write_result = write_result.map(|_| ());
         // The first real cause wins: a writer failure makes the compute stage's send fail.
         write_result.and(computed).and(read_result)
     });
@@ -806,6 +847,7 @@ fn busy_time(spans: &mut [(Instant, Instant)]) -> Duration {
 }
 
 /// Writer stage: owns staging file and journal; commits every `checkpoint`; then the COG.
+/// Returns the thread's CPU time up to the end of the AO phase (before the COG), if reported.
 #[allow(clippy::too_many_arguments)]
 fn write_tiles(
     mut staging: Staging,
@@ -816,7 +858,7 @@ fn write_tiles(
     output_type: OutputType,
     aligned: bool,
     progress: &dyn Progress,
-) -> Result<()> {
+) -> Result<Option<Duration>> {
     let mut pending: Vec<(usize, u64)> = Vec::new();
     let mut last = Instant::now();
     let mut unflushed = 0usize;
@@ -856,16 +898,18 @@ fn write_tiles(
     // Keep what was written, finished or not: a resume starts from here.
     staging.commit()?;
     journal.record(&pending)?;
+    let ao_cpu = thread_cpu();
     if !complete {
-        return Ok(());
+        return Ok(ao_cpu);
     }
     progress.finish();
     if cog.is_none() {
         // A shard: its part file and journal stay for `assemble`.
-        return Ok(());
+        return Ok(ao_cpu);
     }
     finish_cog(staging, progress)?;
-    journal.remove()
+    journal.remove()?;
+    Ok(ao_cpu)
 }
 
 /// Turns a complete staging file into the COG, as a progress phase of its own.
@@ -901,6 +945,36 @@ mod tests {
             Err(Error::InvalidParameter { name, .. }) => assert_eq!(name, "memory"),
             other => panic!("expected a memory error, got {other:?}"),
         }
+    }
+
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn thread_cpu_counts_this_threads_work_only() {
+        let before = thread_cpu().expect("Linux reports thread CPU time");
+        // A thread that only sleeps gains (almost) no CPU time...
+        let idle = std::thread::spawn(|| {
+            let a = thread_cpu().unwrap();
+            std::thread::sleep(Duration::from_millis(200));
+            thread_cpu().unwrap() - a
+        })
+        .join()
+        .unwrap();
+        assert!(
+            idle < Duration::from_millis(50),
+            "sleeping thread used {idle:?}"
+        );
+        // ...while spinning for 300 ms of wall time shows here.
+        let t = Instant::now();
+        let mut x = 0u64;
+        while t.elapsed() < Duration::from_millis(300) {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+        }
+        std::hint::black_box(x);
+        let spent = thread_cpu().unwrap() - before;
+        assert!(
+            spent >= Duration::from_millis(100),
+            "spinning used only {spent:?}"
+        );
     }
 
     #[test]

@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::grid::CellSize;
+use crate::grid::{Block, CellSize, Window};
 use crate::kernel::{AoKernel, DemBlock, RowLoop};
 
 /// Receives progress events. Implementations must be cheap and thread-safe.
@@ -87,7 +87,11 @@ pub fn ao_in_memory(
     progress: &dyn Progress,
 ) -> Result<(Vec<f32>, usize)> {
     let halo = halo_for_raster(kernel, cells, width, height);
-    let dem = DemBlock::whole(z, width, height, halo);
+    let block = Block {
+        core: Window::new(0, 0, width, height),
+        halo,
+    };
+    let dem = DemBlock::from_raster_part_with(&block, width, height, z, &Parallel);
     let mut out = vec![0.0f32; width * height];
     compute_block(kernel, &dem, cells, &mut out)?;
     progress.advance(height as u64, (width * height) as u64);

@@ -563,6 +563,17 @@ impl DemBlock {
         raster_height: usize,
         part: &[f32],
     ) -> Self {
+        Self::from_raster_part_with(block, raster_width, raster_height, part, &Serial)
+    }
+
+    /// [`DemBlock::from_raster_part`] with the buffer's rows filled by `rows`.
+    pub fn from_raster_part_with(
+        block: &Block,
+        raster_width: usize,
+        raster_height: usize,
+        part: &[f32],
+        rows: &impl RowLoop,
+    ) -> Self {
         let clip = clipped_window(block, raster_width, raster_height);
         assert_eq!(part.len(), clip.cells(), "raster part has the wrong size");
         let h = block.halo;
@@ -576,16 +587,20 @@ impl DemBlock {
             clip.height,
         );
         let mut data = vec![0.0f32; width * height];
-        for by in 0..height {
-            let sy = by.clamp(raster.row, raster.row_end() - 1) - raster.row;
-            let src = &part[sy * clip.width..(sy + 1) * clip.width];
-            let dst = &mut data[by * width..(by + 1) * width];
-            let left = raster.col;
-            let right = raster.col_end();
-            dst[..left].fill(src[0]);
-            dst[left..right].copy_from_slice(src);
-            dst[right..].fill(src[clip.width - 1]);
-        }
+        // Pieces of about 64k cells.
+        let per = (65_536 / width.max(1)).max(1);
+        rows.for_chunks(&mut data, per * width, &|piece, chunk| {
+            for (k, dst) in chunk.chunks_exact_mut(width).enumerate() {
+                let by = piece * per + k;
+                let sy = by.clamp(raster.row, raster.row_end() - 1) - raster.row;
+                let src = &part[sy * clip.width..(sy + 1) * clip.width];
+                let left = raster.col;
+                let right = raster.col_end();
+                dst[..left].fill(src[0]);
+                dst[left..right].copy_from_slice(src);
+                dst[right..].fill(src[clip.width - 1]);
+            }
+        });
         Self {
             data,
             width,
