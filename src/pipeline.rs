@@ -497,7 +497,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
 
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(job.threads.unwrap_or(0))
-        .thread_name(|i| format!("terrain-ao-{i}"))
+        .thread_name(|i| format!("ao-worker-{i}"))
         .build()
         .map_err(|e| Error::InvalidParameter {
             name: "threads",
@@ -517,7 +517,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         };
         let pending = &pending;
         let reader = std::thread::Builder::new()
-            .name("terrain-ao-read".into())
+            .name("ao-reader".into())
             .spawn_scoped(scope, move || {
                 let r = read_blocks(job, rw, rh, pending, read_tx);
                 (r, thread_cpu())
@@ -525,7 +525,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             .map_err(|e| spawn_failed("reader", e))?;
         let paths = &paths;
         let writer = std::thread::Builder::new()
-            .name("terrain-ao-write".into())
+            .name("ao-writer".into())
             .spawn_scoped(scope, move || {
                 write_tiles(
                     staging,

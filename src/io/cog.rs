@@ -5,8 +5,13 @@
 //!    Integer outputs get an internal per-dataset mask band; `f32` gets NaN nodata. Blocks
 //!    whose core is all nodata are never written: sparse tiles read back as nodata. The
 //!    staging file is uncompressed when its full size fits in a quarter of the free space of
-//!    its file system ([`staging_compressed`]), else ZSTD level 1: compressing it cost the
-//!    writer thread 0.6 CPU-s per 25 M cells on the 2-core test machine, taken from the kernel.
+//!    its file system ([`staging_compressed`]), else ZSTD with a predictor. It is created at
+//!    level 1, but GDAL 3.6 keeps no compression level for a GeoTIFF reopened in update mode
+//!    (neither open nor configuration options set it), so after the first commit tiles are
+//!    compressed at ZSTD's default level 9: measured on this project's 2-core machine, about
+//!    27 ns per u8 cell in the writer thread against 3 uncompressed (144 M cells: 3.5-4.4
+//!    against 0.4 CPU-s), and 5 at level 1 for the same ratio (1.6-1.7 on AO of real DEMs).
+//!    That CPU is taken from the kernel, hence no compression whenever the disk allows.
 //! 2. **Commit** ([`Staging::commit`]): close the dataset (this, not `FlushCache`, is what
 //!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
 //!    commit may the journal record the blocks written before it.
@@ -203,8 +208,9 @@ impl Staging {
         let driver =
             DriverManager::get_driver_by_name("GTiff").map_err(|e| werr(gdal_message(e)))?;
         let mut opts = RasterCreationOptions::new();
-        // The staging file is an intermediate (the COG is compressed as asked): the cheapest
-        // codec that still keeps it small, ZSTD level 1 with a predictor.
+        // The staging file is an intermediate (the COG is compressed as asked): when it must
+        // be compressed, ZSTD with a predictor, at level 1 until the first commit reopens it
+        // (then GDAL's default, 9: see the module doc).
         let predictor = if spec.output_type == OutputType::F32 {
             "3"
         } else {

@@ -59,10 +59,12 @@ pub enum Compression {
 /// How the staging file (the intermediate tiled GeoTIFF, see [`crate::io::cog`]) is stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum StagingCodec {
-    /// Uncompressed when it fits in a quarter of the free disk space, else ZSTD level 1.
+    /// Uncompressed when it fits in a quarter of the free disk space, else ZSTD.
     #[default]
     Auto,
-    /// Always ZSTD level 1 (least disk, costs CPU: slow shared file systems, small disks).
+    /// Always ZSTD (least disk, costs CPU: slow shared file systems, small disks). GDAL 3.6
+    /// compresses a reopened file at ZSTD's default level 9 whatever it was created with,
+    /// about 27 ns per u8 cell here (see [`crate::io::cog`]).
     Zstd,
     /// Always uncompressed (least CPU; 2 bytes per cell for u8, 4 for f32 and RGB).
     None,

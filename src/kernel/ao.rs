@@ -319,7 +319,7 @@ impl AoKernel {
 
     /// Builds what `dem` needs for the chosen fast paths (nothing for the exact contract),
     /// on the calling thread. `cells[r]` is the cell size of core row `r`, as for
-    /// [`AoKernel::run_rows`].
+    /// [`AoKernel::run_rows`] (panics if there are fewer cell sizes than core rows).
     pub fn prepare(&self, dem: &DemBlock, cells: &[CellSize]) -> Prepared {
         self.prepare_with(dem, cells, &super::Serial)
     }
@@ -337,7 +337,8 @@ impl AoKernel {
             b
         });
         let z = base.as_deref().unwrap_or(dem.data());
-        let height = dem.core().height.min(cells.len());
+        let height = dem.core().height;
+        assert!(cells.len() >= height, "a cell size per core row");
         let specs = self.level_specs(&cells[..height]);
         let levels = prefilter::coarse_levels(dem, z, &specs, rows);
         // Checking costs about 5 %; below MIN_EXIT_STEPS samples per ray a ray rarely gets far
@@ -355,8 +356,9 @@ impl AoKernel {
     }
 
     /// Per coarse level (the plan's levels 1..): its factor and how many raster rows beyond
-    /// rows of these cell sizes its samples reach (half a cell of anti-aliasing shift and a
-    /// cell of margin included); every row if a cell size is unusable.
+    /// rows of these cell sizes its samples reach (rounded up, plus one cell, which covers the
+    /// anti-aliasing origin shift of under half a cell); every row if there are no cells or a
+    /// cell size is unusable.
     fn level_specs(&self, cells: &[CellSize]) -> Vec<LevelSpec> {
         let min_dy = cells.iter().map(|c| c.dy).fold(f64::INFINITY, f64::min);
         let plan = &self.plan;
@@ -380,7 +382,7 @@ impl AoKernel {
                     .iter()
                     .map(|r| plan.offset(r, d, cell).1.abs())
                     .fold(0.0, f64::max);
-                let reach_rows = if min_dy > 0.0 && reach.is_finite() && reach < 1e9 {
+                let reach_rows = if min_dy > 0.0 && min_dy.is_finite() && reach < 1e9 {
                     reach.ceil() as usize + 1
                 } else {
                     usize::MAX
@@ -465,7 +467,8 @@ impl AoKernel {
     }
 
     /// [`AoKernel::run_rows`] with the block's preparation done once by the caller (so that
-    /// several row ranges of a block share it).
+    /// several row ranges of a block share it). Panics if `prep` was made for other cell
+    /// sizes than `cells` (its coarse levels keep only the rows those reach).
     pub fn run_prepared(
         &self,
         dem: &DemBlock,
@@ -1190,7 +1193,9 @@ impl Job<'_> {
     /// [`Job::gather`] for a coarse level: the same corners the interior loop loads (the
     /// level's rows along x at the samples' columns, the current row's coarse rows), taken
     /// from the coarse means with rows and columns clamped to the stored ones, which on the
-    /// raster's edges is the edge replication. Lanes past `lanes` repeat the last cell.
+    /// raster's edges is the edge replication (rows are clamped only on a side where the level
+    /// stores every row the buffer touches: the reach its rows were cut to covers every
+    /// sample). Lanes past `lanes` repeat the last cell.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn gather_coarse(
@@ -1205,6 +1210,10 @@ impl Job<'_> {
     ) {
         let last = level.rows as isize - 1;
         let (row, fy) = (taps.crow[t], taps.cfy[t]);
+        debug_assert!(
+            !((row < 0 && level.cut[0]) || (row + (fy > 0.0) as isize > last && level.cut[1])),
+            "coarse row {row} beyond the rows its level kept"
+        );
         let (r0, r1, fy) = if row < 0 {
             (0, 0, 0.0)
         } else if row > last || (row == last && fy > 0.0) {

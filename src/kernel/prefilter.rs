@@ -13,7 +13,9 @@ use super::{DemBlock, RowLoop};
 /// `c * factor .. (c + 1) * factor` on each axis), stored two ways:
 ///
 /// - `means`: the coarse cells themselves (mean of the valid cells, NaN if none), for the
-///   coarse rows and columns that touch the block's buffer plus one more on every side;
+///   coarse columns that touch the block's buffer plus one more on each side, and the coarse
+///   rows the level's samples reach ([`LevelSpec`]; at most those touching the buffer plus
+///   one more on each side);
 /// - `upsampled`: every coarse row interpolated linearly along x (between coarse cell
 ///   centres) at every column of the block's buffer, so a row of samples is still a
 ///   contiguous load and the kernel's shared-offset interpolation applies unchanged.
@@ -23,7 +25,7 @@ use super::{DemBlock, RowLoop};
 /// `(y + 0.5) / factor - 0.5`. Beyond the raster the coarse cells average the raster's edge
 /// replication (replicate, then average; not the coarse value at the clamped position), the
 /// same in every block, so every block computes the same value for the same position:
-/// seamless. Levels are `1 / factor` of the buffer's height, which keeps far
+/// seamless. Levels are at most `1 / factor` of the buffer's height, which keeps far
 /// samples in cache and makes the levels cheap to build.
 #[derive(Debug, Clone)]
 pub struct CoarseLevel {
@@ -45,6 +47,9 @@ pub struct CoarseLevel {
     pub width: usize,
     /// `rows x width`: coarse rows interpolated at every buffer column.
     pub upsampled: Vec<f32>,
+    /// Whether rows above / below the stored ones were left out because no sample reaches
+    /// them (then clamping a row there would not be the edge replication).
+    pub cut: [bool; 2],
 }
 
 impl CoarseLevel {
@@ -270,7 +275,8 @@ pub fn coarse_levels(
             rows: keep.len(),
             ..e2
         };
-        *slot = Some(level_from_means(2, ext, means, gx0, w, rows));
+        let cut = [keep.start > 0, keep.end < e2.rows];
+        *slot = Some(level_from_means(2, (ext, cut), means, gx0, w, rows));
     }
     let mut prev: Option<Sums> = None;
     let mut f = 4;
@@ -336,7 +342,8 @@ pub fn coarse_levels(
                 rows: keep.len(),
                 ..ext
             };
-            *slot = Some(level_from_means(f, kext, means, gx0, w, rows));
+            let cut = [keep.start > 0, keep.end < ext.rows];
+            *slot = Some(level_from_means(f, (kext, cut), means, gx0, w, rows));
         }
         prev = Some(s);
         f *= 2;
@@ -348,7 +355,7 @@ pub fn coarse_levels(
 /// upsampled at every buffer column (`w` of them, raster column of the first `gx0`).
 fn level_from_means(
     f: usize,
-    ext: Extent,
+    (ext, cut): (Extent, [bool; 2]),
     means: Vec<f32>,
     gx0: isize,
     w: usize,
@@ -364,6 +371,7 @@ fn level_from_means(
         gx0,
         width: w,
         upsampled: Vec::new(),
+        cut,
     };
     // Per buffer column: the two coarse columns and the weight `along_row` uses (the same
     // for every row), then the same interpolation.
