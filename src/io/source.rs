@@ -298,11 +298,15 @@ impl DemSource {
         } else {
             rb.read_into_slice::<f32>(pos, wsize, size, buf, None)
                 .map_err(|e| err(gdal_message(e)))?;
-            // Compare the nodata value as the f32 the raw value was converted to.
-            let nd32 = nodata.map(|v| v as f32);
+            // Compare the nodata value as the f32 the raw value was converted to (NaN when
+            // there is none: it equals nothing). The same arithmetic as `convert`, written
+            // without branches so that it vectorises (it ran at 1.4 ns per cell as `convert`).
+            let nd32 = nodata.map_or(f32::NAN, |v| v as f32);
             for v in buf.iter_mut() {
                 let raw = *v;
-                *v = convert(raw as f64, nd32.is_some_and(|nd| raw == nd));
+                let z = raw as f64 * scale + offset;
+                let bad = (raw == nd32) | raw.is_nan() | (z.abs() > MAX_ABS_ELEVATION_M);
+                *v = if bad { f32::NAN } else { z as f32 };
             }
         }
         if self.use_mask {
