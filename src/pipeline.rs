@@ -505,6 +505,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         })?;
     let samples_per_cell = kernel.samples_per_cell();
 
+    // The reader's own dataset, with the derived parameters (the elevation origin) of this one.
+    let reader_src = src.reopen()?;
     progress.start("ambient occlusion", pending.len() as u64, "blocks");
     let outcome = std::thread::scope(|scope| {
         // The channels live in this closure: if a stage cannot start, returning drops them
@@ -519,7 +521,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         let reader = std::thread::Builder::new()
             .name("ao-reader".into())
             .spawn_scoped(scope, move || {
-                let r = read_blocks(job, rw, rh, pending, read_tx);
+                let r = read_blocks(reader_src, rw, rh, pending, read_tx);
                 (r, thread_cpu())
             })
             .map_err(|e| spawn_failed("reader", e))?;
@@ -673,19 +675,12 @@ fn open_output(
 
 /// Reader stage: its own dataset, one reusable raw buffer, blocks in plan order.
 fn read_blocks(
-    job: &RenderJob,
+    src: DemSource,
     rw: usize,
     rh: usize,
     pending: &[PlannedBlock],
     tx: Sender<Result<ReadMsg>>,
 ) -> Result<()> {
-    let src = match DemSource::open(&job.input, job.band, job.zfactor) {
-        Ok(s) => s,
-        Err(e) => {
-            let _ = tx.send(Err(e));
-            return Ok(());
-        }
-    };
     let mut raw: Vec<f32> = Vec::new();
     for pb in pending {
         let clip = clipped_window(&pb.block, rw, rh);

@@ -55,6 +55,20 @@ impl std::fmt::Debug for DemSource {
     }
 }
 
+/// Opens `path` read-only as a raster, GDAL's messages kept.
+fn open_read_only(path: &Path) -> Result<Dataset> {
+    let options = DatasetOptions {
+        open_flags: GdalOpenFlags::GDAL_OF_RASTER
+            | GdalOpenFlags::GDAL_OF_READONLY
+            | GdalOpenFlags::GDAL_OF_VERBOSE_ERROR,
+        ..Default::default()
+    };
+    Dataset::open_ex(path, options).map_err(|e| Error::Open {
+        path: path.to_path_buf(),
+        message: gdal_message(e),
+    })
+}
+
 impl DemSource {
     /// Opens band `band` (1-based) of `path`; `zfactor` multiplies elevations after the unit
     /// conversion to metres.
@@ -73,16 +87,7 @@ impl DemSource {
                 message: "is a directory, not a raster".into(),
             });
         }
-        let options = DatasetOptions {
-            open_flags: GdalOpenFlags::GDAL_OF_RASTER
-                | GdalOpenFlags::GDAL_OF_READONLY
-                | GdalOpenFlags::GDAL_OF_VERBOSE_ERROR,
-            ..Default::default()
-        };
-        let dataset = Dataset::open_ex(path, options).map_err(|e| Error::Open {
-            path: path_buf.clone(),
-            message: gdal_message(e),
-        })?;
+        let dataset = open_read_only(&path_buf)?;
         let count = dataset.raster_count();
         if count == 0 {
             return Err(Error::Open {
@@ -192,6 +197,41 @@ impl DemSource {
             raw_offset: raw_offset - origin_m,
             origin_m,
             data_type,
+        })
+    }
+
+    /// The same band opened again with a dataset of its own (a GDAL dataset serves one
+    /// thread at a time: one per reader), keeping what [`DemSource::open`] derived (units,
+    /// scaling, nodata, mask use and the elevation origin) instead of deriving it again. The
+    /// origin in particular costs a pass of GDAL's approximate statistics: 30-70 ms of
+    /// decoding on a DEFLATE 5000 x 5000 DEM, before a reader's first block otherwise.
+    pub fn reopen(&self) -> Result<Self> {
+        let dataset = open_read_only(&self.path)?;
+        if dataset.raster_size() != (self.width, self.height) {
+            return Err(Error::Open {
+                path: self.path.clone(),
+                message: format!(
+                    "changed while open: now {:?}, was {} x {}",
+                    dataset.raster_size(),
+                    self.width,
+                    self.height
+                ),
+            });
+        }
+        Ok(Self {
+            path: self.path.clone(),
+            dataset,
+            band: self.band,
+            width: self.width,
+            height: self.height,
+            georef: self.georef,
+            projection_wkt: self.projection_wkt.clone(),
+            nodata: self.nodata,
+            use_mask: self.use_mask,
+            raw_scale: self.raw_scale,
+            raw_offset: self.raw_offset,
+            origin_m: self.origin_m,
+            data_type: self.data_type,
         })
     }
 
@@ -360,5 +400,34 @@ fn horizontal_units(dataset: &Dataset, path: &Path) -> Result<HorizontalUnits> {
                 srs.name().unwrap_or_else(|| "the CRS".into())
             ),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reopen_reads_what_open_reads_with_the_same_origin() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/bigtujunga_30m.tif");
+        let a = DemSource::open(&path, 1, 2.0).expect("open");
+        assert!(
+            a.origin_m() != 0.0,
+            "the bundled DEM has an origin to carry over"
+        );
+        let b = a.reopen().expect("reopen");
+        assert_eq!(b.origin_m().to_bits(), a.origin_m().to_bits());
+        assert_eq!((b.width(), b.height()), (a.width(), a.height()));
+        assert_eq!(b.projection_wkt(), a.projection_wkt());
+        // From another thread, as the pipeline's reader uses it.
+        let w = Window::new(100, 50, 300, 200);
+        let from_b = std::thread::spawn(move || b.read_window(w).expect("read"))
+            .join()
+            .unwrap();
+        let from_a = a.read_window(w).expect("read");
+        assert!(from_a
+            .iter()
+            .zip(&from_b)
+            .all(|(x, y)| x.to_bits() == y.to_bits()));
     }
 }
