@@ -340,7 +340,8 @@ impl DemSource {
                 .map_err(|e| err(gdal_message(e)))?;
             // Compare the nodata value as the f32 the raw value was converted to (NaN when
             // there is none: it equals nothing). The same arithmetic as `convert`, written
-            // without branches so that it vectorises (it ran at 1.4 ns per cell as `convert`).
+            // without branches so that it vectorises (as `convert`: about 1.4 ns per cell in a
+            // profile of the memory benchmark).
             let nd32 = nodata.map_or(f32::NAN, |v| v as f32);
             for v in buf.iter_mut() {
                 let raw = *v;
