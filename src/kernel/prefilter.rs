@@ -137,6 +137,18 @@ impl Extent {
         }
     }
 
+    /// The rows `keep` (indices into this extent's rows) as an extent of their own, and
+    /// whether rows were left out above / below them.
+    fn keep(&self, keep: std::ops::Range<usize>) -> (Extent, [bool; 2]) {
+        let cut = [keep.start > 0, keep.end < self.rows];
+        let ext = Extent {
+            row0: self.row0 + keep.start as isize,
+            rows: keep.len(),
+            ..*self
+        };
+        (ext, cut)
+    }
+
     /// Index (into this extent's rows or columns, clamped) of child `d` (0 or 1) of coarse
     /// index `c` of the factor twice as large.
     #[inline]
@@ -270,13 +282,7 @@ pub fn coarse_levels(
                 }
             }
         });
-        let ext = Extent {
-            row0: e2.row0 + keep.start as isize,
-            rows: keep.len(),
-            ..e2
-        };
-        let cut = [keep.start > 0, keep.end < e2.rows];
-        *slot = Some(level_from_means(2, (ext, cut), means, gx0, w, rows));
+        *slot = Some(level_from_means(2, e2.keep(keep), means, gx0, w, rows));
     }
     let mut prev: Option<Sums> = None;
     let mut f = 4;
@@ -337,13 +343,7 @@ pub fn coarse_levels(
                 .iter()
                 .map(|a| mean(*a))
                 .collect();
-            let kext = Extent {
-                row0: ext.row0 + keep.start as isize,
-                rows: keep.len(),
-                ..ext
-            };
-            let cut = [keep.start > 0, keep.end < ext.rows];
-            *slot = Some(level_from_means(f, (kext, cut), means, gx0, w, rows));
+            *slot = Some(level_from_means(f, ext.keep(keep), means, gx0, w, rows));
         }
         prev = Some(s);
         f *= 2;
