@@ -6,7 +6,8 @@
 //! the AO phase and the COG phase separately, and (c) reading and decoding the input alone.
 //! Rounds alternate the runs; figures are medians. `TERRAIN_AO_BENCH_SIZE` overrides the
 //! size, `TERRAIN_AO_BENCH_REPS` the rounds (3), `TERRAIN_AO_BENCH_COMPRESS` the input's
-//! compression (DEFLATE; NONE isolates the pipeline from decoding).
+//! compression (DEFLATE; NONE isolates the pipeline from decoding), `TERRAIN_AO_BENCH_RADIUS`
+//! and `TERRAIN_AO_BENCH_RAYS` the kernel (radius 30, 20 rays).
 
 use std::time::Instant;
 
@@ -100,7 +101,16 @@ fn main() {
         band.write((0, 0), (n, n), &mut Buffer::new((n, n), z.clone()))
             .unwrap();
     }
-    let params = AoParams::default();
+    // TERRAIN_AO_BENCH_RADIUS / _RAYS change the kernel's cost (the memory bench's cheap
+    // kernel is radius 5, 8 rays): the cheaper the kernel, the more the I/O shows.
+    let env_f64 = |k: &str| std::env::var(k).ok().and_then(|s| s.parse::<f64>().ok());
+    let mut params = AoParams::default();
+    if let Some(r) = env_f64("TERRAIN_AO_BENCH_RADIUS") {
+        params.radius_cells = r;
+    }
+    if let Some(r) = env_f64("TERRAIN_AO_BENCH_RAYS") {
+        params.rays = r as usize;
+    }
     let kernel = AoKernel::new(&params, cell, Orientation::default()).unwrap();
     let cells = vec![CellSize { dx: cell, dy: cell }; n];
     let reps: usize = std::env::var("TERRAIN_AO_BENCH_REPS")
@@ -187,7 +197,10 @@ fn main() {
     };
     let k = median(kernel_only.iter().map(|x| x.0).collect());
     let kc = median(kernel_only.iter().map(|x| x.1).collect());
-    println!("medians of {reps} rounds; input {compress}, {n} x {n} float32, radius 30, 20 rays");
+    println!(
+        "medians of {reps} rounds; input {compress}, {n} x {n} float32, radius {}, {} rays",
+        params.radius_cells, params.rays
+    );
     println!("(ratio = median over rounds of the run / the kernel-only run of the same round; CPU = process user + system seconds)");
     println!(
         "| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only, wall | CPU | reader, writer threads (CPU-s) |"

@@ -25,9 +25,8 @@ use std::path::{Path, PathBuf};
 
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
-use rayon::prelude::*;
 
-use super::sink::{quantise, Compression, OutputSpec, OutputType, StagingCodec};
+use super::sink::{quantise_u16, quantise_u8, Compression, OutputSpec, OutputType, StagingCodec};
 use super::{fsync_dir_of, fsync_path, gdal_message};
 use crate::error::{Error, Result};
 use crate::grid::Window;
@@ -56,53 +55,34 @@ pub enum TileData {
 
 impl Tile {
     /// Encodes A values (NaN = nodata) of `window` for `output_type`.
+    ///
+    /// Serial, on the calling thread: a block's compute task encodes while the pool's other
+    /// threads go on with the next block's kernel (a parallel encode here stalled every
+    /// worker on one block's last pass).
     pub fn encode(window: Window, a: Vec<f32>, output_type: OutputType) -> Tile {
-        // Rows in parallel on the current rayon pool (the caller's worker threads).
-        let mask = || -> Vec<u8> {
-            a.par_iter()
+        let mask = |a: &[f32]| -> Vec<u8> {
+            a.iter()
                 .map(|v| if v.is_nan() { 0u8 } else { 255 })
                 .collect()
         };
         let data = match output_type {
             OutputType::F32 => TileData::F32(a),
-            OutputType::U8 => {
-                let v = a
-                    .par_iter()
-                    .map(|&x| {
-                        if x.is_nan() {
-                            0
-                        } else {
-                            quantise(x, 255.0) as u8
-                        }
-                    })
-                    .collect();
-                TileData::U8(v, mask())
-            }
+            OutputType::U8 => TileData::U8(a.iter().map(|&x| quantise_u8(x)).collect(), mask(&a)),
             OutputType::U16 => {
-                let v = a
-                    .par_iter()
-                    .map(|&x| {
-                        if x.is_nan() {
-                            0
-                        } else {
-                            quantise(x, 65535.0) as u16
-                        }
-                    })
-                    .collect();
-                TileData::U16(v, mask())
+                TileData::U16(a.iter().map(|&x| quantise_u16(x)).collect(), mask(&a))
             }
             OutputType::Rgb { light, shadow } => {
                 let n = a.len();
                 let mut planes = vec![0u8; 3 * n];
                 for (ch, plane) in planes.chunks_mut(n).enumerate() {
                     let (s0, l0) = (shadow[ch] as f64, light[ch] as f64);
-                    plane.par_iter_mut().zip(&a).for_each(|(p, &x)| {
+                    for (p, &x) in plane.iter_mut().zip(&a) {
                         if !x.is_nan() {
                             *p = (s0 + x.clamp(0.0, 1.0) as f64 * (l0 - s0)).round() as u8;
                         }
-                    });
+                    }
                 }
-                TileData::Rgb(planes, mask())
+                TileData::Rgb(planes, mask(&a))
             }
         };
         Tile { window, data }

@@ -119,8 +119,87 @@ pub fn check_output_path(path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Quantises A in [0, 1] to `round(max A)` (half away from zero), computed in f64 so the
-/// product is exact and a value like 0.9 * 255 = 229.4999... never rounds up.
-pub fn quantise(a: f32, max: f32) -> f32 {
-    (a.clamp(0.0, 1.0) as f64 * max as f64).round() as f32
+/// Quantises A to `round(max clamp(A, 0, 1))` (half away from zero); NaN gives 0.
+///
+/// The product is taken in f64, where `max A` is exact (at most 24 + 16 significant bits), so
+/// a value like 0.9 * 255 = 229.4999... never rounds up. The rounding is `trunc(max A + 0.5)`
+/// rather than `f64::round` (on baseline x86-64 a libm call per cell, which made encoding a
+/// tile cost about 9 ns per cell): adding 0.5 to the exact product is itself exact unless the
+/// product is below 2^-12, where both give 0, so the two agree for every f32 (the tests check
+/// every f32 near each rounding boundary and a sweep of the rest). The truncation is the
+/// conversion to an integer (the sum is positive and below 2^31), which vectorises.
+#[inline]
+fn quantise(a: f32, max: f64) -> i32 {
+    let x = if a.is_nan() { 0.0 } else { a.clamp(0.0, 1.0) };
+    (x as f64 * max + 0.5) as i32
+}
+
+/// [`quantise`] to 8 bits.
+#[inline]
+pub fn quantise_u8(a: f32) -> u8 {
+    quantise(a, 255.0) as u8
+}
+
+/// [`quantise`] to 16 bits.
+#[inline]
+pub fn quantise_u16(a: f32) -> u16 {
+    quantise(a, 65535.0) as u16
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definition: `round(max clamp(a, 0, 1))` with `f64::round`, NaN to 0.
+    fn reference(a: f32, max: f64) -> i64 {
+        if a.is_nan() {
+            0
+        } else {
+            (a.clamp(0.0, 1.0) as f64 * max).round() as i64
+        }
+    }
+
+    fn check(a: f32) {
+        assert_eq!(quantise_u8(a) as i64, reference(a, 255.0), "u8 of {a:e}");
+        assert_eq!(
+            quantise_u16(a) as i64,
+            reference(a, 65535.0),
+            "u16 of {a:e}"
+        );
+    }
+
+    #[test]
+    fn quantise_rounds_like_f64_round_at_every_boundary() {
+        // Every f32 within 16 ulps of each rounding boundary (k + 0.5) / max, where an
+        // inexact `+ 0.5` would show. (All 2^32 f32 agree too; checked once in release.)
+        for max in [255.0f64, 65535.0] {
+            for k in 0..max as u32 {
+                let b = ((k as f64 + 0.5) / max) as f32;
+                for d in -16i32..=16 {
+                    check(f32::from_bits((b.to_bits() as i32 + d) as u32));
+                }
+            }
+        }
+        // A sweep of all of [0, 1], the tiny values included.
+        let mut bits = 0u32;
+        while bits <= 1.0f32.to_bits() {
+            check(f32::from_bits(bits));
+            bits += 997;
+        }
+        for a in [
+            0.0,
+            -0.0,
+            1.0,
+            0.9,
+            0.5,
+            -1.0,
+            2.0,
+            f32::MIN_POSITIVE,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ] {
+            check(a);
+        }
+    }
 }
