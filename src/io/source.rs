@@ -43,6 +43,92 @@ pub struct DemSource {
     data_type: GdalDataType,
 }
 
+/// Raw band value to kernel elevation, `z = raw * scale + offset` (offset includes the
+/// origin), as `f32`; nodata, NaN and |z| > [`MAX_ABS_ELEVATION_M`] become NaN.
+#[derive(Debug, Clone, Copy)]
+struct RawToElevation {
+    scale: f64,
+    offset: f64,
+    nodata: Option<f64>,
+}
+
+impl RawToElevation {
+    /// The definition, in f64 (used for raw types f32 cannot hold exactly).
+    fn convert(&self, raw: f64) -> f32 {
+        self.convert_hit(raw, self.nodata == Some(raw))
+    }
+
+    /// The definition, with the nodata comparison made by the caller.
+    fn convert_hit(&self, raw: f64, nodata_hit: bool) -> f32 {
+        let z = raw * self.scale + self.offset;
+        if nodata_hit || raw.is_nan() || z.abs() > MAX_ABS_ELEVATION_M {
+            f32::NAN
+        } else {
+            z as f32
+        }
+    }
+
+    /// [`RawToElevation::convert`] of every value of an f32 band (a reader's hot loop),
+    /// comparing the nodata value as the f32 GDAL converted it to; the results are those of
+    /// the definition bit for bit, with the loop written to vectorise:
+    /// - the magnitude test is a range of raw values ([`RawToElevation::f32_range`]): `z` is
+    ///   monotonic in `raw`, so the raws that pass form an interval;
+    /// - with scale 1 and an offset that f32 holds (every unscaled DEM: the origin is a
+    ///   multiple of 1000), `raw + offset` in f32 equals the f64 sum rounded to f32 (f64 has
+    ///   more than 2 x 24 + 2 bits, so rounding twice is the same as once), which halves the
+    ///   reader's conversion time against the f64 arithmetic.
+    fn convert_f32_in_place(&self, buf: &mut [f32]) {
+        let nd32 = self.nodata.map_or(f32::NAN, |v| v as f32);
+        let Some((lo, hi)) = self.f32_range() else {
+            for v in buf.iter_mut() {
+                *v = self.convert_hit(*v as f64, *v == nd32);
+            }
+            return;
+        };
+        let off32 = self.offset as f32;
+        if self.scale == 1.0 && off32 as f64 == self.offset {
+            for v in buf.iter_mut() {
+                let raw = *v;
+                let ok = (raw >= lo) & (raw <= hi) & (raw != nd32);
+                *v = if ok { raw + off32 } else { f32::NAN };
+            }
+        } else {
+            let (scale, offset) = (self.scale, self.offset);
+            for v in buf.iter_mut() {
+                let raw = *v;
+                let ok = (raw >= lo) & (raw <= hi) & (raw != nd32);
+                let z = (raw as f64 * scale + offset) as f32;
+                *v = if ok { z } else { f32::NAN };
+            }
+        }
+    }
+
+    /// The f32 raws whose `z` passes the magnitude test, `[lo, hi]`; `None` unless the scale
+    /// is positive and finite (then `z` increases with `raw`).
+    fn f32_range(&self) -> Option<(f32, f32)> {
+        if !(self.scale > 0.0 && self.scale.is_finite() && self.offset.is_finite()) {
+            return None;
+        }
+        let ok = |x: f32| (x as f64 * self.scale + self.offset).abs() <= MAX_ABS_ELEVATION_M;
+        // Start from the rounded bound and walk the few ulps to the exact one.
+        let mut lo = ((-MAX_ABS_ELEVATION_M - self.offset) / self.scale) as f32;
+        while !ok(lo) && lo < f32::MAX {
+            lo = lo.next_up();
+        }
+        while ok(lo.next_down()) {
+            lo = lo.next_down();
+        }
+        let mut hi = ((MAX_ABS_ELEVATION_M - self.offset) / self.scale) as f32;
+        while !ok(hi) && hi > -f32::MAX {
+            hi = hi.next_down();
+        }
+        while ok(hi.next_up()) {
+            hi = hi.next_up();
+        }
+        (ok(lo) && ok(hi)).then_some((lo, hi))
+    }
+}
+
 impl std::fmt::Debug for DemSource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("DemSource")
@@ -317,38 +403,22 @@ impl DemSource {
                 | GdalDataType::Int64
                 | GdalDataType::UInt64
         );
-        let nodata = self.nodata;
-        let (scale, offset) = (self.raw_scale, self.raw_offset);
-        // Raw value to kernel elevation; nodata, non-finite and absurd values become NaN.
-        let convert = |raw: f64, nodata_hit: bool| -> f32 {
-            let z = raw * scale + offset;
-            if nodata_hit || raw.is_nan() || z.abs() > MAX_ABS_ELEVATION_M {
-                f32::NAN
-            } else {
-                z as f32
-            }
+        let conv = RawToElevation {
+            scale: self.raw_scale,
+            offset: self.raw_offset,
+            nodata: self.nodata,
         };
         if wide {
             let mut raw = vec![0.0f64; cells];
             rb.read_into_slice::<f64>(pos, wsize, size, &mut raw, None)
                 .map_err(|e| err(gdal_message(e)))?;
             for (o, &r) in buf.iter_mut().zip(&raw) {
-                *o = convert(r, nodata.is_some_and(|nd| r == nd));
+                *o = conv.convert(r);
             }
         } else {
             rb.read_into_slice::<f32>(pos, wsize, size, buf, None)
                 .map_err(|e| err(gdal_message(e)))?;
-            // Compare the nodata value as the f32 the raw value was converted to (NaN when
-            // there is none: it equals nothing). The same arithmetic as `convert`, written
-            // without branches so that it vectorises (as `convert`: about 1.4 ns per cell in a
-            // profile of the memory benchmark).
-            let nd32 = nodata.map_or(f32::NAN, |v| v as f32);
-            for v in buf.iter_mut() {
-                let raw = *v;
-                let z = raw as f64 * scale + offset;
-                let bad = (raw == nd32) | raw.is_nan() | (z.abs() > MAX_ABS_ELEVATION_M);
-                *v = if bad { f32::NAN } else { z as f32 };
-            }
+            conv.convert_f32_in_place(buf);
         }
         if self.use_mask {
             let mask = rb.open_mask_band().map_err(|e| err(gdal_message(e)))?;
@@ -407,6 +477,59 @@ fn horizontal_units(dataset: &Dataset, path: &Path) -> Result<HorizontalUnits> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f32_conversion_matches_the_f64_definition_bit_for_bit() {
+        // Raws: a sweep of all f32 bit patterns (NaNs, infinities, subnormals, huge values),
+        // the neighbourhood of every magnitude bound, and typical elevations.
+        let cases = [
+            (1.0, -3000.0, Some(-9999.0)), // unscaled, origin 3000 m: the f32 arithmetic
+            (1.0, 0.0, None),              // no origin, no nodata
+            (1.0, -1234.56789, Some(-32768.0)), // an offset f32 cannot hold: f64 arithmetic
+            (0.3048, -1000.0, Some(-3.4028234663852886e38)), // US feet
+            (1e6, 5.0, Some(0.1)),         // a huge z-factor; nodata not an f32
+            (0.0, 1.0, None),              // a degenerate scale: the per-cell definition
+            (-2.0, 0.0, None),             // a negative scale: the per-cell definition
+        ];
+        for (scale, offset, nodata) in cases {
+            let conv = RawToElevation {
+                scale,
+                offset,
+                nodata,
+            };
+            let mut raws: Vec<f32> = (0..=u32::MAX).step_by(65_521).map(f32::from_bits).collect();
+            for b in [MAX_ABS_ELEVATION_M, -MAX_ABS_ELEVATION_M] {
+                let c = ((b - offset) / scale.abs().max(1e-300)) as f32;
+                for d in -40i32..=40 {
+                    let x = f32::from_bits((c.to_bits() as i32).wrapping_add(d) as u32);
+                    raws.extend([x, -x]);
+                }
+            }
+            raws.extend([
+                0.0,
+                -0.0,
+                1.0,
+                8848.86,
+                -430.5,
+                -9999.0,
+                -32768.0,
+                f32::MAX,
+                0.1,
+            ]);
+            raws.extend(nodata.map(|v| v as f32));
+            let nd32 = nodata.map_or(f32::NAN, |v| v as f32);
+            let mut got = raws.clone();
+            conv.convert_f32_in_place(&mut got);
+            for (&raw, &g) in raws.iter().zip(&got) {
+                let want = conv.convert_hit(raw as f64, raw == nd32);
+                assert_eq!(
+                    g.to_bits(),
+                    want.to_bits(),
+                    "raw {raw:e} (scale {scale}, offset {offset}): {g:e} vs {want:e}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn reopen_reads_what_open_reads_with_the_same_origin() {
