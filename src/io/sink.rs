@@ -125,8 +125,9 @@ pub fn check_output_path(path: &Path) -> Result<()> {
 /// a value like 0.9 * 255 = 229.4999... never rounds up. The rounding is `trunc(max A + 0.5)`
 /// rather than `f64::round` (on baseline x86-64 a libm call per cell, which made encoding a
 /// tile cost about 9 ns per cell): adding 0.5 to the exact product is itself exact unless the
-/// product is below 2^-12, where both give 0, so the two agree for every f32 (the tests check
-/// every f32 near each rounding boundary and a sweep of the rest). The truncation is the
+/// product is tiny (far below 0.5), where both give 0, so the two agree for every f32 (checked
+/// for all 2^32 once; the tests check every f32 near each rounding boundary and a sweep of the
+/// rest). The truncation is the
 /// conversion to an integer (the sum is positive and below 2^31), which vectorises.
 #[inline]
 fn quantise(a: f32, max: f64) -> i32 {
