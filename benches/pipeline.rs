@@ -4,7 +4,9 @@
 //! float32 GeoTIFF, then, in one run, times (a) the kernel alone on the whole raster in memory
 //! and (b) the full `ao` pipeline (read, blocks, kernel, staging writes and commits), reporting
 //! the AO phase and the COG phase separately, and (c) reading and decoding the input alone.
-//! Rounds alternate the runs; figures are medians. `TERRAIN_AO_BENCH_SIZE` overrides the
+//! The AO phase is also given against the kernel alone on the same 1024 blocks one after the
+//! other, the fairer baseline for large sizes (where the one-block run pays for allocating
+//! and padding the whole raster). Rounds alternate the runs; figures are medians. `TERRAIN_AO_BENCH_SIZE` overrides the
 //! size, `TERRAIN_AO_BENCH_REPS` the rounds (3), `TERRAIN_AO_BENCH_COMPRESS` the input's
 //! compression (DEFLATE; NONE isolates the pipeline from decoding), `TERRAIN_AO_BENCH_RADIUS`
 //! and `TERRAIN_AO_BENCH_RAYS` the kernel (radius 30, 20 rays).
@@ -203,11 +205,11 @@ fn main() {
     );
     println!("(ratio = median over rounds of the run / the kernel-only run of the same round; CPU = process user + system seconds)");
     println!(
-        "| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only, wall | CPU | reader, writer threads (CPU-s) |"
+        "| run | AO phase (s) | COG phase (s) | kernel (s) | AO phase / kernel-only, wall | / blocked kernel-only | CPU | reader, writer threads (CPU-s) |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     println!(
-        "| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 | {kc:.2} CPU-s | - |"
+        "| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 | - | {kc:.2} CPU-s | - |"
     );
     let b = median(blocked.clone());
     let br = median(
@@ -218,7 +220,7 @@ fn main() {
             .collect(),
     );
     println!(
-        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {br:.2} | - | - |"
+        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {br:.2} | 1.00 | - | - |"
     );
     for (bi, block) in blocks.iter().enumerate() {
         let r = &runs[bi];
@@ -231,6 +233,7 @@ fn main() {
                 .map(|(x, k)| x.ao / k.0)
                 .collect(),
         );
+        let vs_blocked = median(r.iter().zip(&blocked).map(|(x, b)| x.ao / b).collect());
         let cpu = median(
             r.iter()
                 .zip(&kernel_only)
@@ -240,12 +243,12 @@ fn main() {
         let rc = median(r.iter().map(|x| x.reader).collect());
         let wc = median(r.iter().map(|x| x.writer).collect());
         println!(
-            "| pipeline, --block {block} | {ao:.2} | {cog:.2} | {kt:.2} | {wall:.2} | {cpu:.2} | {rc:.2}, {wc:.2} |"
+            "| pipeline, --block {block} | {ao:.2} | {cog:.2} | {kt:.2} | {wall:.2} | {vs_blocked:.2} | {cpu:.2} | {rc:.2}, {wc:.2} |"
         );
     }
     let d = median(decode.clone());
     println!(
-        "| reading + decoding the input alone (one thread) | {d:.2} | - | - | {:.2} | - | - |",
+        "| reading + decoding the input alone (one thread) | {d:.2} | - | - | {:.2} | - | - | - |",
         median(
             decode
                 .iter()

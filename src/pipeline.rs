@@ -2,7 +2,7 @@
 //! with bounded memory.
 //!
 //! ```text
-//!  reader thread ──(bounded)──► compute (rayon pool, 2 blocks) ───────(bounded)──► writer
+//!  reader thread ──(bounded)──► compute (rayon pool, 2-4 blocks) ─────(bounded)──► writer
 //!  own DemSource                 kernel::run_rows                                    thread
 //!  reusable buffer                                                                  Staging + Journal
 //! ```
@@ -23,8 +23,8 @@
 //! blocks in flight: each costs its padded input (4 bytes per cell), the reader's raw window
 //! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
 //! per core cell), plus the product's scratch (the fast paths' coarse levels: 8 bytes per
-//! cell; the pre-smoothed copy: 20). One block is being read, [`COMPUTE_BLOCKS`] computed and
-//! one written; queues between the stages are sized from what remains (at least one block in
+//! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`]
+//! computed (as many as fit, at least 2) and one written; queues between the stages are sized from what remains (at least one block in
 //! each); a budget that cannot hold that is an error that suggests a smaller `--block`. Not covered: GDAL's own overhead outside its cache (drivers, VRT source handles)
 //! and the COG driver's temporary overview file, which lives on disk.
 
@@ -226,6 +226,8 @@ pub struct MemoryPlan {
     pub read_queue: usize,
     /// Tiles waiting between compute and writer.
     pub write_queue: usize,
+    /// Blocks the compute stage works on at once (2 to [`COMPUTE_BLOCKS`]).
+    pub compute_blocks: usize,
 }
 
 impl MemoryPlan {
@@ -241,32 +243,40 @@ impl MemoryPlan {
         let budget = memory_mib << 20;
         let gdal_cache = (budget / 4).clamp(16 << 20, 256 << 20);
         let per_block = buffer_cells * 8 + core_cells * 9;
-        // Only the blocks being computed hold the product's scratch.
-        let scratch = COMPUTE_BLOCKS * buffer_cells * scratch_per_cell;
-        let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20) + scratch);
-        // One block being read, one received and waiting for a compute slot, COMPUTE_BLOCKS
-        // computed, one written, plus at least one in each queue.
-        let fixed = COMPUTE_BLOCKS + 3;
-        let in_flight = rest / per_block.max(1);
-        if in_flight < fixed + 2 {
+        // As many blocks in compute as fit (at least two), then the queues.
+        let fits = |compute_blocks: usize| {
+            // Only the blocks being computed hold the product's scratch.
+            let scratch = compute_blocks * buffer_cells * scratch_per_cell;
+            let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20) + scratch);
+            // One block being read, one received and waiting for a compute slot, the
+            // compute blocks, one written, plus at least one in each queue.
+            let fixed = compute_blocks + 3;
+            let in_flight = rest / per_block.max(1);
+            (in_flight >= fixed + 2).then(|| in_flight - fixed)
+        };
+        let Some((compute_blocks, spare)) = (2..=COMPUTE_BLOCKS)
+            .rev()
+            .find_map(|n| fits(n).map(|spare| (n, spare)))
+        else {
             return Err(Error::InvalidParameter {
                 name: "memory",
                 message: format!(
                     "{memory_mib} MiB cannot hold {} blocks of {:.1} MiB in flight ({:.1} MiB more for \
-                     the {COMPUTE_BLOCKS} being computed); raise --memory or lower --block",
-                    fixed + 2,
+                     each of the 2 being computed); raise --memory or lower --block",
+                    2 + 3 + 2,
                     per_block as f64 / (1 << 20) as f64,
                     (buffer_cells * scratch_per_cell) as f64 / (1 << 20) as f64
                 ),
             });
-        }
-        let queues = (in_flight - fixed).min(8);
+        };
+        let queues = spare.min(8);
         let read_queue = (queues / 2).max(1);
         let write_queue = (queues - read_queue).max(1);
         Ok(Self {
             gdal_cache,
             read_queue,
             write_queue,
+            compute_blocks,
         })
     }
 }
@@ -552,6 +562,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             &mut report,
             samples_per_cell,
             pending.len(),
+            mem.compute_blocks,
             progress,
         );
         drop(write_tx);
@@ -707,9 +718,13 @@ fn read_blocks(
     Ok(())
 }
 
-/// Blocks the compute stage works on at once: while one block's last row tasks finish, the
-/// next one's keep every worker busy (and its encoding overlaps the other's kernel).
-pub const COMPUTE_BLOCKS: usize = 2;
+/// Most blocks the compute stage works on at once (the memory plan may allow fewer, never
+/// under 2): while a block's last row tasks finish and it is encoded and handed to the
+/// writer, the others' rows keep every worker busy. With 2, a worker often found no rows to
+/// take (one block encoding, the other's last rows taken) and slept; measured on the memory
+/// bench's DEM (radius 5, `--shard 0/1`, 3 alternating pairs): idle CPU 18 % -> 13 %, AO phase
+/// 24.4-27.3 s -> 22.3-23.7 s with 4; 3 to 8 gave about the same.
+pub const COMPUTE_BLOCKS: usize = 4;
 
 /// What one block's compute task reports back.
 struct Computed {
@@ -718,7 +733,7 @@ struct Computed {
     samples: u64,
 }
 
-/// Compute stage (calling thread): up to [`COMPUTE_BLOCKS`] blocks at a time as tasks on the
+/// Compute stage (calling thread): up to `compute_blocks` blocks at a time as tasks on the
 /// pool (the kernel's row tasks nest inside), each encoded and handed to the writer.
 #[allow(clippy::too_many_arguments)]
 fn compute_stage(
@@ -732,13 +747,15 @@ fn compute_stage(
     report: &mut RenderReport,
     samples_per_cell: u64,
     expected: usize,
+    compute_blocks: usize,
     progress: &dyn Progress,
 ) -> Result<()> {
     let writer_gone = || Error::Write {
         path: PathBuf::from("writer"),
         message: "the writer stopped".into(),
     };
-    let (done_tx, done_rx) = bounded::<Result<Computed>>(COMPUTE_BLOCKS);
+    // A place for every task in flight: a finished task never waits to report.
+    let (done_tx, done_rx) = bounded::<Result<Computed>>(compute_blocks);
     let mut spans: Vec<(Instant, Instant)> = Vec::new();
     let mut in_flight = 0;
     let mut handled = 0;
@@ -760,7 +777,7 @@ fn compute_stage(
                     progress.advance(1, pb.block.core.cells() as u64);
                 }
                 ReadMsg::Block(pb, dem) => {
-                    if in_flight == COMPUTE_BLOCKS {
+                    if in_flight == compute_blocks {
                         let r = done_rx.recv().map_err(|_| panicked("compute task"))?;
                         in_flight -= 1;
                         collect(r, report)?;
@@ -931,9 +948,16 @@ mod tests {
         let (buf, core) = (1200 * 1200, 1024 * 1024);
         let plain = MemoryPlan::new(1024, buf, core, 0).unwrap();
         let fast = MemoryPlan::new(1024, buf, core, 12).unwrap();
-        // Scratch for COMPUTE_BLOCKS blocks (2 x 17 MB) costs less than one queue slot here.
-        assert!(fast.read_queue + fast.write_queue >= plain.read_queue + plain.write_queue - 1);
+        // Scratch for the compute blocks (4 x 17 MB) costs a few queue slots here.
+        assert_eq!((plain.compute_blocks, fast.compute_blocks), (4, 4));
+        assert!(fast.read_queue + fast.write_queue >= plain.read_queue + plain.write_queue - 4);
         assert!(fast.read_queue >= 1 && fast.write_queue >= 1);
+        // A small budget computes fewer blocks at once before it refuses.
+        let small = MemoryPlan::new(300, buf, core, 0).unwrap();
+        assert!(
+            small.compute_blocks >= 2 && small.compute_blocks < 4,
+            "{small:?}"
+        );
         // A budget that cannot hold the fixed blocks plus a slot per queue is refused.
         let tiny = FIXED_OVERHEAD_MIB + 16 + 1;
         match MemoryPlan::new(tiny, buf, core, 12) {
