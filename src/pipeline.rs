@@ -24,9 +24,11 @@
 //! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
 //! per core cell), plus the product's scratch (the fast paths' coarse levels: 8 bytes per
 //! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`]
-//! computed (as many as fit, at least 2) and one written; queues between the stages are sized from what remains (at least one block in
-//! each); a budget that cannot hold that is an error that suggests a smaller `--block`. Not covered: GDAL's own overhead outside its cache (drivers, VRT source handles)
-//! and the COG driver's temporary overview file, which lives on disk.
+//! computed (as many as fit, at least 2) and one written; the queues between the stages get
+//! what remains (at most 8 blocks, at least one each). A budget that cannot hold that is an
+//! error that suggests a smaller `--block`. Not covered: GDAL's own overhead outside its
+//! cache (drivers, VRT source handles) and the COG driver's temporary overview file, which
+//! lives on disk.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant, UNIX_EPOCH};
@@ -635,6 +637,14 @@ fn open_output(
                         String::new()
                     }
                 ));
+                    let mut staging = staging;
+                    let cleared = staging.clear_unreadable(&unverified_tiles(plan, &verified))?;
+                    if cleared > 0 {
+                        progress.note(&format!(
+                            "cleared {cleared} damaged tile(s) of the partial output that no \
+                             finished block is in"
+                        ));
+                    }
                     let journal = Journal::append_to(jpath)?;
                     return Ok((staging, journal, verified));
                 }
@@ -682,6 +692,45 @@ fn open_output(
     let staging = Staging::create(spec, &paths.staging)?;
     let journal = Journal::create(jpath, fp)?;
     Ok((staging, journal, Vec::new()))
+}
+
+/// The output tiles (whole 512 x 512 tiles, cut at the window's edge) that blocks other than
+/// `verified` write into and no verified block does: on a resume, what may hold the damage of
+/// an interrupted write that no journal entry vouches for.
+fn unverified_tiles(plan: &BlockPlan, verified: &[usize]) -> Vec<Window> {
+    use std::collections::BTreeSet;
+    let (w, h) = (plan.window.width, plan.window.height);
+    let tiles_of = |b: &PlannedBlock| {
+        let o = b.output_window(&plan.window);
+        let cols = o.col / TILE_SIZE..=(o.col_end() - 1) / TILE_SIZE;
+        let rows = o.row / TILE_SIZE..=(o.row_end() - 1) / TILE_SIZE;
+        rows.flat_map(move |ty| cols.clone().map(move |tx| (ty, tx)))
+    };
+    let mut is_verified = vec![false; plan.len()];
+    for &i in verified {
+        if let Some(v) = is_verified.get_mut(i) {
+            *v = true;
+        }
+    }
+    let vouched: BTreeSet<(usize, usize)> = plan
+        .blocks
+        .iter()
+        .filter(|b| is_verified[b.index])
+        .flat_map(tiles_of)
+        .collect();
+    let rest: BTreeSet<(usize, usize)> = plan
+        .blocks
+        .iter()
+        .filter(|b| !is_verified[b.index])
+        .flat_map(tiles_of)
+        .filter(|t| !vouched.contains(t))
+        .collect();
+    rest.into_iter()
+        .map(|(ty, tx)| {
+            let (c, r) = (tx * TILE_SIZE, ty * TILE_SIZE);
+            Window::new(c, r, TILE_SIZE.min(w - c), TILE_SIZE.min(h - r))
+        })
+        .collect()
 }
 
 /// Reader stage: its own dataset, one reusable raw buffer, blocks in plan order.
@@ -964,6 +1013,26 @@ mod tests {
             Err(Error::InvalidParameter { name, .. }) => assert_eq!(name, "memory"),
             other => panic!("expected a memory error, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn unverified_tiles_are_those_no_verified_block_touches() {
+        let window = Window::new(0, 0, 1197, 643);
+        let plan = BlockPlan::new(1197, 643, window, 128, |_| 4).unwrap();
+        // Blocks 0-2 (columns 0-383 of the first row of blocks) vouch for tile (0, 0) only.
+        let tiles = unverified_tiles(&plan, &[0, 1, 2]);
+        let want = vec![
+            Window::new(512, 0, 512, 512),
+            Window::new(1024, 0, 173, 512),
+            Window::new(0, 512, 512, 131),
+            Window::new(512, 512, 512, 131),
+            Window::new(1024, 512, 173, 131),
+        ];
+        assert_eq!(tiles, want);
+        // Nothing verified: every tile; everything verified: none.
+        assert_eq!(unverified_tiles(&plan, &[]).len(), 6);
+        let all: Vec<usize> = (0..plan.len()).collect();
+        assert!(unverified_tiles(&plan, &all).is_empty());
     }
 
     #[test]

@@ -362,6 +362,27 @@ impl Staging {
         r.map_err(|e| self.err(format!("block at {w}: {}", gdal_message(e))))
     }
 
+    /// Resume: clears each of `tiles` (output windows of whole staging tiles) that cannot be
+    /// read back, by writing it whole as nodata (a whole-tile write does not read the old
+    /// one), and returns how many it cleared. A write cut short by a full disk or a kill can
+    /// leave such a tile; the journal then records no block in it (a recorded block's tile
+    /// was read back to verify it), but writing any block into it would first have to read
+    /// it, and fail.
+    pub fn clear_unreadable(&mut self, tiles: &[Window]) -> Result<usize> {
+        let mut cleared = 0;
+        for &w in tiles {
+            if self.read_back(w).is_ok() {
+                continue;
+            }
+            let _ = super::take_gdal_errors(); // the failed read's messages
+            let empty = Tile::encode(w, vec![f32::NAN; w.cells()], self.spec.output_type);
+            self.write(empty)
+                .map_err(|e| self.err(format!("clearing the damaged tile at {w}: {e}")))?;
+            cleared += 1;
+        }
+        Ok(cleared)
+    }
+
     /// Makes everything written so far durable: close, fsync, reopen.
     pub fn commit(&mut self) -> Result<()> {
         self.close()?;
@@ -644,6 +665,66 @@ mod tests {
             compression,
             staging: StagingCodec::Auto,
         }
+    }
+
+    #[test]
+    fn a_truncated_tile_is_cleared_on_resume_and_can_be_written_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.partial.tif");
+        let spec = spec(1024, Compression::Deflate);
+        let full = |w: Window, v: f32| Tile::encode(w, vec![v; w.cells()], OutputType::U8);
+        let mut st = Staging::create(&spec, &path).unwrap();
+        st.write(full(Window::new(0, 0, 512, 512), 0.25)).unwrap();
+        st.commit().unwrap(); // tile (0, 0) and its mask first in the file
+        st.write(full(Window::new(512, 0, 512, 512), 0.5)).unwrap();
+        st.commit().unwrap();
+        // Cut the file inside tile (1, 0), as a write stopped by a full disk can.
+        let offset: u64 = {
+            let ds = st.ds.as_ref().unwrap();
+            let band = ds.rasterband(1).unwrap();
+            band.metadata_item("BLOCK_OFFSET_1_0", "TIFF")
+                .and_then(|v| v.parse().ok())
+                .expect("tile (1, 0) is written")
+        };
+        drop(st);
+        let file = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        file.set_len(offset + 100).unwrap();
+        drop(file);
+        let mut st = Staging::reopen(&spec, &path).unwrap();
+        let damaged = Window::new(512, 0, 512, 512);
+        assert!(
+            st.read_back(damaged).is_err(),
+            "the cut tile should not read back"
+        );
+        // Without clearing, a block that covers part of the tile cannot be written.
+        let part = Window::new(512, 0, 128, 128);
+        assert_eq!(
+            st.clear_unreadable(&[Window::new(0, 0, 512, 512), damaged])
+                .unwrap(),
+            1
+        );
+        st.write(full(part, 0.75)).unwrap();
+        st.commit().unwrap();
+        let back = st.read_back(damaged).unwrap();
+        let TileData::U8(v, m) = back.data else {
+            panic!("u8 tile")
+        };
+        for r in 0..512 {
+            for c in 0..512 {
+                let inside = r < 128 && c < 128;
+                let (want_v, want_m) = if inside { (191, 255) } else { (0, 0) };
+                assert_eq!(
+                    (v[r * 512 + c], m[r * 512 + c]),
+                    (want_v, want_m),
+                    "at {c}, {r}"
+                );
+            }
+        }
+        // The intact tile kept its values.
+        let TileData::U8(v, _) = st.read_back(Window::new(0, 0, 512, 512)).unwrap().data else {
+            panic!("u8 tile")
+        };
+        assert!(v.iter().all(|&x| x == 64));
     }
 
     #[test]
