@@ -699,12 +699,18 @@ fn open_output(
 /// an interrupted write that no journal entry vouches for.
 fn unverified_tiles(plan: &BlockPlan, verified: &[usize]) -> Vec<Window> {
     use std::collections::BTreeSet;
+    /// A tile's place in the output's tile grid (ordered row-major).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+    struct TileIndex {
+        row: usize,
+        col: usize,
+    }
     let (w, h) = (plan.window.width, plan.window.height);
     let tiles_of = |b: &PlannedBlock| {
         let o = b.output_window(&plan.window);
         let cols = o.col / TILE_SIZE..=(o.col_end() - 1) / TILE_SIZE;
         let rows = o.row / TILE_SIZE..=(o.row_end() - 1) / TILE_SIZE;
-        rows.flat_map(move |ty| cols.clone().map(move |tx| (ty, tx)))
+        rows.flat_map(move |row| cols.clone().map(move |col| TileIndex { row, col }))
     };
     let mut is_verified = vec![false; plan.len()];
     for &i in verified {
@@ -712,13 +718,13 @@ fn unverified_tiles(plan: &BlockPlan, verified: &[usize]) -> Vec<Window> {
             *v = true;
         }
     }
-    let vouched: BTreeSet<(usize, usize)> = plan
+    let vouched: BTreeSet<TileIndex> = plan
         .blocks
         .iter()
         .filter(|b| is_verified[b.index])
         .flat_map(tiles_of)
         .collect();
-    let rest: BTreeSet<(usize, usize)> = plan
+    let rest: BTreeSet<TileIndex> = plan
         .blocks
         .iter()
         .filter(|b| !is_verified[b.index])
@@ -726,8 +732,8 @@ fn unverified_tiles(plan: &BlockPlan, verified: &[usize]) -> Vec<Window> {
         .filter(|t| !vouched.contains(t))
         .collect();
     rest.into_iter()
-        .map(|(ty, tx)| {
-            let (c, r) = (tx * TILE_SIZE, ty * TILE_SIZE);
+        .map(|t| {
+            let (c, r) = (t.col * TILE_SIZE, t.row * TILE_SIZE);
             Window::new(c, r, TILE_SIZE.min(w - c), TILE_SIZE.min(h - r))
         })
         .collect()
