@@ -245,18 +245,17 @@ impl MemoryPlan {
         let budget = memory_mib << 20;
         let gdal_cache = (budget / 4).clamp(16 << 20, 256 << 20);
         let per_block = buffer_cells * 8 + core_cells * 9;
-        // As many blocks in compute as fit (at least two), then the queues.
+        // As many blocks in compute as fit (at least MIN_COMPUTE_BLOCKS), then the queues.
         let fits = |compute_blocks: usize| {
             // Only the blocks being computed hold the product's scratch.
             let scratch = compute_blocks * buffer_cells * scratch_per_cell;
             let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20) + scratch);
-            // One block being read, one received and waiting for a compute slot, the
-            // compute blocks, one written, plus at least one in each queue.
-            let fixed = compute_blocks + 3;
+            let fixed = fixed_blocks(compute_blocks);
             let in_flight = rest / per_block.max(1);
+            // At least one block in each queue besides.
             (in_flight >= fixed + 2).then(|| in_flight - fixed)
         };
-        let Some((compute_blocks, spare)) = (2..=COMPUTE_BLOCKS)
+        let Some((compute_blocks, spare)) = (MIN_COMPUTE_BLOCKS..=COMPUTE_BLOCKS)
             .rev()
             .find_map(|n| fits(n).map(|spare| (n, spare)))
         else {
@@ -264,8 +263,8 @@ impl MemoryPlan {
                 name: "memory",
                 message: format!(
                     "{memory_mib} MiB cannot hold {} blocks of {:.1} MiB in flight ({:.1} MiB more for \
-                     each of the 2 being computed); raise --memory or lower --block",
-                    2 + 3 + 2,
+                     each of the {MIN_COMPUTE_BLOCKS} being computed); raise --memory or lower --block",
+                    fixed_blocks(MIN_COMPUTE_BLOCKS) + 2,
                     per_block as f64 / (1 << 20) as f64,
                     (buffer_cells * scratch_per_cell) as f64 / (1 << 20) as f64
                 ),
@@ -281,6 +280,12 @@ impl MemoryPlan {
             compute_blocks,
         })
     }
+}
+
+/// Blocks held outside the queues with `compute_blocks` in compute: one being read, one
+/// received and waiting for a compute slot, the compute blocks, one being written.
+fn fixed_blocks(compute_blocks: usize) -> usize {
+    compute_blocks + 3
 }
 
 /// Resolves the region to a window of a `width x height` raster.
@@ -613,7 +618,7 @@ fn open_output(
     match existing {
         Existing::Matches(done) if staged => {
             match Staging::reopen(spec, &paths.staging) {
-                Ok(staging) => {
+                Ok(mut staging) => {
                     // Trust nothing: read every recorded block back and check its checksum.
                     let mut verified = Vec::with_capacity(done.len());
                     for &(index, crc) in &done {
@@ -637,7 +642,6 @@ fn open_output(
                         String::new()
                     }
                 ));
-                    let mut staging = staging;
                     let cleared = staging.clear_unreadable(&unverified_tiles(plan, &verified))?;
                     if cleared > 0 {
                         progress.note(&format!(
@@ -780,6 +784,9 @@ fn read_blocks(
 /// bench's DEM (radius 5, `--shard 0/1`, 3 alternating pairs): idle CPU 18 % -> 13 %, AO phase
 /// 24.4-27.3 s -> 22.3-23.7 s with 4; 3 to 8 gave about the same.
 pub const COMPUTE_BLOCKS: usize = 4;
+
+/// Fewest blocks the compute stage works on at once; a budget that cannot hold them is refused.
+const MIN_COMPUTE_BLOCKS: usize = 2;
 
 /// What one block's compute task reports back.
 struct Computed {
