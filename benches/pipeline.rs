@@ -4,9 +4,11 @@
 //! float32 GeoTIFF, then, in one run, times (a) the kernel alone on the whole raster in memory
 //! and (b) the full `ao` pipeline (read, blocks, kernel, staging writes and commits), reporting
 //! the AO phase and the COG phase separately, and (c) reading and decoding the input alone.
-//! The AO phase is also given against the kernel alone on the same 1024 blocks one after the
-//! other, the fairer baseline for large sizes (where the one-block run pays for allocating
-//! and padding the whole raster). Rounds alternate the runs; figures are medians. `TERRAIN_AO_BENCH_SIZE` overrides the
+//! The AO phase is also given against the kernel alone on the same 1024 blocks, each whole on
+//! one thread with as many at once as threads (how the pipeline computes them), the fairer
+//! baseline for large sizes (where the one-block run pays for allocating and padding the
+//! whole raster); the same blocks one after the other with their rows split over the threads
+//! are shown too. Rounds alternate the runs; figures are medians. `TERRAIN_AO_BENCH_SIZE` overrides the
 //! size, `TERRAIN_AO_BENCH_REPS` the rounds (3), `TERRAIN_AO_BENCH_COMPRESS` the input's
 //! compression (DEFLATE; NONE isolates the pipeline from decoding), `TERRAIN_AO_BENCH_RADIUS`
 //! and `TERRAIN_AO_BENCH_RAYS` the kernel (radius 30, 20 rays).
@@ -15,10 +17,11 @@ use std::time::Instant;
 
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::DriverManager;
+use rayon::prelude::*;
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::{AoKernel, AoParams};
 use terrain_ao::pipeline::{render_ao, RenderJob};
-use terrain_ao::render::{ao_in_memory, NoProgress, Progress};
+use terrain_ao::render::{ao_in_memory, NoProgress, Progress, Split};
 use terrain_ao::synth;
 
 /// Records when the AO phase ends (the COG phase starts), and the process CPU time then.
@@ -126,15 +129,19 @@ fn main() {
     let mut kernel_only = Vec::new();
     let mut decode = Vec::new();
     let mut blocked = Vec::new();
+    let mut whole_blocks = Vec::new();
     let mut runs: Vec<Vec<Round>> = vec![Vec::new(); blocks.len()];
     for _ in 0..reps {
         let (t, c) = (Instant::now(), cpu_secs());
         let out = ao_in_memory(&kernel, &z, n, n, &cells, &NoProgress).unwrap();
         kernel_only.push((t.elapsed().as_secs_f64(), cpu_secs() - c));
         drop(out);
-        // The kernel alone on the same 1024 blocks (with their halos), in memory, one after
-        // the other (timing only the kernel calls): what the block layout costs without I/O.
+        // The kernel alone on the same 1024 blocks (with their halos), in memory: one after
+        // the other with their rows split over the threads (timing only the kernel calls),
+        // and as the pipeline computes them, each whole on one thread, as many at once as
+        // threads (timing the whole loop): what the block layout costs without I/O.
         let mut in_kernel = 0.0;
+        let mut prepared = Vec::new();
         let halo = terrain_ao::render::halo_for_raster(&kernel, &cells, n, n);
         for row in (0..n).step_by(1024) {
             for col in (0..n).step_by(1024) {
@@ -149,11 +156,20 @@ fn main() {
                 let mut a = vec![0.0f32; core.cells()];
                 let cells = &cells[row..row + core.height];
                 let t = Instant::now();
-                terrain_ao::render::compute_block(&kernel, &dem, cells, &mut a).unwrap();
+                terrain_ao::render::compute_block(&kernel, &dem, cells, &mut a, Split::Rows)
+                    .unwrap();
                 in_kernel += t.elapsed().as_secs_f64();
+                prepared.push((dem, row, a));
             }
         }
         blocked.push(in_kernel);
+        let t = Instant::now();
+        prepared.par_iter_mut().for_each(|(dem, row, a)| {
+            let cells = &cells[*row..*row + dem.core().height];
+            terrain_ao::render::compute_block(&kernel, dem, cells, a, Split::Serial).unwrap();
+        });
+        whole_blocks.push(t.elapsed().as_secs_f64());
+        drop(prepared);
         // Reading and decoding the input alone (one thread, like the pipeline's reader).
         let t = Instant::now();
         let src = terrain_ao::io::source::DemSource::open(&dem, 1, 1.0).unwrap();
@@ -220,7 +236,19 @@ fn main() {
             .collect(),
     );
     println!(
-        "| kernel only, in memory, blocks of 1024 one after the other | {b:.2} | - | {b:.2} | {br:.2} | 1.00 | - | - |"
+        "| kernel only, in memory, blocks of 1024 one after the other, rows split | {b:.2} | - | {b:.2} | {br:.2} | {:.2} | - | - |",
+        median(blocked.iter().zip(&whole_blocks).map(|(b, w)| b / w).collect())
+    );
+    let w = median(whole_blocks.clone());
+    let wr = median(
+        whole_blocks
+            .iter()
+            .zip(&kernel_only)
+            .map(|(w, k)| w / k.0)
+            .collect(),
+    );
+    println!(
+        "| kernel only, in memory, blocks of 1024 each whole on a thread | {w:.2} | - | {w:.2} | {wr:.2} | 1.00 | - | - |"
     );
     for (bi, block) in blocks.iter().enumerate() {
         let r = &runs[bi];
@@ -233,7 +261,7 @@ fn main() {
                 .map(|(x, k)| x.ao / k.0)
                 .collect(),
         );
-        let vs_blocked = median(r.iter().zip(&blocked).map(|(x, b)| x.ao / b).collect());
+        let vs_blocked = median(r.iter().zip(&whole_blocks).map(|(x, b)| x.ao / b).collect());
         let cpu = median(
             r.iter()
                 .zip(&kernel_only)

@@ -6,9 +6,14 @@
 #
 # The DEM is one seamless 4000 x 4000 tile (periodic relief, EPSG:32631, 10 m cells) referenced
 # 100 times by a VRT (10 x 10 grid), so it costs 64 MB of disk. The render uses a small radius
-# (--radius 5 --rays 8) to keep it to minutes. Prints peak RSS, wall time, kernel time and the
-# pipeline overhead (wall minus kernel, as % of kernel) for the AO phase alone and for the whole
-# run (the summary's total includes the COG phase). Exits 1 if peak RSS >= 512 MiB.
+# (--radius 5 --rays 8; BENCH_MEMORY_RADIUS / BENCH_MEMORY_RAYS override them) to keep it to
+# minutes. Prints peak RSS, wall time and the pipeline overhead of the AO phase, measured in the
+# same run against two kernel times:
+#   - the kernel's own time: its CPU time (the worker pool's, less encoding) over the threads,
+#     what the kernel alone on idle cores would take: the honest comparison;
+#   - the kernel's busy wall time (some block in the kernel), which the reader, writer and
+#     encoding stretch by sharing the cores: an in-run figure that hides most of their cost.
+# Exits 1 if peak RSS >= 512 MiB.
 #
 # Temporary data (tile, VRT, output: a few GB at most) goes to a fresh directory under WORKDIR
 # (default: a mktemp directory) and is removed at the end. Needs /usr/bin/python3 with numpy and
@@ -19,6 +24,8 @@ cd "$(dirname "$0")/.."
 BUDGET_MIB=512
 SIZE=${BENCH_MEMORY_SIZE:-40000} # a multiple of TILE; smaller only for a quick trial of the script
 TILE=4000
+RADIUS=${BENCH_MEMORY_RADIUS:-5}
+RAYS=${BENCH_MEMORY_RAYS:-8}
 
 PY=/usr/bin/python3
 "$PY" -c 'import numpy, osgeo.gdal' 2>/dev/null \
@@ -131,11 +138,11 @@ now() { date +%s.%N; }
 ) &
 watcher=$!
 
-echo "bench-memory: terrain-ao ao big.vrt out.tif --memory $BUDGET_MIB --radius 5 --rays 8" >&2
+echo "bench-memory: terrain-ao ao big.vrt out.tif --memory $BUDGET_MIB --radius $RADIUS --rays $RAYS" >&2
 t0=$(now)
 set +e
 /usr/bin/time -v -o "$WORK/time.txt" \
-  "$BIN" ao "$WORK/big.vrt" "$OUT" --memory "$BUDGET_MIB" --radius 5 --rays 8 2>"$WORK/stderr.txt"
+  "$BIN" ao "$WORK/big.vrt" "$OUT" --memory "$BUDGET_MIB" --radius "$RADIUS" --rays "$RAYS" 2>"$WORK/stderr.txt"
 rc=$?
 set -e
 kill "$watcher" 2>/dev/null || true # still watching if the render failed before the COG
@@ -153,7 +160,10 @@ rss_kb=$(sed -n 's/^[[:space:]]*Maximum resident set size (kbytes): //p' "$WORK/
 wall_txt=$(sed -n 's/^[[:space:]]*Elapsed (wall clock) time (h:mm:ss or m:ss): //p' "$WORK/time.txt")
 summary=$(grep '^wrote ' "$WORK/stderr.txt" | tail -1)
 total=$(sed -n 's/.* in \([0-9.]*\) s; kernel .*/\1/p' <<<"$summary")
-kernel=$(sed -n 's/.*; kernel \([0-9.]*\) s .*/\1/p' <<<"$summary")
+kernel=$(sed -n 's/.*; kernel \([0-9.]*\) s busy.*/\1/p' <<<"$summary")
+kcpu=$(sed -n 's/.* s busy, \([0-9.]*\) CPU-s on .*/\1/p' <<<"$summary")
+threads=$(sed -n 's/.* CPU-s on \([0-9]*\) threads.*/\1/p' <<<"$summary")
+encode=$(sed -n 's/.*, encoding \([0-9.]*\) CPU-s.*/\1/p' <<<"$summary")
 rate=$(sed -n 's/.*(\([0-9.]*\) G samples\/s).*/\1/p' <<<"$summary")
 reader=$(sed -n 's/.*; reader \([0-9.]*\) CPU-s.*/\1/p' <<<"$summary")
 writer=$(sed -n 's/.*, writer \([0-9.]*\) CPU-s.*/\1/p' <<<"$summary")
@@ -161,7 +171,8 @@ ao_wall=$(awk -v a="$t0" -v b="$(cat "$WORK/cog_start" 2>/dev/null || echo 0)" \
   'BEGIN { if (b > a) printf "%.2f", b - a; else print "" }')
 
 awk -v rss="$rss_kb" -v wall="$wall_txt" -v total="$total" -v kernel="$kernel" \
-  -v rate="$rate" -v ao="$ao_wall" -v reader="$reader" -v writer="$writer" -v budget="$BUDGET_MIB" -v size="$SIZE" '
+  -v rate="$rate" -v ao="$ao_wall" -v reader="$reader" -v writer="$writer" -v budget="$BUDGET_MIB" -v size="$SIZE" \
+  -v kcpu="$kcpu" -v threads="$threads" -v encode="$encode" -v radius="$RADIUS" -v rays="$RAYS" '
 function secs(t,   n, p, s, i) {
   n = split(t, p, ":"); s = 0
   for (i = 1; i <= n; i++) s = s * 60 + p[i]
@@ -169,20 +180,23 @@ function secs(t,   n, p, s, i) {
 }
 BEGIN {
   w = secs(wall)
-  printf "DEM:                  %d x %d float32 (%.2f G cells), VRT of %d tiles\n", size, size, size * size / 1e9, (size / 4000) ^ 2
+  printf "DEM:                  %d x %d float32 (%.2f G cells), VRT of %d tiles; radius %s, %s rays\n", size, size, size * size / 1e9, (size / 4000) ^ 2, radius, rays
   printf "peak RSS:             %.1f MiB (budget %d MiB)\n", rss / 1024, budget
   printf "wall time:            %.2f s (/usr/bin/time)\n", w
   printf "summary total:        %.2f s (AO phase + COG phase)\n", total
-  printf "kernel time:          %.2f s (%s G samples/s)\n", kernel, rate
-  if (reader != "") printf "reader, writer:       %s, %s CPU-s (their threads, AO phase)\n", reader, writer
+  own = (kcpu != "" && threads > 0) ? kcpu / threads : 0
+  if (own > 0) printf "kernel CPU:           %.2f CPU-s on %d threads = %.2f s of kernel on its own\n", kcpu, threads, own
+  printf "kernel busy wall:     %.2f s (%s G samples/s)\n", kernel, rate
+  if (reader != "") printf "reader, encoding, writer: %s, %s, %s CPU-s (AO phase)\n", reader, encode, writer
   if (ao != "") {
     printf "AO phase wall:        %.2f s\n", ao
     printf "COG phase wall:       %.2f s\n", w - ao
-    printf "AO pipeline overhead: %.2f s = %.1f %% of kernel (AO phase wall - kernel)\n", ao - kernel, 100 * (ao - kernel) / kernel
+    if (own > 0) printf "AO pipeline overhead: %.2f s = %.1f %% over the kernel on its own (AO phase wall / kernel CPU per thread)\n", ao - own, 100 * (ao - own) / own
+    printf "  in-run busy figure:  %.1f %% over the kernel busy wall (AO phase wall - busy)\n", 100 * (ao - kernel) / kernel
   } else {
     print "AO phase wall:        (COG phase start not observed)"
   }
-  printf "whole-run overhead:   %.2f s = %.1f %% of kernel (summary total - kernel, COG included)\n", total - kernel, 100 * (total - kernel) / kernel
+  if (own > 0) printf "whole-run overhead:   %.1f %% over the kernel on its own (summary total, COG included)\n", 100 * (total - own) / own
 }'
 
 rss_mib=$((rss_kb / 1024))

@@ -685,16 +685,25 @@ fn run_product(cfg: Config) -> Result<()> {
         } else {
             String::new()
         };
-        let threads = match (report.reader_cpu, report.writer_cpu) {
-            (Some(r), Some(w)) => format!(
-                "; reader {:.2} CPU-s, writer {:.2} CPU-s",
+        let kernel_cpu = match report.kernel_cpu {
+            Some(c) => format!(
+                ", {:.2} CPU-s on {} threads",
+                c.as_secs_f64(),
+                report.threads
+            ),
+            None => String::new(),
+        };
+        let threads = match (report.reader_cpu, report.writer_cpu, report.encode_cpu) {
+            (Some(r), Some(w), Some(e)) => format!(
+                "; reader {:.2} CPU-s, encoding {:.2} CPU-s, writer {:.2} CPU-s",
                 r.as_secs_f64(),
+                e.as_secs_f64(),
                 w.as_secs_f64()
             ),
             _ => String::new(),
         };
         eprintln!(
-            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s{rate}{threads}",
+            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s busy{kernel_cpu}{rate}{threads}",
             what,
             report.width,
             report.height,

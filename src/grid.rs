@@ -77,6 +77,14 @@ pub struct Block {
     pub halo: usize,
 }
 
+impl Block {
+    /// Cells of the block's buffer: the core with the halo on every side (outside the
+    /// raster too, where the buffer is padded).
+    pub fn buffer_cells(&self) -> usize {
+        (self.core.width + 2 * self.halo) * (self.core.height + 2 * self.halo)
+    }
+}
+
 /// Size of one cell in metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CellSize {

@@ -14,8 +14,9 @@
 //!  io::source (reader thread, own GDAL dataset) ──► kernel::DemBlock (core + halo, metres, NaN)
 //!      │ bounded channel
 //!      ▼
-//!  kernel::AoKernel::run_rows (pure; rows of a block split over the rayon pool by render)
-//!      │ bounded channel
+//!  kernel::AoKernel::run_rows (pure; a block whole on one worker, or its rows split over
+//!      │                       the rayon pool: render::Split) ──► io::cog::Tile (encoded)
+//!      │ bounded channel (buffers recycled: buffers::RenderBuffers)
 //!      ▼
 //!  io::cog::Staging (one writer thread; commits, then io::journal) ──► COG, renamed into place
 //! ```
@@ -29,6 +30,7 @@
 #![deny(missing_docs)]
 
 pub mod assemble;
+pub mod buffers;
 pub mod compose;
 pub mod error;
 pub mod grid;

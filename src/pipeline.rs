@@ -2,49 +2,57 @@
 //! with bounded memory.
 //!
 //! ```text
-//!  reader thread ──(bounded)──► compute (rayon pool, 2-4 blocks) ─────(bounded)──► writer
-//!  own DemSource                 kernel::run_rows                                    thread
-//!  reusable buffer                                                                  Staging + Journal
+//!  reader thread ──(bounded)──► compute (rayon pool, 4+ blocks) ──(bounded, tiles)──► writer
+//!  own DemSource                 kernel per block                                    thread
+//!  recycled buffers              encode (u8/u16)                                     Staging + Journal
 //! ```
 //!
 //! - The [`BlockPlan`] splits the rendered window into blocks; blocks already in the journal
 //!   (resume) are skipped, blocks whose core is all nodata are journaled without computing.
 //! - One reader thread owns its own GDAL dataset, reads each block's window (core plus halo,
-//!   clipped to the raster) into a reusable buffer and pads it by edge replication.
-//! - The compute stage runs up to [`COMPUTE_BLOCKS`] blocks at a time as tasks on the pool,
-//!   each splitting its rows over all workers, so even a one-block render uses every core,
-//!   no worker idles while a block's last rows finish, and encoding overlaps the kernel;
-//!   meanwhile the reader prefetches the next block.
+//!   clipped to the raster) into a reusable buffer and pads it by edge replication into a
+//!   recycled block buffer ([`crate::buffers`]).
+//! - The compute stage runs up to [`COMPUTE_BLOCKS`] blocks (threads + 2 on larger machines,
+//!   as the budget allows) at a time as tasks on the pool. With at least threads + 2 blocks
+//!   in compute each task computes its block whole on one thread ([`Split::Serial`]): a
+//!   thread whose block is done or waiting for the writer has other blocks to start, and
+//!   no task splitting, stealing or waiting happens inside a block. Otherwise, and for the
+//!   render's last blocks, a block splits its rows over every worker ([`Split::Rows`]), so
+//!   a one-block render uses every core too. Each task then encodes its tile and hands it
+//!   to the writer; meanwhile the reader prefetches the next blocks.
 //! - Exactly one writer thread owns the output: staging GeoTIFF, periodic commits (close,
-//!   fsync, reopen) followed by journal appends, and finally the COG.
+//!   fsync, reopen) followed by journal appends, and finally the COG. Its queue holds encoded
+//!   tiles (many per block slot of memory), so the workers ride through a commit.
 //!
 //! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
 //! blocks in flight: each costs its padded input (4 bytes per cell), the reader's raw window
 //! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
 //! per core cell), plus the product's scratch (the fast paths' coarse levels: 8 bytes per
-//! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`]
-//! computed (as many as fit, at least 2) and one written; the queues between the stages get
-//! what remains (at most 8 blocks, at least one each). A budget that cannot hold that is an
-//! error that suggests a smaller `--block`. Not covered: GDAL's own overhead outside its
-//! cache (drivers, VRT source handles) and the COG driver's temporary overview file, which
-//! lives on disk.
+//! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`] (or
+//! threads + 2) computed (as many as fit, at least 2) and one written; the queues between
+//! the stages get what remains (at most 8 blocks, at least one each; the writer's share as
+//! encoded tiles, up to 64). A budget that cannot hold that is an error that suggests a
+//! smaller `--block`. Recycled buffers never outnumber those once in use at the same time
+//! ([`crate::buffers`]). Not covered: GDAL's own overhead outside its cache (drivers, VRT
+//! source handles) and the COG driver's temporary overview file, which lives on disk.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant, UNIX_EPOCH};
 
 use crossbeam_channel::{bounded, Receiver, Sender};
 
+use crate::buffers::RenderBuffers;
 use crate::error::{Error, Result};
 use crate::grid::{CellSize, Window};
 use crate::io::cog::{staging_path, Staging, Tile};
 use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType, StagingCodec};
 use crate::io::source::DemSource;
-use crate::kernel::{clipped_window, DemBlock};
+use crate::kernel::{clipped_window, DemBlock, Serial};
 use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard, TILE_SIZE};
 use crate::products::{BlockKernel, Product};
-use crate::render::Progress;
+use crate::render::{Progress, Split};
 
 /// Which part of the raster to render.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -185,8 +193,17 @@ pub struct RenderReport {
     pub empty: usize,
     /// Blocks found done in the journal.
     pub resumed: usize,
-    /// Wall time during which the kernel ran on at least one block (compute stage).
+    /// Wall time during which the kernel ran on at least one block (compute stage). Sharing
+    /// the cores with reader and writer stretches it: see `kernel_cpu` for the kernel's work.
     pub kernel_time: Duration,
+    /// CPU time the kernel used: the worker pool's CPU time over the compute stage minus the
+    /// time its tasks spent encoding tiles and handing them to the writer (Linux; includes
+    /// the pool's own scheduling and any spinning while idle, which is small).
+    pub kernel_cpu: Option<Duration>,
+    /// CPU time the pool's tasks spent encoding tiles and handing them to the writer.
+    pub encode_cpu: Option<Duration>,
+    /// Worker threads in the pool.
+    pub threads: usize,
     /// Time spent turning the staging file into the COG.
     pub finish_time: Duration,
     /// Total wall time.
@@ -201,9 +218,16 @@ pub struct RenderReport {
     pub writer_cpu: Option<Duration>,
 }
 
-/// CPU time (user + system) of the calling thread so far, from `/proc/thread-self/stat`
-/// (clock ticks of 1/100 s, Linux's USER_HZ); `None` where that is unavailable.
+/// CPU time (user + system) of the calling thread so far: from `/proc/thread-self/schedstat`
+/// (nanoseconds) where the kernel has it, else from `/proc/thread-self/stat` (clock ticks of
+/// 1/100 s, Linux's USER_HZ); `None` where neither is available.
 fn thread_cpu() -> Option<Duration> {
+    if let Some(ns) = std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+    {
+        return Some(Duration::from_nanos(ns));
+    }
     let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
     // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
     let rest = stat.rsplit_once(')')?.1;
@@ -211,6 +235,11 @@ fn thread_cpu() -> Option<Duration> {
     let utime: u64 = fields.next()?.parse().ok()?;
     let stime: u64 = fields.next()?.parse().ok()?;
     Some(Duration::from_millis((utime + stime) * 10))
+}
+
+/// CPU time of every thread of `pool` so far (summed), if reported for all of them.
+fn pool_cpu(pool: &rayon::ThreadPool) -> Option<Duration> {
+    pool.broadcast(|_| thread_cpu()).into_iter().sum()
 }
 
 /// Cells written between flushes of the staging file when blocks do not align with tiles.
@@ -226,22 +255,40 @@ pub struct MemoryPlan {
     pub gdal_cache: usize,
     /// Blocks waiting between reader and compute.
     pub read_queue: usize,
-    /// Tiles waiting between compute and writer.
+    /// Encoded tiles waiting between compute and writer.
     pub write_queue: usize,
-    /// Blocks the compute stage works on at once (2 to [`COMPUTE_BLOCKS`]).
+    /// Blocks the compute stage works on at once (2 to [`COMPUTE_BLOCKS`], or threads + 2).
     pub compute_blocks: usize,
 }
 
+/// What the memory plan needs to know of a render.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlanSizes {
+    /// Cells of the largest block buffer (core and halo).
+    pub buffer_cells: usize,
+    /// Cells of the largest block core.
+    pub core_cells: usize,
+    /// Scratch bytes per buffer cell the product's computation allocates besides.
+    pub scratch_per_cell: usize,
+    /// Bytes per core cell of an encoded tile (samples and mask).
+    pub tile_bytes_per_cell: usize,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+/// Most encoded tiles the writer's queue holds, whatever the budget.
+const MAX_WRITE_QUEUE: usize = 64;
+
 impl MemoryPlan {
-    /// Splits `memory_mib` for a plan whose largest block buffer has `buffer_cells` cells and
-    /// largest core `core_cells` cells, for a product whose computation allocates
-    /// `scratch_per_cell` bytes per buffer cell besides.
-    pub fn new(
-        memory_mib: usize,
-        buffer_cells: usize,
-        core_cells: usize,
-        scratch_per_cell: usize,
-    ) -> Result<Self> {
+    /// Splits `memory_mib` for a render of these `sizes`.
+    pub fn new(memory_mib: usize, sizes: PlanSizes) -> Result<Self> {
+        let PlanSizes {
+            buffer_cells,
+            core_cells,
+            scratch_per_cell,
+            threads,
+            ..
+        } = sizes;
         let budget = memory_mib << 20;
         let gdal_cache = (budget / 4).clamp(16 << 20, 256 << 20);
         let per_block = buffer_cells * 8 + core_cells * 9;
@@ -255,7 +302,7 @@ impl MemoryPlan {
             // At least one block in each queue besides.
             (in_flight >= fixed + 2).then(|| in_flight - fixed)
         };
-        let Some((compute_blocks, spare)) = (MIN_COMPUTE_BLOCKS..=COMPUTE_BLOCKS)
+        let Some((compute_blocks, spare)) = (MIN_COMPUTE_BLOCKS..=max_compute_blocks(threads))
             .rev()
             .find_map(|n| fits(n).map(|spare| (n, spare)))
         else {
@@ -272,7 +319,16 @@ impl MemoryPlan {
         };
         let queues = spare.min(8);
         let read_queue = (queues / 2).max(1);
-        let write_queue = (queues - read_queue).max(1);
+        // The writer's queue holds encoded tiles, a fraction of a block's memory each (u8: 2
+        // of the 17 bytes a block slot is charged per core cell), so the same memory holds
+        // several times more of them: enough to ride through a commit (0.1-0.4 s of closing
+        // and fsyncing the staging file, while the workers go on at radius 5 finishing a
+        // block every ~13 ms; measured, 3 alternating pairs: AO phase 4 % shorter with 36
+        // tiles than with 4).
+        let write_slots = (queues - read_queue).max(1);
+        let tile_bytes = (sizes.core_cells * sizes.tile_bytes_per_cell).max(1);
+        let write_queue =
+            (write_slots * per_block / tile_bytes).clamp(write_slots, MAX_WRITE_QUEUE);
         Ok(Self {
             gdal_cache,
             read_queue,
@@ -456,11 +512,23 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         .map(|b| b.block.core.cells())
         .max()
         .unwrap_or(0);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(job.threads.unwrap_or(0))
+        .thread_name(|i| format!("ao-worker-{i}"))
+        .build()
+        .map_err(|e| Error::InvalidParameter {
+            name: "threads",
+            message: e.to_string(),
+        })?;
     let mem = MemoryPlan::new(
         job.memory_mib,
-        plan.max_buffer_cells(),
-        max_core,
-        kernel.scratch_bytes_per_cell(),
+        PlanSizes {
+            buffer_cells: plan.max_buffer_cells(),
+            core_cells: max_core,
+            scratch_per_cell: kernel.scratch_bytes_per_cell(),
+            tile_bytes_per_cell: job.output_type.tile_bytes_per_cell(),
+            threads: pool.current_num_threads(),
+        },
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
 
@@ -512,19 +580,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         ..Default::default()
     };
 
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(job.threads.unwrap_or(0))
-        .thread_name(|i| format!("ao-worker-{i}"))
-        .build()
-        .map_err(|e| Error::InvalidParameter {
-            name: "threads",
-            message: e.to_string(),
-        })?;
     let samples_per_cell = kernel.samples_per_cell();
 
     // The reader's own dataset, with the derived parameters (the elevation origin) of this one.
     let reader_src = src.reopen()?;
     progress.start("ambient occlusion", pending.len() as u64, "blocks");
+    // Every block buffer in flight may come back for reuse.
+    let buffers = RenderBuffers::new(mem.read_queue + mem.compute_blocks + mem.write_queue);
     let outcome = std::thread::scope(|scope| {
         // The channels live in this closure: if a stage cannot start, returning drops them
         // and a stage already running sees its peer gone and ends.
@@ -535,10 +597,11 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             cause,
         };
         let pending = &pending;
+        let buffers = &buffers;
         let reader = std::thread::Builder::new()
             .name("ao-reader".into())
             .spawn_scoped(scope, move || {
-                let r = read_blocks(reader_src, rw, rh, pending, read_tx);
+                let r = read_blocks(reader_src, rw, rh, pending, read_tx, buffers);
                 (r, thread_cpu())
             })
             .map_err(|e| spawn_failed("reader", e))?;
@@ -550,6 +613,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     staging,
                     journal,
                     write_rx,
+                    buffers,
                     job.checkpoint,
                     paths.cog.as_deref(),
                     job.output_type,
@@ -570,6 +634,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             samples_per_cell,
             pending.len(),
             mem.compute_blocks,
+            buffers,
             progress,
         );
         drop(write_tx);
@@ -678,7 +743,8 @@ fn open_output(
         }
         Existing::Corrupt if job.resume == ResumeMode::Required => {
             return Err(refuse(format!(
-                "{} is not a terrain-ao journal",
+                "{} is not a journal this terrain-ao can resume (damaged, foreign, or \
+                 written by a version with another journal format)",
                 jpath.display()
             )))
         }
@@ -750,6 +816,7 @@ fn read_blocks(
     rh: usize,
     pending: &[PlannedBlock],
     tx: Sender<Result<ReadMsg>>,
+    buffers: &RenderBuffers,
 ) -> Result<()> {
     let mut raw: Vec<f32> = Vec::new();
     for pb in pending {
@@ -768,7 +835,11 @@ fn read_blocks(
         let msg = if all_nodata {
             ReadMsg::Empty(*pb)
         } else {
-            ReadMsg::Block(*pb, DemBlock::from_raster_part(&pb.block, rw, rh, &raw))
+            let data = buffers.dem.take(pb.block.buffer_cells(), 0.0);
+            ReadMsg::Block(
+                *pb,
+                DemBlock::from_raster_part_in(&pb.block, rw, rh, &raw, data, &Serial),
+            )
         };
         if tx.send(Ok(msg)).is_err() {
             break; // the compute stage stopped (an error elsewhere)
@@ -777,22 +848,39 @@ fn read_blocks(
     Ok(())
 }
 
-/// Most blocks the compute stage works on at once (the memory plan may allow fewer, never
-/// under 2): while a block's last row tasks finish and it is encoded and handed to the
-/// writer, the others' rows keep every worker busy. With 2, a worker often found no rows to
-/// take (one block encoding, the other's last rows taken) and slept; measured on the memory
-/// bench's DEM (radius 5, `--shard 0/1`, 3 alternating pairs): idle CPU 18 % -> 13 %, AO phase
-/// 24.4-27.3 s -> 22.3-23.7 s with 4; 3 to 8 gave about the same.
+/// Most blocks the compute stage works on at once for up to 2 threads; more threads allow
+/// threads + 2 (`max_compute_blocks`); the memory plan may allow fewer, never under 2.
+/// While a block is encoded and handed to the writer, the others keep every worker busy.
+/// With 2, a worker often found nothing to take (one block encoding, the other's last rows
+/// taken) and slept; measured on the memory bench's DEM (radius 5, `--shard 0/1`, 3
+/// alternating pairs, rows split over the pool): idle CPU 18 % -> 13 %, AO phase 24.4-27.3 s
+/// -> 22.3-23.7 s with 4; 3 to 8 gave about the same. With threads + 2 blocks each thread
+/// computes whole blocks (`serial_blocks`), which cut the AO phase again by about 9 %.
 pub const COMPUTE_BLOCKS: usize = 4;
 
 /// Fewest blocks the compute stage works on at once; a budget that cannot hold them is refused.
 const MIN_COMPUTE_BLOCKS: usize = 2;
+
+/// Most blocks in compute for `threads` threads: [`COMPUTE_BLOCKS`], or enough for every
+/// thread to compute a whole block of its own with two to spare ([`serial_blocks`]).
+fn max_compute_blocks(threads: usize) -> usize {
+    COMPUTE_BLOCKS.max(threads + 2)
+}
+
+/// Whether `compute_blocks` blocks in compute let each of `threads` threads run whole blocks
+/// ([`Split::Serial`]): a block that finishes or waits to be handed over leaves its thread
+/// another block to start. Otherwise every block splits its rows over the pool.
+fn serial_blocks(compute_blocks: usize, threads: usize) -> bool {
+    compute_blocks >= threads + 2
+}
 
 /// What one block's compute task reports back.
 struct Computed {
     started: Instant,
     ended: Instant,
     samples: u64,
+    /// CPU time spent encoding the tile and handing it to the writer, if reported.
+    handover_cpu: Option<Duration>,
 }
 
 /// Compute stage (calling thread): up to `compute_blocks` blocks at a time as tasks on the
@@ -810,6 +898,7 @@ fn compute_stage(
     samples_per_cell: u64,
     expected: usize,
     compute_blocks: usize,
+    buffers: &RenderBuffers,
     progress: &dyn Progress,
 ) -> Result<()> {
     let writer_gone = || Error::Write {
@@ -821,11 +910,16 @@ fn compute_stage(
     let mut spans: Vec<(Instant, Instant)> = Vec::new();
     let mut in_flight = 0;
     let mut handled = 0;
+    let pool_cpu_start = pool_cpu(pool);
+    let threads = pool.current_num_threads();
+    let serial = serial_blocks(compute_blocks, threads);
+    let mut handover_cpu = Some(Duration::ZERO);
     let mut collect = |r: Result<Computed>, report: &mut RenderReport| -> Result<()> {
         let c = r?;
         report.computed += 1;
         report.samples += c.samples;
         spans.push((c.started, c.ended));
+        handover_cpu = handover_cpu.zip(c.handover_cpu).map(|(a, b)| a + b);
         Ok(())
     };
     let outcome = pool.in_place_scope(|scope| -> Result<()> {
@@ -845,6 +939,12 @@ fn compute_stage(
                         collect(r, report)?;
                     }
                     in_flight += 1;
+                    // The last blocks split their rows, so the render's tail uses every thread.
+                    let split = if serial && expected - handled >= threads {
+                        Split::Serial
+                    } else {
+                        Split::Rows
+                    };
                     let done_tx = done_tx.clone();
                     scope.spawn(move |_| {
                         let run = || -> Result<Computed> {
@@ -852,19 +952,26 @@ fn compute_stage(
                             let cells: Vec<CellSize> = (core.row..core.row_end())
                                 .map(|r| georef.cell_size(r))
                                 .collect();
-                            let mut a = vec![0.0f32; core.cells()];
+                            // The kernel writes every core cell.
+                            let mut a = buffers.values.take(core.cells(), 0.0);
                             let started = Instant::now();
-                            kernel.compute(&dem, &cells, &mut a)?;
+                            kernel.compute(&dem, &cells, &mut a, split)?;
                             let ended = Instant::now();
-                            drop(dem);
-                            let tile = Tile::encode(pb.output_window(&window), a, output_type);
+                            buffers.dem.give(dem.into_data());
+                            // Encoding and sending run on this thread alone (no pool tasks
+                            // are taken meanwhile), so its CPU clock measures them.
+                            let cpu0 = thread_cpu();
+                            let tile =
+                                Tile::encode_in(pb.output_window(&window), a, output_type, buffers);
                             tx.send(WriteMsg::Tile(pb.index, tile))
                                 .map_err(|_| writer_gone())?;
+                            let handover_cpu = cpu0.zip(thread_cpu()).map(|(a, b)| b - a);
                             progress.advance(1, core.cells() as u64);
                             Ok(Computed {
                                 started,
                                 ended,
                                 samples: core.cells() as u64 * samples_per_cell,
+                                handover_cpu,
                             })
                         };
                         // A panic must reach the stage as an error, not leave its slot taken.
@@ -886,6 +993,12 @@ fn compute_stage(
         }
     }
     report.kernel_time += busy_time(&mut spans);
+    report.threads = pool.current_num_threads();
+    report.encode_cpu = handover_cpu;
+    report.kernel_cpu = match (pool_cpu_start, pool_cpu(pool), handover_cpu) {
+        (Some(a), Some(b), Some(h)) => Some(b.saturating_sub(a).saturating_sub(h)),
+        _ => None,
+    };
     if let Some(e) = first_error {
         return Err(e);
     }
@@ -927,6 +1040,7 @@ fn write_tiles(
     mut staging: Staging,
     mut journal: Journal,
     rx: Receiver<WriteMsg>,
+    buffers: &RenderBuffers,
     checkpoint: Duration,
     cog: Option<&std::path::Path>,
     output_type: OutputType,
@@ -942,7 +1056,7 @@ fn write_tiles(
             WriteMsg::Tile(index, tile) => {
                 let crc = tile.checksum();
                 let cells = tile.window.cells();
-                staging.write(tile)?;
+                staging.write(tile)?.recycle(buffers);
                 pending.push((index, crc));
                 // Compress as we go, not all at the next commit. Blocks aligned to the 512
                 // tiles complete their tiles, so flushing after each is free; otherwise flush
@@ -969,6 +1083,8 @@ fn write_tiles(
             last = Instant::now();
         }
     }
+    // Every tile is in (or the render failed): the idle buffers go before the COG phase.
+    buffers.clear();
     // Keep what was written, finished or not: a resume starts from here.
     staging.commit()?;
     journal.record(&pending)?;
@@ -1006,23 +1122,51 @@ mod tests {
     use super::*;
 
     #[test]
-    fn memory_plan_charges_scratch_to_the_blocks_being_computed_only() {
+    fn memory_plan_fits_blocks_scratch_tiles_and_threads_into_the_budget() {
         let (buf, core) = (1200 * 1200, 1024 * 1024);
-        let plain = MemoryPlan::new(1024, buf, core, 0).unwrap();
-        let fast = MemoryPlan::new(1024, buf, core, 12).unwrap();
+        let sizes = |scratch_per_cell, threads| PlanSizes {
+            buffer_cells: buf,
+            core_cells: core,
+            scratch_per_cell,
+            tile_bytes_per_cell: 2,
+            threads,
+        };
+        let plain = MemoryPlan::new(1024, sizes(0, 2)).unwrap();
+        let fast = MemoryPlan::new(1024, sizes(12, 2)).unwrap();
         // Scratch for the compute blocks (4 x 17 MB) costs a few queue slots here.
         assert_eq!((plain.compute_blocks, fast.compute_blocks), (4, 4));
         assert!(fast.read_queue + fast.write_queue >= plain.read_queue + plain.write_queue - 4);
         assert!(fast.read_queue >= 1 && fast.write_queue >= 1);
+        // The writer's queue counts encoded tiles in the memory of its block slots (4 here):
+        // an 8-bit tile and its mask take 2 of the 17 bytes per cell a slot is charged.
+        assert_eq!(plain.write_queue, 4 * (buf * 8 + core * 9) / (core * 2));
+        let f32_tiles = MemoryPlan::new(
+            1024,
+            PlanSizes {
+                tile_bytes_per_cell: 4,
+                ..sizes(0, 2)
+            },
+        )
+        .unwrap();
+        assert!(f32_tiles.write_queue < plain.write_queue && f32_tiles.write_queue >= 4);
+        // Two threads compute whole blocks each; sixteen get more blocks in compute where
+        // the budget allows (then whole blocks too), else split every block's rows.
+        assert!(serial_blocks(plain.compute_blocks, 2));
+        let wide = MemoryPlan::new(1024, sizes(0, 16)).unwrap();
+        assert_eq!(wide.compute_blocks, 18);
+        assert!(serial_blocks(wide.compute_blocks, 16));
+        let tight = MemoryPlan::new(512, sizes(0, 16)).unwrap();
+        assert!(tight.compute_blocks < 18, "{tight:?}");
+        assert!(!serial_blocks(tight.compute_blocks, 16));
         // A small budget computes fewer blocks at once before it refuses.
-        let small = MemoryPlan::new(300, buf, core, 0).unwrap();
+        let small = MemoryPlan::new(300, sizes(0, 2)).unwrap();
         assert!(
             small.compute_blocks >= 2 && small.compute_blocks < 4,
             "{small:?}"
         );
         // A budget that cannot hold the fixed blocks plus a slot per queue is refused.
         let tiny = FIXED_OVERHEAD_MIB + 16 + 1;
-        match MemoryPlan::new(tiny, buf, core, 12) {
+        match MemoryPlan::new(tiny, sizes(12, 2)) {
             Err(Error::InvalidParameter { name, .. }) => assert_eq!(name, "memory"),
             other => panic!("expected a memory error, got {other:?}"),
         }

@@ -7,9 +7,8 @@
 //!   gdaldem's bytes over 255, so the 8-bit output holds exactly gdaldem's grey levels (1..255);
 //! - [`Product::Recipe`]: a layer stack from a recipe file, composited per block.
 //!
-//! Unlike the kernels, products may split rows over the current rayon pool.
-
-use rayon::prelude::*;
+//! Unlike the kernels, products may split rows over the current rayon pool, as the engine's
+//! [`Split`] says.
 
 use crate::compose::mask::{self, MaskSource};
 use crate::compose::recipe::{LayerKind, MaskSpec, Recipe};
@@ -17,8 +16,9 @@ use crate::compose::stack::{self, LayerData};
 use crate::error::{Error, Result};
 use crate::grid::CellSize;
 use crate::kernel::shade::{self, GradientAlg, HillshadeParams, SHADE_HALO};
+use crate::kernel::RowLoop;
 use crate::kernel::{AoKernel, AoParams, DemBlock, FastOptions};
-use crate::render::compute_block;
+use crate::render::{compute_block, Split};
 use crate::units::Georef;
 
 /// A product and its parameters.
@@ -50,8 +50,15 @@ impl Default for Product {
 pub trait BlockKernel: Sync {
     /// Halo (cells) for a block whose core rows have these cell sizes.
     fn halo_for(&self, cells: &mut dyn Iterator<Item = CellSize>) -> usize;
-    /// Values of the block's core (row-major), NaN for nodata.
-    fn compute(&self, dem: &DemBlock, cells: &[CellSize], out: &mut [f32]) -> Result<()>;
+    /// Values of the block's core (row-major), NaN for nodata, its rows spread as `split`
+    /// says (the values do not depend on it).
+    fn compute(
+        &self,
+        dem: &DemBlock,
+        cells: &[CellSize],
+        out: &mut [f32],
+        split: Split,
+    ) -> Result<()>;
     /// Work units per cell for the report (ray samples for AO), 0 if not meaningful.
     fn samples_per_cell(&self) -> u64 {
         0
@@ -102,8 +109,14 @@ impl BlockKernel for AoProduct {
     fn halo_for(&self, cells: &mut dyn Iterator<Item = CellSize>) -> usize {
         self.0.halo_for(cells)
     }
-    fn compute(&self, dem: &DemBlock, cells: &[CellSize], out: &mut [f32]) -> Result<()> {
-        compute_block(&self.0, dem, cells, out)
+    fn compute(
+        &self,
+        dem: &DemBlock,
+        cells: &[CellSize],
+        out: &mut [f32],
+        split: Split,
+    ) -> Result<()> {
+        compute_block(&self.0, dem, cells, out, split)
     }
     fn samples_per_cell(&self) -> u64 {
         let f = self.0.fast();
@@ -125,20 +138,24 @@ impl BlockKernel for ShadeProduct {
     fn halo_for(&self, _cells: &mut dyn Iterator<Item = CellSize>) -> usize {
         SHADE_HALO
     }
-    fn compute(&self, dem: &DemBlock, cells: &[CellSize], out: &mut [f32]) -> Result<()> {
+    fn compute(
+        &self,
+        dem: &DemBlock,
+        cells: &[CellSize],
+        out: &mut [f32],
+        split: Split,
+    ) -> Result<()> {
         let width = dem.core().width;
-        out.par_chunks_mut(SHADE_ROWS_PER_TASK * width)
-            .enumerate()
-            .for_each(|(i, chunk)| {
-                let r0 = i * SHADE_ROWS_PER_TASK;
-                shade::hillshade_rows(dem, cells, r0..r0 + chunk.len() / width, &self.0, chunk);
-                // gdaldem's byte over 255: the 8-bit encoding round(255 v) gives the byte back.
-                for v in chunk.iter_mut() {
-                    if !v.is_nan() {
-                        *v = shade::shade_to_byte(*v) as f32 / 255.0;
-                    }
+        split.for_chunks(out, SHADE_ROWS_PER_TASK * width, &|i, chunk| {
+            let r0 = i * SHADE_ROWS_PER_TASK;
+            shade::hillshade_rows(dem, cells, r0..r0 + chunk.len() / width, &self.0, chunk);
+            // gdaldem's byte over 255: the 8-bit encoding round(255 v) gives the byte back.
+            for v in chunk.iter_mut() {
+                if !v.is_nan() {
+                    *v = shade::shade_to_byte(*v) as f32 / 255.0;
                 }
-            });
+            }
+        });
         Ok(())
     }
 }
@@ -312,7 +329,13 @@ impl BlockKernel for RecipeProduct {
         halo
     }
 
-    fn compute(&self, dem: &DemBlock, cells: &[CellSize], out: &mut [f32]) -> Result<()> {
+    fn compute(
+        &self,
+        dem: &DemBlock,
+        cells: &[CellSize],
+        out: &mut [f32],
+        split: Split,
+    ) -> Result<()> {
         let core = dem.core();
         let n = core.cells();
         let width = core.width;
@@ -322,23 +345,15 @@ impl BlockKernel for RecipeProduct {
             let v = match bound {
                 BoundLayer::Ao(k) => {
                     let mut v = vec![0.0f32; n];
-                    compute_block(k, dem, cells, &mut v)?;
+                    compute_block(k, dem, cells, &mut v, split)?;
                     v
                 }
                 BoundLayer::Hillshade(p) => {
                     let mut v = vec![0.0f32; n];
-                    v.par_chunks_mut(SHADE_ROWS_PER_TASK * width)
-                        .enumerate()
-                        .for_each(|(i, chunk)| {
-                            let r0 = i * SHADE_ROWS_PER_TASK;
-                            shade::hillshade_rows(
-                                dem,
-                                cells,
-                                r0..r0 + chunk.len() / width,
-                                p,
-                                chunk,
-                            );
-                        });
+                    split.for_chunks(&mut v, SHADE_ROWS_PER_TASK * width, &|i, chunk| {
+                        let r0 = i * SHADE_ROWS_PER_TASK;
+                        shade::hillshade_rows(dem, cells, r0..r0 + chunk.len() / width, p, chunk);
+                    });
                     v
                 }
                 BoundLayer::Slope => {

@@ -948,7 +948,7 @@ fn successful_runs_leave_only_the_output() {
 #[test]
 fn summary_parser_reads_the_documented_line() {
     let s = parse_summary(
-        "resuming: 1 of 2 blocks already done\nwrote /tmp/x (1197 x 643 cells, 24 blocks: 20 computed, 3 all-nodata, 1 resumed) in 0.29 s; kernel 0.03 s (5.30 G samples/s); reader 0.01 CPU-s, writer 0.02 CPU-s\n",
+        "resuming: 1 of 2 blocks already done\nwrote /tmp/x (1197 x 643 cells, 24 blocks: 20 computed, 3 all-nodata, 1 resumed) in 0.29 s; kernel 0.03 s busy, 0.05 CPU-s on 2 threads (5.30 G samples/s); reader 0.01 CPU-s, encoding 0.00 CPU-s, writer 0.02 CPU-s\n",
     )
     .unwrap();
     assert_eq!(

@@ -197,7 +197,7 @@ pub struct MaskSpec {
     /// Tone mapping of the mask, last.
     pub tone: Tone,
     /// Where a raster mask's `path` stands in the recipe ("recipe.toml line 12: key `path`
-    /// in [layer.mask] of [[layer]] 2"), for errors found later (a file on another grid).
+    /// in \[layer.mask\] of \[\[layer\]\] 2"), for errors found later (a file on another grid).
     pub path_location: Option<String>,
 }
 

@@ -26,8 +26,9 @@ use std::path::{Path, PathBuf};
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
-use super::sink::{quantise_u16, quantise_u8, Compression, OutputSpec, OutputType, StagingCodec};
+use super::sink::{quantise_into, Compression, OutputSpec, OutputType, StagingCodec};
 use super::{fsync_dir_of, fsync_path, gdal_message};
+use crate::buffers::RenderBuffers;
 use crate::error::{Error, Result};
 use crate::grid::Window;
 
@@ -53,6 +54,69 @@ pub enum TileData {
     Rgb(Vec<u8>, Vec<u8>),
 }
 
+/// A checksum against lost or torn writes, not a cryptographic hash: FNV-1a 64 over the
+/// little-endian 64-bit words of each part (the last one zero-padded), the words dealt round
+/// robin to four lanes so that four multiply chains run at once (one chain, as before journal
+/// format 2, cost 0.3 ms per 1024 x 1024 u8 block, a fifth of the writer thread's time on the
+/// memory bench), then the lanes and each part's length folded in, FNV style.
+#[derive(Debug, Clone)]
+pub struct LaneHash {
+    h: u64,
+}
+
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+const FNV_PRIME: u64 = 0x0000_0100_0000_01b3;
+
+impl Default for LaneHash {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl LaneHash {
+    /// An empty hash.
+    pub fn new() -> Self {
+        Self { h: FNV_OFFSET }
+    }
+
+    /// Hashes one part (a byte string).
+    pub fn part(&mut self, bytes: &[u8]) {
+        let mut lanes = [FNV_OFFSET; 4];
+        let mut groups = bytes.chunks_exact(32);
+        for g in &mut groups {
+            for (lane, w) in lanes.iter_mut().zip(g.chunks_exact(8)) {
+                let mut b = [0u8; 8];
+                b.copy_from_slice(w);
+                *lane = (*lane ^ u64::from_le_bytes(b)).wrapping_mul(FNV_PRIME);
+            }
+        }
+        let rest = groups.remainder();
+        for (lane, w) in lanes.iter_mut().zip(rest.chunks(8)) {
+            let mut b = [0u8; 8];
+            b[..w.len()].copy_from_slice(w);
+            *lane = (*lane ^ u64::from_le_bytes(b)).wrapping_mul(FNV_PRIME);
+        }
+        for x in lanes.into_iter().chain([bytes.len() as u64]) {
+            self.h = (self.h ^ x).wrapping_mul(FNV_PRIME);
+        }
+    }
+
+    /// Hashes one part made of the byte encodings of `values` (gathered into one byte buffer
+    /// first: the u16 and f32 outputs, not the common u8 one).
+    pub fn part_of<T: Copy, const N: usize>(&mut self, values: &[T], bytes: impl Fn(T) -> [u8; N]) {
+        let mut all = vec![0u8; values.len() * N];
+        for (dst, &v) in all.chunks_exact_mut(N).zip(values) {
+            dst.copy_from_slice(&bytes(v));
+        }
+        self.part(&all);
+    }
+
+    /// The checksum.
+    pub fn finish(&self) -> u64 {
+        self.h
+    }
+}
+
 impl Tile {
     /// Encodes A values (NaN = nodata) of `window` for `output_type`.
     ///
@@ -60,16 +124,40 @@ impl Tile {
     /// threads go on with the next block's kernel (a parallel encode here stalled every
     /// worker on one block's last pass).
     pub fn encode(window: Window, a: Vec<f32>, output_type: OutputType) -> Tile {
+        Self::encode_in(window, a, output_type, &RenderBuffers::new(0))
+    }
+
+    /// [`Tile::encode`] with the sample and mask buffers taken from `buffers`, to which `a`
+    /// goes back when the tile does not keep it.
+    pub fn encode_in(
+        window: Window,
+        a: Vec<f32>,
+        output_type: OutputType,
+        buffers: &RenderBuffers,
+    ) -> Tile {
         let mask = |a: &[f32]| -> Vec<u8> {
-            a.iter()
-                .map(|v| if v.is_nan() { 0u8 } else { 255 })
-                .collect()
+            let mut m = buffers.bytes.take(a.len(), 0);
+            for (m, x) in m.iter_mut().zip(a) {
+                *m = if x.is_nan() { 0 } else { 255 };
+            }
+            m
         };
         let data = match output_type {
-            OutputType::F32 => TileData::F32(a),
-            OutputType::U8 => TileData::U8(a.iter().map(|&x| quantise_u8(x)).collect(), mask(&a)),
+            OutputType::F32 => {
+                return Tile {
+                    window,
+                    data: TileData::F32(a),
+                }
+            }
+            OutputType::U8 => {
+                let mut v = buffers.bytes.take(a.len(), 0);
+                quantise_into(&a, &mut v);
+                TileData::U8(v, mask(&a))
+            }
             OutputType::U16 => {
-                TileData::U16(a.iter().map(|&x| quantise_u16(x)).collect(), mask(&a))
+                let mut v = vec![0u16; a.len()];
+                quantise_into(&a, &mut v);
+                TileData::U16(v, mask(&a))
             }
             OutputType::Rgb { light, shadow } => {
                 let n = a.len();
@@ -85,51 +173,42 @@ impl Tile {
                 TileData::Rgb(planes, mask(&a))
             }
         };
+        buffers.values.give(a);
         Tile { window, data }
     }
 
-    /// FNV-1a 64 checksum of the encoded samples (and mask), as the journal records it, so a
-    /// resumed render can verify that a block really is in the partial file.
+    /// Hands the tile's buffers back to `buffers`.
+    pub fn recycle(self, buffers: &RenderBuffers) {
+        match self.data {
+            TileData::F32(v) => buffers.values.give(v),
+            TileData::U8(v, m) => {
+                buffers.bytes.give(v);
+                buffers.bytes.give(m);
+            }
+            TileData::U16(_, m) | TileData::Rgb(_, m) => buffers.bytes.give(m),
+        }
+    }
+
+    /// Checksum of the encoded samples (and mask), as the journal records it, so a resumed
+    /// render can verify that a block really is in the partial file: [`LaneHash`] over the
+    /// samples' little-endian bytes, then over the mask's. All NaNs of an f32 tile hash alike
+    /// (GDAL may not keep a NaN's payload).
     pub fn checksum(&self) -> u64 {
-        // FNV-1a over 64-bit words (eight bytes at a time, the tail zero-padded): a checksum
-        // against lost or torn writes, not a cryptographic hash.
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        let mut eat = |bytes: &[u8]| {
-            let mut chunks = bytes.chunks_exact(8);
-            for c in &mut chunks {
-                let mut w = [0u8; 8];
-                w.copy_from_slice(c);
-                h ^= u64::from_le_bytes(w);
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            }
-            let rest = chunks.remainder();
-            if !rest.is_empty() {
-                let mut w = [0u8; 8];
-                w[..rest.len()].copy_from_slice(rest);
-                h ^= u64::from_le_bytes(w);
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            }
-        };
+        let mut h = LaneHash::new();
         match &self.data {
             TileData::U8(v, m) | TileData::Rgb(v, m) => {
-                eat(v);
-                eat(m);
+                h.part(v);
+                h.part(m);
             }
             TileData::U16(v, m) => {
-                let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-                eat(&bytes);
-                eat(m);
+                h.part_of(v, |x| x.to_le_bytes());
+                h.part(m);
             }
             TileData::F32(v) => {
-                // All NaNs hash alike (GDAL may not keep a NaN's payload).
-                let bytes: Vec<u8> = v
-                    .iter()
-                    .flat_map(|x| if x.is_nan() { f32::NAN } else { *x }.to_le_bytes())
-                    .collect();
-                eat(&bytes);
+                h.part_of(v, |x| if x.is_nan() { f32::NAN } else { x }.to_le_bytes());
             }
         }
-        h
+        h.finish()
     }
 
     /// Heap bytes held by the tile.
@@ -322,26 +401,36 @@ impl Staging {
         r.map_err(|e| self.err(gdal_message(e)))
     }
 
-    /// Writes a tile into the staging file (not yet durable: see [`Staging::commit`]).
-    pub fn write(&mut self, tile: Tile) -> Result<()> {
+    /// Writes a tile into the staging file (not yet durable: see [`Staging::commit`]) and
+    /// gives it back, its buffers to reuse.
+    pub fn write(&mut self, tile: Tile) -> Result<Tile> {
         let w = tile.window;
         let pos = (w.col as isize, w.row as isize);
         let size = (w.width, w.height);
         let ds = self.ds.as_ref().expect("open staging dataset");
+        // GDAL borrows each buffer inside a `Buffer`; they come back out for reuse.
+        fn put<T: gdal::raster::GdalType + Copy>(
+            band: &mut gdal::raster::RasterBand<'_>,
+            pos: (isize, isize),
+            size: (usize, usize),
+            v: Vec<T>,
+        ) -> std::result::Result<Vec<T>, gdal::errors::GdalError> {
+            let mut buf = Buffer::new(size, v);
+            band.write(pos, size, &mut buf)?;
+            Ok(buf.into_shape_and_vec().1)
+        }
         let r = (|| {
             let mut band = ds.rasterband(1)?;
-            let mask = match tile.data {
-                TileData::F32(v) => {
-                    band.write(pos, size, &mut Buffer::new(size, v))?;
-                    None
-                }
+            let mask = |m: Vec<u8>| put(&mut ds.rasterband(1)?.open_mask_band()?, pos, size, m);
+            let data = match tile.data {
+                TileData::F32(v) => TileData::F32(put(&mut band, pos, size, v)?),
                 TileData::U8(v, m) => {
-                    band.write(pos, size, &mut Buffer::new(size, v))?;
-                    Some(m)
+                    let v = put(&mut band, pos, size, v)?;
+                    TileData::U8(v, mask(m)?)
                 }
                 TileData::U16(v, m) => {
-                    band.write(pos, size, &mut Buffer::new(size, v))?;
-                    Some(m)
+                    let v = put(&mut band, pos, size, v)?;
+                    TileData::U16(v, mask(m)?)
                 }
                 TileData::Rgb(v, m) => {
                     let n = w.cells();
@@ -350,14 +439,10 @@ impl Staging {
                         ds.rasterband(b + 1)?
                             .write(pos, size, &mut Buffer::new(size, plane))?;
                     }
-                    Some(m)
+                    TileData::Rgb(v, mask(m)?)
                 }
             };
-            if let Some(m) = mask {
-                let mut mb = band.open_mask_band()?;
-                mb.write(pos, size, &mut Buffer::new(size, m))?;
-            }
-            Ok::<(), gdal::errors::GdalError>(())
+            Ok::<Tile, gdal::errors::GdalError>(Tile { window: w, data })
         })();
         r.map_err(|e| self.err(format!("block at {w}: {}", gdal_message(e))))
     }
@@ -653,6 +738,48 @@ fn create_copy_with_progress(
 mod tests {
     use super::*;
     use crate::grid::GeoTransform;
+
+    fn lane_hash(parts: &[&[u8]]) -> u64 {
+        let mut h = LaneHash::new();
+        for p in parts {
+            h.part(p);
+        }
+        h.finish()
+    }
+
+    #[test]
+    fn the_checksum_sees_every_byte_order_length_and_part_boundary() {
+        let base: Vec<u8> = (0..1000u32).map(|i| (i * 7 % 251) as u8).collect();
+        let h0 = lane_hash(&[&base]);
+        // Any one byte, in full groups of 32 and in the padded tail.
+        for i in [0, 1, 7, 8, 31, 32, 500, 991, 999] {
+            let mut b = base.clone();
+            b[i] ^= 1;
+            assert_ne!(lane_hash(&[&b]), h0, "byte {i}");
+        }
+        // Two words swapped, in the same lane (i and i + 32) and across lanes.
+        for (i, j) in [(0, 32), (0, 8), (64, 96)] {
+            let mut b = base.clone();
+            for k in 0..8 {
+                b.swap(i + k, j + k);
+            }
+            assert_ne!(lane_hash(&[&b]), h0, "words at {i} and {j}");
+        }
+        // Trailing zeros are not the same as the zero padding, nor is a moved boundary.
+        let mut longer = base.clone();
+        longer.push(0);
+        assert_ne!(lane_hash(&[&longer]), h0);
+        assert_ne!(lane_hash(&[&base[..500], &base[500..]]), h0);
+        assert_ne!(
+            lane_hash(&[&base[..500], &base[500..]]),
+            lane_hash(&[&base[..501], &base[501..]])
+        );
+        // Deterministic, and pinned: a change of the hash must come with a new journal format
+        // (journal::MAGIC), since journals of the old one would no longer verify.
+        assert_eq!(lane_hash(&[&base]), h0);
+        assert_eq!(lane_hash(&[b"terrain-ao", b""]), PINNED);
+    }
+    const PINNED: u64 = 0x9cbb_c979_239e_1b66;
 
     fn spec(width: usize, compression: Compression) -> OutputSpec {
         OutputSpec {

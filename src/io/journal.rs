@@ -3,14 +3,17 @@
 //! `OUT.partial.journal` is a text file next to the staging file `OUT.partial.tif`:
 //!
 //! ```text
-//! terrain-ao journal 1
+//! terrain-ao journal 2
 //! fingerprint 3f2a...            (FNV-1a 64 of the description lines below)
 //! describe input /abs/path size=... mtime=... raster=WxH gt=...
 //! describe params radius=30 rays=20 ...
-//! done 0 9a3c5e...             (block index, FNV-1a 64 of its encoded tile)
+//! done 0 9a3c5e...             (block index, checksum of its encoded tile: cog::LaneHash)
 //! done 1 04f1b2...
 //! ...
 //! ```
+//!
+//! The first line names the format: format 2 changed the checksum (four-lane FNV), so a journal
+//! of format 1 (an older terrain-ao) is not resumed; that render starts over.
 //!
 //! A `done` line is appended (and the journal fsynced) only after the staging file holding
 //! that block has been closed and fsynced, so the journal is never ahead of the file. A torn
@@ -26,7 +29,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
-const MAGIC: &str = "terrain-ao journal 1";
+const MAGIC: &str = "terrain-ao journal 2";
 
 /// What a render is: the description lines and their hash.
 #[derive(Debug, Clone, PartialEq, Eq)]

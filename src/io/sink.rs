@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 use crate::grid::GeoTransform;
+use crate::kernel::simd::Backend;
 
 /// Sample type of the output raster.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -40,6 +41,16 @@ impl OutputType {
         match self {
             OutputType::Rgb { .. } => 3,
             _ => 1,
+        }
+    }
+
+    /// Bytes per cell of an encoded tile ([`crate::io::cog::Tile`]: samples and mask).
+    pub fn tile_bytes_per_cell(self) -> usize {
+        match self {
+            OutputType::U8 => 2,
+            OutputType::U16 => 3,
+            OutputType::F32 => 4,
+            OutputType::Rgb { .. } => 4,
         }
     }
 }
@@ -131,20 +142,93 @@ pub fn check_output_path(path: &Path) -> Result<()> {
 /// conversion to an integer (the sum is positive and below 2^31), which vectorises.
 #[inline]
 fn quantise(a: f32, max: f64) -> i32 {
-    let x = if a.is_nan() { 0.0 } else { a.clamp(0.0, 1.0) };
-    (x as f64 * max + 0.5) as i32
+    // `max`/`min` return the other operand for NaN, so NaN becomes 0 (`clamp` keeps NaN).
+    #[allow(clippy::manual_clamp)]
+    let x = a.max(0.0).min(1.0);
+    let q = x as f64 * max + 0.5;
+    debug_assert!((0.5..=65535.5).contains(&q));
+    // SAFETY: x is in [0, 1] and max at most 65535, so q is finite and in [0.5, 65535.5],
+    // which i32 holds: the unchecked conversion (a plain truncation, which vectorises, where
+    // `as` adds saturation and NaN handling) is defined.
+    unsafe { q.to_int_unchecked::<i32>() }
 }
 
-/// [`quantise`] to 8 bits.
+/// `quantise` to 8 bits.
 #[inline]
 pub fn quantise_u8(a: f32) -> u8 {
     quantise(a, 255.0) as u8
 }
 
-/// [`quantise`] to 16 bits.
+/// `quantise` to 16 bits.
 #[inline]
 pub fn quantise_u16(a: f32) -> u16 {
     quantise(a, 65535.0) as u16
+}
+
+/// Quantises every value of `a` into `out` (the same length) with [`quantise_u8`] or
+/// [`quantise_u16`]. The portable loop stays scalar on baseline x86-64 (SSE2 has no
+/// convenient f32 -> f64 -> i32 -> u8 vector chain), so on CPUs with AVX2 the same loop is
+/// compiled for AVX2 and taken instead, chosen once per process ([`Backend::detect`]: also
+/// `TERRAIN_AO_SIMD=scalar` forces the portable loop). Both run the same IEEE operations per
+/// value, so they agree bit for bit (tested). `cargo bench --bench tile`, 1024 x 1024 u8:
+/// 1.1 ms portable, 0.65 ms AVX2.
+pub fn quantise_into<T: Quantised>(a: &[f32], out: &mut [T]) {
+    quantise_into_on(encode_backend(), a, out)
+}
+
+/// [`quantise_into`] on a given back-end (`Scalar` for the portable loop; either vector
+/// back-end for the AVX2 one, where the CPU has AVX2, else the portable one).
+pub fn quantise_into_on<T: Quantised>(backend: Backend, a: &[f32], out: &mut [T]) {
+    assert_eq!(a.len(), out.len(), "one output per value");
+    #[cfg(target_arch = "x86_64")]
+    if backend != Backend::Scalar && std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        unsafe { quantise_avx2(a, out) };
+        return;
+    }
+    let _ = backend;
+    quantise_portable(a, out);
+}
+
+/// An integer sample type of the outputs.
+pub trait Quantised: Copy + Send {
+    /// `quantise_u8` or `quantise_u16`.
+    fn from_a(a: f32) -> Self;
+}
+
+impl Quantised for u8 {
+    #[inline(always)]
+    fn from_a(a: f32) -> Self {
+        quantise_u8(a)
+    }
+}
+
+impl Quantised for u16 {
+    #[inline(always)]
+    fn from_a(a: f32) -> Self {
+        quantise_u16(a)
+    }
+}
+
+#[inline(always)]
+fn quantise_portable<T: Quantised>(a: &[f32], out: &mut [T]) {
+    for (o, &x) in out.iter_mut().zip(a) {
+        *o = T::from_a(x);
+    }
+}
+
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn quantise_avx2<T: Quantised>(a: &[f32], out: &mut [T]) {
+    quantise_portable(a, out)
+}
+
+/// The back-end for encoding, detected once.
+fn encode_backend() -> Backend {
+    static BACKEND: std::sync::OnceLock<Backend> = std::sync::OnceLock::new();
+    *BACKEND.get_or_init(Backend::detect)
 }
 
 #[cfg(test)]
@@ -201,6 +285,44 @@ mod tests {
             f32::NAN,
         ] {
             check(a);
+        }
+    }
+
+    #[test]
+    fn every_quantise_path_equals_the_portable_one() {
+        // Boundary neighbourhoods, a sweep with negative values, NaNs of several payloads and
+        // infinities, in a length that is not a multiple of any vector width.
+        let mut a: Vec<f32> = Vec::new();
+        for k in 0..255u32 {
+            let b = ((k as f64 + 0.5) / 255.0) as f32;
+            for d in -3i32..=3 {
+                a.push(f32::from_bits((b.to_bits() as i32 + d) as u32));
+            }
+        }
+        let mut bits = 0u32;
+        while bits <= 1.0f32.to_bits() {
+            a.push(f32::from_bits(bits));
+            a.push(-f32::from_bits(bits));
+            bits += 40_009;
+        }
+        a.extend([
+            f32::NAN,
+            f32::from_bits(0x7fc0_0001),
+            f32::from_bits(0xffc0_0000),
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1.5,
+            -0.0,
+        ]);
+        let portable8: Vec<u8> = a.iter().map(|&x| quantise_u8(x)).collect();
+        let portable16: Vec<u16> = a.iter().map(|&x| quantise_u16(x)).collect();
+        for backend in Backend::available() {
+            let mut v8 = vec![0u8; a.len()];
+            let mut v16 = vec![0u16; a.len()];
+            quantise_into_on(backend, &a, &mut v8);
+            quantise_into_on(backend, &a, &mut v16);
+            assert_eq!(v8, portable8, "u8 on {backend:?}");
+            assert_eq!(v16, portable16, "u16 on {backend:?}");
         }
     }
 }

@@ -574,11 +574,34 @@ impl DemBlock {
         part: &[f32],
         rows: &impl RowLoop,
     ) -> Self {
+        let h = block.halo;
+        let cells = (block.core.width + 2 * h) * (block.core.height + 2 * h);
+        Self::from_raster_part_in(
+            block,
+            raster_width,
+            raster_height,
+            part,
+            vec![0.0; cells],
+            rows,
+        )
+    }
+
+    /// [`DemBlock::from_raster_part_with`] into `data`, a buffer of any contents and length
+    /// (a reused one: every value is written; it is resized to the block's buffer).
+    pub fn from_raster_part_in(
+        block: &Block,
+        raster_width: usize,
+        raster_height: usize,
+        part: &[f32],
+        mut data: Vec<f32>,
+        rows: &impl RowLoop,
+    ) -> Self {
         let clip = clipped_window(block, raster_width, raster_height);
         assert_eq!(part.len(), clip.cells(), "raster part has the wrong size");
         let h = block.halo;
         let width = block.core.width + 2 * h;
         let height = block.core.height + 2 * h;
+        data.resize(width * height, 0.0);
         // Buffer coordinate of raster cell (c, r) is (c + h - core.col, r + h - core.row).
         let raster = Window::new(
             clip.col + h - block.core.col,
@@ -586,7 +609,6 @@ impl DemBlock {
             clip.width,
             clip.height,
         );
-        let mut data = vec![0.0f32; width * height];
         // Pieces of about 64k cells.
         let per = (65_536 / width.max(1)).max(1);
         rows.for_chunks(&mut data, per * width, &|piece, chunk| {
@@ -624,6 +646,11 @@ impl DemBlock {
             halo,
         };
         Self::from_raster_part(&block, width, height, raster)
+    }
+
+    /// The elevation buffer, for reuse.
+    pub fn into_data(self) -> Vec<f32> {
+        self.data
     }
 
     /// The elevation buffer (row-major, `width x height`).

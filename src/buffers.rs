@@ -1,0 +1,139 @@
+//! Reusable block-sized buffers for the streaming engine.
+//!
+//! A render allocates a few buffers of a block's size per block: the padded elevations
+//! (reader), the A values (compute), the encoded samples and mask (compute, freed by the
+//! writer). glibc's malloc hands allocations of this size back to the system when they are
+//! freed (munmap or a heap trim) and maps fresh zeroed pages for the next, so each block paid
+//! for thousands of page faults (about 500 per 1024 x 1024 block on the memory bench, 814 k
+//! in a 1,600-block render). A [`Recycler`] keeps freed buffers for the next block instead.
+//!
+//! Memory: a buffer is only allocated when the recycler is empty, so the buffers of one
+//! recycler never outnumber the most that were in use at once, which the memory plan already
+//! bounds; a recycler also keeps at most `cap` idle ones. The writer frees the idle ones when
+//! the last block is in, before the COG phase, which needs the memory for GDAL.
+
+use std::sync::Mutex;
+
+/// A free list of `Vec<T>` buffers, shared by the stages of a render.
+#[derive(Debug)]
+pub struct Recycler<T> {
+    free: Mutex<Vec<Vec<T>>>,
+    cap: usize,
+}
+
+impl<T: Copy> Recycler<T> {
+    /// A recycler keeping at most `cap` idle buffers.
+    pub fn new(cap: usize) -> Self {
+        Self {
+            free: Mutex::new(Vec::new()),
+            cap,
+        }
+    }
+
+    /// A buffer of `len` values. Its contents are unspecified (values of an earlier use,
+    /// `fill` where it grew): callers overwrite every element.
+    pub fn take(&self, len: usize, fill: T) -> Vec<T> {
+        let reused = self.lock().pop();
+        match reused {
+            Some(mut v) => {
+                v.resize(len, fill);
+                v
+            }
+            None => vec![fill; len],
+        }
+    }
+
+    /// Returns a buffer for reuse (dropped if `cap` are already idle).
+    pub fn give(&self, v: Vec<T>) {
+        let mut free = self.lock();
+        if free.len() < self.cap && v.capacity() > 0 {
+            free.push(v);
+        }
+    }
+
+    /// Frees every idle buffer.
+    pub fn clear(&self) {
+        self.lock().clear();
+    }
+
+    /// Idle buffers held.
+    pub fn idle(&self) -> usize {
+        self.lock().len()
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<Vec<T>>> {
+        // A panic elsewhere cannot leave the list inconsistent (push and pop only).
+        self.free.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// The recyclers of one render, by role.
+#[derive(Debug)]
+pub struct RenderBuffers {
+    /// Padded elevation buffers (reader -> compute).
+    pub dem: Recycler<f32>,
+    /// A values of a block core (compute; f32 outputs hand them to the writer).
+    pub values: Recycler<f32>,
+    /// Encoded 8-bit samples and masks (compute -> writer).
+    pub bytes: Recycler<u8>,
+}
+
+impl RenderBuffers {
+    /// Recyclers keeping at most `blocks` idle buffers per role (two per block for bytes:
+    /// samples and mask).
+    pub fn new(blocks: usize) -> Self {
+        Self {
+            dem: Recycler::new(blocks),
+            values: Recycler::new(blocks),
+            bytes: Recycler::new(2 * blocks),
+        }
+    }
+}
+
+impl RenderBuffers {
+    /// Frees every idle buffer (when the blocks are done, before the COG phase).
+    pub fn clear(&self) {
+        self.dem.clear();
+        self.values.clear();
+        self.bytes.clear();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_given_buffer_is_taken_again_without_a_new_allocation() {
+        let r = Recycler::<f32>::new(2);
+        let v = r.take(1000, 0.0);
+        assert_eq!(v.len(), 1000);
+        let ptr = v.as_ptr();
+        r.give(v);
+        assert_eq!(r.idle(), 1);
+        let w = r.take(1000, 0.0);
+        assert_eq!(w.as_ptr(), ptr, "the same allocation comes back");
+        assert_eq!(r.idle(), 0);
+        // Shorter and longer requests get the asked length; the grown part is filled.
+        r.give(w);
+        let s = r.take(10, 1.0);
+        assert_eq!(s.len(), 10);
+        r.give(s);
+        let l = r.take(2000, 3.0);
+        assert_eq!(l.len(), 2000);
+        assert!(l[10..].iter().all(|&x| x == 3.0));
+    }
+
+    #[test]
+    fn at_most_cap_buffers_stay_idle() {
+        let r = Recycler::<u8>::new(2);
+        for _ in 0..5 {
+            r.give(vec![0u8; 16]);
+        }
+        assert_eq!(r.idle(), 2);
+        // Empty vectors hold no memory worth keeping.
+        let r = Recycler::<u8>::new(2);
+        r.give(Vec::new());
+        assert_eq!(r.idle(), 0);
+    }
+}
