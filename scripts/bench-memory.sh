@@ -5,10 +5,11 @@
 #   scripts/bench-memory.sh [WORKDIR]
 #
 # The DEM is one seamless 4000 x 4000 tile (periodic relief, EPSG:32631, 10 m cells) referenced
-# 100 times by a VRT (10 x 10 grid), so it costs 64 MB of disk. The render uses a small radius
-# (--radius 5 --rays 8; BENCH_MEMORY_RADIUS / BENCH_MEMORY_RAYS override them) to keep it to
-# minutes. Prints peak RSS, wall time and the pipeline overhead of the AO phase, measured in the
-# same run against two kernel times:
+# 100 times by a VRT (10 x 10 grid), so it costs 64 MB of disk. The render uses the default
+# radius and rays (30, 20: about 4 minutes on 2 cores); BENCH_MEMORY_RADIUS / BENCH_MEMORY_RAYS
+# override them (radius 5 with 8 rays, under 2 minutes, is the cheap-kernel case where the
+# pipeline's own work weighs most). Prints peak RSS, wall time and the pipeline overhead of the
+# AO phase, measured in the same run against two kernel times:
 #   - the kernel's own time: its CPU time (the worker pool's, less encoding) over the threads,
 #     what the kernel alone on idle cores would take: the honest comparison;
 #   - the kernel's busy wall time (some block in the kernel), which the reader, writer and
@@ -24,8 +25,8 @@ cd "$(dirname "$0")/.."
 BUDGET_MIB=512
 SIZE=${BENCH_MEMORY_SIZE:-40000} # a multiple of TILE; smaller only for a quick trial of the script
 TILE=4000
-RADIUS=${BENCH_MEMORY_RADIUS:-5}
-RAYS=${BENCH_MEMORY_RAYS:-8}
+RADIUS=${BENCH_MEMORY_RADIUS:-30}
+RAYS=${BENCH_MEMORY_RAYS:-20}
 
 PY=/usr/bin/python3
 "$PY" -c 'import numpy, osgeo.gdal' 2>/dev/null \
