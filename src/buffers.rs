@@ -91,11 +91,34 @@ impl RenderBuffers {
 }
 
 impl RenderBuffers {
-    /// Frees every idle buffer (when the blocks are done, before the COG phase).
+    /// Frees every idle buffer (when the blocks are done, before the COG phase) and asks the
+    /// allocator to hand free memory back to the system ([`release_free_memory`]).
     pub fn clear(&self) {
         self.dem.clear();
         self.values.clear();
         self.bytes.clear();
+        release_free_memory();
+    }
+}
+
+/// Returns the allocator's free memory to the system where that is possible (glibc's
+/// `malloc_trim`), a no-op elsewhere. glibc keeps freed memory in each thread's arena (up to
+/// twice the largest recent allocation per arena before trimming), so after the AO phase a
+/// pool of many threads held tens of MiB that the COG phase then added to: `--memory 256
+/// --threads 16` on the memory bench's DEM peaked at 284 MiB, 263 MiB with this (2 threads:
+/// 244-246 MiB). Only free memory is released; allocator settings are left alone.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        extern "C" {
+            fn malloc_trim(pad: usize) -> std::ffi::c_int;
+        }
+        // SAFETY: malloc_trim only releases free heap memory; it takes no pointers, is
+        // thread-safe (it locks each arena), and its result (whether memory was released) is
+        // not needed.
+        unsafe {
+            malloc_trim(0);
+        }
     }
 }
 
