@@ -88,9 +88,7 @@ impl RenderBuffers {
             bytes: Recycler::new(2 * blocks),
         }
     }
-}
 
-impl RenderBuffers {
     /// Frees every idle buffer (when the blocks are done, before the COG phase) and asks the
     /// allocator to hand free memory back to the system ([`release_free_memory`]).
     pub fn clear(&self) {

@@ -138,8 +138,9 @@ pub fn check_output_path(path: &Path) -> Result<()> {
 /// tile cost about 9 ns per cell): adding 0.5 to the exact product is itself exact unless the
 /// product is tiny (far below 0.5), where both give 0, so the two agree for every f32 (checked
 /// for all 2^32 once; the tests check every f32 near each rounding boundary and a sweep of the
-/// rest). The truncation is the
-/// conversion to an integer (the sum is positive and below 2^31), which vectorises.
+/// rest). The truncation is the conversion to an integer (the sum is positive and below
+/// 2^31), unchecked, which vectorises with AVX2 ([`quantise_into`]; baseline x86-64 keeps it
+/// scalar).
 #[inline]
 fn quantise(a: f32, max: f64) -> i32 {
     // `max`/`min` return the other operand for NaN, so NaN becomes 0 (`clamp` keeps NaN).
@@ -148,8 +149,8 @@ fn quantise(a: f32, max: f64) -> i32 {
     let q = x as f64 * max + 0.5;
     debug_assert!((0.5..=65535.5).contains(&q));
     // SAFETY: x is in [0, 1] and max at most 65535, so q is finite and in [0.5, 65535.5],
-    // which i32 holds: the unchecked conversion (a plain truncation, which vectorises, where
-    // `as` adds saturation and NaN handling) is defined.
+    // which i32 holds: the unchecked conversion (a plain truncation, where `as` adds
+    // saturation and NaN handling) is defined.
     unsafe { q.to_int_unchecked::<i32>() }
 }
 

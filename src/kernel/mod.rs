@@ -574,16 +574,8 @@ impl DemBlock {
         part: &[f32],
         rows: &impl RowLoop,
     ) -> Self {
-        let h = block.halo;
-        let cells = (block.core.width + 2 * h) * (block.core.height + 2 * h);
-        Self::from_raster_part_in(
-            block,
-            raster_width,
-            raster_height,
-            part,
-            vec![0.0; cells],
-            rows,
-        )
+        let data = vec![0.0; block.buffer_cells()];
+        Self::from_raster_part_in(block, raster_width, raster_height, part, data, rows)
     }
 
     /// [`DemBlock::from_raster_part_with`] into `data`, a buffer of any contents and length
