@@ -22,10 +22,27 @@ use terrain_ao::render::{NoProgress, Progress};
 
 /// Cartographic ambient occlusion for digital elevation models.
 #[derive(Debug, Parser)]
-#[command(name = "terrain-ao", version, about, propagate_version = true)]
-struct Cli {
+#[command(
+    name = "terrain-ao",
+    version,
+    about,
+    propagate_version = true,
+    arg_required_else_help = true
+)]
+pub struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Set a GDAL configuration option, as every GDAL tool's `--config` (e.g. `--config
+    /// GDAL_NUM_THREADS 2`); may be given several times.
+    #[arg(
+        long = "config",
+        num_args = 2,
+        value_names = ["KEY", "VALUE"],
+        action = clap::ArgAction::Append,
+        global = true,
+        help_heading = "GDAL"
+    )]
+    config: Vec<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -38,6 +55,18 @@ enum Command {
     Render(Box<RenderArgs>),
     /// Assemble the parts of a sharded render (`ao --shard`) into one COG.
     Assemble(AssembleArgs),
+    /// Print a shell completion script (e.g. `terrain-ao completions bash >
+    /// /etc/bash_completion.d/terrain-ao`).
+    Completions {
+        /// The shell.
+        shell: clap_complete::Shell,
+    },
+    /// Write the man pages (terrain-ao.1 and one per command) into DIR (scripts/man.sh).
+    #[command(hide = true)]
+    Man {
+        /// Directory to write the pages into (created if missing).
+        dir: PathBuf,
+    },
 }
 
 #[derive(Debug, clap::Args)]
@@ -70,7 +99,7 @@ struct AoArgs {
         long,
         default_value_t = 30.0,
         value_name = "CELLS",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     radius: f64,
     /// Number of rays.
@@ -86,7 +115,7 @@ struct AoArgs {
         long,
         default_value_t = 360.0,
         value_name = "DEG",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     aperture: f64,
     /// Direction the light comes from (0 = north, clockwise); oriented rays point away from it.
@@ -94,7 +123,7 @@ struct AoArgs {
         long,
         default_value_t = 315.0,
         value_name = "DEG",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     azimuth: f64,
     /// Distance between samples along a ray, in cells.
@@ -102,7 +131,7 @@ struct AoArgs {
         long,
         default_value_t = 1.0,
         value_name = "CELLS",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     step: f64,
     /// Flat-area reduction strength a (1 = off; 2-5 brighten valley floors).
@@ -110,14 +139,14 @@ struct AoArgs {
         long,
         default_value_t = 1.0,
         value_name = "A",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     flat: f64,
     /// Gradient threshold Gmax (rise/run) of the flat-area reduction [default: arctan(2a)].
-    #[arg(long, value_name = "G", allow_negative_numbers = true)]
+    #[arg(long, value_name = "G", allow_hyphen_values = true)]
     flat_gradient: Option<f64>,
     /// Distance threshold Dmax of the flat-area reduction, in cells [default: radius/2].
-    #[arg(long, value_name = "CELLS", allow_negative_numbers = true)]
+    #[arg(long, value_name = "CELLS", allow_hyphen_values = true)]
     flat_distance: Option<f64>,
     /// Distance falloff of the occlusion.
     #[arg(long, value_enum, default_value_t = FalloffArg::Quadratic)]
@@ -132,7 +161,7 @@ struct AoArgs {
         long,
         default_value_t = 1.0,
         value_name = "D",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     details: f64,
     /// Anti-aliasing: rays start from N x N points inside each cell and A is their mean
@@ -156,7 +185,7 @@ struct EngineArgs {
         long,
         default_value_t = 1.0,
         value_name = "Z",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     zfactor: f64,
     /// Band of the input to use (1-based).
@@ -168,20 +197,26 @@ struct EngineArgs {
     )]
     band: usize,
     /// Output sample type.
-    #[arg(long, value_enum, default_value_t = OutputTypeArg::U8)]
+    #[arg(long, value_enum, default_value_t = OutputTypeArg::U8, help_heading = "Output")]
     output_type: OutputTypeArg,
     /// Compression of the output tiles.
-    #[arg(long, value_enum, default_value_t = CompressArg::Deflate)]
+    #[arg(long, value_enum, default_value_t = CompressArg::Deflate, help_heading = "Output")]
     compress: CompressArg,
     /// Worker threads [default: all cores].
-    #[arg(long, value_name = "N", allow_negative_numbers = true)]
+    #[arg(
+        long,
+        value_name = "N",
+        allow_negative_numbers = true,
+        help_heading = "Engine"
+    )]
     threads: Option<usize>,
     /// Block side in cells for the streaming engine.
     #[arg(
         long,
         default_value_t = 1024,
         value_name = "CELLS",
-        allow_negative_numbers = true
+        allow_negative_numbers = true,
+        help_heading = "Engine"
     )]
     block: usize,
     /// Memory budget in MiB (blocks in flight, queues and GDAL's cache).
@@ -189,35 +224,65 @@ struct EngineArgs {
         long,
         default_value_t = 1024,
         value_name = "MIB",
-        allow_negative_numbers = true
+        allow_negative_numbers = true,
+        help_heading = "Engine"
     )]
     memory: usize,
     /// Resume an interrupted render; fail if it cannot be resumed (same command without
     /// --resume resumes when it can and starts over otherwise).
-    #[arg(long)]
+    #[arg(long, help_heading = "Engine")]
     resume: bool,
     /// Render only this rectangle, in map units of the DEM's CRS.
-    #[arg(long, num_args = 4, value_names = ["XMIN", "YMIN", "XMAX", "YMAX"], allow_negative_numbers = true, conflicts_with = "window")]
+    #[arg(
+        long,
+        num_args = 4,
+        value_names = ["XMIN", "YMIN", "XMAX", "YMAX"],
+        allow_hyphen_values = true,
+        conflicts_with = "window",
+        help_heading = "Output"
+    )]
     extent: Option<Vec<f64>>,
     /// Render only this window, in cells of the DEM.
-    #[arg(long, num_args = 4, value_names = ["COL", "ROW", "WIDTH", "HEIGHT"])]
+    #[arg(
+        long,
+        num_args = 4,
+        value_names = ["COL", "ROW", "WIDTH", "HEIGHT"],
+        help_heading = "Output"
+    )]
     window: Option<Vec<usize>>,
     /// Render only shard I of N (0-based) of the block plan into OUT, then a directory shared
     /// by all shards; `auto` takes I and N from SLURM_ARRAY_TASK_ID/_COUNT/_MIN, or
     /// JOB_COMPLETION_INDEX or AWS_BATCH_JOB_ARRAY_INDEX with --shard-count.
-    #[arg(long, value_name = "I/N|auto")]
+    #[arg(
+        long,
+        value_name = "I/N|auto",
+        allow_hyphen_values = true,
+        help_heading = "Engine"
+    )]
     shard: Option<String>,
     /// Number of shards for `--shard auto` with Kubernetes Indexed Jobs or AWS Batch arrays.
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", help_heading = "Engine")]
     shard_count: Option<usize>,
     /// Storage of the partial output while rendering: `auto` leaves it uncompressed when that
     /// fits in a quarter of the free disk space (saves the CPU the kernel would lose to
     /// compressing it), `zstd` always compresses it (small disks, slow shared file systems),
     /// `none` never does.
-    #[arg(long, value_enum, default_value_t = StagingArg::Auto, value_name = "CODEC")]
+    #[arg(
+        long,
+        value_enum,
+        default_value_t = StagingArg::Auto,
+        value_name = "CODEC",
+        help_heading = "Engine"
+    )]
     staging: StagingArg,
     /// Seconds between durable commits of the partial output (resume granularity).
-    #[arg(long, default_value_t = 5.0, value_name = "SECONDS", hide = true)]
+    #[arg(
+        long,
+        default_value_t = 5.0,
+        value_name = "SECONDS",
+        hide = true,
+        help_heading = "Engine"
+    )]
     checkpoint_secs: f64,
     /// No progress bar or summary.
     #[arg(long, short)]
@@ -235,7 +300,7 @@ struct HillshadeArgs {
         long,
         default_value_t = 315.0,
         value_name = "DEG",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     azimuth: f64,
     /// Height of the light above the horizon, as gdaldem -alt.
@@ -243,7 +308,7 @@ struct HillshadeArgs {
         long,
         default_value_t = 45.0,
         value_name = "DEG",
-        allow_negative_numbers = true
+        allow_hyphen_values = true
     )]
     altitude: f64,
     /// Gradient algorithm, as gdaldem -alg.
@@ -533,21 +598,20 @@ impl HillshadeArgs {
     }
 }
 
-/// Parses the command line and runs it.
-pub fn run() -> Result<()> {
-    let cli = match Cli::try_parse() {
-        Ok(cli) => cli,
-        Err(e) if !e.use_stderr() => e.exit(), // --help, --version
-        Err(e) => {
-            // clap's message is several lines (usage, tips); keep the first, which names the
-            // flag and the problem.
-            let text = e.to_string();
-            let first = text.lines().next().unwrap_or("invalid arguments");
-            anyhow::bail!("{}", first.trim_start_matches("error: "));
-        }
-    };
-    // GDAL prints its own errors to stderr; ours carry its messages, so capture them.
+/// Parses the command line (clap's errors are returned whole, for the caller to print).
+pub fn parse() -> std::result::Result<Cli, clap::Error> {
+    Cli::try_parse()
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> Result<()> {
+    // GDAL's failures are carried in our errors; its warnings and debug messages go to stderr.
     terrain_ao::io::capture_gdal_errors();
+    for pair in cli.config.chunks(2) {
+        if let [key, value] = pair {
+            terrain_ao::io::set_gdal_config(key, value)?;
+        }
+    }
     match cli.command {
         Command::Ao(args) => run_product(args.into_config()?),
         Command::Hillshade(args) => run_product(args.into_config()?),
@@ -563,6 +627,18 @@ pub fn run() -> Result<()> {
             Ok(())
         }
         Command::Assemble(args) => run_assemble(args),
+        Command::Completions { shell } => {
+            let mut cmd = <Cli as clap::CommandFactory>::command();
+            clap_complete::generate(shell, &mut cmd, "terrain-ao", &mut std::io::stdout());
+            Ok(())
+        }
+        Command::Man { dir } => {
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let cmd = <Cli as clap::CommandFactory>::command();
+            clap_mangen::generate_to(cmd, &dir)
+                .with_context(|| format!("writing the man pages into {}", dir.display()))?;
+            Ok(())
+        }
     }
 }
 

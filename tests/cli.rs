@@ -20,8 +20,9 @@ fn partial_files(dir: &Path) -> Vec<PathBuf> {
         .collect()
 }
 
-/// Asserts a failed run: non-zero exit, exactly one line on stderr, no panic or backtrace, and
-/// the line contains at least one of `needles` (case-insensitive).
+/// Asserts a failed run: non-zero exit, exactly one error line on stderr (GDAL's warnings,
+/// which the tool passes through like GDAL's own tools, may stand before it), no panic or
+/// backtrace, and the line contains at least one of `needles` (case-insensitive).
 fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -29,7 +30,10 @@ fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) {
         "{what}: expected failure, got {}; stderr: {stderr}",
         o.status
     );
-    let lines: Vec<&str> = stderr.lines().collect();
+    let lines: Vec<&str> = stderr
+        .lines()
+        .filter(|l| !l.starts_with("terrain-ao: GDAL warning: "))
+        .collect();
     assert_eq!(
         lines.len(),
         1,

@@ -47,21 +47,53 @@ thread_local! {
     static GDAL_ERRORS: std::cell::RefCell<Vec<String>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// Routes GDAL's error messages into a per-thread buffer instead of stderr, so that errors can
-/// carry every message GDAL gave (e.g. "No space left on device" before libtiff's "Write
-/// error"), not only the last one. Call once, before any GDAL work; the CLI does.
+/// Routes GDAL's messages: failures go into a per-thread buffer instead of stderr, so that
+/// errors can carry every message GDAL gave (e.g. "No space left on device" before libtiff's
+/// "Write error"), not only the last one; warnings go to stderr, each distinct message once
+/// (a warning repeated for every block would bury the progress); debug messages (which GDAL
+/// emits only when `CPL_DEBUG` is on, from the environment or `--config`) go to stderr as they
+/// come. Call once, before any GDAL work; the CLI does.
 pub fn capture_gdal_errors() {
-    gdal::config::set_error_handler(|class, _code, msg| {
-        if class == gdal::errors::CplErrType::Failure || class == gdal::errors::CplErrType::Fatal {
-            GDAL_ERRORS.with(|e| {
-                let mut e = e.borrow_mut();
-                if e.len() >= 16 {
-                    e.remove(0);
-                }
-                e.push(msg.trim().to_string());
-            });
+    use gdal::errors::CplErrType;
+    static WARNED: std::sync::Mutex<Option<std::collections::HashSet<String>>> =
+        std::sync::Mutex::new(None);
+    gdal::config::set_error_handler(|class, _code, msg| match class {
+        CplErrType::Failure | CplErrType::Fatal => GDAL_ERRORS.with(|e| {
+            let mut e = e.borrow_mut();
+            if e.len() >= 16 {
+                e.remove(0);
+            }
+            e.push(msg.trim().to_string());
+        }),
+        CplErrType::Warning => {
+            let first = WARNED
+                .lock()
+                .map(|mut w| {
+                    w.get_or_insert_with(Default::default)
+                        .insert(msg.to_string())
+                })
+                .unwrap_or(true);
+            if first {
+                eprintln!("terrain-ao: GDAL warning: {}", msg.trim());
+            }
         }
+        CplErrType::Debug => eprintln!("terrain-ao: GDAL debug: {}", msg.trim()),
+        CplErrType::None => {}
     });
+}
+
+/// Sets a GDAL configuration option (`--config KEY VALUE`), as GDAL's own tools do.
+pub fn set_gdal_config(key: &str, value: &str) -> crate::Result<()> {
+    if key.is_empty() || key.contains('=') {
+        return Err(crate::Error::InvalidParameter {
+            name: "config",
+            message: format!("{key:?} is not a GDAL configuration option name"),
+        });
+    }
+    gdal::config::set_config_option(key, value).map_err(|e| crate::Error::InvalidParameter {
+        name: "config",
+        message: format!("{key} {value}: {}", gdal_message(e)),
+    })
 }
 
 /// Takes the GDAL error messages captured on this thread since the last call.
