@@ -188,6 +188,10 @@ struct EngineArgs {
         allow_hyphen_values = true
     )]
     zfactor: f64,
+    /// GDAL open option of the input DEM (NAME=VALUE, as `gdalinfo -oo`); may be given
+    /// several times.
+    #[arg(long = "oo", value_name = "NAME=VALUE", help_heading = "GDAL")]
+    open_options: Vec<String>,
     /// Band of the input to use (1-based).
     #[arg(
         long,
@@ -399,6 +403,7 @@ impl EngineArgs {
                 self.zfactor
             );
         }
+        terrain_ao::io::source::validate_open_options(&self.open_options)?;
         if self.band < 1 {
             anyhow::bail!("invalid parameter --band: bands are numbered from 1");
         }
@@ -465,6 +470,7 @@ impl EngineArgs {
                 input: dem,
                 output: out,
                 band: self.band,
+                open_options: self.open_options,
                 zfactor: self.zfactor,
                 product,
                 output_type: match self.output_type {

@@ -94,6 +94,8 @@ pub struct RenderJob {
     pub output: PathBuf,
     /// Band of the input (1-based).
     pub band: usize,
+    /// GDAL open options of the input (`NAME=VALUE`, `--oo`).
+    pub open_options: Vec<String>,
     /// Elevation multiplier applied after unit conversion.
     pub zfactor: f64,
     /// What to render.
@@ -127,6 +129,7 @@ impl RenderJob {
             input: input.into(),
             output: output.into(),
             band: 1,
+            open_options: Vec::new(),
             zfactor: 1.0,
             product: Product::default(),
             output_type: OutputType::U8,
@@ -416,7 +419,15 @@ pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Finger
             ),
             format!("product {} zfactor={}", job.product.describe(), job.zfactor),
             plan_line(plan, job.output_type, job.compression),
-        ],
+        ]
+        .into_iter()
+        // Open options can change what is read; only renders that use them carry the line,
+        // so journals of renders without them resume as before.
+        .chain(
+            (!job.open_options.is_empty())
+                .then(|| format!("open-options {}", job.open_options.join(" "))),
+        )
+        .collect(),
     }
 }
 
@@ -496,7 +507,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             })?;
         }
     }
-    let src = DemSource::open(&job.input, job.band, job.zfactor)?;
+    let src = DemSource::open_with_options(&job.input, job.band, job.zfactor, &job.open_options)?;
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
     let kernel = job.product.bind(&georef, src.origin_m(), (rw, rh))?;

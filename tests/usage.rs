@@ -215,3 +215,53 @@ fn completions_and_man_pages_come_from_the_clap_definitions() {
     let ao = std::fs::read_to_string(dir.path().join("terrain-ao-ao.1")).expect("ao page");
     assert!(ao.contains("radius"), "{ao}");
 }
+
+#[test]
+fn open_options_reach_gdal_and_unknown_ones_are_its_warning() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dem = dem_path("volcano.tif");
+    let render = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut a = vec![
+            "ao",
+            dem.to_str().unwrap(),
+            out.to_str().unwrap(),
+            "--radius",
+            "4",
+            "-q",
+        ];
+        a.extend_from_slice(extra);
+        (run(&a), out)
+    };
+    // GEOREF_SOURCES=NONE makes GTiff ignore the georeferencing: the output shows it.
+    let (o, out) = render("none.tif", &["--oo", "GEOREF_SOURCES=NONE"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let gt = gdal::Dataset::open(&out)
+        .expect("open output")
+        .geo_transform()
+        .expect("geotransform");
+    assert_eq!(gt, [0.0, 1.0, 0.0, 0.0, 0.0, -1.0]);
+    let (o, out) = render("plain.tif", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let gt = gdal::Dataset::open(&out).unwrap().geo_transform().unwrap();
+    assert_eq!(gt[1], 10.0);
+    // An option the driver does not know is GDAL's warning, printed once; the render goes on.
+    let (o, _) = render("foo.tif", &["--oo", "FOO=BAR"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert_eq!(
+        e.matches("terrain-ao: GDAL warning: driver GTiff does not support open option FOO")
+            .count(),
+        1,
+        "{e}"
+    );
+    // Not NAME=VALUE: refused before any work.
+    let (o, out) = render("bad.tif", &["--oo", "BAD"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).starts_with("terrain-ao: error: invalid parameter --oo: \"BAD\""),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists());
+}

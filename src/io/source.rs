@@ -41,6 +41,8 @@ pub struct DemSource {
     /// Raster-wide elevation origin (metres) subtracted before the `f32` conversion.
     origin_m: f64,
     data_type: GdalDataType,
+    /// GDAL open options (`NAME=VALUE`, `--oo`), kept for [`DemSource::reopen`].
+    open_options: Vec<String>,
 }
 
 /// Raw band value to kernel elevation, `z = raw * scale + offset` (offset includes the
@@ -141,12 +143,28 @@ impl std::fmt::Debug for DemSource {
     }
 }
 
-/// Opens `path` read-only as a raster, GDAL's messages kept.
-fn open_read_only(path: &Path) -> Result<Dataset> {
+/// Checks GDAL open options (`--oo NAME=VALUE`): each has a non-empty name and a value.
+pub fn validate_open_options(options: &[String]) -> Result<()> {
+    for o in options {
+        if o.split_once('=').is_none_or(|(k, _)| k.trim().is_empty()) {
+            return Err(Error::InvalidParameter {
+                name: "oo",
+                message: format!("{o:?}; an open option is NAME=VALUE"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Opens `path` read-only as a raster with GDAL open options (`NAME=VALUE`), GDAL's messages
+/// kept (an option the driver does not know is GDAL's warning, as with its own tools).
+fn open_read_only(path: &Path, open_options: &[String]) -> Result<Dataset> {
+    let oo: Vec<&str> = open_options.iter().map(String::as_str).collect();
     let options = DatasetOptions {
         open_flags: GdalOpenFlags::GDAL_OF_RASTER
             | GdalOpenFlags::GDAL_OF_READONLY
             | GdalOpenFlags::GDAL_OF_VERBOSE_ERROR,
+        open_options: (!oo.is_empty()).then_some(&oo[..]),
         ..Default::default()
     };
     Dataset::open_ex(path, options).map_err(|e| Error::Open {
@@ -159,6 +177,17 @@ impl DemSource {
     /// Opens band `band` (1-based) of `path`; `zfactor` multiplies elevations after the unit
     /// conversion to metres.
     pub fn open(path: &Path, band: usize, zfactor: f64) -> Result<Self> {
+        Self::open_with_options(path, band, zfactor, &[])
+    }
+
+    /// [`DemSource::open`] with GDAL open options (`NAME=VALUE`, as `gdalinfo -oo`).
+    pub fn open_with_options(
+        path: &Path,
+        band: usize,
+        zfactor: f64,
+        open_options: &[String],
+    ) -> Result<Self> {
+        validate_open_options(open_options)?;
         let path_buf = path.to_path_buf();
         // GDAL also opens things that are not files (/vsi paths, connection strings); only
         // call a plain path "not found" when it looks like one.
@@ -173,7 +202,7 @@ impl DemSource {
                 message: "is a directory, not a raster".into(),
             });
         }
-        let dataset = open_read_only(&path_buf)?;
+        let dataset = open_read_only(&path_buf, open_options)?;
         let count = dataset.raster_count();
         if count == 0 {
             return Err(Error::Open {
@@ -283,6 +312,7 @@ impl DemSource {
             raw_offset: raw_offset - origin_m,
             origin_m,
             data_type,
+            open_options: open_options.to_vec(),
         })
     }
 
@@ -292,7 +322,7 @@ impl DemSource {
     /// origin in particular costs a pass of GDAL's approximate statistics: 30-70 ms of
     /// decoding on a DEFLATE 5000 x 5000 DEM, before a reader's first block otherwise.
     pub fn reopen(&self) -> Result<Self> {
-        let dataset = open_read_only(&self.path)?;
+        let dataset = open_read_only(&self.path, &self.open_options)?;
         if dataset.raster_size() != (self.width, self.height) {
             return Err(Error::Open {
                 path: self.path.clone(),
@@ -318,6 +348,7 @@ impl DemSource {
             raw_offset: self.raw_offset,
             origin_m: self.origin_m,
             data_type: self.data_type,
+            open_options: self.open_options.clone(),
         })
     }
 
