@@ -253,7 +253,7 @@ fn check_cog_like_input(name: &str) {
     );
 
     let Some(validator) = common::cog_validator() else {
-        eprintln!("skipping the COG validator: not installed");
+        common::skip("the COG validator (python3-gdal) is not installed");
         return;
     };
     let v = Command::new("/usr/bin/python3")
@@ -363,7 +363,7 @@ fn integer_outputs_are_the_rounded_f32_output() {
 
 fn check_nodata(name: &str) {
     let input = dem_path(name);
-    if !input.exists() {
+    if !common::have_shared(name) {
         eprintln!("skipping: {} is absent", input.display());
         return;
     }
@@ -427,7 +427,7 @@ fn nodata_sentinel_ascii_grid_propagates() {
 #[test]
 fn geographic_input_keeps_epsg4326_and_geotransform() {
     let input = dem_path("N44E005.hgt");
-    if !input.exists() {
+    if !common::have_shared("N44E005.hgt") {
         eprintln!("skipping: {} is absent", input.display());
         return;
     }

@@ -46,7 +46,18 @@ fn matches_gdaldem_on_real_dems() {
             &["-az", "100", "-alt", "30", "-z", "2"],
         ),
     ];
-    for dem in dems.iter().filter(|d| d.exists()) {
+    let names = [
+        "bigtujunga_30m.tif",
+        "slovenia_lidar_1m.tif",
+        "oso_landslide_1p8m.tif",
+    ];
+    let present: Vec<bool> = names.iter().map(|n| common::have_shared(n)).collect();
+    for dem in dems
+        .iter()
+        .zip(&present)
+        .filter(|(_, &p)| p)
+        .map(|(d, _)| d)
+    {
         for (ours, theirs) in cases {
             let g = dir.path().join("gdal.tif");
             run(Command::new("gdaldem")

@@ -128,7 +128,7 @@ fn shard_index_from_slurm_environment() {
 #[test]
 fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     let dem = dem_path("N44E005.hgt");
-    if !dem.exists() {
+    if !common::have_shared("N44E005.hgt") {
         eprintln!("skipping: {} not present", dem.display());
         return;
     }

@@ -265,3 +265,12 @@ fn open_options_reach_gdal_and_unknown_ones_are_its_warning() {
     );
     assert!(!out.exists());
 }
+
+#[test]
+fn a_missing_test_dem_fails_under_ci_and_is_skipped_elsewhere() {
+    let missing = std::path::Path::new("../shared/dem/no-such-dem.tif");
+    assert!(!common::present_or_fail(missing, false));
+    let strict = std::panic::catch_unwind(|| common::present_or_fail(missing, true));
+    assert!(strict.is_err(), "a missing DEM must fail under CI");
+    assert!(common::present_or_fail(&dem_path("volcano.tif"), true));
+}

@@ -21,9 +21,34 @@ pub fn dem_path(name: &str) -> PathBuf {
     root.join("..").join("shared").join("dem").join(name)
 }
 
-/// Whether the shared DEM directory is present (it is on project machines and in CI).
+/// Whether CI runs these tests (`CI` set, as CI services and `.ci/run` do): there a missing
+/// fixture or oracle is a failure, never a skip, so no case vanishes from a green run.
+pub fn under_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "false" && v != "0")
+}
+
+/// A test that cannot run here for `why`: outside CI it says so on stderr and the caller
+/// returns; under CI it fails.
+pub fn skip(why: &str) {
+    assert!(!under_ci(), "under CI nothing is skipped: {why}");
+    eprintln!("skipping: {why}");
+}
+
+/// Whether the shared DEM `name` is present (it is on project machines and in CI). Under CI a
+/// missing one fails the test instead of skipping it.
 pub fn have_shared(name: &str) -> bool {
-    dem_path(name).exists()
+    present_or_fail(&dem_path(name), under_ci())
+}
+
+/// Whether `path` exists; when `strict`, a missing one panics instead.
+pub fn present_or_fail(path: &Path, strict: bool) -> bool {
+    let there = path.exists();
+    assert!(
+        there || !strict,
+        "test DEM {} is missing (under CI a missing test DEM is a failure)",
+        path.display()
+    );
+    there
 }
 
 /// A crop of a real DEM in metres, with its per-row cell sizes and georeferencing.
