@@ -261,9 +261,15 @@ impl RecipeProduct {
                 v
             }
             MaskSource::SlopeDeg => {
-                let gr = grown.core_in_raster();
-                let cells: Vec<CellSize> = (gr.row..gr.row_end())
-                    .map(|r| self.georef.cell_size(r))
+                // Row i of the grown core is raster row `top + i`, which lies before or after
+                // the raster where the blur reaches past its edge (`with_core_grown` cannot
+                // say so: its raster window saturates at row 0). Such rows repeat the edge
+                // row's elevations (the edge rule), so they take the edge row's cell size too,
+                // and their slope equals the edge row's: the same whatever block holds them.
+                let top = dem.core_in_raster().row as i64 - (dem.core().row - g.row) as i64;
+                let last = self.georef.height.saturating_sub(1) as i64;
+                let cells: Vec<CellSize> = (0..g.height as i64)
+                    .map(|i| self.georef.cell_size((top + i).clamp(0, last) as usize))
                     .collect();
                 let mut v = vec![0.0f32; g.cells()];
                 shade::slope_rows(&grown, &cells, 0..g.height, GradientAlg::Horn, &mut v);

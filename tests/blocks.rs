@@ -226,3 +226,114 @@ fn coarse_levels_are_seamless_on_a_geographic_dem() {
         }
     }
 }
+
+/// Runs `product`, bound to `crop` taken as a whole raster (`georef`), block by block
+/// (`bw x bh` cores, the product's halo plus `extra_halo`), rows spread as `split` says, and
+/// returns the assembled raster.
+fn product_by_blocks(
+    crop: &Crop,
+    kernel: &dyn terrain_ao::products::BlockKernel,
+    georef: &terrain_ao::units::Georef,
+    (bw, bh): (usize, usize),
+    extra_halo: usize,
+    split: terrain_ao::render::Split,
+) -> Vec<f32> {
+    let (w, h) = (crop.width, crop.height);
+    let mut out = vec![f32::NAN; w * h];
+    for row in (0..h).step_by(bh) {
+        for col in (0..w).step_by(bw) {
+            let core = Window::new(col, row, bw.min(w - col), bh.min(h - row));
+            let cells: Vec<CellSize> = (core.row..core.row_end())
+                .map(|r| georef.cell_size(r))
+                .collect();
+            let halo = kernel.halo_for(&mut cells.iter().copied()) + extra_halo;
+            let block = Block { core, halo };
+            let clip = clipped_window(&block, w, h);
+            let part: Vec<f32> = (clip.row..clip.row_end())
+                .flat_map(|r| {
+                    crop.z[r * w + clip.col..r * w + clip.col_end()]
+                        .iter()
+                        .copied()
+                })
+                .collect();
+            let dem = DemBlock::from_raster_part(&block, w, h, &part);
+            let mut tile = vec![0.0f32; core.cells()];
+            kernel.compute(&dem, &cells, &mut tile, split).unwrap();
+            for r in 0..core.height {
+                out[(core.row + r) * w + core.col..(core.row + r) * w + core.col_end()]
+                    .copy_from_slice(&tile[r * core.width..(r + 1) * core.width]);
+            }
+        }
+    }
+    out
+}
+
+/// A recipe whose layers are masked by the blurred slope (and elevation) of a geographic DEM
+/// with voids: the blur reaches past the raster's edges, where every block size, halo and
+/// thread count must see the same slope values as the whole raster does.
+#[test]
+fn recipe_masks_with_blur_are_seamless_on_a_geographic_dem() {
+    use terrain_ao::compose::recipe::Recipe;
+    use terrain_ao::products::Product;
+    use terrain_ao::render::Split;
+    use terrain_ao::units::Georef;
+    if !have_shared("N44E005.hgt") {
+        eprintln!("skipping: N44E005.hgt not present");
+        return;
+    }
+    let window = Window::new(880, 240, 160, 130);
+    let crop = Crop::load("N44E005.hgt", Some(window));
+    // The crop is the raster: its first row is the raster's first row.
+    let georef = Georef {
+        geotransform: crop.georef.geotransform.for_window(&window),
+        units: crop.georef.units,
+        height: crop.height,
+    };
+    let recipe = Recipe::from_toml(
+        "[[layer]]\nkind = \"hillshade\"\n\n\
+         [[layer]]\nkind = \"constant\"\nvalue = 0.2\nblend = \"multiply\"\n\
+         [layer.mask]\nsource = \"slope\"\nfrom = 5\nto = 30\nblur = 10\n\n\
+         [[layer]]\nkind = \"slope\"\nblend = \"multiply\"\nopacity = 0.5\n\
+         [layer.mask]\nsource = \"elevation\"\nfrom = 400\nto = 1500\nblur = 3.5\n",
+        "seamless.toml",
+    )
+    .unwrap();
+    let product = Product::Recipe(Box::new(recipe));
+    let kernel = product
+        .bind(&georef, 0.0, (crop.width, crop.height))
+        .unwrap();
+    let kernel = kernel.as_ref();
+    let whole = (crop.width, crop.height);
+    let reference = product_by_blocks(&crop, kernel, &georef, whole, 0, Split::Serial);
+    assert!(reference.iter().any(|v| v.is_nan()), "the crop has voids");
+    for (size, extra) in [
+        ((13, 11), 0),
+        ((40, 23), 7),
+        ((64, 64), 0),
+        ((160, 1), 0),
+        ((1, 130), 3),
+        (whole, 5),
+    ] {
+        let tiled = product_by_blocks(&crop, kernel, &georef, size, extra, Split::Serial);
+        assert_bitwise_equal(
+            &reference,
+            &tiled,
+            &format!("blocks of {size:?}, halo + {extra}"),
+        );
+    }
+    for threads in [1, 2, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        for size in [whole, (64, 37)] {
+            let again = pool
+                .install(|| product_by_blocks(&crop, kernel, &georef, size, 0, Split::Rows));
+            assert_bitwise_equal(
+                &reference,
+                &again,
+                &format!("{threads} threads, blocks of {size:?}"),
+            );
+        }
+    }
+}
