@@ -115,4 +115,22 @@ pub enum Error {
         /// The underlying error (in the message, not repeated as a source).
         cause: std::io::Error,
     },
+    /// A recipe's mask raster cannot be used: missing, unreadable or not on the DEM's grid.
+    #[error("mask raster {}{}: {message}", .path.display(), given_at(.location))]
+    MaskRaster {
+        /// The mask raster's path (resolved against the recipe's directory).
+        path: PathBuf,
+        /// Where the recipe gives it ("r.toml line 12, key `path` in \[layer.mask\] of
+        /// \[\[layer\]\] 2"), when it comes from a recipe file.
+        location: Option<String>,
+        /// What is wrong with it.
+        message: String,
+    },
+}
+
+/// " (LOCATION)" or nothing.
+fn given_at(location: &Option<String>) -> String {
+    location
+        .as_ref()
+        .map_or_else(String::new, |l| format!(" ({l})"))
 }

@@ -499,7 +499,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let src = DemSource::open(&job.input, job.band, job.zfactor)?;
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
-    let kernel = job.product.bind(&georef, src.origin_m(), (rw, rh))?;
+    let kernel = job
+        .product
+        .bind(&georef, src.origin_m(), (rw, rh), src.projection_wkt())?;
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
         kernel

@@ -10,6 +10,10 @@
 //! Unlike the kernels, products may split rows over the current rayon pool, as the engine's
 //! [`Split`] says.
 
+use std::path::Path;
+
+use gdal::spatial_ref::{AxisMappingStrategy, SpatialRef};
+
 use crate::compose::mask::{self, MaskSource};
 use crate::compose::recipe::{LayerKind, MaskSpec, Recipe};
 use crate::compose::stack::{self, LayerData};
@@ -72,12 +76,15 @@ pub trait BlockKernel: Sync {
 
 impl Product {
     /// Binds the product to a raster (`origin_m`: the elevation origin the source subtracted,
-    /// see [`crate::io::source::DemSource::origin_m`]; `size`: the raster's width and height).
+    /// see [`crate::io::source::DemSource::origin_m`]; `size`: the raster's width and height;
+    /// `crs_wkt`: its CRS as WKT, empty for none). A recipe's mask rasters are checked here:
+    /// they must exist and lie on the raster's grid.
     pub fn bind(
         &self,
         georef: &Georef,
         origin_m: f64,
         size: (usize, usize),
+        crs_wkt: &str,
     ) -> Result<Box<dyn BlockKernel>> {
         Ok(match self {
             Product::Ao { params, fast } => Box::new(AoProduct(AoKernel::with_fast(
@@ -92,7 +99,9 @@ impl Product {
                 p.orientation = georef.orientation();
                 Box::new(ShadeProduct(p))
             }
-            Product::Recipe(r) => Box::new(RecipeProduct::new(r, georef, origin_m, size)?),
+            Product::Recipe(r) => {
+                Box::new(RecipeProduct::new(r, georef, origin_m, size, crs_wkt)?)
+            }
         })
     }
 
@@ -177,7 +186,13 @@ enum BoundLayer {
 }
 
 impl RecipeProduct {
-    fn new(recipe: &Recipe, georef: &Georef, origin_m: f64, size: (usize, usize)) -> Result<Self> {
+    fn new(
+        recipe: &Recipe,
+        georef: &Georef,
+        origin_m: f64,
+        size: (usize, usize),
+        crs_wkt: &str,
+    ) -> Result<Self> {
         let mut layers = Vec::new();
         for layer in &recipe.layers {
             layers.push(match &layer.kind {
@@ -211,15 +226,7 @@ impl RecipeProduct {
                 ..
             }) = &layer.mask
             {
-                check_coregistered(path, georef, size).map_err(|e| match (e, path_location) {
-                    (Error::InvalidParameter { message, .. }, Some(at)) => {
-                        Error::InvalidParameter {
-                            name: "recipe",
-                            message: format!("{at}: {message}"),
-                        }
-                    }
-                    (e, _) => e,
-                })?;
+                check_coregistered(path, path_location.as_deref(), georef, crs_wkt, size)?;
             }
         }
         Ok(Self {
@@ -405,22 +412,38 @@ impl BlockKernel for RecipeProduct {
     }
 }
 
-/// A mask raster must be on the DEM's grid: same size and geotransform.
-fn check_coregistered(path: &std::path::Path, georef: &Georef, size: (usize, usize)) -> Result<()> {
-    let bad = |message: String| Error::InvalidParameter {
-        name: "recipe",
-        message: format!("mask raster {}: {message}", path.display()),
+/// A mask raster must be on the DEM's grid: the same size, geotransform and CRS (OGR's
+/// `IsSame`, so the same CRS written another way passes). A mask without a CRS on a DEM with
+/// one, or the reverse, is refused too: nothing says its cells lie where the DEM's do, and
+/// `gdal_edit.py -a_srs` states the CRS when they do. `location` says where the recipe gives
+/// the path.
+fn check_coregistered(
+    path: &Path,
+    location: Option<&str>,
+    georef: &Georef,
+    crs_wkt: &str,
+    size: (usize, usize),
+) -> Result<()> {
+    let bad = |message: String| Error::MaskRaster {
+        path: path.to_path_buf(),
+        location: location.map(str::to_string),
+        message,
     };
-    let ds = gdal::Dataset::open(path).map_err(|e| bad(crate::io::gdal_message(e)))?;
-    if ds.raster_size() != size {
+    let ds = open_mask(path).map_err(bad)?;
+    let (w, h) = ds.raster_size();
+    if (w, h) != size {
         return Err(bad(format!(
-            "is {:?} cells, the DEM is {size:?}: it must be on the DEM's grid",
-            ds.raster_size()
+            "size {w} x {h} cells differs from the DEM's {} x {}; it must be on the DEM's grid",
+            size.0, size.1
         )));
     }
+    if ds.raster_count() == 0 {
+        return Err(bad("has no raster band; the mask is band 1".to_string()));
+    }
+    // No geotransform means pixel coordinates, as for the DEM (`io::source`).
     let gt = ds
         .geo_transform()
-        .map_err(|e| bad(crate::io::gdal_message(e)))?;
+        .unwrap_or([0.0, 1.0, 0.0, 0.0, 0.0, -1.0]);
     let mine = georef.geotransform.0;
     let close = gt
         .iter()
@@ -428,17 +451,116 @@ fn check_coregistered(path: &std::path::Path, georef: &Georef, size: (usize, usi
         .all(|(a, b)| (a - b).abs() <= 1e-9 * (1.0 + b.abs()));
     if !close {
         return Err(bad(format!(
-            "has geotransform {gt:?}, the DEM has {mine:?}: it must be on the DEM's grid"
+            "geotransform {} differs from the DEM's {}; it must be on the DEM's grid",
+            short_geotransform(&gt),
+            short_geotransform(&mine)
+        )));
+    }
+    let theirs = ds.spatial_ref().ok().map(traditional);
+    let ours = if crs_wkt.trim().is_empty() {
+        None
+    } else {
+        // GDAL wrote this WKT for the DEM; should it not parse back, only the same text is
+        // the same CRS.
+        match SpatialRef::from_wkt(crs_wkt) {
+            Ok(s) => Some(traditional(s)),
+            Err(_) => {
+                let same = theirs
+                    .as_ref()
+                    .and_then(|t| t.to_wkt().ok())
+                    .is_some_and(|t| t == crs_wkt);
+                return if same {
+                    Ok(())
+                } else {
+                    Err(bad(format!(
+                        "CRS {} differs from the DEM's unreadable CRS; it must be on the DEM's grid",
+                        crs_label(theirs.as_ref())
+                    )))
+                };
+            }
+        }
+    };
+    let same = match (&theirs, &ours) {
+        (None, None) => true,
+        (Some(a), Some(b)) => a == b,
+        _ => false,
+    };
+    if !same {
+        return Err(bad(format!(
+            "CRS {} differs from the DEM's {}; it must be on the DEM's grid (gdalwarp it there, \
+             or gdal_edit.py -a_srs if only its CRS label is wrong)",
+            crs_label(theirs.as_ref()),
+            crs_label(ours.as_ref())
         )));
     }
     Ok(())
+}
+
+/// Opens a mask raster read-only, or says why not in a few words: "no such file", "is a
+/// directory", the system's or GDAL's reason.
+fn open_mask(path: &Path) -> std::result::Result<gdal::Dataset, String> {
+    let options = gdal::DatasetOptions {
+        open_flags: gdal::GdalOpenFlags::GDAL_OF_RASTER
+            | gdal::GdalOpenFlags::GDAL_OF_READONLY
+            | gdal::GdalOpenFlags::GDAL_OF_VERBOSE_ERROR,
+        ..Default::default()
+    };
+    let failed = match gdal::Dataset::open_ex(path, options) {
+        Ok(ds) => return Ok(ds),
+        Err(e) => crate::io::gdal_message(e),
+    };
+    // GDAL also opens things that are not files (/vsi paths, connection strings): only a
+    // plain path is asked of the file system.
+    let text = path.to_string_lossy();
+    if !(text.starts_with("/vsi") || text.contains(':')) {
+        match std::fs::metadata(path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err("no such file".to_string())
+            }
+            Err(e) => return Err(e.to_string()),
+            Ok(m) if m.is_dir() => return Err("is a directory, not a raster".to_string()),
+            Ok(_) => {}
+        }
+    }
+    if failed.contains("NULL pointer") {
+        Err("GDAL cannot read it as a raster".to_string())
+    } else {
+        Err(failed)
+    }
+}
+
+/// `s` with GDAL's traditional axis order (longitude, latitude), as datasets have it, so that
+/// a CRS parsed from WKT compares equal to the same CRS of a dataset.
+fn traditional(mut s: SpatialRef) -> SpatialRef {
+    s.set_axis_mapping_strategy(AxisMappingStrategy::TraditionalGisOrder);
+    s
+}
+
+/// A CRS in a few words: its authority code (`EPSG:4326`), else its name, else "none".
+fn crs_label(s: Option<&SpatialRef>) -> String {
+    let Some(s) = s else {
+        return "none".to_string();
+    };
+    match (s.auth_name(), s.auth_code()) {
+        (Some(auth), Ok(code)) => format!("{auth}:{code}"),
+        _ => match s.name() {
+            Some(name) if !name.trim().is_empty() => format!("\"{name}\""),
+            _ => "(unnamed)".to_string(),
+        },
+    }
+}
+
+/// A geotransform as `[x0, dx, rx, y0, ry, dy]` with the shortest exact decimals.
+fn short_geotransform(g: &[f64; 6]) -> String {
+    let terms: Vec<String> = g.iter().map(|v| v.to_string()).collect();
+    format!("[{}]", terms.join(", "))
 }
 
 /// Band 1 of `path` over the `width x height` window at (`col`, `row`) in raster coordinates;
 /// the window may leave the raster, whose edge cells are then repeated (the edge rule). NaN
 /// where the band's nodata value says so.
 fn read_clamped(
-    path: &std::path::Path,
+    path: &Path,
     col: isize,
     row: isize,
     width: usize,

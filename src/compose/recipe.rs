@@ -196,8 +196,9 @@ pub struct MaskSpec {
     pub blur_cells: f64,
     /// Tone mapping of the mask, last.
     pub tone: Tone,
-    /// Where a raster mask's `path` stands in the recipe ("recipe.toml line 12: key `path`
-    /// in \[layer.mask\] of \[\[layer\]\] 2"), for errors found later (a file on another grid).
+    /// Where a raster mask's `path` stands in the recipe ("recipe.toml line 12, key `path`
+    /// in \[layer.mask\] of \[\[layer\]\] 2"), for errors found when the recipe is bound to
+    /// a DEM (a missing file, a file on another grid).
     pub path_location: Option<String>,
 }
 
@@ -885,7 +886,7 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
         RawMaskSource::Raster => match &raw.path {
             Some(p) if !p.get_ref().trim().is_empty() => {
                 path_location = Some(format!(
-                    "{} line {}: key `path` in {section}",
+                    "{} line {}, key `path` in {section}",
                     ctx.origin,
                     ctx.line_of(p.span().start)
                 ));
