@@ -324,6 +324,10 @@ impl From<RecipeError> for Error {
 
 type S<T> = Option<Spanned<T>>;
 
+/// A tone curve as written: points of any length, so that a point that is not `[x, y]` is an
+/// error naming it (a fixed `[f64; 2]` drops a third coordinate without a word).
+type RawCurve = Vec<Spanned<Vec<f64>>>;
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawRecipe {
@@ -345,7 +349,7 @@ struct RawOutput {
     mode: S<RawOutputMode>,
     light: S<[u8; 3]>,
     shadow: S<[u8; 3]>,
-    curve: S<Vec<[f64; 2]>>,
+    curve: S<RawCurve>,
     levels: S<RawLevels>,
 }
 
@@ -442,7 +446,7 @@ struct RawLayer {
     kind: S<RawKind>,
     blend: S<String>,
     opacity: S<f64>,
-    curve: S<Vec<[f64; 2]>>,
+    curve: S<RawCurve>,
     levels: S<RawLevels>,
     mask: S<RawMask>,
     // ao
@@ -518,7 +522,7 @@ struct RawMask {
     to: S<f64>,
     invert: S<bool>,
     blur: S<f64>,
-    curve: S<Vec<[f64; 2]>>,
+    curve: S<RawCurve>,
     levels: S<RawLevels>,
 }
 
@@ -746,7 +750,7 @@ fn missing(
 fn tone(
     ctx: &Ctx<'_>,
     section: &str,
-    curve: Option<Spanned<Vec<[f64; 2]>>>,
+    curve: Option<Spanned<RawCurve>>,
     levels: Option<Spanned<RawLevels>>,
 ) -> Result<Tone, RecipeError> {
     match (curve, levels) {
@@ -763,7 +767,25 @@ fn tone(
             ))
         }
         (Some(c), None) => {
-            let points: Vec<(f64, f64)> = c.get_ref().iter().map(|p| (p[0], p[1])).collect();
+            let mut points = Vec::with_capacity(c.get_ref().len());
+            for (index, p) in c.get_ref().iter().enumerate() {
+                match p.get_ref().as_slice() {
+                    &[x, y] => points.push((x, y)),
+                    coords => {
+                        let n = coords.len();
+                        let list: Vec<String> = coords.iter().map(f64::to_string).collect();
+                        return Err(ctx.invalid(
+                            Some(p.span()),
+                            "curve",
+                            format!(
+                                "`curve` in {section}: point {index} has {n} coordinate{} ({}); a point is [x, y]",
+                                if n == 1 { "" } else { "s" },
+                                list.join(", ")
+                            ),
+                        ));
+                    }
+                }
+            }
             match Curve::new(&points) {
                 Ok(curve) if curve == Curve::identity() => Ok(Tone::Identity),
                 Ok(curve) => Ok(Tone::Curve(curve)),
@@ -1528,6 +1550,36 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
             "[[layer]]\nkind = \"ao\"\nlevels = { black = 0.6, white = 0.4 }\n",
             3,
             &["`levels` in [[layer]] 1", "black point 0.6"],
+        );
+    }
+
+    #[test]
+    fn curve_points_are_pairs() {
+        // The line of the point itself, in a curve written over several lines.
+        let e = fails(
+            "[[layer]]\nkind = \"ao\"\ncurve = [\n  [0, 0],\n  [0.5, 0.7, 9],\n  [1, 1]]\n",
+            5,
+            &[
+                "`curve` in [[layer]] 1",
+                "point 1 has 3 coordinates (0.5, 0.7, 9)",
+                "[x, y]",
+            ],
+        );
+        assert_eq!(e.key(), Some("curve"));
+        fails(
+            "[output]\ncurve = [[0, 0], [1]]\n[[layer]]\nkind = \"ao\"\n",
+            2,
+            &["`curve` in [output]", "point 1 has 1 coordinate (1)"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"slope\"\nfrom = 0\nto = 30\ncurve = [[0, 1, 0], [1, 0]]\n",
+            7,
+            &["`curve` in [layer.mask] of [[layer]] 1", "point 0 has 3"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\ncurve = [[0, 0], [], [1, 1]]\n",
+            3,
+            &["point 1 has 0 coordinates ()"],
         );
     }
 
