@@ -99,9 +99,7 @@ impl Product {
                 p.orientation = georef.orientation();
                 Box::new(ShadeProduct(p))
             }
-            Product::Recipe(r) => {
-                Box::new(RecipeProduct::new(r, georef, origin_m, size, crs_wkt)?)
-            }
+            Product::Recipe(r) => Box::new(RecipeProduct::new(r, georef, origin_m, size, crs_wkt)?),
         })
     }
 

@@ -327,8 +327,8 @@ fn recipe_masks_with_blur_are_seamless_on_a_geographic_dem() {
             .build()
             .unwrap();
         for size in [whole, (64, 37)] {
-            let again = pool
-                .install(|| product_by_blocks(&crop, kernel, &georef, size, 0, Split::Rows));
+            let again =
+                pool.install(|| product_by_blocks(&crop, kernel, &georef, size, 0, Split::Rows));
             assert_bitwise_equal(
                 &reference,
                 &again,

@@ -100,7 +100,11 @@ fn a_missing_mask_raster_names_the_file_the_recipe_line_and_the_cause() {
         dir.path(),
         &recipe,
         &dem_path("bigtujunga_30m.tif"),
-        &format!("{{render}}: mask raster {} ({} line 7,", mask.display(), recipe.display()),
+        &format!(
+            "{{render}}: mask raster {} ({} line 7,",
+            mask.display(),
+            recipe.display()
+        ),
     );
     assert!(!line.contains("NULL pointer"), "{line}");
 }
@@ -119,7 +123,11 @@ fn a_mask_raster_in_another_crs_is_refused_naming_both() {
         dir.path(),
         &recipe,
         &dem,
-        &format!("{{render}}: mask raster {} {}", zone10.display(), at(&recipe)),
+        &format!(
+            "{{render}}: mask raster {} {}",
+            zone10.display(),
+            at(&recipe)
+        ),
     );
     assert!(
         line.contains("CRS EPSG:32610 differs from the DEM's EPSG:32611"),
@@ -182,7 +190,11 @@ fn a_mask_raster_on_another_grid_says_what_differs() {
         dir.path(),
         &recipe,
         &dem,
-        &format!("{{render}}: mask raster {} ({} line 7,", small.display(), recipe.display()),
+        &format!(
+            "{{render}}: mask raster {} ({} line 7,",
+            small.display(),
+            recipe.display()
+        ),
     );
     assert!(
         line.contains("size 100 x 90 cells differs from the DEM's 1197 x 643"),
