@@ -23,7 +23,8 @@
 //!
 //! [layer.mask]              # optional: where the layer applies
 //! source = "elevation"      # required: "elevation" (m) | "slope" (degrees) | "raster"
-//! path = "mask.tif"         # required for "raster" only: band 1 of a co-registered raster
+//! path = "mask.tif"         # required for "raster" only: band 1 of a raster on the DEM's grid
+//!                           # (same size, geotransform and CRS)
 //! from = 500.0              # source value mapped to mask 0 (required except for "raster")
 //! to = 2500.0               # source value mapped to mask 1 (from > to: falling ramp)
 //! invert = false
