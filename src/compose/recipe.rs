@@ -23,7 +23,8 @@
 //!
 //! [layer.mask]              # optional: where the layer applies
 //! source = "elevation"      # required: "elevation" (m) | "slope" (degrees) | "raster"
-//! path = "mask.tif"         # required for "raster" only: band 1 of a co-registered raster
+//! path = "mask.tif"         # required for "raster" only: band 1 of a raster on the DEM's grid
+//!                           # (same size, geotransform and CRS)
 //! from = 500.0              # source value mapped to mask 0 (required except for "raster")
 //! to = 2500.0               # source value mapped to mask 1 (from > to: falling ramp)
 //! invert = false
@@ -196,8 +197,9 @@ pub struct MaskSpec {
     pub blur_cells: f64,
     /// Tone mapping of the mask, last.
     pub tone: Tone,
-    /// Where a raster mask's `path` stands in the recipe ("recipe.toml line 12: key `path`
-    /// in \[layer.mask\] of \[\[layer\]\] 2"), for errors found later (a file on another grid).
+    /// Where a raster mask's `path` stands in the recipe ("recipe.toml line 12, key `path`
+    /// in \[layer.mask\] of \[\[layer\]\] 2"), for errors found when the recipe is bound to
+    /// a DEM (a missing file, a file on another grid).
     pub path_location: Option<String>,
 }
 
@@ -323,6 +325,10 @@ impl From<RecipeError> for Error {
 
 type S<T> = Option<Spanned<T>>;
 
+/// A tone curve as written: points of any length, so that a point that is not `[x, y]` is an
+/// error naming it (a fixed `[f64; 2]` drops a third coordinate without a word).
+type RawCurve = Vec<Spanned<Vec<f64>>>;
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawRecipe {
@@ -344,7 +350,7 @@ struct RawOutput {
     mode: S<RawOutputMode>,
     light: S<[u8; 3]>,
     shadow: S<[u8; 3]>,
-    curve: S<Vec<[f64; 2]>>,
+    curve: S<RawCurve>,
     levels: S<RawLevels>,
 }
 
@@ -441,7 +447,7 @@ struct RawLayer {
     kind: S<RawKind>,
     blend: S<String>,
     opacity: S<f64>,
-    curve: S<Vec<[f64; 2]>>,
+    curve: S<RawCurve>,
     levels: S<RawLevels>,
     mask: S<RawMask>,
     // ao
@@ -517,7 +523,7 @@ struct RawMask {
     to: S<f64>,
     invert: S<bool>,
     blur: S<f64>,
-    curve: S<Vec<[f64; 2]>>,
+    curve: S<RawCurve>,
     levels: S<RawLevels>,
 }
 
@@ -745,7 +751,7 @@ fn missing(
 fn tone(
     ctx: &Ctx<'_>,
     section: &str,
-    curve: Option<Spanned<Vec<[f64; 2]>>>,
+    curve: Option<Spanned<RawCurve>>,
     levels: Option<Spanned<RawLevels>>,
 ) -> Result<Tone, RecipeError> {
     match (curve, levels) {
@@ -762,7 +768,25 @@ fn tone(
             ))
         }
         (Some(c), None) => {
-            let points: Vec<(f64, f64)> = c.get_ref().iter().map(|p| (p[0], p[1])).collect();
+            let mut points = Vec::with_capacity(c.get_ref().len());
+            for (index, p) in c.get_ref().iter().enumerate() {
+                match p.get_ref().as_slice() {
+                    &[x, y] => points.push((x, y)),
+                    coords => {
+                        let n = coords.len();
+                        let list: Vec<String> = coords.iter().map(f64::to_string).collect();
+                        return Err(ctx.invalid(
+                            Some(p.span()),
+                            "curve",
+                            format!(
+                                "`curve` in {section}: point {index} has {n} coordinate{} ({}); a point is [x, y]",
+                                if n == 1 { "" } else { "s" },
+                                list.join(", ")
+                            ),
+                        ));
+                    }
+                }
+            }
             match Curve::new(&points) {
                 Ok(curve) if curve == Curve::identity() => Ok(Tone::Identity),
                 Ok(curve) => Ok(Tone::Curve(curve)),
@@ -885,7 +909,7 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
         RawMaskSource::Raster => match &raw.path {
             Some(p) if !p.get_ref().trim().is_empty() => {
                 path_location = Some(format!(
-                    "{} line {}: key `path` in {section}",
+                    "{} line {}, key `path` in {section}",
                     ctx.origin,
                     ctx.line_of(p.span().start)
                 ));
@@ -1527,6 +1551,36 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
             "[[layer]]\nkind = \"ao\"\nlevels = { black = 0.6, white = 0.4 }\n",
             3,
             &["`levels` in [[layer]] 1", "black point 0.6"],
+        );
+    }
+
+    #[test]
+    fn curve_points_are_pairs() {
+        // The line of the point itself, in a curve written over several lines.
+        let e = fails(
+            "[[layer]]\nkind = \"ao\"\ncurve = [\n  [0, 0],\n  [0.5, 0.7, 9],\n  [1, 1]]\n",
+            5,
+            &[
+                "`curve` in [[layer]] 1",
+                "point 1 has 3 coordinates (0.5, 0.7, 9)",
+                "[x, y]",
+            ],
+        );
+        assert_eq!(e.key(), Some("curve"));
+        fails(
+            "[output]\ncurve = [[0, 0], [1]]\n[[layer]]\nkind = \"ao\"\n",
+            2,
+            &["`curve` in [output]", "point 1 has 1 coordinate (1)"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"slope\"\nfrom = 0\nto = 30\ncurve = [[0, 1, 0], [1, 0]]\n",
+            7,
+            &["`curve` in [layer.mask] of [[layer]] 1", "point 0 has 3"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\ncurve = [[0, 0], [], [1, 1]]\n",
+            3,
+            &["point 1 has 0 coordinates ()"],
         );
     }
 
