@@ -348,8 +348,10 @@ enum RawOutputMode {
 #[serde(deny_unknown_fields)]
 struct RawOutput {
     mode: S<RawOutputMode>,
-    light: S<[u8; 3]>,
-    shadow: S<[u8; 3]>,
+    // As written, so that a colour that is not [r, g, b] is an error naming it (a fixed
+    // `[u8; 3]` drops a fourth value without a word).
+    light: S<Vec<u8>>,
+    shadow: S<Vec<u8>>,
     curve: S<RawCurve>,
     levels: S<RawLevels>,
 }
@@ -865,10 +867,24 @@ fn output(ctx: &Ctx<'_>, raw: Option<Spanned<RawOutput>>) -> Result<OutputSettin
             }
         }
     }
+    let colour = |key: &str, raw: &S<Vec<u8>>, default: [u8; 3]| match raw {
+        None => Ok(default),
+        Some(c) => match c.get_ref().as_slice() {
+            &[r, g, b] => Ok([r, g, b]),
+            values => Err(ctx.invalid(
+                Some(c.span()),
+                key,
+                format!(
+                    "`{key}` in {section} has {} values {values:?}; a colour is [r, g, b]",
+                    values.len()
+                ),
+            )),
+        },
+    };
     let mode = if rgb {
         OutputMode::Rgb {
-            light: val(&raw.light).unwrap_or([255, 255, 255]),
-            shadow: val(&raw.shadow).unwrap_or([0, 0, 0]),
+            light: colour("light", &raw.light, [255, 255, 255])?,
+            shadow: colour("shadow", &raw.shadow, [0, 0, 0])?,
         }
     } else {
         OutputMode::Grey
@@ -1551,6 +1567,23 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
             "[[layer]]\nkind = \"ao\"\nlevels = { black = 0.6, white = 0.4 }\n",
             3,
             &["`levels` in [[layer]] 1", "black point 0.6"],
+        );
+    }
+
+    #[test]
+    fn colours_are_rgb_triples() {
+        fails(
+            "[output]\nmode = \"rgb\"\nlight = [255, 255, 255, 7]\n[[layer]]\nkind = \"ao\"\n",
+            3,
+            &[
+                "`light` in [output] has 4 values [255, 255, 255, 7]",
+                "[r, g, b]",
+            ],
+        );
+        fails(
+            "[output]\nmode = \"rgb\"\nshadow = [1, 2]\n[[layer]]\nkind = \"ao\"\n",
+            3,
+            &["`shadow` in [output] has 2 values"],
         );
     }
 
