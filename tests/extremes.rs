@@ -12,7 +12,8 @@ use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::DriverManager;
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::reference::{self, RasterRef};
-use terrain_ao::kernel::{AoKernel, AoParams, Quality};
+use terrain_ao::kernel::{AoKernel, AoParams, Quality, MAX_FLAT};
+use terrain_ao::Error;
 use terrain_ao::render::{ao_in_memory, NoProgress};
 
 const PRESETS: [Quality; 5] = [
@@ -295,6 +296,128 @@ fn zfactor_zero_is_one_and_huge_zfactors_saturate_without_nan() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--zfactor"));
+}
+
+#[test]
+fn a_float64_dem_far_beyond_1e7_m_keeps_its_relief() {
+    // Every elevation near 1e9 m, undeclared sentinels beyond the magnitude bound at both ends
+    // of the range: the origin must come from the valid data, and the sentinels stay nodata.
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (70, 60);
+    let relief: Vec<f64> = bumpy(w, h, 0.0, 40.0).iter().map(|&v| v as f64).collect();
+    let holes = [(5, 5), (33, 20), (69, 59)];
+    let sentinels = [-3.4028235e38, 1e16, f64::INFINITY];
+    let with_holes = |base: f64| {
+        let mut z: Vec<f64> = relief.iter().map(|v| v + base).collect();
+        for ((c, r), v) in holes.iter().zip(sentinels) {
+            z[r * w + c] = v;
+        }
+        z
+    };
+    let (a, b) = (dir.path().join("a.tif"), dir.path().join("b.tif"));
+    write_f64_tif(&a, &with_holes(0.0), w, h, 10.0);
+    write_f64_tif(&b, &with_holes(1e9), w, h, 10.0);
+    for quality in ["exact", "fast"] {
+        let (oa, ob) = (dir.path().join("oa.tif"), dir.path().join("ob.tif"));
+        ao_cli(&a, &oa, &["--radius", "10", "--quality", quality]);
+        ao_cli(&b, &ob, &["--radius", "10", "--quality", quality]);
+        let (ra, rb) = (read_f32(&oa), read_f32(&ob));
+        for (i, (x, y)) in ra.iter().zip(&rb).enumerate() {
+            let hole = holes.iter().any(|&(c, r)| r * w + c == i);
+            assert_eq!(x.is_nan(), hole, "{quality} +0: cell {i} = {x}");
+            assert_eq!(y.is_nan(), hole, "{quality} +1e9: cell {i} = {y}");
+        }
+        let worst = ra
+            .iter()
+            .zip(&rb)
+            .filter(|(x, _)| !x.is_nan())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst <= 5e-4, "{quality}: +1e9 m changes A by {worst}");
+        assert!(
+            ra.iter().any(|v| *v < 0.9),
+            "{quality}: the relief should occlude"
+        );
+    }
+}
+
+#[test]
+fn flat_at_its_bound_matches_the_reference_and_beyond_is_refused() {
+    let (w, h) = (60, 50);
+    let z = bumpy(w, h, 500.0, 30.0);
+    for p in [
+        AoParams {
+            radius_cells: 10.0,
+            flat: MAX_FLAT,
+            ..AoParams::default()
+        },
+        AoParams {
+            radius_cells: 8.0,
+            step_cells: 0.7,
+            rays: 9,
+            flat: MAX_FLAT,
+            flat_gradient: Some(0.05),
+            flat_distance_cells: Some(3.0),
+            ..AoParams::default()
+        },
+    ] {
+        let r = reference_of(&z, w, h, 5.0, &p);
+        let a = run(&z, w, h, 5.0, &p, Quality::Exact);
+        let (max, mean) = compare(&a, &r);
+        assert!(
+            max <= 5e-4 && mean <= 5e-5,
+            "{p:?}: max {max:e} mean {mean:e}"
+        );
+        for q in PRESETS {
+            assert_sane(&run(&z, w, h, 5.0, &p, q), &z, &format!("{q:?} {p:?}"));
+        }
+    }
+    for flat in [MAX_FLAT.next_up(), 16_777_216.0, 1e9, 3.5e38, f64::MAX] {
+        let p = AoParams {
+            flat,
+            ..AoParams::default()
+        };
+        match p.validate() {
+            Err(Error::InvalidParameter { name: "flat", .. }) => {}
+            other => panic!("--flat {flat:e}: expected a refusal, got {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn azimuths_are_reduced_modulo_360_before_use() {
+    // 1e20 is exactly 280 modulo 360 in f64; -45 is 315.
+    assert_eq!(1e20f64.rem_euclid(360.0), 280.0);
+    let (w, h) = (50, 40);
+    let z = bumpy(w, h, 300.0, 25.0);
+    for (big, residue) in [(1e20, 280.0), (-45.0, 315.0), (-1e20, 80.0), (1080.5, 0.5)] {
+        for aperture_deg in [360.0, 135.0] {
+            let p = |azimuth_deg| AoParams {
+                radius_cells: 8.0,
+                rays: 12,
+                aperture_deg,
+                azimuth_deg,
+                flat: 2.0,
+                ..AoParams::default()
+            };
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            for q in [Quality::Exact, Quality::Fast] {
+                assert_eq!(
+                    bits(&run(&z, w, h, 3.0, &p(big), q)),
+                    bits(&run(&z, w, h, 3.0, &p(residue), q)),
+                    "{q:?} azimuth {big:e} vs {residue} (aperture {aperture_deg})"
+                );
+            }
+            let (rb, rr) = (
+                reference_of(&z, w, h, 3.0, &p(big)),
+                reference_of(&z, w, h, 3.0, &p(residue)),
+            );
+            assert!(
+                rb.iter().zip(&rr).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "reference azimuth {big:e} vs {residue} (aperture {aperture_deg})"
+            );
+        }
+    }
 }
 
 /// A geographic DEM of `n x n` cells of `deg` degrees whose north edge is at `lat_top`.

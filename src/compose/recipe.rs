@@ -1679,6 +1679,23 @@ radius = 0.5
             3,
             &["`zfactor` in [[layer]] 1"],
         );
+        // The engine's bound, printed readably.
+        fails(
+            "[[layer]]\nkind = \"hillshade\"\nzfactor = 1e300\n",
+            3,
+            &["`zfactor` in [[layer]] 1: 1e300; "],
+        );
+        // A step equal to the radius: every sample has weight 0.
+        fails(
+            "[[layer]]\nkind = \"ao\"\nradius = 4\nstep = 4\n",
+            4,
+            &["`step` in [[layer]] 1: 4 cells"],
+        );
+        fails(
+            "[[layer]]\nkind = \"ao\"\nflat = 1e9\n",
+            3,
+            &["`flat` in [[layer]] 1: 1e9; "],
+        );
     }
 
     #[test]

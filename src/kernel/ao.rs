@@ -1309,3 +1309,36 @@ fn finish_cells(
         };
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::simd::Scalar;
+    use crate::kernel::MAX_FLAT;
+
+    #[test]
+    fn flat_factor_keeps_its_precision_up_to_the_largest_flat() {
+        // W / f against f = 1 + (a - 1)(1 - w) in f64 for the same f32 inputs, at every w of
+        // the last 4096 f32 steps below 1 (where `a - (a - 1) w` cancels) and across [0, 1].
+        for a in [2.0, 37.5, 1e4, MAX_FLAT] {
+            let c = FlatConsts::from(FlatPlan {
+                a,
+                gmax: 1.0,
+                dmax_m: 1.0,
+            });
+            let near_one = (0..4096u32).map(|k| 1.0 - k as f32 * f32::EPSILON / 2.0);
+            let across = (0..=1000u32).map(|k| k as f32 / 1000.0);
+            for w_in in near_one.chain(across) {
+                let g2 = w_in * w_in;
+                let weight = 0.75f32;
+                let got = flat_factor::<Scalar>(g2, 0.0, c.a, c.a_minus_1, 1.0, weight);
+                let w = (g2 + 0.0f32).sqrt().min(1.0) as f64;
+                let want = weight as f64 / (1.0 + (a - 1.0) * (1.0 - w));
+                let rel = (got as f64 - want).abs() / want;
+                assert!(rel <= 1e-6, "a {a:e}, w {w}: {got:e} vs {want:e} ({rel:e})");
+            }
+            let at_one = flat_factor::<Scalar>(1.0, 0.0, c.a, c.a_minus_1, 1.0, 0.75);
+            assert_eq!(at_one.to_bits(), 0.75f32.to_bits(), "a {a:e}: f(1) is not 1");
+        }
+    }
+}

@@ -215,6 +215,8 @@ pub const MAX_RADIUS_CELLS: f64 = 10_000.0;
 pub const MAX_RAYS: usize = 3600;
 /// Largest number of samples per ray accepted (radius / step).
 pub const MAX_SAMPLES_PER_RAY: usize = 100_000;
+/// Largest flat-area knob `a` accepted (`--flat`).
+pub const MAX_FLAT: f64 = 1e6;
 
 fn invalid(name: &'static str, message: String) -> Error {
     Error::InvalidParameter { name, message }
@@ -854,5 +856,87 @@ mod tests {
             }
         }
         AoParams::default().validate().unwrap();
+    }
+
+    fn refusal(p: AoParams) -> (&'static str, String) {
+        match p.validate() {
+            Err(e @ Error::InvalidParameter { name, .. }) => (name, e.to_string()),
+            other => panic!("{p:?}: expected a refusal, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn flat_is_bounded_and_the_message_prints_the_value_readably() {
+        for flat in [MAX_FLAT.next_up(), 1e9, 3.5e38, f64::MAX] {
+            let (name, m) = refusal(AoParams {
+                flat,
+                ..Default::default()
+            });
+            assert_eq!(name, "flat");
+            assert!(!m.contains("000000"), "{m}");
+        }
+        let (_, m) = refusal(AoParams {
+            flat: 1e9,
+            ..Default::default()
+        });
+        assert!(m.starts_with("invalid parameter --flat: 1e9; "), "{m}");
+        AoParams {
+            flat: MAX_FLAT,
+            ..Default::default()
+        }
+        .validate()
+        .unwrap();
+    }
+
+    #[test]
+    fn a_step_whose_every_sample_weighs_nothing_is_refused() {
+        // Quadratic falloff: the one sample, at d = R, has W = 0.
+        for (r, s) in [(5.0, 5.0), (1.0, 1.0), (2.5, 2.5), (7.3, 7.3)] {
+            let (name, m) = refusal(AoParams {
+                radius_cells: r,
+                step_cells: s,
+                ..Default::default()
+            });
+            assert_eq!(name, "step", "{m}");
+            assert!(m.starts_with(&format!("invalid parameter --step: {s} cells")), "{m}");
+        }
+        // Without the falloff the sample counts; a step just below the radius keeps a weight.
+        for p in [
+            AoParams {
+                radius_cells: 5.0,
+                step_cells: 5.0,
+                falloff: Falloff::None,
+                ..Default::default()
+            },
+            AoParams {
+                radius_cells: 5.0,
+                step_cells: 4.9,
+                ..Default::default()
+            },
+        ] {
+            p.validate().unwrap();
+            let plan = RayPlan::new(&p, 2.0, Orientation::default()).unwrap();
+            assert!(plan.steps.iter().any(|s| s.weight > 0.0), "{p:?}");
+        }
+    }
+
+    #[test]
+    fn ray_azimuths_are_reduced_before_use() {
+        for (big, residue) in [(1e20, 280.0), (-45.0, 315.0), (-1e20, 80.0)] {
+            let plan = |azimuth_deg| {
+                RayPlan::new(
+                    &AoParams {
+                        azimuth_deg,
+                        aperture_deg: 90.0,
+                        rays: 5,
+                        ..Default::default()
+                    },
+                    1.0,
+                    Orientation::default(),
+                )
+                .unwrap()
+            };
+            assert_eq!(plan(big).rays, plan(residue).rays, "{big:e} vs {residue}");
+        }
     }
 }

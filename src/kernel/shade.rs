@@ -477,4 +477,64 @@ mod tests {
         }
         HillshadeParams::default().validate().unwrap();
     }
+
+    #[test]
+    fn zfactor_has_the_engine_bound_and_prints_readably() {
+        for z in [1e300, 1.5e6, f64::INFINITY] {
+            let p = HillshadeParams {
+                zfactor: z,
+                ..Default::default()
+            };
+            match p.validate() {
+                Err(e @ Error::InvalidParameter { name: "zfactor", .. }) => {
+                    let m = e.to_string();
+                    assert!(m.len() < 120 && !m.contains("00000000"), "{m}");
+                }
+                other => panic!("zfactor {z:e}: expected a refusal, got {other:?}"),
+            }
+        }
+        let p = HillshadeParams {
+            zfactor: 1e300,
+            ..Default::default()
+        };
+        let m = p.validate().unwrap_err().to_string();
+        assert!(m.starts_with("invalid parameter --zfactor: 1e300; "), "{m}");
+        HillshadeParams {
+            zfactor: 1e6,
+            ..Default::default()
+        }
+        .validate()
+        .unwrap();
+    }
+
+    #[test]
+    fn azimuths_are_reduced_modulo_360_before_use() {
+        let (w, h) = (12, 9);
+        let z: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (c, r) = ((i % w) as f32, (i / w) as f32);
+                30.0 * (c * 0.7).sin() * (r * 0.4).cos() + 3.0 * c
+            })
+            .collect();
+        let dem = DemBlock::whole(&z, w, h, SHADE_HALO);
+        let shade = |azimuth_deg, mode| {
+            let mut out = vec![0.0f32; w * h];
+            let p = HillshadeParams {
+                azimuth_deg,
+                mode,
+                ..Default::default()
+            };
+            hillshade_rows(&dem, &cells(h, 10.0), 0..h, &p, &mut out);
+            out.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        for mode in [ShadeMode::Single, ShadeMode::Combined] {
+            for (big, residue) in [(1e20, 280.0), (-45.0, 315.0), (-1e20, 80.0)] {
+                assert_eq!(
+                    shade(big, mode),
+                    shade(residue, mode),
+                    "{mode:?}: azimuth {big:e} vs {residue}"
+                );
+            }
+        }
+    }
 }
