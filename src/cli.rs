@@ -12,7 +12,6 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use terrain_ao::compose::recipe::{OutputMode, Recipe};
 use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
-use terrain_ao::io::source::MAX_ZFACTOR;
 use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
 use terrain_ao::kernel::{AoParams, Falloff, Quality};
 use terrain_ao::pipeline::{render_ao, Region, RenderJob, ResumeMode};
@@ -328,12 +327,7 @@ struct Config {
 impl EngineArgs {
     /// Second stage for the engine flags: library types, checked before any I/O.
     fn into_job(self, dem: PathBuf, out: PathBuf, product: Product) -> Result<Config> {
-        if !self.zfactor.is_finite() || !(0.0..=MAX_ZFACTOR).contains(&self.zfactor) {
-            anyhow::bail!(
-                "invalid parameter --zfactor: {}; it must be between 0 and {MAX_ZFACTOR:e}",
-                self.zfactor
-            );
-        }
+        terrain_ao::kernel::validate_zfactor(self.zfactor)?;
         if self.band < 1 {
             anyhow::bail!("invalid parameter --band: bands are numbered from 1");
         }

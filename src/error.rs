@@ -8,6 +8,22 @@ use crate::grid::Window;
 /// Result alias used across the crate.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
+/// An `f64` as messages print it: `{}` for ordinary magnitudes, `{:e}` from 1e6 up and below
+/// 1e-4, so that `--zfactor 1e300` reads `1e300` and not 301 digits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Num(pub f64);
+
+impl std::fmt::Display for Num {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let a = self.0.abs();
+        if a.is_finite() && a != 0.0 && !(1e-4..1e6).contains(&a) {
+            write!(f, "{:e}", self.0)
+        } else {
+            write!(f, "{}", self.0)
+        }
+    }
+}
+
 /// Everything that can go wrong in terrain-ao.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -115,4 +131,47 @@ pub enum Error {
         /// The underlying error (in the message, not repeated as a source).
         cause: std::io::Error,
     },
+    /// A geographic raster whose cell centres lie beyond a pole: its geotransform is wrong,
+    /// and no cell size can be derived there.
+    #[error("{path}: latitude {} of row {row} is beyond the poles (+-90 degrees); check the geotransform or the CRS", Num(*.latitude_deg))]
+    LatitudeBeyondPole {
+        /// The input path.
+        path: PathBuf,
+        /// The row (0-based) whose centre is out of range.
+        row: usize,
+        /// Its latitude in degrees.
+        latitude_deg: f64,
+    },
+    /// A band scale or offset that is not a finite number: every elevation would be NaN.
+    #[error("{path}: band {band} has a {what} of {}; it must be a finite number", Num(*.value))]
+    BadBandScaling {
+        /// The input path.
+        path: PathBuf,
+        /// The band (1-based).
+        band: usize,
+        /// `"scale"` or `"offset"`.
+        what: &'static str,
+        /// The value GDAL reports.
+        value: f64,
+    },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Num;
+
+    #[test]
+    fn numbers_print_readably() {
+        let shown = |v: f64| Num(v).to_string();
+        assert_eq!(shown(1e300), "1e300");
+        assert_eq!(shown(-2.5e-7), "-2.5e-7");
+        assert_eq!(shown(1e6), "1e6");
+        assert_eq!(shown(1000001.0), "1.000001e6");
+        assert_eq!(shown(999999.0), "999999");
+        assert_eq!(shown(30.0), "30");
+        assert_eq!(shown(0.7), "0.7");
+        assert_eq!(shown(0.0), "0");
+        assert_eq!(shown(f64::NAN), "NaN");
+        assert_eq!(shown(f64::NEG_INFINITY), "-inf");
+    }
 }

@@ -12,9 +12,9 @@ use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::DriverManager;
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::reference::{self, RasterRef};
-use terrain_ao::kernel::{AoKernel, AoParams, Quality, MAX_FLAT};
-use terrain_ao::Error;
+use terrain_ao::kernel::{AoKernel, AoParams, Falloff, Quality, MAX_FLAT};
 use terrain_ao::render::{ao_in_memory, NoProgress};
+use terrain_ao::Error;
 
 const PRESETS: [Quality; 5] = [
     Quality::Exact,
@@ -179,8 +179,10 @@ fn cliffs_spikes_and_pits_match_the_reference() {
             radius_cells: 8.0,
             ..AoParams::default()
         },
+        // Radius 1 with step 1: only without the falloff does its one sample weigh anything.
         AoParams {
             radius_cells: 1.0,
+            falloff: Falloff::None,
             ..AoParams::default()
         },
         AoParams {

@@ -42,12 +42,14 @@ fn assert_refused(what: &str, o: &Output, first_words: &str, out: &Path) {
     assert!(!out.exists(), "{what}: {} was written", out.display());
 }
 
+/// `terrain-ao ao DEM OUT ARGS...` must be refused; `{OUT}` in `first_words` stands for OUT.
 fn ao_refused(what: &str, dem: &Path, args: &[&str], first_words: &str) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.tif");
     let mut all = vec![os("ao"), dem.as_os_str(), out.as_os_str()];
     all.extend(args.iter().map(os));
-    assert_refused(what, &run(&all), first_words, &out);
+    let first_words = first_words.replace("{OUT}", &out.display().to_string());
+    assert_refused(what, &run(&all), &first_words, &out);
 }
 
 #[test]
@@ -90,7 +92,11 @@ fn huge_zfactors_are_refused_and_printed_readably() {
     // The recipe's hillshade layer has the same bound.
     let dir = tempfile::tempdir().unwrap();
     let recipe = dir.path().join("r.toml");
-    std::fs::write(&recipe, "[[layer]]\nkind = \"hillshade\"\nzfactor = 1e300\n").unwrap();
+    std::fs::write(
+        &recipe,
+        "[[layer]]\nkind = \"hillshade\"\nzfactor = 1e300\n",
+    )
+    .unwrap();
     let out = dir.path().join("out.tif");
     let o = run(&[
         os("render"),
@@ -102,7 +108,8 @@ fn huge_zfactors_are_refused_and_printed_readably() {
         "recipe zfactor = 1e300",
         &o,
         &format!(
-            "terrain-ao: error: {} line 3: `zfactor` in [[layer]] 1: 1e300;",
+            "terrain-ao: error: invalid parameter --recipe: {} line 3: `zfactor` in [[layer]] 1: \
+             1e300;",
             recipe.display()
         ),
         &out,
@@ -122,20 +129,30 @@ fn geographic(path: &Path, lat_top: f64) {
         .unwrap();
     let z: Vec<f64> = (0..n * n).map(|i| (i % 7) as f64 * 3.0).collect();
     let mut b = ds.rasterband(1).unwrap();
-    b.write((0, 0), (n, n), &mut Buffer::new((n, n), z)).unwrap();
+    b.write((0, 0), (n, n), &mut Buffer::new((n, n), z))
+        .unwrap();
 }
 
 #[test]
 fn latitudes_beyond_the_poles_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    for (name, top) in [("north.tif", 91.0), ("south.tif", -89.99)] {
+    for (name, top, row, lat) in [
+        ("north.tif", 91.0, 0, "90.9995"),
+        ("south.tif", -89.99, 19, "-90.0095"),
+    ] {
         let dem = dir.path().join(name);
         geographic(&dem, top);
         ao_refused(
             name,
             &dem,
             &[],
-            &format!("terrain-ao: error: {}: latitude", dem.display()),
+            &format!(
+                "terrain-ao: error: rendering {0} -> {{OUT}}: {0}: latitude {1} of row {2} is \
+                 beyond the poles",
+                dem.display(),
+                lat,
+                row
+            ),
         );
     }
     // A raster whose edge lies on the pole (cell centres inside) is fine.
@@ -185,7 +202,10 @@ fn non_finite_band_scale_or_offset_is_refused() {
             &format!("scale {scale} offset {offset}"),
             &vrt,
             &[],
-            &format!("terrain-ao: error: {}: band 1 has a {what}", vrt.display()),
+            &format!(
+                "terrain-ao: error: rendering {0} -> {{OUT}}: {0}: band 1 has a {what};",
+                vrt.display()
+            ),
         );
     }
 }
@@ -208,7 +228,12 @@ fn with_azimuth(dir: &Path, command: &str, az: &str, extra: &[&str]) -> Vec<f32>
         .arg(command)
         .arg(dem_path("volcano.tif"))
         .arg(&out)
-        .args(["--quiet", "--output-type", "f32", &format!("--azimuth={az}")])
+        .args([
+            "--quiet",
+            "--output-type",
+            "f32",
+            &format!("--azimuth={az}"),
+        ])
         .args(extra)
         .env("GDAL_PAM_ENABLED", "NO")
         .output()

@@ -581,13 +581,11 @@ struct Job<'a> {
 /// Flat-reduction constants as `f32` lanes inputs.
 #[derive(Clone, Copy)]
 struct FlatConsts {
-    a: f32,
     a_minus_1: f32,
     inv_gmax: f32,
 }
 
 const NO_FLAT: FlatConsts = FlatConsts {
-    a: 1.0,
     a_minus_1: 0.0,
     inv_gmax: 0.0,
 };
@@ -595,7 +593,6 @@ const NO_FLAT: FlatConsts = FlatConsts {
 impl From<FlatPlan> for FlatConsts {
     fn from(f: FlatPlan) -> Self {
         Self {
-            a: f.a as f32,
             a_minus_1: (f.a - 1.0) as f32,
             inv_gmax: (1.0 / f.gmax) as f32,
         }
@@ -899,7 +896,6 @@ impl Job<'_> {
         };
         let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
         let one = L::splat(1.0);
-        let av = L::splat(flat.a);
         let am1 = L::splat(flat.a_minus_1);
         for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
             let suffix: &[f32] = if FAST && !bounds.is_empty() {
@@ -983,8 +979,8 @@ impl Job<'_> {
                 };
                 if FLAT && tap.dn2 < 1.0 {
                     let dn2 = L::splat(tap.dn2);
-                    let fa = flat_factor::<L>(g2a, dn2, av, am1, one, weight);
-                    let fb = flat_factor::<L>(g2b, dn2, av, am1, one, weight);
+                    let fa = flat_factor::<L>(g2a, dn2, am1, one, weight);
+                    let fb = flat_factor::<L>(g2b, dn2, am1, one, weight);
                     L::horizon_step(&mut sa, &mut acca, sina, fa);
                     L::horizon_step(&mut sb, &mut accb, sinb, fb);
                 } else {
@@ -1123,7 +1119,6 @@ impl Job<'_> {
                     flat_factor::<L>(
                         g2v,
                         L::splat(taps.dn2[t]),
-                        L::splat(flat.a),
                         L::splat(flat.a_minus_1),
                         L::splat(1.0),
                         weight,
@@ -1271,18 +1266,14 @@ fn bilinear_rel<L: Lanes>(
     L::mul_add(fy, L::sub(bot, top), top)
 }
 
-/// `W / f` with `f = a - (a - 1) min(sqrt(g^2 + dn^2), 1)` (contract rule 6).
+/// `W / f` with `f = a - (a - 1) w`, `w = min(sqrt(g^2 + dn^2), 1)` (contract rule 6),
+/// computed as `1 + (a - 1)(1 - w)`: `1 - w` is exact for `w` near 1, where `a - (a - 1) w`
+/// cancels (to 0 once `a - 1` rounds to `a`, making W / f infinite), and `f` is exactly 1 at
+/// `w = 1`. Not fused, so that every back-end gives the same bits.
 #[inline(always)]
-fn flat_factor<L: Lanes>(
-    g2: L::V,
-    dn2: L::V,
-    a: L::V,
-    a_minus_1: L::V,
-    one: L::V,
-    weight: L::V,
-) -> L::V {
+fn flat_factor<L: Lanes>(g2: L::V, dn2: L::V, a_minus_1: L::V, one: L::V, weight: L::V) -> L::V {
     let w = L::min(L::sqrt(L::add(g2, dn2)), one);
-    let f = L::sub(a, L::mul(a_minus_1, w));
+    let f = L::add(L::mul(a_minus_1, L::sub(one, w)), one);
     L::div(weight, f)
 }
 
@@ -1331,14 +1322,18 @@ mod tests {
             for w_in in near_one.chain(across) {
                 let g2 = w_in * w_in;
                 let weight = 0.75f32;
-                let got = flat_factor::<Scalar>(g2, 0.0, c.a, c.a_minus_1, 1.0, weight);
+                let got = flat_factor::<Scalar>(g2, 0.0, c.a_minus_1, 1.0, weight);
                 let w = (g2 + 0.0f32).sqrt().min(1.0) as f64;
                 let want = weight as f64 / (1.0 + (a - 1.0) * (1.0 - w));
                 let rel = (got as f64 - want).abs() / want;
                 assert!(rel <= 1e-6, "a {a:e}, w {w}: {got:e} vs {want:e} ({rel:e})");
             }
-            let at_one = flat_factor::<Scalar>(1.0, 0.0, c.a, c.a_minus_1, 1.0, 0.75);
-            assert_eq!(at_one.to_bits(), 0.75f32.to_bits(), "a {a:e}: f(1) is not 1");
+            let at_one = flat_factor::<Scalar>(1.0, 0.0, c.a_minus_1, 1.0, 0.75);
+            assert_eq!(
+                at_one.to_bits(),
+                0.75f32.to_bits(),
+                "a {a:e}: f(1) is not 1"
+            );
         }
     }
 }

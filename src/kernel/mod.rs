@@ -18,7 +18,7 @@ pub mod reference;
 pub mod shade;
 pub mod simd;
 
-use crate::error::{Error, Result};
+use crate::error::{Error, Num, Result};
 use crate::grid::{Block, CellSize, Orientation, Window};
 
 pub use ao::AoKernel;
@@ -215,8 +215,53 @@ pub const MAX_RADIUS_CELLS: f64 = 10_000.0;
 pub const MAX_RAYS: usize = 3600;
 /// Largest number of samples per ray accepted (radius / step).
 pub const MAX_SAMPLES_PER_RAY: usize = 100_000;
-/// Largest flat-area knob `a` accepted (`--flat`).
+/// Largest flat-area knob `a` accepted (`--flat`): the attenuation `1/a` of the flattest,
+/// nearest samples is already one millionth, and the `f32` kernel keeps its precision
+/// against the reference up to there.
 pub const MAX_FLAT: f64 = 1e6;
+/// Largest accepted `--zfactor` (and a hillshade layer's `zfactor`): a million-fold
+/// exaggeration of Everest stays far inside the elevation bound of the DEM source and the `f32`
+/// range of squared differences.
+pub const MAX_ZFACTOR: f64 = 1e6;
+
+/// Checks a z-factor (`--zfactor`, a hillshade layer's `zfactor`): finite, between 0 and
+/// [`MAX_ZFACTOR`]. The one check behind the command line, recipes and [`crate::io::source`].
+pub fn validate_zfactor(zfactor: f64) -> Result<()> {
+    if zfactor.is_finite() && (0.0..=MAX_ZFACTOR).contains(&zfactor) {
+        Ok(())
+    } else {
+        Err(invalid(
+            "zfactor",
+            format!(
+                "{}; it must be between 0 and {}",
+                Num(zfactor),
+                Num(MAX_ZFACTOR)
+            ),
+        ))
+    }
+}
+
+/// `W(d)` of `falloff` for a sample at distance `d` on a ray of radius `radius` (any unit).
+fn falloff_weight(falloff: Falloff, d: f64, radius: f64) -> f64 {
+    match falloff {
+        Falloff::Quadratic => (1.0 - (d / radius).powi(2)).max(0.0),
+        Falloff::None => 1.0,
+    }
+}
+
+/// The refusal of a step whose every sample has weight 0 (a step equal to the radius with the
+/// quadratic falloff): A would be 1 everywhere.
+fn weightless_step(step_cells: f64, radius_cells: f64) -> Error {
+    invalid(
+        "step",
+        format!(
+            "{} cells equals the radius ({}): with the quadratic falloff its only sample has \
+             weight 0 and A would be 1 everywhere; use a smaller step or --falloff none",
+            Num(step_cells),
+            Num(radius_cells)
+        ),
+    )
+}
 
 fn invalid(name: &'static str, message: String) -> Error {
     Error::InvalidParameter { name, message }
@@ -229,13 +274,17 @@ impl AoParams {
         if !r.is_finite() || r < 1.0 {
             return Err(invalid(
                 "radius",
-                format!("{r} cells; it must be at least 1"),
+                format!("{} cells; it must be at least 1", Num(r)),
             ));
         }
         if r > MAX_RADIUS_CELLS {
             return Err(invalid(
                 "radius",
-                format!("{r} cells is absurd; the maximum is {MAX_RADIUS_CELLS}"),
+                format!(
+                    "{} cells is absurd; the maximum is {}",
+                    Num(r),
+                    Num(MAX_RADIUS_CELLS)
+                ),
             ));
         }
         if self.rays < 1 || self.rays > MAX_RAYS {
@@ -248,45 +297,69 @@ impl AoParams {
         if !(a.is_finite() && a > 0.0 && a <= 360.0) {
             return Err(invalid(
                 "aperture",
-                format!("{a} degrees; it must be in (0, 360]"),
+                format!("{} degrees; it must be in (0, 360]", Num(a)),
             ));
         }
         if !self.azimuth_deg.is_finite() {
-            return Err(invalid("azimuth", format!("{}", self.azimuth_deg)));
+            return Err(invalid(
+                "azimuth",
+                format!(
+                    "{}; it must be a finite number of degrees",
+                    Num(self.azimuth_deg)
+                ),
+            ));
         }
         let s = self.step_cells;
         if !s.is_finite() || s <= 0.0 {
-            return Err(invalid("step", format!("{s} cells; it must be > 0")));
+            return Err(invalid("step", format!("{} cells; it must be > 0", Num(s))));
         }
         if s > r {
             return Err(invalid(
                 "step",
-                format!("{s} cells is larger than the radius ({r}); a ray would have no samples"),
+                format!(
+                    "{} cells is larger than the radius ({}); a ray would have no samples",
+                    Num(s),
+                    Num(r)
+                ),
             ));
+        }
+        // The first sample, at d = s, weighs the most.
+        if falloff_weight(self.falloff, s, r) <= 0.0 {
+            return Err(weightless_step(s, r));
         }
         if samples_per_ray(r, s) > MAX_SAMPLES_PER_RAY {
             return Err(invalid(
                 "step",
                 format!(
                     "radius/step = {} samples per ray; the maximum is {MAX_SAMPLES_PER_RAY}",
-                    r / s
+                    Num(r / s)
                 ),
             ));
         }
         let f = self.flat;
-        if !f.is_finite() || f < 1.0 {
-            return Err(invalid("flat", format!("{f}; it must be >= 1 (1 = off)")));
+        if !(f.is_finite() && (1.0..=MAX_FLAT).contains(&f)) {
+            return Err(invalid(
+                "flat",
+                format!(
+                    "{}; it must be between 1 (off) and {}",
+                    Num(f),
+                    Num(MAX_FLAT)
+                ),
+            ));
         }
         if let Some(g) = self.flat_gradient {
             if !g.is_finite() || g <= 0.0 {
-                return Err(invalid("flat-gradient", format!("{g}; it must be > 0")));
+                return Err(invalid(
+                    "flat-gradient",
+                    format!("{}; it must be > 0", Num(g)),
+                ));
             }
         }
         if let Some(d) = self.flat_distance_cells {
             if !d.is_finite() || d <= 0.0 {
                 return Err(invalid(
                     "flat-distance",
-                    format!("{d} cells; it must be > 0"),
+                    format!("{} cells; it must be > 0", Num(d)),
                 ));
             }
         }
@@ -388,16 +461,16 @@ impl RayPlan {
         if !(reference_cell_m.is_finite() && reference_cell_m > 0.0) {
             return Err(invalid(
                 "radius",
-                format!("reference cell size {reference_cell_m} m is not positive"),
+                format!(
+                    "reference cell size {} m is not positive",
+                    Num(reference_cell_m)
+                ),
             ));
         }
         let radius_m = params.radius_cells * reference_cell_m;
         let step_m = params.step_cells * reference_cell_m;
         let k = samples_per_ray(params.radius_cells, params.step_cells);
-        let weight_at = |d_m: f64| match params.falloff {
-            Falloff::Quadratic => (1.0 - (d_m / radius_m).powi(2)).max(0.0),
-            Falloff::None => 1.0,
-        };
+        let weight_at = |d_m: f64| falloff_weight(params.falloff, d_m, radius_m);
         let mut levels = vec![1usize];
         let steps: Vec<StepDist> = match sampling {
             Sampling::Uniform => (1..=k)
@@ -446,10 +519,17 @@ impl RayPlan {
                 out
             }
         };
+        // In metres the first weight can round to 0 where it did not in cells.
+        if steps.iter().all(|s| s.weight <= 0.0) {
+            return Err(weightless_step(params.step_cells, params.radius_cells));
+        }
         let n = params.rays;
+        // Reduced first: on a huge azimuth (1e20 degrees has an ulp of 16384) the fan's offsets
+        // would round away and every ray would point the same way.
+        let azimuth_deg = params.azimuth_deg.rem_euclid(360.0);
         let rays = (0..n)
             .map(|j| {
-                let theta = params.azimuth_deg + 180.0 - params.aperture_deg / 2.0
+                let theta = azimuth_deg + 180.0 - params.aperture_deg / 2.0
                     + (j as f64 + 0.5) * params.aperture_deg / n as f64;
                 let t = theta.to_radians();
                 RayDir {
@@ -873,7 +953,8 @@ mod tests {
                 ..Default::default()
             });
             assert_eq!(name, "flat");
-            assert!(!m.contains("000000"), "{m}");
+            // No 300-digit numbers.
+            assert!(m.len() < 100, "{m}");
         }
         let (_, m) = refusal(AoParams {
             flat: 1e9,
@@ -898,7 +979,10 @@ mod tests {
                 ..Default::default()
             });
             assert_eq!(name, "step", "{m}");
-            assert!(m.starts_with(&format!("invalid parameter --step: {s} cells")), "{m}");
+            assert!(
+                m.starts_with(&format!("invalid parameter --step: {s} cells")),
+                "{m}"
+            );
         }
         // Without the falloff the sample counts; a step just below the radius keeps a weight.
         for p in [

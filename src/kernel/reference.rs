@@ -71,7 +71,8 @@ pub fn cell_ao(raster: &RasterRef<'_>, plan: &RayPlan, col: usize, row: usize, g
                     Some(fp) => {
                         let d = (step.d_m / fp.dmax_m).min(1.0);
                         let w = (g * g + d * d).sqrt().min(1.0);
-                        (fp.a - (fp.a - 1.0) * w).max(1.0)
+                        // max(a - (a - 1) w, 1) for w <= 1, without the cancellation.
+                        1.0 + (fp.a - 1.0) * (1.0 - w)
                     }
                     None => 1.0,
                 };

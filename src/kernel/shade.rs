@@ -41,8 +41,8 @@
 
 use std::ops::Range;
 
-use super::DemBlock;
-use crate::error::{Error, Result};
+use super::{validate_zfactor, DemBlock};
+use crate::error::{Error, Num, Result};
 use crate::grid::{CellSize, Orientation};
 
 /// Halo the shading and slope kernels need: the 3 x 3 window reaches one cell.
@@ -124,7 +124,7 @@ impl HillshadeParams {
                 name: "azimuth",
                 message: format!(
                     "{}; it must be a finite number of degrees",
-                    self.azimuth_deg
+                    Num(self.azimuth_deg)
                 ),
             });
         }
@@ -132,14 +132,16 @@ impl HillshadeParams {
         if !(alt.is_finite() && (0.0..=90.0).contains(&alt)) {
             return Err(Error::InvalidParameter {
                 name: "altitude",
-                message: format!("{alt} degrees; it must be in [0, 90]"),
+                message: format!("{} degrees; it must be in [0, 90]", Num(alt)),
             });
         }
         let z = self.zfactor;
-        if !(z.is_finite() && z > 0.0) {
+        validate_zfactor(z)?;
+        // Zero shades every cell of the layer the same grey, which no recipe means.
+        if z == 0.0 {
             return Err(Error::InvalidParameter {
                 name: "zfactor",
-                message: format!("{z}; it must be finite and > 0"),
+                message: "0 flattens the relief to one grey; it must be > 0".into(),
             });
         }
         Ok(())
@@ -239,7 +241,8 @@ pub fn hillshade_rows(
     let (sx, sy) = axis_signs(p.orientation);
     let zf = p.zfactor / p.alg.divisor();
     let alt = p.altitude_deg.to_radians();
-    let az = p.azimuth_deg.to_radians();
+    // Reduced first: radians of a huge azimuth keep none of its residue modulo 360.
+    let az = p.azimuth_deg.rem_euclid(360.0).to_radians();
     let (sin_alt, cos_alt) = alt.sin_cos();
     let (sin_az, cos_az) = az.sin_cos();
     let cos225 = 225f64.to_radians().cos();
@@ -486,7 +489,11 @@ mod tests {
                 ..Default::default()
             };
             match p.validate() {
-                Err(e @ Error::InvalidParameter { name: "zfactor", .. }) => {
+                Err(
+                    e @ Error::InvalidParameter {
+                        name: "zfactor", ..
+                    },
+                ) => {
                     let m = e.to_string();
                     assert!(m.len() < 120 && !m.contains("00000000"), "{m}");
                 }
