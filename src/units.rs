@@ -75,6 +75,28 @@ impl Georef {
         }
     }
 
+    /// For a geographic raster, the first row (0-based) whose centre latitude lies beyond
+    /// +-90 degrees, with that latitude in degrees (to 1e-9); `None` when every row is on the globe (or
+    /// the CRS is not geographic). A raster whose edge lies on a pole, with its cell centres
+    /// inside, is fine; a centre beyond it means a wrong geotransform or CRS, where no cell
+    /// size exists.
+    pub fn row_beyond_pole(&self) -> Option<(usize, f64)> {
+        let HorizontalUnits::Geographic { radians_per_unit } = self.units else {
+            return None;
+        };
+        // Rows run monotonically: the extreme latitudes are those of the first and last rows.
+        let last = self.height.checked_sub(1)?;
+        // Exactly 1 for degrees, so the message shows the geotransform's own number.
+        let degrees_per_unit = radians_per_unit.to_degrees();
+        [0, last].into_iter().find_map(|row| {
+            let lat = self.geotransform.row_center_y(row) * degrees_per_unit;
+            // Rounding of the geotransform's terms, not a real excursion past the pole.
+            let beyond = lat.is_nan() || lat.abs() > 90.0 + 1e-9;
+            // To the nanodegree: the rest is the rounding of the row's centre.
+            beyond.then_some((row, (lat * 1e9).round() / 1e9))
+        })
+    }
+
     /// The reference cell size `c` of the contract: `dy` of the raster's middle row
     /// (row `height / 2`), in metres. Radius and step in cells are multiplied by it.
     pub fn reference_cell_m(&self) -> f64 {
@@ -170,6 +192,41 @@ mod tests {
         let c = g.cell_size(0);
         assert!(c.dx > 0.0 && c.dx.is_finite());
         assert!(c.dx >= c.dy * MIN_DX_FRACTION);
+    }
+
+    #[test]
+    fn rows_beyond_the_poles_are_found() {
+        let geo = |top: f64, dlat: f64, height: usize| Georef {
+            geotransform: GeoTransform([0.0, 0.5, 0.0, top, 0.0, dlat]),
+            units: HorizontalUnits::Geographic {
+                radians_per_unit: std::f64::consts::PI / 180.0,
+            },
+            height,
+        };
+        for (g, row, lat) in [
+            (geo(91.0, -0.5, 10), 0, 90.75),
+            (geo(-85.0, -0.5, 20), 19, -94.75),
+            (geo(-95.0, 0.5, 4), 0, -94.75),
+        ] {
+            let (r, l) = g.row_beyond_pole().expect("a row beyond a pole");
+            assert_eq!(r, row);
+            assert!((l - lat).abs() < 1e-9, "{l} vs {lat}");
+        }
+        assert_eq!(
+            geo(f64::NAN, -0.5, 4).row_beyond_pole().map(|r| r.0),
+            Some(0)
+        );
+        // Edges on the poles, centres inside; cell centres exactly on them (grid-registered
+        // global DEMs such as ETOPO1).
+        assert_eq!(geo(90.0, -0.5, 360).row_beyond_pole(), None);
+        assert_eq!(geo(90.25, -0.5, 361).row_beyond_pole(), None);
+        let projected = Georef {
+            units: HorizontalUnits::Projected {
+                metres_per_unit: 1.0,
+            },
+            ..geo(5_000_000.0, -30.0, 10)
+        };
+        assert_eq!(projected.row_beyond_pole(), None);
     }
 
     #[test]

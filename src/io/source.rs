@@ -14,15 +14,22 @@ use gdal::{Dataset, DatasetOptions, GdalOpenFlags};
 use super::gdal_message;
 use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
+use crate::kernel::validate_zfactor;
+pub use crate::kernel::MAX_ZFACTOR;
 use crate::units::{elevation_unit_metres, Georef, HorizontalUnits};
 
 /// Elevations (metres, after z-factor and origin) beyond this magnitude are nodata: they are
 /// undeclared sentinels such as -3.4e38 or infinities, and their squares would overflow `f32`.
 pub const MAX_ABS_ELEVATION_M: f64 = 1e15;
 
-/// Largest accepted `--zfactor`: a million-fold exaggeration of Everest stays far inside
-/// [`MAX_ABS_ELEVATION_M`] and the `f32` range of squared differences.
-pub const MAX_ZFACTOR: f64 = 1e6;
+/// Elevations (metres) up to this magnitude are plausible terrain: the elevation origin is
+/// taken from the ends of the band's range that lie within it, so that an undeclared sentinel
+/// at one end does not become the origin.
+const PLAUSIBLE_ELEVATION_M: f64 = 1e7;
+
+/// Side (cells) of the nearest-neighbour sample the origin is taken from when neither end of
+/// the band's range is plausible.
+const ORIGIN_SAMPLE: usize = 64;
 
 /// An opened DEM band with its georeferencing resolved.
 pub struct DemSource {
@@ -211,6 +218,18 @@ impl DemSource {
         }
         let projection_wkt = dataset.projection();
         let units = horizontal_units(&dataset, &path_buf)?;
+        let georef = Georef {
+            geotransform: gt,
+            units,
+            height,
+        };
+        if let Some((row, latitude_deg)) = georef.row_beyond_pole() {
+            return Err(Error::LatitudeBeyondPole {
+                path: path_buf,
+                row,
+                latitude_deg,
+            });
+        }
         let rb = dataset.rasterband(band).map_err(|e| Error::Open {
             path: path_buf.clone(),
             message: gdal_message(e),
@@ -227,14 +246,19 @@ impl DemSource {
                 unit: unit.clone(),
             })?
         };
-        if !zfactor.is_finite() || !(0.0..=MAX_ZFACTOR).contains(&zfactor) {
-            return Err(Error::InvalidParameter {
-                name: "zfactor",
-                message: format!("{zfactor}; it must be between 0 and {MAX_ZFACTOR:e}"),
-            });
-        }
+        validate_zfactor(zfactor)?;
         let scale = rb.scale().unwrap_or(1.0);
         let offset = rb.offset().unwrap_or(0.0);
+        for (what, value) in [("scale", scale), ("offset", offset)] {
+            if !value.is_finite() {
+                return Err(Error::BadBandScaling {
+                    path: path_buf,
+                    band,
+                    what,
+                    value,
+                });
+            }
+        }
         let nodata = rb.no_data_value();
         let flags = rb.mask_flags().map_err(|e| Error::Open {
             path: path_buf.clone(),
@@ -247,43 +271,66 @@ impl DemSource {
         // A raster-wide origin keeps f32 elevations small (1e5 m offsets lose centimetres in
         // f32 otherwise): the midpoint of GDAL's approximate range, rounded to 1000 m so that
         // it is the same for every reader of the file. Results depend only on differences.
-        let origin_m = match rb.compute_raster_min_max(true) {
-            Ok(mm) => {
-                // An undeclared sentinel (say -3.4e38) must not become the origin: use the
-                // plausible end(s) of the range only.
-                let ends: Vec<f64> = [mm.min, mm.max]
-                    .iter()
-                    .map(|v| v * raw_scale + raw_offset)
-                    .filter(|v| v.abs() <= 1e7)
-                    .collect();
-                let mid = ends.iter().sum::<f64>() / ends.len().max(1) as f64;
-                if mid.abs() >= 1000.0 {
-                    (mid / 1000.0).round() * 1000.0
-                } else {
-                    0.0
-                }
-            }
-            Err(_) => 0.0,
+        // An undeclared sentinel (say -3.4e38) must not become the origin: use the plausible
+        // end(s) of the range only.
+        let plausible_ends: Vec<f64> = match rb.compute_raster_min_max(true) {
+            Ok(mm) => [mm.min, mm.max]
+                .iter()
+                .map(|v| v * raw_scale + raw_offset)
+                .filter(|v| v.abs() <= PLAUSIBLE_ELEVATION_M)
+                .collect(),
+            Err(_) => Vec::new(),
         };
-        Ok(Self {
+        let mut source = Self {
             path: path_buf,
             dataset,
             band,
             width,
             height,
-            georef: Georef {
-                geotransform: gt,
-                units,
-                height,
-            },
+            georef,
             projection_wkt,
             nodata,
             use_mask,
             raw_scale,
-            raw_offset: raw_offset - origin_m,
-            origin_m,
+            raw_offset,
+            origin_m: 0.0,
             data_type,
-        })
+        };
+        // With no plausible end (every elevation far beyond 1e7 m, or sentinels at both ends),
+        // the data themselves say where the elevations are: the valid cells of a sample.
+        let mid = if plausible_ends.is_empty() {
+            source.sampled_mid_range()?
+        } else {
+            plausible_ends.iter().sum::<f64>() / plausible_ends.len() as f64
+        };
+        let origin_m = if mid.abs() >= 1000.0 {
+            (mid / 1000.0).round() * 1000.0
+        } else {
+            0.0
+        };
+        source.origin_m = origin_m;
+        source.raw_offset = raw_offset - origin_m;
+        Ok(source)
+    }
+
+    /// Midpoint of the valid elevations (metres, before any origin) of a nearest-neighbour
+    /// sample of at most [`ORIGIN_SAMPLE`] x [`ORIGIN_SAMPLE`] cells, 0 when none is valid.
+    /// Values beyond [`MAX_ABS_ELEVATION_M`] are nodata there as everywhere.
+    fn sampled_mid_range(&self) -> Result<f64> {
+        let whole = Window::new(0, 0, self.width, self.height);
+        let size = (
+            self.width.min(ORIGIN_SAMPLE),
+            self.height.min(ORIGIN_SAMPLE),
+        );
+        let mut buf = vec![0.0f32; size.0 * size.1];
+        self.read_resampled(whole, size, &mut buf)?;
+        let (lo, hi) = buf
+            .iter()
+            .filter(|v| v.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+                (lo.min(v as f64), hi.max(v as f64))
+            });
+        Ok(if lo <= hi { (lo + hi) / 2.0 } else { 0.0 })
     }
 
     /// The same band opened again with a dataset of its own (a GDAL dataset serves one
