@@ -141,7 +141,10 @@ impl HillshadeParams {
         if z == 0.0 {
             return Err(Error::InvalidParameter {
                 name: "zfactor",
-                message: "0 flattens the relief to one grey; it must be > 0".into(),
+                message: format!(
+                    "0 shades every cell the same grey; it must be > 0 and at most {}",
+                    Num(super::MAX_ZFACTOR)
+                ),
             });
         }
         Ok(())
