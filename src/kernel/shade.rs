@@ -41,8 +41,8 @@
 
 use std::ops::Range;
 
-use super::DemBlock;
-use crate::error::{Error, Result};
+use super::{validate_zfactor, DemBlock};
+use crate::error::{Error, Num, Result};
 use crate::grid::{CellSize, Orientation};
 
 /// Halo the shading and slope kernels need: the 3 x 3 window reaches one cell.
@@ -124,7 +124,7 @@ impl HillshadeParams {
                 name: "azimuth",
                 message: format!(
                     "{}; it must be a finite number of degrees",
-                    self.azimuth_deg
+                    Num(self.azimuth_deg)
                 ),
             });
         }
@@ -132,14 +132,19 @@ impl HillshadeParams {
         if !(alt.is_finite() && (0.0..=90.0).contains(&alt)) {
             return Err(Error::InvalidParameter {
                 name: "altitude",
-                message: format!("{alt} degrees; it must be in [0, 90]"),
+                message: format!("{} degrees; it must be in [0, 90]", Num(alt)),
             });
         }
         let z = self.zfactor;
-        if !(z.is_finite() && z > 0.0) {
+        validate_zfactor(z)?;
+        // Zero shades every cell of the layer the same grey, which no recipe means.
+        if z == 0.0 {
             return Err(Error::InvalidParameter {
                 name: "zfactor",
-                message: format!("{z}; it must be finite and > 0"),
+                message: format!(
+                    "0 shades every cell the same grey; it must be > 0 and at most {}",
+                    Num(super::MAX_ZFACTOR)
+                ),
             });
         }
         Ok(())
@@ -239,7 +244,8 @@ pub fn hillshade_rows(
     let (sx, sy) = axis_signs(p.orientation);
     let zf = p.zfactor / p.alg.divisor();
     let alt = p.altitude_deg.to_radians();
-    let az = p.azimuth_deg.to_radians();
+    // Reduced first: radians of a huge azimuth keep none of its residue modulo 360.
+    let az = p.azimuth_deg.rem_euclid(360.0).to_radians();
     let (sin_alt, cos_alt) = alt.sin_cos();
     let (sin_az, cos_az) = az.sin_cos();
     let cos225 = 225f64.to_radians().cos();
@@ -476,5 +482,69 @@ mod tests {
             }
         }
         HillshadeParams::default().validate().unwrap();
+    }
+
+    #[test]
+    fn zfactor_has_the_engine_bound_and_prints_readably() {
+        for z in [1e300, 1.5e6, f64::INFINITY] {
+            let p = HillshadeParams {
+                zfactor: z,
+                ..Default::default()
+            };
+            match p.validate() {
+                Err(
+                    e @ Error::InvalidParameter {
+                        name: "zfactor", ..
+                    },
+                ) => {
+                    let m = e.to_string();
+                    assert!(m.len() < 120 && !m.contains("00000000"), "{m}");
+                }
+                other => panic!("zfactor {z:e}: expected a refusal, got {other:?}"),
+            }
+        }
+        let p = HillshadeParams {
+            zfactor: 1e300,
+            ..Default::default()
+        };
+        let m = p.validate().unwrap_err().to_string();
+        assert!(m.starts_with("invalid parameter --zfactor: 1e300; "), "{m}");
+        HillshadeParams {
+            zfactor: 1e6,
+            ..Default::default()
+        }
+        .validate()
+        .unwrap();
+    }
+
+    #[test]
+    fn azimuths_are_reduced_modulo_360_before_use() {
+        let (w, h) = (12, 9);
+        let z: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (c, r) = ((i % w) as f32, (i / w) as f32);
+                30.0 * (c * 0.7).sin() * (r * 0.4).cos() + 3.0 * c
+            })
+            .collect();
+        let dem = DemBlock::whole(&z, w, h, SHADE_HALO);
+        let shade = |azimuth_deg, mode| {
+            let mut out = vec![0.0f32; w * h];
+            let p = HillshadeParams {
+                azimuth_deg,
+                mode,
+                ..Default::default()
+            };
+            hillshade_rows(&dem, &cells(h, 10.0), 0..h, &p, &mut out);
+            out.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        for mode in [ShadeMode::Single, ShadeMode::Combined] {
+            for (big, residue) in [(1e20, 280.0), (-45.0, 315.0), (-1e20, 80.0)] {
+                assert_eq!(
+                    shade(big, mode),
+                    shade(residue, mode),
+                    "{mode:?}: azimuth {big:e} vs {residue}"
+                );
+            }
+        }
     }
 }
