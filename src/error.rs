@@ -115,4 +115,13 @@ pub enum Error {
         /// The underlying error (in the message, not repeated as a source).
         cause: std::io::Error,
     },
+    /// The output's file system is full (or too full for the finished file): said plainly,
+    /// not as the read or directory errors GDAL reports when its writes fail.
+    #[error("No space left on device while writing {path}: {detail}")]
+    NoSpace {
+        /// The output being written.
+        path: PathBuf,
+        /// How much was needed and free, and what was kept.
+        detail: String,
+    },
 }

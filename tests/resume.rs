@@ -1099,3 +1099,72 @@ fn full_disk_fails_cleanly_and_a_rerun_with_room_succeeds() {
     }
     assert!(problems.is_empty(), "{}", problems.join("\n"));
 }
+
+/// The disk fills up in the COG phase, after the whole staging file was written: one line
+/// that names the cause and OUT, no final output and no finishing file, the staging file and
+/// its journal kept; with room again the same command finishes from them. `--compress none`
+/// gives a COG of known size, refused before the copy starts; a compressed COG's size is only
+/// known once written, so that copy starts and its failure is mapped to the cause.
+#[test]
+fn full_disk_in_the_cog_phase_names_the_cause_and_keeps_the_staging_file() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    // bigtujunga (1197 x 643) as f32: an uncompressed staging file of 6 tiles (6 MiB); the
+    // uncompressed COG adds two overview levels (9 MiB in all), the deflate one about 3 MB.
+    let cases: [(&str, &str, [&str; 6]); 2] = [
+        (
+            "uncompressed COG",
+            "size=12m",
+            [
+                "--output-type",
+                "f32",
+                "--compress",
+                "none",
+                "--radius",
+                "5",
+            ],
+        ),
+        (
+            "deflate COG",
+            "size=7m",
+            ["--output-type", "f32", "--staging", "none", "--radius", "5"],
+        ),
+    ];
+    let mut problems = Vec::new();
+    for (what, size, args) in cases {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let Some(mount) = Mount::tmpfs(dir.path(), size) else {
+            return;
+        };
+        let clean = reference(&dem, &args);
+        let out = dir.path().join("ao.tif");
+        let o = run_ao(&dem, &out, &args);
+        let line = assert_one_line_failure(what, &o, &["ao.tif"]);
+        eprintln!("{what}: {line}");
+        let want = format!(
+            "terrain-ao: error: rendering {} -> {}: No space left on device while writing {}",
+            dem.display(),
+            out.display(),
+            out.display()
+        );
+        if !line.starts_with(&want) {
+            problems.push(format!("{what}: expected `{want}...`, got `{line}`"));
+        }
+        assert!(!out.exists(), "{what}: a failed run left {}", out.display());
+        let left = partial_files(&out);
+        assert_eq!(
+            left,
+            vec![journal_of(&out), staging_of(&out)],
+            "{what}: only the staging file and its journal should be left"
+        );
+        // Room again: the same command finishes from the kept files.
+        mount.remount("size=64m");
+        let (s, stderr) = render_ok(what, &dem, &out, &args);
+        if s.resumed != s.blocks {
+            problems.push(format!(
+                "{what}: the re-run did not resume every block: {stderr}"
+            ));
+        }
+        assert_same(what, &Raster::read(&out), &clean.raster);
+    }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
+}

@@ -18,7 +18,10 @@
 //! 3. **Finish** ([`Staging::finish`]): GDAL's COG driver copies the staging file into
 //!    `OUT.partial.cog.tif` with AVERAGE overviews; that file is fsynced and renamed to `OUT`,
 //!    and the staging file and journal are removed. `OUT` therefore only ever appears
-//!    complete.
+//!    complete. An uncompressed COG that cannot fit in the free space is refused before the
+//!    copy; a copy that fails on a full disk says so (GDAL's own last message there is about
+//!    a directory or block it could not read back). Either way the finishing file goes and
+//!    the staging file and journal stay, so a re-run with room finishes.
 
 use std::ffi::{c_int, c_void, CString};
 use std::path::{Path, PathBuf};
@@ -527,17 +530,64 @@ impl Staging {
         if self.spec.compression != Compression::None {
             opts.push("PREDICTOR=YES".into());
         }
+        // Room for the COG: an uncompressed one takes its samples' bytes at least, whatever
+        // the mask's storage; a compressed one's size is only known once written, so that
+        // copy is tried and a failure on a short disk is named for what it is. The staging
+        // file (and a render's journal) stay either way: a re-run with room finishes.
+        let upper = cog_bytes(&self.spec, true);
+        let free = free_space(&fin);
+        let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+        let kept = "free some space and run the same command again (the rendered blocks are kept)";
+        let no_space = |detail: String| Error::NoSpace {
+            path: out.clone(),
+            detail,
+        };
+        if let Some(free) = free {
+            let lower = cog_bytes(&self.spec, false);
+            if self.spec.compression == Compression::None && lower > free {
+                return Err(no_space(format!(
+                    "the COG needs at least {:.1} MiB, {:.1} MiB are free; {kept}",
+                    mib(lower),
+                    mib(free)
+                )));
+            }
+        }
         let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
+        let _ = super::take_gdal_errors();
         let result = create_copy_with_progress("COG", &src, &fin, &opts, progress);
         drop(src);
         if let Err(message) = result {
             let _ = std::fs::remove_file(&fin);
+            // GDAL's last message is often a consequence (a directory or block it could not
+            // read back); the cause is among the earlier ones (errno's text), or shows as a
+            // disk that had less room than the COG might take.
+            let said_full = super::take_gdal_errors()
+                .iter()
+                .chain([&message])
+                .any(|m| m.contains("No space left on device"));
+            if said_full || free.is_some_and(|f| f < upper) {
+                return Err(no_space(format!(
+                    "{} MiB were free for a COG of up to {:.1} MiB; {kept}",
+                    free.map_or("?".to_string(), |f| format!("{:.1}", mib(f))),
+                    mib(upper)
+                )));
+            }
             return Err(werr(message));
         }
-        fsync_path(&fin).map_err(|e| werr(format!("fsync: {e}")))?;
+        let io_err = |what: &str, e: std::io::Error| {
+            if e.kind() == std::io::ErrorKind::StorageFull {
+                no_space(format!("{what}: {e}; {kept}"))
+            } else {
+                werr(format!("{what}: {e}"))
+            }
+        };
+        fsync_path(&fin).map_err(|e| {
+            let _ = std::fs::remove_file(&fin);
+            io_err("fsync", e)
+        })?;
         std::fs::rename(&fin, &out).map_err(|e| {
             let _ = std::fs::remove_file(&fin);
-            werr(format!("renaming the finished file into place: {e}"))
+            io_err("renaming the finished file into place", e)
         })?;
         fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
         let _ = std::fs::remove_file(&self.path);
@@ -565,6 +615,47 @@ fn last_gdal_failure() -> Option<String> {
             None
         }
     }
+}
+
+/// Bytes of an uncompressed COG of `spec`: whole 512 x 512 tiles of the full resolution and
+/// of each overview (halving until a level fits in one tile, as OVERVIEWS=AUTO makes them),
+/// samples and, `with_mask`, the mask of integer types.
+fn cog_bytes(spec: &OutputSpec, with_mask: bool) -> u64 {
+    let per_cell = if with_mask {
+        staging_bytes_per_cell(spec.output_type)
+    } else {
+        match spec.output_type {
+            OutputType::U8 => 1,
+            OutputType::U16 => 2,
+            OutputType::F32 => 4,
+            OutputType::Rgb { .. } => 3,
+        }
+    };
+    let tile = 512u64;
+    let (mut w, mut h) = (spec.width as u64, spec.height as u64);
+    let mut total = 0u64;
+    loop {
+        let tiles = w.div_ceil(tile).saturating_mul(h.div_ceil(tile));
+        total = total.saturating_add(tiles.saturating_mul(tile * tile * per_cell));
+        if w <= tile && h <= tile {
+            return total;
+        }
+        w = w.div_ceil(2);
+        h = h.div_ceil(2);
+    }
+}
+
+/// Free bytes on the file system of `path`'s directory, where GDAL can tell.
+fn free_space(path: &Path) -> Option<u64> {
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let c = CString::new(dir.as_os_str().as_encoded_bytes()).ok()?;
+    // SAFETY: `c` is a valid NUL-terminated string that outlives the call; the function only
+    // reads it and returns a number (negative when unknown).
+    let free = unsafe { gdal_sys::VSIGetDiskFreeSpace(c.as_ptr()) };
+    u64::try_from(free).ok()
 }
 
 /// Bytes per cell of a staging file for `output_type`: the samples and, for integer types,
