@@ -120,18 +120,24 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         ));
     }
     let n = *counts.iter().next().unwrap_or(&0);
-    let missing: Vec<String> = (0..n)
-        .filter(|i| !parts.contains_key(i))
-        .map(|i| i.to_string())
-        .collect();
-    if !missing.is_empty() {
+    // Every part's index is below n, so n - parts.len() are missing. The count comes from
+    // file names and can be huge: name the first few, never one entry per shard.
+    let absent = n - parts.len();
+    if absent > 0 {
+        let first: Vec<usize> = (0..n).filter(|i| !parts.contains_key(i)).take(8).collect();
+        let list: Vec<String> = first.iter().map(|i| i.to_string()).collect();
+        let more = if absent > first.len() {
+            format!(", ... ({absent} in all)")
+        } else {
+            String::new()
+        };
         return Err(bad(
             dir,
             format!(
-                "shard(s) {} of {n} missing (no {}.journal): run them, then assemble again",
-                missing.join(", "),
+                "shard(s) {}{more} of {n} missing (no {}.journal): run them, then assemble again",
+                list.join(", "),
                 part_stem(Shard {
-                    index: missing[0].parse().unwrap_or(0),
+                    index: first.first().copied().unwrap_or(0),
                     count: n
                 })
             ),

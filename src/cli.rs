@@ -15,7 +15,7 @@ use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
 use terrain_ao::io::source::MAX_ZFACTOR;
 use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
 use terrain_ao::kernel::{AoParams, Falloff, Quality};
-use terrain_ao::pipeline::{render_ao, Region, RenderJob, ResumeMode};
+use terrain_ao::pipeline::{self, render_ao, Region, RenderJob, ResumeMode};
 use terrain_ao::plan::Shard;
 use terrain_ao::products::Product;
 use terrain_ao::render::{NoProgress, Progress};
@@ -337,49 +337,27 @@ impl EngineArgs {
         if self.band < 1 {
             anyhow::bail!("invalid parameter --band: bands are numbered from 1");
         }
-        if self.threads == Some(0) {
-            anyhow::bail!("invalid parameter --threads: 0; it must be at least 1");
-        }
+        pipeline::check_threads(self.threads)?;
         if self.block < 16 || self.block > 65536 {
             anyhow::bail!(
                 "invalid parameter --block: {}; it must be between 16 and 65536 cells",
                 self.block
             );
         }
-        if self.memory < 64 {
-            anyhow::bail!(
-                "invalid parameter --memory: {} MiB; it must be at least 64",
-                self.memory
-            );
-        }
-        if !(self.checkpoint_secs.is_finite() && self.checkpoint_secs >= 0.0) {
-            anyhow::bail!(
-                "invalid parameter --checkpoint-secs: {}",
-                self.checkpoint_secs
-            );
-        }
+        // The lower bound depends on the blocks: the plan names it once the DEM is open.
+        pipeline::memory_budget_bytes(self.memory)?;
+        let checkpoint = pipeline::checkpoint_from_secs(self.checkpoint_secs)?;
         let region = match (&self.extent, &self.window) {
-            (Some(e), _) => {
-                if e.iter().any(|v| !v.is_finite()) || e[0] >= e[2] || e[1] >= e[3] {
-                    anyhow::bail!(
-                        "invalid parameter --extent: {e:?}; it must be XMIN YMIN XMAX YMAX with XMIN < XMAX and YMIN < YMAX"
-                    );
-                }
-                Region::Extent {
-                    xmin: e[0],
-                    ymin: e[1],
-                    xmax: e[2],
-                    ymax: e[3],
-                }
-            }
-            (None, Some(w)) => {
-                if w[2] == 0 || w[3] == 0 {
-                    anyhow::bail!("invalid parameter --window: width and height must be > 0");
-                }
-                Region::Window(Window::new(w[0], w[1], w[2], w[3]))
-            }
+            (Some(e), _) => Region::Extent {
+                xmin: e[0],
+                ymin: e[1],
+                xmax: e[2],
+                ymax: e[3],
+            },
+            (None, Some(w)) => Region::Window(Window::new(w[0], w[1], w[2], w[3])),
             (None, None) => Region::Whole,
         };
+        region.validate()?;
         let shard = match self.shard.as_deref() {
             None => None,
             Some("auto") => Some(shard_from_env(self.shard_count)?),
@@ -426,7 +404,7 @@ impl EngineArgs {
                 } else {
                     ResumeMode::Auto
                 },
-                checkpoint: Duration::from_secs_f64(self.checkpoint_secs),
+                checkpoint,
                 shard,
             },
             quiet: self.quiet,
@@ -613,8 +591,8 @@ fn run_assemble(args: AssembleArgs) -> Result<()> {
             args.memory
         );
     }
-    let cache = ((args.memory << 20) / 4).clamp(16 << 20, 256 << 20);
-    terrain_ao::io::set_gdal_cache_bytes(cache);
+    let budget = pipeline::memory_budget_bytes(args.memory)?;
+    terrain_ao::io::set_gdal_cache_bytes(pipeline::gdal_cache_bytes(budget));
     let bar;
     let log;
     let progress: &dyn Progress = if args.quiet {

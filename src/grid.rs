@@ -46,12 +46,28 @@ impl Window {
         self.row + self.height
     }
 
-    /// Whether `other` lies entirely inside `self`.
+    /// One past the right column, `None` where `col + width` does not fit in a `usize`.
+    pub const fn checked_col_end(&self) -> Option<usize> {
+        self.col.checked_add(self.width)
+    }
+
+    /// One past the bottom row, `None` where `row + height` does not fit in a `usize`.
+    pub const fn checked_row_end(&self) -> Option<usize> {
+        self.row.checked_add(self.height)
+    }
+
+    /// Whether `other` lies entirely inside `self`. A window whose end does not fit in a
+    /// `usize` lies inside nothing (wrapped, its end could look inside).
     pub const fn contains(&self, other: &Window) -> bool {
-        other.col >= self.col
-            && other.row >= self.row
-            && other.col_end() <= self.col_end()
-            && other.row_end() <= self.row_end()
+        let (Some(oc), Some(or), Some(sc), Some(sr)) = (
+            other.checked_col_end(),
+            other.checked_row_end(),
+            self.checked_col_end(),
+            self.checked_row_end(),
+        ) else {
+            return false;
+        };
+        other.col >= self.col && other.row >= self.row && oc <= sc && or <= sr
     }
 }
 
@@ -158,6 +174,24 @@ mod tests {
         assert_eq!(outer.col_end(), 10);
         assert_eq!(outer.row_end(), 5);
         assert_eq!(outer.cells(), 50);
+    }
+
+    #[test]
+    fn a_window_whose_end_overflows_is_inside_nothing() {
+        let raster = Window::new(0, 0, 200, 200);
+        // col + width is 2^64 + 100: wrapped, it would end at column 100.
+        let wrapped = Window::new(usize::MAX - 99, 0, 200, 200);
+        assert!(!raster.contains(&wrapped));
+        assert!(!raster.contains(&Window::new(0, usize::MAX - 99, 200, 200)));
+        assert!(!Window::new(usize::MAX, usize::MAX, 1, 1).contains(&wrapped));
+        assert_eq!(wrapped.checked_col_end(), None);
+        assert_eq!(Window::new(5, 7, 10, 20).checked_col_end(), Some(15));
+        assert_eq!(Window::new(5, 7, 10, 20).checked_row_end(), Some(27));
+        assert_eq!(Window::new(0, usize::MAX, 1, 2).checked_row_end(), None);
+        // The largest window that ends exactly at usize::MAX is fine.
+        let edge = Window::new(usize::MAX - 10, 0, 10, 1);
+        assert_eq!(edge.checked_col_end(), Some(usize::MAX));
+        assert!(Window::new(usize::MAX - 20, 0, 20, 1).contains(&edge));
     }
 
     #[test]

@@ -32,8 +32,9 @@
 //! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`] (or
 //! threads + 2) computed (as many as fit, at least 2) and one written; the queues between
 //! the stages get what remains (at most 8 blocks, at least one each; the writer's share as
-//! encoded tiles, up to 64). A budget that cannot hold that is an error that suggests a
-//! smaller `--block`. Recycled buffers never outnumber those once in use at the same time
+//! encoded tiles, up to 64). A budget that cannot hold that is an error naming what the
+//! fixed part (GDAL's cache and the overhead) takes and the smallest budget that holds the
+//! blocks, or a smaller `--block`; budgets whose bytes would not fit a `usize` are refused. Recycled buffers never outnumber those once in use at the same time
 //! ([`crate::buffers`]). Not covered: GDAL's own overhead outside its cache (drivers, VRT
 //! source handles) and the COG driver's temporary overview file, which lives on disk.
 
@@ -50,7 +51,7 @@ use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType, StagingCodec};
 use crate::io::source::DemSource;
 use crate::kernel::{clipped_window, DemBlock, Serial};
-use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard, TILE_SIZE};
+use crate::plan::{shard_range, BlockPlan, PlannedBlock, Shard, TILE_SIZE};
 use crate::products::{BlockKernel, Product};
 use crate::render::{Progress, Split};
 
@@ -73,6 +74,48 @@ pub enum Region {
         /// North edge.
         ymax: f64,
     },
+}
+
+impl Region {
+    /// Checks what can be checked without the raster: a window is not empty and its end
+    /// (`col + width`, `row + height`) fits in a `usize` (wrapped, it could look inside the
+    /// raster); an extent is finite with `xmin < xmax` and `ymin < ymax`.
+    pub fn validate(&self) -> Result<()> {
+        match *self {
+            Region::Whole => Ok(()),
+            Region::Window(win) => {
+                let message = if win.width == 0 || win.height == 0 {
+                    "width and height must be > 0"
+                } else if win.checked_col_end().is_none() || win.checked_row_end().is_none() {
+                    "ends beyond the largest cell index"
+                } else {
+                    return Ok(());
+                };
+                Err(Error::InvalidParameter {
+                    name: "window",
+                    message: format!("{win} {message}"),
+                })
+            }
+            Region::Extent {
+                xmin,
+                ymin,
+                xmax,
+                ymax,
+            } => {
+                let finite = [xmin, ymin, xmax, ymax].iter().all(|v| v.is_finite());
+                if finite && xmin < xmax && ymin < ymax {
+                    return Ok(());
+                }
+                Err(Error::InvalidParameter {
+                    name: "extent",
+                    message: format!(
+                        "{xmin} {ymin} {xmax} {ymax}; it must be finite XMIN YMIN XMAX YMAX with \
+                         XMIN < XMAX and YMIN < YMAX"
+                    ),
+                })
+            }
+        }
+    }
 }
 
 /// How to treat an existing partial output.
@@ -242,6 +285,49 @@ fn pool_cpu(pool: &rayon::ThreadPool) -> Option<Duration> {
     pool.broadcast(|_| thread_cpu()).into_iter().sum()
 }
 
+/// Most worker threads a render may ask for: 4 per core the system makes available (1 where
+/// it does not say). More only adds switching between threads (10000 threads on a 200 x 200
+/// DEM took minutes and starved the machine) and memory for their stacks.
+pub fn max_threads() -> usize {
+    available_cores().saturating_mul(4)
+}
+
+/// Cores the system makes available to this process (1 where it does not say).
+fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Checks `--threads` (`None`: one per core): 1 to [`max_threads`].
+pub fn check_threads(threads: Option<usize>) -> Result<()> {
+    let max = max_threads();
+    match threads {
+        Some(n) if n == 0 || n > max => Err(Error::InvalidParameter {
+            name: "threads",
+            message: format!(
+                "{n}; it must be between 1 and {max} (4 x the {} cores available)",
+                available_cores()
+            ),
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// Longest time between commits of the staging file (seconds): a day. A longer one means
+/// never committing, which `--resume` could not use.
+pub const MAX_CHECKPOINT_SECS: f64 = 86_400.0;
+
+/// The time between commits for `--checkpoint-secs`: 0 (commit after every block) to
+/// [`MAX_CHECKPOINT_SECS`].
+pub fn checkpoint_from_secs(secs: f64) -> Result<Duration> {
+    Duration::try_from_secs_f64(secs)
+        .ok()
+        .filter(|_| secs <= MAX_CHECKPOINT_SECS)
+        .ok_or_else(|| Error::InvalidParameter {
+            name: "checkpoint-secs",
+            message: format!("{secs:?}; it must be between 0 and {MAX_CHECKPOINT_SECS} seconds"),
+        })
+}
+
 /// Cells written between flushes of the staging file when blocks do not align with tiles.
 const FLUSH_CELLS: usize = 8 << 20;
 
@@ -274,10 +360,34 @@ pub struct PlanSizes {
     pub tile_bytes_per_cell: usize,
     /// Worker threads.
     pub threads: usize,
+    /// Block side (cells), to name in the message of a budget that cannot hold the blocks.
+    pub block_size: usize,
 }
 
 /// Most encoded tiles the writer's queue holds, whatever the budget.
 const MAX_WRITE_QUEUE: usize = 64;
+
+/// Largest memory budget (MiB): 1 PiB, beyond any machine, and small enough that the budget
+/// in bytes and the sums made of it fit in a 64-bit `usize`.
+pub const MAX_MEMORY_MIB: usize = 1 << 30;
+
+/// The budget of `--memory` in bytes, checked: beyond [`MAX_MEMORY_MIB`] it is refused, not
+/// wrapped (2^44 MiB shifted into bytes is 0). Renders and `assemble` share it; what a
+/// render needs at least depends on its blocks ([`MemoryPlan::new`] says how much).
+pub fn memory_budget_bytes(memory_mib: usize) -> Result<usize> {
+    memory_mib
+        .checked_mul(1 << 20)
+        .filter(|_| memory_mib <= MAX_MEMORY_MIB)
+        .ok_or_else(|| Error::InvalidParameter {
+            name: "memory",
+            message: format!("{memory_mib} MiB; it must be at most {MAX_MEMORY_MIB} MiB (1 PiB)"),
+        })
+}
+
+/// GDAL's block cache for a budget of `budget` bytes: a quarter of it, 16 to 256 MiB.
+pub fn gdal_cache_bytes(budget: usize) -> usize {
+    (budget / 4).clamp(16 << 20, 256 << 20)
+}
 
 impl MemoryPlan {
     /// Splits `memory_mib` for a render of these `sizes`.
@@ -289,14 +399,22 @@ impl MemoryPlan {
             threads,
             ..
         } = sizes;
-        let budget = memory_mib << 20;
-        let gdal_cache = (budget / 4).clamp(16 << 20, 256 << 20);
-        let per_block = buffer_cells * 8 + core_cells * 9;
-        // As many blocks in compute as fit (at least MIN_COMPUTE_BLOCKS), then the queues.
-        let fits = |compute_blocks: usize| {
+        let budget = memory_budget_bytes(memory_mib)?;
+        let gdal_cache = gdal_cache_bytes(budget);
+        // Saturating: a sum too large for a usize cannot fit in any budget either.
+        let per_block = buffer_cells
+            .saturating_mul(8)
+            .saturating_add(core_cells.saturating_mul(9));
+        let scratch_each = buffer_cells.saturating_mul(scratch_per_cell);
+        // With `compute_blocks` in compute, the blocks left for the queues if there is at
+        // least one for each (as many blocks in compute as fit, at least MIN_COMPUTE_BLOCKS).
+        let fits = |budget: usize, compute_blocks: usize| {
             // Only the blocks being computed hold the product's scratch.
-            let scratch = compute_blocks * buffer_cells * scratch_per_cell;
-            let rest = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20) + scratch);
+            let scratch = compute_blocks.saturating_mul(scratch_each);
+            let taken = gdal_cache_bytes(budget)
+                .saturating_add(FIXED_OVERHEAD_MIB << 20)
+                .saturating_add(scratch);
+            let rest = budget.saturating_sub(taken);
             let fixed = fixed_blocks(compute_blocks);
             let in_flight = rest / per_block.max(1);
             // At least one block in each queue besides.
@@ -304,16 +422,44 @@ impl MemoryPlan {
         };
         let Some((compute_blocks, spare)) = (MIN_COMPUTE_BLOCKS..=max_compute_blocks(threads))
             .rev()
-            .find_map(|n| fits(n).map(|spare| (n, spare)))
+            .find_map(|n| fits(budget, n).map(|spare| (n, spare)))
         else {
+            let mib = |bytes: usize| bytes as f64 / (1 << 20) as f64;
+            let left = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20));
+            let scratch = if scratch_each > 0 {
+                format!(
+                    " and {MIN_COMPUTE_BLOCKS} x {:.1} MiB of scratch",
+                    mib(scratch_each)
+                )
+            } else {
+                String::new()
+            };
+            // The smallest budget that fits: what is left grows with the budget.
+            let fits_mib = |m: usize| fits(m << 20, MIN_COMPUTE_BLOCKS).is_some();
+            let block = sizes.block_size;
+            let need = if fits_mib(MAX_MEMORY_MIB) {
+                let (mut lo, mut hi) = (memory_mib, MAX_MEMORY_MIB);
+                while hi - lo > 1 {
+                    let mid = lo + (hi - lo) / 2;
+                    if fits_mib(mid) {
+                        hi = mid;
+                    } else {
+                        lo = mid;
+                    }
+                }
+                format!("at least {hi} MiB is needed at --block {block}, or lower --block")
+            } else {
+                format!("no budget up to {MAX_MEMORY_MIB} MiB holds them at --block {block}; lower --block")
+            };
             return Err(Error::InvalidParameter {
                 name: "memory",
                 message: format!(
-                    "{memory_mib} MiB cannot hold {} blocks of {:.1} MiB in flight ({:.1} MiB more for \
-                     each of the {MIN_COMPUTE_BLOCKS} being computed); raise --memory or lower --block",
+                    "{memory_mib} MiB; the fixed part (GDAL cache {} MiB + {FIXED_OVERHEAD_MIB} MiB \
+                     overhead) leaves {} MiB for {} blocks in flight of {:.1} MiB{scratch}; {need}",
+                    gdal_cache >> 20,
+                    left >> 20,
                     fixed_blocks(MIN_COMPUTE_BLOCKS) + 2,
-                    per_block as f64 / (1 << 20) as f64,
-                    (buffer_cells * scratch_per_cell) as f64 / (1 << 20) as f64
+                    mib(per_block),
                 ),
             });
         };
@@ -351,10 +497,11 @@ pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
         name: "window",
         message,
     };
+    region.validate()?;
     match region {
         Region::Whole => Ok(Window::new(0, 0, w, h)),
         Region::Window(win) => {
-            if win.width == 0 || win.height == 0 || win.col_end() > w || win.row_end() > h {
+            if win.width == 0 || win.height == 0 || !Window::new(0, 0, w, h).contains(&win) {
                 return Err(bad(format!(
                     "{win} is empty or not inside the raster ({w} x {h})"
                 )));
@@ -374,7 +521,8 @@ pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
             let c1 = cols[0].max(cols[1]).ceil().min(w as f64);
             let r0 = rows[0].min(rows[1]).floor().max(0.0);
             let r1 = rows[0].max(rows[1]).ceil().min(h as f64);
-            if !(xmin < xmax && ymin < ymax) || c1 <= c0 || r1 <= r0 {
+            // Non-finite quotients (huge extents, tiny cells) clamp to the raster's edges.
+            if !(c1 > c0 && r1 > r0) {
                 return Err(Error::InvalidParameter {
                     name: "extent",
                     message: format!(
@@ -512,6 +660,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         .map(|b| b.block.core.cells())
         .max()
         .unwrap_or(0);
+    check_threads(job.threads)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(job.threads.unwrap_or(0))
         .thread_name(|i| format!("ao-worker-{i}"))
@@ -528,6 +677,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             scratch_per_cell: kernel.scratch_bytes_per_cell(),
             tile_bytes_per_cell: job.output_type.tile_bytes_per_cell(),
             threads: pool.current_num_threads(),
+            block_size: job.block_size,
         },
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
@@ -547,12 +697,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let owned = match job.shard {
         None => 0..plan.len(),
         Some(shard) => {
+            shard.check_blocks(plan.len())?;
             let weights = plan
                 .blocks
                 .iter()
                 .map(|b| src.estimate_valid_cells(b.block.core))
                 .collect::<Result<Vec<u64>>>()?;
-            let range = shard_ranges(&weights, shard.count)[shard.index].clone();
+            let range = shard_range(&weights, shard);
             fp.lines.push(shard_line(shard, &range));
             range
         }
@@ -1130,6 +1281,7 @@ mod tests {
             scratch_per_cell,
             tile_bytes_per_cell: 2,
             threads,
+            block_size: 1024,
         };
         let plain = MemoryPlan::new(1024, sizes(0, 2)).unwrap();
         let fast = MemoryPlan::new(1024, sizes(12, 2)).unwrap();
@@ -1170,6 +1322,109 @@ mod tests {
             Err(Error::InvalidParameter { name, .. }) => assert_eq!(name, "memory"),
             other => panic!("expected a memory error, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn a_refused_budget_names_the_fixed_part_and_the_real_minimum() {
+        for (buf, core, scratch, threads) in [
+            (1200 * 1200, 1024 * 1024, 0, 2),
+            (1200 * 1200, 1024 * 1024, 20, 16),
+            (300 * 300, 256 * 256, 8, 2),
+            (80 * 80, 16 * 16, 0, 1),
+        ] {
+            let sizes = PlanSizes {
+                buffer_cells: buf,
+                core_cells: core,
+                scratch_per_cell: scratch,
+                tile_bytes_per_cell: 2,
+                threads,
+                block_size: 1024,
+            };
+            let message = |mib: usize| match MemoryPlan::new(mib, sizes) {
+                Err(Error::InvalidParameter { name, message }) => {
+                    assert_eq!(name, "memory");
+                    message
+                }
+                other => panic!("{mib} MiB: expected a memory error, got {other:?}"),
+            };
+            let m = message(64);
+            assert!(
+                m.starts_with(
+                    "64 MiB; the fixed part (GDAL cache 16 MiB + 48 MiB overhead) leaves 0 MiB"
+                ),
+                "{m}"
+            );
+            let min: usize = m
+                .split("at least ")
+                .nth(1)
+                .and_then(|s| s.split(" MiB is needed at --block 1024").next())
+                .and_then(|s| s.parse().ok())
+                .unwrap_or_else(|| panic!("no minimum in {m}"));
+            assert!(MemoryPlan::new(min, sizes).is_ok(), "{min} MiB");
+            assert!(message(min - 1).contains(&format!("at least {min} MiB")));
+        }
+        // Budgets whose bytes overflow are refused, not wrapped to nothing.
+        for mib in [MAX_MEMORY_MIB + 1, 1 << 44, usize::MAX] {
+            assert!(memory_budget_bytes(mib).is_err(), "{mib}");
+            let sizes = PlanSizes {
+                buffer_cells: 100,
+                core_cells: 100,
+                scratch_per_cell: 0,
+                tile_bytes_per_cell: 1,
+                threads: 1,
+                block_size: 16,
+            };
+            match MemoryPlan::new(mib, sizes) {
+                Err(Error::InvalidParameter { message, .. }) => {
+                    assert!(message.contains("it must be at most"), "{message}")
+                }
+                other => panic!("{mib}: {other:?}"),
+            }
+        }
+        assert_eq!(memory_budget_bytes(MAX_MEMORY_MIB).unwrap(), 1 << 50);
+        assert_eq!(
+            gdal_cache_bytes(memory_budget_bytes(1 << 20).unwrap()),
+            256 << 20
+        );
+    }
+
+    #[test]
+    fn threads_checkpoints_and_regions_are_checked_in_the_library() {
+        let max = max_threads();
+        assert!(max >= 4);
+        assert!(check_threads(None).is_ok());
+        assert!(check_threads(Some(1)).is_ok() && check_threads(Some(max)).is_ok());
+        for bad in [0, max + 1, usize::MAX] {
+            assert!(check_threads(Some(bad)).is_err(), "{bad}");
+        }
+        assert_eq!(checkpoint_from_secs(0.0).unwrap(), Duration::ZERO);
+        assert_eq!(
+            checkpoint_from_secs(86_400.0).unwrap(),
+            Duration::from_secs(86_400)
+        );
+        for bad in [86_400.5, 1e300, -1.0, f64::INFINITY, f64::NAN] {
+            assert!(checkpoint_from_secs(bad).is_err(), "{bad}");
+        }
+        let window = |c, r, w, h| Region::Window(Window::new(c, r, w, h)).validate();
+        assert!(window(5, 5, 10, 10).is_ok());
+        assert!(window(usize::MAX - 10, 0, 10, 1).is_ok());
+        assert!(window(usize::MAX - 49, 0, 80, 20).is_err());
+        assert!(window(0, usize::MAX, 1, 2).is_err());
+        assert!(window(0, 0, 0, 2).is_err());
+        let extent = |xmin, ymin, xmax, ymax| {
+            Region::Extent {
+                xmin,
+                ymin,
+                xmax,
+                ymax,
+            }
+            .validate()
+        };
+        assert!(extent(-f64::MAX, -f64::MAX, f64::MAX, f64::MAX).is_ok());
+        assert!(extent(10.0, 0.0, 5.0, 1.0).is_err());
+        assert!(extent(0.0, 10.0, 5.0, 1.0).is_err());
+        assert!(extent(0.0, 0.0, f64::INFINITY, 1.0).is_err());
+        assert!(extent(f64::NAN, 0.0, 1.0, 1.0).is_err());
     }
 
     #[test]

@@ -153,47 +153,189 @@ impl Shard {
         }
         Ok(Self { index, count })
     }
+
+    /// Checks that a plan of `blocks` blocks has at least one block per shard. More shards
+    /// than blocks is refused rather than run as empty shards: each would still write a
+    /// part file and a journal the size of the whole output, for nothing.
+    pub fn check_blocks(&self, blocks: usize) -> Result<()> {
+        if self.count > blocks {
+            return Err(Error::InvalidParameter {
+                name: "shard",
+                message: format!(
+                    "{}/{}; {} shards for a plan of {blocks} blocks: at most one shard per \
+                     block (a smaller --block makes more blocks)",
+                    self.index, self.count, self.count
+                ),
+            });
+        }
+        Ok(())
+    }
 }
 
-/// Splits blocks `0..weights.len()` (plan order) into `count` contiguous runs of nearly equal
-/// total weight: block `b` goes to the shard in which the midpoint of its weight interval
-/// falls. Contiguous runs keep each shard's reads local; zero-weight blocks (all nodata) cost
-/// nothing. Deterministic: every shard computes the same split.
-pub fn shard_ranges(weights: &[u64], count: usize) -> Vec<Range<usize>> {
-    let total: u128 = weights.iter().map(|&w| w as u128).sum();
-    let mut ranges = vec![0..0; count];
-    if count == 0 {
-        return ranges;
+/// The blocks of `shard`: blocks `0..weights.len()` (plan order) split into `shard.count`
+/// contiguous runs of nearly equal total weight, block `b` going to the shard in which the
+/// midpoint of its weight interval falls. Contiguous runs keep each shard's reads local;
+/// zero-weight blocks (all nodata) cost nothing. Deterministic: every shard computes the same
+/// split. Only this shard's run is computed (one pass over the blocks, nothing allocated per
+/// shard), so the shard count costs nothing; a shard can still own no block (a run of heavy
+/// blocks elsewhere), and `assemble` accepts such empty runs.
+pub fn shard_range(weights: &[u64], shard: Shard) -> Range<usize> {
+    let n = weights.len();
+    let count = shard.count as u128;
+    if shard.count == 0 {
+        return n..n;
     }
-    let mut start = 0;
-    let mut shard = 0;
+    let total: u128 = weights.iter().map(|&w| w as u128).sum();
+    // Shard owning block `b`, `before` being the weight of the blocks before it: twice the
+    // midpoint of the block's interval, times count, over twice the total. Never decreasing
+    // in `b`, so a shard's run starts at the first block a shard at or after it owns.
+    let owner = |b: usize, before: u128, w: u64| -> u128 {
+        let o = if total == 0 {
+            b as u128 * count / n.max(1) as u128
+        } else {
+            (2 * before + w as u128).saturating_mul(count) / (2 * total)
+        };
+        o.min(count - 1)
+    };
+    let index = shard.index as u128;
+    let (mut start, mut end) = (n, n);
     let mut before: u128 = 0;
     for (b, &w) in weights.iter().enumerate() {
-        // Twice the midpoint of the block's interval, times count, over twice the total.
-        let owner = if total == 0 {
-            (b * count / weights.len().max(1)) as u128
-        } else {
-            ((2 * before + w as u128) * count as u128) / (2 * total)
-        };
-        let owner = (owner as usize).min(count - 1);
-        while shard < owner {
-            ranges[shard] = start..b;
+        let o = owner(b, before, w);
+        if o >= index && start == n {
             start = b;
-            shard += 1;
+        }
+        if o > index {
+            end = b;
+            break;
         }
         before += w as u128;
     }
-    while shard < count {
-        ranges[shard] = start..weights.len();
-        start = weights.len();
-        shard += 1;
-    }
-    ranges
+    start.min(end)..end
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The split as it was computed before `shard_range`: every shard's run at once (one
+    /// allocation per shard), kept as the reference the one-shard computation must equal.
+    fn shard_ranges(weights: &[u64], count: usize) -> Vec<Range<usize>> {
+        let total: u128 = weights.iter().map(|&w| w as u128).sum();
+        let mut ranges = vec![0..0; count];
+        if count == 0 {
+            return ranges;
+        }
+        let mut start = 0;
+        let mut shard = 0;
+        let mut before: u128 = 0;
+        for (b, &w) in weights.iter().enumerate() {
+            // Twice the midpoint of the block's interval, times count, over twice the total.
+            let owner = if total == 0 {
+                (b * count / weights.len().max(1)) as u128
+            } else {
+                ((2 * before + w as u128) * count as u128) / (2 * total)
+            };
+            let owner = (owner as usize).min(count - 1);
+            while shard < owner {
+                ranges[shard] = start..b;
+                start = b;
+                shard += 1;
+            }
+            before += w as u128;
+        }
+        while shard < count {
+            ranges[shard] = start..weights.len();
+            start = weights.len();
+            shard += 1;
+        }
+        ranges
+    }
+
+    /// Every shard's run, one shard at a time.
+    fn all_ranges(weights: &[u64], count: usize) -> Vec<Range<usize>> {
+        (0..count)
+            .map(|index| shard_range(weights, Shard::new(index, count).unwrap()))
+            .collect()
+    }
+
+    #[test]
+    fn one_shard_at_a_time_equals_the_whole_split() {
+        // Weights of every shape: uniform, zero runs, one heavy block, random, all zero.
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rand = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let mut sets: Vec<Vec<u64>> = vec![
+            vec![],
+            vec![7],
+            vec![0; 13],
+            vec![100; 40],
+            (0..100)
+                .map(|i| if i % 7 == 0 { 0 } else { 100 + i })
+                .collect(),
+            (0..50)
+                .map(|i| if i == 17 { 1_000_000 } else { 3 })
+                .collect(),
+            (0..64).map(|i| if i < 32 { 0 } else { 1 << 20 }).collect(),
+        ];
+        for len in [1, 2, 5, 33, 257] {
+            sets.push((0..len).map(|_| rand() % 1000).collect());
+            sets.push(
+                (0..len)
+                    .map(|_| {
+                        if rand() % 3 == 0 {
+                            0
+                        } else {
+                            rand() % (1 << 32)
+                        }
+                    })
+                    .collect(),
+            );
+        }
+        for weights in &sets {
+            let n = weights.len();
+            let counts = (1..=n + 3).chain([2 * n + 1, 1000]);
+            for count in counts {
+                assert_eq!(
+                    all_ranges(weights, count),
+                    shard_ranges(weights, count),
+                    "{count} shards of {weights:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn huge_shard_counts_cost_nothing_and_more_shards_than_blocks_are_refused() {
+        let weights = vec![5u64; 24];
+        for count in [25, 100_000_000, 4_000_000_000, usize::MAX] {
+            // Computed without a per-shard allocation (usize::MAX shards would not fit).
+            let first = shard_range(&weights, Shard::new(0, count).unwrap());
+            let last = shard_range(&weights, Shard::new(count - 1, count).unwrap());
+            if count == 25 {
+                assert_eq!((first, last), (0..1, 23..24));
+            } else {
+                assert_eq!((first, last), (0..0, 24..24));
+            }
+            match Shard::new(0, count).unwrap().check_blocks(24) {
+                Err(Error::InvalidParameter { name, message }) => {
+                    assert_eq!(name, "shard");
+                    assert!(
+                        message.starts_with(&format!(
+                            "0/{count}; {count} shards for a plan of 24 blocks"
+                        )),
+                        "{message}"
+                    );
+                }
+                other => panic!("expected a shard error, got {other:?}"),
+            }
+        }
+        assert!(Shard::new(23, 24).unwrap().check_blocks(24).is_ok());
+    }
 
     #[test]
     fn blocks_tile_the_window_exactly_once() {
@@ -246,7 +388,7 @@ mod tests {
             .map(|i| if i % 7 == 0 { 0 } else { 100 + i })
             .collect();
         for count in [1, 2, 3, 4, 7, 100, 150] {
-            let r = shard_ranges(&weights, count);
+            let r = all_ranges(&weights, count);
             assert_eq!(r.len(), count);
             assert_eq!(r[0].start, 0);
             assert_eq!(r[count - 1].end, 100);
@@ -264,9 +406,9 @@ mod tests {
             }
         }
         // All-nodata (zero weight) blocks cost nothing; with no weight at all, split by count.
-        let r = shard_ranges(&[0, 0, 5, 5, 0, 0], 2);
+        let r = all_ranges(&[0, 0, 5, 5, 0, 0], 2);
         assert_eq!(r, vec![0..3, 3..6]);
-        let r = shard_ranges(&[0; 4], 2);
+        let r = all_ranges(&[0; 4], 2);
         assert_eq!(r, vec![0..2, 2..4]);
         assert!(Shard::new(2, 2).is_err());
         assert!(Shard::new(0, 0).is_err());
@@ -277,5 +419,16 @@ mod tests {
         assert!(BlockPlan::new(10, 10, Window::new(0, 0, 11, 10), 4, |_| 0).is_err());
         assert!(BlockPlan::new(10, 10, Window::new(0, 0, 0, 10), 4, |_| 0).is_err());
         assert!(BlockPlan::new(10, 10, Window::new(0, 0, 10, 10), 0, |_| 0).is_err());
+        // An end that overflows (wrapped: column 30, inside the raster) is refused by name.
+        let wrapped = Window::new(usize::MAX - 49, 0, 80, 20);
+        match BlockPlan::new(200, 200, wrapped, 16, |_| 0) {
+            Err(Error::InvalidParameter { name, message }) => {
+                assert_eq!(name, "window");
+                assert!(message.contains("not inside the raster"), "{message}");
+            }
+            other => panic!("expected a window error, got {other:?}"),
+        }
+        let wrapped = Window::new(0, usize::MAX - 49, 20, 80);
+        assert!(BlockPlan::new(200, 200, wrapped, 16, |_| 0).is_err());
     }
 }
