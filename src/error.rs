@@ -165,6 +165,15 @@ pub enum Error {
         /// The value GDAL reports.
         value: f64,
     },
+    /// The output's file system is full (or too full for the finished file): said plainly,
+    /// not as the read or directory errors GDAL reports when its writes fail.
+    #[error("No space left on device while writing {path}: {detail}")]
+    NoSpace {
+        /// The output being written.
+        path: PathBuf,
+        /// How much was needed and free, and what was kept.
+        detail: String,
+    },
 }
 
 /// " (LOCATION)" or nothing.

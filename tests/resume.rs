@@ -288,8 +288,9 @@ fn journal_promise_broken(out: &Path, block: usize, reference: &Raster) -> Optio
     None
 }
 
-/// Asserts a failed run: non-zero exit, one line on stderr, no panic, and the line contains
-/// one of `needles` (case-insensitive). Returns the line.
+/// Asserts a failed run: non-zero exit, one error line on stderr (GDAL's warnings, passed
+/// through as its own tools do, may stand before it), no panic, and the line contains one of
+/// `needles` (case-insensitive). Returns the line.
 fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) -> String {
     let stderr = String::from_utf8_lossy(&o.stderr).to_string();
     assert!(
@@ -297,7 +298,10 @@ fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) -> String {
         "{what}: expected failure, got {}; stderr: {stderr}",
         o.status
     );
-    let lines: Vec<&str> = stderr.lines().collect();
+    let lines: Vec<&str> = stderr
+        .lines()
+        .filter(|l| !l.starts_with("terrain-ao: GDAL warning: "))
+        .collect();
     assert_eq!(
         lines.len(),
         1,
@@ -315,7 +319,7 @@ fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) -> String {
         needles.iter().any(|n| lower.contains(&n.to_lowercase())),
         "{what}: stderr does not mention any of {needles:?}: {stderr}"
     );
-    stderr.trim().to_string()
+    lines[0].trim().to_string()
 }
 
 /// Runs a render that must succeed and returns its summary (runs are not --quiet: stderr is
@@ -1096,6 +1100,75 @@ fn full_disk_fails_cleanly_and_a_rerun_with_room_succeeds() {
             &Raster::read(&out),
             &clean.raster,
         );
+    }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
+}
+
+/// The disk fills up in the COG phase, after the whole staging file was written: one line
+/// that names the cause and OUT, no final output and no finishing file, the staging file and
+/// its journal kept; with room again the same command finishes from them. `--compress none`
+/// gives a COG of known size, refused before the copy starts; a compressed COG's size is only
+/// known once written, so that copy starts and its failure is mapped to the cause.
+#[test]
+fn full_disk_in_the_cog_phase_names_the_cause_and_keeps_the_staging_file() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    // bigtujunga (1197 x 643) as f32: an uncompressed staging file of 6 tiles (6 MiB); the
+    // uncompressed COG adds two overview levels (9 MiB in all), the deflate one about 3 MB.
+    let cases: [(&str, &str, [&str; 6]); 2] = [
+        (
+            "uncompressed COG",
+            "size=12m",
+            [
+                "--output-type",
+                "f32",
+                "--compress",
+                "none",
+                "--radius",
+                "5",
+            ],
+        ),
+        (
+            "deflate COG",
+            "size=7m",
+            ["--output-type", "f32", "--staging", "none", "--radius", "5"],
+        ),
+    ];
+    let mut problems = Vec::new();
+    for (what, size, args) in cases {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let Some(mount) = Mount::tmpfs(dir.path(), size) else {
+            return;
+        };
+        let clean = reference(&dem, &args);
+        let out = dir.path().join("ao.tif");
+        let o = run_ao(&dem, &out, &args);
+        let line = assert_one_line_failure(what, &o, &["ao.tif"]);
+        eprintln!("{what}: {line}");
+        let want = format!(
+            "terrain-ao: error: rendering {} -> {}: No space left on device while writing {}",
+            dem.display(),
+            out.display(),
+            out.display()
+        );
+        if !line.starts_with(&want) {
+            problems.push(format!("{what}: expected `{want}...`, got `{line}`"));
+        }
+        assert!(!out.exists(), "{what}: a failed run left {}", out.display());
+        let left = partial_files(&out);
+        assert_eq!(
+            left,
+            vec![journal_of(&out), staging_of(&out)],
+            "{what}: only the staging file and its journal should be left"
+        );
+        // Room again: the same command finishes from the kept files.
+        mount.remount("size=64m");
+        let (s, stderr) = render_ok(what, &dem, &out, &args);
+        if s.resumed != s.blocks {
+            problems.push(format!(
+                "{what}: the re-run did not resume every block: {stderr}"
+            ));
+        }
+        assert_same(what, &Raster::read(&out), &clean.raster);
     }
     assert!(problems.is_empty(), "{}", problems.join("\n"));
 }
