@@ -115,4 +115,57 @@ pub enum Error {
         /// The underlying error (in the message, not repeated as a source).
         cause: std::io::Error,
     },
+    /// A file the run would write (create, replace or delete) is one it reads, or another
+    /// file it writes: the same inode, or the same canonical path for files not there yet.
+    #[error("the {what} {} is {other}; choose another {choose} name", .path.display())]
+    SameFile {
+        /// The role of the written file ("output", "partial output", "preview", ...).
+        what: &'static str,
+        /// The written file, as named.
+        path: PathBuf,
+        /// What it is besides, with its name ("the input DEM dem.tif", ...).
+        other: String,
+        /// Which name to change ("output" or "preview").
+        choose: &'static str,
+    },
+    /// A file the run would write exists and is not a regular file (FIFO, device, socket).
+    #[error("the {what} {} is a {kind}, not a regular file; terrain-ao writes only regular files", .path.display())]
+    NotRegularFile {
+        /// The role of the file ("output", "journal", "preview", ...).
+        what: &'static str,
+        /// The file, as named.
+        path: PathBuf,
+        /// What it is ("FIFO", "socket", "character device", ...).
+        kind: &'static str,
+    },
+    /// Another process holds the lock of this output.
+    #[error("another terrain-ao render is writing {} ({})", .output.display(), match .pid { Some(p) => format!("pid {p}"), None => "pid unknown".to_string() })]
+    Locked {
+        /// The output (or shard part) being written.
+        output: PathBuf,
+        /// The holder's process id, as it wrote it into the lock file.
+        pid: Option<u32>,
+    },
+    /// An output name GDAL would take for another format than the one written.
+    #[error("the {what} {} must end in {expected} ({why})", .path.display())]
+    OutputExtension {
+        /// The role of the file ("output" or "preview").
+        what: &'static str,
+        /// The file, as named.
+        path: PathBuf,
+        /// The accepted endings.
+        expected: &'static str,
+        /// What is written there.
+        why: &'static str,
+    },
+    /// A shard's part file is gone while its journal is there.
+    #[error("part file {} is missing: re-run shard {index}/{count}", .path.display())]
+    MissingPart {
+        /// The part file.
+        path: PathBuf,
+        /// The shard's index.
+        index: usize,
+        /// The number of shards.
+        count: usize,
+    },
 }

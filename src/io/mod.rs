@@ -3,6 +3,7 @@
 //! algorithm.
 
 pub mod cog;
+pub mod guard;
 pub mod journal;
 pub mod preview;
 pub mod sink;
