@@ -428,6 +428,7 @@ impl EngineArgs {
                 },
                 checkpoint: Duration::from_secs_f64(self.checkpoint_secs),
                 shard,
+                preview: None,
             },
             quiet: self.quiet,
         })
@@ -552,9 +553,13 @@ pub fn run() -> Result<()> {
         Command::Ao(args) => run_product(args.into_config()?),
         Command::Hillshade(args) => run_product(args.into_config()?),
         Command::Render(args) => {
-            let (cfg, preview) = args.into_config()?;
+            let (mut cfg, preview) = args.into_config()?;
             let out = cfg.job.output.clone();
             let sharded = cfg.job.shard.is_some();
+            if !sharded {
+                // Checked with the render's files before the render starts.
+                cfg.job.preview = preview.as_ref().map(|(png, _)| png.clone());
+            }
             run_product(cfg)?;
             if let (Some((png, size)), false) = (preview, sharded) {
                 terrain_ao::io::preview::write_preview(&out, &png, size)

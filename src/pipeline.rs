@@ -45,10 +45,11 @@ use crossbeam_channel::{bounded, Receiver, Sender};
 use crate::buffers::RenderBuffers;
 use crate::error::{Error, Result};
 use crate::grid::{CellSize, Window};
-use crate::io::cog::{staging_path, Staging, Tile};
+use crate::io::cog::{finishing_path, staging_path, Staging, Tile};
 use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType, StagingCodec};
 use crate::io::source::DemSource;
+use crate::io::{guard, preview};
 use crate::kernel::{clipped_window, DemBlock, Serial};
 use crate::plan::{shard_ranges, BlockPlan, PlannedBlock, Shard, TILE_SIZE};
 use crate::products::{BlockKernel, Product};
@@ -118,6 +119,10 @@ pub struct RenderJob {
     pub checkpoint: Duration,
     /// Render only this shard of the plan; `output` is then a directory shared by all shards.
     pub shard: Option<Shard>,
+    /// A PNG preview the caller writes from the finished output afterwards
+    /// ([`crate::io::preview::write_preview`]): checked with the render's own files before
+    /// anything is written, so that it cannot be an input or the output.
+    pub preview: Option<PathBuf>,
 }
 
 impl RenderJob {
@@ -139,6 +144,7 @@ impl RenderJob {
             resume: ResumeMode::Auto,
             checkpoint: Duration::from_secs(5),
             shard: None,
+            preview: None,
         }
     }
 }
@@ -152,6 +158,8 @@ pub struct OutputPaths {
     pub journal: PathBuf,
     /// The finished COG, or `None` for a shard (assembled later).
     pub cog: Option<PathBuf>,
+    /// The lock file held for the whole render ([`guard::OutputLock`]).
+    pub lock: PathBuf,
 }
 
 /// File name stem of shard `s`'s part file in the shared output directory.
@@ -160,22 +168,88 @@ pub fn part_stem(s: Shard) -> String {
 }
 
 impl OutputPaths {
-    /// The paths of `job`: `OUT.partial.tif` + `OUT.partial.journal` -> `OUT`, or for a shard
-    /// `OUTDIR/part-I-of-N.tif` + `.journal`.
+    /// The paths of `job`: `OUT.partial.tif` + `OUT.partial.journal` -> `OUT`, locked by
+    /// `OUT.partial.lock`, or for a shard `OUTDIR/part-I-of-N.tif` + `.journal`, locked by
+    /// `.lock`.
     pub fn of(job: &RenderJob) -> Self {
         match job.shard {
             None => Self {
                 staging: staging_path(&job.output),
                 journal: journal::journal_path(&job.output),
                 cog: Some(job.output.clone()),
+                lock: lock_path(&job.output),
             },
             Some(s) => Self {
                 staging: job.output.join(format!("{}.tif", part_stem(s))),
                 journal: job.output.join(format!("{}.journal", part_stem(s))),
                 cog: None,
+                lock: job.output.join(format!("{}.lock", part_stem(s))),
             },
         }
     }
+
+    /// Every file the render may create, replace or delete, with its role for messages: the
+    /// output first.
+    pub fn written_files(&self) -> Vec<(PathBuf, &'static str)> {
+        let mut files = Vec::new();
+        match &self.cog {
+            Some(cog) => {
+                let fin = finishing_path(cog);
+                files.extend([
+                    (cog.clone(), "output"),
+                    (guard::aux_path(cog), "side file"),
+                    (self.staging.clone(), "partial output"),
+                    (guard::aux_path(&self.staging), "side file"),
+                    (self.journal.clone(), "journal"),
+                    (
+                        journal::temporary_path(&self.journal),
+                        "journal's temporary file",
+                    ),
+                    (guard::aux_path(&fin), "side file"),
+                    (fin, "partial COG"),
+                ]);
+            }
+            None => files.extend([
+                (self.staging.clone(), "part file"),
+                (guard::aux_path(&self.staging), "side file"),
+                (self.journal.clone(), "part journal"),
+                (
+                    journal::temporary_path(&self.journal),
+                    "part journal's temporary file",
+                ),
+            ]),
+        }
+        files.push((self.lock.clone(), "lock file"));
+        files
+    }
+}
+
+/// The lock file of the output `output` (a render's or an assembly's).
+pub fn lock_path(output: &std::path::Path) -> PathBuf {
+    let mut s = output.as_os_str().to_owned();
+    s.push(".partial.lock");
+    PathBuf::from(s)
+}
+
+/// Refuses, before anything is written, a render whose files (`paths`, and the preview the
+/// caller will write) are not all absent or regular files, or include a file it reads: the
+/// DEM and every file GDAL reads for it, the product's input rasters and theirs.
+fn check_render_files(job: &RenderJob, paths: &OutputPaths) -> Result<()> {
+    let mut reads = guard::Reads::default();
+    reads.add_raster(&job.input, "input DEM");
+    for mask in job.product.input_files() {
+        reads.add_raster(&mask, "mask raster");
+    }
+    let written = paths.written_files();
+    guard::check_writes(&written, &reads, "output")?;
+    if let Some(png) = &job.preview {
+        // The render's own files are as much out of bounds for the preview as the inputs.
+        for (path, what) in &written {
+            reads.add(path, format!("the {what} {}", path.display()));
+        }
+        guard::check_writes(&preview::written_files(png), &reads, "preview")?;
+    }
+    Ok(())
 }
 
 /// What a render did.
@@ -480,6 +554,9 @@ enum WriteMsg {
 pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderReport> {
     let t0 = Instant::now();
     let paths = OutputPaths::of(job);
+    if let Some(png) = &job.preview {
+        guard::check_png_name(png)?;
+    }
     match job.shard {
         None => sink::check_output_path(&job.output)?,
         Some(_) => {
@@ -531,6 +608,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         },
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
+
+    // Nothing is written before this point; from here on, only files checked here, and only
+    // under the lock (which a second render to the same output finds taken).
+    check_render_files(job, &paths)?;
+    let _lock =
+        guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
 
     let spec = OutputSpec {
         path: job.output.clone(),

@@ -96,6 +96,22 @@ impl Product {
         })
     }
 
+    /// The files the product reads besides the DEM: a recipe's mask rasters, as the recipe
+    /// names them (relative to the recipe's directory once loaded).
+    pub fn input_files(&self) -> Vec<std::path::PathBuf> {
+        match self {
+            Product::Recipe(r) => r
+                .layers
+                .iter()
+                .filter_map(|l| match l.mask.as_ref().map(|m| &m.source) {
+                    Some(MaskSource::Raster(p)) => Some(p.clone()),
+                    _ => None,
+                })
+                .collect(),
+            Product::Ao { .. } | Product::Hillshade(_) => Vec::new(),
+        }
+    }
+
     /// A stable description for fingerprints.
     pub fn describe(&self) -> String {
         format!("{self:?}")

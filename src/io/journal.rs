@@ -59,6 +59,13 @@ pub fn journal_path(output: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// The temporary file a new journal at `path` is written to before it is renamed into place.
+pub fn temporary_path(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".tmp");
+    PathBuf::from(s)
+}
+
 /// What an existing journal says.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Existing {
@@ -175,11 +182,7 @@ impl Journal {
             text.push_str(l);
             text.push('\n');
         }
-        let tmp = {
-            let mut s = path.as_os_str().to_owned();
-            s.push(".tmp");
-            PathBuf::from(s)
-        };
+        let tmp = temporary_path(path);
         {
             let mut f = File::create(&tmp).map_err(io)?;
             f.write_all(text.as_bytes()).map_err(io)?;

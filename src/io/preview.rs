@@ -7,15 +7,38 @@ use std::path::{Path, PathBuf};
 use gdal::raster::{Buffer, ColorInterpretation, ResampleAlg};
 use gdal::{Dataset, DriverManager};
 
-use super::gdal_message;
+use super::{gdal_message, guard};
 use crate::error::{Error, Result};
 
+/// The temporary name a preview is written under before it is renamed to `png`.
+pub fn temporary_path(png: &Path) -> PathBuf {
+    let mut s = png.as_os_str().to_owned();
+    s.push(".partial.png");
+    PathBuf::from(s)
+}
+
+/// The files writing the preview `png` creates, replaces or deletes, with their roles.
+pub fn written_files(png: &Path) -> Vec<(PathBuf, &'static str)> {
+    let tmp = temporary_path(png);
+    vec![
+        (png.to_path_buf(), "preview"),
+        (tmp.clone(), "preview's temporary file"),
+        (guard::aux_path(&tmp), "side file"),
+    ]
+}
+
 /// Writes a PNG of at most `max_size` cells on its longer side from the 8-bit raster `src`.
+/// Refused before anything is written: a name not ending in `.png`, a special file there, or
+/// `png` (or its temporary) being `src` or a file GDAL reads for it.
 pub fn write_preview(src: &Path, png: &Path, max_size: usize) -> Result<()> {
     let werr = |message: String| Error::Write {
         path: png.to_path_buf(),
         message,
     };
+    guard::check_png_name(png)?;
+    let mut reads = guard::Reads::default();
+    reads.add_raster(src, "output");
+    guard::check_writes(&written_files(png), &reads, "preview")?;
     let ds = Dataset::open(src).map_err(|e| werr(gdal_message(e)))?;
     let (w, h) = ds.raster_size();
     let scale = (max_size.max(1) as f64 / w.max(h) as f64).min(1.0);
@@ -57,19 +80,11 @@ pub fn write_preview(src: &Path, png: &Path, max_size: usize) -> Result<()> {
     })();
     r.map_err(|e| werr(gdal_message(e)))?;
     let png_driver = DriverManager::get_driver_by_name("PNG").map_err(|e| werr(gdal_message(e)))?;
-    let tmp = {
-        let mut s = png.as_os_str().to_owned();
-        s.push(".partial.png");
-        PathBuf::from(s)
-    };
+    let tmp = temporary_path(png);
     let copy = out
         .create_copy(&png_driver, &tmp, &Default::default())
         .map_err(|e| werr(gdal_message(e)))?;
     drop(copy);
-    let _ = std::fs::remove_file({
-        let mut s = tmp.as_os_str().to_owned();
-        s.push(".aux.xml");
-        PathBuf::from(s)
-    });
+    let _ = std::fs::remove_file(guard::aux_path(&tmp));
     std::fs::rename(&tmp, png).map_err(|e| werr(format!("renaming the preview into place: {e}")))
 }

@@ -109,7 +109,8 @@ pub fn partial_path(path: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// Checks that `path` can be an output file: not a directory, parent directory exists.
+/// Checks that `path` can be an output file: not a directory, named `.tif`/`.tiff`, absent
+/// or a regular file, parent directory exists.
 pub fn check_output_path(path: &Path) -> Result<()> {
     let err = |message: &str| Error::Write {
         path: path.to_path_buf(),
@@ -121,6 +122,8 @@ pub fn check_output_path(path: &Path) -> Result<()> {
     if path.is_dir() {
         return Err(err("is a directory; give a file name for the output"));
     }
+    super::guard::check_cog_name(path)?;
+    super::guard::check_regular_or_absent(path, "output")?;
     let parent = path.parent().filter(|p| !p.as_os_str().is_empty());
     if let Some(parent) = parent {
         if !parent.is_dir() {
