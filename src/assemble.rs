@@ -4,9 +4,10 @@
 //! Checks, before any output is written: every shard 0..N-1 has its journal, all journals
 //! describe the same render (input, parameters, plan; only their `shard` line differs), the
 //! shards' block runs partition the plan, and every block is recorded done exactly once.
-//! Missing shards or blocks are named, with the shard to re-run. Then the blocks are copied
-//! shard by shard (one block in memory at a time) into a staging file that becomes the COG
-//! exactly as a single-process render does.
+//! Missing shards, blocks or part files are named, with the shard to re-run; the output may
+//! be no part file and is locked as a render's is ([`crate::io::guard`]). Then the blocks are
+//! copied shard by shard (one block in memory at a time) into a staging file that becomes the
+//! COG exactly as a single-process render does; a failed assembly removes that file.
 
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -16,11 +17,11 @@ use gdal::Dataset;
 
 use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
-use crate::io::cog::{read_tile, staging_path, Staging};
-use crate::io::gdal_message;
+use crate::io::cog::{finishing_path, read_tile, staging_path, Staging};
 use crate::io::journal::{self, Contents};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
-use crate::pipeline::{finish_cog, part_stem};
+use crate::io::{gdal_message, guard};
+use crate::pipeline::{finish_cog, lock_path, part_stem};
 use crate::plan::{BlockPlan, Shard};
 use crate::render::Progress;
 
@@ -221,8 +222,37 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         return Err(bad(dir, problems.join("; ")));
     }
 
-    // Georeferencing from the first part file.
     let part_path = |s: Shard| dir.join(format!("{}.tif", part_stem(s)));
+    // Every part file is there, none of them (nor their journals) is a file written here,
+    // and no other run writes this output; all before anything is written.
+    let mut reads = guard::Reads::default();
+    for p in parts.values() {
+        let tif = part_path(p.shard);
+        if std::fs::metadata(&tif).is_err() {
+            return Err(Error::MissingPart {
+                path: tif,
+                index: p.shard.index,
+                count: p.shard.count,
+            });
+        }
+        reads.add_raster(&tif, "part file");
+        reads.add(&p.journal, format!("the part file {}", p.journal.display()));
+    }
+    let staging_file = staging_path(output);
+    let fin = finishing_path(output);
+    let written = [
+        (output.to_path_buf(), "output"),
+        (guard::aux_path(output), "side file"),
+        (staging_file.clone(), "partial output"),
+        (guard::aux_path(&staging_file), "side file"),
+        (guard::aux_path(&fin), "side file"),
+        (fin, "partial COG"),
+        (lock_path(output), "lock file"),
+    ];
+    guard::check_writes(&written, &reads, "output")?;
+    let _lock = guard::OutputLock::acquire(&lock_path(output), output)?;
+
+    // Georeferencing from the first part file.
     let first_ds = open_part(&part_path(first.shard))?;
     let gt = GeoTransform(
         first_ds
@@ -240,7 +270,18 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         staging: Default::default(),
     };
     drop(first_ds);
-    let mut staging = Staging::create(&spec, &staging_path(output))?;
+    // A failed assembly leaves nothing: the staging file it created goes (nothing to resume).
+    let was_there = std::fs::symlink_metadata(&staging_file).is_ok();
+    let mut staging = match Staging::create(&spec, &staging_file) {
+        Ok(s) => s,
+        Err(e) => {
+            if !was_there {
+                let _ = std::fs::remove_file(&staging_file);
+            }
+            return Err(e);
+        }
+    };
+    let created = guard::Created::new(&staging_file);
     progress.start("assembling", plan.len() as u64, "blocks");
     for p in parts.values() {
         let ds = open_part(&part_path(p.shard))?;
@@ -272,6 +313,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
     }
     progress.finish();
     finish_cog(staging, progress)?;
+    created.keep();
     Ok(AssembleReport {
         shards: n,
         blocks: plan.len(),
