@@ -730,3 +730,70 @@ fn a_killed_renders_lock_does_not_block_the_resume() {
     assert!(d.join("out.tif").is_file());
     assert!(!lock.exists(), "the finished render left its lock file");
 }
+
+#[test]
+fn a_held_lock_refuses_a_shard_and_an_assembly_and_leaves_their_files() {
+    use terrain_ao::io::guard::OutputLock;
+    let dir = dir_with_dem("dem.tif");
+    let d = dir.path();
+    let shard = |i: usize| format!("{i}/2");
+    let shard_args = |s: &str| -> Vec<String> {
+        [
+            "ao", "dem.tif", "parts", "--block", "32", "--radius", "5", "--shard", s, "--quiet",
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    for i in 0..2 {
+        let a = shard_args(&shard(i));
+        run_ok(d, &a.iter().map(String::as_str).collect::<Vec<_>>());
+    }
+    let pid = std::process::id();
+    // Each shard locks its own part: shard 0 is refused, shard 1 is not.
+    let part_lock = OutputLock::acquire(
+        &d.join("parts/part-00000-of-00002.lock"),
+        Path::new("parts/part-00000-of-00002.tif"),
+    )
+    .unwrap();
+    let a = shard_args(&shard(0));
+    refused(
+        "shard",
+        d,
+        &a.iter().map(String::as_str).collect::<Vec<_>>(),
+        &format!(
+            "terrain-ao: error: rendering dem.tif -> parts: another terrain-ao render is \
+             writing parts/part-00000-of-00002.tif (pid {pid})"
+        ),
+    );
+    let a = shard_args(&shard(1));
+    run_ok(d, &a.iter().map(String::as_str).collect::<Vec<_>>());
+    drop(part_lock);
+    // `assemble` locks its output as a render does.
+    let out_lock =
+        OutputLock::acquire(&d.join("out.tif.partial.lock"), Path::new("out.tif")).unwrap();
+    refused(
+        "assemble",
+        d,
+        &["assemble", "parts", "out.tif"],
+        &format!(
+            "terrain-ao: error: assembling parts -> out.tif: another terrain-ao render is \
+             writing out.tif (pid {pid})"
+        ),
+    );
+    refused(
+        "render",
+        d,
+        &["ao", "dem.tif", "out.tif"],
+        &format!(
+            "terrain-ao: error: rendering dem.tif -> out.tif: another terrain-ao render is \
+             writing out.tif (pid {pid})"
+        ),
+    );
+    drop(out_lock);
+    run_ok(d, &["assemble", "parts", "out.tif", "--quiet"]);
+    assert!(d.join("out.tif").is_file());
+    assert!(
+        !d.join("out.tif.partial.lock").exists(),
+        "assemble left its lock"
+    );
+}
