@@ -17,11 +17,11 @@ use gdal::Dataset;
 
 use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
-use crate::io::cog::{finishing_path, read_tile, staging_path, Staging};
+use crate::io::cog::{read_tile, staging_path, Staging};
 use crate::io::journal::{self, Contents};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
 use crate::io::{gdal_message, guard};
-use crate::pipeline::{finish_cog, lock_path, part_stem};
+use crate::pipeline::{cog_written_files, finish_cog, lock_path, part_stem};
 use crate::plan::{BlockPlan, Shard};
 use crate::render::Progress;
 
@@ -238,18 +238,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         reads.add_raster(&tif, "part file");
         reads.add(&p.journal, format!("the part file {}", p.journal.display()));
     }
-    let staging_file = staging_path(output);
-    let fin = finishing_path(output);
-    let written = [
-        (output.to_path_buf(), "output"),
-        (guard::aux_path(output), "side file"),
-        (staging_file.clone(), "partial output"),
-        (guard::aux_path(&staging_file), "side file"),
-        (guard::aux_path(&fin), "side file"),
-        (fin, "partial COG"),
-        (lock_path(output), "lock file"),
-    ];
-    guard::check_writes(&written, &reads, "output")?;
+    guard::check_writes(&cog_written_files(output), &reads, "output")?;
     let _lock = guard::OutputLock::acquire(&lock_path(output), output)?;
 
     // Georeferencing from the first part file.
@@ -271,6 +260,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
     };
     drop(first_ds);
     // A failed assembly leaves nothing: the staging file it created goes (nothing to resume).
+    let staging_file = staging_path(output);
     let was_there = std::fs::symlink_metadata(&staging_file).is_ok();
     let mut staging = match Staging::create(&spec, &staging_file) {
         Ok(s) => s,

@@ -191,25 +191,19 @@ impl OutputPaths {
     /// Every file the render may create, replace or delete, with its role for messages: the
     /// output first.
     pub fn written_files(&self) -> Vec<(PathBuf, &'static str)> {
-        let mut files = Vec::new();
         match &self.cog {
             Some(cog) => {
-                let fin = finishing_path(cog);
+                let mut files = cog_written_files(cog);
                 files.extend([
-                    (cog.clone(), "output"),
-                    (guard::aux_path(cog), "side file"),
-                    (self.staging.clone(), "partial output"),
-                    (guard::aux_path(&self.staging), "side file"),
                     (self.journal.clone(), "journal"),
                     (
                         journal::temporary_path(&self.journal),
                         "journal's temporary file",
                     ),
-                    (guard::aux_path(&fin), "side file"),
-                    (fin, "partial COG"),
                 ]);
+                files
             }
-            None => files.extend([
+            None => vec![
                 (self.staging.clone(), "part file"),
                 (guard::aux_path(&self.staging), "side file"),
                 (self.journal.clone(), "part journal"),
@@ -217,11 +211,26 @@ impl OutputPaths {
                     journal::temporary_path(&self.journal),
                     "part journal's temporary file",
                 ),
-            ]),
+                (self.lock.clone(), "lock file"),
+            ],
         }
-        files.push((self.lock.clone(), "lock file"));
-        files
     }
+}
+
+/// The files that making the COG `cog` from its staging file creates, replaces or deletes (a
+/// render's or an assembly's), with their roles: the output first.
+pub(crate) fn cog_written_files(cog: &std::path::Path) -> Vec<(PathBuf, &'static str)> {
+    let staging = staging_path(cog);
+    let fin = finishing_path(cog);
+    vec![
+        (cog.to_path_buf(), "output"),
+        (guard::aux_path(cog), "side file"),
+        (staging.clone(), "partial output"),
+        (guard::aux_path(&staging), "side file"),
+        (guard::aux_path(&fin), "side file"),
+        (fin, "partial COG"),
+        (lock_path(cog), "lock file"),
+    ]
 }
 
 /// The lock file of the output `output` (a render's or an assembly's).

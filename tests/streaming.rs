@@ -897,10 +897,11 @@ fn successful_runs_leave_only_the_output() {
             "ao.tif",
             &["--block", "64", "--window", "300", "100", "400", "300"],
         ),
-        // An output name with dots and no extension, in a directory with a dot.
+        // An output name with several dots, in a directory with a dot (names without
+        // .tif/.tiff are refused since GDAL would take them for another format).
         (
             "u8",
-            "a.b/shade.v2",
+            "a.b/shade.v2.tif",
             &["--block", "300", "--window", "50", "60", "700", "500"],
         ),
     ];

@@ -21,6 +21,7 @@
 
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Write};
+use std::os::unix::ffi::OsStrExt;
 use std::os::unix::fs::{FileTypeExt, MetadataExt};
 use std::path::{Path, PathBuf};
 
@@ -174,9 +175,7 @@ fn file_list_of(path: &Path) -> Vec<PathBuf> {
                     break;
                 }
                 let bytes = std::ffi::CStr::from_ptr(s).to_bytes();
-                files.push(PathBuf::from(
-                    std::ffi::OsStr::from_encoded_bytes_unchecked(bytes),
-                ));
+                files.push(PathBuf::from(std::ffi::OsStr::from_bytes(bytes)));
                 i += 1;
             }
             gdal_sys::CSLDestroy(list);
