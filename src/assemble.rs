@@ -5,7 +5,8 @@
 //! describe the same render (input, parameters, plan; only their `shard` line differs), the
 //! shards' block runs partition the plan, and every block is recorded done exactly once.
 //! Missing shards, blocks or part files are named, with the shard to re-run; the output may
-//! be no part file and is locked as a render's is ([`crate::io::guard`]). Then the blocks are
+//! be no part file, nor have an interrupted render's partial files beside it (they are that
+//! render's to resume), and is locked as a render's is ([`crate::io::guard`]). Then the blocks are
 //! copied shard by shard (one block in memory at a time) into a staging file that becomes the
 //! COG exactly as a single-process render does; a failed assembly removes that file.
 
@@ -240,6 +241,21 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
     }
     guard::check_writes(&cog_written_files(output), &reads, "output")?;
     let _lock = guard::OutputLock::acquire(&lock_path(output), output)?;
+    // A render of the same OUT that was interrupted left its staging file and journal for a
+    // resume: that staging file is not this assembly's to replace.
+    let render_journal = journal::journal_path(output);
+    if render_journal.exists() {
+        return Err(bad(
+            output,
+            format!(
+                "{} is the partial output of an interrupted render of {} (its journal {} is \
+                 there): resume that render, or delete both files to assemble into this name",
+                staging_path(output).display(),
+                output.display(),
+                render_journal.display()
+            ),
+        ));
+    }
 
     // Georeferencing from the first part file.
     let first_ds = open_part(&part_path(first.shard))?;

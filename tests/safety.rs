@@ -557,8 +557,20 @@ fn a_failed_assemble_leaves_nothing_and_a_missing_part_is_named() {
         &["assemble", "parts", "out.tif"],
         "terrain-ao: error: assembling parts -> out.tif: writing parts: block ",
     );
-    // Journal present, part file gone.
     shard(1);
+    // An interrupted render of the same OUT left files to resume: not assemble's to replace.
+    std::fs::write(d.join("out.tif.partial.tif"), b"staging of a killed render").unwrap();
+    std::fs::write(d.join("out.tif.partial.journal"), b"its journal").unwrap();
+    refused(
+        "a render's partial files",
+        d,
+        &["assemble", "parts", "out.tif"],
+        "terrain-ao: error: assembling parts -> out.tif: writing out.tif: out.tif.partial.tif \
+         is the partial output of an interrupted render of out.tif",
+    );
+    std::fs::remove_file(d.join("out.tif.partial.tif")).unwrap();
+    std::fs::remove_file(d.join("out.tif.partial.journal")).unwrap();
+    // Journal present, part file gone.
     std::fs::remove_file(d.join("parts/part-00001-of-00002.tif")).unwrap();
     refused(
         "missing part",

@@ -159,6 +159,8 @@ fn file_list_of(path: &Path) -> Vec<PathBuf> {
         ..Default::default()
     };
     let Ok(ds) = Dataset::open_ex(path, options) else {
+        // Not read as a raster then; its open's messages must not turn up in a later error.
+        let _ = super::take_gdal_errors();
         return Vec::new();
     };
     let mut files = Vec::new();
