@@ -139,7 +139,7 @@ pub enum Error {
         kind: &'static str,
     },
     /// Another process holds the lock of this output.
-    #[error("another terrain-ao render is writing {} ({})", .output.display(), match .pid { Some(p) => format!("pid {p}"), None => "pid unknown".to_string() })]
+    #[error("another terrain-ao render is writing {} ({})", .output.display(), holder(.pid))]
     Locked {
         /// The output (or shard part) being written.
         output: PathBuf,
@@ -168,4 +168,12 @@ pub enum Error {
         /// The number of shards.
         count: usize,
     },
+}
+
+/// "pid N" of a lock holder, or "pid unknown" when it had not written it yet.
+fn holder(pid: &Option<u32>) -> String {
+    match pid {
+        Some(p) => format!("pid {p}"),
+        None => "pid unknown".to_string(),
+    }
 }
