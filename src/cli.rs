@@ -14,7 +14,7 @@ use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
 use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
 use terrain_ao::kernel::{AoParams, Falloff, Quality};
-use terrain_ao::pipeline::{self, render_ao, Region, RenderJob, ResumeMode};
+use terrain_ao::pipeline::{self, render_ao, Preview, Region, RenderJob, ResumeMode};
 use terrain_ao::plan::Shard;
 use terrain_ao::products::Product;
 use terrain_ao::render::{NoProgress, Progress};
@@ -597,18 +597,12 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Hillshade(args) => run_product(args.into_config()?),
         Command::Render(args) => {
             let (mut cfg, preview) = args.into_config()?;
-            let out = cfg.job.output.clone();
-            let sharded = cfg.job.shard.is_some();
-            if !sharded {
-                // Checked with the render's files before the render starts.
-                cfg.job.preview = preview.as_ref().map(|(png, _)| png.clone());
+            if cfg.job.shard.is_none() {
+                // Checked with the render's files before the render starts, written under
+                // its lock once the COG is in place.
+                cfg.job.preview = preview.map(|(path, max_size)| Preview { path, max_size });
             }
-            run_product(cfg)?;
-            if let (Some((png, size)), false) = (preview, sharded) {
-                terrain_ao::io::preview::write_preview(&out, &png, size)
-                    .with_context(|| format!("writing the preview {}", png.display()))?;
-            }
-            Ok(())
+            run_product(cfg)
         }
         Command::Assemble(args) => run_assemble(args),
         Command::Completions { shell } => {

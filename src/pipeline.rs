@@ -164,10 +164,20 @@ pub struct RenderJob {
     pub checkpoint: Duration,
     /// Render only this shard of the plan; `output` is then a directory shared by all shards.
     pub shard: Option<Shard>,
-    /// A PNG preview the caller writes from the finished output afterwards
-    /// ([`crate::io::preview::write_preview`]): checked with the render's own files before
-    /// anything is written, so that it cannot be an input or the output.
-    pub preview: Option<PathBuf>,
+    /// A PNG preview of the finished output (not for shards), written under the render's
+    /// lock once the COG is in place ([`crate::io::preview::write_preview`]), and checked
+    /// with the render's own files before anything is written, so that it cannot be an input
+    /// or the output.
+    pub preview: Option<Preview>,
+}
+
+/// A quick-look PNG of a render's output (`render --preview PNG --preview-size N`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Preview {
+    /// The PNG file.
+    pub path: PathBuf,
+    /// Longer side in pixels.
+    pub max_size: usize,
 }
 
 impl RenderJob {
@@ -297,12 +307,12 @@ fn check_render_files(job: &RenderJob, paths: &OutputPaths) -> Result<()> {
     }
     let written = paths.written_files();
     guard::check_writes(&written, &reads, "output")?;
-    if let Some(png) = &job.preview {
+    if let Some(p) = &job.preview {
         // The render's own files are as much out of bounds for the preview as the inputs.
         for (path, what) in &written {
             reads.add(path, format!("the {what} {}", path.display()));
         }
-        guard::check_writes(&preview::written_files(png), &reads, "preview")?;
+        guard::check_writes(&preview::written_files(&p.path), &reads, "preview")?;
     }
     Ok(())
 }
@@ -722,8 +732,15 @@ enum WriteMsg {
 pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderReport> {
     let t0 = Instant::now();
     let paths = OutputPaths::of(job);
-    if let Some(png) = &job.preview {
-        guard::check_png_name(png)?;
+    if let Some(p) = &job.preview {
+        if job.shard.is_some() {
+            return Err(Error::InvalidParameter {
+                name: "preview",
+                message: "a shard has no finished output to preview; preview the assembled COG"
+                    .into(),
+            });
+        }
+        guard::check_png_name(&p.path)?;
     }
     match job.shard {
         None => sink::check_output_path(&job.output)?,
@@ -735,10 +752,6 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                         .into(),
                 });
             }
-            std::fs::create_dir_all(&job.output).map_err(|cause| Error::Io {
-                path: job.output.clone(),
-                cause,
-            })?;
         }
     }
     let src = DemSource::open_with_options(&job.input, job.band, job.zfactor, &job.open_options)?;
@@ -781,9 +794,30 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
 
+    // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.
+    let owned = match job.shard {
+        None => 0..plan.len(),
+        Some(shard) => {
+            shard.check_blocks(plan.len())?;
+            let weights = plan
+                .blocks
+                .iter()
+                .map(|b| src.estimate_valid_cells(b.block.core))
+                .collect::<Result<Vec<u64>>>()?;
+            shard_range(&weights, shard)
+        }
+    };
+
     // Nothing is written before this point; from here on, only files checked here, and only
     // under the lock (which a second render to the same output finds taken).
     check_render_files(job, &paths)?;
+    if job.shard.is_some() {
+        // The shards' shared directory holds the lock, so it comes first.
+        std::fs::create_dir_all(&job.output).map_err(|cause| Error::Io {
+            path: job.output.clone(),
+            cause,
+        })?;
+    }
     let _lock =
         guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
 
@@ -798,21 +832,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         staging: job.staging,
     };
     let mut fp = fingerprint(job, &src, &plan);
-    // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.
-    let owned = match job.shard {
-        None => 0..plan.len(),
-        Some(shard) => {
-            shard.check_blocks(plan.len())?;
-            let weights = plan
-                .blocks
-                .iter()
-                .map(|b| src.estimate_valid_cells(b.block.core))
-                .collect::<Result<Vec<u64>>>()?;
-            let range = shard_range(&weights, shard);
-            fp.lines.push(shard_line(shard, &range));
-            range
-        }
-    };
+    if let Some(shard) = job.shard {
+        fp.lines.push(shard_line(shard, &owned));
+    }
     let (staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
     let pending: Vec<PlannedBlock> = {
@@ -907,6 +929,10 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     });
     outcome?;
     progress.finish();
+    // Still under the lock, so two renders sharing a preview cannot interleave its writes.
+    if let (Some(p), Some(cog)) = (&job.preview, &paths.cog) {
+        preview::write_preview(cog, &p.path, p.max_size)?;
+    }
     report.total_time = t0.elapsed();
     Ok(report)
 }

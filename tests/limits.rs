@@ -120,6 +120,12 @@ fn shard_counts_beyond_the_plan_are_refused_without_allocating_per_shard() {
         );
         assert!(line.contains("--block"), "{line}");
         assert_no_files(&format!("--shard {shard}"), dir.path());
+        // Not even the shards' directory: a refused run creates nothing.
+        assert!(
+            !parts.exists(),
+            "--shard {shard} created {}",
+            parts.display()
+        );
     }
     // As many shards as blocks is fine, the last one included.
     let dir = tempfile::tempdir().unwrap();
