@@ -1,10 +1,11 @@
-//! `cargo bench --bench accuracy`: the speed-for-accuracy trade of every `--quality` preset.
+//! `bash scripts/bench-accuracy.sh` (`TERRAIN_AO_REPORT=1 cargo bench --bench accuracy`):
+//! the speed-for-accuracy trade of every `--quality` preset.
 //!
 //! For each DEM (three real ones from `../shared/dem/` plus the synthetic 5000 x 5000
 //! mountains) and radius (10, 30, 100, 300 cells), every preset runs on the whole raster in
 //! memory with all threads; its output is compared with the exact path's as 8-bit grey levels
 //! (`round(255 A)`, what a user sees): mean absolute, 99th percentile and maximum difference.
-//! Prints a markdown table (`scripts/bench-accuracy.sh` puts it into the README) and, per
+//! Prints a markdown table (`scripts/bench-accuracy.sh` puts it into docs/performance.md) and, per
 //! preset, the cost growth from radius 30 to radius 300.
 //!
 //! `TERRAIN_AO_BENCH_SIZE` sets the synthetic raster's side (default 5000);
@@ -80,6 +81,11 @@ fn errors(fast: &[f32], exact: &[f32]) -> (f64, i32, i32) {
 }
 
 fn main() {
+    // A report generator that takes minutes: `cargo bench` runs criterion benches only.
+    if std::env::var_os("TERRAIN_AO_REPORT").is_none() {
+        eprintln!("accuracy: a report generator, skipped; run `bash scripts/bench-accuracy.sh` (or set TERRAIN_AO_REPORT=1)");
+        return;
+    }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let shared = root.join("..").join("shared").join("dem");
     let mut dems: Vec<Dem> = [

@@ -1,4 +1,5 @@
-//! `cargo bench --bench pipeline`: what the streaming engine costs on top of the kernel.
+//! `bash scripts/bench-pipeline.sh` (`TERRAIN_AO_REPORT=1 cargo bench --bench pipeline`):
+//! what the streaming engine costs on top of the kernel.
 //!
 //! Writes the deterministic synthetic mountains (default 5000 x 5000, 10 m cells) as a tiled
 //! float32 GeoTIFF, then, in one run, times (a) the kernel alone on the whole raster in memory
@@ -77,6 +78,11 @@ struct Round {
 }
 
 fn main() {
+    // A report generator that takes minutes: `cargo bench` runs criterion benches only.
+    if std::env::var_os("TERRAIN_AO_REPORT").is_none() {
+        eprintln!("pipeline: a report generator, skipped; run `bash scripts/bench-pipeline.sh` (or set TERRAIN_AO_REPORT=1)");
+        return;
+    }
     let n: usize = std::env::var("TERRAIN_AO_BENCH_SIZE")
         .ok()
         .and_then(|s| s.parse().ok())

@@ -1,4 +1,5 @@
-//! `cargo bench --bench table`: the AO engine's headline figures as a markdown table.
+//! `bash scripts/bench.sh` (`TERRAIN_AO_REPORT=1 cargo bench --bench table`):
+//! the AO engine's headline figures as a markdown table.
 //!
 //! - the exact fast path on the synthetic 5000 x 5000 DEM (10 m cells), radius 30, 20 rays,
 //!   step 1, all threads: median wall time of several runs, ray samples per second, time per
@@ -23,6 +24,11 @@ fn median(mut v: Vec<Duration>) -> Duration {
 }
 
 fn main() {
+    // A report generator that takes minutes: `cargo bench` runs criterion benches only.
+    if std::env::var_os("TERRAIN_AO_REPORT").is_none() {
+        eprintln!("table: a report generator, skipped; run `bash scripts/bench.sh` (or set TERRAIN_AO_REPORT=1)");
+        return;
+    }
     let n: usize = std::env::var("TERRAIN_AO_BENCH_SIZE")
         .ok()
         .and_then(|s| s.parse().ok())

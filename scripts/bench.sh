@@ -6,4 +6,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
 lscpu | grep -E 'Model name|^CPU\(s\)' | sed 's/  */ /g' >&2 || true
-cargo bench --quiet --bench table
+TERRAIN_AO_REPORT=1 cargo bench --quiet --bench table
