@@ -1,6 +1,16 @@
-//! Everything that touches files: the DEM source (GDAL reads, units, nodata) and the output
-//! sink (GeoTIFF/COG writing with nodata or masks, atomic rename). Nothing here knows the AO
-//! algorithm.
+//! Everything that touches files, and GDAL's messages and settings:
+//!
+//! - [`source`]: the DEM (GDAL reads, units, nodata, scale, the elevation origin, open options);
+//! - [`sink`]: what an output holds: the encodings of a product's values `A` in [0, 1] (u8,
+//!   u16, f32, RGB), compression, the output's description and name checks;
+//! - [`cog`]: the staging GeoTIFF, encoded tiles and their checksums, the COG finish and its
+//!   atomic rename;
+//! - [`journal`]: the resume journal beside the staging file;
+//! - [`guard`]: file identity, the inputs a run reads, special files, the output lock;
+//! - [`preview`]: quick-look PNGs of finished outputs.
+//!
+//! Nothing here computes a product: the encodings take values in [0, 1] and know nothing of
+//! how they were made.
 
 pub mod cog;
 pub mod guard;
