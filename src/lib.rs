@@ -32,6 +32,7 @@
 pub mod assemble;
 pub mod buffers;
 pub mod compose;
+pub mod engine;
 pub mod error;
 pub mod grid;
 pub mod io;

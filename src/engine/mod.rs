@@ -1,0 +1,3 @@
+//! The streaming engine: a render's stages and what they share.
+
+pub mod resume;

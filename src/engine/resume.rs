@@ -1,0 +1,190 @@
+//! Open-or-resume: the fingerprint of a render (the identity of its input and every
+//! parameter that changes the output), the plan and shard lines of its journal, and the
+//! decision between resuming a partial output (after verifying what it holds) and starting
+//! over.
+
+use std::time::UNIX_EPOCH;
+
+use crate::error::{Error, Result};
+use crate::io::cog::Staging;
+use crate::io::journal::{self, Existing, Fingerprint, Journal};
+use crate::io::sink::{Compression, OutputSpec, OutputType};
+use crate::io::source::DemSource;
+use crate::pipeline::{unverified_tiles, OutputPaths, RenderJob, ResumeMode};
+use crate::plan::{BlockPlan, Shard};
+use crate::render::Progress;
+
+/// The fingerprint of a render: input identity and every parameter that changes the output.
+pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Fingerprint {
+    let meta = std::fs::metadata(&job.input).ok();
+    let size = meta.as_ref().map_or(0, |m| m.len());
+    let mtime = meta
+        .and_then(|m| m.modified().ok())
+        .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos());
+    let input = std::fs::canonicalize(&job.input).unwrap_or_else(|_| job.input.clone());
+    let g = src.georef().geotransform.0;
+    Fingerprint {
+        lines: vec![
+            format!("version {}", env!("CARGO_PKG_VERSION")),
+            format!(
+                "input {} size={size} mtime={mtime} raster={}x{} band={} gt={:?} crs_len={}",
+                input.display(),
+                src.width(),
+                src.height(),
+                job.band,
+                g,
+                src.projection_wkt().len()
+            ),
+            format!("product {} zfactor={}", job.product.describe(), job.zfactor),
+            plan_line(plan, job.output_type, job.compression),
+        ]
+        .into_iter()
+        // Open options can change what is read; only renders that use them carry the line,
+        // so journals of renders without them resume as before.
+        .chain(
+            (!job.open_options.is_empty())
+                .then(|| format!("open-options {}", job.open_options.join(" "))),
+        )
+        .collect(),
+    }
+}
+
+/// The machine-readable plan line of a journal (assemble rebuilds the plan from it).
+fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> String {
+    let w = plan.window;
+    format!(
+        "plan raster={},{} window={},{},{},{} block={} type={} compress={}",
+        plan.raster_width,
+        plan.raster_height,
+        w.col,
+        w.row,
+        w.width,
+        w.height,
+        plan.block_size,
+        match t {
+            OutputType::U8 => "u8".to_string(),
+            OutputType::U16 => "u16".to_string(),
+            OutputType::F32 => "f32".to_string(),
+            OutputType::Rgb {
+                light: l,
+                shadow: d,
+            } => format!("rgb:{},{},{}:{},{},{}", l[0], l[1], l[2], d[0], d[1], d[2]),
+        },
+        match c {
+            Compression::Deflate => "deflate",
+            Compression::Zstd => "zstd",
+            Compression::None => "none",
+        }
+    )
+}
+
+/// The shard line of a part's journal: which blocks the shard owns.
+pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> String {
+    format!(
+        "shard {}/{} blocks {}..{}",
+        shard.index, shard.count, blocks.start, blocks.end
+    )
+}
+
+/// Decides between resuming and starting over, and opens staging file and journal.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn open_output(
+    job: &RenderJob,
+    paths: &OutputPaths,
+    spec: &OutputSpec,
+    fp: &Fingerprint,
+    plan: &BlockPlan,
+    n_blocks: usize,
+    progress: &dyn Progress,
+) -> Result<(Staging, Journal, Vec<usize>)> {
+    let jpath = &paths.journal;
+    let existing = journal::inspect(jpath, fp)?;
+    let refuse = |why: String| Error::Write {
+        path: job.output.clone(),
+        message: format!("cannot resume: {why}"),
+    };
+    let staged = paths.staging.exists();
+    match existing {
+        Existing::Matches(done) if staged => {
+            match Staging::reopen(spec, &paths.staging) {
+                Ok(mut staging) => {
+                    // Trust nothing: read every recorded block back and check its checksum.
+                    let mut verified = Vec::with_capacity(done.len());
+                    for &(index, crc) in &done {
+                        let Some(pb) = plan.blocks.get(index) else {
+                            continue;
+                        };
+                        let ok = staging
+                            .read_back(pb.output_window(&plan.window))
+                            .is_ok_and(|t| t.checksum() == crc);
+                        if ok {
+                            verified.push(index);
+                        }
+                    }
+                    let bad = done.len() - verified.len();
+                    progress.note(&format!(
+                    "resuming: {} of {n_blocks} blocks already done{}",
+                    verified.len(),
+                    if bad > 0 {
+                        format!("; {bad} recorded block(s) failed verification and are computed again")
+                    } else {
+                        String::new()
+                    }
+                ));
+                    let cleared = staging.clear_unreadable(&unverified_tiles(plan, &verified))?;
+                    if cleared > 0 {
+                        progress.note(&format!(
+                            "cleared {cleared} damaged tile(s) of the partial output that no \
+                             finished block is in"
+                        ));
+                    }
+                    let journal = Journal::append_to(jpath)?;
+                    return Ok((staging, journal, verified));
+                }
+                // A kill during a write can leave the staging file unreadable; the journal's
+                // render is still the same, so even --resume starts over rather than fail.
+                Err(e) => progress.note(&format!(
+                    "the partial output is unreadable ({e}); starting over"
+                )),
+            }
+        }
+        Existing::Matches(_) if job.resume == ResumeMode::Required => {
+            return Err(refuse("the partial output file is missing".into()))
+        }
+        Existing::Differs(lines) if job.resume == ResumeMode::Required => {
+            let changed = fp
+                .lines
+                .iter()
+                .zip(&lines)
+                .find(|(a, b)| a != b)
+                .map_or_else(
+                    || "the render description".to_string(),
+                    |(a, b)| format!("was `{b}`, now `{a}`"),
+                );
+            return Err(refuse(format!(
+                "the input or parameters changed: {changed}"
+            )));
+        }
+        Existing::Corrupt if job.resume == ResumeMode::Required => {
+            return Err(refuse(format!(
+                "{} is not a journal this terrain-ao can resume (damaged, foreign, or \
+                 written by a version with another journal format)",
+                jpath.display()
+            )))
+        }
+        Existing::None if job.resume == ResumeMode::Required => {
+            return Err(refuse(format!(
+                "no journal {} to resume from",
+                jpath.display()
+            )))
+        }
+        Existing::Differs(_) => {
+            progress.note("the partial output is from another render; starting over")
+        }
+        _ => {}
+    }
+    let staging = Staging::create(spec, &paths.staging)?;
+    let journal = Journal::create(jpath, fp)?;
+    Ok((staging, journal, Vec::new()))
+}
