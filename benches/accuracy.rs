@@ -16,10 +16,10 @@
 use std::path::Path;
 use std::time::Instant;
 
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation, Window};
 use terrain_ao::io::source::DemSource;
 use terrain_ao::kernel::{AoKernel, AoParams, Quality};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::synth;
 
 struct Dem {

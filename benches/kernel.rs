@@ -7,11 +7,11 @@
 //! table` (see `scripts/bench.sh`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::simd::Backend;
 use terrain_ao::kernel::{AoKernel, AoParams, Quality};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::synth;
 
 fn kernel(c: &mut Criterion) {

@@ -18,10 +18,9 @@ use std::time::Instant;
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::DriverManager;
 use rayon::prelude::*;
+use terrain_ao::engine::{ao_in_memory, render_ao, NoProgress, Progress, RenderJob, Split};
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::{AoKernel, AoParams};
-use terrain_ao::pipeline::{render_ao, RenderJob};
-use terrain_ao::render::{ao_in_memory, NoProgress, Progress, Split};
 use terrain_ao::synth;
 
 /// Records when the AO phase ends (the COG phase starts), and the process CPU time then.
@@ -142,7 +141,7 @@ fn main() {
         // threads (timing the whole loop): what the block layout costs without I/O.
         let mut in_kernel = 0.0;
         let mut prepared = Vec::new();
-        let halo = terrain_ao::render::halo_for_raster(&kernel, &cells, n, n);
+        let halo = terrain_ao::engine::halo_for_raster(&kernel, &cells, n, n);
         for row in (0..n).step_by(1024) {
             for col in (0..n).step_by(1024) {
                 let core =
@@ -156,7 +155,7 @@ fn main() {
                 let mut a = vec![0.0f32; core.cells()];
                 let cells = &cells[row..row + core.height];
                 let t = Instant::now();
-                terrain_ao::render::compute_block(&kernel, &dem, cells, &mut a, Split::Rows)
+                terrain_ao::engine::compute_block(&kernel, &dem, cells, &mut a, Split::Rows)
                     .unwrap();
                 in_kernel += t.elapsed().as_secs_f64();
                 prepared.push((dem, row, a));
@@ -166,7 +165,7 @@ fn main() {
         let t = Instant::now();
         prepared.par_iter_mut().for_each(|(dem, row, a)| {
             let cells = &cells[*row..*row + dem.core().height];
-            terrain_ao::render::compute_block(&kernel, dem, cells, a, Split::Serial).unwrap();
+            terrain_ao::engine::compute_block(&kernel, dem, cells, a, Split::Serial).unwrap();
         });
         whole_blocks.push(t.elapsed().as_secs_f64());
         drop(prepared);

@@ -11,10 +11,10 @@
 
 use std::time::{Duration, Instant};
 
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::{AoKernel, AoParams};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::synth;
 
 fn median(mut v: Vec<Duration>) -> Duration {

@@ -5,12 +5,12 @@
 //! synthetic mountains (so the spread of values is real) with a nodata hole.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use terrain_ao::buffers::RenderBuffers;
+use terrain_ao::engine::buffers::RenderBuffers;
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::io::cog::Tile;
 use terrain_ao::io::sink::OutputType;
 use terrain_ao::kernel::{AoKernel, AoParams};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::{synth, Window};
 
 fn block_of_a(n: usize) -> Vec<f32> {

@@ -16,15 +16,15 @@ use std::path::{Path, PathBuf};
 
 use gdal::Dataset;
 
+use crate::engine::Progress;
+use crate::engine::{cog_written_files, finish_cog, lock_path, part_stem};
 use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
 use crate::io::cog::{read_tile, staging_path, Staging};
 use crate::io::journal::{self, Contents};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType};
 use crate::io::{gdal_message, guard};
-use crate::pipeline::{cog_written_files, finish_cog, lock_path, part_stem};
 use crate::plan::{BlockPlan, Shard};
-use crate::render::Progress;
 
 /// What assembling did.
 #[derive(Debug, Clone, Default)]

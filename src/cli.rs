@@ -10,14 +10,14 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use terrain_ao::compose::recipe::{OutputMode, Recipe};
+use terrain_ao::engine::{self as pipeline, render_ao, Preview, Region, RenderJob, ResumeMode};
+use terrain_ao::engine::{NoProgress, Progress};
 use terrain_ao::grid::Window;
 use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
 use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
 use terrain_ao::kernel::{AoParams, Falloff, Quality};
-use terrain_ao::pipeline::{self, render_ao, Preview, Region, RenderJob, ResumeMode};
 use terrain_ao::plan::Shard;
 use terrain_ao::products::Product;
-use terrain_ao::render::{NoProgress, Progress};
 
 /// Cartographic ambient occlusion for digital elevation models.
 #[derive(Debug, Parser)]

@@ -15,13 +15,13 @@
 //!      │ bounded channel
 //!      ▼
 //!  kernel::AoKernel::run_rows (pure; a block whole on one worker, or its rows split over
-//!      │                       the rayon pool: render::Split) ──► io::cog::Tile (encoded)
-//!      │ bounded channel (buffers recycled: buffers::RenderBuffers)
+//!      │                       the rayon pool: engine::Split) ──► io::cog::Tile (encoded)
+//!      │ bounded channel (buffers recycled: engine::buffers::RenderBuffers)
 //!      ▼
 //!  io::cog::Staging (one writer thread; commits, then io::journal) ──► COG, renamed into place
 //! ```
 //!
-//! [`pipeline`] wires the stages; [`render::ao_in_memory`] is the one-block, in-memory case that
+//! [`engine`] wires the stages; [`engine::ao_in_memory`] is the one-block, in-memory case that
 //! tests and benchmarks use.
 //!
 //! Conventions: azimuths in degrees, 0 = north, clockwise; the light's azimuth is where the
@@ -30,17 +30,14 @@
 #![deny(missing_docs)]
 
 pub mod assemble;
-pub mod buffers;
 pub mod compose;
 pub mod engine;
 pub mod error;
 pub mod grid;
 pub mod io;
 pub mod kernel;
-pub mod pipeline;
 pub mod plan;
 pub mod products;
-pub mod render;
 pub mod synth;
 pub mod units;
 

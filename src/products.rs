@@ -1,5 +1,5 @@
 //! What the block engine can render: each product says how much halo its blocks need and
-//! computes the values of a block's core. The engine ([`crate::pipeline`]) is the same for all
+//! computes the values of a block's core. The engine ([`crate::engine`]) is the same for all
 //! of them: plan, read, compute, write, resume, shard.
 //!
 //! - [`Product::Ao`]: ambient occlusion A in [0, 1] (the AO contract);
@@ -17,12 +17,12 @@ use gdal::spatial_ref::{AxisMappingStrategy, SpatialRef};
 use crate::compose::mask::{self, MaskSource};
 use crate::compose::recipe::{LayerKind, MaskSpec, Recipe};
 use crate::compose::stack::{self, LayerData};
+use crate::engine::{compute_block, Split};
 use crate::error::{Error, Result};
 use crate::grid::CellSize;
 use crate::kernel::shade::{self, GradientAlg, HillshadeParams, SHADE_HALO};
 use crate::kernel::RowLoop;
 use crate::kernel::{AoKernel, AoParams, DemBlock, FastOptions};
-use crate::render::{compute_block, Split};
 use crate::units::Georef;
 
 /// A product and its parameters.

@@ -4,10 +4,10 @@
 mod common;
 
 use common::{have_shared, Crop};
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{Block, CellSize, Window};
 use terrain_ao::kernel::simd::Backend;
 use terrain_ao::kernel::{clipped_window, AoKernel, AoParams, DemBlock, Falloff};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::Error;
 
 /// Renders `crop` block by block (blocks of `bw x bh` cells, halo from the kernel) and
@@ -236,7 +236,7 @@ fn product_by_blocks(
     georef: &terrain_ao::units::Georef,
     (bw, bh): (usize, usize),
     extra_halo: usize,
-    split: terrain_ao::render::Split,
+    split: terrain_ao::engine::Split,
 ) -> Vec<f32> {
     let (w, h) = (crop.width, crop.height);
     let mut out = vec![f32::NAN; w * h];
@@ -274,8 +274,8 @@ fn product_by_blocks(
 #[test]
 fn recipe_masks_with_blur_are_seamless_on_a_geographic_dem() {
     use terrain_ao::compose::recipe::Recipe;
+    use terrain_ao::engine::Split;
     use terrain_ao::products::Product;
-    use terrain_ao::render::Split;
     use terrain_ao::units::Georef;
     if !have_shared("N44E005.hgt") {
         eprintln!("skipping: N44E005.hgt not present");

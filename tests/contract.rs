@@ -4,11 +4,11 @@
 mod common;
 
 use common::{compare, have_shared, max_abs_diff, Crop};
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation, Window};
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::simd::Backend;
 use terrain_ao::kernel::{AoKernel, AoParams, Falloff, FastOptions, Quality};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 
 /// Fast-path AO of a synthetic raster with square cells of `cell` metres.
 fn fast(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams) -> Vec<f32> {

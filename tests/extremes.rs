@@ -10,10 +10,10 @@ use std::process::Command;
 use common::compare;
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::DriverManager;
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::{AoKernel, AoParams, Falloff, Quality, MAX_FLAT};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::Error;
 
 const PRESETS: [Quality; 5] = [

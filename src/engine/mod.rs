@@ -1,3 +1,295 @@
-//! The streaming engine: a render's stages and what they share.
+//! The streaming engine: DEMs of any size through a block product (AO, hillshade, a recipe)
+//! with bounded memory.
+//!
+//! ```text
+//!  reader thread ──(bounded)──► compute (rayon pool, 4+ blocks) ──(bounded, tiles)──► writer
+//!  own DemSource                 kernel per block                                    thread
+//!  recycled buffers              encode (u8/u16)                                     Staging + Journal
+//! ```
+//!
+//! - The [`BlockPlan`] splits the rendered window into blocks; blocks already in the journal
+//!   (resume) are skipped, blocks whose core is all nodata are journaled without computing.
+//! - One reader thread owns its own GDAL dataset, reads each block's window (core plus halo,
+//!   clipped to the raster) into a reusable buffer and pads it by edge replication into a
+//!   recycled block buffer ([`buffers`]).
+//! - The compute stage runs up to [`COMPUTE_BLOCKS`] blocks (threads + 2 on larger machines,
+//!   as the budget allows) at a time as tasks on the pool. With at least threads + 2 blocks
+//!   in compute each task computes its block whole on one thread ([`Split::Serial`]): a
+//!   thread whose block is done or waiting for the writer has other blocks to start, and
+//!   no task splitting, stealing or waiting happens inside a block. Otherwise, and for the
+//!   render's last blocks, a block splits its rows over every worker ([`Split::Rows`]), so
+//!   a one-block render uses every core too. Each task then encodes its tile and hands it
+//!   to the writer; meanwhile the reader prefetches the next blocks.
+//! - Exactly one writer thread owns the output: staging GeoTIFF, periodic commits (close,
+//!   fsync, reopen) followed by journal appends, and finally the COG. Its queue holds encoded
+//!   tiles (many per block slot of memory), so the workers ride through a commit.
+//!
+//! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
+//! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
+//! blocks in flight: each costs its padded input (4 bytes per cell), the reader's raw window
+//! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
+//! per core cell), plus the product's scratch (the fast paths' coarse levels: 8 bytes per
+//! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`] (or
+//! threads + 2) computed (as many as fit, at least 2) and one written; the queues between
+//! the stages get what remains (at most 8 blocks, at least one each; the writer's share as
+//! encoded tiles, up to 64). A budget that cannot hold that is an error naming what the
+//! fixed part (GDAL's cache and the overhead) takes and the smallest budget that holds the
+//! blocks, or a smaller `--block`; budgets whose bytes would not fit a `usize` are refused. Recycled buffers never outnumber those once in use at the same time
+//! ([`buffers`]). Not covered: GDAL's own overhead outside its cache (drivers, VRT
+//! source handles) and the COG driver's temporary overview file, which lives on disk.
 
-pub mod resume;
+pub mod buffers;
+mod compute;
+mod job;
+mod memory;
+mod progress;
+mod report;
+mod resume;
+mod stages;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use crossbeam_channel::bounded;
+
+pub use compute::{ao_in_memory, compute_block, halo_for_raster, Split};
+pub(crate) use job::{check_render_files, cog_written_files};
+pub use job::{
+    check_threads, checkpoint_from_secs, lock_path, max_threads, part_stem, resolve_region,
+    OutputPaths, Preview, Region, RenderJob, ResumeMode, MAX_CHECKPOINT_SECS,
+};
+pub use memory::{
+    gdal_cache_bytes, memory_budget_bytes, MemoryPlan, PlanSizes, COMPUTE_BLOCKS, MAX_MEMORY_MIB,
+};
+pub use progress::{NoProgress, Progress};
+use report::thread_cpu;
+pub use report::RenderReport;
+use resume::open_output;
+pub use resume::{fingerprint, shard_line};
+use stages::compute::compute_stage;
+use stages::read::{read_blocks, ReadMsg};
+pub(crate) use stages::write::finish_cog;
+use stages::write::{write_tiles, WriteMsg};
+
+use crate::error::{Error, Result};
+use crate::io::sink::{self, OutputSpec};
+use crate::io::source::DemSource;
+use crate::io::{guard, preview};
+use crate::plan::{shard_range, BlockPlan, PlannedBlock, TILE_SIZE};
+use buffers::RenderBuffers;
+
+/// Renders the AO of `job.input` into `job.output` through the block pipeline.
+pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderReport> {
+    let t0 = Instant::now();
+    let paths = OutputPaths::of(job);
+    if let Some(p) = &job.preview {
+        if job.shard.is_some() {
+            return Err(Error::InvalidParameter {
+                name: "preview",
+                message: "a shard has no finished output to preview; preview the assembled COG"
+                    .into(),
+            });
+        }
+        guard::check_png_name(&p.path)?;
+    }
+    match job.shard {
+        None => sink::check_output_path(&job.output)?,
+        Some(_) => {
+            if job.output.exists() && !job.output.is_dir() {
+                return Err(Error::Write {
+                    path: job.output.clone(),
+                    message: "with --shard the output must be a directory shared by all shards"
+                        .into(),
+                });
+            }
+        }
+    }
+    let src = DemSource::open_with_options(&job.input, job.band, job.zfactor, &job.open_options)?;
+    let (rw, rh) = (src.width(), src.height());
+    let georef = *src.georef();
+    let kernel = job
+        .product
+        .bind(&georef, src.origin_m(), (rw, rh), src.projection_wkt())?;
+    let window = resolve_region(job.region, &src)?;
+    let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
+        kernel
+            .halo_for(&mut rows.map(|r| georef.cell_size(r)))
+            .min(rw.max(rh) + 2)
+    })?;
+    let max_core = plan
+        .blocks
+        .iter()
+        .map(|b| b.block.core.cells())
+        .max()
+        .unwrap_or(0);
+    check_threads(job.threads)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(job.threads.unwrap_or(0))
+        .thread_name(|i| format!("ao-worker-{i}"))
+        .build()
+        .map_err(|e| Error::InvalidParameter {
+            name: "threads",
+            message: e.to_string(),
+        })?;
+    let mem = MemoryPlan::new(
+        job.memory_mib,
+        PlanSizes {
+            buffer_cells: plan.max_buffer_cells(),
+            core_cells: max_core,
+            scratch_per_cell: kernel.scratch_bytes_per_cell(),
+            tile_bytes_per_cell: job.output_type.tile_bytes_per_cell(),
+            threads: pool.current_num_threads(),
+            block_size: job.block_size,
+        },
+    )?;
+    crate::io::set_gdal_cache_bytes(mem.gdal_cache);
+
+    // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.
+    let owned = match job.shard {
+        None => 0..plan.len(),
+        Some(shard) => {
+            shard.check_blocks(plan.len())?;
+            let weights = plan
+                .blocks
+                .iter()
+                .map(|b| src.estimate_valid_cells(b.block.core))
+                .collect::<Result<Vec<u64>>>()?;
+            shard_range(&weights, shard)
+        }
+    };
+
+    // Nothing is written before this point; from here on, only files checked here, and only
+    // under the lock (which a second render to the same output finds taken).
+    check_render_files(job, &paths)?;
+    if job.shard.is_some() {
+        // The shards' shared directory holds the lock, so it comes first.
+        std::fs::create_dir_all(&job.output).map_err(|cause| Error::Io {
+            path: job.output.clone(),
+            cause,
+        })?;
+    }
+    let _lock =
+        guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
+
+    let spec = OutputSpec {
+        path: job.output.clone(),
+        width: window.width,
+        height: window.height,
+        geotransform: georef.geotransform.for_window(&window),
+        projection_wkt: src.projection_wkt().to_string(),
+        output_type: job.output_type,
+        compression: job.compression,
+        staging: job.staging,
+    };
+    let mut fp = fingerprint(job, &src, &plan);
+    if let Some(shard) = job.shard {
+        fp.lines.push(shard_line(shard, &owned));
+    }
+    let (staging, journal, done) =
+        open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
+    let pending: Vec<PlannedBlock> = {
+        let mut is_done = vec![false; plan.len()];
+        for &d in &done {
+            if d < is_done.len() {
+                is_done[d] = true;
+            }
+        }
+        plan.blocks[owned.clone()]
+            .iter()
+            .filter(|b| !is_done[b.index])
+            .copied()
+            .collect()
+    };
+    let mut report = RenderReport {
+        width: window.width,
+        height: window.height,
+        blocks: owned.len(),
+        resumed: owned.len() - pending.len(),
+        ..Default::default()
+    };
+
+    let samples_per_cell = kernel.samples_per_cell();
+
+    // The reader's own dataset, with the derived parameters (the elevation origin) of this one.
+    let reader_src = src.reopen()?;
+    progress.start("ambient occlusion", pending.len() as u64, "blocks");
+    // Every block buffer in flight may come back for reuse.
+    let buffers = RenderBuffers::new(mem.read_queue + mem.compute_blocks + mem.write_queue);
+    let outcome = std::thread::scope(|scope| {
+        // The channels live in this closure: if a stage cannot start, returning drops them
+        // and a stage already running sees its peer gone and ends.
+        let (read_tx, read_rx) = bounded::<Result<ReadMsg>>(mem.read_queue);
+        let (write_tx, write_rx) = bounded::<WriteMsg>(mem.write_queue);
+        let spawn_failed = |what: &str, cause: std::io::Error| Error::Io {
+            path: PathBuf::from(format!("({what} thread)")),
+            cause,
+        };
+        let pending = &pending;
+        let buffers = &buffers;
+        let reader = std::thread::Builder::new()
+            .name("ao-reader".into())
+            .spawn_scoped(scope, move || {
+                let r = read_blocks(reader_src, rw, rh, pending, read_tx, buffers);
+                (r, thread_cpu())
+            })
+            .map_err(|e| spawn_failed("reader", e))?;
+        let paths = &paths;
+        let writer = std::thread::Builder::new()
+            .name("ao-writer".into())
+            .spawn_scoped(scope, move || {
+                write_tiles(
+                    staging,
+                    journal,
+                    write_rx,
+                    buffers,
+                    job.checkpoint,
+                    paths.cog.as_deref(),
+                    job.output_type,
+                    job.block_size.is_multiple_of(TILE_SIZE),
+                    progress,
+                )
+            })
+            .map_err(|e| spawn_failed("writer", e))?;
+        let computed = compute_stage(
+            kernel.as_ref(),
+            &georef,
+            window,
+            job.output_type,
+            &pool,
+            &read_rx,
+            &write_tx,
+            &mut report,
+            samples_per_cell,
+            pending.len(),
+            mem.compute_blocks,
+            buffers,
+            progress,
+        );
+        drop(write_tx);
+        drop(read_rx);
+        let (read_result, reader_cpu) = reader
+            .join()
+            .unwrap_or_else(|_| (Err(panicked("reader")), None));
+        let write_result = writer.join().unwrap_or_else(|_| Err(panicked("writer")));
+        report.reader_cpu = reader_cpu;
+        report.writer_cpu = write_result.as_ref().ok().copied().flatten();
+        let write_result = write_result.map(|_| ());
+        // The first real cause wins: a writer failure makes the compute stage's send fail.
+        write_result.and(computed).and(read_result)
+    });
+    outcome?;
+    progress.finish();
+    // Still under the lock, so two renders sharing a preview cannot interleave its writes.
+    if let (Some(p), Some(cog)) = (&job.preview, &paths.cog) {
+        preview::write_preview(cog, &p.path, p.max_size)?;
+    }
+    report.total_time = t0.elapsed();
+    Ok(report)
+}
+
+pub(crate) fn panicked(what: &str) -> Error {
+    Error::Write {
+        path: PathBuf::from(what),
+        message: format!("the {what} thread panicked"),
+    }
+}

@@ -5,14 +5,16 @@
 
 use std::time::UNIX_EPOCH;
 
+use crate::engine::job::{OutputPaths, RenderJob, ResumeMode};
+use crate::engine::progress::Progress;
 use crate::error::{Error, Result};
+use crate::grid::Window;
 use crate::io::cog::Staging;
 use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{Compression, OutputSpec, OutputType};
 use crate::io::source::DemSource;
-use crate::pipeline::{unverified_tiles, OutputPaths, RenderJob, ResumeMode};
 use crate::plan::{BlockPlan, Shard};
-use crate::render::Progress;
+use crate::plan::{PlannedBlock, TILE_SIZE};
 
 /// The fingerprint of a render: input identity and every parameter that changes the output.
 pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Fingerprint {
@@ -187,4 +189,74 @@ pub(crate) fn open_output(
     let staging = Staging::create(spec, &paths.staging)?;
     let journal = Journal::create(jpath, fp)?;
     Ok((staging, journal, Vec::new()))
+}
+
+/// The output tiles (whole 512 x 512 tiles, cut at the window's edge) that blocks other than
+/// `verified` write into and no verified block does: on a resume, what may hold the damage of
+/// an interrupted write that no journal entry vouches for.
+pub(crate) fn unverified_tiles(plan: &BlockPlan, verified: &[usize]) -> Vec<Window> {
+    use std::collections::BTreeSet;
+    /// A tile's place in the output's tile grid (ordered row-major).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+    struct TileIndex {
+        row: usize,
+        col: usize,
+    }
+    let (w, h) = (plan.window.width, plan.window.height);
+    let tiles_of = |b: &PlannedBlock| {
+        let o = b.output_window(&plan.window);
+        let cols = o.col / TILE_SIZE..=(o.col_end() - 1) / TILE_SIZE;
+        let rows = o.row / TILE_SIZE..=(o.row_end() - 1) / TILE_SIZE;
+        rows.flat_map(move |row| cols.clone().map(move |col| TileIndex { row, col }))
+    };
+    let mut is_verified = vec![false; plan.len()];
+    for &i in verified {
+        if let Some(v) = is_verified.get_mut(i) {
+            *v = true;
+        }
+    }
+    let vouched: BTreeSet<TileIndex> = plan
+        .blocks
+        .iter()
+        .filter(|b| is_verified[b.index])
+        .flat_map(tiles_of)
+        .collect();
+    let rest: BTreeSet<TileIndex> = plan
+        .blocks
+        .iter()
+        .filter(|b| !is_verified[b.index])
+        .flat_map(tiles_of)
+        .filter(|t| !vouched.contains(t))
+        .collect();
+    rest.into_iter()
+        .map(|t| {
+            let (c, r) = (t.col * TILE_SIZE, t.row * TILE_SIZE);
+            Window::new(c, r, TILE_SIZE.min(w - c), TILE_SIZE.min(h - r))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unverified_tiles_are_those_no_verified_block_touches() {
+        let window = Window::new(0, 0, 1197, 643);
+        let plan = BlockPlan::new(1197, 643, window, 128, |_| 4).unwrap();
+        // Blocks 0-2 (columns 0-383 of the first row of blocks) vouch for tile (0, 0) only.
+        let tiles = unverified_tiles(&plan, &[0, 1, 2]);
+        let want = vec![
+            Window::new(512, 0, 512, 512),
+            Window::new(1024, 0, 173, 512),
+            Window::new(0, 512, 512, 131),
+            Window::new(512, 512, 512, 131),
+            Window::new(1024, 512, 173, 131),
+        ];
+        assert_eq!(tiles, want);
+        // Nothing verified: every tile; everything verified: none.
+        assert_eq!(unverified_tiles(&plan, &[]).len(), 6);
+        let all: Vec<usize> = (0..plan.len()).collect();
+        assert!(unverified_tiles(&plan, &all).is_empty());
+    }
 }

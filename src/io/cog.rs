@@ -31,7 +31,7 @@ use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
 use super::sink::{quantise_into, Compression, OutputSpec, OutputType, StagingCodec};
 use super::{fsync_dir_of, fsync_path, gdal_message};
-use crate::buffers::RenderBuffers;
+use crate::engine::buffers::RenderBuffers;
 use crate::error::{Error, Result};
 use crate::grid::Window;
 

@@ -3,11 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
+use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Window};
 use terrain_ao::io::source::DemSource;
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::{AoKernel, AoParams, FastOptions};
-use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::units::Georef;
 
 /// `../shared/dem` next to the repository (the project's real test DEMs), or the bundled

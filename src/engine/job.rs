@@ -1,0 +1,413 @@
+//! What a render is asked to do: the job and its parameters' bounds, the region resolved
+//! against the raster, the preview, and where the render's files go.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use crate::error::{Error, Result};
+use crate::grid::Window;
+use crate::io::cog::{finishing_path, staging_path};
+use crate::io::journal;
+use crate::io::sink::{Compression, OutputType, StagingCodec};
+use crate::io::source::DemSource;
+use crate::io::{guard, preview};
+use crate::plan::Shard;
+use crate::products::Product;
+
+/// Which part of the raster to render.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Region {
+    /// The whole raster.
+    #[default]
+    Whole,
+    /// A window in cells (`--window col row w h`).
+    Window(Window),
+    /// A rectangle in map units (`--extent xmin ymin xmax ymax`), widened to whole cells.
+    Extent {
+        /// West edge.
+        xmin: f64,
+        /// South edge.
+        ymin: f64,
+        /// East edge.
+        xmax: f64,
+        /// North edge.
+        ymax: f64,
+    },
+}
+
+impl Region {
+    /// Checks what can be checked without the raster: a window is not empty and its end
+    /// (`col + width`, `row + height`) fits in a `usize` (wrapped, it could look inside the
+    /// raster); an extent is finite with `xmin < xmax` and `ymin < ymax`.
+    pub fn validate(&self) -> Result<()> {
+        match *self {
+            Region::Whole => Ok(()),
+            Region::Window(win) => {
+                let message = if win.width == 0 || win.height == 0 {
+                    "width and height must be > 0"
+                } else if win.checked_col_end().is_none() || win.checked_row_end().is_none() {
+                    "ends beyond the largest cell index"
+                } else {
+                    return Ok(());
+                };
+                Err(Error::InvalidParameter {
+                    name: "window",
+                    message: format!("{win} {message}"),
+                })
+            }
+            Region::Extent {
+                xmin,
+                ymin,
+                xmax,
+                ymax,
+            } => {
+                let finite = [xmin, ymin, xmax, ymax].iter().all(|v| v.is_finite());
+                if finite && xmin < xmax && ymin < ymax {
+                    return Ok(());
+                }
+                Err(Error::InvalidParameter {
+                    name: "extent",
+                    message: format!(
+                        "{xmin} {ymin} {xmax} {ymax}; it must be finite XMIN YMIN XMAX YMAX with \
+                         XMIN < XMAX and YMIN < YMAX"
+                    ),
+                })
+            }
+        }
+    }
+}
+
+/// How to treat an existing partial output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ResumeMode {
+    /// Resume if the journal matches this render, else start over.
+    #[default]
+    Auto,
+    /// Resume or fail (`--resume`): refuse if the journal is missing or from another render.
+    Required,
+}
+
+/// A validated `ao` job.
+#[derive(Debug, Clone)]
+pub struct RenderJob {
+    /// Input DEM.
+    pub input: PathBuf,
+    /// Output file.
+    pub output: PathBuf,
+    /// Band of the input (1-based).
+    pub band: usize,
+    /// GDAL open options of the input (`NAME=VALUE`, `--oo`).
+    pub open_options: Vec<String>,
+    /// Elevation multiplier applied after unit conversion.
+    pub zfactor: f64,
+    /// What to render.
+    pub product: Product,
+    /// Output encoding.
+    pub output_type: OutputType,
+    /// Output compression.
+    pub compression: Compression,
+    /// Storage of the staging file.
+    pub staging: StagingCodec,
+    /// Worker threads (`None` = all cores).
+    pub threads: Option<usize>,
+    /// Block side in cells.
+    pub block_size: usize,
+    /// Memory budget in MiB.
+    pub memory_mib: usize,
+    /// What to render.
+    pub region: Region,
+    /// Resume policy.
+    pub resume: ResumeMode,
+    /// Time between commits of the staging file (each commit closes and reopens it).
+    pub checkpoint: Duration,
+    /// Render only this shard of the plan; `output` is then a directory shared by all shards.
+    pub shard: Option<Shard>,
+    /// A PNG preview of the finished output (not for shards), written under the render's
+    /// lock once the COG is in place ([`crate::io::preview::write_preview`]), and checked
+    /// with the render's own files before anything is written, so that it cannot be an input
+    /// or the output.
+    pub preview: Option<Preview>,
+}
+
+/// A quick-look PNG of a render's output (`render --preview PNG --preview-size N`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Preview {
+    /// The PNG file.
+    pub path: PathBuf,
+    /// Longer side in pixels.
+    pub max_size: usize,
+}
+
+impl RenderJob {
+    /// A job with the defaults of the CLI for everything but the paths.
+    pub fn new(input: impl Into<PathBuf>, output: impl Into<PathBuf>) -> Self {
+        Self {
+            input: input.into(),
+            output: output.into(),
+            band: 1,
+            open_options: Vec::new(),
+            zfactor: 1.0,
+            product: Product::default(),
+            output_type: OutputType::U8,
+            compression: Compression::Deflate,
+            staging: StagingCodec::Auto,
+            threads: None,
+            block_size: 1024,
+            memory_mib: 1024,
+            region: Region::Whole,
+            resume: ResumeMode::Auto,
+            checkpoint: Duration::from_secs(5),
+            shard: None,
+            preview: None,
+        }
+    }
+}
+
+/// Where a render's files go.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OutputPaths {
+    /// The staging GeoTIFF.
+    pub staging: PathBuf,
+    /// The journal next to it.
+    pub journal: PathBuf,
+    /// The finished COG, or `None` for a shard (assembled later).
+    pub cog: Option<PathBuf>,
+    /// The lock file held for the whole render ([`guard::OutputLock`]).
+    pub lock: PathBuf,
+}
+
+/// File name stem of shard `s`'s part file in the shared output directory.
+pub fn part_stem(s: Shard) -> String {
+    format!("part-{:05}-of-{:05}", s.index, s.count)
+}
+
+impl OutputPaths {
+    /// The paths of `job`: `OUT.partial.tif` + `OUT.partial.journal` -> `OUT`, locked by
+    /// `OUT.partial.lock`, or for a shard `OUTDIR/part-I-of-N.tif` + `.journal`, locked by
+    /// `.lock`.
+    pub fn of(job: &RenderJob) -> Self {
+        match job.shard {
+            None => Self {
+                staging: staging_path(&job.output),
+                journal: journal::journal_path(&job.output),
+                cog: Some(job.output.clone()),
+                lock: lock_path(&job.output),
+            },
+            Some(s) => Self {
+                staging: job.output.join(format!("{}.tif", part_stem(s))),
+                journal: job.output.join(format!("{}.journal", part_stem(s))),
+                cog: None,
+                lock: job.output.join(format!("{}.lock", part_stem(s))),
+            },
+        }
+    }
+
+    /// Every file the render may create, replace or delete, with its role for messages: the
+    /// output first.
+    pub fn written_files(&self) -> Vec<(PathBuf, &'static str)> {
+        match &self.cog {
+            Some(cog) => {
+                let mut files = cog_written_files(cog);
+                files.extend([
+                    (self.journal.clone(), "journal"),
+                    (
+                        journal::temporary_path(&self.journal),
+                        "journal's temporary file",
+                    ),
+                ]);
+                files
+            }
+            None => vec![
+                (self.staging.clone(), "part file"),
+                (guard::aux_path(&self.staging), "side file"),
+                (self.journal.clone(), "part journal"),
+                (
+                    journal::temporary_path(&self.journal),
+                    "part journal's temporary file",
+                ),
+                (self.lock.clone(), "lock file"),
+            ],
+        }
+    }
+}
+
+/// The files that making the COG `cog` from its staging file creates, replaces or deletes (a
+/// render's or an assembly's), with their roles: the output first.
+pub(crate) fn cog_written_files(cog: &std::path::Path) -> Vec<(PathBuf, &'static str)> {
+    let staging = staging_path(cog);
+    let fin = finishing_path(cog);
+    vec![
+        (cog.to_path_buf(), "output"),
+        (guard::aux_path(cog), "side file"),
+        (staging.clone(), "partial output"),
+        (guard::aux_path(&staging), "side file"),
+        (guard::aux_path(&fin), "side file"),
+        (fin, "partial COG"),
+        (lock_path(cog), "lock file"),
+    ]
+}
+
+/// The lock file of the output `output` (a render's or an assembly's).
+pub fn lock_path(output: &std::path::Path) -> PathBuf {
+    let mut s = output.as_os_str().to_owned();
+    s.push(".partial.lock");
+    PathBuf::from(s)
+}
+
+/// Refuses, before anything is written, a render whose files (`paths`, and the preview the
+/// caller will write) are not all absent or regular files, or include a file it reads: the
+/// DEM and every file GDAL reads for it, the product's input rasters and theirs.
+pub(crate) fn check_render_files(job: &RenderJob, paths: &OutputPaths) -> Result<()> {
+    let mut reads = guard::Reads::default();
+    reads.add_raster(&job.input, "input DEM");
+    for mask in job.product.input_files() {
+        reads.add_raster(&mask, "mask raster");
+    }
+    let written = paths.written_files();
+    guard::check_writes(&written, &reads, "output")?;
+    if let Some(p) = &job.preview {
+        // The render's own files are as much out of bounds for the preview as the inputs.
+        for (path, what) in &written {
+            reads.add(path, format!("the {what} {}", path.display()));
+        }
+        guard::check_writes(&preview::written_files(&p.path), &reads, "preview")?;
+    }
+    Ok(())
+}
+
+/// Most worker threads a render may ask for: 4 per core the system makes available (1 where
+/// it does not say). More only adds switching between threads (10000 threads on a 200 x 200
+/// DEM took minutes and starved the machine) and memory for their stacks.
+pub fn max_threads() -> usize {
+    available_cores().saturating_mul(4)
+}
+
+/// Cores the system makes available to this process (1 where it does not say).
+fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Checks `--threads` (`None`: one per core): 1 to [`max_threads`].
+pub fn check_threads(threads: Option<usize>) -> Result<()> {
+    let max = max_threads();
+    match threads {
+        Some(n) if n == 0 || n > max => Err(Error::InvalidParameter {
+            name: "threads",
+            message: format!(
+                "{n}; it must be between 1 and {max} (4 x the {} cores available)",
+                available_cores()
+            ),
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// Longest time between commits of the staging file (seconds): a day. A longer one means
+/// never committing, which `--resume` could not use.
+pub const MAX_CHECKPOINT_SECS: f64 = 86_400.0;
+
+/// The time between commits for `--checkpoint-secs`: 0 (commit after every block) to
+/// [`MAX_CHECKPOINT_SECS`].
+pub fn checkpoint_from_secs(secs: f64) -> Result<Duration> {
+    Duration::try_from_secs_f64(secs)
+        .ok()
+        .filter(|_| secs <= MAX_CHECKPOINT_SECS)
+        .ok_or_else(|| Error::InvalidParameter {
+            name: "checkpoint-secs",
+            message: format!("{secs:?}; it must be between 0 and {MAX_CHECKPOINT_SECS} seconds"),
+        })
+}
+
+/// Resolves the region to a window of a `width x height` raster.
+pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
+    let (w, h) = (src.width(), src.height());
+    let bad = |message: String| Error::InvalidParameter {
+        name: "window",
+        message,
+    };
+    region.validate()?;
+    match region {
+        Region::Whole => Ok(Window::new(0, 0, w, h)),
+        Region::Window(win) => {
+            if win.width == 0 || win.height == 0 || !Window::new(0, 0, w, h).contains(&win) {
+                return Err(bad(format!(
+                    "{win} is empty or not inside the raster ({w} x {h})"
+                )));
+            }
+            Ok(win)
+        }
+        Region::Extent {
+            xmin,
+            ymin,
+            xmax,
+            ymax,
+        } => {
+            let g = src.georef().geotransform.0;
+            let cols = [(xmin - g[0]) / g[1], (xmax - g[0]) / g[1]];
+            let rows = [(ymin - g[3]) / g[5], (ymax - g[3]) / g[5]];
+            let c0 = cols[0].min(cols[1]).floor().max(0.0);
+            let c1 = cols[0].max(cols[1]).ceil().min(w as f64);
+            let r0 = rows[0].min(rows[1]).floor().max(0.0);
+            let r1 = rows[0].max(rows[1]).ceil().min(h as f64);
+            // Non-finite quotients (huge extents, tiny cells) clamp to the raster's edges.
+            if !(c1 > c0 && r1 > r0) {
+                return Err(Error::InvalidParameter {
+                    name: "extent",
+                    message: format!(
+                        "{xmin} {ymin} {xmax} {ymax} is empty or does not overlap the raster"
+                    ),
+                });
+            }
+            Ok(Window::new(
+                c0 as usize,
+                r0 as usize,
+                (c1 - c0) as usize,
+                (r1 - r0) as usize,
+            ))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn threads_checkpoints_and_regions_are_checked_in_the_library() {
+        let max = max_threads();
+        assert!(max >= 4);
+        assert!(check_threads(None).is_ok());
+        assert!(check_threads(Some(1)).is_ok() && check_threads(Some(max)).is_ok());
+        for bad in [0, max + 1, usize::MAX] {
+            assert!(check_threads(Some(bad)).is_err(), "{bad}");
+        }
+        assert_eq!(checkpoint_from_secs(0.0).unwrap(), Duration::ZERO);
+        assert_eq!(
+            checkpoint_from_secs(86_400.0).unwrap(),
+            Duration::from_secs(86_400)
+        );
+        for bad in [86_400.5, 1e300, -1.0, f64::INFINITY, f64::NAN] {
+            assert!(checkpoint_from_secs(bad).is_err(), "{bad}");
+        }
+        let window = |c, r, w, h| Region::Window(Window::new(c, r, w, h)).validate();
+        assert!(window(5, 5, 10, 10).is_ok());
+        assert!(window(usize::MAX - 10, 0, 10, 1).is_ok());
+        assert!(window(usize::MAX - 49, 0, 80, 20).is_err());
+        assert!(window(0, usize::MAX, 1, 2).is_err());
+        assert!(window(0, 0, 0, 2).is_err());
+        let extent = |xmin, ymin, xmax, ymax| {
+            Region::Extent {
+                xmin,
+                ymin,
+                xmax,
+                ymax,
+            }
+            .validate()
+        };
+        assert!(extent(-f64::MAX, -f64::MAX, f64::MAX, f64::MAX).is_ok());
+        assert!(extent(10.0, 0.0, 5.0, 1.0).is_err());
+        assert!(extent(0.0, 10.0, 5.0, 1.0).is_err());
+        assert!(extent(0.0, 0.0, f64::INFINITY, 1.0).is_err());
+        assert!(extent(f64::NAN, 0.0, 1.0, 1.0).is_err());
+    }
+}

@@ -1,0 +1,57 @@
+//! The reader stage: one thread owning its own dataset reads the blocks in plan order and
+//! pads them into recycled block buffers.
+
+use crossbeam_channel::Sender;
+
+use crate::engine::buffers::RenderBuffers;
+use crate::error::Result;
+use crate::io::source::DemSource;
+use crate::kernel::{clipped_window, DemBlock, Serial};
+use crate::plan::PlannedBlock;
+
+/// What the reader hands to the compute stage.
+pub(crate) enum ReadMsg {
+    /// A block to compute.
+    Block(PlannedBlock, DemBlock),
+    /// A block whose core is all nodata.
+    Empty(PlannedBlock),
+}
+
+/// Reader stage: its own dataset, one reusable raw buffer, blocks in plan order.
+pub(crate) fn read_blocks(
+    src: DemSource,
+    rw: usize,
+    rh: usize,
+    pending: &[PlannedBlock],
+    tx: Sender<Result<ReadMsg>>,
+    buffers: &RenderBuffers,
+) -> Result<()> {
+    let mut raw: Vec<f32> = Vec::new();
+    for pb in pending {
+        let clip = clipped_window(&pb.block, rw, rh);
+        raw.resize(clip.cells(), 0.0);
+        if let Err(e) = src.read_window_into(clip, &mut raw) {
+            let _ = tx.send(Err(e));
+            return Ok(());
+        }
+        let core = pb.block.core;
+        let (dc, dr) = (core.col - clip.col, core.row - clip.row);
+        let all_nodata = (0..core.height).all(|r| {
+            let s = (dr + r) * clip.width + dc;
+            raw[s..s + core.width].iter().all(|v| v.is_nan())
+        });
+        let msg = if all_nodata {
+            ReadMsg::Empty(*pb)
+        } else {
+            let data = buffers.dem.take(pb.block.buffer_cells(), 0.0);
+            ReadMsg::Block(
+                *pb,
+                DemBlock::from_raster_part_in(&pb.block, rw, rh, &raw, data, &Serial),
+            )
+        };
+        if tx.send(Ok(msg)).is_err() {
+            break; // the compute stage stopped (an error elsewhere)
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,113 @@
+//! The writer stage: the one thread that owns the output (staging file, commits, journal)
+//! and finally turns it into the COG.
+
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::Receiver;
+
+use crate::engine::buffers::RenderBuffers;
+use crate::engine::progress::Progress;
+use crate::engine::report::thread_cpu;
+use crate::error::Result;
+use crate::grid::Window;
+use crate::io::cog::{Staging, Tile};
+use crate::io::journal::Journal;
+use crate::io::sink::OutputType;
+
+/// Cells written between flushes of the staging file when blocks do not align with tiles.
+const FLUSH_CELLS: usize = 8 << 20;
+
+/// What the compute stage hands to the writer.
+pub(crate) enum WriteMsg {
+    /// A finished tile of block `index`.
+    Tile(usize, Tile),
+    /// Block `index` (output window) needs no writing (all nodata): only journal it.
+    Skip(usize, Window),
+    /// Every block was handed over: finish the output. Without it (an error elsewhere) the
+    /// writer only commits what it has, for a later resume.
+    Done,
+}
+
+/// Writer stage: owns staging file and journal; commits every `checkpoint`; then the COG.
+/// Returns the thread's CPU time up to the end of the AO phase (before the COG), if reported.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn write_tiles(
+    mut staging: Staging,
+    mut journal: Journal,
+    rx: Receiver<WriteMsg>,
+    buffers: &RenderBuffers,
+    checkpoint: Duration,
+    cog: Option<&std::path::Path>,
+    output_type: OutputType,
+    aligned: bool,
+    progress: &dyn Progress,
+) -> Result<Option<Duration>> {
+    let mut pending: Vec<(usize, u64)> = Vec::new();
+    let mut last = Instant::now();
+    let mut unflushed = 0usize;
+    let mut complete = false;
+    for msg in rx {
+        match msg {
+            WriteMsg::Tile(index, tile) => {
+                let crc = tile.checksum();
+                let cells = tile.window.cells();
+                staging.write(tile)?.recycle(buffers);
+                pending.push((index, crc));
+                // Compress as we go, not all at the next commit. Blocks aligned to the 512
+                // tiles complete their tiles, so flushing after each is free; otherwise flush
+                // now and then, since a flushed partial tile is written again later.
+                unflushed += cells;
+                if aligned || unflushed >= FLUSH_CELLS {
+                    staging.flush()?;
+                    unflushed = 0;
+                }
+            }
+            WriteMsg::Skip(index, window) => {
+                let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
+                pending.push((index, empty.checksum()));
+            }
+            WriteMsg::Done => {
+                complete = true;
+                break;
+            }
+        }
+        if last.elapsed() >= checkpoint {
+            staging.commit()?;
+            journal.record(&pending)?;
+            pending.clear();
+            last = Instant::now();
+        }
+    }
+    // Every tile is in (or the render failed): the idle buffers go before the COG phase.
+    buffers.clear();
+    // Keep what was written, finished or not: a resume starts from here.
+    staging.commit()?;
+    journal.record(&pending)?;
+    let ao_cpu = thread_cpu();
+    if !complete {
+        return Ok(ao_cpu);
+    }
+    progress.finish();
+    if cog.is_none() {
+        // A shard: its part file and journal stay for `assemble`.
+        return Ok(ao_cpu);
+    }
+    finish_cog(staging, progress)?;
+    journal.remove()?;
+    Ok(ao_cpu)
+}
+
+/// Turns a complete staging file into the COG, as a progress phase of its own.
+pub(crate) fn finish_cog(staging: Staging, progress: &dyn Progress) -> Result<()> {
+    progress.start("writing COG", 1000, "permille");
+    let mut done = 0u64;
+    staging.finish(&mut |f| {
+        let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
+        if now > done {
+            progress.advance(now - done, 0);
+            done = now;
+        }
+    })?;
+    progress.finish();
+    Ok(())
+}
