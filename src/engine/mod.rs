@@ -66,10 +66,10 @@ use report::thread_cpu;
 pub use report::RenderReport;
 use resume::open_output;
 pub use resume::{fingerprint, shard_line};
-use stages::compute::compute_stage;
-use stages::read::{read_blocks, ReadMsg};
+use stages::compute::ComputeStage;
+use stages::read::{ReadMsg, ReadStage};
 pub(crate) use stages::write::finish_cog;
-use stages::write::{write_tiles, WriteMsg};
+use stages::write::{WriteMsg, WriteStage};
 
 use crate::error::{Error, Result};
 use crate::io::sink::{self, OutputSpec};
@@ -229,7 +229,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         let reader = std::thread::Builder::new()
             .name("ao-reader".into())
             .spawn_scoped(scope, move || {
-                let r = read_blocks(reader_src, rw, rh, pending, read_tx, buffers);
+                let r = ReadStage {
+                    src: reader_src,
+                    pending,
+                    tx: read_tx,
+                    buffers,
+                }
+                .run();
                 (r, thread_cpu())
             })
             .map_err(|e| spawn_failed("reader", e))?;
@@ -237,36 +243,36 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         let writer = std::thread::Builder::new()
             .name("ao-writer".into())
             .spawn_scoped(scope, move || {
-                write_tiles(
+                WriteStage {
                     staging,
                     journal,
-                    write_rx,
+                    rx: write_rx,
                     buffers,
-                    job.checkpoint,
-                    paths.cog.as_deref(),
-                    job.output_type,
-                    job.block_size.is_multiple_of(TILE_SIZE),
+                    checkpoint: job.checkpoint,
+                    cog: paths.cog.as_deref(),
+                    output_type: job.output_type,
+                    aligned: job.block_size.is_multiple_of(TILE_SIZE),
                     progress,
-                )
+                }
+                .run()
             })
             .map_err(|e| spawn_failed("writer", e))?;
-        let computed = compute_stage(
-            kernel.as_ref(),
-            &georef,
+        // The stage owns its channels: when it ends, the reader and writer see it gone.
+        let computed = ComputeStage {
+            kernel: kernel.as_ref(),
+            georef: &georef,
             window,
-            job.output_type,
-            &pool,
-            &read_rx,
-            &write_tx,
-            &mut report,
+            output_type: job.output_type,
+            pool: &pool,
+            rx: read_rx,
+            tx: write_tx,
             samples_per_cell,
-            pending.len(),
-            mem.compute_blocks,
+            expected: pending.len(),
+            compute_blocks: mem.compute_blocks,
             buffers,
             progress,
-        );
-        drop(write_tx);
-        drop(read_rx);
+        }
+        .run(&mut report);
         let (read_result, reader_cpu) = reader
             .join()
             .unwrap_or_else(|_| (Err(panicked("reader")), None));

@@ -90,7 +90,6 @@ pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> String {
 }
 
 /// Decides between resuming and starting over, and opens staging file and journal.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn open_output(
     job: &RenderJob,
     paths: &OutputPaths,

@@ -18,40 +18,55 @@ pub(crate) enum ReadMsg {
 }
 
 /// Reader stage: its own dataset, one reusable raw buffer, blocks in plan order.
-pub(crate) fn read_blocks(
-    src: DemSource,
-    rw: usize,
-    rh: usize,
-    pending: &[PlannedBlock],
-    tx: Sender<Result<ReadMsg>>,
-    buffers: &RenderBuffers,
-) -> Result<()> {
-    let mut raw: Vec<f32> = Vec::new();
-    for pb in pending {
-        let clip = clipped_window(&pb.block, rw, rh);
-        raw.resize(clip.cells(), 0.0);
-        if let Err(e) = src.read_window_into(clip, &mut raw) {
-            let _ = tx.send(Err(e));
-            return Ok(());
+pub(crate) struct ReadStage<'a> {
+    /// The reader's own dataset.
+    pub src: DemSource,
+    /// The blocks to read, in plan order.
+    pub pending: &'a [PlannedBlock],
+    /// To the compute stage; dropped when the stage ends.
+    pub tx: Sender<Result<ReadMsg>>,
+    /// Where block buffers come from.
+    pub buffers: &'a RenderBuffers,
+}
+
+impl ReadStage<'_> {
+    /// Reads every pending block, or stops at the first read error (sent on) or when the
+    /// compute stage is gone.
+    pub(crate) fn run(self) -> Result<()> {
+        let ReadStage {
+            src,
+            pending,
+            tx,
+            buffers,
+        } = self;
+        let (rw, rh) = (src.width(), src.height());
+        let mut raw: Vec<f32> = Vec::new();
+        for pb in pending {
+            let clip = clipped_window(&pb.block, rw, rh);
+            raw.resize(clip.cells(), 0.0);
+            if let Err(e) = src.read_window_into(clip, &mut raw) {
+                let _ = tx.send(Err(e));
+                return Ok(());
+            }
+            let core = pb.block.core;
+            let (dc, dr) = (core.col - clip.col, core.row - clip.row);
+            let all_nodata = (0..core.height).all(|r| {
+                let s = (dr + r) * clip.width + dc;
+                raw[s..s + core.width].iter().all(|v| v.is_nan())
+            });
+            let msg = if all_nodata {
+                ReadMsg::Empty(*pb)
+            } else {
+                let data = buffers.dem.take(pb.block.buffer_cells(), 0.0);
+                ReadMsg::Block(
+                    *pb,
+                    DemBlock::from_raster_part_in(&pb.block, rw, rh, &raw, data, &Serial),
+                )
+            };
+            if tx.send(Ok(msg)).is_err() {
+                break; // the compute stage stopped (an error elsewhere)
+            }
         }
-        let core = pb.block.core;
-        let (dc, dr) = (core.col - clip.col, core.row - clip.row);
-        let all_nodata = (0..core.height).all(|r| {
-            let s = (dr + r) * clip.width + dc;
-            raw[s..s + core.width].iter().all(|v| v.is_nan())
-        });
-        let msg = if all_nodata {
-            ReadMsg::Empty(*pb)
-        } else {
-            let data = buffers.dem.take(pb.block.buffer_cells(), 0.0);
-            ReadMsg::Block(
-                *pb,
-                DemBlock::from_raster_part_in(&pb.block, rw, rh, &raw, data, &Serial),
-            )
-        };
-        if tx.send(Ok(msg)).is_err() {
-            break; // the compute stage stopped (an error elsewhere)
-        }
+        Ok(())
     }
-    Ok(())
 }

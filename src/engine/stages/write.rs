@@ -29,72 +29,97 @@ pub(crate) enum WriteMsg {
 }
 
 /// Writer stage: owns staging file and journal; commits every `checkpoint`; then the COG.
-/// Returns the thread's CPU time up to the end of the AO phase (before the COG), if reported.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn write_tiles(
-    mut staging: Staging,
-    mut journal: Journal,
-    rx: Receiver<WriteMsg>,
-    buffers: &RenderBuffers,
-    checkpoint: Duration,
-    cog: Option<&std::path::Path>,
-    output_type: OutputType,
-    aligned: bool,
-    progress: &dyn Progress,
-) -> Result<Option<Duration>> {
-    let mut pending: Vec<(usize, u64)> = Vec::new();
-    let mut last = Instant::now();
-    let mut unflushed = 0usize;
-    let mut complete = false;
-    for msg in rx {
-        match msg {
-            WriteMsg::Tile(index, tile) => {
-                let crc = tile.checksum();
-                let cells = tile.window.cells();
-                staging.write(tile)?.recycle(buffers);
-                pending.push((index, crc));
-                // Compress as we go, not all at the next commit. Blocks aligned to the 512
-                // tiles complete their tiles, so flushing after each is free; otherwise flush
-                // now and then, since a flushed partial tile is written again later.
-                unflushed += cells;
-                if aligned || unflushed >= FLUSH_CELLS {
-                    staging.flush()?;
-                    unflushed = 0;
+pub(crate) struct WriteStage<'a> {
+    /// The staging GeoTIFF.
+    pub staging: Staging,
+    /// The journal of the blocks committed to it.
+    pub journal: Journal,
+    /// From the compute stage.
+    pub rx: Receiver<WriteMsg>,
+    /// Where the tiles' buffers go back to.
+    pub buffers: &'a RenderBuffers,
+    /// Time between commits.
+    pub checkpoint: Duration,
+    /// The finished COG, or `None` for a shard (its part file stays).
+    pub cog: Option<&'a std::path::Path>,
+    /// The output's encoding (for the checksums of skipped blocks).
+    pub output_type: OutputType,
+    /// Whether blocks align with the output's tiles (then each is flushed at once).
+    pub aligned: bool,
+    /// Progress of the COG phase.
+    pub progress: &'a dyn Progress,
+}
+
+impl WriteStage<'_> {
+    /// Writes and journals every tile received, then makes the COG if every block came.
+    /// Returns the thread's CPU time up to the end of the AO phase (before the COG), if
+    /// reported.
+    pub(crate) fn run(self) -> Result<Option<Duration>> {
+        let WriteStage {
+            mut staging,
+            mut journal,
+            rx,
+            buffers,
+            checkpoint,
+            cog,
+            output_type,
+            aligned,
+            progress,
+        } = self;
+        let mut pending: Vec<(usize, u64)> = Vec::new();
+        let mut last = Instant::now();
+        let mut unflushed = 0usize;
+        let mut complete = false;
+        for msg in rx {
+            match msg {
+                WriteMsg::Tile(index, tile) => {
+                    let crc = tile.checksum();
+                    let cells = tile.window.cells();
+                    staging.write(tile)?.recycle(buffers);
+                    pending.push((index, crc));
+                    // Compress as we go, not all at the next commit. Blocks aligned to the 512
+                    // tiles complete their tiles, so flushing after each is free; otherwise flush
+                    // now and then, since a flushed partial tile is written again later.
+                    unflushed += cells;
+                    if aligned || unflushed >= FLUSH_CELLS {
+                        staging.flush()?;
+                        unflushed = 0;
+                    }
+                }
+                WriteMsg::Skip(index, window) => {
+                    let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
+                    pending.push((index, empty.checksum()));
+                }
+                WriteMsg::Done => {
+                    complete = true;
+                    break;
                 }
             }
-            WriteMsg::Skip(index, window) => {
-                let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
-                pending.push((index, empty.checksum()));
-            }
-            WriteMsg::Done => {
-                complete = true;
-                break;
+            if last.elapsed() >= checkpoint {
+                staging.commit()?;
+                journal.record(&pending)?;
+                pending.clear();
+                last = Instant::now();
             }
         }
-        if last.elapsed() >= checkpoint {
-            staging.commit()?;
-            journal.record(&pending)?;
-            pending.clear();
-            last = Instant::now();
+        // Every tile is in (or the render failed): the idle buffers go before the COG phase.
+        buffers.clear();
+        // Keep what was written, finished or not: a resume starts from here.
+        staging.commit()?;
+        journal.record(&pending)?;
+        let ao_cpu = thread_cpu();
+        if !complete {
+            return Ok(ao_cpu);
         }
+        progress.finish();
+        if cog.is_none() {
+            // A shard: its part file and journal stay for `assemble`.
+            return Ok(ao_cpu);
+        }
+        finish_cog(staging, progress)?;
+        journal.remove()?;
+        Ok(ao_cpu)
     }
-    // Every tile is in (or the render failed): the idle buffers go before the COG phase.
-    buffers.clear();
-    // Keep what was written, finished or not: a resume starts from here.
-    staging.commit()?;
-    journal.record(&pending)?;
-    let ao_cpu = thread_cpu();
-    if !complete {
-        return Ok(ao_cpu);
-    }
-    progress.finish();
-    if cog.is_none() {
-        // A shard: its part file and journal stay for `assemble`.
-        return Ok(ao_cpu);
-    }
-    finish_cog(staging, progress)?;
-    journal.remove()?;
-    Ok(ao_cpu)
 }
 
 /// Turns a complete staging file into the COG, as a progress phase of its own.
