@@ -11,40 +11,97 @@
 //! recycler never outnumber the most that were in use at once, which the memory plan already
 //! bounds; a recycler also keeps at most `cap` idle ones. The writer frees the idle ones when
 //! the last block is in, before the COG phase, which needs the memory for GDAL.
+//!
+//! A [`Meter`] shared by the recyclers of a render counts the bytes of the buffers taken and
+//! not yet given back, and their high-water mark, so that a test can hold a real render to
+//! its memory plan.
 
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+
+/// Bytes of recycled buffers outstanding (taken, not given back) and the most at once.
+#[derive(Debug, Default)]
+pub struct Meter {
+    outstanding: AtomicUsize,
+    peak: AtomicUsize,
+}
+
+impl Meter {
+    fn taken(&self, bytes: usize) {
+        let now = self
+            .outstanding
+            .fetch_add(bytes, Ordering::Relaxed)
+            .saturating_add(bytes);
+        self.peak.fetch_max(now, Ordering::Relaxed);
+    }
+
+    fn given(&self, bytes: usize) {
+        // Saturating: a buffer that grew while out comes back larger than it left.
+        let _ = self
+            .outstanding
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |o| {
+                Some(o.saturating_sub(bytes))
+            });
+    }
+
+    /// Bytes taken and not given back now.
+    pub fn outstanding(&self) -> usize {
+        self.outstanding.load(Ordering::Relaxed)
+    }
+
+    /// The most bytes outstanding at once so far.
+    pub fn peak(&self) -> usize {
+        self.peak.load(Ordering::Relaxed)
+    }
+}
 
 /// A free list of `Vec<T>` buffers, shared by the stages of a render.
 #[derive(Debug)]
 pub struct Recycler<T> {
     free: Mutex<Vec<Vec<T>>>,
     cap: usize,
+    meter: Arc<Meter>,
 }
 
 impl<T: Copy> Recycler<T> {
-    /// A recycler keeping at most `cap` idle buffers.
+    /// A recycler keeping at most `cap` idle buffers, with a meter of its own.
     pub fn new(cap: usize) -> Self {
+        Self::metered(cap, Arc::default())
+    }
+
+    /// A recycler keeping at most `cap` idle buffers, counting them on `meter` (which other
+    /// recyclers may share).
+    pub fn metered(cap: usize, meter: Arc<Meter>) -> Self {
         Self {
             free: Mutex::new(Vec::new()),
             cap,
+            meter,
         }
+    }
+
+    /// The meter this recycler counts on.
+    pub fn meter(&self) -> &Meter {
+        &self.meter
     }
 
     /// A buffer of `len` values. Its contents are unspecified (values of an earlier use,
     /// `fill` where it grew): callers overwrite every element.
     pub fn take(&self, len: usize, fill: T) -> Vec<T> {
         let reused = self.lock().pop();
-        match reused {
+        let v = match reused {
             Some(mut v) => {
                 v.resize(len, fill);
                 v
             }
             None => vec![fill; len],
-        }
+        };
+        self.meter.taken(bytes_of(&v));
+        v
     }
 
     /// Returns a buffer for reuse (dropped if `cap` are already idle).
     pub fn give(&self, v: Vec<T>) {
+        self.meter.given(bytes_of(&v));
         let mut free = self.lock();
         if free.len() < self.cap && v.capacity() > 0 {
             free.push(v);
@@ -67,6 +124,11 @@ impl<T: Copy> Recycler<T> {
     }
 }
 
+/// The memory a buffer holds.
+fn bytes_of<T>(v: &Vec<T>) -> usize {
+    v.capacity().saturating_mul(std::mem::size_of::<T>())
+}
+
 /// The recyclers of one render, by role.
 #[derive(Debug)]
 pub struct RenderBuffers {
@@ -82,11 +144,17 @@ impl RenderBuffers {
     /// Recyclers keeping at most `blocks` idle buffers per role (two per block for bytes:
     /// samples and mask).
     pub fn new(blocks: usize) -> Self {
+        let meter = Arc::new(Meter::default());
         Self {
-            dem: Recycler::new(blocks),
-            values: Recycler::new(blocks),
-            bytes: Recycler::new(2 * blocks),
+            dem: Recycler::metered(blocks, meter.clone()),
+            values: Recycler::metered(blocks, meter.clone()),
+            bytes: Recycler::metered(2 * blocks, meter),
         }
+    }
+
+    /// The meter all three recyclers count on.
+    pub fn meter(&self) -> &Meter {
+        self.dem.meter()
     }
 
     /// Frees every idle buffer (when the blocks are done, before the COG phase) and asks the
@@ -143,6 +211,23 @@ mod tests {
         let l = r.take(2000, 3.0);
         assert_eq!(l.len(), 2000);
         assert!(l[10..].iter().all(|&x| x == 3.0));
+    }
+
+    #[test]
+    fn the_meter_counts_bytes_out_and_their_peak_across_recyclers() {
+        let b = RenderBuffers::new(4);
+        let dem = b.dem.take(100, 0.0);
+        let bytes = b.bytes.take(50, 0);
+        assert_eq!(
+            b.meter().outstanding(),
+            dem.capacity() * 4 + bytes.capacity()
+        );
+        b.dem.give(dem);
+        let out = b.meter().outstanding();
+        assert_eq!(out, bytes.capacity());
+        b.bytes.give(bytes);
+        assert_eq!(b.meter().outstanding(), 0);
+        assert!(b.meter().peak() >= 450, "{}", b.meter().peak());
     }
 
     #[test]

@@ -17,6 +17,10 @@ pub struct MemoryPlan {
     pub write_queue: usize,
     /// Blocks the compute stage works on at once (2 to [`COMPUTE_BLOCKS`], or threads + 2).
     pub compute_blocks: usize,
+    /// Bytes the plan allows for the blocks in flight (being read, queued, computed and
+    /// written, with their encoded tiles), GDAL's cache, the overhead and the scratch aside:
+    /// what the recycled buffers of a render must stay within.
+    pub block_bytes: usize,
 }
 
 /// What the memory plan needs to know of a render.
@@ -147,11 +151,15 @@ impl MemoryPlan {
         let tile_bytes = (sizes.core_cells * sizes.tile_bytes_per_cell).max(1);
         let write_queue =
             (write_slots * per_block / tile_bytes).clamp(write_slots, MAX_WRITE_QUEUE);
+        // Saturating like the sums above: a plan that got here fits its budget.
+        let block_bytes =
+            (fixed_blocks(compute_blocks) + read_queue + write_slots).saturating_mul(per_block);
         Ok(Self {
             gdal_cache,
             read_queue,
             write_queue,
             compute_blocks,
+            block_bytes,
         })
     }
 }

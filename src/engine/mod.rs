@@ -283,6 +283,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         // The first real cause wins: a writer failure makes the compute stage's send fail.
         write_result.and(computed).and(read_result)
     });
+    report.recycled_peak_bytes = buffers.meter().peak();
+    report.block_budget_bytes = mem.block_bytes;
     outcome?;
     progress.finish();
     // Still under the lock, so two renders sharing a preview cannot interleave its writes.

@@ -41,6 +41,12 @@ pub struct RenderReport {
     /// CPU time of the writer thread in the AO phase (staging writes, commits, journal; not
     /// the COG), where reported.
     pub writer_cpu: Option<Duration>,
+    /// The most bytes of recycled block buffers (elevations, A values, encoded tiles) out at
+    /// once during the blocks.
+    pub recycled_peak_bytes: usize,
+    /// What the memory plan allows the blocks in flight ([`crate::engine::MemoryPlan`]'s
+    /// `block_bytes`).
+    pub block_budget_bytes: usize,
 }
 
 /// CPU time (user + system) of the calling thread so far: from `/proc/thread-self/schedstat`
