@@ -39,10 +39,11 @@ pub struct AssembleReport {
     pub height: usize,
 }
 
-fn bad(dir: &Path, message: String) -> Error {
-    Error::Write {
-        path: dir.to_path_buf(),
-        message,
+/// Parts and journals of `dir` that do not make one output.
+fn bad(dir: &Path, reason: String) -> Error {
+    Error::Assemble {
+        dir: dir.to_path_buf(),
+        reason,
     }
 }
 

@@ -227,6 +227,42 @@ pub enum Error {
         /// The number of shards.
         count: usize,
     },
+    /// A stage of the engine stopped or panicked without an error of its own: a bug, not
+    /// a problem with the input or the output.
+    #[error("internal error in the {stage}: {message}")]
+    Internal {
+        /// The stage or thread ("reader", "writer", "compute task", ...).
+        stage: &'static str,
+        /// What happened.
+        message: String,
+    },
+    /// A render asked to resume (`--resume`) that cannot: no journal, a missing or foreign
+    /// partial output, or another input or parameters.
+    #[error("cannot resume {}: {reason}", .output.display())]
+    Resume {
+        /// The output (or shard directory) to resume.
+        output: PathBuf,
+        /// Why not.
+        reason: String,
+    },
+    /// GDAL refused a configuration option the engine sets.
+    #[error("cannot set GDAL configuration option {option}: {message}")]
+    Config {
+        /// The option's name.
+        option: &'static str,
+        /// GDAL's message.
+        message: String,
+    },
+    /// The part files and journals of a shard directory do not make one output (missing,
+    /// foreign, damaged or from different renders). The message keeps the words of a write
+    /// error, as `assemble` has always said it.
+    #[error("writing {}: {reason}", .dir.display())]
+    Assemble {
+        /// The shard directory.
+        dir: PathBuf,
+        /// What does not fit.
+        reason: String,
+    },
 }
 
 /// "pid N" of a lock holder, or "pid unknown" when it had not written it yet.

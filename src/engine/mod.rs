@@ -47,7 +47,6 @@ mod report;
 mod resume;
 mod stages;
 
-use std::path::PathBuf;
 use std::time::Instant;
 
 use crossbeam_channel::bounded;
@@ -220,9 +219,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         // and a stage already running sees its peer gone and ends.
         let (read_tx, read_rx) = bounded::<Result<ReadMsg>>(mem.read_queue);
         let (write_tx, write_rx) = bounded::<WriteMsg>(mem.write_queue);
-        let spawn_failed = |what: &str, cause: std::io::Error| Error::Io {
-            path: PathBuf::from(format!("({what} thread)")),
-            cause,
+        let spawn_failed = |stage: &'static str, cause: std::io::Error| Error::Internal {
+            stage,
+            message: format!("cannot start the thread: {cause}"),
         };
         let pending = &pending;
         let buffers = &buffers;
@@ -295,9 +294,29 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     Ok(report)
 }
 
-pub(crate) fn panicked(what: &str) -> Error {
-    Error::Write {
-        path: PathBuf::from(what),
-        message: format!("the {what} thread panicked"),
+/// The error of a stage (thread or task) that panicked: a bug, said as one.
+pub(crate) fn panicked(stage: &'static str) -> Error {
+    Error::Internal {
+        stage,
+        message: "the thread panicked".into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panicked_stage_is_an_internal_error_naming_it() {
+        match panicked("writer") {
+            Error::Internal { stage, message } => {
+                assert_eq!((stage, message.as_str()), ("writer", "the thread panicked"))
+            }
+            other => panic!("expected an internal error, got {other:?}"),
+        }
+        assert_eq!(
+            panicked("reader").to_string(),
+            "internal error in the reader: the thread panicked"
+        );
     }
 }

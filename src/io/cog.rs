@@ -697,8 +697,8 @@ pub fn staging_compressed(spec: &OutputSpec, path: &Path) -> bool {
 /// GDAL 3.6 puts a GeoTIFF's dataset mask in an external `.msk` file by default; the staging
 /// file keeps it inside, so one file (one fsync, one rename) holds everything.
 fn internal_masks() -> Result<()> {
-    gdal::config::set_config_option("GDAL_TIFF_INTERNAL_MASK", "YES").map_err(|e| Error::Write {
-        path: PathBuf::from("GDAL_TIFF_INTERNAL_MASK"),
+    gdal::config::set_config_option("GDAL_TIFF_INTERNAL_MASK", "YES").map_err(|e| Error::Config {
+        option: "GDAL_TIFF_INTERNAL_MASK",
         message: gdal_message(e),
     })
 }

@@ -1,7 +1,6 @@
 //! The compute stage: blocks as tasks on the worker pool, each computed, encoded and handed
 //! to the writer.
 
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender};
@@ -77,9 +76,9 @@ impl ComputeStage<'_> {
             progress,
         } = self;
         let (rx, tx) = (&rx, &tx);
-        let writer_gone = || Error::Write {
-            path: PathBuf::from("writer"),
-            message: "the writer stopped".into(),
+        let writer_gone = || Error::Internal {
+            stage: "writer",
+            message: "the thread stopped".into(),
         };
         // A place for every task in flight: a finished task never waits to report.
         let (done_tx, done_rx) = bounded::<Result<Computed>>(compute_blocks);
@@ -184,9 +183,9 @@ impl ComputeStage<'_> {
             return Err(e);
         }
         if handled != expected {
-            return Err(Error::Write {
-                path: PathBuf::from("reader"),
-                message: format!("the reader stopped after {handled} of {expected} blocks"),
+            return Err(Error::Internal {
+                stage: "reader",
+                message: format!("the thread stopped after {handled} of {expected} blocks"),
             });
         }
         tx.send(WriteMsg::Done).map_err(|_| writer_gone())?;
