@@ -101,9 +101,9 @@ pub(crate) fn open_output(
 ) -> Result<(Staging, Journal, Vec<usize>)> {
     let jpath = &paths.journal;
     let existing = journal::inspect(jpath, fp)?;
-    let refuse = |why: String| Error::Write {
-        path: job.output.clone(),
-        message: format!("cannot resume: {why}"),
+    let refuse = |why: String| Error::Resume {
+        output: job.output.clone(),
+        reason: why,
     };
     let staged = paths.staging.exists();
     match existing {
