@@ -8,9 +8,11 @@
 //! - [`Product::Recipe`]: a layer stack from a recipe file, composited per block.
 //!
 //! Unlike the kernels, products may split rows over the current rayon pool, as the engine's
-//! [`Split`] says.
+//! [`Split`] says. Products are pure: everything a block needs, the DEM and any co-registered
+//! mask raster, comes in its [`BlockInputs`], read by the engine's reader thread; a product
+//! opens no dataset while it computes.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use gdal::spatial_ref::{AxisMappingStrategy, SpatialRef};
 
@@ -50,19 +52,47 @@ impl Default for Product {
     }
 }
 
+/// What a product computes a block from: the DEM block and, for every raster of
+/// [`BlockKernel::mask_rasters`] in that order, the same block (core and halo, padded by the
+/// edge rule) of that raster's values.
+#[derive(Debug, Clone, Copy)]
+pub struct BlockInputs<'a> {
+    /// The elevations.
+    pub dem: &'a DemBlock,
+    /// The mask rasters' values over the same block.
+    pub masks: &'a [DemBlock],
+}
+
 /// A product bound to one raster (its reference cell size and orientation).
 pub trait BlockKernel: Sync {
     /// Halo (cells) for a block whose core rows have these cell sizes.
     fn halo_for(&self, cells: &mut dyn Iterator<Item = CellSize>) -> usize;
     /// Values of the block's core (row-major), NaN for nodata, its rows spread as `split`
     /// says (the values do not depend on it).
+    fn compute_inputs(
+        &self,
+        inputs: &BlockInputs<'_>,
+        cells: &[CellSize],
+        out: &mut [f32],
+        split: Split,
+    ) -> Result<()>;
+    /// [`BlockKernel::compute_inputs`] of a block with no mask rasters (a product whose
+    /// [`BlockKernel::mask_rasters`] is empty).
     fn compute(
         &self,
         dem: &DemBlock,
         cells: &[CellSize],
         out: &mut [f32],
         split: Split,
-    ) -> Result<()>;
+    ) -> Result<()> {
+        let inputs = BlockInputs { dem, masks: &[] };
+        self.compute_inputs(&inputs, cells, out, split)
+    }
+    /// The rasters whose values every block needs besides the DEM, co-registered with it:
+    /// the engine reads them with the DEM into [`BlockInputs::masks`].
+    fn mask_rasters(&self) -> Vec<PathBuf> {
+        Vec::new()
+    }
     /// Work units per cell for the report (ray samples for AO), 0 if not meaningful.
     fn samples_per_cell(&self) -> u64 {
         0
@@ -132,13 +162,14 @@ impl BlockKernel for AoProduct {
     fn halo_for(&self, cells: &mut dyn Iterator<Item = CellSize>) -> usize {
         self.0.halo_for(cells)
     }
-    fn compute(
+    fn compute_inputs(
         &self,
-        dem: &DemBlock,
+        inputs: &BlockInputs<'_>,
         cells: &[CellSize],
         out: &mut [f32],
         split: Split,
     ) -> Result<()> {
+        let dem = inputs.dem;
         compute_block(&self.0, dem, cells, out, split)
     }
     fn samples_per_cell(&self) -> u64 {
@@ -161,13 +192,14 @@ impl BlockKernel for ShadeProduct {
     fn halo_for(&self, _cells: &mut dyn Iterator<Item = CellSize>) -> usize {
         SHADE_HALO
     }
-    fn compute(
+    fn compute_inputs(
         &self,
-        dem: &DemBlock,
+        inputs: &BlockInputs<'_>,
         cells: &[CellSize],
         out: &mut [f32],
         split: Split,
     ) -> Result<()> {
+        let dem = inputs.dem;
         let width = dem.core().width;
         split.for_chunks(out, SHADE_ROWS_PER_TASK * width, &|i, chunk| {
             let r0 = i * SHADE_ROWS_PER_TASK;
@@ -189,6 +221,10 @@ struct RecipeProduct {
     layers: Vec<BoundLayer>,
     georef: Georef,
     origin_m: f64,
+    /// Every layer's place in [`BlockInputs::masks`], for layers masked by a raster.
+    mask_slots: Vec<Option<usize>>,
+    /// The mask rasters, in slot order.
+    mask_paths: Vec<PathBuf>,
 }
 
 enum BoundLayer {
@@ -208,6 +244,7 @@ impl RecipeProduct {
         crs_wkt: &str,
     ) -> Result<Self> {
         let mut layers = Vec::new();
+        let (mut mask_slots, mut mask_paths) = (Vec::new(), Vec::new());
         for layer in &recipe.layers {
             layers.push(match &layer.kind {
                 LayerKind::Ao {
@@ -241,6 +278,10 @@ impl RecipeProduct {
             }) = &layer.mask
             {
                 check_coregistered(path, path_location.as_deref(), georef, crs_wkt, size)?;
+                mask_slots.push(Some(mask_paths.len()));
+                mask_paths.push(path.clone());
+            } else {
+                mask_slots.push(None);
             }
         }
         Ok(Self {
@@ -248,6 +289,8 @@ impl RecipeProduct {
             layers,
             georef: *georef,
             origin_m,
+            mask_slots,
+            mask_paths,
         })
     }
 
@@ -263,7 +306,13 @@ impl RecipeProduct {
 
     /// The mask source values over the core grown by the blur radius, blurred, cropped to
     /// the core.
-    fn mask(&self, spec: &MaskSpec, dem: &DemBlock) -> Result<Vec<f32>> {
+    fn mask(
+        &self,
+        spec: &MaskSpec,
+        slot: Option<usize>,
+        inputs: &BlockInputs<'_>,
+    ) -> Result<Vec<f32>> {
+        let dem = inputs.dem;
         let blur = if spec.blur_cells > 0.0 {
             (3.0 * spec.blur_cells).ceil() as usize
         } else {
@@ -297,16 +346,22 @@ impl RecipeProduct {
                 v
             }
             MaskSource::Raster(path) => {
-                // The grown core in raster coordinates; it may start before the raster.
-                let c = dem.core_in_raster();
-                let (dc, dr) = (dem.core().col - g.col, dem.core().row - g.row);
-                read_clamped(
-                    path,
-                    c.col as isize - dc as isize,
-                    c.row as isize - dr as isize,
-                    g.width,
-                    g.height,
-                )?
+                // The raster's block has the DEM block's layout, edge cells repeated beyond
+                // the raster as the DEM's are.
+                let values =
+                    slot.and_then(|s| inputs.masks.get(s))
+                        .ok_or_else(|| Error::MaskRaster {
+                            path: path.clone(),
+                            location: spec.path_location.clone(),
+                            message: "its values were not read with the block".into(),
+                        })?;
+                let mut v = Vec::with_capacity(g.cells());
+                for r in g.row..g.row_end() {
+                    for c in g.col..g.col_end() {
+                        v.push(values.at(c, r));
+                    }
+                }
+                v
             }
         };
         let blurred = if blur > 0 {
@@ -341,6 +396,9 @@ impl BlockKernel for RecipeProduct {
             .unwrap_or(0);
         ao + 8 * self.layers.len()
     }
+    fn mask_rasters(&self) -> Vec<PathBuf> {
+        self.mask_paths.clone()
+    }
     fn halo_for(&self, cells: &mut dyn Iterator<Item = CellSize>) -> usize {
         let cells: Vec<CellSize> = cells.collect();
         let mut halo = 0;
@@ -356,19 +414,26 @@ impl BlockKernel for RecipeProduct {
         halo
     }
 
-    fn compute(
+    fn compute_inputs(
         &self,
-        dem: &DemBlock,
+        inputs: &BlockInputs<'_>,
         cells: &[CellSize],
         out: &mut [f32],
         split: Split,
     ) -> Result<()> {
+        let dem = inputs.dem;
         let core = dem.core();
         let n = core.cells();
         let width = core.width;
         let mut values: Vec<Vec<f32>> = Vec::with_capacity(self.layers.len());
         let mut masks: Vec<Option<Vec<f32>>> = Vec::with_capacity(self.layers.len());
-        for (layer, bound) in self.recipe.layers.iter().zip(&self.layers) {
+        for ((layer, bound), &slot) in self
+            .recipe
+            .layers
+            .iter()
+            .zip(&self.layers)
+            .zip(&self.mask_slots)
+        {
             let v = match bound {
                 BoundLayer::Ao(k) => {
                     let mut v = vec![0.0f32; n];
@@ -401,7 +466,7 @@ impl BlockKernel for RecipeProduct {
             };
             values.push(v);
             masks.push(match &layer.mask {
-                Some(spec) => Some(self.mask(spec, dem)?),
+                Some(spec) => Some(self.mask(spec, slot, inputs)?),
                 None => None,
             });
         }
@@ -568,59 +633,4 @@ fn crs_label(s: Option<&SpatialRef>) -> String {
 fn short_geotransform(g: &[f64; 6]) -> String {
     let terms: Vec<String> = g.iter().map(|v| v.to_string()).collect();
     format!("[{}]", terms.join(", "))
-}
-
-/// Band 1 of `path` over the `width x height` window at (`col`, `row`) in raster coordinates;
-/// the window may leave the raster, whose edge cells are then repeated (the edge rule). NaN
-/// where the band's nodata value says so.
-fn read_clamped(
-    path: &Path,
-    col: isize,
-    row: isize,
-    width: usize,
-    height: usize,
-) -> Result<Vec<f32>> {
-    let ds = gdal::Dataset::open(path).map_err(|e| Error::Open {
-        path: path.to_path_buf(),
-        message: crate::io::gdal_message(e),
-    })?;
-    let (w, h) = ds.raster_size();
-    let c0 = col.clamp(0, w as isize - 1) as usize;
-    let r0 = row.clamp(0, h as isize - 1) as usize;
-    let c1 = ((col + width as isize).clamp(1, w as isize)) as usize;
-    let r1 = ((row + height as isize).clamp(1, h as isize)) as usize;
-    let (c1, r1) = (c1.max(c0 + 1), r1.max(r0 + 1));
-    let clip = crate::grid::Window::new(c0, r0, c1 - c0, r1 - r0);
-    let err = |message: String| Error::Read {
-        path: path.to_path_buf(),
-        window: clip,
-        message,
-    };
-    let band = ds
-        .rasterband(1)
-        .map_err(|e| err(crate::io::gdal_message(e)))?;
-    let mut raw = vec![0.0f32; clip.cells()];
-    band.read_into_slice::<f32>(
-        (c0 as isize, r0 as isize),
-        (clip.width, clip.height),
-        (clip.width, clip.height),
-        &mut raw,
-        None,
-    )
-    .map_err(|e| err(crate::io::gdal_message(e)))?;
-    let nodata = band.no_data_value().map(|v| v as f32);
-    let mut out = Vec::with_capacity(width * height);
-    for r in row..row + height as isize {
-        let rr = r.clamp(r0 as isize, r1 as isize - 1) as usize - r0;
-        for c in col..col + width as isize {
-            let cc = c.clamp(c0 as isize, c1 as isize - 1) as usize - c0;
-            let v = raw[rr * clip.width + cc];
-            out.push(if nodata.is_some_and(|nd| nd == v) {
-                f32::NAN
-            } else {
-                v
-            });
-        }
-    }
-    Ok(out)
 }

@@ -36,6 +36,8 @@ pub struct PlanSizes {
     pub tile_bytes_per_cell: usize,
     /// Worker threads.
     pub threads: usize,
+    /// Mask rasters read with every block (each a padded block of 4 bytes per cell).
+    pub mask_bands: usize,
     /// Block side (cells), to name in the message of a budget that cannot hold the blocks.
     pub block_size: usize,
 }
@@ -80,7 +82,12 @@ impl MemoryPlan {
         // Saturating: a sum too large for a usize cannot fit in any budget either.
         let per_block = buffer_cells
             .saturating_mul(8)
-            .saturating_add(core_cells.saturating_mul(9));
+            .saturating_add(core_cells.saturating_mul(9))
+            .saturating_add(
+                buffer_cells
+                    .saturating_mul(4)
+                    .saturating_mul(sizes.mask_bands),
+            );
         let scratch_each = buffer_cells.saturating_mul(scratch_per_cell);
         // With `compute_blocks` in compute, the blocks left for the queues if there is at
         // least one for each (as many blocks in compute as fit, at least MIN_COMPUTE_BLOCKS).
@@ -210,6 +217,7 @@ mod tests {
             tile_bytes_per_cell: 2,
             threads,
             block_size: 1024,
+            mask_bands: 0,
         };
         let plain = MemoryPlan::new(1024, sizes(0, 2)).unwrap();
         let fast = MemoryPlan::new(1024, sizes(12, 2)).unwrap();
@@ -267,6 +275,7 @@ mod tests {
                 tile_bytes_per_cell: 2,
                 threads,
                 block_size: 1024,
+                mask_bands: 0,
             };
             let message = |mib: usize| match MemoryPlan::new(mib, sizes) {
                 Err(Error::InvalidParameter { name, message }) => {
@@ -301,6 +310,7 @@ mod tests {
                 tile_bytes_per_cell: 1,
                 threads: 1,
                 block_size: 16,
+                mask_bands: 0,
             };
             match MemoryPlan::new(mib, sizes) {
                 Err(Error::InvalidParameter { message, .. }) => {

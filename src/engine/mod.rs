@@ -26,7 +26,8 @@
 //!
 //! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
-//! blocks in flight: each costs its padded input (4 bytes per cell), the reader's raw window
+//! blocks in flight: each costs its padded input (4 bytes per cell, and as much again for every
+//! mask raster the product reads with it: `BlockInputs`), the reader's raw window
 //! (4 bytes per cell), the A values of its core (4 bytes) and the encoded tile (up to 5 bytes
 //! per core cell), plus the product's scratch (the fast paths' coarse levels: 8 bytes per
 //! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`] (or
@@ -109,6 +110,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let kernel = job
         .product
         .bind(&georef, src.origin_m(), (rw, rh), src.projection_wkt())?;
+    let mask_rasters = kernel.mask_rasters();
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
         kernel
@@ -133,6 +135,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let mem = MemoryPlan::new(
         job.memory_mib,
         PlanSizes {
+            mask_bands: mask_rasters.len(),
             buffer_cells: plan.max_buffer_cells(),
             core_cells: max_core,
             scratch_per_cell: kernel.scratch_bytes_per_cell(),
@@ -211,6 +214,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
 
     // The reader's own dataset, with the derived parameters (the elevation origin) of this one.
     let reader_src = src.reopen()?;
+    // The product's mask rasters, for the reader too (checked against the DEM's grid when
+    // the product was bound).
+    let masks = mask_rasters
+        .iter()
+        .map(|p| DemSource::open_values(p))
+        .collect::<Result<Vec<_>>>()?;
     progress.start("ambient occlusion", pending.len() as u64, "blocks");
     // Every block buffer in flight may come back for reuse.
     let buffers = RenderBuffers::new(mem.read_queue + mem.compute_blocks + mem.write_queue);
@@ -230,6 +239,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             .spawn_scoped(scope, move || {
                 let r = ReadStage {
                     src: reader_src,
+                    masks,
                     pending,
                     tx: read_tx,
                     buffers,

@@ -194,6 +194,25 @@ impl DemSource {
         zfactor: f64,
         open_options: &[String],
     ) -> Result<Self> {
+        Self::open_as(path, band, zfactor, open_options, false)
+    }
+
+    /// Band 1 of a raster of plain values co-registered with a DEM (a recipe's mask raster),
+    /// read with the DEM's rules for nodata, NaN, mask bands, band scale and offset, but
+    /// neither converted to metres nor shifted by an elevation origin: a reader thread reads
+    /// it block by block beside the DEM ([`crate::engine`]).
+    pub fn open_values(path: &Path) -> Result<Self> {
+        Self::open_as(path, 1, 1.0, &[], true)
+    }
+
+    /// The opening shared by elevations and plain values (`values`).
+    fn open_as(
+        path: &Path,
+        band: usize,
+        zfactor: f64,
+        open_options: &[String],
+        values: bool,
+    ) -> Result<Self> {
         validate_open_options(open_options)?;
         let path_buf = path.to_path_buf();
         // GDAL also opens things that are not files (/vsi paths, connection strings); only
@@ -264,7 +283,9 @@ impl DemSource {
             message: gdal_message(e),
         })?;
         let unit = rb.unit();
-        let metres = if unit.trim().is_empty() {
+        let metres = if values {
+            1.0
+        } else if unit.trim().is_empty() {
             match units {
                 HorizontalUnits::Projected { metres_per_unit } => metres_per_unit,
                 _ => 1.0,
@@ -303,6 +324,7 @@ impl DemSource {
         // An undeclared sentinel (say -3.4e38) must not become the origin: use the plausible
         // end(s) of the range only.
         let plausible_ends: Vec<f64> = match rb.compute_raster_min_max(true) {
+            _ if values => Vec::new(),
             Ok(mm) => [mm.min, mm.max]
                 .iter()
                 .map(|v| v * raw_scale + raw_offset)
@@ -328,7 +350,9 @@ impl DemSource {
         };
         // With no plausible end (every elevation far beyond 1e7 m, or sentinels at both ends),
         // the data themselves say where the elevations are: the valid cells of a sample.
-        let mid = if plausible_ends.is_empty() {
+        let mid = if values {
+            0.0
+        } else if plausible_ends.is_empty() {
             source.sampled_mid_range()?
         } else {
             plausible_ends.iter().sum::<f64>() / plausible_ends.len() as f64

@@ -17,7 +17,7 @@ use crate::error::{Error, Result};
 use crate::grid::{CellSize, Window};
 use crate::io::cog::Tile;
 use crate::io::sink::OutputType;
-use crate::products::BlockKernel;
+use crate::products::{BlockInputs, BlockKernel};
 
 /// What one block's compute task reports back.
 struct Computed {
@@ -107,7 +107,7 @@ impl ComputeStage<'_> {
                             .map_err(|_| writer_gone())?;
                         progress.advance(1, pb.block.core.cells() as u64);
                     }
-                    ReadMsg::Block(pb, dem) => {
+                    ReadMsg::Block(pb, dem, masks) => {
                         if in_flight == compute_blocks {
                             let r = done_rx.recv().map_err(|_| panicked("compute task"))?;
                             in_flight -= 1;
@@ -130,9 +130,16 @@ impl ComputeStage<'_> {
                                 // The kernel writes every core cell.
                                 let mut a = buffers.values.take(core.cells(), 0.0);
                                 let started = Instant::now();
-                                kernel.compute(&dem, &cells, &mut a, split)?;
+                                let inputs = BlockInputs {
+                                    dem: &dem,
+                                    masks: &masks,
+                                };
+                                kernel.compute_inputs(&inputs, &cells, &mut a, split)?;
                                 let ended = Instant::now();
                                 buffers.dem.give(dem.into_data());
+                                for m in masks {
+                                    buffers.dem.give(m.into_data());
+                                }
                                 // Encoding and sending run on this thread alone (no pool tasks
                                 // are taken meanwhile), so its CPU clock measures them.
                                 let cpu0 = thread_cpu();

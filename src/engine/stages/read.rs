@@ -11,8 +11,8 @@ use crate::plan::PlannedBlock;
 
 /// What the reader hands to the compute stage.
 pub(crate) enum ReadMsg {
-    /// A block to compute.
-    Block(PlannedBlock, DemBlock),
+    /// A block to compute: its elevations and the product's mask rasters over it.
+    Block(PlannedBlock, DemBlock, Vec<DemBlock>),
     /// A block whose core is all nodata.
     Empty(PlannedBlock),
 }
@@ -21,6 +21,8 @@ pub(crate) enum ReadMsg {
 pub(crate) struct ReadStage<'a> {
     /// The reader's own dataset.
     pub src: DemSource,
+    /// The product's mask rasters (co-registered with `src`), read over every block too.
+    pub masks: Vec<DemSource>,
     /// The blocks to read, in plan order.
     pub pending: &'a [PlannedBlock],
     /// To the compute stage; dropped when the stage ends.
@@ -35,6 +37,7 @@ impl ReadStage<'_> {
     pub(crate) fn run(self) -> Result<()> {
         let ReadStage {
             src,
+            masks,
             pending,
             tx,
             buffers,
@@ -58,10 +61,21 @@ impl ReadStage<'_> {
                 ReadMsg::Empty(*pb)
             } else {
                 let data = buffers.dem.take(pb.block.buffer_cells(), 0.0);
-                ReadMsg::Block(
-                    *pb,
-                    DemBlock::from_raster_part_in(&pb.block, rw, rh, &raw, data, &Serial),
-                )
+                let dem = DemBlock::from_raster_part_in(&pb.block, rw, rh, &raw, data, &Serial);
+                // The same window of every mask raster, padded the same way: the product
+                // reads nothing itself.
+                let mut mask_blocks = Vec::with_capacity(masks.len());
+                for m in &masks {
+                    if let Err(e) = m.read_window_into(clip, &mut raw) {
+                        let _ = tx.send(Err(e));
+                        return Ok(());
+                    }
+                    let data = buffers.dem.take(pb.block.buffer_cells(), 0.0);
+                    mask_blocks.push(DemBlock::from_raster_part_in(
+                        &pb.block, rw, rh, &raw, data, &Serial,
+                    ));
+                }
+                ReadMsg::Block(*pb, dem, mask_blocks)
             };
             if tx.send(Ok(msg)).is_err() {
                 break; // the compute stage stopped (an error elsewhere)
