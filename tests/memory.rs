@@ -26,6 +26,10 @@ fn recycled_bytes_outstanding_stay_within_the_plans_blocks_in_flight() {
         job.memory_mib = 256;
         let report = render_ao(&job, &NoProgress).expect("render");
         let what = format!("{output_type:?}, {threads} thread(s)");
+        eprintln!(
+            "{what}: peak {} of {} bytes",
+            report.recycled_peak_bytes, report.block_budget_bytes
+        );
         assert_eq!(report.computed, 60, "{what}: blocks computed");
         // At least the buffers of one block were out at once (a meter that counts nothing
         // would pass the bound below).
