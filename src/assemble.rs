@@ -2,7 +2,7 @@
 //! shared directory become one COG.
 //!
 //! Checks, before any output is written: every shard 0..N-1 has its journal, all journals
-//! describe the same render (input, parameters, plan; only their `shard` line differs), the
+//! carry the same manifest (inputs, parameters, plan; only their shard differs), the
 //! shards' block runs partition the plan, and every block is recorded done exactly once.
 //! Missing shards, blocks or part files are named, with the shard to re-run; the output may
 //! be no part file, nor have an interrupted render's partial files beside it (they are that
@@ -19,8 +19,8 @@ use gdal::Dataset;
 use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
 use crate::io::cog::{read_tile, staging_path, Staging};
-use crate::io::journal::{self, Contents};
-use crate::io::sink::{self, Compression, OutputSpec, OutputType};
+use crate::io::journal::{self, Contents, Manifest};
+use crate::io::sink::{self, OutputSpec};
 use crate::io::{gdal_message, guard};
 use crate::pipeline::{cog_written_files, finish_cog, lock_path, part_stem};
 use crate::plan::{BlockPlan, Shard};
@@ -85,16 +85,15 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
             _ => return Err(bad(dir, format!("{name} is not a terrain-ao journal"))),
         };
         let blocks = contents
-            .lines
-            .iter()
-            .find_map(|l| parse_shard_line(l))
-            .filter(|(s, _)| *s == shard)
-            .map(|(_, r)| r)
+            .manifest
+            .shard
+            .filter(|s| s.index == shard.index && s.count == shard.count)
+            .map(|s| s.first_block..s.end_block)
             .ok_or_else(|| {
                 bad(
                     dir,
                     format!(
-                        "{name} has no shard line for shard {}/{}",
+                        "{name} is not the journal of shard {}/{}",
                         shard.index, shard.count
                     ),
                 )
@@ -145,39 +144,37 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
             ),
         ));
     }
-    // Same render everywhere, the shard line aside.
-    let strip = |c: &Contents| -> Vec<String> {
-        c.lines
-            .iter()
-            .filter(|l| !l.starts_with("shard "))
-            .cloned()
-            .collect()
+    // Same render everywhere, the shard aside.
+    let common = |c: &Contents| Manifest {
+        shard: None,
+        ..c.manifest.clone()
     };
     let first = &parts[&0];
-    let common = strip(&first.contents);
+    let manifest = common(&first.contents);
     for p in parts.values() {
-        if strip(&p.contents) != common {
-            let diff = strip(&p.contents)
-                .iter()
-                .zip(&common)
-                .find(|(a, b)| a != b)
-                .map_or_else(String::new, |(a, b)| format!(": `{a}` vs `{b}`"));
+        let changes = manifest.changes(&common(&p.contents));
+        if !changes.is_empty() {
             return Err(bad(
                 dir,
                 format!(
-                    "{} comes from another render than {}{diff}",
+                    "{} comes from another render than {}: {}",
                     p.journal.display(),
-                    first.journal.display()
+                    first.journal.display(),
+                    Manifest::describe_changes(&changes)
                 ),
             ));
         }
     }
-    let plan_desc = common
-        .iter()
-        .find_map(|l| l.strip_prefix("plan "))
-        .ok_or_else(|| bad(dir, "journals carry no plan line".into()))?;
-    let (plan, output_type, compression) = parse_plan_line(plan_desc)
-        .ok_or_else(|| bad(dir, format!("unreadable plan line `{plan_desc}`")))?;
+    let (output_type, compression) = (manifest.plan.output_type, manifest.plan.compression);
+    let w = manifest.plan.window;
+    let plan = BlockPlan::new(
+        manifest.plan.raster_width,
+        manifest.plan.raster_height,
+        Window::new(w[0], w[1], w[2], w[3]),
+        manifest.plan.block_size,
+        |_| 0,
+    )
+    .map_err(|e| bad(dir, format!("the journals' plan is not valid: {e}")))?;
     // The shards' runs must partition the plan, and each block be done exactly once.
     let mut expected_start = 0;
     for p in parts.values() {
@@ -341,92 +338,17 @@ fn open_part(path: &Path) -> Result<Dataset> {
     })
 }
 
-/// Parses `shard I/N blocks A..B`.
-fn parse_shard_line(line: &str) -> Option<(Shard, Range<usize>)> {
-    let rest = line.strip_prefix("shard ")?;
-    let (sn, blocks) = rest.split_once(" blocks ")?;
-    let (i, n) = sn.split_once('/')?;
-    let (a, b) = blocks.split_once("..")?;
-    Some((
-        Shard::new(i.parse().ok()?, n.parse().ok()?).ok()?,
-        a.parse().ok()?..b.parse().ok()?,
-    ))
-}
-
-/// Parses the plan line written by the pipeline's fingerprint.
-fn parse_plan_line(desc: &str) -> Option<(BlockPlan, OutputType, Compression)> {
-    let mut kv = BTreeMap::new();
-    for part in desc.split_whitespace() {
-        let (k, v) = part.split_once('=')?;
-        kv.insert(k, v);
-    }
-    let nums =
-        |k: &str| -> Option<Vec<usize>> { kv.get(k)?.split(',').map(|x| x.parse().ok()).collect() };
-    let raster = nums("raster")?;
-    let win = nums("window")?;
-    let block: usize = kv.get("block")?.parse().ok()?;
-    let t = match *kv.get("type")? {
-        "u8" => OutputType::U8,
-        "u16" => OutputType::U16,
-        "f32" => OutputType::F32,
-        other => {
-            // rgb:LR,LG,LB:SR,SG,SB
-            let mut parts = other.strip_prefix("rgb:")?.split(':');
-            let mut colour = || -> Option<[u8; 3]> {
-                let v: Vec<u8> = parts
-                    .next()?
-                    .split(',')
-                    .map(|c| c.parse().ok())
-                    .collect::<Option<_>>()?;
-                v.try_into().ok()
-            };
-            let light = colour()?;
-            let shadow = colour()?;
-            OutputType::Rgb { light, shadow }
-        }
-    };
-    let c = match *kv.get("compress")? {
-        "deflate" => Compression::Deflate,
-        "zstd" => Compression::Zstd,
-        "none" => Compression::None,
-        _ => return None,
-    };
-    if raster.len() != 2 || win.len() != 4 {
-        return None;
-    }
-    let plan = BlockPlan::new(
-        raster[0],
-        raster[1],
-        Window::new(win[0], win[1], win[2], win[3]),
-        block,
-        |_| 0,
-    )
-    .ok()?;
-    Some((plan, t, c))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn names_and_lines_parse() {
+    fn part_names_parse() {
         assert_eq!(
             parse_part_name("part-00002-of-00004.journal"),
             Some(Shard { index: 2, count: 4 })
         );
         assert_eq!(parse_part_name("part-00004-of-00004.journal"), None);
         assert_eq!(parse_part_name("other.journal"), None);
-        assert_eq!(
-            parse_shard_line("shard 1/3 blocks 10..25"),
-            Some((Shard { index: 1, count: 3 }, 10..25))
-        );
-        let (plan, t, c) =
-            parse_plan_line("raster=100,80 window=0,0,100,80 block=32 type=u16 compress=zstd")
-                .unwrap();
-        assert_eq!(
-            (plan.cols, plan.rows, t, c),
-            (4, 3, OutputType::U16, Compression::Zstd)
-        );
     }
 }

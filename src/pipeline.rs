@@ -39,7 +39,7 @@
 //! source handles) and the COG driver's temporary overview file, which lives on disk.
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use crossbeam_channel::{bounded, Receiver, Sender};
 
@@ -47,7 +47,7 @@ use crate::buffers::RenderBuffers;
 use crate::error::{Error, Result};
 use crate::grid::{CellSize, Window};
 use crate::io::cog::{finishing_path, staging_path, Staging, Tile};
-use crate::io::journal::{self, Existing, Fingerprint, Journal};
+use crate::io::journal::{self, Existing, Journal, Manifest};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType, StagingCodec};
 use crate::io::source::DemSource;
 use crate::io::{guard, preview};
@@ -636,77 +636,51 @@ pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
     }
 }
 
-/// The fingerprint of a render: input identity and every parameter that changes the output.
-pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Fingerprint {
-    let meta = std::fs::metadata(&job.input).ok();
-    let size = meta.as_ref().map_or(0, |m| m.len());
-    let mtime = meta
-        .and_then(|m| m.modified().ok())
-        .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
-        .map_or(0, |d| d.as_nanos());
-    let input = std::fs::canonicalize(&job.input).unwrap_or_else(|_| job.input.clone());
-    let g = src.georef().geotransform.0;
-    Fingerprint {
-        lines: vec![
-            format!("version {}", env!("CARGO_PKG_VERSION")),
-            format!(
-                "input {} size={size} mtime={mtime} raster={}x{} band={} gt={:?} crs_len={}",
-                input.display(),
-                src.width(),
-                src.height(),
-                job.band,
-                g,
-                src.projection_wkt().len()
-            ),
-            format!("product {} zfactor={}", job.product.describe(), job.zfactor),
-            plan_line(plan, job.output_type, job.compression),
-        ]
-        .into_iter()
-        // Open options can change what is read; only renders that use them carry the line,
-        // so journals of renders without them resume as before.
-        .chain(
-            (!job.open_options.is_empty())
-                .then(|| format!("open-options {}", job.open_options.join(" "))),
-        )
-        .collect(),
+/// The manifest of a render: the identity of every input file and every parameter that
+/// changes the output (the shard is added by the caller).
+pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Result<Manifest> {
+    let product = job.product.canonical_params().map_err(|e| Error::Write {
+        path: job.output.clone(),
+        message: format!("cannot record the render's parameters for resuming: {e}"),
+    })?;
+    Ok(Manifest {
+        format: journal::FORMAT,
+        tool_version: env!("CARGO_PKG_VERSION").to_string(),
+        output: journal::canonical_output(&job.output),
+        product,
+        raster: journal::RasterRead {
+            band: job.band,
+            zfactor: job.zfactor,
+            open_options: job.open_options.clone(),
+            geotransform: src.georef().geotransform.0,
+        },
+        plan: plan_line(plan, job.output_type, job.compression),
+        shard: None,
+        inputs: journal::input_identities(&job.input, &job.product.input_files()),
+    })
+}
+
+/// The plan of a manifest (assemble rebuilds the plan from it).
+fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> journal::PlanRecord {
+    let w = plan.window;
+    journal::PlanRecord {
+        raster_width: plan.raster_width,
+        raster_height: plan.raster_height,
+        window: [w.col, w.row, w.width, w.height],
+        block_size: plan.block_size,
+        output_type: t,
+        compression: c,
     }
 }
 
-/// The machine-readable plan line of a journal (assemble rebuilds the plan from it).
-fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> String {
-    let w = plan.window;
-    format!(
-        "plan raster={},{} window={},{},{},{} block={} type={} compress={}",
-        plan.raster_width,
-        plan.raster_height,
-        w.col,
-        w.row,
-        w.width,
-        w.height,
-        plan.block_size,
-        match t {
-            OutputType::U8 => "u8".to_string(),
-            OutputType::U16 => "u16".to_string(),
-            OutputType::F32 => "f32".to_string(),
-            OutputType::Rgb {
-                light: l,
-                shadow: d,
-            } => format!("rgb:{},{},{}:{},{},{}", l[0], l[1], l[2], d[0], d[1], d[2]),
-        },
-        match c {
-            Compression::Deflate => "deflate",
-            Compression::Zstd => "zstd",
-            Compression::None => "none",
-        }
-    )
-}
-
-/// The shard line of a part's journal: which blocks the shard owns.
-pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> String {
-    format!(
-        "shard {}/{} blocks {}..{}",
-        shard.index, shard.count, blocks.start, blocks.end
-    )
+/// The shard of a part's manifest: which blocks the shard owns.
+pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> journal::ShardRecord {
+    journal::ShardRecord {
+        index: shard.index,
+        count: shard.count,
+        first_block: blocks.start,
+        end_block: blocks.end,
+    }
 }
 
 /// What the reader hands to the compute stage.
@@ -831,9 +805,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         compression: job.compression,
         staging: job.staging,
     };
-    let mut fp = fingerprint(job, &src, &plan);
+    let mut fp = fingerprint(job, &src, &plan)?;
     if let Some(shard) = job.shard {
-        fp.lines.push(shard_line(shard, &owned));
+        fp.shard = Some(shard_line(shard, &owned));
     }
     let (staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
@@ -950,7 +924,7 @@ fn open_output(
     job: &RenderJob,
     paths: &OutputPaths,
     spec: &OutputSpec,
-    fp: &Fingerprint,
+    fp: &Manifest,
     plan: &BlockPlan,
     n_blocks: usize,
     progress: &dyn Progress,
@@ -1009,19 +983,8 @@ fn open_output(
         Existing::Matches(_) if job.resume == ResumeMode::Required => {
             return Err(refuse("the partial output file is missing".into()))
         }
-        Existing::Differs(lines) if job.resume == ResumeMode::Required => {
-            let changed = fp
-                .lines
-                .iter()
-                .zip(&lines)
-                .find(|(a, b)| a != b)
-                .map_or_else(
-                    || "the render description".to_string(),
-                    |(a, b)| format!("was `{b}`, now `{a}`"),
-                );
-            return Err(refuse(format!(
-                "the input or parameters changed: {changed}"
-            )));
+        Existing::Differs(changes) if job.resume == ResumeMode::Required => {
+            return Err(refuse(Manifest::describe_changes(&changes)));
         }
         Existing::Corrupt if job.resume == ResumeMode::Required => {
             return Err(refuse(format!(

@@ -119,6 +119,54 @@ impl Product {
         }
     }
 
+    /// The product's parameters as a resume manifest records them
+    /// ([`crate::io::journal::Manifest`]): every value that changes the output and nothing
+    /// else, so no diagnostics (where a recipe's mask path stands in the recipe) and a
+    /// recipe's mask rasters by their canonical paths (as given if they cannot be
+    /// canonicalised; binding the recipe fails then). Fails only for values TOML cannot hold
+    /// (a mask path that is not UTF-8).
+    pub fn canonical_params(&self) -> std::result::Result<toml::Table, toml::ser::Error> {
+        /// The serialised form: the variant names the product.
+        #[derive(serde::Serialize)]
+        enum Canonical<'a> {
+            Ao {
+                params: &'a AoParams,
+                fast: &'a FastOptions,
+            },
+            Hillshade(&'a HillshadeParams),
+            Recipe(&'a Recipe),
+        }
+        let recipe;
+        let canonical = match self {
+            Product::Ao { params, fast } => Canonical::Ao { params, fast },
+            Product::Hillshade(p) => Canonical::Hillshade(p),
+            Product::Recipe(r) => {
+                let mut r = (**r).clone();
+                for mask in r.layers.iter_mut().filter_map(|l| l.mask.as_mut()) {
+                    mask.path_location = None;
+                    if let MaskSource::Raster(p) = &mut mask.source {
+                        if let Ok(c) = std::fs::canonicalize(&*p) {
+                            *p = c;
+                        }
+                    }
+                }
+                recipe = r;
+                Canonical::Recipe(&recipe)
+            }
+        };
+        // A struct variant serialises only below a key: the product is the one entry of a
+        // wrapper table.
+        #[derive(serde::Serialize)]
+        struct Wrapper<'a> {
+            product: Canonical<'a>,
+        }
+        let mut wrapper = toml::Table::try_from(Wrapper { product: canonical })?;
+        match wrapper.remove("product") {
+            Some(toml::Value::Table(t)) => Ok(t),
+            _ => Err(serde::ser::Error::custom("the product is not a table")),
+        }
+    }
+
     /// A stable description for fingerprints.
     pub fn describe(&self) -> String {
         format!("{self:?}")

@@ -190,13 +190,21 @@ fn refuses_then_starts_over(dir: &Path, args: &[&str], out: &Path, named: &str) 
     let mut resume = args.to_vec();
     resume.push("--resume");
     let o = run(dir, &resume);
-    let line = one_line_failure("--resume after an input changed", &o, "terrain-ao: error: rendering");
+    let line = one_line_failure(
+        "--resume after an input changed",
+        &o,
+        "terrain-ao: error: rendering",
+    );
     assert!(
         line.contains("cannot resume: input ") && line.contains(named),
         "the refusal does not name {named}: {line}"
     );
     assert!(line.len() < 400, "the refusal is not short: {line}");
-    assert_eq!(journal_bytes(out), journal, "the refusal changed the journal");
+    assert_eq!(
+        journal_bytes(out),
+        journal,
+        "the refusal changed the journal"
+    );
     let o = run(dir, args);
     let stderr = stderr_of(&o);
     assert!(o.status.success(), "the render failed: {stderr}");
@@ -307,7 +315,15 @@ fn refusal_names_the_changed_parameter_in_one_short_line() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let dem = dem_path("bigtujunga_30m.tif").display().to_string();
-    let mut args = vec!["ao", dem.as_str(), "out.tif", "--radius", "30", "--rays", "64"];
+    let mut args = vec![
+        "ao",
+        dem.as_str(),
+        "out.tif",
+        "--radius",
+        "30",
+        "--rays",
+        "64",
+    ];
     args.extend(ENGINE);
     let out = d.join("out.tif");
     kill_after_two_blocks(d, &args, &out);
@@ -315,7 +331,11 @@ fn refusal_names_the_changed_parameter_in_one_short_line() {
     changed[4] = "40";
     changed.push("--resume");
     let o = run(d, &changed);
-    let line = one_line_failure("--resume with another --radius", &o, "terrain-ao: error: rendering");
+    let line = one_line_failure(
+        "--resume with another --radius",
+        &o,
+        "terrain-ao: error: rendering",
+    );
     assert!(
         line.ends_with("cannot resume: radius changed 30 -> 40"),
         "the refusal does not name the change: {line}"

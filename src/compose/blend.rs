@@ -23,7 +23,7 @@ use std::str::FromStr;
 use crate::error::Error;
 
 /// A separable blend mode (CSS `mix-blend-mode` names).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize)]
 pub enum BlendMode {
     /// The source replaces the backdrop.
     #[default]

@@ -95,7 +95,7 @@ impl From<CurveError> for Error {
 }
 
 /// A monotone cubic tone curve through control points (Fritsch-Carlson tangents).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Curve {
     xs: Vec<f64>,
     ys: Vec<f64>,
@@ -252,7 +252,7 @@ fn fritsch_carlson(xs: &[f64], ys: &[f64]) -> Vec<f64> {
 }
 
 /// Input levels: `clamp((x - black) / (white - black), 0, 1)^(1 / gamma)`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Levels {
     /// Input value mapped to 0 (and everything below it).
     pub black: f64,
@@ -313,7 +313,7 @@ impl Levels {
 }
 
 /// A tone mapping of `[0, 1]` onto `[0, 1]`.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
 pub enum Tone {
     /// Values unchanged.
     #[default]

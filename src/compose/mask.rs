@@ -14,7 +14,7 @@ use std::fmt;
 use std::path::PathBuf;
 
 /// What a mask is computed from.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash, serde::Serialize)]
 pub enum MaskSource {
     /// The DEM's elevation, metres.
     Elevation,

@@ -79,7 +79,7 @@ pub const MAX_MASK_BLUR_CELLS: f64 = 1000.0;
 
 /// A validated layer stack: layers composited in order onto a white canvas, then the output
 /// settings.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Recipe {
     /// The layers, bottom first (at least one).
     pub layers: Vec<Layer>,
@@ -98,7 +98,7 @@ impl Default for Recipe {
 }
 
 /// One layer of the stack.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Layer {
     /// What the layer's values are.
     pub kind: LayerKind,
@@ -126,7 +126,7 @@ impl Default for Layer {
 }
 
 /// What a layer is made of, with its parameters.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub enum LayerKind {
     /// Ambient occlusion in `[0, 1]` (1 = open sky).
     Ao {
@@ -181,7 +181,7 @@ impl LayerKind {
 }
 
 /// A layer's mask: `tone(invert?(ramp(source)))` with the ramp `from -> 0`, `to -> 1`, clamped.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct MaskSpec {
     /// What the mask is made from. A relative raster path is resolved against the recipe's
     /// directory by [`Recipe::load`] and kept as written by [`Recipe::from_toml`].
@@ -204,7 +204,7 @@ pub struct MaskSpec {
 }
 
 /// How the final value in `[0, 1]` is encoded.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub enum OutputMode {
     /// One band, `round(255 v)`.
     #[default]
@@ -229,7 +229,7 @@ impl OutputMode {
 }
 
 /// The `[output]` table.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
 pub struct OutputSettings {
     /// Encoding.
     pub mode: OutputMode,

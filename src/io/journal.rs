@@ -1,54 +1,424 @@
-//! The resume journal: which blocks of a render are durably in the staging file.
+//! The resume journal: which blocks of a render are durably in the staging file, and the
+//! render they belong to.
 //!
-//! `OUT.partial.journal` is a text file next to the staging file `OUT.partial.tif`:
+//! `OUT.partial.journal` (a shard's: `part-I-of-N.journal`) is a text file next to the
+//! staging file:
 //!
 //! ```text
-//! terrain-ao journal 2
-//! fingerprint 3f2a...            (FNV-1a 64 of the description lines below)
-//! describe input /abs/path size=... mtime=... raster=WxH gt=...
-//! describe params radius=30 rays=20 ...
-//! done 0 9a3c5e...             (block index, checksum of its encoded tile: cog::LaneHash)
+//! terrain-ao journal 3
+//! manifest 750                  (byte length of the TOML manifest that follows)
+//! format = 3                    (the manifest, [`Manifest`], as `toml` writes it)
+//! tool_version = "0.1.0"
+//! output = "/abs/out.tif"
+//!
+//! [product.Ao.params]           (the product's canonical parameters)
+//! radius_cells = 60.0
+//! ...
+//! [raster]                      (band, zfactor, open_options, geotransform)
+//! [plan]                        (raster size, window, block_size, output_type, compression)
+//! [shard]                       (a part's: index, count, first_block, end_block)
+//! [[inputs]]                    (one per input file)
+//! path = "/abs/dem.tif"
+//! size = 1541094
+//! mtime = [1797488803, 534867630]
+//! ctime = [1797488803, 534867630]
+//! inode = "10010993"
+//! device = "65024"
+//! done 0 9a3c5e...              (block index, checksum of its encoded tile: cog::LaneHash)
 //! done 1 04f1b2...
 //! ...
 //! ```
 //!
-//! The first line names the format: format 2 changed the checksum (four-lane FNV), so a journal
-//! of format 1 (an older terrain-ao) is not resumed; that render starts over.
+//! The first line names the format. A journal of another format (an older terrain-ao wrote
+//! format 2, with description lines instead of a manifest) is not resumed: that render starts
+//! over, and `--resume` refuses it.
+//!
+//! The manifest says what the render is: the identity of every input file (the DEM, every file
+//! in GDAL's file list of it such as a VRT's sources, recursively, and every mask raster with
+//! its file list: canonical path, size, modification and status-change times, inode and
+//! device, since a modification time can be set back but a status-change time cannot), the
+//! product's canonical parameters (no diagnostics such as recipe line numbers or paths as
+//! typed), band, z factor, open options, geotransform, block plan, output type, compression,
+//! output and shard. A journal whose manifest differs in anything is never resumed;
+//! [`Manifest::changes`] names what differs.
 //!
 //! A `done` line is appended (and the journal fsynced) only after the staging file holding
 //! that block has been closed and fsynced, so the journal is never ahead of the file. A torn
 //! last line (a kill during the append) is ignored. On resume every recorded block is read
 //! back from the staging file and checked against its checksum; a block that does not match
-//! (a commit the file system lost, a torn write) is computed again instead of trusted. The fingerprint covers the input (path,
-//! size, modification time, size in cells, geotransform, CRS) and every parameter that changes
-//! the output, including the block plan; a journal with another fingerprint is never resumed.
+//! (a commit the file system lost, a torn write) is computed again instead of trusted.
 
+use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use serde::{Deserialize, Serialize};
+
 use crate::error::{Error, Result};
+use crate::io::guard;
+use crate::io::sink::{Compression, OutputType};
 
-const MAGIC: &str = "terrain-ao journal 2";
+/// The journal format this build writes and resumes.
+pub const FORMAT: u32 = 3;
 
-/// What a render is: the description lines and their hash.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Fingerprint {
-    /// Human-readable description lines (no newlines inside).
-    pub lines: Vec<String>,
+const MAGIC: &str = "terrain-ao journal 3";
+
+/// What a render is: everything a resume or an assembly must find unchanged.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// The journal format ([`FORMAT`]).
+    pub format: u32,
+    /// The terrain-ao version that wrote it.
+    pub tool_version: String,
+    /// The output: a render's final file, or the shards' shared directory (canonical).
+    pub output: String,
+    /// The product's canonical parameters ([`crate::products::Product::canonical_params`]).
+    pub product: toml::Table,
+    /// How the DEM is read.
+    pub raster: RasterRead,
+    /// The block plan and the encoding.
+    pub plan: PlanRecord,
+    /// The shard this journal is of, if any.
+    pub shard: Option<ShardRecord>,
+    /// Every file read: the DEM first, then what GDAL reads for it, then mask rasters.
+    pub inputs: Vec<FileIdentity>,
 }
 
-impl Fingerprint {
-    /// FNV-1a 64 hash of the lines, as 16 hex digits (stable across builds and platforms).
-    pub fn hash(&self) -> String {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for line in &self.lines {
-            for b in line.bytes().chain(std::iter::once(b'\n')) {
-                h ^= b as u64;
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+/// How the DEM is read.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RasterRead {
+    /// Band (1-based).
+    pub band: usize,
+    /// Elevation multiplier.
+    pub zfactor: f64,
+    /// GDAL open options (`NAME=VALUE`).
+    pub open_options: Vec<String>,
+    /// The raster's geotransform.
+    pub geotransform: [f64; 6],
+}
+
+/// The block plan and the encoding of the output.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanRecord {
+    /// Raster width (cells).
+    pub raster_width: usize,
+    /// Raster height (cells).
+    pub raster_height: usize,
+    /// The rendered window: column, row, width, height.
+    pub window: [usize; 4],
+    /// Block side (cells).
+    pub block_size: usize,
+    /// Output encoding.
+    pub output_type: OutputType,
+    /// Output compression.
+    pub compression: Compression,
+}
+
+/// Which blocks a shard owns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardRecord {
+    /// Shard index (0-based).
+    pub index: usize,
+    /// Number of shards.
+    pub count: usize,
+    /// First block owned.
+    pub first_block: usize,
+    /// One past the last block owned.
+    pub end_block: usize,
+}
+
+/// The identity of an input file. Times are `[seconds, nanoseconds]` since the epoch; inode
+/// and device are decimal text (they may not fit TOML's signed integers). A file that cannot
+/// be examined (a `/vsi` path, say) has zeros.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileIdentity {
+    /// Canonical path (as given when it cannot be canonicalised).
+    pub path: String,
+    /// Size in bytes.
+    pub size: u64,
+    /// Modification time.
+    pub mtime: [i64; 2],
+    /// Status-change time (cannot be set back by `utime`).
+    pub ctime: [i64; 2],
+    /// Inode number.
+    pub inode: String,
+    /// Device number.
+    pub device: String,
+}
+
+impl FileIdentity {
+    /// The identity of `path` now.
+    pub fn of(path: &Path) -> FileIdentity {
+        use std::os::unix::fs::MetadataExt;
+        let canonical = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+        let meta = std::fs::metadata(path).ok();
+        FileIdentity {
+            path: canonical.to_string_lossy().into_owned(),
+            size: meta.as_ref().map_or(0, |m| m.len()),
+            mtime: meta
+                .as_ref()
+                .map_or([0, 0], |m| [m.mtime(), m.mtime_nsec()]),
+            ctime: meta
+                .as_ref()
+                .map_or([0, 0], |m| [m.ctime(), m.ctime_nsec()]),
+            inode: meta.as_ref().map_or(0, |m| m.ino()).to_string(),
+            device: meta.as_ref().map_or(0, |m| m.dev()).to_string(),
+        }
+    }
+
+    /// The identities of the raster `path` and of every file GDAL reads for it.
+    pub fn of_raster(path: &Path) -> Vec<FileIdentity> {
+        std::iter::once(path.to_path_buf())
+            .chain(guard::gdal_file_list(path))
+            .map(|p| FileIdentity::of(&p))
+            .collect()
+    }
+
+    /// The names of the fields in which `other` differs.
+    fn changed_fields(&self, other: &FileIdentity) -> Vec<&'static str> {
+        [
+            ("size", self.size != other.size),
+            ("mtime", self.mtime != other.mtime),
+            ("ctime", self.ctime != other.ctime),
+            ("inode", self.inode != other.inode),
+            ("device", self.device != other.device),
+        ]
+        .into_iter()
+        .filter(|(_, changed)| *changed)
+        .map(|(name, _)| name)
+        .collect()
+    }
+}
+
+/// The input identities of a render: the DEM's and its GDAL file list, then each of
+/// `extra` (mask rasters) with theirs; each file once, in that order.
+pub fn input_identities(dem: &Path, extra: &[PathBuf]) -> Vec<FileIdentity> {
+    let mut all: Vec<FileIdentity> = Vec::new();
+    for f in std::iter::once(dem)
+        .chain(extra.iter().map(PathBuf::as_path))
+        .flat_map(FileIdentity::of_raster)
+    {
+        if !all.iter().any(|a| a.path == f.path) {
+            all.push(f);
+        }
+    }
+    all
+}
+
+/// The canonical form of an output path that may not exist yet: its directory canonicalised.
+pub fn canonical_output(path: &Path) -> String {
+    let canonical = std::fs::canonicalize(path).ok().or_else(|| {
+        let name = path.file_name()?;
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        Some(std::fs::canonicalize(dir).ok()?.join(name))
+    });
+    canonical
+        .unwrap_or_else(|| path.to_path_buf())
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// A value of a manifest as the refusal prints it (whole floats without `.0`).
+fn show(v: &toml::Value) -> String {
+    match v {
+        toml::Value::String(s) => s.clone(),
+        toml::Value::Float(f) => format!("{f}"),
+        other => other.to_string(),
+    }
+}
+
+/// Equal values, floats by their bits (a NaN equals itself).
+fn same_value(a: &toml::Value, b: &toml::Value) -> bool {
+    match (a, b) {
+        (toml::Value::Float(x), toml::Value::Float(y)) => x.to_bits() == y.to_bits(),
+        (toml::Value::Array(x), toml::Value::Array(y)) => {
+            x.len() == y.len() && x.iter().zip(y).all(|(a, b)| same_value(a, b))
+        }
+        (toml::Value::Table(x), toml::Value::Table(y)) => {
+            x.len() == y.len()
+                && x.iter()
+                    .all(|(k, a)| y.get(k).is_some_and(|b| same_value(a, b)))
+        }
+        _ => a == b,
+    }
+}
+
+/// A parameter's name for people: the field without its unit (`radius_cells` -> `radius`),
+/// dashes for underscores as on the command line.
+fn param_name(key: &str) -> String {
+    let bare = ["_cells", "_deg"]
+        .iter()
+        .find_map(|s| key.strip_suffix(s))
+        .unwrap_or(key);
+    bare.replace('_', "-")
+}
+
+/// The changes from `a` to `b` of the product table at `name` (`layer N ` prefixed inside a
+/// recipe's layers).
+fn diff_params(prefix: &str, key: &str, a: &toml::Value, b: &toml::Value, out: &mut Vec<String>) {
+    use toml::Value;
+    match (a, b) {
+        (Value::Table(x), Value::Table(y)) if same_keys_or_struct(x, y) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            for k in keys {
+                let none = Value::String("none".into());
+                let (va, vb) = (x.get(k).unwrap_or(&none), y.get(k).unwrap_or(&none));
+                if !same_value(va, vb) {
+                    diff_params(prefix, k, va, vb, out);
+                }
             }
         }
-        format!("{h:016x}")
+        (Value::Array(x), Value::Array(y)) if key == "layers" && x.len() == y.len() => {
+            for (i, (va, vb)) in x.iter().zip(y).enumerate() {
+                if !same_value(va, vb) {
+                    diff_params(&format!("{prefix}layer {} ", i + 1), "", va, vb, out);
+                }
+            }
+        }
+        _ => {
+            let name = if key.is_empty() { "product" } else { key };
+            out.push(format!(
+                "{prefix}{} changed {} -> {}",
+                param_name(name),
+                show(a),
+                show(b)
+            ));
+        }
+    }
+}
+
+/// Whether two tables are the same struct (the same variant of an enum: a one-key table
+/// whose key differs is another variant, named whole).
+fn same_keys_or_struct(x: &toml::Table, y: &toml::Table) -> bool {
+    !(x.len() == 1 && y.len() == 1 && x.keys().next() != y.keys().next())
+}
+
+impl Manifest {
+    /// What changed from `self` (the journal's render) to `now`, one short phrase per field:
+    /// `radius changed 30 -> 40`, `input /x/tileA.tif changed (size, mtime)`. Empty if the
+    /// same render.
+    pub fn changes(&self, now: &Manifest) -> Vec<String> {
+        let mut out = Vec::new();
+        let mut field = |name: &str, a: String, b: String| {
+            if a != b {
+                out.push(format!("{name} changed {a} -> {b}"));
+            }
+        };
+        field(
+            "journal format",
+            self.format.to_string(),
+            now.format.to_string(),
+        );
+        field(
+            "tool version",
+            self.tool_version.clone(),
+            now.tool_version.clone(),
+        );
+        field("output", self.output.clone(), now.output.clone());
+        field(
+            "band",
+            self.raster.band.to_string(),
+            now.raster.band.to_string(),
+        );
+        if self.raster.zfactor.to_bits() != now.raster.zfactor.to_bits() {
+            field(
+                "zfactor",
+                self.raster.zfactor.to_string(),
+                now.raster.zfactor.to_string(),
+            );
+        }
+        field(
+            "open options",
+            format!("[{}]", self.raster.open_options.join(" ")),
+            format!("[{}]", now.raster.open_options.join(" ")),
+        );
+        let bits = |g: &[f64; 6]| g.map(f64::to_bits);
+        if bits(&self.raster.geotransform) != bits(&now.raster.geotransform) {
+            field(
+                "geotransform",
+                format!("{:?}", self.raster.geotransform),
+                format!("{:?}", now.raster.geotransform),
+            );
+        }
+        let (p, q) = (&self.plan, &now.plan);
+        field(
+            "raster size",
+            format!("{}x{}", p.raster_width, p.raster_height),
+            format!("{}x{}", q.raster_width, q.raster_height),
+        );
+        let win = |w: &[usize; 4]| format!("{},{} {}x{}", w[0], w[1], w[2], w[3]);
+        field("window", win(&p.window), win(&q.window));
+        field("block", p.block_size.to_string(), q.block_size.to_string());
+        field(
+            "output type",
+            format!("{:?}", p.output_type),
+            format!("{:?}", q.output_type),
+        );
+        field(
+            "compression",
+            format!("{:?}", p.compression),
+            format!("{:?}", q.compression),
+        );
+        let shard = |s: &Option<ShardRecord>| match s {
+            Some(s) => format!(
+                "{}/{} (blocks {}..{})",
+                s.index, s.count, s.first_block, s.end_block
+            ),
+            None => "none".into(),
+        };
+        field("shard", shard(&self.shard), shard(&now.shard));
+        let (a, b) = (
+            toml::Value::Table(self.product.clone()),
+            toml::Value::Table(now.product.clone()),
+        );
+        if !same_value(&a, &b) {
+            diff_params("", "", &a, &b, &mut out);
+        }
+        for old in &self.inputs {
+            match now.inputs.iter().find(|n| n.path == old.path) {
+                None => out.push(format!("input {} is no longer read", old.path)),
+                Some(new) => {
+                    let fields = old.changed_fields(new);
+                    if !fields.is_empty() {
+                        out.push(format!(
+                            "input {} changed ({})",
+                            old.path,
+                            fields.join(", ")
+                        ));
+                    }
+                }
+            }
+        }
+        for new in &now.inputs {
+            if !self.inputs.iter().any(|o| o.path == new.path) {
+                out.push(format!("input {} is new", new.path));
+            }
+        }
+        out
+    }
+
+    /// The changes as one short phrase: the first two, and how many more.
+    pub fn describe_changes(changes: &[String]) -> String {
+        match changes {
+            [] => "nothing changed".into(),
+            [one] => one.clone(),
+            [a, b] => format!("{a}; {b}"),
+            [a, b, rest @ ..] => format!("{a}; {b}; and {} more", rest.len()),
+        }
+    }
+
+    /// The manifest as the journal's TOML header.
+    pub fn to_toml(&self) -> std::result::Result<String, toml::ser::Error> {
+        toml::to_string(self)
+    }
+
+    /// Parses a journal's TOML header.
+    pub fn from_toml(text: &str) -> std::result::Result<Manifest, toml::de::Error> {
+        toml::from_str(text)
     }
 }
 
@@ -73,29 +443,28 @@ pub enum Existing {
     None,
     /// A journal of the same render, with these blocks done and their checksums.
     Matches(Vec<(usize, u64)>),
-    /// A journal of another render (parameters or input changed); its description lines.
+    /// A journal of another render (parameters or input changed): what changed
+    /// ([`Manifest::changes`], never empty).
     Differs(Vec<String>),
-    /// An unreadable or foreign file.
+    /// An unreadable or foreign file, or a journal of another format.
     Corrupt,
 }
 
 /// The parsed content of a journal.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Contents {
-    /// The fingerprint hash line.
-    pub hash: String,
-    /// The description lines.
-    pub lines: Vec<String>,
+    /// The render the journal is of.
+    pub manifest: Manifest,
     /// Blocks recorded as done, sorted, without duplicates.
     pub done: Vec<usize>,
     /// The checksum recorded with each done block (see `Tile::checksum`), by block.
-    pub checksums: std::collections::BTreeMap<usize, u64>,
+    pub checksums: BTreeMap<usize, u64>,
 }
 
 /// Reads the journal at `path`: `Ok(None)` if there is none, `Err` on I/O errors, and
-/// `Ok(Some(Err(())))` for a file that is not a well-formed journal.
+/// `Ok(Some(Err(())))` for a file that is not a well-formed journal of this format.
 pub fn read(path: &Path) -> Result<Option<std::result::Result<Contents, ()>>> {
-    let text = match std::fs::read(path) {
+    let bytes = match std::fs::read(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
         Err(cause) => {
@@ -105,60 +474,80 @@ pub fn read(path: &Path) -> Result<Option<std::result::Result<Contents, ()>>> {
             })
         }
     };
-    let text = String::from_utf8_lossy(&text);
+    Ok(Some(parse(&bytes)))
+}
+
+/// Splits off the first line (without its newline) of `bytes`.
+fn first_line(bytes: &[u8]) -> Option<(&[u8], &[u8])> {
+    let i = bytes.iter().position(|&b| b == b'\n')?;
+    Some((&bytes[..i], &bytes[i + 1..]))
+}
+
+/// Parses a journal's bytes: magic line, `manifest N`, N bytes of TOML, `done` records.
+fn parse(bytes: &[u8]) -> std::result::Result<Contents, ()> {
+    let (magic, rest) = first_line(bytes).ok_or(())?;
+    if magic != MAGIC.as_bytes() {
+        return Err(());
+    }
+    let (len_line, rest) = first_line(rest).ok_or(())?;
+    let len: usize = std::str::from_utf8(len_line)
+        .ok()
+        .and_then(|l| l.strip_prefix("manifest "))
+        .and_then(|n| n.parse().ok())
+        .ok_or(())?;
+    if len > rest.len() {
+        return Err(());
+    }
+    let (header, records) = rest.split_at(len);
+    let manifest = std::str::from_utf8(header)
+        .ok()
+        .and_then(|t| Manifest::from_toml(t).ok())
+        .ok_or(())?;
+    if manifest.format != FORMAT {
+        return Err(());
+    }
+    let text = String::from_utf8_lossy(records);
     // Only complete lines count: a kill during an append leaves a torn last line.
     let complete = match text.rfind('\n') {
         Some(i) => &text[..i + 1],
         None => "",
     };
-    let mut lines = complete.lines();
-    if lines.next() != Some(MAGIC) {
-        return Ok(Some(Err(())));
-    }
-    let Some(hash) = lines.next().and_then(|l| l.strip_prefix("fingerprint ")) else {
-        return Ok(Some(Err(())));
-    };
-    let mut described = Vec::new();
     let mut done = Vec::new();
-    let mut checksums = std::collections::BTreeMap::new();
-    for line in lines {
-        if let Some(d) = line.strip_prefix("describe ") {
-            described.push(d.to_string());
-        } else if let Some(rest) = line.strip_prefix("done ") {
-            let mut parts = rest.split_whitespace();
-            let Some(Ok(i)) = parts.next().map(str::parse::<usize>) else {
-                return Ok(Some(Err(())));
-            };
-            done.push(i);
-            if let Some(c) = parts.next() {
-                match u64::from_str_radix(c, 16) {
-                    Ok(c) => {
-                        checksums.insert(i, c);
-                    }
-                    Err(_) => return Ok(Some(Err(()))),
-                }
-            }
-        } else {
-            return Ok(Some(Err(())));
+    let mut checksums = BTreeMap::new();
+    for line in complete.lines() {
+        let rest = line.strip_prefix("done ").ok_or(())?;
+        let mut parts = rest.split_whitespace();
+        let i = parts
+            .next()
+            .and_then(|i| i.parse::<usize>().ok())
+            .ok_or(())?;
+        done.push(i);
+        if let Some(c) = parts.next() {
+            checksums.insert(i, u64::from_str_radix(c, 16).map_err(|_| ())?);
         }
     }
     done.sort_unstable();
     done.dedup();
-    Ok(Some(Ok(Contents {
-        hash: hash.to_string(),
-        lines: described,
+    Ok(Contents {
+        manifest,
         done,
         checksums,
-    })))
+    })
 }
 
-/// Reads the journal at `path` and compares it with `fp`.
-pub fn inspect(path: &Path, fp: &Fingerprint) -> Result<Existing> {
+/// Reads the journal at `path` and compares it with the render `now`.
+pub fn inspect(path: &Path, now: &Manifest) -> Result<Existing> {
     Ok(match read(path)? {
         None => Existing::None,
         Some(Err(())) => Existing::Corrupt,
-        Some(Ok(c)) if c.hash != fp.hash() || c.lines != fp.lines => Existing::Differs(c.lines),
-        Some(Ok(c)) => Existing::Matches(c.checksums.into_iter().collect()),
+        Some(Ok(c)) => {
+            let changes = c.manifest.changes(now);
+            if changes.is_empty() {
+                Existing::Matches(c.checksums.into_iter().collect())
+            } else {
+                Existing::Differs(changes)
+            }
+        }
     })
 }
 
@@ -170,18 +559,17 @@ pub struct Journal {
 }
 
 impl Journal {
-    /// Starts a new journal (replacing any file at `path`) for render `fp`.
-    pub fn create(path: &Path, fp: &Fingerprint) -> Result<Self> {
+    /// Starts a new journal (replacing any file at `path`) for the render `manifest`.
+    pub fn create(path: &Path, manifest: &Manifest) -> Result<Self> {
         let io = |cause| Error::Io {
             path: path.to_path_buf(),
             cause,
         };
-        let mut text = format!("{MAGIC}\nfingerprint {}\n", fp.hash());
-        for l in &fp.lines {
-            text.push_str("describe ");
-            text.push_str(l);
-            text.push('\n');
-        }
+        let toml = manifest.to_toml().map_err(|e| Error::Write {
+            path: path.to_path_buf(),
+            message: format!("cannot record the render's manifest: {e}"),
+        })?;
+        let text = format!("{MAGIC}\nmanifest {}\n{toml}", toml.len());
         let tmp = temporary_path(path);
         {
             let mut f = File::create(&tmp).map_err(io)?;
@@ -239,44 +627,106 @@ impl Journal {
 mod tests {
     use super::*;
 
-    fn fp(x: &str) -> Fingerprint {
-        Fingerprint {
-            lines: vec!["input a".into(), format!("params {x}")],
+    fn manifest(radius: f64) -> Manifest {
+        let mut params = toml::Table::new();
+        params.insert("radius_cells".into(), toml::Value::Float(radius));
+        params.insert("rays".into(), toml::Value::Integer(20));
+        let mut product = toml::Table::new();
+        product.insert("Ao".into(), toml::Value::Table(params));
+        Manifest {
+            format: FORMAT,
+            tool_version: "0.1.0".into(),
+            output: "/x/out.tif".into(),
+            product,
+            raster: RasterRead {
+                band: 1,
+                zfactor: 1.0,
+                open_options: vec!["NUM_THREADS=2".into()],
+                geotransform: [0.0, 30.0, 0.0, 100.0, 0.0, -30.0],
+            },
+            plan: PlanRecord {
+                raster_width: 100,
+                raster_height: 80,
+                window: [0, 0, 100, 80],
+                block_size: 32,
+                output_type: OutputType::Rgb {
+                    light: [255, 250, 240],
+                    shadow: [0, 10, 20],
+                },
+                compression: Compression::Zstd,
+            },
+            shard: Some(ShardRecord {
+                index: 1,
+                count: 3,
+                first_block: 4,
+                end_block: 8,
+            }),
+            inputs: vec![FileIdentity {
+                path: "/x/tile\"A\".tif".into(),
+                size: 1234,
+                mtime: [1_700_000_000, 123_456_789],
+                ctime: [1_700_000_001, 5],
+                inode: u64::MAX.to_string(),
+                device: "2049".into(),
+            }],
         }
+    }
+
+    #[test]
+    fn manifest_round_trips() {
+        let m = manifest(30.0);
+        let text = m.to_toml().unwrap();
+        assert_eq!(Manifest::from_toml(&text).unwrap(), m);
+        assert!(m.changes(&Manifest::from_toml(&text).unwrap()).is_empty());
+    }
+
+    #[test]
+    fn changes_are_named() {
+        let (a, mut b) = (manifest(30.0), manifest(40.0));
+        assert_eq!(a.changes(&b), vec!["radius changed 30 -> 40".to_string()]);
+        b.inputs[0].size = 1;
+        b.inputs[0].mtime[1] = 0;
+        b.plan.block_size = 64;
+        let c = a.changes(&b);
+        assert_eq!(c.len(), 3, "{c:?}");
+        assert!(c.contains(&"input /x/tile\"A\".tif changed (size, mtime)".to_string()));
+        assert_eq!(
+            Manifest::describe_changes(&c),
+            format!("{}; {}; and 1 more", c[0], c[1])
+        );
     }
 
     #[test]
     fn round_trip_and_mismatch() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("o.tif.partial.journal");
-        assert_eq!(inspect(&p, &fp("r=1")).unwrap(), Existing::None);
-        let mut j = Journal::create(&p, &fp("r=1")).unwrap();
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::None);
+        let mut j = Journal::create(&p, &manifest(1.0)).unwrap();
         j.record(&[(3, 30), (1, 10)]).unwrap();
         j.record(&[(2, 0xabc)]).unwrap();
         assert_eq!(
-            inspect(&p, &fp("r=1")).unwrap(),
+            inspect(&p, &manifest(1.0)).unwrap(),
             Existing::Matches(vec![(1, 10), (2, 0xabc), (3, 30)])
         );
-        match inspect(&p, &fp("r=2")).unwrap() {
-            Existing::Differs(lines) => assert_eq!(lines[1], "params r=1"),
-            other => panic!("{other:?}"),
-        }
+        assert_eq!(
+            inspect(&p, &manifest(2.0)).unwrap(),
+            Existing::Differs(vec!["radius changed 1 -> 2".into()])
+        );
         // A torn last line is ignored.
         let mut f = OpenOptions::new().append(true).open(&p).unwrap();
         f.write_all(b"done 4").unwrap();
         assert_eq!(
-            inspect(&p, &fp("r=1")).unwrap(),
+            inspect(&p, &manifest(1.0)).unwrap(),
             Existing::Matches(vec![(1, 10), (2, 0xabc), (3, 30)])
         );
         std::fs::write(&p, "garbage\n").unwrap();
-        assert_eq!(inspect(&p, &fp("r=1")).unwrap(), Existing::Corrupt);
-    }
-
-    #[test]
-    fn hash_is_stable() {
-        // FNV-1a of "input a\nparams r=1\n": fixed forever, journals must stay readable.
-        assert_eq!(fp("r=1").hash(), fp("r=1").hash());
-        assert_ne!(fp("r=1").hash(), fp("r=2").hash());
-        assert_eq!(fp("r=1").hash().len(), 16);
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
+        // A journal of format 2 (an older terrain-ao) is not one this build resumes.
+        std::fs::write(
+            &p,
+            "terrain-ao journal 2\nfingerprint 0123456789abcdef\ndescribe input a\ndone 0 1\n",
+        )
+        .unwrap();
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
     }
 }

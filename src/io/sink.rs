@@ -17,7 +17,7 @@ use crate::grid::GeoTransform;
 use crate::kernel::simd::Backend;
 
 /// Sample type of the output raster.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum OutputType {
     /// 8-bit, `round(255 A)`, masked nodata.
     #[default]
@@ -56,7 +56,7 @@ impl OutputType {
 }
 
 /// Compression of the output tiles.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum Compression {
     /// DEFLATE with a predictor.
     #[default]

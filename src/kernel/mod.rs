@@ -55,7 +55,7 @@ impl RowLoop for Serial {
 }
 
 /// Distance falloff `W(d)` applied to each rise of the horizon.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub enum Falloff {
     /// `W(d) = 1 - (d/R)^2`.
     #[default]
@@ -65,7 +65,7 @@ pub enum Falloff {
 }
 
 /// Ambient-occlusion parameters, in the user's units (cells and degrees).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct AoParams {
     /// Scan radius in cells of the reference cell size (`--radius`).
     pub radius_cells: f64,
@@ -105,7 +105,7 @@ impl Default for AoParams {
 }
 
 /// How samples are spaced along a ray.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
 pub enum Sampling {
     /// The contract: `d_k = k s` up to the radius.
     #[default]
@@ -122,7 +122,7 @@ pub enum Sampling {
 }
 
 /// The speed-for-accuracy options. `FastOptions::default()` is the exact contract.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct FastOptions {
     /// Stop a ray once no remaining sample can raise its horizon (bound: the maximum elevation
     /// the strip's samples can reach). Preserves the result up to float rounding.
@@ -157,7 +157,7 @@ impl Default for FastOptions {
 }
 
 /// Quality presets (`--quality`), from the exact contract to a quick draft.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub enum Quality {
     /// The contract, every sample.
     #[default]

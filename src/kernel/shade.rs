@@ -49,7 +49,7 @@ use crate::grid::{CellSize, Orientation};
 pub const SHADE_HALO: usize = 1;
 
 /// The 3 x 3 gradient estimator (`gdaldem -alg`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub enum GradientAlg {
     /// Horn (1981), third-order finite difference weighting all eight neighbours
     /// (gdaldem's default); smoother, better on rough terrain.
@@ -72,7 +72,7 @@ impl GradientAlg {
 
 /// How the light is combined (`gdaldem hillshade` without a flag, `-multidirectional`,
 /// `-combined`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub enum ShadeMode {
     /// One light from the azimuth and altitude (Lambertian reflectance).
     #[default]
@@ -86,7 +86,7 @@ pub enum ShadeMode {
 }
 
 /// Hillshade parameters, in degrees and metres; [`Default`] is gdaldem's defaults.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct HillshadeParams {
     /// Direction the light comes from, degrees, 0 = north, clockwise (gdaldem `-az`, 315).
     pub azimuth_deg: f64,
@@ -100,6 +100,8 @@ pub struct HillshadeParams {
     pub mode: ShadeMode,
     /// Which way the raster's axes point (gdaldem reads this from the signs of the pixel size);
     /// north-up by default.
+    // Set from the raster when bound (its geotransform is in the resume manifest).
+    #[serde(skip)]
     pub orientation: Orientation,
 }
 
