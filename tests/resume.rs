@@ -935,9 +935,12 @@ fn unreadable_tile_in_the_middle_of_a_vrt() {
     std::fs::write(&middle, &good).unwrap();
     let (s, stderr) = render_ok("re-run after restoring the tile", &vrt, &out, &args);
     eprintln!("after restoring (journal had {journaled} done blocks): {stderr}");
-    if s.resumed != journaled {
+    // Restoring the tile rewrote it (new modification and status-change times): the journal
+    // is of a render that read another file, so the re-run starts over (issue #14).
+    if s.resumed != 0 || (journaled > 0 && !stderr.contains("starting over")) {
         problems.push(format!(
-            "the journal listed {journaled} done blocks but the re-run resumed {}",
+            "the journal listed {journaled} done blocks of a render whose input tile changed \
+             since, and the re-run resumed {} of them",
             s.resumed
         ));
     }
