@@ -68,7 +68,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         path: dir.to_path_buf(),
         cause,
     })?;
-    let mut parts: BTreeMap<usize, Part> = BTreeMap::new();
+    let mut found: BTreeMap<usize, (Shard, String, PathBuf, Contents)> = BTreeMap::new();
     let mut counts = std::collections::BTreeSet::new();
     for e in entries {
         let e = e.map_err(|cause| Error::Io {
@@ -84,29 +84,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
             Some(Ok(c)) => c,
             _ => return Err(bad(dir, format!("{name} is not a terrain-ao journal"))),
         };
-        let blocks = contents
-            .manifest
-            .shard
-            .filter(|s| s.index == shard.index && s.count == shard.count)
-            .map(|s| s.first_block..s.end_block)
-            .ok_or_else(|| {
-                bad(
-                    dir,
-                    format!(
-                        "{name} is not the journal of shard {}/{}",
-                        shard.index, shard.count
-                    ),
-                )
-            })?;
-        parts.insert(
-            shard.index,
-            Part {
-                shard,
-                journal: e.path(),
-                contents,
-                blocks,
-            },
-        );
+        found.insert(shard.index, (shard, name, e.path(), contents));
     }
     if counts.is_empty() {
         return Err(bad(
@@ -123,9 +101,9 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
     let n = *counts.iter().next().unwrap_or(&0);
     // Every part's index is below n, so n - parts.len() are missing. The count comes from
     // file names and can be huge: name the first few, never one entry per shard.
-    let absent = n - parts.len();
+    let absent = n - found.len();
     if absent > 0 {
-        let first: Vec<usize> = (0..n).filter(|i| !parts.contains_key(i)).take(8).collect();
+        let first: Vec<usize> = (0..n).filter(|i| !found.contains_key(i)).take(8).collect();
         let list: Vec<String> = first.iter().map(|i| i.to_string()).collect();
         let more = if absent > first.len() {
             format!(", ... ({absent} in all)")
@@ -143,6 +121,33 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
                 })
             ),
         ));
+    }
+    // Each journal is of the shard its name says.
+    let mut parts: BTreeMap<usize, Part> = BTreeMap::new();
+    for (index, (shard, name, journal, contents)) in found {
+        let blocks = contents
+            .manifest
+            .shard
+            .filter(|s| s.index == shard.index && s.count == shard.count)
+            .map(|s| s.first_block..s.end_block)
+            .ok_or_else(|| {
+                bad(
+                    dir,
+                    format!(
+                        "{name} is not the journal of shard {}/{}",
+                        shard.index, shard.count
+                    ),
+                )
+            })?;
+        parts.insert(
+            index,
+            Part {
+                shard,
+                journal,
+                contents,
+                blocks,
+            },
+        );
     }
     // Same render everywhere, the shard aside.
     let common = |c: &Contents| Manifest {

@@ -369,12 +369,14 @@ fn assemble_names_missing_shards_without_one_entry_per_shard() {
         &["--block", "16", "--shard", "0/2", "--quiet"],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    // A journal whose name and shard line claim a huge shard count.
+    // A journal whose name claims a huge shard count (its manifest cannot: TOML integers
+    // are 64-bit signed; the missing shards are named before any journal's own shard).
     let n = usize::MAX;
-    let journal = std::fs::read_to_string(parts.join("part-00000-of-00002.journal")).unwrap();
-    let journal = journal.replace("shard 0/2 blocks", &format!("shard 0/{n} blocks"));
-    std::fs::remove_file(parts.join("part-00000-of-00002.journal")).unwrap();
-    std::fs::write(parts.join(format!("part-00000-of-{n}.journal")), journal).unwrap();
+    std::fs::rename(
+        parts.join("part-00000-of-00002.journal"),
+        parts.join(format!("part-00000-of-{n}.journal")),
+    )
+    .unwrap();
     let out = dir.path().join("out.tif");
     let o = run_with_limit(
         &["assemble".as_ref(), parts.as_os_str(), out.as_os_str()],
