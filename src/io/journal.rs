@@ -297,6 +297,22 @@ fn same_keys_or_struct(x: &toml::Table, y: &toml::Table) -> bool {
     !(x.len() == 1 && y.len() == 1 && x.keys().next() != y.keys().next())
 }
 
+/// An output type as the command line names it.
+fn output_type_name(t: OutputType) -> String {
+    match t {
+        OutputType::U8 => "u8".into(),
+        OutputType::U16 => "u16".into(),
+        OutputType::F32 => "f32".into(),
+        OutputType::Rgb {
+            light: l,
+            shadow: d,
+        } => format!(
+            "rgb (light {},{},{}, shadow {},{},{})",
+            l[0], l[1], l[2], d[0], d[1], d[2]
+        ),
+    }
+}
+
 impl Manifest {
     /// What changed from `self` (the journal's render) to `now`, one short phrase per field:
     /// `radius changed 30 -> 40`, `input /x/tileA.tif changed (size, mtime)`. Empty if the
@@ -355,13 +371,14 @@ impl Manifest {
         field("block", p.block_size.to_string(), q.block_size.to_string());
         field(
             "output type",
-            format!("{:?}", p.output_type),
-            format!("{:?}", q.output_type),
+            output_type_name(p.output_type),
+            output_type_name(q.output_type),
         );
+        let compression = |c: Compression| format!("{c:?}").to_lowercase();
         field(
             "compression",
-            format!("{:?}", p.compression),
-            format!("{:?}", q.compression),
+            compression(p.compression),
+            compression(q.compression),
         );
         let shard = |s: &Option<ShardRecord>| match s {
             Some(s) => format!(
@@ -687,12 +704,16 @@ mod tests {
         b.inputs[0].size = 1;
         b.inputs[0].mtime[1] = 0;
         b.plan.block_size = 64;
+        b.plan.output_type = OutputType::U8;
         let c = a.changes(&b);
-        assert_eq!(c.len(), 3, "{c:?}");
+        assert_eq!(c.len(), 4, "{c:?}");
+        assert!(c.contains(
+            &"output type changed rgb (light 255,250,240, shadow 0,10,20) -> u8".to_string()
+        ));
         assert!(c.contains(&"input /x/tile\"A\".tif changed (size, mtime)".to_string()));
         assert_eq!(
             Manifest::describe_changes(&c),
-            format!("{}; {}; and 1 more", c[0], c[1])
+            format!("{}; {}; and 2 more", c[0], c[1])
         );
     }
 
