@@ -183,9 +183,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         compression: job.compression,
         staging: job.staging,
     };
-    let mut fp = fingerprint(job, &src, &plan);
+    let mut fp = fingerprint(job, &src, &plan)?;
     if let Some(shard) = job.shard {
-        fp.lines.push(shard_line(shard, &owned));
+        fp.shard = Some(shard_line(shard, &owned));
     }
     let (staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;

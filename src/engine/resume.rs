@@ -1,92 +1,67 @@
-//! Open-or-resume: the fingerprint of a render (the identity of its input and every
-//! parameter that changes the output), the plan and shard lines of its journal, and the
+//! Open-or-resume: the manifest of a render (the identity of every input file and every
+//! parameter that changes the output, [`journal::Manifest`]) with its plan and shard, and the
 //! decision between resuming a partial output (after verifying what it holds) and starting
 //! over.
-
-use std::time::UNIX_EPOCH;
 
 use crate::engine::job::{OutputPaths, RenderJob, ResumeMode};
 use crate::engine::progress::Progress;
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::cog::Staging;
-use crate::io::journal::{self, Existing, Fingerprint, Journal};
+use crate::io::journal::{self, Existing, Journal, Manifest};
 use crate::io::sink::{Compression, OutputSpec, OutputType};
 use crate::io::source::DemSource;
 use crate::plan::{BlockPlan, Shard};
 use crate::plan::{PlannedBlock, TILE_SIZE};
 
-/// The fingerprint of a render: input identity and every parameter that changes the output.
-pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Fingerprint {
-    let meta = std::fs::metadata(&job.input).ok();
-    let size = meta.as_ref().map_or(0, |m| m.len());
-    let mtime = meta
-        .and_then(|m| m.modified().ok())
-        .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
-        .map_or(0, |d| d.as_nanos());
-    let input = std::fs::canonicalize(&job.input).unwrap_or_else(|_| job.input.clone());
-    let g = src.georef().geotransform.0;
-    Fingerprint {
-        lines: vec![
-            format!("version {}", env!("CARGO_PKG_VERSION")),
-            format!(
-                "input {} size={size} mtime={mtime} raster={}x{} band={} gt={:?} crs_len={}",
-                input.display(),
-                src.width(),
-                src.height(),
-                job.band,
-                g,
-                src.projection_wkt().len()
-            ),
-            format!("product {} zfactor={}", job.product.describe(), job.zfactor),
-            plan_line(plan, job.output_type, job.compression),
-        ]
-        .into_iter()
-        // Open options can change what is read; only renders that use them carry the line,
-        // so journals of renders without them resume as before.
-        .chain(
-            (!job.open_options.is_empty())
-                .then(|| format!("open-options {}", job.open_options.join(" "))),
-        )
-        .collect(),
+/// The manifest of a render: the identity of every input file and every parameter that
+/// changes the output (the shard is added by the caller).
+pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Result<Manifest> {
+    let product = job
+        .product
+        .canonical_params()
+        .map_err(|e| Error::Internal {
+            stage: "manifest",
+            message: format!("cannot record the render's parameters for resuming: {e}"),
+        })?;
+    Ok(Manifest {
+        format: journal::FORMAT,
+        tool_version: env!("CARGO_PKG_VERSION").to_string(),
+        output: journal::canonical_output(&job.output),
+        product,
+        raster: journal::RasterRead {
+            band: job.band,
+            zfactor: job.zfactor,
+            open_options: job.open_options.clone(),
+            geotransform: src.georef().geotransform.0,
+        },
+        plan: plan_line(plan, job.output_type, job.compression),
+        shard: None,
+        inputs: journal::input_identities(&job.input, &job.product.input_files()),
+    })
+}
+
+/// The plan of a manifest (assemble rebuilds the plan from it).
+fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> journal::PlanRecord {
+    let w = plan.window;
+    journal::PlanRecord {
+        raster_width: plan.raster_width,
+        raster_height: plan.raster_height,
+        window: [w.col, w.row, w.width, w.height],
+        block_size: plan.block_size,
+        output_type: t,
+        compression: c,
     }
 }
 
-/// The machine-readable plan line of a journal (assemble rebuilds the plan from it).
-fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> String {
-    let w = plan.window;
-    format!(
-        "plan raster={},{} window={},{},{},{} block={} type={} compress={}",
-        plan.raster_width,
-        plan.raster_height,
-        w.col,
-        w.row,
-        w.width,
-        w.height,
-        plan.block_size,
-        match t {
-            OutputType::U8 => "u8".to_string(),
-            OutputType::U16 => "u16".to_string(),
-            OutputType::F32 => "f32".to_string(),
-            OutputType::Rgb {
-                light: l,
-                shadow: d,
-            } => format!("rgb:{},{},{}:{},{},{}", l[0], l[1], l[2], d[0], d[1], d[2]),
-        },
-        match c {
-            Compression::Deflate => "deflate",
-            Compression::Zstd => "zstd",
-            Compression::None => "none",
-        }
-    )
-}
-
-/// The shard line of a part's journal: which blocks the shard owns.
-pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> String {
-    format!(
-        "shard {}/{} blocks {}..{}",
-        shard.index, shard.count, blocks.start, blocks.end
-    )
+/// The shard of a part's manifest: which blocks the shard owns.
+pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> journal::ShardRecord {
+    journal::ShardRecord {
+        index: shard.index,
+        count: shard.count,
+        first_block: blocks.start,
+        end_block: blocks.end,
+    }
 }
 
 /// Decides between resuming and starting over, and opens staging file and journal.
@@ -94,7 +69,7 @@ pub(crate) fn open_output(
     job: &RenderJob,
     paths: &OutputPaths,
     spec: &OutputSpec,
-    fp: &Fingerprint,
+    fp: &Manifest,
     plan: &BlockPlan,
     n_blocks: usize,
     progress: &dyn Progress,
@@ -153,19 +128,8 @@ pub(crate) fn open_output(
         Existing::Matches(_) if job.resume == ResumeMode::Required => {
             return Err(refuse("the partial output file is missing".into()))
         }
-        Existing::Differs(lines) if job.resume == ResumeMode::Required => {
-            let changed = fp
-                .lines
-                .iter()
-                .zip(&lines)
-                .find(|(a, b)| a != b)
-                .map_or_else(
-                    || "the render description".to_string(),
-                    |(a, b)| format!("was `{b}`, now `{a}`"),
-                );
-            return Err(refuse(format!(
-                "the input or parameters changed: {changed}"
-            )));
+        Existing::Differs(changes) if job.resume == ResumeMode::Required => {
+            return Err(refuse(Manifest::describe_changes(&changes)));
         }
         Existing::Corrupt if job.resume == ResumeMode::Required => {
             return Err(refuse(format!(
