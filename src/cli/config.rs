@@ -1,0 +1,247 @@
+//! The second stage of the command line: clap's values become library types, checked before
+//! any I/O.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+use terrain_ao::compose::recipe::{OutputMode, Recipe};
+use terrain_ao::grid::Window;
+use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
+use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
+use terrain_ao::kernel::{AoParams, Falloff, Quality};
+use terrain_ao::pipeline::{self, Region, RenderJob, ResumeMode};
+use terrain_ao::plan::Shard;
+use terrain_ao::products::Product;
+
+use super::args::*;
+
+/// The validated configuration of one product run.
+pub(crate) struct Config {
+    pub(crate) job: RenderJob,
+    pub(crate) quiet: bool,
+}
+
+impl EngineArgs {
+    /// Second stage for the engine flags: library types, checked before any I/O.
+    pub(crate) fn into_job(self, dem: PathBuf, out: PathBuf, product: Product) -> Result<Config> {
+        terrain_ao::kernel::validate_zfactor(self.zfactor)?;
+        terrain_ao::io::source::validate_open_options(&self.open_options)?;
+        if self.band < 1 {
+            anyhow::bail!("invalid parameter --band: bands are numbered from 1");
+        }
+        pipeline::check_threads(self.threads)?;
+        if self.block < 16 || self.block > 65536 {
+            anyhow::bail!(
+                "invalid parameter --block: {}; it must be between 16 and 65536 cells",
+                self.block
+            );
+        }
+        // The lower bound depends on the blocks: the plan names it once the DEM is open.
+        pipeline::memory_budget_bytes(self.memory)?;
+        let checkpoint = pipeline::checkpoint_from_secs(self.checkpoint_secs)?;
+        let region = match (&self.extent, &self.window) {
+            (Some(e), _) => Region::Extent {
+                xmin: e[0],
+                ymin: e[1],
+                xmax: e[2],
+                ymax: e[3],
+            },
+            (None, Some(w)) => Region::Window(Window::new(w[0], w[1], w[2], w[3])),
+            (None, None) => Region::Whole,
+        };
+        region.validate()?;
+        let shard = match self.shard.as_deref() {
+            None => None,
+            Some("auto") => Some(shard_from_env(self.shard_count)?),
+            Some(text) => {
+                let (i, n) = text
+                    .split_once('/')
+                    .and_then(|(i, n)| Some((i.trim().parse().ok()?, n.trim().parse().ok()?)))
+                    .ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "invalid parameter --shard: {text:?}; expected I/N (e.g. 0/4) or auto"
+                        )
+                    })?;
+                Some(Shard::new(i, n)?)
+            }
+        };
+        Ok(Config {
+            job: RenderJob {
+                input: dem,
+                output: out,
+                band: self.band,
+                open_options: self.open_options,
+                zfactor: self.zfactor,
+                product,
+                output_type: match self.output_type {
+                    OutputTypeArg::U8 => OutputType::U8,
+                    OutputTypeArg::U16 => OutputType::U16,
+                    OutputTypeArg::F32 => OutputType::F32,
+                },
+                compression: match self.compress {
+                    CompressArg::Deflate => Compression::Deflate,
+                    CompressArg::Zstd => Compression::Zstd,
+                    CompressArg::None => Compression::None,
+                },
+                staging: match self.staging {
+                    StagingArg::Auto => StagingCodec::Auto,
+                    StagingArg::Zstd => StagingCodec::Zstd,
+                    StagingArg::None => StagingCodec::None,
+                },
+                threads: self.threads,
+                block_size: self.block,
+                memory_mib: self.memory,
+                region,
+                resume: if self.resume {
+                    ResumeMode::Required
+                } else {
+                    ResumeMode::Auto
+                },
+                checkpoint,
+                shard,
+                preview: None,
+            },
+            quiet: self.quiet,
+        })
+    }
+}
+
+impl AoArgs {
+    /// Second stage: clap's values become library types, checked before any I/O.
+    pub(crate) fn into_config(self) -> Result<Config> {
+        let params = AoParams {
+            radius_cells: self.radius,
+            rays: self.rays,
+            aperture_deg: self.aperture,
+            azimuth_deg: self.azimuth,
+            step_cells: self.step,
+            flat: self.flat,
+            flat_gradient: self.flat_gradient,
+            flat_distance_cells: self.flat_distance,
+            falloff: match self.falloff {
+                FalloffArg::Quadratic => Falloff::Quadratic,
+                FalloffArg::None => Falloff::None,
+            },
+        };
+        params.validate()?;
+        if !(self.details.is_finite() && (0.0..=1.0).contains(&self.details)) {
+            anyhow::bail!(
+                "invalid parameter --details: {}; it must be in [0, 1] (1 = all detail)",
+                self.details
+            );
+        }
+        let mut fast = match self.quality {
+            QualityArg::Exact => Quality::Exact,
+            QualityArg::High => Quality::High,
+            QualityArg::Balanced => Quality::Balanced,
+            QualityArg::Fast => Quality::Fast,
+            QualityArg::Draft => Quality::Draft,
+        }
+        .options();
+        fast.smoothing_cells = (1.0 - self.details) * self.radius / 10.0;
+        fast.interleave = fast.interleave.min(self.rays);
+        if !(1..=8).contains(&self.antialias) {
+            anyhow::bail!(
+                "invalid parameter --antialias: {}; it must be between 1 and 8",
+                self.antialias
+            );
+        }
+        fast.antialias = self.antialias;
+        self.engine
+            .into_job(self.dem, self.out, Product::Ao { params, fast })
+    }
+}
+
+impl RenderArgs {
+    /// Second stage for `render`: the recipe is read and checked before any raster I/O.
+    pub(crate) fn into_config(self) -> Result<(Config, Option<(PathBuf, usize)>)> {
+        let recipe = Recipe::load(&self.recipe).map_err(terrain_ao::Error::from)?;
+        if self.preview_size < 16 || self.preview_size > 65536 {
+            anyhow::bail!(
+                "invalid parameter --preview-size: {}; it must be between 16 and 65536",
+                self.preview_size
+            );
+        }
+        let mode = recipe.output.mode;
+        let mut cfg =
+            self.engine
+                .into_job(self.dem, self.out, Product::Recipe(Box::new(recipe)))?;
+        if let OutputMode::Rgb { light, shadow } = mode {
+            if cfg.job.output_type != OutputType::U8 {
+                anyhow::bail!("invalid parameter --output-type: an RGB recipe writes 8-bit colour");
+            }
+            cfg.job.output_type = OutputType::Rgb { light, shadow };
+        }
+        if self.preview.is_some() && cfg.job.output_type == OutputType::F32 {
+            anyhow::bail!("invalid parameter --preview: previews need an 8-bit output");
+        }
+        let preview = self.preview.map(|p| (p, self.preview_size));
+        Ok((cfg, preview))
+    }
+}
+
+impl HillshadeArgs {
+    /// Second stage for `hillshade`.
+    pub(crate) fn into_config(self) -> Result<Config> {
+        let params = HillshadeParams {
+            azimuth_deg: self.azimuth,
+            altitude_deg: self.altitude,
+            alg: match self.alg {
+                AlgArg::Horn => GradientAlg::Horn,
+                AlgArg::Zevenbergen => GradientAlg::ZevenbergenThorne,
+            },
+            mode: if self.multidirectional {
+                ShadeMode::Multidirectional
+            } else if self.combined {
+                ShadeMode::Combined
+            } else {
+                ShadeMode::Single
+            },
+            ..HillshadeParams::default()
+        };
+        params.validate()?;
+        self.engine
+            .into_job(self.dem, self.out, Product::Hillshade(params))
+    }
+}
+
+/// Shard index and count from the environment of a cluster array job.
+fn shard_from_env(count_flag: Option<usize>) -> Result<Shard> {
+    let var = |k: &str| -> Result<Option<usize>> {
+        match std::env::var(k) {
+            Ok(v) => v
+                .trim()
+                .parse()
+                .map(Some)
+                .map_err(|_| anyhow::anyhow!("--shard auto: {k}={v:?} is not a number")),
+            Err(_) => Ok(None),
+        }
+    };
+    let need_count = |source: &str| {
+        count_flag
+            .ok_or_else(|| anyhow::anyhow!("--shard auto with {source} needs --shard-count N"))
+    };
+    if let Some(id) = var("SLURM_ARRAY_TASK_ID")? {
+        let min = var("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
+        let count = match var("SLURM_ARRAY_TASK_COUNT")? {
+            Some(c) => c,
+            None => need_count("SLURM_ARRAY_TASK_ID")?,
+        };
+        let index = id.checked_sub(min).ok_or_else(|| {
+            anyhow::anyhow!(
+                "--shard auto: SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"
+            )
+        })?;
+        return Ok(Shard::new(index, count)?);
+    }
+    if let Some(i) = var("JOB_COMPLETION_INDEX")? {
+        return Ok(Shard::new(i, need_count("JOB_COMPLETION_INDEX")?)?);
+    }
+    if let Some(i) = var("AWS_BATCH_JOB_ARRAY_INDEX")? {
+        return Ok(Shard::new(i, need_count("AWS_BATCH_JOB_ARRAY_INDEX")?)?);
+    }
+    anyhow::bail!(
+        "--shard auto: none of SLURM_ARRAY_TASK_ID, JOB_COMPLETION_INDEX, AWS_BATCH_JOB_ARRAY_INDEX is set"
+    )
+}
