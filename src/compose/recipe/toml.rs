@@ -1,327 +1,23 @@
-//! Recipes: a TOML file describing a stack of relief layers and how they are composited.
-//!
-//! This module owns the recipe schema, its parsing (serde + `toml`, the serde types are
-//! private) and its validation into the public [`Recipe`]; the per-cell compositing is
-//! [`super::stack`]. Parameter ranges are checked by the kernels' own validators
-//! ([`AoParams::validate`], [`HillshadeParams::validate`]) and by [`Curve::new`] /
-//! [`Levels::new`], so a recipe accepts exactly what the command line accepts.
-//!
-//! The schema (every key optional unless marked *required*):
-//!
-//! ```toml
-//! [output]                  # optional table
-//! mode = "grey"             # "grey" (default) | "rgb"
-//! light = [255, 255, 255]   # rgb only: colour of value 1 (default white)
-//! shadow = [0, 0, 0]        # rgb only: colour of value 0 (default black)
-//! curve = [[0, 0], [1, 1]]  # final tone curve, or `levels = { black, white, gamma }`, not both
-//!
-//! [[layer]]                 # at least one; composited in file order onto a white canvas
-//! kind = "ao"               # required: "ao" | "hillshade" | "slope" | "elevation" | "constant"
-//! blend = "multiply"        # a BlendMode name (default "normal")
-//! opacity = 1.0             # [0, 1]
-//! curve = [[0, 0], [1, 1]]  # per-layer tone curve, or `levels = {...}`, not both
-//!
-//! [layer.mask]              # optional: where the layer applies
-//! source = "elevation"      # required: "elevation" (m) | "slope" (degrees) | "raster"
-//! path = "mask.tif"         # required for "raster" only: band 1 of a raster on the DEM's grid
-//!                           # (same size, geotransform and CRS)
-//! from = 500.0              # source value mapped to mask 0 (required except for "raster")
-//! to = 2500.0               # source value mapped to mask 1 (from > to: falling ramp)
-//! invert = false
-//! blur = 0.0                # Gaussian sigma of the source, cells (0 = none)
-//! curve = [[0, 0], [1, 1]]  # mask tone curve, or `levels = {...}`
-//! ```
-//!
-//! Keys per `kind` (defaults in brackets, units as on the command line):
-//! - `ao`: `radius` (30 cells), `rays` (20), `aperture` (360 degrees), `azimuth` (315 degrees,
-//!   where the light comes from), `step` (1 cell), `flat` (1 = off), `flat_gradient` (rise/run,
-//!   default `arctan(2 flat)`), `flat_distance` (cells, default radius / 2), `falloff`
-//!   (`"quadratic"` | `"none"`), `quality` (`"exact"` | `"high"` | `"balanced"` | `"fast"` |
-//!   `"draft"`), `details` (1 = all detail, in `[0, 1]`);
-//! - `hillshade`: `azimuth` (315), `altitude` (45 degrees), `zfactor` (1), `alg` (`"horn"` |
-//!   `"zevenbergen"`), `mode` (`"single"` | `"multidirectional"` | `"combined"`);
-//! - `slope`: `max_deg` (90): value `1 - min(slope / max_deg, 1)`, flat ground is white;
-//! - `elevation`: `min`, `max` (metres, required, different): value
-//!   `clamp((z - min) / (max - min), 0, 1)` (`min > max` makes low ground white);
-//! - `constant`: `value` (required, `[0, 1]`).
-//!
-//! A key of another kind (say `altitude` on an AO layer) is an error, as is any unknown key.
-//!
-//! Errors: every [`RecipeError`] names the origin (the file), the 1-based TOML line and the
-//! key. Lines come from the spans `toml` reports; for errors the parser reports (syntax, unknown
-//! keys, wrong types) the table (`[[layer]] 2`, `[layer.mask] of [[layer]] 2`) is found by
-//! scanning the table headers above the error, which is best effort: a key inside an inline
-//! table is reported under the enclosing header. A missing required key is reported at the line
-//! of its table's header.
-//!
-//! Units: opacities, tone values and mask values are dimensionless in `[0, 1]`; AO radius,
-//! step, flat distance and mask blur are in cells; angles in degrees (azimuth 0 = north,
-//! clockwise); elevations in metres; slopes in degrees.
+//! The recipe's TOML: the raw serde types (private, as written, with their spans) and their
+//! conversion and validation into the model of [`super`].
 
 use std::ops::Range;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use serde::Deserialize;
 use toml::Spanned;
 
-use super::blend::BlendMode;
-use super::curve::{Curve, CurveError, Levels, Tone};
-use super::mask::MaskSource;
+use super::locate::Ctx;
+use super::{
+    Layer, LayerKind, MaskSpec, OutputMode, OutputSettings, Recipe, RecipeError,
+    MAX_MASK_BLUR_CELLS,
+};
+use crate::compose::blend::BlendMode;
+use crate::compose::curve::{Curve, CurveError, Levels, Tone};
+use crate::compose::mask::MaskSource;
 use crate::error::Error;
 use crate::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
 use crate::kernel::{AoParams, Falloff, Quality};
-
-/// Largest mask blur accepted, Gaussian sigma in cells (the pipeline's halo grows with it).
-pub const MAX_MASK_BLUR_CELLS: f64 = 1000.0;
-
-// ---------------------------------------------------------------------------------------------
-// Public, validated types.
-
-/// A validated layer stack: layers composited in order onto a white canvas, then the output
-/// settings.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Recipe {
-    /// The layers, bottom first (at least one).
-    pub layers: Vec<Layer>,
-    /// Final tone and encoding.
-    pub output: OutputSettings,
-}
-
-impl Default for Recipe {
-    /// One AO layer with the default parameters, normal blend, grey output.
-    fn default() -> Self {
-        Self {
-            layers: vec![Layer::default()],
-            output: OutputSettings::default(),
-        }
-    }
-}
-
-/// One layer of the stack.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Layer {
-    /// What the layer's values are.
-    pub kind: LayerKind,
-    /// How the layer is blended onto the canvas below.
-    pub blend: BlendMode,
-    /// Layer opacity in `[0, 1]`.
-    pub opacity: f32,
-    /// Tone mapping of the layer's values before blending.
-    pub tone: Tone,
-    /// Where the layer applies (per-cell opacity), if anywhere in particular.
-    pub mask: Option<MaskSpec>,
-}
-
-impl Default for Layer {
-    /// A default AO layer, normal blend, opaque, no tone, no mask.
-    fn default() -> Self {
-        Self {
-            kind: LayerKind::default(),
-            blend: BlendMode::Normal,
-            opacity: 1.0,
-            tone: Tone::Identity,
-            mask: None,
-        }
-    }
-}
-
-/// What a layer is made of, with its parameters.
-#[derive(Debug, Clone, PartialEq)]
-pub enum LayerKind {
-    /// Ambient occlusion in `[0, 1]` (1 = open sky).
-    Ao {
-        /// Kernel parameters (validated).
-        params: AoParams,
-        /// Speed-for-accuracy preset.
-        quality: Quality,
-        /// Amount of terrain detail in `[0, 1]`, as `--details` (1 = all detail).
-        details: f64,
-    },
-    /// Shaded relief in `[0, 1]`. `orientation` is north-up here; the pipeline sets it from
-    /// the raster.
-    Hillshade(HillshadeParams),
-    /// Slope: value `1 - min(slope / max_deg, 1)`.
-    Slope {
-        /// Slope (degrees, in `(0, 90]`) at and above which the value is 0.
-        max_deg: f64,
-    },
-    /// Elevation: value `clamp((z - min) / (max - min), 0, 1)`.
-    Elevation {
-        /// Elevation mapped to 0, metres.
-        min: f64,
-        /// Elevation mapped to 1, metres (different from `min`).
-        max: f64,
-    },
-    /// The same value in `[0, 1]` everywhere (a flat tint or a paper tone).
-    Constant(f32),
-}
-
-impl Default for LayerKind {
-    /// AO with the default parameters, exact quality, all detail.
-    fn default() -> Self {
-        LayerKind::Ao {
-            params: AoParams::default(),
-            quality: Quality::Exact,
-            details: 1.0,
-        }
-    }
-}
-
-impl LayerKind {
-    /// The recipe's name of the kind (`ao`, `hillshade`, `slope`, `elevation`, `constant`).
-    pub fn name(&self) -> &'static str {
-        match self {
-            LayerKind::Ao { .. } => "ao",
-            LayerKind::Hillshade(_) => "hillshade",
-            LayerKind::Slope { .. } => "slope",
-            LayerKind::Elevation { .. } => "elevation",
-            LayerKind::Constant(_) => "constant",
-        }
-    }
-}
-
-/// A layer's mask: `tone(invert?(ramp(source)))` with the ramp `from -> 0`, `to -> 1`, clamped.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MaskSpec {
-    /// What the mask is made from. A relative raster path is resolved against the recipe's
-    /// directory by [`Recipe::load`] and kept as written by [`Recipe::from_toml`].
-    pub source: MaskSource,
-    /// Source value mapped to 0 (metres, degrees or raster units).
-    pub from: f64,
-    /// Source value mapped to 1 (different from `from`; `from > to` makes a falling ramp).
-    pub to: f64,
-    /// Whether the ramped mask is inverted (`1 - m`) before its tone.
-    pub invert: bool,
-    /// Gaussian sigma in cells applied to the source values before the ramp (0 = none); done
-    /// by the caller, which has the halo.
-    pub blur_cells: f64,
-    /// Tone mapping of the mask, last.
-    pub tone: Tone,
-    /// Where a raster mask's `path` stands in the recipe ("recipe.toml line 12, key `path`
-    /// in \[layer.mask\] of \[\[layer\]\] 2"), for errors found when the recipe is bound to
-    /// a DEM (a missing file, a file on another grid).
-    pub path_location: Option<String>,
-}
-
-/// How the final value in `[0, 1]` is encoded.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum OutputMode {
-    /// One band, `round(255 v)`.
-    #[default]
-    Grey,
-    /// Three bands, linear from `shadow` (value 0) to `light` (value 1).
-    Rgb {
-        /// Colour of value 1.
-        light: [u8; 3],
-        /// Colour of value 0.
-        shadow: [u8; 3],
-    },
-}
-
-impl OutputMode {
-    /// Bands of the encoded output: 1 for grey, 3 for RGB.
-    pub fn channels(&self) -> usize {
-        match self {
-            OutputMode::Grey => 1,
-            OutputMode::Rgb { .. } => 3,
-        }
-    }
-}
-
-/// The `[output]` table.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct OutputSettings {
-    /// Encoding.
-    pub mode: OutputMode,
-    /// Final tone mapping of the composited value.
-    pub tone: Tone,
-}
-
-// ---------------------------------------------------------------------------------------------
-// Errors.
-
-/// Why a recipe could not be read. Messages are one line: `FILE line N: ...` naming the key.
-#[derive(Debug, thiserror::Error)]
-pub enum RecipeError {
-    /// The recipe file could not be read.
-    #[error("cannot read recipe {}: {cause}", .path.display())]
-    Read {
-        /// The recipe path.
-        path: PathBuf,
-        /// The underlying error.
-        cause: std::io::Error,
-    },
-    /// Not TOML, or not this schema: a syntax error, an unknown key, a value of the wrong type
-    /// or an unknown name (as reported by the TOML parser, rephrased).
-    #[error("{}: {message}", place(.origin, .line))]
-    Syntax {
-        /// File name (or whatever the caller passed as origin).
-        origin: String,
-        /// 1-based line of the error, when the parser gives a position.
-        line: Option<usize>,
-        /// The key concerned, when it can be told.
-        key: Option<String>,
-        /// What is wrong, naming the key and the table.
-        message: String,
-    },
-    /// Well-formed TOML with a value out of range, a missing required key or keys that
-    /// contradict each other.
-    #[error("{}: {message}", place(.origin, .line))]
-    Invalid {
-        /// File name (or whatever the caller passed as origin).
-        origin: String,
-        /// 1-based line of the key (or of its table's header); `None` only when the recipe
-        /// has no layer at all.
-        line: Option<usize>,
-        /// The key concerned.
-        key: String,
-        /// What is wrong, naming the key and the table.
-        message: String,
-    },
-}
-
-fn place(origin: &str, line: &Option<usize>) -> String {
-    match line {
-        Some(l) => format!("{origin} line {l}"),
-        None => origin.to_string(),
-    }
-}
-
-impl RecipeError {
-    /// The 1-based TOML line of the error, if known.
-    pub fn line(&self) -> Option<usize> {
-        match self {
-            RecipeError::Read { .. } => None,
-            RecipeError::Syntax { line, .. } | RecipeError::Invalid { line, .. } => *line,
-        }
-    }
-
-    /// The key concerned, if known.
-    pub fn key(&self) -> Option<&str> {
-        match self {
-            RecipeError::Read { .. } => None,
-            RecipeError::Syntax { key, .. } => key.as_deref(),
-            RecipeError::Invalid { key, .. } => Some(key),
-        }
-    }
-}
-
-impl From<RecipeError> for Error {
-    /// A read failure becomes [`Error::Io`]; everything else
-    /// `Error::InvalidParameter { name: "recipe", .. }` with the full one-line message.
-    fn from(e: RecipeError) -> Self {
-        match e {
-            RecipeError::Read { path, cause } => Error::Io { path, cause },
-            other => Error::InvalidParameter {
-                name: "recipe",
-                message: other.to_string(),
-            },
-        }
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
-// Raw serde types (private).
 
 type S<T> = Option<Spanned<T>>;
 
@@ -537,171 +233,6 @@ fn val<T: Copy>(v: &S<T>) -> Option<T> {
     v.as_ref().map(|s| *s.get_ref())
 }
 
-// ---------------------------------------------------------------------------------------------
-// Conversion and validation.
-
-/// The text being parsed, for turning spans into lines.
-struct Ctx<'a> {
-    text: &'a str,
-    origin: &'a str,
-}
-
-impl Ctx<'_> {
-    fn line_of(&self, offset: usize) -> usize {
-        let end = offset.min(self.text.len());
-        self.text.as_bytes()[..end]
-            .iter()
-            .filter(|&&b| b == b'\n')
-            .count()
-            + 1
-    }
-
-    fn invalid(&self, span: Option<Range<usize>>, key: &str, message: String) -> RecipeError {
-        RecipeError::Invalid {
-            origin: self.origin.to_string(),
-            line: span.map(|s| self.line_of(s.start)),
-            key: key.to_string(),
-            message,
-        }
-    }
-
-    /// Rephrases an error of the TOML parser or of serde, naming the table and the key.
-    fn syntax(&self, e: &toml::de::Error) -> RecipeError {
-        let msg = e
-            .message()
-            .trim()
-            .replace('\n', " ")
-            .replace("wanted string or table", "expected a quoted name")
-            .replace("unknown variant `", "unknown value `");
-        let Some(span) = e.span() else {
-            return RecipeError::Syntax {
-                origin: self.origin.to_string(),
-                line: None,
-                key: None,
-                message: msg,
-            };
-        };
-        let mut at = span.start.min(self.text.len());
-        while !self.text.is_char_boundary(at) {
-            at -= 1;
-        }
-        let section = section_at(self.text, at);
-        let unknown = msg
-            .strip_prefix("unknown field `")
-            .and_then(|rest| rest.split_once('`'));
-        let (key, message) = match unknown {
-            Some((name, tail)) => {
-                let tail = tail.trim_start_matches(',').trim();
-                (
-                    Some(name.to_string()),
-                    format!("unknown key `{name}` in {section} ({tail})"),
-                )
-            }
-            None => match key_at(self.text, at) {
-                Some(k) => {
-                    let m = format!("key `{k}` in {section}: {msg}");
-                    (Some(k), m)
-                }
-                None => (None, format!("in {section}: {msg}")),
-            },
-        };
-        RecipeError::Syntax {
-            origin: self.origin.to_string(),
-            line: Some(self.line_of(at)),
-            key,
-            message,
-        }
-    }
-}
-
-/// Parses a table header line (`[a.b]` or `[[a]]`, a trailing comment allowed): the dotted
-/// name and whether it is an array of tables. Lines of a multi-line array such as `[0, 1],` or
-/// `[1, 1]]` are not headers.
-fn header(line: &str) -> Option<(String, bool)> {
-    let t = line.trim();
-    let (inner, rest, array) = if let Some(r) = t.strip_prefix("[[") {
-        let (inner, rest) = r.split_once("]]")?;
-        (inner, rest, true)
-    } else {
-        let r = t.strip_prefix('[')?;
-        let (inner, rest) = r.split_once(']')?;
-        (inner, rest, false)
-    };
-    let rest = rest.trim();
-    if !(rest.is_empty() || rest.starts_with('#')) {
-        return None;
-    }
-    let ok = |c: char| c.is_ascii_alphanumeric() || "_-. \t\"'".contains(c);
-    if inner.trim().is_empty() || !inner.chars().all(ok) {
-        return None;
-    }
-    let name = inner
-        .split('.')
-        .map(|p| p.trim().trim_matches(|c| c == '"' || c == '\''))
-        .collect::<Vec<_>>()
-        .join(".");
-    Some((name, array))
-}
-
-/// The table the byte `offset` of `text` lies in, as shown in messages (`[[layer]] 2`,
-/// `[layer.mask] of [[layer]] 2`, `[output]`, `the top level`), from the headers above it.
-fn section_at(text: &str, offset: usize) -> String {
-    let end = text[offset..].find('\n').map_or(text.len(), |i| offset + i);
-    let mut layers = 0usize;
-    let mut current: Option<(String, bool)> = None;
-    for line in text[..end].lines() {
-        if let Some((name, array)) = header(line) {
-            if array && name == "layer" {
-                layers += 1;
-            }
-            current = Some((name, array));
-        }
-    }
-    match current {
-        None => "the top level".to_string(),
-        Some((name, true)) if name == "layer" => format!("[[layer]] {layers}"),
-        Some((name, false)) if name.starts_with("layer.") && layers > 0 => {
-            format!("[{name}] of [[layer]] {layers}")
-        }
-        Some((name, true)) => format!("[[{name}]]"),
-        Some((name, false)) => format!("[{name}]"),
-    }
-}
-
-/// The key whose value holds the byte `offset`: the last `key =` before it on its line, or
-/// else the nearest line above (within the same table) that starts with `key =` (for values
-/// that span lines).
-fn key_at(text: &str, offset: usize) -> Option<String> {
-    let is_key = |c: char| c.is_ascii_alphanumeric() || c == '_' || c == '-';
-    let key_before_eq = |s: &str| -> Option<String> {
-        let (before, _) = s.rsplit_once('=')?;
-        let before = before.trim_end();
-        let start = before
-            .char_indices()
-            .rev()
-            .take_while(|&(_, c)| is_key(c))
-            .last()
-            .map(|(i, _)| i)?;
-        Some(before[start..].to_string())
-    };
-    let line_start = text[..offset].rfind('\n').map_or(0, |i| i + 1);
-    if let Some(k) = key_before_eq(&text[line_start..offset]) {
-        return Some(k);
-    }
-    for line in text[..line_start].lines().rev() {
-        if header(line).is_some() {
-            return None;
-        }
-        let t = line.trim_start();
-        let k: String = t.chars().take_while(|&c| is_key(c)).collect();
-        if !k.is_empty() && t[k.len()..].trim_start().starts_with('=') {
-            return Some(k);
-        }
-    }
-    None
-}
-
-/// A finite value in `[lo, hi]`, or an error naming the key.
 fn in_range(
     ctx: &Ctx<'_>,
     v: &Spanned<f64>,
@@ -1161,63 +692,37 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
     })
 }
 
-impl Recipe {
-    /// Parses and validates a recipe. `origin` names the text in error messages (usually the
-    /// file name); raster mask paths are kept as written.
-    pub fn from_toml(text: &str, origin: &str) -> Result<Recipe, RecipeError> {
-        let ctx = Ctx { text, origin };
-        let raw: RawRecipe = toml::from_str(text).map_err(|e| ctx.syntax(&e))?;
-        let output = output(&ctx, raw.output)?;
-        let (span, layers) = match raw.layer {
-            Some(l) => {
-                let span = l.span();
-                (Some(span), l.into_inner())
-            }
-            None => (None, Vec::new()),
-        };
-        if layers.is_empty() {
-            return Err(ctx.invalid(
-                span,
-                "layer",
-                "no [[layer]] table; a recipe needs at least one layer".to_string(),
-            ));
+/// Parses and validates a recipe: the body of [`Recipe::from_toml`].
+pub(super) fn parse(text: &str, origin: &str) -> Result<Recipe, RecipeError> {
+    let ctx = Ctx { text, origin };
+    let raw: RawRecipe = toml::from_str(text).map_err(|e| ctx.syntax(&e))?;
+    let output = output(&ctx, raw.output)?;
+    let (span, layers) = match raw.layer {
+        Some(l) => {
+            let span = l.span();
+            (Some(span), l.into_inner())
         }
-        let layers = layers
-            .into_iter()
-            .enumerate()
-            .map(|(i, l)| layer(&ctx, i + 1, l))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(Recipe { layers, output })
+        None => (None, Vec::new()),
+    };
+    if layers.is_empty() {
+        return Err(ctx.invalid(
+            span,
+            "layer",
+            "no [[layer]] table; a recipe needs at least one layer".to_string(),
+        ));
     }
-
-    /// Reads, parses and validates the recipe file at `path`. Relative raster mask paths are
-    /// resolved against the recipe's directory.
-    pub fn load(path: impl AsRef<Path>) -> Result<Recipe, RecipeError> {
-        let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|cause| RecipeError::Read {
-            path: path.to_path_buf(),
-            cause,
-        })?;
-        let mut recipe = Recipe::from_toml(&text, &path.display().to_string())?;
-        if let Some(dir) = path.parent() {
-            for layer in &mut recipe.layers {
-                if let Some(MaskSpec {
-                    source: MaskSource::Raster(p),
-                    ..
-                }) = &mut layer.mask
-                {
-                    if p.is_relative() {
-                        *p = dir.join(&*p);
-                    }
-                }
-            }
-        }
-        Ok(recipe)
-    }
+    let layers = layers
+        .into_iter()
+        .enumerate()
+        .map(|(i, l)| layer(&ctx, i + 1, l))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Recipe { layers, output })
 }
 
 #[cfg(test)]
 mod tests {
+    use std::path::Path;
+
     use super::*;
 
     fn parse(text: &str) -> Result<Recipe, RecipeError> {
