@@ -18,6 +18,7 @@ use crate::kernel::simd::Backend;
 
 /// Sample type of the output raster.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum OutputType {
     /// 8-bit, `round(255 A)`, masked nodata.
     #[default]
@@ -36,6 +37,19 @@ pub enum OutputType {
 }
 
 impl OutputType {
+    /// The names of the plain types (`--output-type`), in order; RGB comes from a recipe.
+    pub const NAMES: &'static [&'static str] = &["u8", "u16", "f32"];
+
+    /// The type's name: one of [`Self::NAMES`], or `rgb`.
+    pub fn name(self) -> &'static str {
+        match self {
+            OutputType::U8 => "u8",
+            OutputType::U16 => "u16",
+            OutputType::F32 => "f32",
+            OutputType::Rgb { .. } => "rgb",
+        }
+    }
+
     /// Bands of the output.
     pub fn bands(self) -> usize {
         match self {
@@ -55,8 +69,33 @@ impl OutputType {
     }
 }
 
-/// Compression of the output tiles.
+impl std::str::FromStr for OutputType {
+    type Err = Error;
+
+    /// A plain type of [`OutputType::NAMES`] (RGB needs its colours: a recipe's `[output]`).
+    fn from_str(text: &str) -> Result<Self> {
+        match text {
+            "u8" => Ok(OutputType::U8),
+            "u16" => Ok(OutputType::U16),
+            "f32" => Ok(OutputType::F32),
+            _ => Err(crate::kernel::unknown_name(
+                "output-type",
+                text,
+                OutputType::NAMES,
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for OutputType {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Compression of the output tiles (`--compress`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum Compression {
     /// DEFLATE with a predictor.
     #[default]
@@ -67,8 +106,15 @@ pub enum Compression {
     None,
 }
 
+crate::kernel::named_enum!(Compression, "compress", {
+    Deflate => "deflate",
+    Zstd => "zstd",
+    None => "none",
+});
+
 /// How the staging file (the intermediate tiled GeoTIFF, see [`crate::io::cog`]) is stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum StagingCodec {
     /// Uncompressed when it fits in a quarter of the free disk space, else ZSTD.
     #[default]
@@ -80,6 +126,12 @@ pub enum StagingCodec {
     /// Always uncompressed (least CPU; 2 bytes per cell for u8, 4 for f32 and RGB).
     None,
 }
+
+crate::kernel::named_enum!(StagingCodec, "staging", {
+    Auto => "auto",
+    Zstd => "zstd",
+    None => "none",
+});
 
 /// What to write and where.
 #[derive(Debug, Clone)]
@@ -328,5 +380,25 @@ mod tests {
             assert_eq!(v8, portable8, "u8 on {backend:?}");
             assert_eq!(v16, portable16, "u16 on {backend:?}");
         }
+    }
+
+    #[test]
+    fn output_names_parse_back() {
+        for name in OutputType::NAMES {
+            assert_eq!(name.parse::<OutputType>().unwrap().name(), *name);
+        }
+        for name in Compression::NAMES {
+            assert_eq!(name.parse::<Compression>().unwrap().name(), *name);
+        }
+        for name in StagingCodec::NAMES {
+            assert_eq!(name.parse::<StagingCodec>().unwrap().name(), *name);
+        }
+        let e = "rgb".parse::<OutputType>().unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "invalid parameter --output-type: \"rgb\"; it must be one of u8, u16, f32"
+        );
+        let e = "lzw".parse::<Compression>().unwrap_err().to_string();
+        assert!(e.starts_with("invalid parameter --compress: "), "{e}");
     }
 }

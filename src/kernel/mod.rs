@@ -11,6 +11,57 @@
 //! - [`reference`](mod@reference) the plain `f64` implementation of the contract, for tests and benchmarks;
 //! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512), chosen once at run time.
 
+/// Defines the names of a plain parameter enum in one place: `NAMES` (in order, for the
+/// command line's possible values and for messages), `ACCEPTED` (the names, then the aliases a
+/// recipe also takes), `name()`, [`FromStr`](std::str::FromStr) (names and aliases) and
+/// `Display` (the name). The command line, recipes and messages all read these.
+macro_rules! named_enum {
+    ($ty:ident, $param:literal, {
+        $($variant:ident => $name:literal $(| $alias:literal)*),+ $(,)?
+    }) => {
+        impl $ty {
+            /// The names, in order: the values of the command-line flag and of the recipe key.
+            pub const NAMES: &'static [&'static str] = &[$($name),+];
+            /// The names, then the aliases a recipe also accepts.
+            pub const ACCEPTED: &'static [&'static str] = &[$($name),+ $($(, $alias)*)+];
+            /// The value's name (an element of [`Self::NAMES`]).
+            pub fn name(self) -> &'static str {
+                match self {
+                    $($ty::$variant => $name),+
+                }
+            }
+        }
+
+        impl std::str::FromStr for $ty {
+            type Err = crate::error::Error;
+
+            /// A name of [`Self::NAMES`] or an alias of [`Self::ACCEPTED`]; anything else is
+            /// refused naming the parameter and the names.
+            fn from_str(text: &str) -> crate::error::Result<Self> {
+                match text {
+                    $($name $(| $alias)* => Ok($ty::$variant),)+
+                    _ => Err(crate::kernel::unknown_name($param, text, Self::NAMES)),
+                }
+            }
+        }
+
+        impl std::fmt::Display for $ty {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    };
+}
+pub(crate) use named_enum;
+
+/// The refusal of an unknown name for the parameter `param`, listing the names.
+pub(crate) fn unknown_name(param: &'static str, text: &str, names: &[&str]) -> Error {
+    invalid(
+        param,
+        format!("{text:?}; it must be one of {}", names.join(", ")),
+    )
+}
+
 pub mod ao;
 pub mod flat;
 pub mod prefilter;
@@ -54,8 +105,9 @@ impl RowLoop for Serial {
     }
 }
 
-/// Distance falloff `W(d)` applied to each rise of the horizon.
+/// Distance falloff `W(d)` applied to each rise of the horizon (`--falloff`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum Falloff {
     /// `W(d) = 1 - (d/R)^2`.
     #[default]
@@ -63,6 +115,11 @@ pub enum Falloff {
     /// `W(d) = 1`: the result is the sky-view factor (Zaksek et al. 2011).
     None,
 }
+
+named_enum!(Falloff, "falloff", {
+    Quadratic => "quadratic",
+    None => "none",
+});
 
 /// Ambient-occlusion parameters, in the user's units (cells and degrees).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -158,6 +215,7 @@ impl Default for FastOptions {
 
 /// Quality presets (`--quality`), from the exact contract to a quick draft.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum Quality {
     /// The contract, every sample.
     #[default]
@@ -171,6 +229,14 @@ pub enum Quality {
     /// Early exit, very sparse steps and a quarter of the rays per row.
     Draft,
 }
+
+named_enum!(Quality, "quality", {
+    Exact => "exact",
+    High => "high",
+    Balanced => "balanced",
+    Fast => "fast",
+    Draft => "draft",
+});
 
 impl Quality {
     /// The fast-path options of the preset.
@@ -203,6 +269,50 @@ impl Quality {
                 ..FastOptions::default()
             },
         }
+    }
+}
+
+impl FastOptions {
+    /// The fast-path options of a quality preset for `params`, with the pre-smoothing of
+    /// `details` (`--details`, a recipe's `details`): sigma `(1 - details) radius / 10` cells,
+    /// and no more interleaved ray sets than rays. Anti-aliasing stays off (see
+    /// [`validate_antialias`]). The one mapping behind the command line and recipes.
+    pub fn for_preset(quality: Quality, details: f64, params: &AoParams) -> Result<FastOptions> {
+        validate_details(details)?;
+        let mut fast = quality.options();
+        fast.smoothing_cells = (1.0 - details) * params.radius_cells / 10.0;
+        fast.interleave = fast.interleave.min(params.rays);
+        Ok(fast)
+    }
+}
+
+/// Default amount of terrain detail (`--details`, a recipe's `details`): all of it.
+pub const DEFAULT_DETAILS: f64 = 1.0;
+/// Largest anti-aliasing factor accepted (`--antialias`): N x N ray origins per cell cost N^2.
+pub const MAX_ANTIALIAS: usize = 8;
+
+/// Checks an amount of terrain detail (`--details`, a recipe's `details`): finite, in
+/// `[0, 1]`.
+pub fn validate_details(details: f64) -> Result<()> {
+    if details.is_finite() && (0.0..=1.0).contains(&details) {
+        Ok(())
+    } else {
+        Err(invalid(
+            "details",
+            format!("{}; it must be in [0, 1] (1 = all detail)", details),
+        ))
+    }
+}
+
+/// Checks an anti-aliasing factor (`--antialias`): between 1 and [`MAX_ANTIALIAS`].
+pub fn validate_antialias(antialias: usize) -> Result<()> {
+    if (1..=MAX_ANTIALIAS).contains(&antialias) {
+        Ok(())
+    } else {
+        Err(invalid(
+            "antialias",
+            format!("{antialias}; it must be between 1 and {MAX_ANTIALIAS}"),
+        ))
     }
 }
 
@@ -1021,6 +1131,64 @@ mod tests {
                 .unwrap()
             };
             assert_eq!(plan(big).rays, plan(residue).rays, "{big:e} vs {residue}");
+        }
+    }
+
+    #[test]
+    fn names_parse_back_and_unknown_names_are_refused() {
+        for name in Quality::NAMES {
+            let q: Quality = name.parse().unwrap();
+            assert_eq!(q.name(), *name);
+            assert_eq!(q.to_string(), *name);
+        }
+        for name in Falloff::NAMES {
+            assert_eq!(name.parse::<Falloff>().unwrap().name(), *name);
+        }
+        assert_eq!(Quality::default().name(), "exact");
+        assert_eq!(Falloff::default().name(), "quadratic");
+        let e = "Exact".parse::<Quality>().unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "invalid parameter --quality: \"Exact\"; it must be one of exact, high, balanced, fast, draft"
+        );
+        let e = "off".parse::<Falloff>().unwrap_err().to_string();
+        assert!(e.starts_with("invalid parameter --falloff: \"off\""), "{e}");
+    }
+
+    #[test]
+    fn a_preset_smooths_by_the_details_and_interleaves_no_more_than_the_rays() {
+        let params = AoParams {
+            rays: 2,
+            radius_cells: 30.0,
+            ..AoParams::default()
+        };
+        let fast = FastOptions::for_preset(Quality::Draft, 0.5, &params).unwrap();
+        assert_eq!(fast.interleave, 2);
+        assert_eq!(fast.smoothing_cells, 1.5);
+        assert_eq!(fast.antialias, 1);
+        assert_eq!(
+            FastOptions::for_preset(Quality::Exact, DEFAULT_DETAILS, &AoParams::default()).unwrap(),
+            FastOptions::default()
+        );
+        for bad in [-0.1, 1.5, f64::NAN, f64::INFINITY] {
+            let e = FastOptions::for_preset(Quality::Fast, bad, &params).unwrap_err();
+            assert!(
+                e.to_string().starts_with("invalid parameter --details: "),
+                "{e}"
+            );
+        }
+    }
+
+    #[test]
+    fn antialias_is_bounded() {
+        assert!(validate_antialias(1).is_ok());
+        assert!(validate_antialias(MAX_ANTIALIAS).is_ok());
+        for bad in [0, MAX_ANTIALIAS + 1, usize::MAX] {
+            let e = validate_antialias(bad).unwrap_err().to_string();
+            assert_eq!(
+                e,
+                format!("invalid parameter --antialias: {bad}; it must be between 1 and 8")
+            );
         }
     }
 }

@@ -48,8 +48,9 @@ use crate::grid::{CellSize, Orientation};
 /// Halo the shading and slope kernels need: the 3 x 3 window reaches one cell.
 pub const SHADE_HALO: usize = 1;
 
-/// The 3 x 3 gradient estimator (`gdaldem -alg`).
+/// The 3 x 3 gradient estimator (`gdaldem -alg`, `--alg`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum GradientAlg {
     /// Horn (1981), third-order finite difference weighting all eight neighbours
     /// (gdaldem's default); smoother, better on rough terrain.
@@ -59,6 +60,11 @@ pub enum GradientAlg {
     /// neighbours; sharper, better on smooth terrain.
     ZevenbergenThorne,
 }
+
+super::named_enum!(GradientAlg, "alg", {
+    Horn => "horn",
+    ZevenbergenThorne => "zevenbergen" | "zevenbergenthorne" | "zevenbergen-thorne",
+});
 
 impl GradientAlg {
     /// Divisor of the raw window difference: 8 for Horn, 2 for Zevenbergen-Thorne.
@@ -73,6 +79,7 @@ impl GradientAlg {
 /// How the light is combined (`gdaldem hillshade` without a flag, `-multidirectional`,
 /// `-combined`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum ShadeMode {
     /// One light from the azimuth and altitude (Lambertian reflectance).
     #[default]
@@ -84,6 +91,12 @@ pub enum ShadeMode {
     /// darkens the cell, so flat ground is white and steep slopes facing away are black.
     Combined,
 }
+
+super::named_enum!(ShadeMode, "mode", {
+    Single => "single",
+    Multidirectional => "multidirectional",
+    Combined => "combined",
+});
 
 /// Hillshade parameters, in degrees and metres; [`Default`] is gdaldem's defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -546,5 +559,26 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn gradient_and_mode_names_parse_back_with_the_aliases() {
+        for name in GradientAlg::NAMES {
+            assert_eq!(name.parse::<GradientAlg>().unwrap().name(), *name);
+        }
+        for alias in ["zevenbergenthorne", "zevenbergen-thorne"] {
+            assert_eq!(
+                alias.parse::<GradientAlg>().unwrap(),
+                GradientAlg::ZevenbergenThorne
+            );
+        }
+        for name in ShadeMode::NAMES {
+            assert_eq!(name.parse::<ShadeMode>().unwrap().name(), *name);
+        }
+        let e = "sobel".parse::<GradientAlg>().unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "invalid parameter --alg: \"sobel\"; it must be one of horn, zevenbergen"
+        );
     }
 }
