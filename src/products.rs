@@ -215,9 +215,7 @@ impl RecipeProduct {
                     quality,
                     details,
                 } => {
-                    let mut fast = quality.options();
-                    fast.smoothing_cells = (1.0 - details) * params.radius_cells / 10.0;
-                    fast.interleave = fast.interleave.min(params.rays);
+                    let fast = FastOptions::for_preset(*quality, *details, params)?;
                     BoundLayer::Ao(AoKernel::with_fast(
                         params,
                         georef.reference_cell_m(),

@@ -248,3 +248,35 @@ fn curve_points_with_three_coordinates_are_refused() {
         ),
     );
 }
+
+/// `details` has one check in the library: a recipe's layer and `--details` refuse the same
+/// value with the same reason (the recipe's message adds the file, line and table).
+#[test]
+fn a_recipe_and_the_command_line_refuse_details_with_the_same_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let dem = dem_path("volcano.tif");
+    let reason = "2; it must be in [0, 1] (1 = all detail)";
+
+    let out = dir.path().join("ao.tif");
+    let o = common::run_ao(&dem, &out, &["--details", "2", "--quiet"]);
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.starts_with(&format!(
+            "terrain-ao: error: invalid parameter --details: {reason}"
+        )),
+        "{stderr}"
+    );
+
+    let recipe = dir.path().join("r.toml");
+    std::fs::write(&recipe, "[[layer]]\nkind = \"ao\"\ndetails = 2\n").unwrap();
+    fails_with(
+        dir.path(),
+        &recipe,
+        &dem,
+        &format!(
+            "invalid parameter --recipe: {} line 3: `details` in [[layer]] 1: {reason}",
+            recipe.display()
+        ),
+    );
+}

@@ -274,3 +274,56 @@ fn a_missing_test_dem_fails_under_ci_and_is_skipped_elsewhere() {
     assert!(strict.is_err(), "a missing DEM must fail under CI");
     assert!(common::present_or_fail(&dem_path("volcano.tif"), true));
 }
+
+/// Each enum flag lists the library's names as its possible values and shows the library's
+/// default: the command line has no copy of either.
+#[test]
+fn enum_flags_list_the_library_names_and_defaults() {
+    use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
+    use terrain_ao::kernel::shade::GradientAlg;
+    use terrain_ao::kernel::{Falloff, Quality};
+
+    let check = |command: &str, flag: &str, names: &[&str], default: String| {
+        let o = run(&[command, "--help"]);
+        assert_eq!(o.status.code(), Some(0), "{o:?}");
+        // The help wraps within 100 columns: compare it as one line of words.
+        let help = stdout(&o).split_whitespace().collect::<Vec<_>>().join(" ");
+        let at = help
+            .find(&format!("{flag} <"))
+            .unwrap_or_else(|| panic!("{flag} not in `{command} --help`: {help}"));
+        let text = &help[at..];
+        let end = text.find(']').map_or(text.len(), |i| i + 1);
+        let end = end + text[end..].find(']').map_or(0, |i| i + 1);
+        let entry = &text[..end];
+        assert!(
+            entry.contains(&format!("[default: {default}]")),
+            "{command} {flag}: {entry}"
+        );
+        assert!(
+            entry.contains(&format!("[possible values: {}]", names.join(", "))),
+            "{command} {flag}: {entry}"
+        );
+    };
+    check(
+        "ao",
+        "--falloff",
+        Falloff::NAMES,
+        Falloff::default().to_string(),
+    );
+    check(
+        "ao",
+        "--quality",
+        Quality::NAMES,
+        Quality::default().to_string(),
+    );
+    for command in ["ao", "hillshade", "render"] {
+        let d = OutputType::default().to_string();
+        check(command, "--output-type", OutputType::NAMES, d);
+        let d = Compression::default().to_string();
+        check(command, "--compress", Compression::NAMES, d);
+        let d = StagingCodec::default().to_string();
+        check(command, "--staging", StagingCodec::NAMES, d);
+    }
+    let d = GradientAlg::default().to_string();
+    check("hillshade", "--alg", GradientAlg::NAMES, d);
+}

@@ -2,7 +2,27 @@
 
 use std::path::PathBuf;
 
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::{Parser, Subcommand};
+
+use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
+use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams};
+use terrain_ao::kernel::{AoParams, Falloff, FastOptions, Quality, DEFAULT_DETAILS};
+use terrain_ao::pipeline::RenderJob;
+
+/// The value parser of a library enum: clap lists and checks `names` (the library's list),
+/// then the library's `FromStr` maps the name.
+fn named<T>(names: &'static [&'static str]) -> impl TypedValueParser<Value = T>
+where
+    T: std::str::FromStr<Err = terrain_ao::Error> + Clone + Send + Sync + 'static,
+{
+    PossibleValuesParser::new(names).try_map(|name| name.parse::<T>())
+}
+
+/// The library's defaults of the engine flags.
+fn job_defaults() -> RenderJob {
+    RenderJob::new("", "")
+}
 
 /// Cartographic ambient occlusion for digital elevation models.
 #[derive(Debug, Parser)]
@@ -62,7 +82,7 @@ pub(crate) struct AssembleArgs {
     /// Memory budget in MiB (GDAL's cache gets a quarter of it).
     #[arg(
         long,
-        default_value_t = 1024,
+        default_value_t = job_defaults().memory_mib,
         value_name = "MIB",
         allow_negative_numbers = true
     )]
@@ -81,7 +101,7 @@ pub(crate) struct AoArgs {
     /// Scan radius in cells (of the cell height at the raster's middle row).
     #[arg(
         long,
-        default_value_t = 30.0,
+        default_value_t = AoParams::default().radius_cells,
         value_name = "CELLS",
         allow_hyphen_values = true
     )]
@@ -89,7 +109,7 @@ pub(crate) struct AoArgs {
     /// Number of rays.
     #[arg(
         long,
-        default_value_t = 20,
+        default_value_t = AoParams::default().rays,
         value_name = "N",
         allow_negative_numbers = true
     )]
@@ -97,7 +117,7 @@ pub(crate) struct AoArgs {
     /// Aperture of the fan of rays in degrees; 360 = all around.
     #[arg(
         long,
-        default_value_t = 360.0,
+        default_value_t = AoParams::default().aperture_deg,
         value_name = "DEG",
         allow_hyphen_values = true
     )]
@@ -105,7 +125,7 @@ pub(crate) struct AoArgs {
     /// Direction the light comes from (0 = north, clockwise); oriented rays point away from it.
     #[arg(
         long,
-        default_value_t = 315.0,
+        default_value_t = AoParams::default().azimuth_deg,
         value_name = "DEG",
         allow_hyphen_values = true
     )]
@@ -113,7 +133,7 @@ pub(crate) struct AoArgs {
     /// Distance between samples along a ray, in cells.
     #[arg(
         long,
-        default_value_t = 1.0,
+        default_value_t = AoParams::default().step_cells,
         value_name = "CELLS",
         allow_hyphen_values = true
     )]
@@ -121,7 +141,7 @@ pub(crate) struct AoArgs {
     /// Flat-area reduction strength a (1 = off; 2-5 brighten valley floors).
     #[arg(
         long,
-        default_value_t = 1.0,
+        default_value_t = AoParams::default().flat,
         value_name = "A",
         allow_hyphen_values = true
     )]
@@ -133,17 +153,17 @@ pub(crate) struct AoArgs {
     #[arg(long, value_name = "CELLS", allow_hyphen_values = true)]
     pub(crate) flat_distance: Option<f64>,
     /// Distance falloff of the occlusion.
-    #[arg(long, value_enum, default_value_t = FalloffArg::Quadratic)]
-    pub(crate) falloff: FalloffArg,
+    #[arg(long, value_parser = named::<Falloff>(Falloff::NAMES), default_value_t = Falloff::default())]
+    pub(crate) falloff: Falloff,
     /// Speed against accuracy: `exact` is the contract; the others use the fast paths whose
     /// measured error is published in the README.
-    #[arg(long, value_enum, default_value_t = QualityArg::Exact)]
-    pub(crate) quality: QualityArg,
+    #[arg(long, value_parser = named::<Quality>(Quality::NAMES), default_value_t = Quality::default())]
+    pub(crate) quality: Quality,
     /// Amount of terrain detail, 1 = all (default); lower values pre-smooth the DEM with a
     /// Gaussian of sigma = (1 - details) x radius / 10 cells, generalising the image.
     #[arg(
         long,
-        default_value_t = 1.0,
+        default_value_t = DEFAULT_DETAILS,
         value_name = "D",
         allow_hyphen_values = true
     )]
@@ -152,7 +172,7 @@ pub(crate) struct AoArgs {
     /// (smooths jagged transitions at steep breaks; costs N^2). 1 = off.
     #[arg(
         long,
-        default_value_t = 1,
+        default_value_t = FastOptions::default().antialias,
         value_name = "N",
         allow_negative_numbers = true
     )]
@@ -167,7 +187,7 @@ pub(crate) struct EngineArgs {
     /// Vertical exaggeration applied to elevations (after conversion to metres).
     #[arg(
         long,
-        default_value_t = 1.0,
+        default_value_t = job_defaults().zfactor,
         value_name = "Z",
         allow_hyphen_values = true
     )]
@@ -179,17 +199,17 @@ pub(crate) struct EngineArgs {
     /// Band of the input to use (1-based).
     #[arg(
         long,
-        default_value_t = 1,
+        default_value_t = job_defaults().band,
         value_name = "N",
         allow_negative_numbers = true
     )]
     pub(crate) band: usize,
     /// Output sample type.
-    #[arg(long, value_enum, default_value_t = OutputTypeArg::U8, help_heading = "Output")]
-    pub(crate) output_type: OutputTypeArg,
+    #[arg(long, value_parser = named::<OutputType>(OutputType::NAMES), default_value_t = job_defaults().output_type, help_heading = "Output")]
+    pub(crate) output_type: OutputType,
     /// Compression of the output tiles.
-    #[arg(long, value_enum, default_value_t = CompressArg::Deflate, help_heading = "Output")]
-    pub(crate) compress: CompressArg,
+    #[arg(long, value_parser = named::<Compression>(Compression::NAMES), default_value_t = job_defaults().compression, help_heading = "Output")]
+    pub(crate) compress: Compression,
     /// Worker threads [default: all cores].
     #[arg(
         long,
@@ -201,7 +221,7 @@ pub(crate) struct EngineArgs {
     /// Block side in cells for the streaming engine.
     #[arg(
         long,
-        default_value_t = 1024,
+        default_value_t = job_defaults().block_size,
         value_name = "CELLS",
         allow_negative_numbers = true,
         help_heading = "Engine"
@@ -210,7 +230,7 @@ pub(crate) struct EngineArgs {
     /// Memory budget in MiB (blocks in flight, queues and GDAL's cache).
     #[arg(
         long,
-        default_value_t = 1024,
+        default_value_t = job_defaults().memory_mib,
         value_name = "MIB",
         allow_negative_numbers = true,
         help_heading = "Engine"
@@ -257,16 +277,16 @@ pub(crate) struct EngineArgs {
     /// `none` never does.
     #[arg(
         long,
-        value_enum,
-        default_value_t = StagingArg::Auto,
+        value_parser = named::<StagingCodec>(StagingCodec::NAMES),
+        default_value_t = job_defaults().staging,
         value_name = "CODEC",
         help_heading = "Engine"
     )]
-    pub(crate) staging: StagingArg,
+    pub(crate) staging: StagingCodec,
     /// Seconds between durable commits of the partial output (resume granularity).
     #[arg(
         long,
-        default_value_t = 5.0,
+        default_value_t = job_defaults().checkpoint.as_secs_f64(),
         value_name = "SECONDS",
         allow_hyphen_values = true,
         hide = true,
@@ -287,7 +307,7 @@ pub(crate) struct HillshadeArgs {
     /// Direction the light comes from (0 = north, clockwise), as gdaldem -az.
     #[arg(
         long,
-        default_value_t = 315.0,
+        default_value_t = HillshadeParams::default().azimuth_deg,
         value_name = "DEG",
         allow_hyphen_values = true
     )]
@@ -295,14 +315,14 @@ pub(crate) struct HillshadeArgs {
     /// Height of the light above the horizon, as gdaldem -alt.
     #[arg(
         long,
-        default_value_t = 45.0,
+        default_value_t = HillshadeParams::default().altitude_deg,
         value_name = "DEG",
         allow_hyphen_values = true
     )]
     pub(crate) altitude: f64,
     /// Gradient algorithm, as gdaldem -alg.
-    #[arg(long, value_enum, default_value_t = AlgArg::Horn)]
-    pub(crate) alg: AlgArg,
+    #[arg(long, value_parser = named::<GradientAlg>(GradientAlg::NAMES), default_value_t = GradientAlg::default())]
+    pub(crate) alg: GradientAlg,
     /// GDAL's multidirectional shading (four lights around the azimuth).
     #[arg(long, conflicts_with = "combined")]
     pub(crate) multidirectional: bool,
@@ -329,46 +349,4 @@ pub(crate) struct RenderArgs {
     pub(crate) preview_size: usize,
     #[command(flatten)]
     pub(crate) engine: EngineArgs,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub(crate) enum AlgArg {
-    Horn,
-    Zevenbergen,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub(crate) enum OutputTypeArg {
-    U8,
-    U16,
-    F32,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub(crate) enum FalloffArg {
-    Quadratic,
-    None,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub(crate) enum QualityArg {
-    Exact,
-    High,
-    Balanced,
-    Fast,
-    Draft,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub(crate) enum CompressArg {
-    Deflate,
-    Zstd,
-    None,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub(crate) enum StagingArg {
-    Auto,
-    Zstd,
-    None,
 }

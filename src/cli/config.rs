@@ -7,9 +7,9 @@ use anyhow::Result;
 
 use terrain_ao::compose::recipe::{OutputMode, Recipe};
 use terrain_ao::grid::Window;
-use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
-use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
-use terrain_ao::kernel::{AoParams, Falloff, Quality};
+use terrain_ao::io::sink::OutputType;
+use terrain_ao::kernel::shade::{HillshadeParams, ShadeMode};
+use terrain_ao::kernel::{validate_antialias, AoParams, FastOptions};
 use terrain_ao::pipeline::{self, Region, RenderJob, ResumeMode};
 use terrain_ao::plan::Shard;
 use terrain_ao::products::Product;
@@ -74,21 +74,9 @@ impl EngineArgs {
                 open_options: self.open_options,
                 zfactor: self.zfactor,
                 product,
-                output_type: match self.output_type {
-                    OutputTypeArg::U8 => OutputType::U8,
-                    OutputTypeArg::U16 => OutputType::U16,
-                    OutputTypeArg::F32 => OutputType::F32,
-                },
-                compression: match self.compress {
-                    CompressArg::Deflate => Compression::Deflate,
-                    CompressArg::Zstd => Compression::Zstd,
-                    CompressArg::None => Compression::None,
-                },
-                staging: match self.staging {
-                    StagingArg::Auto => StagingCodec::Auto,
-                    StagingArg::Zstd => StagingCodec::Zstd,
-                    StagingArg::None => StagingCodec::None,
-                },
+                output_type: self.output_type,
+                compression: self.compress,
+                staging: self.staging,
                 threads: self.threads,
                 block_size: self.block,
                 memory_mib: self.memory,
@@ -119,34 +107,11 @@ impl AoArgs {
             flat: self.flat,
             flat_gradient: self.flat_gradient,
             flat_distance_cells: self.flat_distance,
-            falloff: match self.falloff {
-                FalloffArg::Quadratic => Falloff::Quadratic,
-                FalloffArg::None => Falloff::None,
-            },
+            falloff: self.falloff,
         };
         params.validate()?;
-        if !(self.details.is_finite() && (0.0..=1.0).contains(&self.details)) {
-            anyhow::bail!(
-                "invalid parameter --details: {}; it must be in [0, 1] (1 = all detail)",
-                self.details
-            );
-        }
-        let mut fast = match self.quality {
-            QualityArg::Exact => Quality::Exact,
-            QualityArg::High => Quality::High,
-            QualityArg::Balanced => Quality::Balanced,
-            QualityArg::Fast => Quality::Fast,
-            QualityArg::Draft => Quality::Draft,
-        }
-        .options();
-        fast.smoothing_cells = (1.0 - self.details) * self.radius / 10.0;
-        fast.interleave = fast.interleave.min(self.rays);
-        if !(1..=8).contains(&self.antialias) {
-            anyhow::bail!(
-                "invalid parameter --antialias: {}; it must be between 1 and 8",
-                self.antialias
-            );
-        }
+        let mut fast = FastOptions::for_preset(self.quality, self.details, &params)?;
+        validate_antialias(self.antialias)?;
         fast.antialias = self.antialias;
         self.engine
             .into_job(self.dem, self.out, Product::Ao { params, fast })
@@ -187,10 +152,7 @@ impl HillshadeArgs {
         let params = HillshadeParams {
             azimuth_deg: self.azimuth,
             altitude_deg: self.altitude,
-            alg: match self.alg {
-                AlgArg::Horn => GradientAlg::Horn,
-                AlgArg::Zevenbergen => GradientAlg::ZevenbergenThorne,
-            },
+            alg: self.alg,
             mode: if self.multidirectional {
                 ShadeMode::Multidirectional
             } else if self.combined {

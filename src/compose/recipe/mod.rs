@@ -69,7 +69,7 @@ use super::blend::BlendMode;
 use super::curve::Tone;
 use super::mask::MaskSource;
 use crate::kernel::shade::HillshadeParams;
-use crate::kernel::{AoParams, Quality};
+use crate::kernel::{AoParams, Quality, DEFAULT_DETAILS};
 
 pub use locate::RecipeError;
 
@@ -163,8 +163,8 @@ impl Default for LayerKind {
     fn default() -> Self {
         LayerKind::Ao {
             params: AoParams::default(),
-            quality: Quality::Exact,
-            details: 1.0,
+            quality: Quality::default(),
+            details: DEFAULT_DETAILS,
         }
     }
 }

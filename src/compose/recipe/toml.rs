@@ -17,7 +17,7 @@ use crate::compose::curve::{Curve, CurveError, Levels, Tone};
 use crate::compose::mask::MaskSource;
 use crate::error::Error;
 use crate::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
-use crate::kernel::{AoParams, Falloff, Quality};
+use crate::kernel::{validate_details, AoParams, Falloff, Quality, DEFAULT_DETAILS};
 
 type S<T> = Option<Spanned<T>>;
 
@@ -105,38 +105,85 @@ impl RawKind {
     }
 }
 
-#[derive(Deserialize, Clone, Copy)]
-#[serde(rename_all = "lowercase")]
-enum RawFalloff {
-    Quadratic,
-    #[serde(rename = "none")]
-    Off,
+/// A library enum written by name (`falloff = "none"`): parsed by the type's own `FromStr`,
+/// so a recipe takes exactly the names (and aliases) the library defines.
+#[derive(Clone, Copy)]
+struct Named<T>(T);
+
+/// The names a [`Named`] value accepts, from the library's list.
+trait Names: std::str::FromStr + Copy {
+    /// The names (`NAMES` of the library type).
+    const NAMES: &'static [&'static str];
+    /// Every accepted name: names, then aliases (`ACCEPTED` of the library type).
+    const ACCEPTED: &'static [&'static str];
 }
 
-#[derive(Deserialize, Clone, Copy)]
-#[serde(rename_all = "lowercase")]
-enum RawQuality {
-    Exact,
-    High,
-    Balanced,
-    Fast,
-    Draft,
+impl Names for Falloff {
+    const NAMES: &'static [&'static str] = Falloff::NAMES;
+    const ACCEPTED: &'static [&'static str] = Falloff::ACCEPTED;
+}
+impl Names for Quality {
+    const NAMES: &'static [&'static str] = Quality::NAMES;
+    const ACCEPTED: &'static [&'static str] = Quality::ACCEPTED;
+}
+impl Names for GradientAlg {
+    const NAMES: &'static [&'static str] = GradientAlg::NAMES;
+    const ACCEPTED: &'static [&'static str] = GradientAlg::ACCEPTED;
+}
+impl Names for ShadeMode {
+    const NAMES: &'static [&'static str] = ShadeMode::NAMES;
+    const ACCEPTED: &'static [&'static str] = ShadeMode::ACCEPTED;
 }
 
-#[derive(Deserialize, Clone, Copy)]
-#[serde(rename_all = "lowercase")]
-enum RawAlg {
-    Horn,
-    #[serde(alias = "zevenbergenthorne", alias = "zevenbergen-thorne")]
-    Zevenbergen,
+impl<'de, T: Names> Deserialize<'de> for Named<T> {
+    /// Read as serde reads a unit-variant enum (a quoted name; a table's key is the name), so
+    /// that the parser's messages stay those of an enum.
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Visit<T>(std::marker::PhantomData<T>);
+        impl<'de, T: Names> serde::de::Visitor<'de> for Visit<T> {
+            type Value = Named<T>;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "one of {}", T::ACCEPTED.join(", "))
+            }
+            fn visit_enum<A: serde::de::EnumAccess<'de>>(
+                self,
+                data: A,
+            ) -> Result<Self::Value, A::Error> {
+                use serde::de::{Error as _, VariantAccess as _};
+                let (name, rest): (String, _) = data.variant()?;
+                let Ok(value) = name.parse::<T>() else {
+                    return Err(A::Error::custom(unknown_variant(
+                        &name,
+                        T::NAMES,
+                        T::ACCEPTED,
+                    )));
+                };
+                rest.unit_variant()?;
+                Ok(Named(value))
+            }
+        }
+        d.deserialize_enum("name", T::ACCEPTED, Visit(std::marker::PhantomData))
+    }
 }
 
-#[derive(Deserialize, Clone, Copy)]
-#[serde(rename_all = "lowercase")]
-enum RawShadeMode {
-    Single,
-    Multidirectional,
-    Combined,
+/// serde's message for an unknown variant, with the accepted names listed as its derive lists
+/// them (in order, or all sorted when there are aliases), so the messages stay those of the
+/// derived enums they replace.
+fn unknown_variant(name: &str, names: &[&str], accepted: &[&str]) -> String {
+    let mut list: Vec<&str> = accepted.to_vec();
+    if accepted.len() > names.len() {
+        list.sort_unstable();
+    }
+    let quoted: Vec<String> = list.iter().map(|n| format!("`{n}`")).collect();
+    match quoted.as_slice() {
+        [] => format!("unknown variant `{name}`, there are no variants"),
+        [one] => format!("unknown variant `{name}`, expected {one}"),
+        [a, b] => format!("unknown variant `{name}`, expected {a} or {b}"),
+        many => format!(
+            "unknown variant `{name}`, expected one of {}",
+            many.join(", ")
+        ),
+    }
 }
 
 #[derive(Deserialize)]
@@ -157,14 +204,14 @@ struct RawLayer {
     flat: S<f64>,
     flat_gradient: S<f64>,
     flat_distance: S<f64>,
-    falloff: S<RawFalloff>,
-    quality: S<RawQuality>,
+    falloff: S<Named<Falloff>>,
+    quality: S<Named<Quality>>,
     details: S<f64>,
     // hillshade
     altitude: S<f64>,
     zfactor: S<f64>,
-    alg: S<RawAlg>,
-    mode: S<RawShadeMode>,
+    alg: S<Named<GradientAlg>>,
+    mode: S<Named<ShadeMode>>,
     // slope
     max_deg: S<f64>,
     // elevation
@@ -563,26 +610,14 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
                 flat: val(&raw.flat).unwrap_or(d.flat),
                 flat_gradient: val(&raw.flat_gradient),
                 flat_distance_cells: val(&raw.flat_distance),
-                falloff: match val(&raw.falloff) {
-                    None => d.falloff,
-                    Some(RawFalloff::Quadratic) => Falloff::Quadratic,
-                    Some(RawFalloff::Off) => Falloff::None,
-                },
+                falloff: val(&raw.falloff).map_or(d.falloff, |n| n.0),
             };
             params
                 .validate()
                 .map_err(|e| param_error(ctx, e, &section, &keys, &header))?;
-            let quality = match val(&raw.quality) {
-                None | Some(RawQuality::Exact) => Quality::Exact,
-                Some(RawQuality::High) => Quality::High,
-                Some(RawQuality::Balanced) => Quality::Balanced,
-                Some(RawQuality::Fast) => Quality::Fast,
-                Some(RawQuality::Draft) => Quality::Draft,
-            };
-            let details = match &raw.details {
-                Some(v) => in_range(ctx, v, "details", &section, 0.0, 1.0)?,
-                None => 1.0,
-            };
+            let quality = val(&raw.quality).map_or(Quality::default(), |n| n.0);
+            let details = val(&raw.details).unwrap_or(DEFAULT_DETAILS);
+            validate_details(details).map_err(|e| param_error(ctx, e, &section, &keys, &header))?;
             LayerKind::Ao {
                 params,
                 quality,
@@ -595,17 +630,8 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
                 azimuth_deg: val(&raw.azimuth).unwrap_or(d.azimuth_deg),
                 altitude_deg: val(&raw.altitude).unwrap_or(d.altitude_deg),
                 zfactor: val(&raw.zfactor).unwrap_or(d.zfactor),
-                alg: match val(&raw.alg) {
-                    None => d.alg,
-                    Some(RawAlg::Horn) => GradientAlg::Horn,
-                    Some(RawAlg::Zevenbergen) => GradientAlg::ZevenbergenThorne,
-                },
-                mode: match val(&raw.mode) {
-                    None => d.mode,
-                    Some(RawShadeMode::Single) => ShadeMode::Single,
-                    Some(RawShadeMode::Multidirectional) => ShadeMode::Multidirectional,
-                    Some(RawShadeMode::Combined) => ShadeMode::Combined,
-                },
+                alg: val(&raw.alg).map_or(d.alg, |n| n.0),
+                mode: val(&raw.mode).map_or(d.mode, |n| n.0),
                 orientation: d.orientation,
             };
             params
