@@ -76,6 +76,8 @@ fn slope_expected(p: &AoParams, gamma: f64, uphill_az_deg: f64) -> f64 {
         let weight = match p.falloff {
             Falloff::Quadratic => 1.0 - (s / p.radius_cells).powi(2),
             Falloff::None => 1.0,
+            // `Falloff` is non-exhaustive: a new falloff needs its own oracle here.
+            other => panic!("no oracle for the falloff {other}"),
         };
         let _ = k;
         wao += weight * sin;
