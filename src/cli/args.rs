@@ -153,11 +153,19 @@ pub(crate) struct AoArgs {
     #[arg(long, value_name = "CELLS", allow_hyphen_values = true)]
     pub(crate) flat_distance: Option<f64>,
     /// Distance falloff of the occlusion.
-    #[arg(long, value_parser = named::<Falloff>(Falloff::NAMES), default_value_t = Falloff::default())]
+    #[arg(
+        long,
+        value_parser = named::<Falloff>(Falloff::NAMES),
+        default_value_t = Falloff::default()
+    )]
     pub(crate) falloff: Falloff,
     /// Speed against accuracy: `exact` is the contract; the others use the fast paths whose
     /// measured error is published in the README.
-    #[arg(long, value_parser = named::<Quality>(Quality::NAMES), default_value_t = Quality::default())]
+    #[arg(
+        long,
+        value_parser = named::<Quality>(Quality::NAMES),
+        default_value_t = Quality::default()
+    )]
     pub(crate) quality: Quality,
     /// Amount of terrain detail, 1 = all (default); lower values pre-smooth the DEM with a
     /// Gaussian of sigma = (1 - details) x radius / 10 cells, generalising the image.
@@ -205,10 +213,20 @@ pub(crate) struct EngineArgs {
     )]
     pub(crate) band: usize,
     /// Output sample type.
-    #[arg(long, value_parser = named::<OutputType>(OutputType::NAMES), default_value_t = job_defaults().output_type, help_heading = "Output")]
+    #[arg(
+        long,
+        value_parser = named::<OutputType>(OutputType::NAMES),
+        default_value_t = job_defaults().output_type,
+        help_heading = "Output"
+    )]
     pub(crate) output_type: OutputType,
     /// Compression of the output tiles.
-    #[arg(long, value_parser = named::<Compression>(Compression::NAMES), default_value_t = job_defaults().compression, help_heading = "Output")]
+    #[arg(
+        long,
+        value_parser = named::<Compression>(Compression::NAMES),
+        default_value_t = job_defaults().compression,
+        help_heading = "Output"
+    )]
     pub(crate) compress: Compression,
     /// Worker threads [default: all cores].
     #[arg(
@@ -321,7 +339,11 @@ pub(crate) struct HillshadeArgs {
     )]
     pub(crate) altitude: f64,
     /// Gradient algorithm, as gdaldem -alg.
-    #[arg(long, value_parser = named::<GradientAlg>(GradientAlg::NAMES), default_value_t = GradientAlg::default())]
+    #[arg(
+        long,
+        value_parser = named::<GradientAlg>(GradientAlg::NAMES),
+        default_value_t = GradientAlg::default()
+    )]
     pub(crate) alg: GradientAlg,
     /// GDAL's multidirectional shading (four lights around the azimuth).
     #[arg(long, conflicts_with = "combined")]

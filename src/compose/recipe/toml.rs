@@ -1066,6 +1066,51 @@ opactiy = 0.5
         fails("[[layer]]\nkind = \"ao\n", 2, &["[[layer]] 1"]);
     }
 
+    /// The library's enums read by name give the messages of the serde enums they replaced:
+    /// names in order, or every name and alias sorted.
+    #[test]
+    fn library_enum_names_keep_the_messages_of_an_enum() {
+        let cases = [
+            (
+                "kind = \"ao\"\nquality = \"Exact\"",
+                "key `quality` in [[layer]] 1: unknown value `Exact`, expected one of `exact`, `high`, `balanced`, `fast`, `draft`",
+            ),
+            (
+                "kind = \"ao\"\nfalloff = \"off\"",
+                "key `falloff` in [[layer]] 1: unknown value `off`, expected `quadratic` or `none`",
+            ),
+            (
+                "kind = \"ao\"\nfalloff = 3",
+                "key `falloff` in [[layer]] 1: expected a quoted name",
+            ),
+            (
+                "kind = \"hillshade\"\nalg = \"sobel\"",
+                "key `alg` in [[layer]] 1: unknown value `sobel`, expected one of `horn`, `zevenbergen`, `zevenbergen-thorne`, `zevenbergenthorne`",
+            ),
+            (
+                "kind = \"hillshade\"\nmode = { single = 1 }",
+                "key `single` in [[layer]] 1: expected table, found integer",
+            ),
+        ];
+        for (body, message) in cases {
+            let e = fails(&format!("[[layer]]\n{body}\n"), 3, &[]);
+            assert_eq!(e.to_string(), format!("recipe.toml line 3: {message}"));
+        }
+        for (body, alg) in [
+            (
+                "alg = \"zevenbergen-thorne\"",
+                GradientAlg::ZevenbergenThorne,
+            ),
+            ("alg = \"horn\"", GradientAlg::Horn),
+        ] {
+            let r = parse(&format!("[[layer]]\nkind = \"hillshade\"\n{body}\n")).unwrap();
+            assert!(
+                matches!(r.layers[0].kind, LayerKind::Hillshade(p) if p.alg == alg),
+                "{body}: {r:?}"
+            );
+        }
+    }
+
     #[test]
     fn curves_must_be_monotone() {
         let text = "\
