@@ -5,18 +5,14 @@ mod args;
 mod config;
 mod progress;
 
-use std::io::IsTerminal;
-
 use anyhow::{Context, Result};
 use clap::Parser;
 
 use terrain_ao::pipeline::{self, render_ao, Preview};
-use terrain_ao::render::{NoProgress, Progress};
 
 pub use args::Cli;
 use args::{AssembleArgs, Command};
 use config::Config;
-use progress::{BarProgress, LogProgress};
 
 /// Parses the command line (clap's errors are returned whole, for the caller to print).
 pub fn parse() -> std::result::Result<Cli, clap::Error> {
@@ -69,17 +65,8 @@ fn run_assemble(args: AssembleArgs) -> Result<()> {
     }
     let budget = pipeline::memory_budget_bytes(args.memory)?;
     terrain_ao::io::set_gdal_cache_bytes(pipeline::gdal_cache_bytes(budget));
-    let bar;
-    let log;
-    let progress: &dyn Progress = if args.quiet {
-        &NoProgress
-    } else if std::io::stderr().is_terminal() {
-        bar = BarProgress::new();
-        &bar
-    } else {
-        log = LogProgress::default();
-        &log
-    };
+    let progress = progress::on_stderr(args.quiet);
+    let progress = &*progress;
     let t = std::time::Instant::now();
     let report =
         terrain_ao::assemble::assemble(&args.dir, &args.out, progress).with_context(|| {
@@ -105,17 +92,8 @@ fn run_assemble(args: AssembleArgs) -> Result<()> {
 
 fn run_product(cfg: Config) -> Result<()> {
     let job = &cfg.job;
-    let bar;
-    let log;
-    let progress: &dyn Progress = if cfg.quiet {
-        &NoProgress
-    } else if std::io::stderr().is_terminal() {
-        bar = BarProgress::new();
-        &bar
-    } else {
-        log = LogProgress::default();
-        &log
-    };
+    let progress = progress::on_stderr(cfg.quiet);
+    let progress = &*progress;
     let report = render_ao(job, progress).with_context(|| {
         format!(
             "rendering {} -> {}",

@@ -1,11 +1,24 @@
 //! The progress displays: an indicatif bar when stderr is a terminal, else a short log line
 //! every few seconds (the only place that draws anything).
 
+use std::io::IsTerminal;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use terrain_ao::render::Progress;
+use terrain_ao::render::{NoProgress, Progress};
+
+/// The display of a command: none when `quiet`, the bar when stderr is a terminal, else the
+/// log.
+pub(crate) fn on_stderr(quiet: bool) -> Box<dyn Progress> {
+    if quiet {
+        Box::new(NoProgress)
+    } else if std::io::stderr().is_terminal() {
+        Box::new(BarProgress::new())
+    } else {
+        Box::new(LogProgress::default())
+    }
+}
 
 /// Shared bookkeeping of the two progress displays.
 #[derive(Default)]
