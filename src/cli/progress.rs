@@ -32,6 +32,17 @@ pub(crate) struct Counters {
 }
 
 impl Counters {
+    /// Fresh counters of a phase starting now.
+    fn starting(phase: &'static str, total: u64, unit: &'static str) -> Self {
+        Counters {
+            phase,
+            unit,
+            total,
+            started: Some(std::time::Instant::now()),
+            ..Default::default()
+        }
+    }
+
     fn line(&self) -> String {
         let secs = self.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
         let rate = if secs > 0.0 {
@@ -91,13 +102,7 @@ impl Progress for BarProgress {
         self.bar.set_prefix(phase);
         self.bar.set_message(unit);
         if let Ok(mut c) = self.counters.lock() {
-            *c = Counters {
-                phase,
-                unit,
-                total,
-                started: Some(std::time::Instant::now()),
-                ..Default::default()
-            };
+            *c = Counters::starting(phase, total, unit);
         }
     }
     fn advance(&self, n: u64, cells: u64) {
@@ -135,13 +140,7 @@ pub(crate) struct LogProgress {
 impl Progress for LogProgress {
     fn start(&self, phase: &'static str, total: u64, unit: &'static str) {
         if let Ok(mut c) = self.counters.lock() {
-            *c = Counters {
-                phase,
-                unit,
-                total,
-                started: Some(std::time::Instant::now()),
-                ..Default::default()
-            };
+            *c = Counters::starting(phase, total, unit);
         }
         if let Ok(mut l) = self.last.lock() {
             *l = Some(std::time::Instant::now());
