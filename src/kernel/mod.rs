@@ -50,9 +50,22 @@ macro_rules! named_enum {
                 f.write_str(self.name())
             }
         }
+
+        impl crate::kernel::NamedEnum for $ty {
+            const NAMES: &'static [&'static str] = $ty::NAMES;
+            const ACCEPTED: &'static [&'static str] = $ty::ACCEPTED;
+        }
     };
 }
 pub(crate) use named_enum;
+
+/// The lists of a [`named_enum!`] type, for code generic over them (a recipe's reader).
+pub(crate) trait NamedEnum: std::str::FromStr<Err = Error> + Copy {
+    /// The names, in order.
+    const NAMES: &'static [&'static str];
+    /// The names, then the aliases.
+    const ACCEPTED: &'static [&'static str];
+}
 
 /// The refusal of an unknown name for the parameter `param`, listing the names.
 pub(crate) fn unknown_name(param: &'static str, text: &str, names: &[&str]) -> Error {

@@ -17,7 +17,7 @@ use crate::compose::curve::{Curve, CurveError, Levels, Tone};
 use crate::compose::mask::MaskSource;
 use crate::error::Error;
 use crate::kernel::shade::{GradientAlg, HillshadeParams, ShadeMode};
-use crate::kernel::{validate_details, AoParams, Falloff, Quality, DEFAULT_DETAILS};
+use crate::kernel::{validate_details, AoParams, Falloff, NamedEnum, Quality, DEFAULT_DETAILS};
 
 type S<T> = Option<Spanned<T>>;
 
@@ -110,37 +110,12 @@ impl RawKind {
 #[derive(Clone, Copy)]
 struct Named<T>(T);
 
-/// The names a [`Named`] value accepts, from the library's list.
-trait Names: std::str::FromStr + Copy {
-    /// The names (`NAMES` of the library type).
-    const NAMES: &'static [&'static str];
-    /// Every accepted name: names, then aliases (`ACCEPTED` of the library type).
-    const ACCEPTED: &'static [&'static str];
-}
-
-impl Names for Falloff {
-    const NAMES: &'static [&'static str] = Falloff::NAMES;
-    const ACCEPTED: &'static [&'static str] = Falloff::ACCEPTED;
-}
-impl Names for Quality {
-    const NAMES: &'static [&'static str] = Quality::NAMES;
-    const ACCEPTED: &'static [&'static str] = Quality::ACCEPTED;
-}
-impl Names for GradientAlg {
-    const NAMES: &'static [&'static str] = GradientAlg::NAMES;
-    const ACCEPTED: &'static [&'static str] = GradientAlg::ACCEPTED;
-}
-impl Names for ShadeMode {
-    const NAMES: &'static [&'static str] = ShadeMode::NAMES;
-    const ACCEPTED: &'static [&'static str] = ShadeMode::ACCEPTED;
-}
-
-impl<'de, T: Names> Deserialize<'de> for Named<T> {
+impl<'de, T: NamedEnum> Deserialize<'de> for Named<T> {
     /// Read as serde reads a unit-variant enum (a quoted name; a table's key is the name), so
     /// that the parser's messages stay those of an enum.
     fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         struct Visit<T>(std::marker::PhantomData<T>);
-        impl<'de, T: Names> serde::de::Visitor<'de> for Visit<T> {
+        impl<'de, T: NamedEnum> serde::de::Visitor<'de> for Visit<T> {
             type Value = Named<T>;
             fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
                 write!(f, "one of {}", T::ACCEPTED.join(", "))
