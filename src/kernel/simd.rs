@@ -1,8 +1,15 @@
 //! Vector back-ends for the AO kernel: one portable scalar back-end and, on x86-64, AVX2+FMA
-//! (8 lanes) and AVX-512F (16 lanes). The kernel is written once, generically over [`Lanes`];
-//! each back-end is instantiated inside a `#[target_feature]` function and the best one the CPU
-//! supports is chosen once, at run time ([`Backend::detect`]). `TERRAIN_AO_SIMD=scalar|avx2|avx512`
-//! forces one (tests compare every available back-end with the scalar one).
+//! (8 lanes) and AVX-512F (16 lanes). The kernel is written once, generically over the
+//! crate-private `Lanes` trait; each vector back-end is instantiated inside a
+//! `#[target_feature]` function (`pub(crate) unsafe fn`), called only for a [`Backend`] the CPU
+//! supports. The public API is [`Backend`] alone: the caller chooses it once, at run time
+//! (the CLI through [`Backend::detect`], which honours `TERRAIN_AO_SIMD=scalar|avx2|avx512`),
+//! and passes it to the kernel, which checks it ([`crate::AoKernel::with_backend`]).
+//!
+//! The back-ends and their operations stay private to the crate because their methods are
+//! safe to call yet execute AVX2 or AVX-512 instructions: from public safe code that would be
+//! an illegal instruction on a CPU without them. Inside the crate, the rule is that a vector
+//! back-end's methods run only inside those `#[target_feature]` functions.
 //!
 //! Within one back-end every lane runs the same operations in the same order, so a cell's
 //! result does not depend on which lane or strip computed it: that is what makes block layouts
@@ -12,8 +19,10 @@
 /// A set of `f32` lanes and the handful of operations the AO kernel needs.
 ///
 /// Implementations are zero-sized markers; all methods are `#[inline(always)]` so that they
-/// compile with the target features of the function they are inlined into.
-pub trait Lanes: Copy + 'static {
+/// compile with the target features of the function they are inlined into. Crate-private:
+/// the vector implementations may only run inside a function compiled for their features,
+/// after the CPU was checked (see the module doc).
+pub(crate) trait Lanes: Copy + 'static {
     /// Number of `f32` lanes.
     const LANES: usize;
     /// The vector type.
@@ -49,13 +58,11 @@ pub trait Lanes: Copy + 'static {
     fn max(a: Self::V, b: Self::V) -> Self::V;
     /// Whether `a > b` in any lane (false for NaN lanes).
     fn any_gt(a: Self::V, b: Self::V) -> bool;
-    /// `1 / sqrt(a)` for `a > 0`, accurate to a few `f32` ulps.
-    fn rsqrt(a: Self::V) -> Self::V;
     /// `2 dz / sqrt(h)` for `h > 0`: twice the sine of a sample (`h = dz^2 + d^2`). The
     /// doubled sine saves one multiply in the refinement of the reciprocal square root; the
     /// kernel tracks doubled horizons and halves its weights instead, which is exact.
     fn sine2(dz: Self::V, h: Self::V) -> Self::V;
-    /// [`Lanes::sine2`] from the CPU's reciprocal-square-root estimate alone, without the
+    /// `Lanes::sine2` from the CPU's reciprocal-square-root estimate alone, without the
     /// Newton step: relative error at most [`APPROX_SINE_REL_ERR`] (exact on the scalar
     /// back-end). For the fast presets only.
     fn sine2_approx(dz: Self::V, h: Self::V) -> Self::V;
@@ -66,12 +73,42 @@ pub trait Lanes: Copy + 'static {
     fn horizon_step(s: &mut Self::V, acc: &mut Self::V, sin: Self::V, factor: Self::V);
 }
 
-/// Bound on the relative error of [`Lanes::sine2_approx`]: AVX2's `rsqrt` estimate is within
-/// 1.5 x 2^-12 (3.7e-4), AVX-512's `rsqrt14` within 2^-14, plus a rounding or two.
+/// Bound on the relative error of the back-ends' approximate sines (`sine2_approx`): AVX2's
+/// `rsqrt` estimate is within 1.5 x 2^-12 (3.7e-4), AVX-512's `rsqrt14` within 2^-14, plus a
+/// rounding or two.
 pub const APPROX_SINE_REL_ERR: f32 = 4e-4;
 
 /// Which back-end runs the kernel.
+///
+/// The choice is the only public handle on the vector code: the back-ends themselves and
+/// their operations are private to the crate, and a kernel given a back-end this CPU lacks
+/// runs the scalar one ([`crate::AoKernel::with_backend`]).
+///
+/// ```
+/// use terrain_ao::kernel::simd::Backend;
+///
+/// // Scalar always runs; `detect` never picks a back-end the CPU lacks.
+/// assert!(Backend::Scalar.is_supported());
+/// assert!(Backend::detect().is_supported());
+/// assert!(Backend::available().contains(&Backend::best()));
+/// ```
+///
+/// Safe code cannot reach the vector back-ends, so it cannot run an instruction set the CPU
+/// lacks:
+///
+/// ```compile_fail
+/// use terrain_ao::kernel::simd::Avx512;
+/// ```
+///
+/// ```compile_fail
+/// use terrain_ao::kernel::simd::Avx2;
+/// ```
+///
+/// ```compile_fail
+/// use terrain_ao::kernel::simd::Lanes;
+/// ```
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum Backend {
     /// Portable scalar code (one lane).
     Scalar,
@@ -82,15 +119,27 @@ pub enum Backend {
 }
 
 impl Backend {
+    /// Every back-end, scalar first.
+    pub const ALL: [Backend; 3] = [Backend::Scalar, Backend::Avx2, Backend::Avx512];
+
     /// The best back-end this CPU supports, unless `TERRAIN_AO_SIMD` names another one that
-    /// it supports.
+    /// it supports. For the program's entry point, which reads it once and passes it on; the
+    /// kernel's constructors do not read the environment.
     pub fn detect() -> Backend {
         let forced = std::env::var("TERRAIN_AO_SIMD").ok();
-        match forced.as_deref().map(str::to_ascii_lowercase).as_deref() {
-            Some("scalar") => Backend::Scalar,
-            Some("avx2") if Backend::Avx2.is_supported() => Backend::Avx2,
-            Some("avx512") if Backend::Avx512.is_supported() => Backend::Avx512,
-            _ => Self::best(),
+        let forced = forced.as_deref().map(str::to_ascii_lowercase);
+        Self::ALL
+            .into_iter()
+            .find(|b| Some(b.name()) == forced.as_deref() && b.is_supported())
+            .unwrap_or_else(Self::best)
+    }
+
+    /// The back-end's name, as `TERRAIN_AO_SIMD` spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Scalar => "scalar",
+            Backend::Avx2 => "avx2",
+            Backend::Avx512 => "avx512",
         }
     }
 
@@ -121,12 +170,14 @@ impl Backend {
         }
     }
 
-    /// Every back-end this CPU supports.
+    /// Every back-end this CPU supports, scalar first.
     pub fn available() -> Vec<Backend> {
-        [Backend::Scalar, Backend::Avx2, Backend::Avx512]
-            .into_iter()
-            .filter(|b| b.is_supported())
-            .collect()
+        Self::ALL.into_iter().filter(|b| b.is_supported()).collect()
+    }
+
+    /// Every back-end this CPU lacks (what a test matrix cannot run here).
+    pub fn lacking() -> Vec<Backend> {
+        Self::ALL.into_iter().filter(|b| !b.is_supported()).collect()
     }
 
     /// Lanes per vector.
@@ -141,7 +192,7 @@ impl Backend {
 
 /// The portable back-end: one `f32` per "vector", plain IEEE operations.
 #[derive(Debug, Clone, Copy)]
-pub struct Scalar;
+pub(crate) struct Scalar;
 
 impl Lanes for Scalar {
     const LANES: usize = 1;
@@ -207,10 +258,6 @@ impl Lanes for Scalar {
         a > b
     }
     #[inline(always)]
-    fn rsqrt(a: f32) -> f32 {
-        1.0 / a.sqrt()
-    }
-    #[inline(always)]
     fn sine2(dz: f32, h: f32) -> f32 {
         2.0 * (dz / h.sqrt())
     }
@@ -227,7 +274,7 @@ impl Lanes for Scalar {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub use x86::{Avx2, Avx512};
+pub(crate) use x86::{Avx2, Avx512};
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -236,7 +283,7 @@ mod x86 {
 
     /// AVX2 + FMA back-end, 8 lanes.
     #[derive(Debug, Clone, Copy)]
-    pub struct Avx2;
+    pub(crate) struct Avx2;
 
     // SAFETY (for every `unsafe` block in this impl): the intrinsics need AVX2 and FMA; a value
     // of this back-end is only ever used inside functions compiled with
@@ -307,17 +354,6 @@ mod x86 {
             unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(a, b)) != 0 }
         }
         #[inline(always)]
-        fn rsqrt(a: __m256) -> __m256 {
-            // SAFETY: see the impl comment.
-            unsafe {
-                // 12-bit estimate, one Newton-Raphson step: y (1.5 - 0.5 a y^2).
-                let y = _mm256_rsqrt_ps(a);
-                let half_a = _mm256_mul_ps(a, _mm256_set1_ps(0.5));
-                let t = _mm256_fnmadd_ps(_mm256_mul_ps(half_a, y), y, _mm256_set1_ps(1.5));
-                _mm256_mul_ps(y, t)
-            }
-        }
-        #[inline(always)]
         fn sine2(dz: __m256, h: __m256) -> __m256 {
             // SAFETY: see the impl comment.
             unsafe {
@@ -346,7 +382,7 @@ mod x86 {
 
     /// AVX-512F back-end, 16 lanes.
     #[derive(Debug, Clone, Copy)]
-    pub struct Avx512;
+    pub(crate) struct Avx512;
 
     // SAFETY (for every `unsafe` block in this impl): the intrinsics need AVX-512F; a value of
     // this back-end is only ever used inside functions compiled with
@@ -415,17 +451,6 @@ mod x86 {
         fn any_gt(a: __m512, b: __m512) -> bool {
             // SAFETY: see the impl comment.
             unsafe { _mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, b) != 0 }
-        }
-        #[inline(always)]
-        fn rsqrt(a: __m512) -> __m512 {
-            // SAFETY: see the impl comment.
-            unsafe {
-                // 14-bit estimate, one Newton-Raphson step: y (1.5 - 0.5 a y^2).
-                let y = _mm512_rsqrt14_ps(a);
-                let half_a = _mm512_mul_ps(a, _mm512_set1_ps(0.5));
-                let t = _mm512_fnmadd_ps(_mm512_mul_ps(half_a, y), y, _mm512_set1_ps(1.5));
-                _mm512_mul_ps(y, t)
-            }
         }
         #[inline(always)]
         fn sine2(dz: __m512, h: __m512) -> __m512 {
