@@ -51,7 +51,7 @@ use crate::io::journal::{self, Existing, Fingerprint, Journal};
 use crate::io::sink::{self, Compression, OutputSpec, OutputType, StagingCodec};
 use crate::io::source::DemSource;
 use crate::io::{guard, preview};
-use crate::kernel::{clipped_window, DemBlock, Serial};
+use crate::kernel::{clipped_window, Backend, DemBlock, Serial};
 use crate::plan::{shard_range, BlockPlan, PlannedBlock, Shard, TILE_SIZE};
 use crate::products::{BlockKernel, Product};
 use crate::render::{Progress, Split};
@@ -759,7 +759,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let georef = *src.georef();
     let kernel = job
         .product
-        .bind(&georef, src.origin_m(), (rw, rh), src.projection_wkt())?;
+        .bind(&georef, src.origin_m(), (rw, rh), src.projection_wkt(), Backend::detect())?;
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
         kernel

@@ -21,7 +21,7 @@ use crate::error::{Error, Result};
 use crate::grid::CellSize;
 use crate::kernel::shade::{self, GradientAlg, HillshadeParams, SHADE_HALO};
 use crate::kernel::RowLoop;
-use crate::kernel::{AoKernel, AoParams, DemBlock, FastOptions};
+use crate::kernel::{AoKernel, AoParams, Backend, DemBlock, FastOptions};
 use crate::render::{compute_block, Split};
 use crate::units::Georef;
 
@@ -77,14 +77,15 @@ pub trait BlockKernel: Sync {
 impl Product {
     /// Binds the product to a raster (`origin_m`: the elevation origin the source subtracted,
     /// see [`crate::io::source::DemSource::origin_m`]; `size`: the raster's width and height;
-    /// `crs_wkt`: its CRS as WKT, empty for none). A recipe's mask rasters are checked here:
-    /// they must exist and lie on the raster's grid.
+    /// `crs_wkt`: its CRS as WKT, empty for none; `backend`: the AO kernels' back-end). A
+    /// recipe's mask rasters are checked here: they must exist and lie on the raster's grid.
     pub fn bind(
         &self,
         georef: &Georef,
         origin_m: f64,
         size: (usize, usize),
         crs_wkt: &str,
+        backend: Backend,
     ) -> Result<Box<dyn BlockKernel>> {
         Ok(match self {
             Product::Ao { params, fast } => Box::new(AoProduct(AoKernel::with_fast(
@@ -92,14 +93,15 @@ impl Product {
                 georef.reference_cell_m(),
                 georef.orientation(),
                 *fast,
-            )?)),
+            )?
+            .with_backend(backend))),
             Product::Hillshade(p) => {
                 p.validate()?;
                 let mut p = *p;
                 p.orientation = georef.orientation();
                 Box::new(ShadeProduct(p))
             }
-            Product::Recipe(r) => Box::new(RecipeProduct::new(r, georef, origin_m, size, crs_wkt)?),
+            Product::Recipe(r) => Box::new(RecipeProduct::new(r, georef, origin_m, size, crs_wkt, backend)?),
         })
     }
 
@@ -206,6 +208,7 @@ impl RecipeProduct {
         origin_m: f64,
         size: (usize, usize),
         crs_wkt: &str,
+        backend: Backend,
     ) -> Result<Self> {
         let mut layers = Vec::new();
         for layer in &recipe.layers {
@@ -223,7 +226,8 @@ impl RecipeProduct {
                         georef.reference_cell_m(),
                         georef.orientation(),
                         fast,
-                    )?)
+                    )?
+                    .with_backend(backend))
                 }
                 LayerKind::Hillshade(p) => {
                     let mut p = *p;

@@ -300,7 +300,7 @@ fn recipe_masks_with_blur_are_seamless_on_a_geographic_dem() {
     .unwrap();
     let product = Product::Recipe(Box::new(recipe));
     let kernel = product
-        .bind(&georef, 0.0, (crop.width, crop.height), "")
+        .bind(&georef, 0.0, (crop.width, crop.height), "", Backend::best())
         .unwrap();
     let kernel = kernel.as_ref();
     let whole = (crop.width, crop.height);

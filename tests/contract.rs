@@ -422,3 +422,78 @@ fn fast_presets_agree_across_backends() {
         }
     }
 }
+
+/// The kernel's constructors choose the back-end from the CPU alone: `TERRAIN_AO_SIMD` is
+/// read by the caller (the CLI's engine, through [`Backend::detect`]) and passed in with
+/// `with_backend`. Checked in a child process, so that no other test shares the variable.
+#[test]
+fn kernel_constructors_do_not_read_the_environment() {
+    const NAME: &str = "kernel_constructors_do_not_read_the_environment";
+    if std::env::var_os("TERRAIN_AO_TEST_CHILD").is_none() {
+        let out = std::process::Command::new(std::env::current_exe().expect("test binary"))
+            .args(["--exact", NAME, "--nocapture", "--test-threads=1"])
+            .env("TERRAIN_AO_TEST_CHILD", "1")
+            .env("TERRAIN_AO_SIMD", "scalar")
+            .output()
+            .expect("run the test binary");
+        assert!(
+            out.status.success(),
+            "child failed: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return;
+    }
+    assert_eq!(Backend::detect(), Backend::Scalar, "detect honours the variable");
+    let p = AoParams::default();
+    let k = AoKernel::new(&p, 10.0, Orientation::default()).unwrap();
+    assert_eq!(k.backend(), Backend::best(), "AoKernel::new");
+    let k = AoKernel::with_fast(&p, 10.0, Orientation::default(), Quality::Fast.options()).unwrap();
+    assert_eq!(k.backend(), Backend::best(), "AoKernel::with_fast");
+}
+
+/// The CLI still honours `TERRAIN_AO_SIMD`: forcing the scalar back-end gives the same
+/// output twice and (on a CPU with a vector back-end) not the vector back-end's rounding.
+#[test]
+fn cli_honours_terrain_ao_simd() {
+    let dir = tempfile::tempdir().unwrap();
+    let dem = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/bigtujunga_30m.tif");
+    let run = |simd: &str, name: &str| {
+        let out = dir.path().join(name);
+        let o = std::process::Command::new(common::bin())
+            .arg("ao")
+            .arg(&dem)
+            .arg(&out)
+            .args(["--quiet", "--output-type", "f32", "--radius", "10"])
+            .env("TERRAIN_AO_SIMD", simd)
+            .env("GDAL_PAM_ENABLED", "NO")
+            .output()
+            .expect("run terrain-ao");
+        assert!(
+            o.status.success(),
+            "TERRAIN_AO_SIMD={simd}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        common::read_raster(&out).data
+    };
+    let scalar = run("scalar", "s1.tif");
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&scalar), bits(&run("scalar", "s2.tif")));
+    let vector: Vec<Backend> = Backend::available()
+        .into_iter()
+        .filter(|&b| b != Backend::Scalar)
+        .collect();
+    if vector.is_empty() {
+        eprintln!("cli_honours_terrain_ao_simd: this CPU has no vector back-end to tell apart");
+    }
+    for b in vector {
+        let name = format!("{b:?}").to_ascii_lowercase();
+        let v = run(&name, &format!("{name}.tif"));
+        assert_ne!(
+            bits(&scalar),
+            bits(&v),
+            "TERRAIN_AO_SIMD={name} gave the scalar output"
+        );
+        eprintln!("cli_honours_terrain_ao_simd: ran scalar and {name}");
+    }
+}

@@ -246,7 +246,7 @@ pub struct AoKernel {
 /// What a block needs besides its elevations for the chosen fast paths (see
 /// [`AoKernel::prepare`]): smoothed base elevations, coarse levels and tile maxima.
 #[derive(Debug, Clone, Default)]
-pub struct Prepared {
+pub(crate) struct Prepared {
     /// Smoothed elevations (details < full), else `None`: the block's own.
     base: Option<Vec<f32>>,
     /// Levels 1.. (coarse means of the base), in the plan's order.
@@ -259,16 +259,19 @@ pub struct Prepared {
 
 impl AoKernel {
     /// A kernel for `params` on a raster whose reference cell size (contract rule 2) is
-    /// `reference_cell_m` metres, using the best vector back-end of this CPU.
+    /// `reference_cell_m` metres, using the best vector back-end of this CPU
+    /// ([`Backend::best`]; the environment is not read: pass another choice, such as
+    /// [`Backend::detect`]'s, with [`AoKernel::with_backend`]).
     pub fn new(params: &AoParams, reference_cell_m: f64, orientation: Orientation) -> Result<Self> {
         Ok(Self {
             plan: RayPlan::new(params, reference_cell_m, orientation)?,
             fast: FastOptions::default(),
-            backend: Backend::detect(),
+            backend: Backend::best(),
         })
     }
 
-    /// A kernel with fast-path options (`FastOptions::default()` is the exact contract).
+    /// A kernel with fast-path options (`FastOptions::default()` is the exact contract), on
+    /// the best back-end of this CPU, as [`AoKernel::new`].
     pub fn with_fast(
         params: &AoParams,
         reference_cell_m: f64,
@@ -299,7 +302,7 @@ impl AoKernel {
         Ok(Self {
             plan: RayPlan::with_sampling(params, reference_cell_m, orientation, fast.sampling)?,
             fast,
-            backend: Backend::detect(),
+            backend: Backend::best(),
         })
     }
 
@@ -320,12 +323,12 @@ impl AoKernel {
     /// Builds what `dem` needs for the chosen fast paths (nothing for the exact contract),
     /// on the calling thread. `cells[r]` is the cell size of core row `r`, as for
     /// [`AoKernel::run_rows`] (panics if there are fewer cell sizes than core rows).
-    pub fn prepare(&self, dem: &DemBlock, cells: &[CellSize]) -> Prepared {
+    pub(crate) fn prepare(&self, dem: &DemBlock, cells: &[CellSize]) -> Prepared {
         self.prepare_with(dem, cells, &super::Serial)
     }
 
     /// [`AoKernel::prepare`] with the row loops of the coarse levels run by `rows`.
-    pub fn prepare_with(
+    pub(crate) fn prepare_with(
         &self,
         dem: &DemBlock,
         cells: &[CellSize],
@@ -394,7 +397,7 @@ impl AoKernel {
 
     /// Bytes of scratch per buffer cell that [`AoKernel::prepare`] allocates for a block (the
     /// smoothed copy, the coarse levels and their construction), an upper bound.
-    pub fn scratch_bytes_per_cell(&self) -> usize {
+    pub(crate) fn scratch_bytes_per_cell(&self) -> usize {
         let smoothing = if self.fast.smoothing_cells > 0.0 {
             4 + 16
         } else {
@@ -412,7 +415,8 @@ impl AoKernel {
         smoothing + levels
     }
 
-    /// The same kernel on another back-end (falls back to scalar if the CPU lacks it).
+    /// The same kernel on another back-end (falls back to scalar if the CPU lacks it: check
+    /// [`AoKernel::backend`] for the one that runs).
     pub fn with_backend(mut self, backend: Backend) -> Self {
         self.backend = if backend.is_supported() {
             backend
@@ -428,7 +432,7 @@ impl AoKernel {
     }
 
     /// The ray plan.
-    pub fn plan(&self) -> &RayPlan {
+    pub(crate) fn plan(&self) -> &RayPlan {
         &self.plan
     }
 
@@ -469,7 +473,7 @@ impl AoKernel {
     /// [`AoKernel::run_rows`] with the block's preparation done once by the caller (so that
     /// several row ranges of a block share it). Panics if `prep` was made for other cell
     /// sizes than `cells` (its coarse levels keep only the rows those reach).
-    pub fn run_prepared(
+    pub(crate) fn run_prepared(
         &self,
         dem: &DemBlock,
         prep: &Prepared,
@@ -510,9 +514,13 @@ impl AoKernel {
             data: base,
             coarse: None,
         }];
-        levels.extend(prep.levels.iter().map(|l| Level {
-            data: &l.upsampled,
-            coarse: Some(l),
+        levels.extend(prep.levels.iter().map(|l| {
+            // The kernel indexes a level's rows with the buffer's row length.
+            debug_assert_eq!(l.width, dem.width(), "a level's rows span the buffer");
+            Level {
+                data: &l.upsampled,
+                coarse: Some(l),
+            }
         }));
         let job = Job {
             dem,
@@ -529,8 +537,8 @@ impl AoKernel {
         match self.backend {
             Backend::Scalar => job.run::<Scalar>(out),
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `self.backend` is Avx2 only if the CPU supports AVX2 and FMA
-            // (`with_backend` and `Backend::detect` check `is_supported`).
+            // SAFETY: `self.backend` is Avx2 only if the CPU supports AVX2 and FMA: the
+            // constructors take `Backend::best()` and `with_backend` checks `is_supported`.
             Backend::Avx2 => unsafe { run_avx2(&job, out) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `self.backend` is Avx512 only if the CPU supports AVX-512F.

@@ -11,9 +11,9 @@
 //! - [`reference`](mod@reference) the plain `f64` implementation of the contract, for tests and benchmarks;
 //! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512), chosen once at run time.
 
-pub mod ao;
-pub mod flat;
-pub mod prefilter;
+pub(crate) mod ao;
+pub(crate) mod flat;
+pub(crate) mod prefilter;
 pub mod reference;
 pub mod shade;
 pub mod simd;
@@ -22,6 +22,7 @@ use crate::error::{Error, Num, Result};
 use crate::grid::{Block, CellSize, Orientation, Window};
 
 pub use ao::AoKernel;
+pub use simd::Backend;
 
 /// How a block's preparation runs its independent loops over rows: one after the other
 /// ([`Serial`]) or in parallel, as the caller chooses (the renderer passes a rayon-backed
@@ -369,18 +370,18 @@ impl AoParams {
 
 /// `K = floor(R/s)`, samples per ray. A relative tolerance of 1e-9 absorbs the rounding of
 /// `R/s` (so radius 3 with step 0.1 gives 30 samples, not 29).
-pub fn samples_per_ray(radius_cells: f64, step_cells: f64) -> usize {
+pub(crate) fn samples_per_ray(radius_cells: f64, step_cells: f64) -> usize {
     let q = radius_cells / step_cells;
     (q * (1.0 + 1e-9)).floor().max(0.0) as usize
 }
 
 /// Offsets within this distance of an integer (in cells) are snapped to it, so a ray that runs
 /// exactly along a row or column samples that row or column only (see the contract's rule 4).
-pub const SNAP_CELLS: f64 = 1e-9;
+pub(crate) const SNAP_CELLS: f64 = 1e-9;
 
 /// Splits an offset in cells into its integer part and a fraction in `[0, 1)`, snapping
 /// fractions within [`SNAP_CELLS`] of 0 or 1 to 0.
-pub fn split_offset(o: f64) -> (i64, f64) {
+pub(crate) fn split_offset(o: f64) -> (i64, f64) {
     let i = o.floor();
     let f = o - i;
     if f < SNAP_CELLS {
@@ -394,7 +395,7 @@ pub fn split_offset(o: f64) -> (i64, f64) {
 
 /// Flat-area reduction constants (contract rule 6), resolved to metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FlatPlan {
+pub(crate) struct FlatPlan {
     /// The knob `a` (> 1 when the reduction is on).
     pub a: f64,
     /// Gradient threshold `Gmax` (rise/run).
@@ -405,7 +406,7 @@ pub struct FlatPlan {
 
 /// One ray direction: the unit vector on the ground (east, north components).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RayDir {
+pub(crate) struct RayDir {
     /// Azimuth theta of the ray, degrees clockwise from north.
     pub azimuth_deg: f64,
     /// sin(theta): eastward component.
@@ -416,7 +417,7 @@ pub struct RayDir {
 
 /// One sample distance along every ray.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StepDist {
+pub(crate) struct StepDist {
     /// Ground distance `d_k = k s` (metres).
     pub d_m: f64,
     /// Falloff weight `W(d_k)`.
@@ -428,7 +429,7 @@ pub struct StepDist {
 /// The raster-wide ray geometry: directions, sample distances, falloff, flat constants.
 /// Everything is in metres except where a name says cells.
 #[derive(Debug, Clone, PartialEq)]
-pub struct RayPlan {
+pub(crate) struct RayPlan {
     /// Ray directions.
     pub rays: Vec<RayDir>,
     /// Sample distances, shared by all rays.
@@ -596,7 +597,7 @@ impl RayPlan {
 }
 
 /// Cells of halo the flat-area gradient needs: 3 for the blur plus 1 for the 3x3 gradient.
-pub const FLAT_HALO: usize = 4;
+pub(crate) const FLAT_HALO: usize = 4;
 
 /// A block of elevations as the kernels see it.
 ///

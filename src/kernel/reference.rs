@@ -50,7 +50,7 @@ pub fn ambient_occlusion(raster: &RasterRef<'_>, params: &AoParams) -> Result<Ve
 }
 
 /// A at one cell; `g` is the normalised gradient min(G/Gmax, 1) (unused without flat).
-pub fn cell_ao(raster: &RasterRef<'_>, plan: &RayPlan, col: usize, row: usize, g: f64) -> f64 {
+pub(crate) fn cell_ao(raster: &RasterRef<'_>, plan: &RayPlan, col: usize, row: usize, g: f64) -> f64 {
     let z0 = raster.get(col, row);
     if z0.is_nan() {
         return f64::NAN;
@@ -116,7 +116,7 @@ fn sample(raster: &RasterRef<'_>, col: usize, row: usize, ox: f64, oy: f64) -> O
 
 /// The 7 x 7 Gaussian blur with clamped edges, renormalised over valid cells, done in 2-D.
 /// NaN at nodata cells.
-pub fn blur(raster: &RasterRef<'_>) -> Vec<f64> {
+pub(crate) fn blur(raster: &RasterRef<'_>) -> Vec<f64> {
     let w = gaussian_weights();
     let (wd, ht) = (raster.width as i64, raster.height as i64);
     let mut out = vec![f64::NAN; raster.width * raster.height];
@@ -144,7 +144,7 @@ pub fn blur(raster: &RasterRef<'_>) -> Vec<f64> {
 }
 
 /// Shary gradient G (rise/run) of the blurred surface at a cell; NaN at a nodata cell.
-pub fn gradient(raster: &RasterRef<'_>, blurred: &[f64], col: usize, row: usize) -> f64 {
+pub(crate) fn gradient(raster: &RasterRef<'_>, blurred: &[f64], col: usize, row: usize) -> f64 {
     let (wd, ht) = (raster.width as i64, raster.height as i64);
     let at = |dc: i64, dr: i64| {
         let x = (col as i64 + dc).clamp(0, wd - 1);
