@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::reference::{self, RasterRef};
-use terrain_ao::kernel::{AoKernel, AoParams};
+use terrain_ao::kernel::{AoKernel, AoParams, Backend};
 use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::synth;
 
@@ -35,7 +35,9 @@ fn main() {
     let params = AoParams::default();
     let z = synth::mountains(n, n, 1);
     let cells = vec![CellSize { dx: cell, dy: cell }; n];
-    let kernel = AoKernel::new(&params, cell, Orientation::default()).unwrap();
+    let kernel = AoKernel::new(&params, cell, Orientation::default())
+        .unwrap()
+        .with_backend(Backend::detect());
     let samples_per_cell = (params.rays * 30) as f64;
     let threads = rayon::current_num_threads();
 

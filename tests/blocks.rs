@@ -5,7 +5,7 @@ mod common;
 
 use common::{have_shared, Crop};
 use terrain_ao::grid::{Block, CellSize, Window};
-use terrain_ao::kernel::simd::Backend;
+use terrain_ao::kernel::Backend;
 use terrain_ao::kernel::{clipped_window, AoKernel, AoParams, DemBlock, Falloff};
 use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::Error;
@@ -79,10 +79,11 @@ fn matrix(name: &str, window: Window) {
         },
     ];
     for p in params {
-        for backend in Backend::available() {
-            let kernel = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation())
-                .unwrap()
-                .with_backend(backend);
+        for backend in common::backends(name) {
+            let kernel = common::on_backend(
+                AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation()).unwrap(),
+                backend,
+            );
             let whole = ao_in_memory(
                 &kernel,
                 &crop.z,

@@ -6,7 +6,7 @@ mod common;
 use common::{compare, have_shared, max_abs_diff, Crop};
 use terrain_ao::grid::{CellSize, Orientation, Window};
 use terrain_ao::kernel::reference::{self, RasterRef};
-use terrain_ao::kernel::simd::Backend;
+use terrain_ao::kernel::Backend;
 use terrain_ao::kernel::{AoKernel, AoParams, Falloff, FastOptions, Quality};
 use terrain_ao::render::{ao_in_memory, NoProgress};
 
@@ -246,12 +246,11 @@ fn check_crop(name: &str, window: Window) {
     let crop = Crop::load(name, Some(window));
     for p in parameter_sets() {
         let r = crop.reference(&p);
-        for backend in Backend::available() {
-            let f = crop.run(
-                &crop
-                    .kernel(&p, FastOptions::default())
-                    .with_backend(backend),
-            );
+        for backend in common::backends(name) {
+            let f = crop.run(&common::on_backend(
+                crop.kernel(&p, FastOptions::default()),
+                backend,
+            ));
             let (max, mean) = compare(&f, &r);
             assert!(
                 max <= BOUND_MAX && mean <= BOUND_MEAN,
@@ -399,7 +398,7 @@ fn fast_presets_agree_across_backends() {
                     ..AoParams::default()
                 };
                 let run = |backend: Backend| {
-                    crop.run(&crop.kernel(&p, q.options()).with_backend(backend))
+                    crop.run(&common::on_backend(crop.kernel(&p, q.options()), backend))
                 };
                 let scalar: Vec<f64> = run(Backend::Scalar).iter().map(|&v| v as f64).collect();
                 // With `approx_sine` (fast, draft) the vector back-ends use the unrefined
@@ -411,7 +410,7 @@ fn fast_presets_agree_across_backends() {
                 } else {
                     1e-5
                 };
-                for backend in Backend::available() {
+                for backend in common::backends(name) {
                     let (max, _) = compare(&run(backend), &scalar);
                     assert!(
                         max <= bound,
@@ -495,5 +494,42 @@ fn cli_honours_terrain_ao_simd() {
             "TERRAIN_AO_SIMD={name} gave the scalar output"
         );
         eprintln!("cli_honours_terrain_ao_simd: ran scalar and {name}");
+    }
+}
+
+/// The back-end matrix says what it can run here: `/proc/cpuinfo`'s flags are the oracle for
+/// which back-ends run and which the CPU lacks; a kernel asked for a lacking one runs (and
+/// reports) the scalar one, never the one it was asked for.
+#[test]
+fn backend_matrix_says_what_ran_and_what_the_cpu_lacks() {
+    let ran = common::backends("backend_matrix_says_what_ran_and_what_the_cpu_lacks");
+    let lacked = Backend::lacking();
+    for b in Backend::ALL {
+        assert!(
+            ran.contains(&b) != lacked.contains(&b),
+            "{} is either run or lacked",
+            b.name()
+        );
+    }
+    if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
+        let flags: Vec<&str> = info
+            .lines()
+            .find(|l| l.starts_with("flags"))
+            .map(|l| l.split_whitespace().collect())
+            .unwrap_or_default();
+        if !flags.is_empty() && cfg!(target_arch = "x86_64") {
+            let has = |f: &str| flags.contains(&f);
+            assert_eq!(Backend::Avx2.is_supported(), has("avx2") && has("fma"));
+            assert_eq!(Backend::Avx512.is_supported(), has("avx512f"));
+        }
+    }
+    let k = AoKernel::new(&AoParams::default(), 10.0, Orientation::default()).unwrap();
+    for b in Backend::ALL {
+        let runs = k.clone().with_backend(b).backend();
+        if ran.contains(&b) {
+            assert_eq!(runs, b);
+        } else {
+            assert_eq!(runs, Backend::Scalar, "{} lacked, yet claimed", b.name());
+        }
     }
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use terrain_ao::grid::{CellSize, Window};
 use terrain_ao::io::source::DemSource;
 use terrain_ao::kernel::reference::{self, RasterRef};
-use terrain_ao::kernel::{AoKernel, AoParams, FastOptions};
+use terrain_ao::kernel::{AoKernel, AoParams, Backend, FastOptions};
 use terrain_ao::render::{ao_in_memory, NoProgress};
 use terrain_ao::units::Georef;
 
@@ -254,4 +254,39 @@ pub fn read_raster(path: &Path) -> Raster {
         geotransform: ds.geo_transform().expect("geotransform"),
         epsg: ds.spatial_ref().ok().and_then(|s| s.auth_code().ok()),
     }
+}
+
+/// The back-ends a matrix test runs here: every one this CPU supports, scalar first (it
+/// always runs). Prints them and the ones the CPU lacks, so that a log says what was not
+/// checked on this machine.
+pub fn backends(test: &str) -> Vec<Backend> {
+    let ran = Backend::available();
+    assert_eq!(
+        ran.first(),
+        Some(&Backend::Scalar),
+        "{test}: the scalar back-end always runs"
+    );
+    let names = |v: &[Backend]| match v {
+        [] => "none".to_string(),
+        v => v.iter().map(|b| b.name()).collect::<Vec<_>>().join(", "),
+    };
+    eprintln!(
+        "{test}: back-ends run: {}; this CPU lacks: {}",
+        names(&ran),
+        names(&Backend::lacking())
+    );
+    ran
+}
+
+/// `kernel` on `backend`, asserting that this is the back-end that runs: a kernel given one
+/// the CPU lacks runs the scalar one, which must not pass for it.
+pub fn on_backend(kernel: AoKernel, backend: Backend) -> AoKernel {
+    let k = kernel.with_backend(backend);
+    assert_eq!(
+        k.backend().name(),
+        backend.name(),
+        "asked for the {} back-end",
+        backend.name()
+    );
+    k
 }
