@@ -757,9 +757,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let src = DemSource::open_with_options(&job.input, job.band, job.zfactor, &job.open_options)?;
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
-    let kernel = job
-        .product
-        .bind(&georef, src.origin_m(), (rw, rh), src.projection_wkt(), Backend::detect())?;
+    let kernel = job.product.bind(
+        &georef,
+        src.origin_m(),
+        (rw, rh),
+        src.projection_wkt(),
+        Backend::detect(),
+    )?;
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
         kernel

@@ -88,20 +88,24 @@ impl Product {
         backend: Backend,
     ) -> Result<Box<dyn BlockKernel>> {
         Ok(match self {
-            Product::Ao { params, fast } => Box::new(AoProduct(AoKernel::with_fast(
-                params,
-                georef.reference_cell_m(),
-                georef.orientation(),
-                *fast,
-            )?
-            .with_backend(backend))),
+            Product::Ao { params, fast } => Box::new(AoProduct(
+                AoKernel::with_fast(
+                    params,
+                    georef.reference_cell_m(),
+                    georef.orientation(),
+                    *fast,
+                )?
+                .with_backend(backend),
+            )),
             Product::Hillshade(p) => {
                 p.validate()?;
                 let mut p = *p;
                 p.orientation = georef.orientation();
                 Box::new(ShadeProduct(p))
             }
-            Product::Recipe(r) => Box::new(RecipeProduct::new(r, georef, origin_m, size, crs_wkt, backend)?),
+            Product::Recipe(r) => Box::new(RecipeProduct::new(
+                r, georef, origin_m, size, crs_wkt, backend,
+            )?),
         })
     }
 
@@ -221,13 +225,15 @@ impl RecipeProduct {
                     let mut fast = quality.options();
                     fast.smoothing_cells = (1.0 - details) * params.radius_cells / 10.0;
                     fast.interleave = fast.interleave.min(params.rays);
-                    BoundLayer::Ao(AoKernel::with_fast(
-                        params,
-                        georef.reference_cell_m(),
-                        georef.orientation(),
-                        fast,
-                    )?
-                    .with_backend(backend))
+                    BoundLayer::Ao(
+                        AoKernel::with_fast(
+                            params,
+                            georef.reference_cell_m(),
+                            georef.orientation(),
+                            fast,
+                        )?
+                        .with_backend(backend),
+                    )
                 }
                 LayerKind::Hillshade(p) => {
                     let mut p = *p;

@@ -443,7 +443,11 @@ fn kernel_constructors_do_not_read_the_environment() {
         );
         return;
     }
-    assert_eq!(Backend::detect(), Backend::Scalar, "detect honours the variable");
+    assert_eq!(
+        Backend::detect(),
+        Backend::Scalar,
+        "detect honours the variable"
+    );
     let p = AoParams::default();
     let k = AoKernel::new(&p, 10.0, Orientation::default()).unwrap();
     assert_eq!(k.backend(), Backend::best(), "AoKernel::new");

@@ -6,10 +6,19 @@
 //! split rows over threads; the result of a cell never depends on that split, nor on the block
 //! layout, as long as the halo is at least [`AoKernel::halo_for`].
 //!
-//! - [`ao`] holds the fast `f32` AO path (data-parallel over the cells of a row, SIMD);
-//! - [`flat`] the Gaussian blur and Shary gradient behind the flat-area reduction;
-//! - [`reference`](mod@reference) the plain `f64` implementation of the contract, for tests and benchmarks;
-//! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512), chosen once at run time.
+//! - `ao` holds the fast `f32` AO path (data-parallel over the cells of a row, SIMD), whose
+//!   public face is [`AoKernel`];
+//! - `prefilter` the fast paths' block preparation: the smoothed base, the coarse levels
+//!   that distant samples read, and the tile maxima of the early exit;
+//! - `flat` the Gaussian blur and Shary gradient behind the flat-area reduction;
+//! - [`reference`](mod@reference) the plain `f64` implementation of the contract, for tests
+//!   and benchmarks;
+//! - [`shade`] hillshade and slope (gdaldem's conventions);
+//! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512): only the choice, [`Backend`],
+//!   is public; the caller makes it once, at run time, and the kernel checks it.
+//!
+//! `ao`, `prefilter` and `flat` are private to the crate: their tap tables, row loops and
+//! levels are implementation details of [`AoKernel`].
 
 pub(crate) mod ao;
 pub(crate) mod flat;

@@ -50,7 +50,13 @@ pub fn ambient_occlusion(raster: &RasterRef<'_>, params: &AoParams) -> Result<Ve
 }
 
 /// A at one cell; `g` is the normalised gradient min(G/Gmax, 1) (unused without flat).
-pub(crate) fn cell_ao(raster: &RasterRef<'_>, plan: &RayPlan, col: usize, row: usize, g: f64) -> f64 {
+pub(crate) fn cell_ao(
+    raster: &RasterRef<'_>,
+    plan: &RayPlan,
+    col: usize,
+    row: usize,
+    g: f64,
+) -> f64 {
     let z0 = raster.get(col, row);
     if z0.is_nan() {
         return f64::NAN;

@@ -15,7 +15,7 @@
 //!   before the byte mapping [`shade_to_byte`]; slope in degrees.
 //!
 //! Window rule: the 3 x 3 window `z0..z8` (row by row from the top-left of the buffer) is
-//! clamped to the block's raster window (edge replication, as [`super::flat`] does), and a
+//! clamped to the block's raster window (edge replication, as `kernel::flat` does), and a
 //! nodata cell of the window takes the centre's value (gdaldem's `-compute_edges` rule for
 //! nodata). A nodata centre gives NaN. gdaldem without `-compute_edges` writes nodata on the
 //! raster's outer ring and wherever the window touches nodata; everywhere else the two agree.

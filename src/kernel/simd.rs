@@ -177,7 +177,10 @@ impl Backend {
 
     /// Every back-end this CPU lacks (what a test matrix cannot run here).
     pub fn lacking() -> Vec<Backend> {
-        Self::ALL.into_iter().filter(|b| !b.is_supported()).collect()
+        Self::ALL
+            .into_iter()
+            .filter(|b| !b.is_supported())
+            .collect()
     }
 
     /// Lanes per vector.
