@@ -6,7 +6,7 @@ mod common;
 use common::{have_shared, Crop};
 use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{Block, CellSize, Window};
-use terrain_ao::kernel::simd::Backend;
+use terrain_ao::kernel::Backend;
 use terrain_ao::kernel::{clipped_window, AoKernel, AoParams, DemBlock, Falloff};
 use terrain_ao::Error;
 
@@ -79,10 +79,11 @@ fn matrix(name: &str, window: Window) {
         },
     ];
     for p in params {
-        for backend in Backend::available() {
-            let kernel = AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation())
-                .unwrap()
-                .with_backend(backend);
+        for backend in common::backends(name) {
+            let kernel = common::on_backend(
+                AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation()).unwrap(),
+                backend,
+            );
             let whole = ao_in_memory(
                 &kernel,
                 &crop.z,
@@ -300,7 +301,7 @@ fn recipe_masks_with_blur_are_seamless_on_a_geographic_dem() {
     .unwrap();
     let product = Product::Recipe(Box::new(recipe));
     let kernel = product
-        .bind(&georef, 0.0, (crop.width, crop.height), "")
+        .bind(&georef, 0.0, (crop.width, crop.height), "", Backend::best())
         .unwrap();
     let kernel = kernel.as_ref();
     let whole = (crop.width, crop.height);

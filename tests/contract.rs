@@ -7,7 +7,7 @@ use common::{compare, have_shared, max_abs_diff, Crop};
 use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation, Window};
 use terrain_ao::kernel::reference::{self, RasterRef};
-use terrain_ao::kernel::simd::Backend;
+use terrain_ao::kernel::Backend;
 use terrain_ao::kernel::{AoKernel, AoParams, Falloff, FastOptions, Quality};
 
 /// Fast-path AO of a synthetic raster with square cells of `cell` metres.
@@ -248,12 +248,11 @@ fn check_crop(name: &str, window: Window) {
     let crop = Crop::load(name, Some(window));
     for p in parameter_sets() {
         let r = crop.reference(&p);
-        for backend in Backend::available() {
-            let f = crop.run(
-                &crop
-                    .kernel(&p, FastOptions::default())
-                    .with_backend(backend),
-            );
+        for backend in common::backends(name) {
+            let f = crop.run(&common::on_backend(
+                crop.kernel(&p, FastOptions::default()),
+                backend,
+            ));
             let (max, mean) = compare(&f, &r);
             assert!(
                 max <= BOUND_MAX && mean <= BOUND_MEAN,
@@ -401,7 +400,7 @@ fn fast_presets_agree_across_backends() {
                     ..AoParams::default()
                 };
                 let run = |backend: Backend| {
-                    crop.run(&crop.kernel(&p, q.options()).with_backend(backend))
+                    crop.run(&common::on_backend(crop.kernel(&p, q.options()), backend))
                 };
                 let scalar: Vec<f64> = run(Backend::Scalar).iter().map(|&v| v as f64).collect();
                 // With `approx_sine` (fast, draft) the vector back-ends use the unrefined
@@ -413,7 +412,7 @@ fn fast_presets_agree_across_backends() {
                 } else {
                     1e-5
                 };
-                for backend in Backend::available() {
+                for backend in common::backends(name) {
                     let (max, _) = compare(&run(backend), &scalar);
                     assert!(
                         max <= bound,
@@ -421,6 +420,122 @@ fn fast_presets_agree_across_backends() {
                     );
                 }
             }
+        }
+    }
+}
+
+/// The kernel's constructors choose the back-end from the CPU alone: `TERRAIN_AO_SIMD` is
+/// read by the caller (the CLI's engine, through [`Backend::detect`]) and passed in with
+/// `with_backend`. Checked in a child process, so that no other test shares the variable.
+#[test]
+fn kernel_constructors_do_not_read_the_environment() {
+    const NAME: &str = "kernel_constructors_do_not_read_the_environment";
+    if std::env::var_os("TERRAIN_AO_TEST_CHILD").is_none() {
+        let out = std::process::Command::new(std::env::current_exe().expect("test binary"))
+            .args(["--exact", NAME, "--nocapture", "--test-threads=1"])
+            .env("TERRAIN_AO_TEST_CHILD", "1")
+            .env("TERRAIN_AO_SIMD", "scalar")
+            .output()
+            .expect("run the test binary");
+        assert!(
+            out.status.success(),
+            "child failed: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return;
+    }
+    assert_eq!(
+        Backend::detect(),
+        Backend::Scalar,
+        "detect honours the variable"
+    );
+    let p = AoParams::default();
+    let k = AoKernel::new(&p, 10.0, Orientation::default()).unwrap();
+    assert_eq!(k.backend(), Backend::best(), "AoKernel::new");
+    let k = AoKernel::with_fast(&p, 10.0, Orientation::default(), Quality::Fast.options()).unwrap();
+    assert_eq!(k.backend(), Backend::best(), "AoKernel::with_fast");
+}
+
+/// The CLI still honours `TERRAIN_AO_SIMD`: forcing the scalar back-end gives the same
+/// output twice and (on a CPU with a vector back-end) not the vector back-end's rounding.
+#[test]
+fn cli_honours_terrain_ao_simd() {
+    let dir = tempfile::tempdir().unwrap();
+    let dem = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/bigtujunga_30m.tif");
+    let run = |simd: &str, name: &str| {
+        let out = dir.path().join(name);
+        let o = std::process::Command::new(common::bin())
+            .arg("ao")
+            .arg(&dem)
+            .arg(&out)
+            .args(["--quiet", "--output-type", "f32", "--radius", "10"])
+            .env("TERRAIN_AO_SIMD", simd)
+            .env("GDAL_PAM_ENABLED", "NO")
+            .output()
+            .expect("run terrain-ao");
+        assert!(
+            o.status.success(),
+            "TERRAIN_AO_SIMD={simd}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        common::read_raster(&out).data
+    };
+    let scalar = run("scalar", "s1.tif");
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&scalar), bits(&run("scalar", "s2.tif")));
+    let vector: Vec<Backend> = Backend::available()
+        .into_iter()
+        .filter(|&b| b != Backend::Scalar)
+        .collect();
+    if vector.is_empty() {
+        eprintln!("cli_honours_terrain_ao_simd: this CPU has no vector back-end to tell apart");
+    }
+    for b in vector {
+        let name = format!("{b:?}").to_ascii_lowercase();
+        let v = run(&name, &format!("{name}.tif"));
+        assert_ne!(
+            bits(&scalar),
+            bits(&v),
+            "TERRAIN_AO_SIMD={name} gave the scalar output"
+        );
+        eprintln!("cli_honours_terrain_ao_simd: ran scalar and {name}");
+    }
+}
+
+/// The back-end matrix says what it can run here: `/proc/cpuinfo`'s flags are the oracle for
+/// which back-ends run and which the CPU lacks; a kernel asked for a lacking one runs (and
+/// reports) the scalar one, never the one it was asked for.
+#[test]
+fn backend_matrix_says_what_ran_and_what_the_cpu_lacks() {
+    let ran = common::backends("backend_matrix_says_what_ran_and_what_the_cpu_lacks");
+    let lacked = Backend::lacking();
+    for b in Backend::ALL {
+        assert!(
+            ran.contains(&b) != lacked.contains(&b),
+            "{} is either run or lacked",
+            b.name()
+        );
+    }
+    if let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") {
+        let flags: Vec<&str> = info
+            .lines()
+            .find(|l| l.starts_with("flags"))
+            .map(|l| l.split_whitespace().collect())
+            .unwrap_or_default();
+        if !flags.is_empty() && cfg!(target_arch = "x86_64") {
+            let has = |f: &str| flags.contains(&f);
+            assert_eq!(Backend::Avx2.is_supported(), has("avx2") && has("fma"));
+            assert_eq!(Backend::Avx512.is_supported(), has("avx512f"));
+        }
+    }
+    let k = AoKernel::new(&AoParams::default(), 10.0, Orientation::default()).unwrap();
+    for b in Backend::ALL {
+        let runs = k.clone().with_backend(b).backend();
+        if ran.contains(&b) {
+            assert_eq!(runs, b);
+        } else {
+            assert_eq!(runs, Backend::Scalar, "{} lacked, yet claimed", b.name());
         }
     }
 }

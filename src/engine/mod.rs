@@ -75,6 +75,7 @@ use crate::error::{Error, Result};
 use crate::io::sink::{self, OutputSpec};
 use crate::io::source::DemSource;
 use crate::io::{guard, preview};
+use crate::kernel::Backend;
 use crate::plan::{shard_range, BlockPlan, PlannedBlock, TILE_SIZE};
 use buffers::RenderBuffers;
 
@@ -107,9 +108,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let src = DemSource::open_with_options(&job.input, job.band, job.zfactor, &job.open_options)?;
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
-    let kernel = job
-        .product
-        .bind(&georef, src.origin_m(), (rw, rh), src.projection_wkt())?;
+    let kernel = job.product.bind(
+        &georef,
+        src.origin_m(),
+        (rw, rh),
+        src.projection_wkt(),
+        Backend::detect(),
+    )?;
     let mask_rasters = kernel.mask_rasters();
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {

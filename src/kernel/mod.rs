@@ -6,10 +6,19 @@
 //! split rows over threads; the result of a cell never depends on that split, nor on the block
 //! layout, as long as the halo is at least [`AoKernel::halo_for`].
 //!
-//! - [`ao`] holds the fast `f32` AO path (data-parallel over the cells of a row, SIMD);
-//! - [`flat`] the Gaussian blur and Shary gradient behind the flat-area reduction;
-//! - [`reference`](mod@reference) the plain `f64` implementation of the contract, for tests and benchmarks;
-//! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512), chosen once at run time.
+//! - `ao` holds the fast `f32` AO path (data-parallel over the cells of a row, SIMD), whose
+//!   public face is [`AoKernel`];
+//! - `prefilter` the fast paths' block preparation: the smoothed base, the coarse levels
+//!   that distant samples read, and the tile maxima of the early exit;
+//! - `flat` the Gaussian blur and Shary gradient behind the flat-area reduction;
+//! - [`reference`](mod@reference) the plain `f64` implementation of the contract, for tests
+//!   and benchmarks;
+//! - [`shade`] hillshade and slope (gdaldem's conventions);
+//! - [`simd`] the vector back-ends (scalar, AVX2+FMA, AVX-512): only the choice, [`Backend`],
+//!   is public; the caller makes it once, at run time, and the kernel checks it.
+//!
+//! `ao`, `prefilter` and `flat` are private to the crate: their tap tables, row loops and
+//! levels are implementation details of [`AoKernel`].
 
 /// Defines the names of a plain parameter enum in one place: `NAMES` (in order, for the
 /// command line's possible values and for messages), `ACCEPTED` (the names, then the aliases a
@@ -75,9 +84,9 @@ pub(crate) fn unknown_name(param: &'static str, text: &str, names: &[&str]) -> E
     )
 }
 
-pub mod ao;
-pub mod flat;
-pub mod prefilter;
+pub(crate) mod ao;
+pub(crate) mod flat;
+pub(crate) mod prefilter;
 pub mod reference;
 pub mod shade;
 pub mod simd;
@@ -86,6 +95,7 @@ use crate::error::{Error, Num, Result};
 use crate::grid::{Block, CellSize, Orientation, Window};
 
 pub use ao::AoKernel;
+pub use simd::Backend;
 
 /// How a block's preparation runs its independent loops over rows: one after the other
 /// ([`Serial`]) or in parallel, as the caller chooses (the renderer passes a rayon-backed
@@ -492,18 +502,18 @@ impl AoParams {
 
 /// `K = floor(R/s)`, samples per ray. A relative tolerance of 1e-9 absorbs the rounding of
 /// `R/s` (so radius 3 with step 0.1 gives 30 samples, not 29).
-pub fn samples_per_ray(radius_cells: f64, step_cells: f64) -> usize {
+pub(crate) fn samples_per_ray(radius_cells: f64, step_cells: f64) -> usize {
     let q = radius_cells / step_cells;
     (q * (1.0 + 1e-9)).floor().max(0.0) as usize
 }
 
 /// Offsets within this distance of an integer (in cells) are snapped to it, so a ray that runs
 /// exactly along a row or column samples that row or column only (see the contract's rule 4).
-pub const SNAP_CELLS: f64 = 1e-9;
+pub(crate) const SNAP_CELLS: f64 = 1e-9;
 
 /// Splits an offset in cells into its integer part and a fraction in `[0, 1)`, snapping
 /// fractions within [`SNAP_CELLS`] of 0 or 1 to 0.
-pub fn split_offset(o: f64) -> (i64, f64) {
+pub(crate) fn split_offset(o: f64) -> (i64, f64) {
     let i = o.floor();
     let f = o - i;
     if f < SNAP_CELLS {
@@ -517,7 +527,7 @@ pub fn split_offset(o: f64) -> (i64, f64) {
 
 /// Flat-area reduction constants (contract rule 6), resolved to metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FlatPlan {
+pub(crate) struct FlatPlan {
     /// The knob `a` (> 1 when the reduction is on).
     pub a: f64,
     /// Gradient threshold `Gmax` (rise/run).
@@ -528,7 +538,7 @@ pub struct FlatPlan {
 
 /// One ray direction: the unit vector on the ground (east, north components).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RayDir {
+pub(crate) struct RayDir {
     /// Azimuth theta of the ray, degrees clockwise from north.
     pub azimuth_deg: f64,
     /// sin(theta): eastward component.
@@ -539,7 +549,7 @@ pub struct RayDir {
 
 /// One sample distance along every ray.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StepDist {
+pub(crate) struct StepDist {
     /// Ground distance `d_k = k s` (metres).
     pub d_m: f64,
     /// Falloff weight `W(d_k)`.
@@ -551,7 +561,7 @@ pub struct StepDist {
 /// The raster-wide ray geometry: directions, sample distances, falloff, flat constants.
 /// Everything is in metres except where a name says cells.
 #[derive(Debug, Clone, PartialEq)]
-pub struct RayPlan {
+pub(crate) struct RayPlan {
     /// Ray directions.
     pub rays: Vec<RayDir>,
     /// Sample distances, shared by all rays.
@@ -719,7 +729,7 @@ impl RayPlan {
 }
 
 /// Cells of halo the flat-area gradient needs: 3 for the blur plus 1 for the 3x3 gradient.
-pub const FLAT_HALO: usize = 4;
+pub(crate) const FLAT_HALO: usize = 4;
 
 /// A block of elevations as the kernels see it.
 ///
