@@ -263,6 +263,10 @@ pub enum Error {
         /// What does not fit.
         reason: String,
     },
+    /// A recipe that cannot be used. The recipe error, with its file, line and key, is the
+    /// source (printed after this one by `{:#}` and error reporters, as the CLI does).
+    #[error("invalid parameter --recipe")]
+    Recipe(#[source] Box<crate::compose::recipe::RecipeError>),
 }
 
 /// "pid N" of a lock holder, or "pid unknown" when it had not written it yet.

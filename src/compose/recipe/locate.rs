@@ -73,15 +73,12 @@ impl RecipeError {
 }
 
 impl From<RecipeError> for Error {
-    /// A read failure becomes [`Error::Io`]; everything else
-    /// `Error::InvalidParameter { name: "recipe", .. }` with the full one-line message.
+    /// A read failure becomes [`Error::Io`]; everything else [`Error::Recipe`], which keeps the
+    /// recipe error (its line and key) as its source.
     fn from(e: RecipeError) -> Self {
         match e {
             RecipeError::Read { path, cause } => Error::Io { path, cause },
-            other => Error::InvalidParameter {
-                name: "recipe",
-                message: other.to_string(),
-            },
+            other => Error::Recipe(Box::new(other)),
         }
     }
 }

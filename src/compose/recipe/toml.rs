@@ -1392,9 +1392,16 @@ radius = 0.5
             .unwrap_err()
             .into();
         match &e {
-            Error::InvalidParameter { name, message } => {
-                assert_eq!(*name, "recipe");
-                assert!(message.starts_with("recipe.toml line 3: "), "{message}");
+            Error::Recipe(r) => {
+                assert_eq!((r.line(), r.key()), (Some(3), Some("opacity")));
+                assert_eq!(e.to_string(), "invalid parameter --recipe");
+                let source = std::error::Error::source(&e).map(|s| s.to_string());
+                assert!(
+                    source
+                        .as_deref()
+                        .is_some_and(|s| s.starts_with("recipe.toml line 3: ")),
+                    "{source:?}"
+                );
             }
             other => panic!("{other:?}"),
         }
