@@ -202,11 +202,6 @@ impl Product {
             _ => Err(serde::ser::Error::custom("the product is not a table")),
         }
     }
-
-    /// A stable description for fingerprints.
-    pub fn describe(&self) -> String {
-        format!("{self:?}")
-    }
 }
 
 /// AO as a block product.

@@ -23,7 +23,6 @@
 //! mtime = [1797488803, 534867630]
 //! ctime = [1797488803, 534867630]
 //! inode = "10010993"
-//! device = "65024"
 //! done 0 9a3c5e...              (block index, checksum of its encoded tile: cog::LaneHash)
 //! done 1 04f1b2...
 //! ...
@@ -35,8 +34,10 @@
 //!
 //! The manifest says what the render is: the identity of every input file (the DEM, every file
 //! in GDAL's file list of it such as a VRT's sources, recursively, and every mask raster with
-//! its file list: canonical path, size, modification and status-change times, inode and
-//! device, since a modification time can be set back but a status-change time cannot), the
+//! its file list: canonical path, size, modification and status-change times and inode, since
+//! a modification time can be set back but a status-change time cannot; not the device
+//! number, which each node of a cluster assigns to its own mounts, so a shard or a requeued
+//! render on another node sees the same file under another device), the
 //! product's canonical parameters (no diagnostics such as recipe line numbers or paths as
 //! typed), band, z factor, open options, geotransform, block plan, output type, compression,
 //! output and shard. A journal whose manifest differs in anything is never resumed;
@@ -128,9 +129,10 @@ pub struct ShardRecord {
     pub end_block: usize,
 }
 
-/// The identity of an input file. Times are `[seconds, nanoseconds]` since the epoch; inode
-/// and device are decimal text (they may not fit TOML's signed integers). A file that cannot
-/// be examined (a `/vsi` path, say) has zeros.
+/// The identity of an input file. Times are `[seconds, nanoseconds]` since the epoch; the
+/// inode is decimal text (it may not fit TOML's signed integers). A file that cannot be
+/// examined (a `/vsi` path, say) has zeros. No device number: the same file on a shared file
+/// system has another one on each node that mounts it.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FileIdentity {
     /// Canonical path (as given when it cannot be canonicalised).
@@ -143,8 +145,6 @@ pub struct FileIdentity {
     pub ctime: [i64; 2],
     /// Inode number.
     pub inode: String,
-    /// Device number.
-    pub device: String,
 }
 
 impl FileIdentity {
@@ -163,7 +163,6 @@ impl FileIdentity {
                 .as_ref()
                 .map_or([0, 0], |m| [m.ctime(), m.ctime_nsec()]),
             inode: meta.as_ref().map_or(0, |m| m.ino()).to_string(),
-            device: meta.as_ref().map_or(0, |m| m.dev()).to_string(),
         }
     }
 
@@ -182,7 +181,6 @@ impl FileIdentity {
             ("mtime", self.mtime != other.mtime),
             ("ctime", self.ctime != other.ctime),
             ("inode", self.inode != other.inode),
-            ("device", self.device != other.device),
         ]
         .into_iter()
         .filter(|(_, changed)| *changed)
@@ -684,7 +682,6 @@ mod tests {
                 mtime: [1_700_000_000, 123_456_789],
                 ctime: [1_700_000_001, 5],
                 inode: u64::MAX.to_string(),
-                device: "2049".into(),
             }],
         }
     }
