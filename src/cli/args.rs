@@ -160,7 +160,7 @@ pub(crate) struct AoArgs {
     )]
     pub(crate) falloff: Falloff,
     /// Speed against accuracy: `exact` is the contract; the others use the fast paths whose
-    /// measured error is published in the README.
+    /// measured error is published in docs/performance.md.
     #[arg(
         long,
         value_parser = named::<Quality>(Quality::NAMES),

@@ -19,8 +19,7 @@ pub enum Split {
     Rows,
     /// Every row on the calling thread: blocks are the unit of parallelism (the streaming
     /// engine with more blocks in compute than threads). No task splitting, stealing or
-    /// waiting inside a block: measured on the memory bench's DEM at radius 5, the kernel's
-    /// CPU time fell from 21.8-26.3 to 20.2-21.4 CPU-s.
+    /// waiting inside a block, which costs kernel CPU time (docs/performance.md).
     Serial,
 }
 

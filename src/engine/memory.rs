@@ -150,10 +150,9 @@ impl MemoryPlan {
         let read_queue = (queues / 2).max(1);
         // The writer's queue holds encoded tiles, a fraction of a block's memory each (u8: 2
         // of the 17 bytes a block slot is charged per core cell), so the same memory holds
-        // several times more of them: enough to ride through a commit (0.1-0.4 s of closing
-        // and fsyncing the staging file, while the workers go on at radius 5 finishing a
-        // block every ~13 ms; measured, 3 alternating pairs: AO phase 4 % shorter with 36
-        // tiles than with 4).
+        // several times more of them: enough for the workers to go on through a commit
+        // (closing and fsyncing the staging file takes far longer than a cheap kernel needs
+        // for a block; docs/performance.md).
         let write_slots = (queues - read_queue).max(1);
         let tile_bytes = (sizes.core_cells * sizes.tile_bytes_per_cell).max(1);
         let write_queue =
@@ -179,12 +178,10 @@ fn fixed_blocks(compute_blocks: usize) -> usize {
 
 /// Most blocks the compute stage works on at once for up to 2 threads; more threads allow
 /// threads + 2 (`max_compute_blocks`); the memory plan may allow fewer, never under 2.
-/// While a block is encoded and handed to the writer, the others keep every worker busy.
-/// With 2, a worker often found nothing to take (one block encoding, the other's last rows
-/// taken) and slept; measured on the memory bench's DEM (radius 5, `--shard 0/1`, 3
-/// alternating pairs, rows split over the pool): idle CPU 18 % -> 13 %, AO phase 24.4-27.3 s
-/// -> 22.3-23.7 s with 4; 3 to 8 gave about the same. With threads + 2 blocks each thread
-/// computes whole blocks (`serial_blocks`), which cut the AO phase again by about 9 %.
+/// While a block is encoded and handed to the writer, the others keep every worker busy:
+/// with 2, a worker often found nothing to take (one block encoding, the other's last rows
+/// taken) and slept, while 3 to 8 did about equally well (docs/performance.md). With
+/// threads + 2 blocks each thread computes whole blocks (`serial_blocks`).
 pub const COMPUTE_BLOCKS: usize = 4;
 
 /// Fewest blocks the compute stage works on at once; a budget that cannot hold them is refused.

@@ -8,10 +8,9 @@
 //!    its file system ([`staging_compressed`]), else ZSTD with a predictor. It is created at
 //!    level 1, but GDAL 3.6 keeps no compression level for a GeoTIFF reopened in update mode
 //!    (neither open nor configuration options set it), so after the first commit tiles are
-//!    compressed at ZSTD's default level 9: measured on this project's 2-core machine, about
-//!    27 ns per u8 cell in the writer thread against 3 uncompressed (144 M cells: 3.5-4.4
-//!    against 0.4 CPU-s), and 5 at level 1 for the same ratio (1.6-1.7 on AO of real DEMs).
-//!    That CPU is taken from the kernel, hence no compression whenever the disk allows.
+//!    compressed at ZSTD's default level 9, several times the writer's CPU of level 1 or of
+//!    no compression, for the same ratio (docs/performance.md). That CPU is taken from the
+//!    kernel, hence no compression whenever the disk allows.
 //! 2. **Commit** ([`Staging::commit`]): close the dataset (this, not `FlushCache`, is what
 //!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
 //!    commit may the journal record the blocks written before it.
@@ -59,9 +58,8 @@ pub enum TileData {
 
 /// A checksum against lost or torn writes, not a cryptographic hash: FNV-1a 64 over the
 /// little-endian 64-bit words of each part (the last one zero-padded), the words dealt round
-/// robin to four lanes so that four multiply chains run at once (one chain, as before journal
-/// format 2, cost 0.3 ms per 1024 x 1024 u8 block, a fifth of the writer thread's time on the
-/// memory bench), then the lanes and each part's length folded in, FNV style.
+/// robin to four lanes so that four multiply chains run at once (one chain was a large share
+/// of the writer thread's time), then the lanes and each part's length folded in, FNV style.
 #[derive(Debug, Clone)]
 pub struct LaneHash {
     h: u64,

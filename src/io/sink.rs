@@ -121,7 +121,7 @@ pub enum StagingCodec {
     Auto,
     /// Always ZSTD (least disk, costs CPU: slow shared file systems, small disks). GDAL 3.6
     /// compresses a reopened file at ZSTD's default level 9 whatever it was created with,
-    /// about 27 ns per u8 cell here (see [`crate::io::cog`]).
+    /// several times the CPU of level 1 (see [`crate::io::cog`]).
     Zstd,
     /// Always uncompressed (least CPU; 2 bytes per cell for u8, 4 for f32 and RGB).
     None,
@@ -189,8 +189,8 @@ pub fn check_output_path(path: &Path) -> Result<()> {
 ///
 /// The product is taken in f64, where `max A` is exact (at most 24 + 16 significant bits), so
 /// a value like 0.9 * 255 = 229.4999... never rounds up. The rounding is `trunc(max A + 0.5)`
-/// rather than `f64::round` (on baseline x86-64 a libm call per cell, which made encoding a
-/// tile cost about 9 ns per cell): adding 0.5 to the exact product is itself exact unless the
+/// rather than `f64::round` (on baseline x86-64 a libm call per cell, which dominated the
+/// cost of encoding a tile): adding 0.5 to the exact product is itself exact unless the
 /// product is tiny (far below 0.5), where both give 0, so the two agree for every f32 (checked
 /// for all 2^32 once; the tests check every f32 near each rounding boundary and a sweep of the
 /// rest). The truncation is the conversion to an integer (the sum is positive and below
@@ -226,8 +226,7 @@ pub fn quantise_u16(a: f32) -> u16 {
 /// convenient f32 -> f64 -> i32 -> u8 vector chain), so on CPUs with AVX2 the same loop is
 /// compiled for AVX2 and taken instead, chosen once per process ([`Backend::detect`]: also
 /// `TERRAIN_AO_SIMD=scalar` forces the portable loop). Both run the same IEEE operations per
-/// value, so they agree bit for bit (tested). `cargo bench --bench tile`, 1024 x 1024 u8:
-/// 1.1 ms portable, 0.65 ms AVX2.
+/// value, so they agree bit for bit (tested). `cargo bench --bench tile` compares them.
 pub fn quantise_into<T: Quantised>(a: &[f32], out: &mut [T]) {
     quantise_into_on(encode_backend(), a, out)
 }

@@ -390,8 +390,8 @@ impl DemSource {
     /// The same band opened again with a dataset of its own (a GDAL dataset serves one
     /// thread at a time: one per reader), keeping what [`DemSource::open`] derived (units,
     /// scaling, nodata, mask use and the elevation origin) instead of deriving it again. The
-    /// origin in particular costs a pass of GDAL's approximate statistics: 30-70 ms of
-    /// decoding on a DEFLATE 5000 x 5000 DEM, before a reader's first block otherwise.
+    /// origin in particular costs a pass of GDAL's approximate statistics (decoding part of
+    /// the DEM), which would otherwise delay a reader's first block.
     pub fn reopen(&self) -> Result<Self> {
         let dataset = open_read_only(&self.path, &self.open_options)?;
         if dataset.raster_size() != (self.width, self.height) {

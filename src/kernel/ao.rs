@@ -344,8 +344,8 @@ impl AoKernel {
         assert!(cells.len() >= height, "a cell size per core row");
         let specs = self.level_specs(&cells[..height]);
         let levels = prefilter::coarse_levels(dem, z, &specs, rows);
-        // Checking costs about 5 %; below MIN_EXIT_STEPS samples per ray a ray rarely gets far
-        // enough for a stop to pay (measured: no gain at radius 30, 1.6x at radius 300).
+        // Checking has a cost; below MIN_EXIT_STEPS samples per ray a ray rarely gets far
+        // enough for a stop to pay for it (it pays at large radii: docs/fast-paths.md).
         // Every level's value is a mean of base cells, so the base's maxima bound them all
         // (the footprints of coarse samples are widened accordingly, see `RowTaps::build`).
         let tiles = (self.fast.early_exit && self.plan.steps.len() >= MIN_EXIT_STEPS)
