@@ -367,7 +367,7 @@ pub(crate) struct RenderArgs {
     #[arg(long, value_name = "PNG")]
     pub(crate) preview: Option<PathBuf>,
     /// Longer side of the preview, in pixels.
-    #[arg(long, default_value_t = 1600, value_name = "PIXELS")]
+    #[arg(long, default_value_t = terrain_ao::engine::DEFAULT_PREVIEW_SIZE, value_name = "PIXELS")]
     pub(crate) preview_size: usize,
     #[command(flatten)]
     pub(crate) engine: EngineArgs,

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 
 use terrain_ao::compose::recipe::{OutputMode, Recipe};
-use terrain_ao::engine::{self, Region, RenderJob, ResumeMode};
+use terrain_ao::engine::{self, Preview, Region, RenderJob, ResumeMode};
 use terrain_ao::grid::Window;
 use terrain_ao::io::sink::OutputType;
 use terrain_ao::kernel::shade::{HillshadeParams, ShadeMode};
@@ -25,20 +25,6 @@ pub(crate) struct Config {
 impl EngineArgs {
     /// Second stage for the engine flags: library types, checked before any I/O.
     pub(crate) fn into_job(self, dem: PathBuf, out: PathBuf, product: Product) -> Result<Config> {
-        terrain_ao::kernel::validate_zfactor(self.zfactor)?;
-        terrain_ao::io::source::validate_open_options(&self.open_options)?;
-        if self.band < 1 {
-            anyhow::bail!("invalid parameter --band: bands are numbered from 1");
-        }
-        engine::check_threads(self.threads)?;
-        if self.block < 16 || self.block > 65536 {
-            anyhow::bail!(
-                "invalid parameter --block: {}; it must be between 16 and 65536 cells",
-                self.block
-            );
-        }
-        // The lower bound depends on the blocks: the plan names it once the DEM is open.
-        engine::memory_budget_bytes(self.memory)?;
         let checkpoint = engine::checkpoint_from_secs(self.checkpoint_secs)?;
         let region = match (&self.extent, &self.window) {
             (Some(e), _) => Region::Extent {
@@ -50,7 +36,6 @@ impl EngineArgs {
             (None, Some(w)) => Region::Window(Window::new(w[0], w[1], w[2], w[3])),
             (None, None) => Region::Whole,
         };
-        region.validate()?;
         let shard = match self.shard.as_deref() {
             None => None,
             Some("auto") => Some(shard_from_env(self.shard_count)?),
@@ -66,30 +51,34 @@ impl EngineArgs {
                 Some(Shard::new(i, n)?)
             }
         };
-        Ok(Config {
-            job: RenderJob {
-                input: dem,
-                output: out,
-                band: self.band,
-                open_options: self.open_options,
-                zfactor: self.zfactor,
-                product,
-                output_type: self.output_type,
-                compression: self.compress,
-                staging: self.staging,
-                threads: self.threads,
-                block_size: self.block,
-                memory_mib: self.memory,
-                region,
-                resume: if self.resume {
-                    ResumeMode::Required
-                } else {
-                    ResumeMode::Auto
-                },
-                checkpoint,
-                shard,
-                preview: None,
+        let job = RenderJob {
+            input: dem,
+            output: out,
+            band: self.band,
+            open_options: self.open_options,
+            zfactor: self.zfactor,
+            product,
+            output_type: self.output_type,
+            compression: self.compress,
+            staging: self.staging,
+            threads: self.threads,
+            block_size: self.block,
+            memory_mib: self.memory,
+            region,
+            resume: if self.resume {
+                ResumeMode::Required
+            } else {
+                ResumeMode::Auto
             },
+            checkpoint,
+            shard,
+            preview: None,
+        };
+        // Every setting checked by the library, before any I/O (the memory budget's lower
+        // bound depends on the blocks: the plan names it once the DEM is open).
+        job.validate()?;
+        Ok(Config {
+            job,
             quiet: self.quiet,
         })
     }
@@ -120,14 +109,8 @@ impl AoArgs {
 
 impl RenderArgs {
     /// Second stage for `render`: the recipe is read and checked before any raster I/O.
-    pub(crate) fn into_config(self) -> Result<(Config, Option<(PathBuf, usize)>)> {
+    pub(crate) fn into_config(self) -> Result<Config> {
         let recipe = Recipe::load(&self.recipe).map_err(terrain_ao::Error::from)?;
-        if self.preview_size < 16 || self.preview_size > 65536 {
-            anyhow::bail!(
-                "invalid parameter --preview-size: {}; it must be between 16 and 65536",
-                self.preview_size
-            );
-        }
         let mode = recipe.output.mode;
         let mut cfg =
             self.engine
@@ -141,8 +124,17 @@ impl RenderArgs {
         if self.preview.is_some() && cfg.job.output_type == OutputType::F32 {
             anyhow::bail!("invalid parameter --preview: previews need an 8-bit output");
         }
-        let preview = self.preview.map(|p| (p, self.preview_size));
-        Ok((cfg, preview))
+        // A shard has no finished output to preview (its assembly has).
+        if cfg.job.shard.is_none() {
+            // Checked with the render's files before the render starts, written under its
+            // lock once the COG is in place.
+            cfg.job.preview = self.preview.map(|path| Preview {
+                path,
+                max_size: self.preview_size,
+            });
+            cfg.job.validate()?;
+        }
+        Ok(cfg)
     }
 }
 

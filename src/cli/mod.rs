@@ -8,7 +8,7 @@ mod progress;
 use anyhow::{Context, Result};
 use clap::Parser;
 
-use terrain_ao::engine::{self, render_ao, Preview};
+use terrain_ao::engine::{self, render_ao};
 
 pub use args::Cli;
 use args::{AssembleArgs, Command};
@@ -31,15 +31,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Ao(args) => run_product(args.into_config()?),
         Command::Hillshade(args) => run_product(args.into_config()?),
-        Command::Render(args) => {
-            let (mut cfg, preview) = args.into_config()?;
-            if cfg.job.shard.is_none() {
-                // Checked with the render's files before the render starts, written under
-                // its lock once the COG is in place.
-                cfg.job.preview = preview.map(|(path, max_size)| Preview { path, max_size });
-            }
-            run_product(cfg)
-        }
+        Command::Render(args) => run_product(args.into_config()?),
         Command::Assemble(args) => run_assemble(args),
         Command::Completions { shell } => {
             let mut cmd = <Cli as clap::CommandFactory>::command();

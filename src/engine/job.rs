@@ -138,7 +138,55 @@ pub struct Preview {
     pub max_size: usize,
 }
 
+/// Smallest block side accepted (cells).
+pub const MIN_BLOCK: usize = 16;
+/// Largest block side accepted (cells).
+pub const MAX_BLOCK: usize = 65536;
+/// Default longer side of a preview (pixels).
+pub const DEFAULT_PREVIEW_SIZE: usize = 1600;
+/// Smallest and largest preview side accepted (pixels).
+pub const PREVIEW_SIZES: std::ops::RangeInclusive<usize> = 16..=65536;
+
 impl RenderJob {
+    /// Checks every setting that can be checked without opening the DEM (the product's
+    /// parameters are checked when it is bound to the raster, the memory budget's lower bound
+    /// once the blocks are known); [`super::render_ao`] calls it first, the CLI before any
+    /// I/O.
+    pub fn validate(&self) -> Result<()> {
+        let invalid = |name, message: String| Err(Error::InvalidParameter { name, message });
+        crate::kernel::validate_zfactor(self.zfactor)?;
+        crate::io::source::validate_open_options(&self.open_options)?;
+        if self.band < 1 {
+            return invalid("band", "bands are numbered from 1".into());
+        }
+        check_threads(self.threads)?;
+        if !(MIN_BLOCK..=MAX_BLOCK).contains(&self.block_size) {
+            return invalid(
+                "block",
+                format!(
+                    "{}; it must be between {MIN_BLOCK} and {MAX_BLOCK} cells",
+                    self.block_size
+                ),
+            );
+        }
+        super::memory::memory_budget_bytes(self.memory_mib)?;
+        self.region.validate()?;
+        if let Some(p) = &self.preview {
+            if !PREVIEW_SIZES.contains(&p.max_size) {
+                return invalid(
+                    "preview-size",
+                    format!(
+                        "{}; it must be between {} and {}",
+                        p.max_size,
+                        PREVIEW_SIZES.start(),
+                        PREVIEW_SIZES.end()
+                    ),
+                );
+            }
+        }
+        Ok(())
+    }
+
     /// A job with the defaults of the CLI for everything but the paths.
     pub fn new(input: impl Into<PathBuf>, output: impl Into<PathBuf>) -> Self {
         Self {
@@ -371,6 +419,68 @@ pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_job_is_checked_whole_before_any_input_is_opened() {
+        let job = || RenderJob::new("/nonexistent/dem.tif", "/nonexistent/out.tif");
+        assert!(job().validate().is_ok());
+        let refused = |j: RenderJob, flag: &str| {
+            let e = j.validate().expect_err(flag).to_string();
+            assert!(
+                e.starts_with(&format!("invalid parameter --{flag}: ")),
+                "{e}"
+            );
+            // The engine refuses it the same way, before it looks for the DEM.
+            let r = crate::engine::render_ao(&j, &crate::engine::NoProgress);
+            assert_eq!(r.map(|_| ()).unwrap_err().to_string(), e);
+        };
+        refused(RenderJob { band: 0, ..job() }, "band");
+        refused(
+            RenderJob {
+                block_size: 8,
+                ..job()
+            },
+            "block",
+        );
+        refused(
+            RenderJob {
+                block_size: MAX_BLOCK + 1,
+                ..job()
+            },
+            "block",
+        );
+        refused(
+            RenderJob {
+                zfactor: f64::NAN,
+                ..job()
+            },
+            "zfactor",
+        );
+        refused(
+            RenderJob {
+                threads: Some(0),
+                ..job()
+            },
+            "threads",
+        );
+        refused(
+            RenderJob {
+                open_options: vec!["NOVALUE".into()],
+                ..job()
+            },
+            "oo",
+        );
+        refused(
+            RenderJob {
+                preview: Some(Preview {
+                    path: "/nonexistent/p.png".into(),
+                    max_size: 1,
+                }),
+                ..job()
+            },
+            "preview-size",
+        );
+    }
 
     #[test]
     fn threads_checkpoints_and_regions_are_checked_in_the_library() {

@@ -56,7 +56,8 @@ pub use compute::{ao_in_memory, compute_block, halo_for_raster, Split};
 pub(crate) use job::{check_render_files, cog_written_files};
 pub use job::{
     check_threads, checkpoint_from_secs, lock_path, max_threads, part_stem, resolve_region,
-    OutputPaths, Preview, Region, RenderJob, ResumeMode, MAX_CHECKPOINT_SECS,
+    OutputPaths, Preview, Region, RenderJob, ResumeMode, DEFAULT_PREVIEW_SIZE, MAX_BLOCK,
+    MAX_CHECKPOINT_SECS, MIN_BLOCK, PREVIEW_SIZES,
 };
 pub use memory::{
     gdal_cache_bytes, memory_budget_bytes, MemoryPlan, PlanSizes, COMPUTE_BLOCKS, MAX_MEMORY_MIB,
@@ -82,6 +83,7 @@ use buffers::RenderBuffers;
 /// Renders the AO of `job.input` into `job.output` through the block pipeline.
 pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderReport> {
     let t0 = Instant::now();
+    job.validate()?;
     let paths = OutputPaths::of(job);
     if let Some(p) = &job.preview {
         if job.shard.is_some() {
