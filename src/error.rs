@@ -26,6 +26,7 @@ impl std::fmt::Display for Num {
 
 /// Everything that can go wrong in terrain-ao.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
     /// The input path does not exist.
     #[error("input DEM not found: {path}")]

@@ -29,6 +29,7 @@ use crate::units::Georef;
 
 /// A product and its parameters.
 #[derive(Debug, Clone)]
+#[non_exhaustive]
 pub enum Product {
     /// Ambient occlusion.
     Ao {

@@ -25,6 +25,7 @@ pub const MIN_DX_FRACTION: f64 = 1e-4;
 
 /// What kind of horizontal coordinates a raster has.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
 pub enum HorizontalUnits {
     /// No CRS: pixel sizes are taken as metres.
     Unknown,

@@ -24,6 +24,7 @@ use crate::error::Error;
 
 /// A separable blend mode (CSS `mix-blend-mode` names).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize)]
+#[non_exhaustive]
 pub enum BlendMode {
     /// The source replaces the backdrop.
     #[default]

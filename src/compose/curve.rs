@@ -16,6 +16,7 @@ use crate::error::Error;
 
 /// Why a curve or levels could not be built. Points are numbered from 0 in the order given.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum CurveError {
     /// Fewer than two control points.
     #[error("a tone curve needs at least 2 points, got {count}")]
@@ -314,6 +315,7 @@ impl Levels {
 
 /// A tone mapping of `[0, 1]` onto `[0, 1]`.
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
+#[non_exhaustive]
 pub enum Tone {
     /// Values unchanged.
     #[default]

@@ -15,6 +15,7 @@ use std::path::PathBuf;
 
 /// What a mask is computed from.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, serde::Serialize)]
+#[non_exhaustive]
 pub enum MaskSource {
     /// The DEM's elevation, metres.
     Elevation,

@@ -12,6 +12,7 @@ use crate::kernel::{AoKernel, DemBlock, RowLoop};
 ///
 /// The result does not depend on it: every row is computed the same way wherever it runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum Split {
     /// Rows in tasks over the current rayon pool: one block keeps every thread busy (a
     /// single block, or fewer blocks at once than threads).

@@ -16,6 +16,7 @@ use crate::products::Product;
 
 /// Which part of the raster to render.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[non_exhaustive]
 pub enum Region {
     /// The whole raster.
     #[default]
@@ -79,6 +80,7 @@ impl Region {
 
 /// How to treat an existing partial output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum ResumeMode {
     /// Resume if the journal matches this render, else start over.
     #[default]

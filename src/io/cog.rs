@@ -45,6 +45,7 @@ pub struct Tile {
 
 /// Samples of a [`Tile`].
 #[derive(Debug, Clone)]
+#[non_exhaustive]
 pub enum TileData {
     /// `round(255 A)` and the mask (255 valid, 0 nodata).
     U8(Vec<u8>, Vec<u8>),

@@ -31,6 +31,7 @@ use crate::error::{Error, Result};
 
 /// What a path names, for comparing files.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
+#[non_exhaustive]
 pub enum Identity {
     /// An existing file (symlinks followed).
     File {

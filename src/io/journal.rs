@@ -453,6 +453,7 @@ pub fn temporary_path(path: &Path) -> PathBuf {
 
 /// What an existing journal says.
 #[derive(Debug, Clone, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum Existing {
     /// No journal.
     None,

@@ -186,6 +186,7 @@ impl Default for AoParams {
 
 /// How samples are spaced along a ray.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+#[non_exhaustive]
 pub enum Sampling {
     /// The contract: `d_k = k s` up to the radius.
     #[default]

@@ -8,6 +8,7 @@ use crate::error::Error;
 
 /// Why a recipe could not be read. Messages are one line: `FILE line N: ...` naming the key.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum RecipeError {
     /// The recipe file could not be read.
     #[error("cannot read recipe {}: {cause}", .path.display())]

@@ -129,6 +129,7 @@ impl Default for Layer {
 
 /// What a layer is made of, with its parameters.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[non_exhaustive]
 pub enum LayerKind {
     /// Ambient occlusion in `[0, 1]` (1 = open sky).
     Ao {
@@ -207,6 +208,7 @@ pub struct MaskSpec {
 
 /// How the final value in `[0, 1]` is encoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[non_exhaustive]
 pub enum OutputMode {
     /// One band, `round(255 v)`.
     #[default]
