@@ -116,17 +116,6 @@ fn write_f64_tif(path: &Path, z: &[f64], w: usize, h: usize, cell: f64) {
         .unwrap();
 }
 
-fn read_f32(path: &Path) -> Vec<f32> {
-    let ds = gdal::Dataset::open(path).unwrap();
-    let (w, h) = ds.raster_size();
-    ds.rasterband(1)
-        .unwrap()
-        .read_as::<f32>((0, 0), (w, h), (w, h), None)
-        .unwrap()
-        .data()
-        .to_vec()
-}
-
 fn ao_cli(input: &Path, out: &Path, extra: &[&str]) {
     let o = Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
         .arg("ao")
@@ -153,7 +142,7 @@ fn a_1e5_m_offset_in_a_float64_dem_loses_nothing() {
         let (oa, ob) = (dir.path().join("oa.tif"), dir.path().join("ob.tif"));
         ao_cli(&a, &oa, &["--radius", "10", "--quality", quality]);
         ao_cli(&b, &ob, &["--radius", "10", "--quality", quality]);
-        let (ra, rb) = (read_f32(&oa), read_f32(&ob));
+        let (ra, rb) = (common::read_band_f32(&oa), common::read_band_f32(&ob));
         let worst = ra
             .iter()
             .zip(&rb)
@@ -264,7 +253,7 @@ fn non_finite_and_sentinel_elevations_are_nodata() {
     write_f64_tif(&input, &z, w, h, 10.0);
     let out = dir.path().join("o.tif");
     ao_cli(&input, &out, &["--radius", "6"]);
-    let a = read_f32(&out);
+    let a = common::read_band_f32(&out);
     for (i, v) in a.iter().enumerate() {
         let hole = holes.iter().any(|&(c, r)| r * w + c == i);
         assert_eq!(v.is_nan(), hole, "cell {i}: {v}");
@@ -281,9 +270,9 @@ fn zfactor_zero_is_one_and_huge_zfactors_saturate_without_nan() {
     write_f64_tif(&input, &z, w, h, 10.0);
     let out = dir.path().join("o.tif");
     ao_cli(&input, &out, &["--zfactor", "0"]);
-    assert!(read_f32(&out).iter().all(|v| *v == 1.0));
+    assert!(common::read_band_f32(&out).iter().all(|v| *v == 1.0));
     ao_cli(&input, &out, &["--zfactor", "1000000", "--radius", "8"]);
-    let a = read_f32(&out);
+    let a = common::read_band_f32(&out);
     assert!(a.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)));
     assert!(
         a.iter().any(|v| *v < 0.6),
@@ -323,7 +312,7 @@ fn a_float64_dem_far_beyond_1e7_m_keeps_its_relief() {
         let (oa, ob) = (dir.path().join("oa.tif"), dir.path().join("ob.tif"));
         ao_cli(&a, &oa, &["--radius", "10", "--quality", quality]);
         ao_cli(&b, &ob, &["--radius", "10", "--quality", quality]);
-        let (ra, rb) = (read_f32(&oa), read_f32(&ob));
+        let (ra, rb) = (common::read_band_f32(&oa), common::read_band_f32(&ob));
         for (i, (x, y)) in ra.iter().zip(&rb).enumerate() {
             let hole = holes.iter().any(|&(c, r)| r * w + c == i);
             assert_eq!(x.is_nan(), hole, "{quality} +0: cell {i} = {x}");
@@ -448,7 +437,7 @@ fn extreme_latitudes_stay_finite() {
         let out = dir.path().join(format!("o{lat}.tif"));
         for q in ["exact", "draft"] {
             ao_cli(&input, &out, &["--radius", "6", "--quality", q]);
-            let a = read_f32(&out);
+            let a = common::read_band_f32(&out);
             assert!(
                 a.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)),
                 "latitude {lat} {q}"
@@ -534,8 +523,8 @@ fn geographic_and_projected_dems_of_the_same_terrain_agree() {
         ]);
     };
     warp(&d("geo.tif"), &d("geo_on_utm.tif"));
-    let reference = read_f32(&d("utm.tif"));
-    let (mean, p95) = diff_stats(&read_f32(&d("geo_on_utm.tif")), &reference);
+    let reference = common::read_band_f32(&d("utm.tif"));
+    let (mean, p95) = diff_stats(&common::read_band_f32(&d("geo_on_utm.tif")), &reference);
     eprintln!("geographic vs projected: mean |dA| {mean:.4}, p95 {p95:.4}");
     assert!(mean < 0.008 && p95 < 0.022, "mean {mean} p95 {p95}");
     // Control: the same tile treated as square 92.6 m cells (ignoring that a degree of
@@ -577,7 +566,7 @@ fn geographic_and_projected_dems_of_the_same_terrain_agree() {
         &fg,
     ]);
     warp(&d("fake_geo.tif"), &d("fake_on_utm.tif"));
-    let (wrong_mean, _) = diff_stats(&read_f32(&d("fake_on_utm.tif")), &reference);
+    let (wrong_mean, _) = diff_stats(&common::read_band_f32(&d("fake_on_utm.tif")), &reference);
     assert!(
         wrong_mean > 2.0 * mean,
         "isotropic cells: {wrong_mean} vs {mean}"
@@ -602,7 +591,7 @@ fn us_survey_feet_dem_matches_its_metric_twin() {
     let (om, oft) = (dir.path().join("m.tif"), dir.path().join("ft.tif"));
     ao_cli(&m, &om, &["--radius", "15", "--flat", "2"]);
     ao_cli(&ft, &oft, &["--radius", "15", "--flat", "2"]);
-    let (a, b) = (read_f32(&om), read_f32(&oft));
+    let (a, b) = (common::read_band_f32(&om), common::read_band_f32(&oft));
     assert_eq!(a.len(), b.len());
     let worst = a
         .iter()
@@ -617,7 +606,7 @@ fn us_survey_feet_dem_matches_its_metric_twin() {
         &wrong,
         &["--radius", "15", "--flat", "2", "--zfactor", "3.2808333"],
     );
-    let c = read_f32(&wrong);
+    let c = common::read_band_f32(&wrong);
     let off = a
         .iter()
         .zip(&c)

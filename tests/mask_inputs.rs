@@ -4,23 +4,8 @@
 mod common;
 
 use std::path::Path;
-use std::process::Command;
 
 use common::{dem_path, read_raster};
-
-/// Runs a command quietly, without sidecar files, asserting success.
-fn run(tool: &str, args: &[&str]) {
-    let o = Command::new(tool)
-        .args(args)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .unwrap_or_else(|e| panic!("run {tool}: {e}"));
-    assert!(
-        o.status.success(),
-        "{tool} {args:?}: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
 
 /// Renders a recipe whose second layer is masked by `mask` (elevations 300 to 2300 m).
 fn render_masked(dir: &Path, dem: &Path, mask: &Path, out: &Path) {
@@ -49,7 +34,7 @@ fn render_masked(dir: &Path, dem: &Path, mask: &Path, out: &Path) {
         "--block",
         "256",
     ];
-    run(bin, &args);
+    common::gdal_tool(bin, &args);
 }
 
 #[test]
@@ -59,12 +44,12 @@ fn a_mask_rasters_band_scale_is_applied_as_the_dems_is() {
     let d = dir.path();
     let (plain, scaled) = (d.join("plain.tif"), d.join("scaled.tif"));
     let s = |p: &Path| p.to_str().unwrap().to_string();
-    run(
+    common::gdal_tool(
         "gdal_translate",
         &["-q", "-ot", "Float32", &s(&dem), &s(&plain)],
     );
     // The same values stored halved, with a band scale of 2 that says so.
-    run(
+    common::gdal_tool(
         "gdal_translate",
         &[
             "-q",

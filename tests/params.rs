@@ -210,17 +210,6 @@ fn non_finite_band_scale_or_offset_is_refused() {
     }
 }
 
-fn read_f32(path: &Path) -> Vec<f32> {
-    let ds = gdal::Dataset::open(path).unwrap();
-    let (w, h) = ds.raster_size();
-    ds.rasterband(1)
-        .unwrap()
-        .read_as::<f32>((0, 0), (w, h), (w, h), None)
-        .unwrap()
-        .data()
-        .to_vec()
-}
-
 /// `terrain-ao COMMAND volcano.tif OUT --azimuth=AZ EXTRA...` as f32, read back.
 fn with_azimuth(dir: &Path, command: &str, az: &str, extra: &[&str]) -> Vec<f32> {
     let out = dir.join(format!("{command}_{az}.tif"));
@@ -239,7 +228,7 @@ fn with_azimuth(dir: &Path, command: &str, az: &str, extra: &[&str]) -> Vec<f32>
         .output()
         .expect("run terrain-ao");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    read_f32(&out)
+    common::read_band_f32(&out)
 }
 
 #[test]

@@ -13,27 +13,13 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
 }
 
-/// Runs a GDAL tool quietly, without sidecar files, asserting success.
-fn gdal(tool: &str, args: &[&str]) {
-    let o = Command::new(tool)
-        .args(args)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .unwrap_or_else(|e| panic!("run {tool}: {e}"));
-    assert!(
-        o.status.success(),
-        "{tool} {args:?}: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
-
 /// `gdal_translate -q ARGS SRC DST`.
 fn translate(src: &Path, dst: &Path, args: &[&str]) {
     let mut all = vec!["-q"];
     all.extend_from_slice(args);
     all.push(src.to_str().unwrap());
     all.push(dst.to_str().unwrap());
-    gdal("gdal_translate", &all);
+    common::gdal_tool("gdal_translate", &all);
 }
 
 /// A recipe whose second layer is masked by the raster at `mask` (written as given); the
@@ -137,7 +123,7 @@ fn a_mask_raster_in_another_crs_is_refused_naming_both() {
     // No CRS at all on a DEM that has one.
     let bare = dir.path().join("bare.tif");
     translate(&dem, &bare, &[]);
-    gdal("gdal_edit.py", &["-a_srs", "", bare.to_str().unwrap()]);
+    common::gdal_tool("gdal_edit.py", &["-a_srs", "", bare.to_str().unwrap()]);
     let recipe = mask_recipe(dir.path(), bare.to_str().unwrap());
     let line = fails_with(
         dir.path(),

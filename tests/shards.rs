@@ -3,7 +3,6 @@
 
 mod common;
 
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -11,16 +10,6 @@ use common::dem_path;
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
-}
-
-fn read_f32(path: &Path) -> Vec<f32> {
-    let ds = gdal::Dataset::open(path).unwrap();
-    let band = ds.rasterband(1).unwrap();
-    let (w, h) = ds.raster_size();
-    band.read_as::<f32>((0, 0), (w, h), (w, h), None)
-        .unwrap()
-        .data()
-        .to_vec()
 }
 
 fn same(a: &[f32], b: &[f32]) -> bool {
@@ -52,7 +41,7 @@ fn shards_assemble_to_the_single_process_result() {
             .args(ARGS)
             .arg("--quiet"),
     );
-    let expect = read_f32(&single);
+    let expect = common::read_band_f32(&single);
     for n in [1usize, 3, 4] {
         let parts = dir.path().join(format!("parts{n}"));
         // Separate processes, started together.
@@ -74,7 +63,7 @@ fn shards_assemble_to_the_single_process_result() {
         let out = dir.path().join(format!("assembled{n}.tif"));
         run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
         assert!(
-            same(&read_f32(&out), &expect),
+            same(&common::read_band_f32(&out), &expect),
             "{n} shards differ from one process"
         );
     }
@@ -110,7 +99,10 @@ fn shard_index_from_slurm_environment() {
     }
     let out = dir.path().join("assembled.tif");
     run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
-    assert!(same(&read_f32(&out), &read_f32(&single)));
+    assert!(same(
+        &common::read_band_f32(&out),
+        &common::read_band_f32(&single)
+    ));
     // Kubernetes Indexed Jobs need the count flag.
     let o = bin()
         .arg("ao")
@@ -210,7 +202,10 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
         assert!(!stderr.contains(" 0 resumed"), "{stderr}");
     }
     run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
-    assert!(same(&read_f32(&out), &read_f32(&single)));
+    assert!(same(
+        &common::read_band_f32(&out),
+        &common::read_band_f32(&single)
+    ));
 }
 
 #[test]

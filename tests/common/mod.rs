@@ -290,3 +290,29 @@ pub fn on_backend(kernel: AoKernel, backend: Backend) -> AoKernel {
     );
     k
 }
+
+/// Runs a GDAL command-line tool quietly (no `.aux.xml` side files), asserting success.
+pub fn gdal_tool(tool: &str, args: &[&str]) {
+    let o = std::process::Command::new(tool)
+        .args(args)
+        .env("GDAL_PAM_ENABLED", "NO")
+        .output()
+        .unwrap_or_else(|e| panic!("run {tool}: {e}"));
+    assert!(
+        o.status.success(),
+        "{tool} {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// Band 1 of the raster `path`, as f32.
+pub fn read_band_f32(path: &Path) -> Vec<f32> {
+    let ds = gdal::Dataset::open(path).expect("open raster");
+    let (w, h) = ds.raster_size();
+    ds.rasterband(1)
+        .expect("band 1")
+        .read_as::<f32>((0, 0), (w, h), (w, h), None)
+        .expect("read band 1")
+        .data()
+        .to_vec()
+}
