@@ -255,150 +255,169 @@ fn val<T: Copy>(v: &S<T>) -> Option<T> {
     v.as_ref().map(|s| *s.get_ref())
 }
 
-fn in_range(
-    ctx: &Ctx<'_>,
-    v: &Spanned<f64>,
-    key: &str,
-    section: &str,
-    lo: f64,
-    hi: f64,
-) -> Result<f64, RecipeError> {
-    let x = *v.get_ref();
-    if x.is_finite() && (lo..=hi).contains(&x) {
-        Ok(x)
-    } else {
-        Err(ctx.invalid(
-            Some(v.span()),
-            key,
-            format!("`{key}` in {section}: {x} is outside [{lo}, {hi}]"),
-        ))
+/// One table of the recipe being validated: the context, the table's name as messages say it
+/// (`[[layer]] 2`) and its header's span (where a missing key is reported). Every message about
+/// a key has the form "`key` in TABLE: what" (or "missing key `key` in TABLE: why") and is built
+/// here.
+struct Table<'a> {
+    ctx: &'a Ctx<'a>,
+    section: String,
+    header: Range<usize>,
+}
+
+impl Table<'_> {
+    /// An error at `span` about `key`: "`key` in TABLE: what".
+    fn at(&self, span: Range<usize>, key: &str, what: impl std::fmt::Display) -> RecipeError {
+        let section = &self.section;
+        self.said(span, key, format!("`{key}` in {section}: {what}"))
     }
-}
 
-fn finite(ctx: &Ctx<'_>, v: &Spanned<f64>, key: &str, section: &str) -> Result<f64, RecipeError> {
-    let x = *v.get_ref();
-    if x.is_finite() {
-        Ok(x)
-    } else {
-        Err(ctx.invalid(
-            Some(v.span()),
-            key,
-            format!("`{key}` in {section}: {x} is not a finite number"),
-        ))
+    /// An error at `span` about `key` with the whole message given.
+    fn said(&self, span: Range<usize>, key: &str, message: String) -> RecipeError {
+        self.ctx.invalid(Some(span), key, message)
     }
-}
 
-fn missing(
-    ctx: &Ctx<'_>,
-    header: &Range<usize>,
-    key: &str,
-    section: &str,
-    why: &str,
-) -> RecipeError {
-    ctx.invalid(
-        Some(header.clone()),
-        key,
-        format!("missing key `{key}` in {section}: {why}"),
-    )
-}
+    /// A required key that is absent, reported at the table's header.
+    fn missing(&self, key: &str, why: &str) -> RecipeError {
+        let section = &self.section;
+        self.said(
+            self.header.clone(),
+            key,
+            format!("missing key `{key}` in {section}: {why}"),
+        )
+    }
 
-/// The tone of a table from its `curve` or `levels` key (at most one of them).
-fn tone(
-    ctx: &Ctx<'_>,
-    section: &str,
-    curve: Option<Spanned<RawCurve>>,
-    levels: Option<Spanned<RawLevels>>,
-) -> Result<Tone, RecipeError> {
-    match (curve, levels) {
-        (Some(c), Some(l)) => {
-            let (key, span) = if l.span().start > c.span().start {
-                ("levels", l.span())
-            } else {
-                ("curve", c.span())
-            };
-            Err(ctx.invalid(
-                Some(span),
-                key,
-                format!("`curve` and `levels` both given in {section}; use one of them"),
-            ))
+    /// A key that only applies when `condition` holds (for example `mode = "rgb"`).
+    fn only_with<T>(&self, key: &str, v: &S<T>, condition: &str) -> Result<(), RecipeError> {
+        match sp(v) {
+            Some(span) => {
+                let section = &self.section;
+                Err(self.said(
+                    span,
+                    key,
+                    format!("`{key}` in {section} applies only to {condition}"),
+                ))
+            }
+            None => Ok(()),
         }
-        (Some(c), None) => {
-            let mut points = Vec::with_capacity(c.get_ref().len());
-            for (index, p) in c.get_ref().iter().enumerate() {
-                match p.get_ref().as_slice() {
-                    &[x, y] => points.push((x, y)),
-                    coords => {
-                        let n = coords.len();
-                        let list: Vec<String> = coords.iter().map(f64::to_string).collect();
-                        return Err(ctx.invalid(
-                            Some(p.span()),
-                            "curve",
-                            format!(
-                                "`curve` in {section}: point {index} has {n} coordinate{} ({}); a point is [x, y]",
-                                if n == 1 { "" } else { "s" },
-                                list.join(", ")
-                            ),
-                        ));
+    }
+
+    fn in_range(&self, v: &Spanned<f64>, key: &str, lo: f64, hi: f64) -> Result<f64, RecipeError> {
+        let x = *v.get_ref();
+        if x.is_finite() && (lo..=hi).contains(&x) {
+            Ok(x)
+        } else {
+            Err(self.at(v.span(), key, format!("{x} is outside [{lo}, {hi}]")))
+        }
+    }
+
+    fn finite(&self, v: &Spanned<f64>, key: &str) -> Result<f64, RecipeError> {
+        let x = *v.get_ref();
+        if x.is_finite() {
+            Ok(x)
+        } else {
+            Err(self.at(v.span(), key, format!("{x} is not a finite number")))
+        }
+    }
+
+    /// A finite number that is required unless there is a `default`.
+    fn required(
+        &self,
+        v: &S<f64>,
+        key: &str,
+        default: Option<f64>,
+        why: &str,
+    ) -> Result<f64, RecipeError> {
+        match v {
+            Some(v) => self.finite(v, key),
+            None => default.ok_or_else(|| self.missing(key, why)),
+        }
+    }
+
+    /// The tone of the table from its `curve` or `levels` key (at most one of them).
+    fn tone(
+        &self,
+        curve: Option<Spanned<RawCurve>>,
+        levels: Option<Spanned<RawLevels>>,
+    ) -> Result<Tone, RecipeError> {
+        let section = &self.section;
+        match (curve, levels) {
+            (Some(c), Some(l)) => {
+                let (key, span) = if l.span().start > c.span().start {
+                    ("levels", l.span())
+                } else {
+                    ("curve", c.span())
+                };
+                Err(self.said(
+                    span,
+                    key,
+                    format!("`curve` and `levels` both given in {section}; use one of them"),
+                ))
+            }
+            (Some(c), None) => {
+                let mut points = Vec::with_capacity(c.get_ref().len());
+                for (index, p) in c.get_ref().iter().enumerate() {
+                    match p.get_ref().as_slice() {
+                        &[x, y] => points.push((x, y)),
+                        coords => {
+                            let n = coords.len();
+                            let list: Vec<String> = coords.iter().map(f64::to_string).collect();
+                            return Err(self.at(
+                                p.span(),
+                                "curve",
+                                format!(
+                                    "point {index} has {n} coordinate{} ({}); a point is [x, y]",
+                                    if n == 1 { "" } else { "s" },
+                                    list.join(", ")
+                                ),
+                            ));
+                        }
                     }
                 }
+                match Curve::new(&points) {
+                    Ok(curve) if curve == Curve::identity() => Ok(Tone::Identity),
+                    Ok(curve) => Ok(Tone::Curve(curve)),
+                    Err(e) => Err(self.at(c.span(), "curve", e)),
+                }
             }
-            match Curve::new(&points) {
-                Ok(curve) if curve == Curve::identity() => Ok(Tone::Identity),
-                Ok(curve) => Ok(Tone::Curve(curve)),
-                Err(e) => Err(ctx.invalid(
-                    Some(c.span()),
-                    "curve",
-                    format!("`curve` in {section}: {e}"),
-                )),
-            }
-        }
-        (None, Some(l)) => {
-            let span = l.span();
-            let l = l.into_inner();
-            let d = Levels::default();
-            let built = Levels::new(
-                l.black.unwrap_or(d.black),
-                l.white.unwrap_or(d.white),
-                l.gamma.unwrap_or(d.gamma),
-            );
-            match built {
-                Ok(levels) => Ok(Tone::Levels(levels)),
-                Err(e) => {
+            (None, Some(l)) => {
+                let span = l.span();
+                let l = l.into_inner();
+                let d = Levels::default();
+                let built = Levels::new(
+                    l.black.unwrap_or(d.black),
+                    l.white.unwrap_or(d.white),
+                    l.gamma.unwrap_or(d.gamma),
+                );
+                built.map(Tone::Levels).map_err(|e| {
                     let what = match e {
                         CurveError::Levels { message } => message,
                         other => other.to_string(),
                     };
-                    Err(ctx.invalid(
-                        Some(span),
-                        "levels",
-                        format!("`levels` in {section}: {what}"),
-                    ))
-                }
+                    self.at(span, "levels", what)
+                })
             }
+            (None, None) => Ok(Tone::Identity),
         }
-        (None, None) => Ok(Tone::Identity),
     }
-}
 
-/// Maps a kernel validator's error (which names a command-line flag) to the recipe key.
-fn param_error(
-    ctx: &Ctx<'_>,
-    e: Error,
-    section: &str,
-    keys: &[(&'static str, Range<usize>)],
-    header: &Range<usize>,
-) -> RecipeError {
-    match e {
-        Error::InvalidParameter { name, message } => {
-            let key = name.replace('-', "_");
-            let span = keys
-                .iter()
-                .find(|(k, _)| *k == key)
-                .map_or_else(|| header.clone(), |(_, s)| s.clone());
-            let message = format!("`{key}` in {section}: {message}");
-            ctx.invalid(Some(span), &key, message)
+    /// Maps a kernel validator's error (which names a command-line flag) to the recipe key.
+    fn param_error(&self, e: Error, keys: &[(&'static str, Range<usize>)]) -> RecipeError {
+        match e {
+            Error::InvalidParameter { name, message } => {
+                let key = name.replace('-', "_");
+                let span = keys
+                    .iter()
+                    .find(|(k, _)| *k == key)
+                    .map_or_else(|| self.header.clone(), |(_, s)| s.clone());
+                self.at(span, &key, message)
+            }
+            other => self.said(
+                self.header.clone(),
+                "kind",
+                format!("{}: {other}", self.section),
+            ),
         }
-        other => ctx.invalid(Some(header.clone()), "kind", format!("{section}: {other}")),
     }
 }
 
@@ -406,29 +425,27 @@ fn output(ctx: &Ctx<'_>, raw: Option<Spanned<RawOutput>>) -> Result<OutputSettin
     let Some(raw) = raw else {
         return Ok(OutputSettings::default());
     };
-    let section = "[output]";
+    let t = Table {
+        ctx,
+        section: "[output]".to_string(),
+        header: raw.span(),
+    };
     let raw = raw.into_inner();
     let rgb = val(&raw.mode) == Some(RawOutputMode::Rgb);
     if !rgb {
-        for (key, span) in [("light", sp(&raw.light)), ("shadow", sp(&raw.shadow))] {
-            if let Some(span) = span {
-                return Err(ctx.invalid(
-                    Some(span),
-                    key,
-                    format!("`{key}` in {section} applies only to mode = \"rgb\""),
-                ));
-            }
-        }
+        t.only_with("light", &raw.light, "mode = \"rgb\"")?;
+        t.only_with("shadow", &raw.shadow, "mode = \"rgb\"")?;
     }
     let colour = |key: &str, raw: &S<Vec<u8>>, default: [u8; 3]| match raw {
         None => Ok(default),
         Some(c) => match c.get_ref().as_slice() {
             &[r, g, b] => Ok([r, g, b]),
-            values => Err(ctx.invalid(
-                Some(c.span()),
+            values => Err(t.said(
+                c.span(),
                 key,
                 format!(
-                    "`{key}` in {section} has {} values {values:?}; a colour is [r, g, b]",
+                    "`{key}` in {} has {} values {values:?}; a colour is [r, g, b]",
+                    t.section,
                     values.len()
                 ),
             )),
@@ -442,33 +459,25 @@ fn output(ctx: &Ctx<'_>, raw: Option<Spanned<RawOutput>>) -> Result<OutputSettin
     } else {
         OutputMode::Grey
     };
-    let tone = tone(ctx, section, raw.curve, raw.levels)?;
+    let tone = t.tone(raw.curve, raw.levels)?;
     Ok(OutputSettings { mode, tone })
 }
 
 fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, RecipeError> {
-    let section = format!("[layer.mask] of [[layer]] {index}");
-    let header = raw.span();
+    let t = Table {
+        ctx,
+        section: format!("[layer.mask] of [[layer]] {index}"),
+        header: raw.span(),
+    };
+    let section = &t.section;
     let raw = raw.into_inner();
     let Some(kind) = val(&raw.source) else {
-        return Err(missing(
-            ctx,
-            &header,
-            "source",
-            &section,
-            "expected \"elevation\", \"slope\" or \"raster\"",
-        ));
+        return Err(t.missing("source", "expected \"elevation\", \"slope\" or \"raster\""));
     };
     let mut path_location = None;
     let source = match kind {
         RawMaskSource::Elevation | RawMaskSource::Slope => {
-            if let Some(p) = &raw.path {
-                return Err(ctx.invalid(
-                    Some(p.span()),
-                    "path",
-                    format!("`path` in {section} applies only to source = \"raster\""),
-                ));
-            }
+            t.only_with("path", &raw.path, "source = \"raster\"")?;
             if kind == RawMaskSource::Elevation {
                 MaskSource::Elevation
             } else {
@@ -485,18 +494,11 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
                 MaskSource::Raster(PathBuf::from(p.get_ref()))
             }
             Some(p) => {
-                return Err(ctx.invalid(
-                    Some(p.span()),
-                    "path",
-                    format!("`path` in {section} is empty"),
-                ))
+                return Err(t.said(p.span(), "path", format!("`path` in {section} is empty")))
             }
             None => {
-                return Err(missing(
-                    ctx,
-                    &header,
+                return Err(t.missing(
                     "path",
-                    &section,
                     "source = \"raster\" needs `path = \"file.tif\"` (a raster on the DEM's grid, band 1)",
                 ))
             }
@@ -505,18 +507,14 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
     // Raster masks default to their values as stored in [0, 1].
     let default = |v: f64| (kind == RawMaskSource::Raster).then_some(v);
     let why = "the source value mapped to mask 0 (`from`) and to 1 (`to`) are required";
-    let from = match &raw.from {
-        Some(v) => finite(ctx, v, "from", &section)?,
-        None => default(0.0).ok_or_else(|| missing(ctx, &header, "from", &section, why))?,
-    };
-    let to = match &raw.to {
-        Some(v) => finite(ctx, v, "to", &section)?,
-        None => default(1.0).ok_or_else(|| missing(ctx, &header, "to", &section, why))?,
-    };
+    let from = t.required(&raw.from, "from", default(0.0), why)?;
+    let to = t.required(&raw.to, "to", default(1.0), why)?;
     if from == to {
-        let span = sp(&raw.to).or_else(|| sp(&raw.from)).unwrap_or(header);
-        return Err(ctx.invalid(
-            Some(span),
+        let span = sp(&raw.to)
+            .or_else(|| sp(&raw.from))
+            .unwrap_or_else(|| t.header.clone());
+        return Err(t.said(
+            span,
             "to",
             format!(
                 "`from` and `to` in {section} are both {from}; the ramp needs two different values"
@@ -524,11 +522,11 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
         ));
     }
     let blur_cells = match &raw.blur {
-        Some(v) => in_range(ctx, v, "blur", &section, 0.0, MAX_MASK_BLUR_CELLS)?,
+        Some(v) => t.in_range(v, "blur", 0.0, MAX_MASK_BLUR_CELLS)?,
         None => 0.0,
     };
     let invert = val(&raw.invert).unwrap_or(false);
-    let tone = tone(ctx, &section, raw.curve, raw.levels)?;
+    let tone = t.tone(raw.curve, raw.levels)?;
     Ok(MaskSpec {
         source,
         path_location,
@@ -541,15 +539,16 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
 }
 
 fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, RecipeError> {
-    let section = format!("[[layer]] {index}");
-    let header = raw.span();
+    let t = Table {
+        ctx,
+        section: format!("[[layer]] {index}"),
+        header: raw.span(),
+    };
+    let section = &t.section;
     let raw = raw.into_inner();
     let Some(kind) = val(&raw.kind) else {
-        return Err(missing(
-            ctx,
-            &header,
+        return Err(t.missing(
             "kind",
-            &section,
             "expected one of \"ao\", \"hillshade\", \"slope\", \"elevation\", \"constant\"",
         ));
     };
@@ -562,8 +561,8 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
                 .map(|k| format!("`{k}`"))
                 .collect::<Vec<_>>()
                 .join(", ");
-            return Err(ctx.invalid(
-                Some(span.clone()),
+            return Err(t.said(
+                span.clone(),
                 key,
                 format!(
                     "key `{key}` in {section} does not apply to kind = \"{}\" (it takes {list})",
@@ -587,12 +586,10 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
                 flat_distance_cells: val(&raw.flat_distance),
                 falloff: val(&raw.falloff).map_or(d.falloff, |n| n.0),
             };
-            params
-                .validate()
-                .map_err(|e| param_error(ctx, e, &section, &keys, &header))?;
+            params.validate().map_err(|e| t.param_error(e, &keys))?;
             let quality = val(&raw.quality).map_or(Quality::default(), |n| n.0);
             let details = val(&raw.details).unwrap_or(DEFAULT_DETAILS);
-            validate_details(details).map_err(|e| param_error(ctx, e, &section, &keys, &header))?;
+            validate_details(details).map_err(|e| t.param_error(e, &keys))?;
             LayerKind::Ao {
                 params,
                 quality,
@@ -609,20 +606,18 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
                 mode: val(&raw.mode).map_or(d.mode, |n| n.0),
                 orientation: d.orientation,
             };
-            params
-                .validate()
-                .map_err(|e| param_error(ctx, e, &section, &keys, &header))?;
+            params.validate().map_err(|e| t.param_error(e, &keys))?;
             LayerKind::Hillshade(params)
         }
         RawKind::Slope => {
             let max_deg = match &raw.max_deg {
                 Some(v) => {
-                    let x = in_range(ctx, v, "max_deg", &section, 0.0, 90.0)?;
+                    let x = t.in_range(v, "max_deg", 0.0, 90.0)?;
                     if x == 0.0 {
-                        return Err(ctx.invalid(
-                            Some(v.span()),
+                        return Err(t.at(
+                            v.span(),
                             "max_deg",
-                            format!("`max_deg` in {section}: {x}; it must be > 0 degrees"),
+                            format!("{x}; it must be > 0 degrees"),
                         ));
                     }
                     x
@@ -633,14 +628,8 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
         }
         RawKind::Elevation => {
             let why = "kind = \"elevation\" needs `min` and `max` (metres mapped to 0 and 1)";
-            let min = match &raw.min {
-                Some(v) => finite(ctx, v, "min", &section)?,
-                None => return Err(missing(ctx, &header, "min", &section, why)),
-            };
-            let max = match &raw.max {
-                Some(v) => finite(ctx, v, "max", &section)?,
-                None => return Err(missing(ctx, &header, "max", &section, why)),
-            };
+            let min = t.required(&raw.min, "min", None, why)?;
+            let max = t.required(&raw.max, "max", None, why)?;
             if min == max {
                 return Err(ctx.invalid(
                     sp(&raw.max),
@@ -651,16 +640,8 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
             LayerKind::Elevation { min, max }
         }
         RawKind::Constant => match &raw.value {
-            Some(v) => LayerKind::Constant(in_range(ctx, v, "value", &section, 0.0, 1.0)? as f32),
-            None => {
-                return Err(missing(
-                    ctx,
-                    &header,
-                    "value",
-                    &section,
-                    "kind = \"constant\" needs `value` in [0, 1]",
-                ))
-            }
+            Some(v) => LayerKind::Constant(t.in_range(v, "value", 0.0, 1.0)? as f32),
+            None => return Err(t.missing("value", "kind = \"constant\" needs `value` in [0, 1]")),
         },
     };
 
@@ -671,18 +652,14 @@ fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, R
                 Error::InvalidParameter { message, .. } => message,
                 other => other.to_string(),
             };
-            ctx.invalid(
-                Some(s.span()),
-                "blend",
-                format!("`blend` in {section}: {what}"),
-            )
+            t.at(s.span(), "blend", what)
         })?,
     };
     let opacity = match &raw.opacity {
-        Some(v) => in_range(ctx, v, "opacity", &section, 0.0, 1.0)? as f32,
+        Some(v) => t.in_range(v, "opacity", 0.0, 1.0)? as f32,
         None => 1.0,
     };
-    let tone = tone(ctx, &section, raw.curve, raw.levels)?;
+    let tone = t.tone(raw.curve, raw.levels)?;
     let mask = raw.mask.map(|m| mask(ctx, index, m)).transpose()?;
     Ok(Layer {
         kind: layer_kind,
