@@ -21,7 +21,7 @@ use crate::compose::recipe::{LayerKind, MaskSpec, Recipe};
 use crate::compose::stack::{self, LayerData};
 use crate::engine::{compute_block, Split};
 use crate::error::{Error, Result};
-use crate::grid::CellSize;
+use crate::grid::{CellSize, Window};
 use crate::kernel::shade::{self, GradientAlg, HillshadeParams, SHADE_HALO};
 use crate::kernel::RowLoop;
 use crate::kernel::{AoKernel, AoParams, Backend, DemBlock, FastOptions};
@@ -249,12 +249,8 @@ impl BlockKernel for ShadeProduct {
         out: &mut [f32],
         split: Split,
     ) -> Result<()> {
-        let dem = inputs.dem;
-        let width = dem.core().width;
-        split.for_chunks(out, SHADE_ROWS_PER_TASK * width, &|i, chunk| {
-            let r0 = i * SHADE_ROWS_PER_TASK;
-            shade::hillshade_rows(dem, cells, r0..r0 + chunk.len() / width, &self.0, chunk);
-            // gdaldem's byte over 255: the 8-bit encoding round(255 v) gives the byte back.
+        // gdaldem's byte over 255: the 8-bit encoding round(255 v) gives the byte back.
+        hillshade_split(inputs.dem, cells, &self.0, out, split, &|chunk| {
             for v in chunk.iter_mut() {
                 if !v.is_nan() {
                     *v = shade::shade_to_byte(*v) as f32 / 255.0;
@@ -263,6 +259,35 @@ impl BlockKernel for ShadeProduct {
         });
         Ok(())
     }
+}
+
+/// Hillshade of the block's core into `out`, rows split over the pool in tasks of
+/// [`SHADE_ROWS_PER_TASK`] rows; `finish` runs on each task's rows once they are shaded.
+fn hillshade_split(
+    dem: &DemBlock,
+    cells: &[CellSize],
+    params: &HillshadeParams,
+    out: &mut [f32],
+    split: Split,
+    finish: &(dyn Fn(&mut [f32]) + Sync),
+) {
+    let width = dem.core().width;
+    split.for_chunks(out, SHADE_ROWS_PER_TASK * width, &|i, chunk| {
+        let r0 = i * SHADE_ROWS_PER_TASK;
+        shade::hillshade_rows(dem, cells, r0..r0 + chunk.len() / width, params, chunk);
+        finish(chunk);
+    });
+}
+
+/// `value(col, row)` over the cells of `w`, row by row.
+fn window_values(w: Window, value: impl Fn(usize, usize) -> f32) -> Vec<f32> {
+    let mut v = Vec::with_capacity(w.cells());
+    for r in w.row..w.row_end() {
+        for c in w.col..w.col_end() {
+            v.push(value(c, r));
+        }
+    }
+    v
 }
 
 /// A recipe bound to a raster: one kernel per layer, masks, the stack.
@@ -348,12 +373,21 @@ impl RecipeProduct {
 
     /// Cells of context a layer's mask needs around the core.
     fn mask_margin(spec: &MaskSpec) -> usize {
-        let blur = if spec.blur_cells > 0.0 {
+        Self::blur_margin(spec) + matches!(spec.source, MaskSource::SlopeDeg) as usize
+    }
+
+    /// Cells the mask's Gaussian blur reaches (three sigmas), 0 without a blur.
+    fn blur_margin(spec: &MaskSpec) -> usize {
+        if spec.blur_cells > 0.0 {
             (3.0 * spec.blur_cells).ceil() as usize
         } else {
             0
-        };
-        blur + matches!(spec.source, MaskSource::SlopeDeg) as usize
+        }
+    }
+
+    /// Elevations in metres (the block's values plus the raster's origin) over `w`.
+    fn elevations(&self, dem: &DemBlock, w: Window) -> Vec<f32> {
+        window_values(w, |c, r| (dem.at(c, r) as f64 + self.origin_m) as f32)
     }
 
     /// The mask source values over the core grown by the blur radius, blurred, cropped to
@@ -365,23 +399,11 @@ impl RecipeProduct {
         inputs: &BlockInputs<'_>,
     ) -> Result<Vec<f32>> {
         let dem = inputs.dem;
-        let blur = if spec.blur_cells > 0.0 {
-            (3.0 * spec.blur_cells).ceil() as usize
-        } else {
-            0
-        };
+        let blur = Self::blur_margin(spec);
         let grown = dem.with_core_grown(blur);
         let g = grown.core();
         let values: Vec<f32> = match &spec.source {
-            MaskSource::Elevation => {
-                let mut v = Vec::with_capacity(g.cells());
-                for r in g.row..g.row_end() {
-                    for c in g.col..g.col_end() {
-                        v.push((dem.at(c, r) as f64 + self.origin_m) as f32);
-                    }
-                }
-                v
-            }
+            MaskSource::Elevation => self.elevations(dem, g),
             MaskSource::SlopeDeg => {
                 // Row i of the grown core is raster row `top + i`, which lies before or after
                 // the raster where the blur reaches past its edge (`with_core_grown` cannot
@@ -407,13 +429,7 @@ impl RecipeProduct {
                             location: spec.path_location.clone(),
                             message: "its values were not read with the block".into(),
                         })?;
-                let mut v = Vec::with_capacity(g.cells());
-                for r in g.row..g.row_end() {
-                    for c in g.col..g.col_end() {
-                        v.push(values.at(c, r));
-                    }
-                }
-                v
+                window_values(g, |c, r| values.at(c, r))
             }
         };
         let blurred = if blur > 0 {
@@ -494,10 +510,7 @@ impl BlockKernel for RecipeProduct {
                 }
                 BoundLayer::Hillshade(p) => {
                     let mut v = vec![0.0f32; n];
-                    split.for_chunks(&mut v, SHADE_ROWS_PER_TASK * width, &|i, chunk| {
-                        let r0 = i * SHADE_ROWS_PER_TASK;
-                        shade::hillshade_rows(dem, cells, r0..r0 + chunk.len() / width, p, chunk);
-                    });
+                    hillshade_split(dem, cells, p, &mut v, split, &|_| {});
                     v
                 }
                 BoundLayer::Slope => {
@@ -505,15 +518,7 @@ impl BlockKernel for RecipeProduct {
                     shade::slope_rows(dem, cells, 0..core.height, GradientAlg::Horn, &mut v);
                     v
                 }
-                BoundLayer::Elevation => {
-                    let mut v = Vec::with_capacity(n);
-                    for r in core.row..core.row_end() {
-                        for c in core.col..core.col_end() {
-                            v.push((dem.at(c, r) as f64 + self.origin_m) as f32);
-                        }
-                    }
-                    v
-                }
+                BoundLayer::Elevation => self.elevations(dem, core),
                 BoundLayer::Constant => Vec::new(),
             };
             values.push(v);
