@@ -3,31 +3,15 @@
 
 mod common;
 
-use common::{compare, have_shared, max_abs_diff, Crop};
-use terrain_ao::engine::{ao_in_memory, NoProgress};
-use terrain_ao::grid::{CellSize, Orientation, Window};
-use terrain_ao::kernel::reference::{self, RasterRef};
+use common::{ao_square, compare, have_shared, max_abs_diff, reference_of, Crop};
+use terrain_ao::grid::{Orientation, Window};
 use terrain_ao::kernel::Backend;
 use terrain_ao::kernel::{AoKernel, AoParams, Falloff, FastOptions, Quality};
 
 /// Fast-path AO of a synthetic raster with square cells of `cell` metres.
 fn fast(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams) -> Vec<f32> {
     let k = AoKernel::new(p, cell, Orientation::default()).unwrap();
-    let cells = vec![CellSize { dx: cell, dy: cell }; h];
-    ao_in_memory(&k, z, w, h, &cells, &NoProgress).unwrap().0
-}
-
-fn reference_of(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams) -> Vec<f64> {
-    let cells = vec![CellSize { dx: cell, dy: cell }; h];
-    let r = RasterRef {
-        z,
-        width: w,
-        height: h,
-        cells: &cells,
-        orientation: Orientation::default(),
-        reference_cell_m: cell,
-    };
-    reference::ambient_occlusion(&r, p).unwrap()
+    ao_square(&k, z, w, h, cell)
 }
 
 const BOUND_MAX: f64 = 5e-4;

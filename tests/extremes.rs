@@ -7,12 +7,10 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
-use common::compare;
+use common::{ao_square, compare, reference_of};
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::DriverManager;
-use terrain_ao::engine::{ao_in_memory, NoProgress};
-use terrain_ao::grid::{CellSize, Orientation};
-use terrain_ao::kernel::reference::{self, RasterRef};
+use terrain_ao::grid::Orientation;
 use terrain_ao::kernel::{AoKernel, AoParams, Falloff, Quality, MAX_FLAT};
 use terrain_ao::Error;
 
@@ -32,21 +30,7 @@ fn run(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams, q: Quality) -> Ve
         fast.antialias = 2;
     }
     let k = AoKernel::with_fast(p, cell, Orientation::default(), fast).unwrap();
-    let cells = vec![CellSize { dx: cell, dy: cell }; h];
-    ao_in_memory(&k, z, w, h, &cells, &NoProgress).unwrap().0
-}
-
-fn reference_of(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams) -> Vec<f64> {
-    let cells = vec![CellSize { dx: cell, dy: cell }; h];
-    let r = RasterRef {
-        z,
-        width: w,
-        height: h,
-        cells: &cells,
-        orientation: Orientation::default(),
-        reference_cell_m: cell,
-    };
-    reference::ambient_occlusion(&r, p).unwrap()
+    ao_square(&k, z, w, h, cell)
 }
 
 /// Every valid output is a finite value in [0, 1]; NaN exactly where `z` is NaN.

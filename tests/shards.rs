@@ -3,6 +3,7 @@
 
 mod common;
 
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -19,6 +20,20 @@ fn same(a: &[f32], b: &[f32]) -> bool {
             .all(|(x, y)| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan()))
 }
 
+/// `terrain-ao ao DEM OUT ARGS...`, to be run.
+fn ao(dem: &Path, out: &Path, args: &[&str]) -> Command {
+    let mut c = bin();
+    c.arg("ao").arg(dem).arg(out).args(args);
+    c
+}
+
+/// `terrain-ao assemble PARTS OUT`, to be run.
+fn assemble(parts: &Path, out: &Path) -> Command {
+    let mut c = bin();
+    c.arg("assemble").arg(parts).arg(out);
+    c
+}
+
 fn run_ok(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
@@ -33,25 +48,14 @@ fn shards_assemble_to_the_single_process_result() {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let single = dir.path().join("single.tif");
-    run_ok(
-        bin()
-            .arg("ao")
-            .arg(&dem)
-            .arg(&single)
-            .args(ARGS)
-            .arg("--quiet"),
-    );
+    run_ok(ao(&dem, &single, &ARGS).arg("--quiet"));
     let expect = common::read_band_f32(&single);
     for n in [1usize, 3, 4] {
         let parts = dir.path().join(format!("parts{n}"));
         // Separate processes, started together.
         let children: Vec<_> = (0..n)
             .map(|i| {
-                bin()
-                    .arg("ao")
-                    .arg(&dem)
-                    .arg(&parts)
-                    .args(ARGS)
+                ao(&dem, &parts, &ARGS)
                     .args(["--shard", &format!("{i}/{n}"), "--quiet", "--threads", "1"])
                     .spawn()
                     .unwrap()
@@ -61,7 +65,7 @@ fn shards_assemble_to_the_single_process_result() {
             assert!(c.wait().unwrap().success());
         }
         let out = dir.path().join(format!("assembled{n}.tif"));
-        run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
+        run_ok(assemble(&parts, &out).arg("--quiet"));
         assert!(
             same(&common::read_band_f32(&out), &expect),
             "{n} shards differ from one process"
@@ -74,23 +78,12 @@ fn shard_index_from_slurm_environment() {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let single = dir.path().join("single.tif");
-    run_ok(
-        bin()
-            .arg("ao")
-            .arg(&dem)
-            .arg(&single)
-            .args(ARGS)
-            .arg("--quiet"),
-    );
+    run_ok(ao(&dem, &single, &ARGS).arg("--quiet"));
     let parts = dir.path().join("parts");
     // Slurm arrays may start at any index: --array=5-6 gives IDs 5 and 6 with MIN 5.
     for id in [5, 6] {
         run_ok(
-            bin()
-                .arg("ao")
-                .arg(&dem)
-                .arg(&parts)
-                .args(ARGS)
+            ao(&dem, &parts, &ARGS)
                 .args(["--shard", "auto", "--quiet"])
                 .env("SLURM_ARRAY_TASK_ID", id.to_string())
                 .env("SLURM_ARRAY_TASK_MIN", "5")
@@ -98,17 +91,13 @@ fn shard_index_from_slurm_environment() {
         );
     }
     let out = dir.path().join("assembled.tif");
-    run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
+    run_ok(assemble(&parts, &out).arg("--quiet"));
     assert!(same(
         &common::read_band_f32(&out),
         &common::read_band_f32(&single)
     ));
     // Kubernetes Indexed Jobs need the count flag.
-    let o = bin()
-        .arg("ao")
-        .arg(&dem)
-        .arg(dir.path().join("k8s"))
-        .args(["--shard", "auto"])
+    let o = ao(&dem, &dir.path().join("k8s"), &["--shard", "auto"])
         .env_remove("SLURM_ARRAY_TASK_ID")
         .env("JOB_COMPLETION_INDEX", "0")
         .output()
@@ -127,36 +116,18 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let args = ["--radius", "14", "--block", "64", "--output-type", "f32"];
     let single = dir.path().join("single.tif");
-    run_ok(
-        bin()
-            .arg("ao")
-            .arg(&dem)
-            .arg(&single)
-            .args(args)
-            .arg("--quiet"),
-    );
+    run_ok(ao(&dem, &single, &args).arg("--quiet"));
     let parts = dir.path().join("parts");
     let shard = |i: usize| {
-        let mut c = bin();
-        c.arg("ao").arg(&dem).arg(&parts).args(args).args([
-            "--shard",
-            &format!("{i}/2"),
-            "--checkpoint-secs",
-            "0",
-            "--threads",
-            "1",
-        ]);
+        let mut c = ao(&dem, &parts, &args);
+        c.args(["--shard", &format!("{i}/2")])
+            .args(["--checkpoint-secs", "0", "--threads", "1"]);
         c
     };
     run_ok(&mut shard(0));
     // Assemble with shard 1 absent names it.
     let out = dir.path().join("assembled.tif");
-    let o = bin()
-        .arg("assemble")
-        .arg(&parts)
-        .arg(&out)
-        .output()
-        .unwrap();
+    let o = assemble(&parts, &out).output().unwrap();
     let msg = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && msg.contains("shard(s) 1 of 2 missing"),
@@ -183,12 +154,7 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     child.kill().unwrap();
     let status = child.wait().unwrap();
     if !status.success() {
-        let o = bin()
-            .arg("assemble")
-            .arg(&parts)
-            .arg(&out)
-            .output()
-            .unwrap();
+        let o = assemble(&parts, &out).output().unwrap();
         let msg = String::from_utf8_lossy(&o.stderr);
         assert!(
             !o.status.success() && msg.contains("re-run shard 1"),
@@ -201,7 +167,7 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     if !status.success() {
         assert!(!stderr.contains(" 0 resumed"), "{stderr}");
     }
-    run_ok(bin().arg("assemble").arg(&parts).arg(&out).arg("--quiet"));
+    run_ok(assemble(&parts, &out).arg("--quiet"));
     assert!(same(
         &common::read_band_f32(&out),
         &common::read_band_f32(&single)
@@ -213,24 +179,17 @@ fn parts_of_different_renders_are_refused() {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let parts = dir.path().join("parts");
-    run_ok(
-        bin()
-            .arg("ao")
-            .arg(&dem)
-            .arg(&parts)
-            .args(["--radius", "5", "--shard", "0/2", "--quiet"]),
-    );
-    run_ok(
-        bin()
-            .arg("ao")
-            .arg(&dem)
-            .arg(&parts)
-            .args(["--radius", "6", "--shard", "1/2", "--quiet"]),
-    );
-    let o = bin()
-        .arg("assemble")
-        .arg(&parts)
-        .arg(dir.path().join("o.tif"))
+    run_ok(&mut ao(
+        &dem,
+        &parts,
+        &["--radius", "5", "--shard", "0/2", "--quiet"],
+    ));
+    run_ok(&mut ao(
+        &dem,
+        &parts,
+        &["--radius", "6", "--shard", "1/2", "--quiet"],
+    ));
+    let o = assemble(&parts, &dir.path().join("o.tif"))
         .output()
         .unwrap();
     let msg = String::from_utf8_lossy(&o.stderr);

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use terrain_ao::engine::{ao_in_memory, NoProgress};
-use terrain_ao::grid::{CellSize, Window};
+use terrain_ao::grid::{CellSize, Orientation, Window};
 use terrain_ao::io::source::DemSource;
 use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::{AoKernel, AoParams, Backend, FastOptions};
@@ -121,6 +121,26 @@ impl Crop {
     pub fn reference(&self, params: &AoParams) -> Vec<f64> {
         reference::ambient_occlusion(&self.raster_ref(), params).unwrap()
     }
+}
+
+/// AO by `k` of a synthetic `w x h` raster with square cells of `cell` metres, in memory.
+pub fn ao_square(k: &AoKernel, z: &[f32], w: usize, h: usize, cell: f64) -> Vec<f32> {
+    let cells = vec![CellSize { dx: cell, dy: cell }; h];
+    ao_in_memory(k, z, w, h, &cells, &NoProgress).unwrap().0
+}
+
+/// The f64 reference AO of a synthetic `w x h` raster with square cells of `cell` metres.
+pub fn reference_of(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams) -> Vec<f64> {
+    let cells = vec![CellSize { dx: cell, dy: cell }; h];
+    let r = RasterRef {
+        z,
+        width: w,
+        height: h,
+        cells: &cells,
+        orientation: Orientation::default(),
+        reference_cell_m: cell,
+    };
+    reference::ambient_occlusion(&r, p).unwrap()
 }
 
 /// Largest absolute difference over cells that are not nodata in both.
