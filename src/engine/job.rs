@@ -41,20 +41,16 @@ impl Region {
     /// (`col + width`, `row + height`) fits in a `usize` (wrapped, it could look inside the
     /// raster); an extent is finite with `xmin < xmax` and `ymin < ymax`.
     pub fn validate(&self) -> Result<()> {
-        match *self {
-            Region::Whole => Ok(()),
+        let why = match *self {
+            Region::Whole => return Ok(()),
             Region::Window(win) => {
-                let message = if win.width == 0 || win.height == 0 {
-                    "width and height must be > 0"
+                if win.width == 0 || win.height == 0 {
+                    " width and height must be > 0"
                 } else if win.checked_col_end().is_none() || win.checked_row_end().is_none() {
-                    "ends beyond the largest cell index"
+                    " ends beyond the largest cell index"
                 } else {
                     return Ok(());
-                };
-                Err(Error::InvalidParameter {
-                    name: "window",
-                    message: format!("{win} {message}"),
-                })
+                }
             }
             Region::Extent {
                 xmin,
@@ -66,14 +62,29 @@ impl Region {
                 if finite && xmin < xmax && ymin < ymax {
                     return Ok(());
                 }
-                Err(Error::InvalidParameter {
-                    name: "extent",
-                    message: format!(
-                        "{xmin} {ymin} {xmax} {ymax}; it must be finite XMIN YMIN XMAX YMAX with \
-                         XMIN < XMAX and YMIN < YMAX"
-                    ),
-                })
+                "; it must be finite XMIN YMIN XMAX YMAX with XMIN < XMAX and YMIN < YMAX"
             }
+        };
+        Err(self.refused(why))
+    }
+
+    /// The error of a region the raster or the bounds refuse: the flag (`window` or
+    /// `extent`), the region as the user gave it (`col 1 row 2 size 3x4`, `XMIN YMIN XMAX
+    /// YMAX`), then `why`.
+    fn refused(&self, why: &str) -> Error {
+        let (name, given) = match *self {
+            Region::Whole => ("window", "the whole raster".to_string()),
+            Region::Window(win) => ("window", win.to_string()),
+            Region::Extent {
+                xmin,
+                ymin,
+                xmax,
+                ymax,
+            } => ("extent", format!("{xmin} {ymin} {xmax} {ymax}")),
+        };
+        Error::InvalidParameter {
+            name,
+            message: format!("{given}{why}"),
         }
     }
 }
@@ -371,18 +382,14 @@ pub fn checkpoint_from_secs(secs: f64) -> Result<Duration> {
 /// Resolves the region to a window of a `width x height` raster.
 pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
     let (w, h) = (src.width(), src.height());
-    let bad = |message: String| Error::InvalidParameter {
-        name: "window",
-        message,
-    };
     region.validate()?;
     match region {
         Region::Whole => Ok(Window::new(0, 0, w, h)),
         Region::Window(win) => {
             if win.width == 0 || win.height == 0 || !Window::new(0, 0, w, h).contains(&win) {
-                return Err(bad(format!(
-                    "{win} is empty or not inside the raster ({w} x {h})"
-                )));
+                return Err(
+                    region.refused(&format!(" is empty or not inside the raster ({w} x {h})"))
+                );
             }
             Ok(win)
         }
@@ -401,12 +408,7 @@ pub fn resolve_region(region: Region, src: &DemSource) -> Result<Window> {
             let r1 = rows[0].max(rows[1]).ceil().min(h as f64);
             // Non-finite quotients (huge extents, tiny cells) clamp to the raster's edges.
             if !(c1 > c0 && r1 > r0) {
-                return Err(Error::InvalidParameter {
-                    name: "extent",
-                    message: format!(
-                        "{xmin} {ymin} {xmax} {ymax} is empty or does not overlap the raster"
-                    ),
-                });
+                return Err(region.refused(" is empty or does not overlap the raster"));
             }
             Ok(Window::new(
                 c0 as usize,

@@ -265,7 +265,18 @@ struct Table<'a> {
     header: Range<usize>,
 }
 
-impl Table<'_> {
+impl<'a> Table<'a> {
+    /// The table `raw` named `section` in messages, and its value.
+    fn of<T>(ctx: &'a Ctx<'a>, section: String, raw: Spanned<T>) -> (Self, T) {
+        let header = raw.span();
+        let t = Table {
+            ctx,
+            section,
+            header,
+        };
+        (t, raw.into_inner())
+    }
+
     /// An error at `span` about `key`: "`key` in TABLE: what".
     fn at(&self, span: Range<usize>, key: &str, what: impl std::fmt::Display) -> RecipeError {
         let section = &self.section;
@@ -425,12 +436,7 @@ fn output(ctx: &Ctx<'_>, raw: Option<Spanned<RawOutput>>) -> Result<OutputSettin
     let Some(raw) = raw else {
         return Ok(OutputSettings::default());
     };
-    let t = Table {
-        ctx,
-        section: "[output]".to_string(),
-        header: raw.span(),
-    };
-    let raw = raw.into_inner();
+    let (t, raw) = Table::of(ctx, "[output]".to_string(), raw);
     let rgb = val(&raw.mode) == Some(RawOutputMode::Rgb);
     if !rgb {
         t.only_with("light", &raw.light, "mode = \"rgb\"")?;
@@ -464,13 +470,8 @@ fn output(ctx: &Ctx<'_>, raw: Option<Spanned<RawOutput>>) -> Result<OutputSettin
 }
 
 fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, RecipeError> {
-    let t = Table {
-        ctx,
-        section: format!("[layer.mask] of [[layer]] {index}"),
-        header: raw.span(),
-    };
+    let (t, raw) = Table::of(ctx, format!("[layer.mask] of [[layer]] {index}"), raw);
     let section = &t.section;
-    let raw = raw.into_inner();
     let Some(kind) = val(&raw.source) else {
         return Err(t.missing("source", "expected \"elevation\", \"slope\" or \"raster\""));
     };
@@ -539,13 +540,8 @@ fn mask(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawMask>) -> Result<MaskSpec, 
 }
 
 fn layer(ctx: &Ctx<'_>, index: usize, raw: Spanned<RawLayer>) -> Result<Layer, RecipeError> {
-    let t = Table {
-        ctx,
-        section: format!("[[layer]] {index}"),
-        header: raw.span(),
-    };
+    let (t, raw) = Table::of(ctx, format!("[[layer]] {index}"), raw);
     let section = &t.section;
-    let raw = raw.into_inner();
     let Some(kind) = val(&raw.kind) else {
         return Err(t.missing(
             "kind",
@@ -723,6 +719,19 @@ mod tests {
             assert!(m.contains(w), "{m:?} does not contain {w:?}");
         }
         assert!(!m.contains('\n'), "{m}");
+        e
+    }
+
+    /// A recipe of a hillshade layer and an AO layer (header on line 4) with `keys` from
+    /// line 6 on.
+    fn after_a_hillshade_layer(keys: &str) -> String {
+        format!("[[layer]]\nkind = \"hillshade\"\n\n[[layer]]\nkind = \"ao\"\n{keys}")
+    }
+
+    /// [`fails`], and the error names `key`.
+    fn fails_at_key(key: &str, text: &str, line: usize, words: &[&str]) -> RecipeError {
+        let e = fails(text, line, words);
+        assert_eq!(e.key(), Some(key));
         e
     }
 
@@ -927,16 +936,9 @@ to = 30
 
     #[test]
     fn unknown_keys_name_line_key_and_layer() {
-        let text = "\
-[[layer]]
-kind = \"hillshade\"
-
-[[layer]]
-kind = \"ao\"
-blend = \"multiply\"
-opactiy = 0.5
-";
-        let e = fails(
+        let text = &after_a_hillshade_layer("blend = \"multiply\"\nopactiy = 0.5\n");
+        let e = fails_at_key(
+            "opactiy",
             text,
             7,
             &[
@@ -945,7 +947,6 @@ opactiy = 0.5
                 "`opacity`",
             ],
         );
-        assert_eq!(e.key(), Some("opactiy"));
         assert!(matches!(e, RecipeError::Syntax { .. }));
 
         fails(
@@ -1065,21 +1066,15 @@ opactiy = 0.5
 
     #[test]
     fn curves_must_be_monotone() {
-        let text = "\
-[[layer]]
-kind = \"hillshade\"
-
-[[layer]]
-kind = \"ao\"
-blend = \"multiply\"
-curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
-";
-        let e = fails(
+        let text = &after_a_hillshade_layer(
+            "blend = \"multiply\"\ncurve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]\n",
+        );
+        let e = fails_at_key(
+            "curve",
             text,
             7,
             &["`curve` in [[layer]] 2", "point 2 (0.7, 0.3)", "monotone"],
         );
-        assert_eq!(e.key(), Some("curve"));
         assert!(matches!(e, RecipeError::Invalid { .. }));
         fails(
             "[output]\ncurve = [[0, 0], [0.5, 0.7], [0.4, 1]]\n[[layer]]\nkind = \"ao\"\n",
@@ -1118,7 +1113,8 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
     #[test]
     fn curve_points_are_pairs() {
         // The line of the point itself, in a curve written over several lines.
-        let e = fails(
+        fails_at_key(
+            "curve",
             "[[layer]]\nkind = \"ao\"\ncurve = [\n  [0, 0],\n  [0.5, 0.7, 9],\n  [1, 1]]\n",
             5,
             &[
@@ -1127,7 +1123,6 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
                 "[x, y]",
             ],
         );
-        assert_eq!(e.key(), Some("curve"));
         fails(
             "[output]\ncurve = [[0, 0], [1]]\n[[layer]]\nkind = \"ao\"\n",
             2,
@@ -1161,12 +1156,12 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
 
     #[test]
     fn opacity_and_ranges() {
-        let e = fails(
+        fails_at_key(
+            "opacity",
             "[[layer]]\nkind = \"ao\"\n\nopacity = 1.5\n",
             4,
             &["`opacity` in [[layer]] 1", "1.5 is outside [0, 1]"],
         );
-        assert_eq!(e.key(), Some("opacity"));
         fails(
             "[[layer]]\nkind = \"ao\"\nopacity = nan\n",
             3,
@@ -1201,12 +1196,12 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
 
     #[test]
     fn missing_required_keys() {
-        let e = fails(
+        fails_at_key(
+            "max",
             "[[layer]]\nkind = \"ao\"\n\n[[layer]]\nkind = \"elevation\"\nmin = 0\n",
             4,
             &["missing key `max` in [[layer]] 2"],
         );
-        assert_eq!(e.key(), Some("max"));
         fails(
             "[[layer]]\nblend = \"multiply\"\n",
             1,
@@ -1242,17 +1237,13 @@ curve = [[0, 0], [0.4, 0.6], [0.7, 0.3], [1, 1]]
 
     #[test]
     fn kernel_validation_names_the_key() {
-        let text = "\
-[[layer]]
-kind = \"hillshade\"
-
-[[layer]]
-kind = \"ao\"
-rays = 20
-radius = 0.5
-";
-        let e = fails(text, 7, &["`radius` in [[layer]] 2", "at least 1"]);
-        assert_eq!(e.key(), Some("radius"));
+        let text = &after_a_hillshade_layer("rays = 20\nradius = 0.5\n");
+        fails_at_key(
+            "radius",
+            text,
+            7,
+            &["`radius` in [[layer]] 2", "at least 1"],
+        );
         fails(
             "[[layer]]\nkind = \"ao\"\nrays = 0\n",
             3,
@@ -1337,23 +1328,23 @@ radius = 0.5
 
     #[test]
     fn mask_rules() {
-        let e = fails(
+        fails_at_key(
+            "path",
             "[[layer]]\nkind = \"ao\"\n\n[layer.mask]\nsource = \"raster\"\nfrom = 0\n",
             4,
             &["missing key `path` in [layer.mask] of [[layer]] 1"],
         );
-        assert_eq!(e.key(), Some("path"));
         fails(
             "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"elevation\"\npath = \"a.tif\"\nfrom = 0\nto = 1\n",
             5,
             &["`path`", "only to source = \"raster\""],
         );
-        let e = fails(
+        fails_at_key(
+            "to",
             "[[layer]]\nkind = \"ao\"\n[layer.mask]\nsource = \"elevation\"\nfrom = 500\nto = 500.0\n",
             6,
             &["`from` and `to` in [layer.mask] of [[layer]] 1", "500"],
         );
-        assert_eq!(e.key(), Some("to"));
         // Inline mask tables work too.
         let r = parse(
             "[[layer]]\nkind = \"ao\"\nmask = { source = \"slope\", from = 30, to = 5, invert = true }\n",
