@@ -23,6 +23,8 @@ use terrain_ao::io::source::DemSource;
 use terrain_ao::kernel::{AoKernel, AoParams, Quality};
 use terrain_ao::synth;
 
+mod common;
+
 struct Dem {
     name: String,
     z: Vec<f32>,
@@ -82,8 +84,7 @@ fn errors(fast: &[f32], exact: &[f32]) -> (f64, i32, i32) {
 
 fn main() {
     // A report generator that takes minutes: `cargo bench` runs criterion benches only.
-    if std::env::var_os("TERRAIN_AO_REPORT").is_none() {
-        eprintln!("accuracy: a report generator, skipped; run `bash scripts/bench-accuracy.sh` (or set TERRAIN_AO_REPORT=1)");
+    if !common::report_requested("accuracy", "scripts/bench-accuracy.sh") {
         return;
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -96,10 +97,7 @@ fn main() {
     .iter()
     .filter_map(|p| load(p))
     .collect();
-    let n: usize = std::env::var("TERRAIN_AO_BENCH_SIZE")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(5000);
+    let n: usize = common::env_or("TERRAIN_AO_BENCH_SIZE", 5000);
     dems.push(Dem {
         name: format!("synthetic {n} x {n}"),
         z: synth::mountains(n, n, 1),
@@ -114,11 +112,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(|r| r.trim().parse().ok()).collect())
         .unwrap_or_else(|| vec![10.0, 30.0, 100.0, 300.0]);
     let wanted = std::env::var("TERRAIN_AO_BENCH_PRESETS").ok();
-    let reps: usize = std::env::var("TERRAIN_AO_BENCH_REPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(3)
-        .max(1);
+    let reps: usize = common::env_or("TERRAIN_AO_BENCH_REPS", 3).max(1);
     let presets: Vec<(&str, Quality)> = [
         ("exact", Quality::Exact),
         ("high", Quality::High),
@@ -169,10 +163,7 @@ fn main() {
                     }
                 }
             }
-            let median = |mut v: Vec<f64>| {
-                v.sort_by(f64::total_cmp);
-                v[v.len() / 2]
-            };
+            let median = common::median;
             for (pi, (name, _)) in presets.iter().enumerate() {
                 let secs = median(times[pi].clone());
                 totals[pi][ri] += secs;

@@ -24,6 +24,8 @@ use terrain_ao::grid::{CellSize, Orientation};
 use terrain_ao::kernel::{AoKernel, AoParams};
 use terrain_ao::synth;
 
+mod common;
+
 /// Records when the AO phase ends (the COG phase starts), and the process CPU time then.
 struct PhaseClock {
     cog_start: std::sync::Mutex<Option<Instant>>,
@@ -78,14 +80,10 @@ struct Round {
 
 fn main() {
     // A report generator that takes minutes: `cargo bench` runs criterion benches only.
-    if std::env::var_os("TERRAIN_AO_REPORT").is_none() {
-        eprintln!("pipeline: a report generator, skipped; run `bash scripts/bench-pipeline.sh` (or set TERRAIN_AO_REPORT=1)");
+    if !common::report_requested("pipeline", "scripts/bench-pipeline.sh") {
         return;
     }
-    let n: usize = std::env::var("TERRAIN_AO_BENCH_SIZE")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(5000);
+    let n: usize = common::env_or("TERRAIN_AO_BENCH_SIZE", 5000);
     let cell = 10.0;
     let dir = tempfile::tempdir().unwrap();
     let dem = dir.path().join("synth.tif");
@@ -123,11 +121,7 @@ fn main() {
     }
     let kernel = AoKernel::new(&params, cell, Orientation::default()).unwrap();
     let cells = vec![CellSize { dx: cell, dy: cell }; n];
-    let reps: usize = std::env::var("TERRAIN_AO_BENCH_REPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(3)
-        .max(1);
+    let reps: usize = common::env_or("TERRAIN_AO_BENCH_REPS", 3).max(1);
     let blocks = [1024usize, 512];
     // Rounds alternate the runs, so a slow spell of the shared machine hits all of them;
     // each figure is the median over the rounds.
@@ -214,12 +208,14 @@ fn main() {
             std::fs::remove_file(dir.path().join(format!("ao_{block}.tif"))).unwrap();
         }
     }
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let k = median(kernel_only.iter().map(|x| x.0).collect());
-    let kc = median(kernel_only.iter().map(|x| x.1).collect());
+    let median = common::median;
+    let kernel_wall: Vec<f64> = kernel_only.iter().map(|x| x.0).collect();
+    let kernel_cpu: Vec<f64> = kernel_only.iter().map(|x| x.1).collect();
+    // The median over the rounds of each round's `runs` over its `base`.
+    let ratio =
+        |runs: &[f64], base: &[f64]| median(runs.iter().zip(base).map(|(r, b)| r / b).collect());
+    let k = median(kernel_wall.clone());
+    let kc = median(kernel_cpu.clone());
     println!(
         "medians of {reps} rounds; input {compress}, {n} x {n} float32, radius {}, {} rays",
         params.radius_cells, params.rays
@@ -233,46 +229,26 @@ fn main() {
         "| kernel only, in memory, one block | {k:.2} | - | {k:.2} | 1.00 | - | {kc:.2} CPU-s | - |"
     );
     let b = median(blocked.clone());
-    let br = median(
-        blocked
-            .iter()
-            .zip(&kernel_only)
-            .map(|(b, k)| b / k.0)
-            .collect(),
-    );
+    let br = ratio(&blocked, &kernel_wall);
     println!(
         "| kernel only, in memory, blocks of 1024 one after the other, rows split | {b:.2} | - | {b:.2} | {br:.2} | {:.2} | - | - |",
-        median(blocked.iter().zip(&whole_blocks).map(|(b, w)| b / w).collect())
+        ratio(&blocked, &whole_blocks)
     );
     let w = median(whole_blocks.clone());
-    let wr = median(
-        whole_blocks
-            .iter()
-            .zip(&kernel_only)
-            .map(|(w, k)| w / k.0)
-            .collect(),
-    );
+    let wr = ratio(&whole_blocks, &kernel_wall);
     println!(
         "| kernel only, in memory, blocks of 1024 each whole on a thread | {w:.2} | - | {w:.2} | {wr:.2} | 1.00 | - | - |"
     );
     for (bi, block) in blocks.iter().enumerate() {
         let r = &runs[bi];
-        let ao = median(r.iter().map(|x| x.ao).collect());
+        let aos: Vec<f64> = r.iter().map(|x| x.ao).collect();
+        let cpus: Vec<f64> = r.iter().map(|x| x.cpu).collect();
+        let ao = median(aos.clone());
         let cog = median(r.iter().map(|x| x.cog).collect());
         let kt = median(r.iter().map(|x| x.kernel).collect());
-        let wall = median(
-            r.iter()
-                .zip(&kernel_only)
-                .map(|(x, k)| x.ao / k.0)
-                .collect(),
-        );
-        let vs_blocked = median(r.iter().zip(&whole_blocks).map(|(x, b)| x.ao / b).collect());
-        let cpu = median(
-            r.iter()
-                .zip(&kernel_only)
-                .map(|(x, k)| x.cpu / k.1)
-                .collect(),
-        );
+        let wall = ratio(&aos, &kernel_wall);
+        let vs_blocked = ratio(&aos, &whole_blocks);
+        let cpu = ratio(&cpus, &kernel_cpu);
         let rc = median(r.iter().map(|x| x.reader).collect());
         let wc = median(r.iter().map(|x| x.writer).collect());
         println!(
@@ -282,12 +258,6 @@ fn main() {
     let d = median(decode.clone());
     println!(
         "| reading + decoding the input alone (one thread) | {d:.2} | - | - | {:.2} | - | - | - |",
-        median(
-            decode
-                .iter()
-                .zip(&kernel_only)
-                .map(|(d, k)| d / k.0)
-                .collect()
-        )
+        ratio(&decode, &kernel_wall)
     );
 }

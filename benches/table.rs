@@ -18,25 +18,19 @@ use terrain_ao::kernel::reference::{self, RasterRef};
 use terrain_ao::kernel::{AoKernel, AoParams, Backend};
 use terrain_ao::synth;
 
-fn median(mut v: Vec<Duration>) -> Duration {
-    v.sort();
-    v[v.len() / 2]
+mod common;
+
+fn median(v: Vec<Duration>) -> Duration {
+    common::median_by(v, Ord::cmp)
 }
 
 fn main() {
     // A report generator that takes minutes: `cargo bench` runs criterion benches only.
-    if std::env::var_os("TERRAIN_AO_REPORT").is_none() {
-        eprintln!("table: a report generator, skipped; run `bash scripts/bench.sh` (or set TERRAIN_AO_REPORT=1)");
+    if !common::report_requested("table", "scripts/bench.sh") {
         return;
     }
-    let n: usize = std::env::var("TERRAIN_AO_BENCH_SIZE")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(5000);
-    let runs: usize = std::env::var("TERRAIN_AO_BENCH_RUNS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(5);
+    let n: usize = common::env_or("TERRAIN_AO_BENCH_SIZE", 5000);
+    let runs: usize = common::env_or("TERRAIN_AO_BENCH_RUNS", 5);
     let cell = 10.0;
     let params = AoParams::default();
     let z = synth::mountains(n, n, 1);

@@ -4,22 +4,29 @@
 mod common;
 
 use common::{have_shared, Crop};
-use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{Block, CellSize, Window};
 use terrain_ao::kernel::Backend;
 use terrain_ao::kernel::{clipped_window, AoKernel, AoParams, DemBlock, Falloff};
 use terrain_ao::Error;
 
-/// Renders `crop` block by block (blocks of `bw x bh` cells, halo from the kernel) and
-/// returns the assembled raster.
-fn by_blocks(crop: &Crop, kernel: &AoKernel, bw: usize, bh: usize) -> Vec<f32> {
+/// Cuts `crop` into cores of `bw x bh` cells, pads each core's block (halo `halo(core)`) from
+/// the crop as the reader pads a raster's, and pastes the tile `tile(block, core)` computes of
+/// it into the assembled raster.
+fn blockwise(
+    crop: &Crop,
+    (bw, bh): (usize, usize),
+    halo: impl Fn(Window) -> usize,
+    mut tile: impl FnMut(&DemBlock, Window) -> Vec<f32>,
+) -> Vec<f32> {
     let (w, h) = (crop.width, crop.height);
     let mut out = vec![f32::NAN; w * h];
     for row in (0..h).step_by(bh) {
         for col in (0..w).step_by(bw) {
             let core = Window::new(col, row, bw.min(w - col), bh.min(h - row));
-            let halo = kernel.halo_for(crop.cells[row..core.row_end()].iter().copied());
-            let block = Block { core, halo };
+            let block = Block {
+                core,
+                halo: halo(core),
+            };
             let clip = clipped_window(&block, w, h);
             let part: Vec<f32> = (clip.row..clip.row_end())
                 .flat_map(|r| {
@@ -29,11 +36,7 @@ fn by_blocks(crop: &Crop, kernel: &AoKernel, bw: usize, bh: usize) -> Vec<f32> {
                 })
                 .collect();
             let dem = DemBlock::from_raster_part(&block, w, h, &part);
-            let cells: Vec<CellSize> = crop.cells[core.row..core.row_end()].to_vec();
-            let mut tile = vec![0.0f32; core.cells()];
-            kernel
-                .run_rows(&dem, &cells, 0..core.height, &mut tile)
-                .unwrap();
+            let tile = tile(&dem, core);
             for r in 0..core.height {
                 out[(core.row + r) * w + core.col..(core.row + r) * w + core.col_end()]
                     .copy_from_slice(&tile[r * core.width..(r + 1) * core.width]);
@@ -41,6 +44,24 @@ fn by_blocks(crop: &Crop, kernel: &AoKernel, bw: usize, bh: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+/// Renders `crop` block by block (blocks of `bw x bh` cells, halo from the kernel) and
+/// returns the assembled raster.
+fn by_blocks(crop: &Crop, kernel: &AoKernel, bw: usize, bh: usize) -> Vec<f32> {
+    let cells = |core: Window| &crop.cells[core.row..core.row_end()];
+    blockwise(
+        crop,
+        (bw, bh),
+        |core| kernel.halo_for(cells(core).iter().copied()),
+        |dem, core| {
+            let mut tile = vec![0.0f32; core.cells()];
+            kernel
+                .run_rows(dem, cells(core), 0..core.height, &mut tile)
+                .unwrap();
+            tile
+        },
+    )
 }
 
 fn assert_bitwise_equal(a: &[f32], b: &[f32], what: &str) {
@@ -84,16 +105,7 @@ fn matrix(name: &str, window: Window) {
                 AoKernel::new(&p, crop.reference_cell_m, crop.georef.orientation()).unwrap(),
                 backend,
             );
-            let whole = ao_in_memory(
-                &kernel,
-                &crop.z,
-                crop.width,
-                crop.height,
-                &crop.cells,
-                &NoProgress,
-            )
-            .unwrap()
-            .0;
+            let whole = crop.run(&kernel);
             // Block sizes: tiny (narrower than a vector), odd, not a multiple of anything,
             // and one block.
             for (bw, bh) in [
@@ -116,18 +128,7 @@ fn matrix(name: &str, window: Window) {
                     .num_threads(threads)
                     .build()
                     .unwrap();
-                let again = pool.install(|| {
-                    ao_in_memory(
-                        &kernel,
-                        &crop.z,
-                        crop.width,
-                        crop.height,
-                        &crop.cells,
-                        &NoProgress,
-                    )
-                    .unwrap()
-                    .0
-                });
+                let again = pool.install(|| crop.run(&kernel));
                 assert_bitwise_equal(&whole, &again, &format!("{name} {threads} threads"));
             }
         }
@@ -239,34 +240,21 @@ fn product_by_blocks(
     extra_halo: usize,
     split: terrain_ao::engine::Split,
 ) -> Vec<f32> {
-    let (w, h) = (crop.width, crop.height);
-    let mut out = vec![f32::NAN; w * h];
-    for row in (0..h).step_by(bh) {
-        for col in (0..w).step_by(bw) {
-            let core = Window::new(col, row, bw.min(w - col), bh.min(h - row));
-            let cells: Vec<CellSize> = (core.row..core.row_end())
-                .map(|r| georef.cell_size(r))
-                .collect();
-            let halo = kernel.halo_for(&mut cells.iter().copied()) + extra_halo;
-            let block = Block { core, halo };
-            let clip = clipped_window(&block, w, h);
-            let part: Vec<f32> = (clip.row..clip.row_end())
-                .flat_map(|r| {
-                    crop.z[r * w + clip.col..r * w + clip.col_end()]
-                        .iter()
-                        .copied()
-                })
-                .collect();
-            let dem = DemBlock::from_raster_part(&block, w, h, &part);
+    let cells = |core: Window| -> Vec<CellSize> {
+        (core.row..core.row_end())
+            .map(|r| georef.cell_size(r))
+            .collect()
+    };
+    blockwise(
+        crop,
+        (bw, bh),
+        |core| kernel.halo_for(&mut cells(core).iter().copied()) + extra_halo,
+        |dem, core| {
             let mut tile = vec![0.0f32; core.cells()];
-            kernel.compute(&dem, &cells, &mut tile, split).unwrap();
-            for r in 0..core.height {
-                out[(core.row + r) * w + core.col..(core.row + r) * w + core.col_end()]
-                    .copy_from_slice(&tile[r * core.width..(r + 1) * core.width]);
-            }
-        }
-    }
-    out
+            kernel.compute(dem, &cells(core), &mut tile, split).unwrap();
+            tile
+        },
+    )
 }
 
 /// A recipe whose layers are masked by the blurred slope (and elevation) of a geographic DEM

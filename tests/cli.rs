@@ -3,10 +3,9 @@
 
 mod common;
 
-use common::{read_raster, render, run_ao};
+use common::{assert_one_line_failure, read_raster, render, run_ao};
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use common::dem_path;
 use gdal::Dataset;
@@ -18,39 +17,6 @@ fn partial_files(dir: &Path) -> Vec<PathBuf> {
         .map(|e| e.expect("dir entry").path())
         .filter(|p| p.to_string_lossy().ends_with(".partial.tif"))
         .collect()
-}
-
-/// Asserts a failed run: non-zero exit, exactly one error line on stderr (GDAL's warnings,
-/// which the tool passes through like GDAL's own tools, may stand before it), no panic or
-/// backtrace, and the line contains at least one of `needles` (case-insensitive).
-fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) {
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        !o.status.success(),
-        "{what}: expected failure, got {}; stderr: {stderr}",
-        o.status
-    );
-    let lines: Vec<&str> = stderr
-        .lines()
-        .filter(|l| !l.starts_with("terrain-ao: GDAL warning: "))
-        .collect();
-    assert_eq!(
-        lines.len(),
-        1,
-        "{what}: expected exactly one line on stderr, got {}:\n{stderr}",
-        lines.len()
-    );
-    let lower = stderr.to_lowercase();
-    for bad in ["panicked", "backtrace", "rust_backtrace"] {
-        assert!(
-            !lower.contains(bad),
-            "{what}: stderr mentions {bad:?}: {stderr}"
-        );
-    }
-    assert!(
-        needles.iter().any(|n| lower.contains(&n.to_lowercase())),
-        "{what}: stderr does not mention any of {needles:?}: {stderr}"
-    );
 }
 
 /// Runs a case that must fail and checks the message and that nothing was left behind.
@@ -171,19 +137,7 @@ fn negative_step_with_space_fails_with_one_line_naming_the_flag() {
 // ---- minimal gdalinfo -json access (no JSON dependency) ----------------------------------
 
 fn gdalinfo_json(path: &Path) -> String {
-    let o = Command::new("gdalinfo")
-        .arg("-json")
-        .arg(path)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run gdalinfo");
-    assert!(
-        o.status.success(),
-        "gdalinfo -json {} failed: {}",
-        path.display(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8(o.stdout).expect("gdalinfo output is UTF-8")
+    common::gdalinfo(path, &["-json"])
 }
 
 /// The numbers of the first top-level-looking array `"key":[...]`.
@@ -256,18 +210,7 @@ fn check_cog_like_input(name: &str) {
         common::skip("the COG validator (python3-gdal) is not installed");
         return;
     };
-    let v = Command::new("/usr/bin/python3")
-        .arg(validator)
-        .arg(&out)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run the COG validator");
-    assert!(
-        v.status.success(),
-        "{name}: COG validator failed: {}{}",
-        String::from_utf8_lossy(&v.stdout),
-        String::from_utf8_lossy(&v.stderr)
-    );
+    common::assert_valid_cog(validator, &out, name);
 }
 
 #[test]
@@ -362,23 +305,31 @@ fn integer_outputs_are_the_rounded_f32_output() {
 }
 
 fn check_nodata(name: &str) {
-    let input = dem_path(name);
-    if !common::have_shared(name) {
-        eprintln!("skipping: {} is absent", input.display());
+    let Some(input) = common::shared_dem(name) else {
         return;
-    }
+    };
     let (w, h, holes) = input_nodata(&input);
     let n_holes = holes.iter().filter(|&&x| x).count();
     assert!(n_holes > 0, "{name}: fixture has no nodata cells");
     let dir = tempfile::tempdir().expect("tempdir");
-    let args = ["--radius", "10", "--rays", "8"];
+    // The render as `output_type`, of the input's size.
+    let rendered = |output_type: &str| {
+        let out = dir.path().join(format!("ao_{output_type}.tif"));
+        let args = [
+            "--radius",
+            "10",
+            "--rays",
+            "8",
+            "--output-type",
+            output_type,
+        ];
+        render(&input, &out, &args);
+        let r = read_raster(&out);
+        assert_eq!((r.width, r.height), (w, h));
+        r
+    };
 
-    let out_f = dir.path().join("ao_f32.tif");
-    let mut a = args.to_vec();
-    a.extend_from_slice(&["--output-type", "f32"]);
-    render(&input, &out_f, &a);
-    let f = read_raster(&out_f);
-    assert_eq!((f.width, f.height), (w, h));
+    let f = rendered("f32");
     let mut wrong = Vec::new();
     for (i, (&v, &hole)) in f.data.iter().zip(&holes).enumerate() {
         if v.is_nan() != hole {
@@ -393,12 +344,7 @@ fn check_nodata(name: &str) {
         &wrong[..wrong.len().min(5)]
     );
 
-    let out_b = dir.path().join("ao_u8.tif");
-    let mut a = args.to_vec();
-    a.extend_from_slice(&["--output-type", "u8"]);
-    render(&input, &out_b, &a);
-    let b = read_raster(&out_b);
-    assert_eq!((b.width, b.height), (w, h));
+    let b = rendered("u8");
     let mut wrong = Vec::new();
     for (i, (&m, &hole)) in b.mask.iter().zip(&holes).enumerate() {
         let expected = if hole { 0 } else { 255 };
@@ -426,11 +372,9 @@ fn nodata_sentinel_ascii_grid_propagates() {
 
 #[test]
 fn geographic_input_keeps_epsg4326_and_geotransform() {
-    let input = dem_path("N44E005.hgt");
-    if !common::have_shared("N44E005.hgt") {
-        eprintln!("skipping: {} is absent", input.display());
+    let Some(input) = common::shared_dem("N44E005.hgt") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("ao.tif");
     render(&input, &out, &["--radius", "5", "--output-type", "f32"]);

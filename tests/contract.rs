@@ -449,19 +449,14 @@ fn cli_honours_terrain_ao_simd() {
     let dem = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/bigtujunga_30m.tif");
     let run = |simd: &str, name: &str| {
         let out = dir.path().join(name);
-        let o = std::process::Command::new(common::bin())
-            .arg("ao")
-            .arg(&dem)
-            .arg(&out)
-            .args(["--quiet", "--output-type", "f32", "--radius", "10"])
-            .env("TERRAIN_AO_SIMD", simd)
-            .env("GDAL_PAM_ENABLED", "NO")
-            .output()
-            .expect("run terrain-ao");
-        assert!(
-            o.status.success(),
-            "TERRAIN_AO_SIMD={simd}: {}",
-            String::from_utf8_lossy(&o.stderr)
+        common::run_success(
+            std::process::Command::new(common::bin())
+                .arg("ao")
+                .arg(&dem)
+                .arg(&out)
+                .args(["--quiet", "--output-type", "f32", "--radius", "10"])
+                .env("TERRAIN_AO_SIMD", simd),
+            &format!("TERRAIN_AO_SIMD={simd}"),
         );
         common::read_raster(&out).data
     };

@@ -33,6 +33,11 @@ fn run(z: &[f32], w: usize, h: usize, cell: f64, p: &AoParams, q: Quality) -> Ve
     ao_square(&k, z, w, h, cell)
 }
 
+/// The shared DEMs `a` and `b`, or `None` when either is absent ([`common::shared_dem`]).
+fn shared_pair(a: &str, b: &str) -> Option<(std::path::PathBuf, std::path::PathBuf)> {
+    Some((common::shared_dem(a)?, common::shared_dem(b)?))
+}
+
 /// Every valid output is a finite value in [0, 1]; NaN exactly where `z` is NaN.
 fn assert_sane(a: &[f32], z: &[f32], what: &str) {
     for (i, (v, e)) in a.iter().zip(z).enumerate() {
@@ -456,15 +461,9 @@ fn diff_stats(a: &[f32], b: &[f32]) -> (f64, f64) {
 fn geographic_and_projected_dems_of_the_same_terrain_agree() {
     // N44E005.hgt (3" geographic, 44.5 N) and CNES's UTM 31N resampling of it at 90 m: AO at
     // the same ground radius (1800 m), the geographic result warped onto the UTM grid.
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/dem");
-    let (geo, utm) = (
-        shared.join("N44E005.hgt"),
-        shared.join("ventoux_srtm_utm31_90m.tif"),
-    );
-    if !geo.exists() || !utm.exists() {
-        eprintln!("skipping: shared DEMs not present");
+    let Some((geo, utm)) = shared_pair("N44E005.hgt", "ventoux_srtm_utm31_90m.tif") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let d = |n: &str| dir.path().join(n);
     ao_cli(&utm, &d("utm.tif"), &["--radius", "20"]);
@@ -562,15 +561,9 @@ fn us_survey_feet_dem_matches_its_metric_twin() {
     // The Oso landslide lidar grid published twice: 6 US-survey-foot cells with elevations in
     // feet (CRS in ftUS, no band unit), and 1.8288 m cells in metres. Same terrain, same grid:
     // once units are handled, the same AO.
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/dem");
-    let (m, ft) = (
-        shared.join("oso_landslide_1p8m.tif"),
-        shared.join("oso_landslide_6ft_usft.tif"),
-    );
-    if !m.exists() || !ft.exists() {
-        eprintln!("skipping: shared DEMs not present");
+    let Some((m, ft)) = shared_pair("oso_landslide_1p8m.tif", "oso_landslide_6ft_usft.tif") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let (om, oft) = (dir.path().join("m.tif"), dir.path().join("ft.tif"));
     ao_cli(&m, &om, &["--radius", "15", "--flat", "2"]);

@@ -44,6 +44,12 @@ fn run_ao(dem: &Path, out: &Path, args: &[&str]) -> Output {
     run_with_limit(&all, Duration::from_secs(60))
 }
 
+/// Runs `terrain-ao ao DEM OUT ARGS...` ([`run_ao`]), asserting success.
+fn ao_ok(dem: &Path, out: &Path, args: &[&str]) {
+    let o = run_ao(dem, out, args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// Asserts a failed run: exit code 1, exactly one line on stderr starting with `first_words`,
 /// no panic. Returns the line.
 fn assert_refused(what: &str, o: &Output, first_words: &str) -> String {
@@ -84,6 +90,17 @@ fn files_under(dir: &Path) -> Vec<PathBuf> {
 fn assert_no_files(what: &str, dir: &Path) {
     let left = files_under(dir);
     assert!(left.is_empty(), "{what}: files left behind: {left:?}");
+}
+
+/// `ao DEM OUT FLAG VALUES... --quiet` is refused with `first_words` and leaves no file in
+/// OUT's directory.
+fn refused_leaving_no_file(dem: &Path, out: &Path, flag: &str, values: &[&str], first_words: &str) {
+    let mut args = vec![flag];
+    args.extend(values);
+    args.push("--quiet");
+    let what = format!("{flag} {values:?}");
+    assert_refused(&what, &run_ao(dem, out, &args), first_words);
+    assert_no_files(&what, out.parent().expect("OUT is in a directory"));
 }
 
 /// The "rendering DEM -> OUT: " context the CLI puts before errors found once the DEM is open.
@@ -130,12 +147,11 @@ fn shard_counts_beyond_the_plan_are_refused_without_allocating_per_shard() {
     // As many shards as blocks is fine, the last one included.
     let dir = tempfile::tempdir().unwrap();
     let parts = dir.path().join("parts");
-    let o = run_ao(
+    ao_ok(
         &dem,
         &parts,
         &["--block", "16", "--shard", "23/24", "--quiet"],
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(parts.join("part-00023-of-00024.journal").is_file());
 }
 
@@ -167,8 +183,7 @@ fn threads_are_bounded_by_the_machine() {
         "terrain-ao: error: invalid parameter --threads: 0; it must be between 1 and",
     );
     // The bound itself renders.
-    let o = run_ao(&dem, &out, &["--threads", &max.to_string(), "--quiet"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    ao_ok(&dem, &out, &["--threads", &max.to_string(), "--quiet"]);
 }
 
 #[test]
@@ -182,19 +197,16 @@ fn windows_whose_end_overflows_are_refused_before_any_file() {
         ["0", "18446744073709551566", "20", "80"],
         ["18446744073709551516", "0", "200", "200"],
     ] {
-        let mut args = vec!["--window"];
-        args.extend(w);
-        args.push("--quiet");
-        let o = run_ao(&dem, &out, &args);
-        assert_refused(
-            &format!("--window {w:?}"),
-            &o,
+        refused_leaving_no_file(
+            &dem,
+            &out,
+            "--window",
+            &w,
             &format!(
                 "terrain-ao: error: invalid parameter --window: col {} row {} size {}x{} ends beyond",
                 w[0], w[1], w[2], w[3]
             ),
         );
-        assert_no_files(&format!("--window {w:?}"), dir.path());
     }
     // Inside the limits of usize but outside the raster: named against the raster.
     let o = run_ao(&dem, &out, &["--window", "80", "0", "8", "10", "--quiet"]);
@@ -215,29 +227,25 @@ fn extents_inverted_refused_and_huge_clipped_to_the_raster() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.tif");
     for e in [["10", "10", "5", "20"], ["10", "20", "50", "5"]] {
-        let mut args = vec!["--extent"];
-        args.extend(e);
-        args.push("--quiet");
-        let o = run_ao(&dem, &out, &args);
-        assert_refused(
-            &format!("--extent {e:?}"),
-            &o,
+        refused_leaving_no_file(
+            &dem,
+            &out,
+            "--extent",
+            &e,
             &format!(
                 "terrain-ao: error: invalid parameter --extent: {} {} {} {}; it must be finite XMIN YMIN XMAX YMAX with XMIN < XMAX and YMIN < YMAX",
                 e[0], e[1], e[2], e[3]
             ),
         );
-        assert_no_files(&format!("--extent {e:?}"), dir.path());
     }
     // The largest finite extent covers the whole raster.
-    let o = run_ao(
+    ao_ok(
         &dem,
         &out,
         &[
             "--extent", "-1.7e308", "-1.7e308", "1.7e308", "1.7e308", "--quiet",
         ],
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let ds = gdal::Dataset::open(&out).unwrap();
     assert_eq!(ds.raster_size(), (87, 61));
 }
@@ -354,8 +362,7 @@ fn checkpoint_seconds_are_bounded() {
     }
     let o = run_ao(&dem, &out, &["--checkpoint-secs", "1e300", "--quiet"]);
     assert!(String::from_utf8_lossy(&o.stderr).contains(": 1e300;"));
-    let o = run_ao(&dem, &out, &["--checkpoint-secs", "86400", "--quiet"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    ao_ok(&dem, &out, &["--checkpoint-secs", "86400", "--quiet"]);
 }
 
 #[test]
@@ -363,12 +370,11 @@ fn assemble_names_missing_shards_without_one_entry_per_shard() {
     let dem = dem_path(SMALL);
     let dir = tempfile::tempdir().unwrap();
     let parts = dir.path().join("parts");
-    let o = run_ao(
+    ao_ok(
         &dem,
         &parts,
         &["--block", "16", "--shard", "0/2", "--quiet"],
     );
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // A journal whose name claims a huge shard count (its manifest cannot: TOML integers
     // are 64-bit signed; the missing shards are named before any journal's own shard).
     let n = usize::MAX;

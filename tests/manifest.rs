@@ -110,6 +110,14 @@ fn one_line_failure(what: &str, o: &Output, first_words: &str) -> String {
     lines[0].to_string()
 }
 
+/// Runs `ARGS --resume`, expecting the one-line refusal of the render; returns the line.
+fn resume_refused(dir: &Path, args: &[&str], what: &str) -> String {
+    let mut resume = args.to_vec();
+    resume.push("--resume");
+    let o = run(dir, &resume);
+    one_line_failure(what, &o, "terrain-ao: error: rendering")
+}
+
 /// The number of blocks the summary line says were resumed.
 fn resumed(stderr: &str) -> usize {
     let line = stderr
@@ -183,18 +191,20 @@ fn edit_values_keep_mtime(path: &Path) {
     );
 }
 
+/// Interrupts the render of `args` in `dir` (into `out.tif`), edits the values of the input
+/// `edited` with its mtime restored, and checks [`refuses_then_starts_over`].
+fn edited_input_is_not_resumed(dir: &Path, args: &[&str], edited: &str) {
+    let out = dir.join("out.tif");
+    kill_after_two_blocks(dir, args, &out);
+    edit_values_keep_mtime(&dir.join(edited));
+    refuses_then_starts_over(dir, args, &out, edited);
+}
+
 /// After an input changed under an interrupted render: `--resume` refuses in one line naming
 /// `named` and leaves the journal alone; without it the render starts over.
 fn refuses_then_starts_over(dir: &Path, args: &[&str], out: &Path, named: &str) {
     let journal = journal_bytes(out);
-    let mut resume = args.to_vec();
-    resume.push("--resume");
-    let o = run(dir, &resume);
-    let line = one_line_failure(
-        "--resume after an input changed",
-        &o,
-        "terrain-ao: error: rendering",
-    );
+    let line = resume_refused(dir, args, "--resume after an input changed");
     assert!(
         line.contains("cannot resume out.tif: input ") && line.contains(named),
         "the refusal does not name {named}: {line}"
@@ -222,10 +232,7 @@ fn dem_edited_with_its_mtime_restored_is_not_resumed() {
     plain_copy(&d.join("dem.tif"), None);
     let mut args = vec!["ao", "dem.tif", "out.tif", "--radius", "60"];
     args.extend(ENGINE);
-    let out = d.join("out.tif");
-    kill_after_two_blocks(d, &args, &out);
-    edit_values_keep_mtime(&d.join("dem.tif"));
-    refuses_then_starts_over(d, &args, &out, "dem.tif");
+    edited_input_is_not_resumed(d, &args, "dem.tif");
 }
 
 #[test]
@@ -246,10 +253,7 @@ fn vrt_source_tile_edited_is_not_resumed() {
     );
     let mut args = vec!["ao", "dem.vrt", "out.tif", "--radius", "60"];
     args.extend(ENGINE);
-    let out = d.join("out.tif");
-    kill_after_two_blocks(d, &args, &out);
-    edit_values_keep_mtime(&d.join("tileB.tif"));
-    refuses_then_starts_over(d, &args, &out, "tileB.tif");
+    edited_input_is_not_resumed(d, &args, "tileB.tif");
 }
 
 const MASKED_RECIPE: &str = "[[layer]]\n\
@@ -272,24 +276,26 @@ fn masked_recipe_dir() -> tempfile::TempDir {
     dir
 }
 
+/// `render r.toml dem.tif out.tif` in a [`masked_recipe_dir`], in the engine's small blocks.
+fn masked_render_args() -> Vec<&'static str> {
+    let mut args = vec!["render", "r.toml", "dem.tif", "out.tif"];
+    args.extend(&ENGINE[..4]);
+    args
+}
+
 #[test]
 fn recipe_mask_raster_rewritten_is_not_resumed() {
     let dir = masked_recipe_dir();
     let d = dir.path();
-    let mut args = vec!["render", "r.toml", "dem.tif", "out.tif"];
-    args.extend(&ENGINE[..4]);
-    let out = d.join("out.tif");
-    kill_after_two_blocks(d, &args, &out);
-    edit_values_keep_mtime(&d.join("mask.tif"));
-    refuses_then_starts_over(d, &args, &out, "mask.tif");
+    let args = masked_render_args();
+    edited_input_is_not_resumed(d, &args, "mask.tif");
 }
 
 #[test]
 fn recipe_with_a_comment_or_named_with_dot_slash_still_resumes() {
     let dir = masked_recipe_dir();
     let d = dir.path();
-    let mut args = vec!["render", "r.toml", "dem.tif", "out.tif"];
-    args.extend(&ENGINE[..4]);
+    let args = masked_render_args();
     let out = d.join("out.tif");
     kill_after_two_blocks(d, &args, &out);
     // A comment at the top moves every line of the recipe; the render is the same.
@@ -329,13 +335,7 @@ fn refusal_names_the_changed_parameter_in_one_short_line() {
     kill_after_two_blocks(d, &args, &out);
     let mut changed = args.clone();
     changed[4] = "40";
-    changed.push("--resume");
-    let o = run(d, &changed);
-    let line = one_line_failure(
-        "--resume with another --radius",
-        &o,
-        "terrain-ao: error: rendering",
-    );
+    let line = resume_refused(d, &changed, "--resume with another --radius");
     assert!(
         line.ends_with("cannot resume out.tif: radius changed 30 -> 40"),
         "the refusal does not name the change: {line}"

@@ -65,33 +65,34 @@ fn fails_with(dir: &Path, recipe: &Path, dem: &Path, first: &str) -> String {
     stderr
 }
 
+/// Renders the [`mask_recipe`] of the mask raster `mask` (written as `written`) over `dem`,
+/// expecting it refused in a line naming the file and the recipe's line of its `path`, which
+/// goes on with `rest`; returns the line.
+fn mask_refused(dir: &Path, dem: &Path, written: &str, mask: &Path, rest: &str) -> String {
+    let recipe = mask_recipe(dir, written);
+    let first = format!(
+        "{{render}}: mask raster {} ({} line 7,{rest}",
+        mask.display(),
+        recipe.display()
+    );
+    fails_with(dir, &recipe, dem, &first)
+}
+
 #[test]
 fn a_missing_mask_raster_names_the_file_the_recipe_line_and_the_cause() {
     let dir = tempfile::tempdir().unwrap();
-    let recipe = mask_recipe(dir.path(), "slope.tif");
     let mask = dir.path().join("slope.tif");
-    fails_with(
+    let dem = dem_path("bigtujunga_30m.tif");
+    mask_refused(
         dir.path(),
-        &recipe,
-        &dem_path("bigtujunga_30m.tif"),
-        &format!(
-            "{{render}}: mask raster {} ({} line 7, key `path` in [layer.mask] of [[layer]] 2): no such file",
-            mask.display(),
-            recipe.display()
-        ),
+        &dem,
+        "slope.tif",
+        &mask,
+        " key `path` in [layer.mask] of [[layer]] 2): no such file",
     );
     // A file that exists but is no raster says so, naming it.
     std::fs::write(&mask, "not a raster\n").unwrap();
-    let line = fails_with(
-        dir.path(),
-        &recipe,
-        &dem_path("bigtujunga_30m.tif"),
-        &format!(
-            "{{render}}: mask raster {} ({} line 7,",
-            mask.display(),
-            recipe.display()
-        ),
-    );
+    let line = mask_refused(dir.path(), &dem, "slope.tif", &mask, "");
     assert!(!line.contains("NULL pointer"), "{line}");
 }
 
@@ -171,17 +172,7 @@ fn a_mask_raster_on_another_grid_says_what_differs() {
     let dem = dem_path("bigtujunga_30m.tif");
     let small = dir.path().join("small.tif");
     translate(&dem, &small, &["-srcwin", "0", "0", "100", "90"]);
-    let recipe = mask_recipe(dir.path(), small.to_str().unwrap());
-    let line = fails_with(
-        dir.path(),
-        &recipe,
-        &dem,
-        &format!(
-            "{{render}}: mask raster {} ({} line 7,",
-            small.display(),
-            recipe.display()
-        ),
-    );
+    let line = mask_refused(dir.path(), &dem, small.to_str().unwrap(), &small, "");
     assert!(
         line.contains("size 100 x 90 cells differs from the DEM's 1197 x 643"),
         "{line}"
@@ -197,17 +188,7 @@ fn a_mask_raster_on_another_grid_says_what_differs() {
     let mut args = vec!["-a_ullr"];
     args.extend(ullr.iter().map(String::as_str));
     translate(&dem, &shifted, &args);
-    let recipe = mask_recipe(dir.path(), shifted.to_str().unwrap());
-    let line = fails_with(
-        dir.path(),
-        &recipe,
-        &dem,
-        &format!(
-            "{{render}}: mask raster {} ({} line 7,",
-            shifted.display(),
-            recipe.display()
-        ),
-    );
+    let line = mask_refused(dir.path(), &dem, shifted.to_str().unwrap(), &shifted, "");
     assert!(
         line.contains(&format!("geotransform [{x0}, 30, 0, {y0}, 0, -30] differs")),
         "{line}"

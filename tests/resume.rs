@@ -16,7 +16,7 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-use common::{dem_path, have_shared};
+use common::{assert_one_line_failure, committing_args, dem_path, have_shared};
 use gdal::{Dataset, Metadata};
 
 fn bin() -> &'static str {
@@ -288,40 +288,6 @@ fn journal_promise_broken(out: &Path, block: usize, reference: &Raster) -> Optio
     None
 }
 
-/// Asserts a failed run: non-zero exit, one error line on stderr (GDAL's warnings, passed
-/// through as its own tools do, may stand before it), no panic, and the line contains one of
-/// `needles` (case-insensitive). Returns the line.
-fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) -> String {
-    let stderr = String::from_utf8_lossy(&o.stderr).to_string();
-    assert!(
-        !o.status.success(),
-        "{what}: expected failure, got {}; stderr: {stderr}",
-        o.status
-    );
-    let lines: Vec<&str> = stderr
-        .lines()
-        .filter(|l| !l.starts_with("terrain-ao: GDAL warning: "))
-        .collect();
-    assert_eq!(
-        lines.len(),
-        1,
-        "{what}: expected exactly one line on stderr, got {}:\n{stderr}",
-        lines.len()
-    );
-    let lower = stderr.to_lowercase();
-    for bad in ["panicked", "backtrace"] {
-        assert!(
-            !lower.contains(bad),
-            "{what}: stderr mentions {bad:?}: {stderr}"
-        );
-    }
-    assert!(
-        needles.iter().any(|n| lower.contains(&n.to_lowercase())),
-        "{what}: stderr does not mention any of {needles:?}: {stderr}"
-    );
-    lines[0].trim().to_string()
-}
-
 /// Runs a render that must succeed and returns its summary (runs are not --quiet: stderr is
 /// not a terminal, so the binary prints notes and one summary line).
 fn render_ok(what: &str, dem: &Path, out: &Path, args: &[&str]) -> (Summary, String) {
@@ -494,31 +460,13 @@ fn kill_fixture() -> (PathBuf, Vec<&'static str>, usize) {
     if have_shared("N44E005.hgt") {
         (
             dem_path("N44E005.hgt"),
-            vec![
-                "--output-type",
-                "f32",
-                "--block",
-                "128",
-                "--checkpoint-secs",
-                "0",
-                "--radius",
-                "40",
-            ],
+            committing_args(&["--radius", "40"]),
             block,
         )
     } else {
         (
             dem_path("bigtujunga_30m.tif"),
-            vec![
-                "--output-type",
-                "f32",
-                "--block",
-                "128",
-                "--checkpoint-secs",
-                "0",
-                "--radius",
-                "60",
-            ],
+            committing_args(&["--radius", "60"]),
             block,
         )
     }
@@ -872,16 +820,7 @@ fn unreadable_tile_in_the_middle_of_a_vrt() {
         String::from_utf8_lossy(&o.stderr)
     );
 
-    let args = [
-        "--output-type",
-        "f32",
-        "--block",
-        "128",
-        "--checkpoint-secs",
-        "0",
-        "--radius",
-        "10",
-    ];
+    let args = committing_args(&["--radius", "10"]);
     // The clean render of the intact mosaic (same bytes as the original DEM, too).
     let clean = reference(&vrt, &args);
     assert_same(
@@ -1039,16 +978,7 @@ fn read_only_output_directory_fails_cleanly() {
 #[test]
 fn full_disk_fails_cleanly_and_a_rerun_with_room_succeeds() {
     let dem = dem_path("bigtujunga_30m.tif");
-    let args = [
-        "--output-type",
-        "f32",
-        "--block",
-        "128",
-        "--checkpoint-secs",
-        "0",
-        "--radius",
-        "10",
-    ];
+    let args = committing_args(&["--radius", "10"]);
     let dir = tempfile::tempdir().expect("tempdir");
     // 300 KiB fills up after a few blocks. "Room" is generous: with a commit after every
     // 128-cell block, the staging file grows far beyond the final output (each commit appends

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{dem_path, have_shared};
+use common::dem_path;
 
 fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_terrain-ao"));
@@ -30,6 +30,19 @@ struct Ran {
     stderr: String,
 }
 
+/// Waits for `child` to end and reads its piped stderr.
+fn wait_with_stderr(child: &mut Child) -> (std::process::ExitStatus, String) {
+    let status = child.wait().expect("wait");
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .expect("piped stderr")
+        .read_to_string(&mut stderr)
+        .expect("read stderr");
+    (status, stderr)
+}
+
 /// Runs `args` in `dir`; a run that has not ended after `limit` is killed and reported as a
 /// failure of the test (a render that waits on a FIFO would otherwise hang the suite).
 fn run_in(dir: &Path, args: &[&str], limit: Duration) -> Ran {
@@ -42,14 +55,8 @@ fn run_in(dir: &Path, args: &[&str], limit: Duration) -> Ran {
         .expect("spawn terrain-ao");
     let t0 = Instant::now();
     loop {
-        if let Some(status) = child.try_wait().expect("try_wait") {
-            let mut stderr = String::new();
-            child
-                .stderr
-                .take()
-                .expect("piped stderr")
-                .read_to_string(&mut stderr)
-                .expect("read stderr");
+        if child.try_wait().expect("try_wait").is_some() {
+            let (status, stderr) = wait_with_stderr(&mut child);
             return Ran {
                 success: status.success(),
                 code: status.code(),
@@ -585,25 +592,22 @@ fn a_failed_assemble_leaves_nothing_and_a_missing_part_is_named() {
 
 /// A render of a few seconds in small blocks, committed after every block.
 fn slow_args() -> Option<(PathBuf, Vec<&'static str>)> {
-    let name = "N44E005.hgt";
-    if !have_shared(name) {
-        eprintln!("skipping: {name} not present");
-        return None;
-    }
     Some((
-        dem_path(name),
-        vec![
-            "--output-type",
-            "f32",
-            "--block",
-            "128",
-            "--checkpoint-secs",
-            "0",
-            "--threads",
-            "1",
-            "--quiet",
-        ],
+        common::shared_dem("N44E005.hgt")?,
+        common::committing_args(&["--threads", "1", "--quiet"]),
     ))
+}
+
+/// The [`slow_args`] render (at `radius`) into `out.tif` of a new directory, started and
+/// past its first journal entry: the DEM, the arguments, the directory and the child.
+fn first_render_running(
+    radius: &str,
+) -> Option<(PathBuf, Vec<&'static str>, tempfile::TempDir, Child)> {
+    let (dem, args) = slow_args()?;
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = spawn_render(dir.path(), &dem, "out.tif", &args, radius);
+    wait_for(&mut first, &dir.path().join("out.tif.partial.journal"));
+    Some((dem, args, dir, first))
 }
 
 fn spawn_render(dir: &Path, dem: &Path, out: &str, args: &[&str], radius: &str) -> Child {
@@ -648,23 +652,13 @@ fn read_f32(path: &Path) -> Vec<u32> {
 
 #[test]
 fn a_second_render_to_the_same_output_fails_at_once_and_the_first_finishes_clean() {
-    let Some((dem, args)) = slow_args() else {
+    let Some((dem, args, dir, mut first)) = first_render_running("40") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let mut first = spawn_render(d, &dem, "out.tif", &args, "40");
-    wait_for(&mut first, &d.join("out.tif.partial.journal"));
     let t0 = Instant::now();
     let mut second = spawn_render(d, &dem, "out.tif", &args, "20");
-    let status = second.wait().unwrap();
-    let mut stderr = String::new();
-    second
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut stderr)
-        .unwrap();
+    let (status, stderr) = wait_with_stderr(&mut second);
     let took = t0.elapsed();
     let first_running = first.try_wait().unwrap().is_none();
     assert!(
@@ -708,13 +702,10 @@ fn a_second_render_to_the_same_output_fails_at_once_and_the_first_finishes_clean
 
 #[test]
 fn a_killed_renders_lock_does_not_block_the_resume() {
-    let Some((dem, args)) = slow_args() else {
+    let Some((dem, args, dir, mut first)) = first_render_running("30") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let mut first = spawn_render(d, &dem, "out.tif", &args, "30");
-    wait_for(&mut first, &d.join("out.tif.partial.journal"));
     // The lock is held while the render runs, the holder's pid in it.
     let lock = d.join("out.tif.partial.lock");
     assert!(
@@ -730,14 +721,7 @@ fn a_killed_renders_lock_does_not_block_the_resume() {
         "the kill left no lock file (nothing to test)"
     );
     let mut again = spawn_render(d, &dem, "out.tif", &args, "30");
-    let status = again.wait().unwrap();
-    let mut stderr = String::new();
-    again
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut stderr)
-        .unwrap();
+    let (status, stderr) = wait_with_stderr(&mut again);
     assert!(status.success(), "the resume after a kill failed: {stderr}");
     assert!(d.join("out.tif").is_file());
     assert!(!lock.exists(), "the finished render left its lock file");

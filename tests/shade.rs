@@ -35,19 +35,14 @@ fn available() -> Vec<&'static str> {
 /// Runs `gdaldem MODE DEM OUT ARGS...` and reads band 1 of OUT as f64.
 fn gdaldem(dir: &Path, mode: &str, dem: &str, tag: &str, args: &[&str]) -> Vec<f64> {
     let out = dir.join(format!("{}_{tag}.tif", dem.trim_end_matches(".tif")));
-    let o = Command::new("gdaldem")
-        .arg(mode)
-        .arg(dem_path(dem))
-        .arg(&out)
-        .args(args)
-        .arg("-q")
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run gdaldem");
-    assert!(
-        o.status.success(),
-        "gdaldem {mode} {dem} {args:?} failed: {}",
-        String::from_utf8_lossy(&o.stderr)
+    common::run_success(
+        Command::new("gdaldem")
+            .arg(mode)
+            .arg(dem_path(dem))
+            .arg(&out)
+            .args(args)
+            .arg("-q"),
+        &format!("gdaldem {mode} {dem} {args:?}"),
     );
     let ds = Dataset::open(&out).expect("open gdaldem output");
     let (w, h) = ds.raster_size();

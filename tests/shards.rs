@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -34,6 +34,15 @@ fn assemble(parts: &Path, out: &Path) -> Command {
     c
 }
 
+/// `assemble PARTS OUT` fails saying `words` and writes no OUT; returns its stderr.
+fn assemble_refused(parts: &Path, out: &Path, words: &str) -> String {
+    let o = assemble(parts, out).output().unwrap();
+    let msg = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!o.status.success() && msg.contains(words), "{msg}");
+    assert!(!out.exists(), "a refused assemble wrote {}", out.display());
+    msg
+}
+
 fn run_ok(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
@@ -43,12 +52,19 @@ fn run_ok(cmd: &mut Command) -> String {
 
 const ARGS: [&str; 6] = ["--radius", "9", "--block", "128", "--output-type", "f32"];
 
-#[test]
-fn shards_assemble_to_the_single_process_result() {
+/// The DEM of the shard tests, a temporary directory and the single-process render of the
+/// DEM with [`ARGS`] in it (`single.tif`).
+fn single_process_render() -> (PathBuf, tempfile::TempDir, PathBuf) {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let single = dir.path().join("single.tif");
     run_ok(ao(&dem, &single, &ARGS).arg("--quiet"));
+    (dem, dir, single)
+}
+
+#[test]
+fn shards_assemble_to_the_single_process_result() {
+    let (dem, dir, single) = single_process_render();
     let expect = common::read_band_f32(&single);
     for n in [1usize, 3, 4] {
         let parts = dir.path().join(format!("parts{n}"));
@@ -75,10 +91,7 @@ fn shards_assemble_to_the_single_process_result() {
 
 #[test]
 fn shard_index_from_slurm_environment() {
-    let dem = dem_path("bigtujunga_30m.tif");
-    let dir = tempfile::tempdir().unwrap();
-    let single = dir.path().join("single.tif");
-    run_ok(ao(&dem, &single, &ARGS).arg("--quiet"));
+    let (dem, dir, single) = single_process_render();
     let parts = dir.path().join("parts");
     // Slurm arrays may start at any index: --array=5-6 gives IDs 5 and 6 with MIN 5.
     for id in [5, 6] {
@@ -108,11 +121,9 @@ fn shard_index_from_slurm_environment() {
 
 #[test]
 fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
-    let dem = dem_path("N44E005.hgt");
-    if !common::have_shared("N44E005.hgt") {
-        eprintln!("skipping: {} not present", dem.display());
+    let Some(dem) = common::shared_dem("N44E005.hgt") else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let args = ["--radius", "14", "--block", "64", "--output-type", "f32"];
     let single = dir.path().join("single.tif");
@@ -127,13 +138,7 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     run_ok(&mut shard(0));
     // Assemble with shard 1 absent names it.
     let out = dir.path().join("assembled.tif");
-    let o = assemble(&parts, &out).output().unwrap();
-    let msg = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        !o.status.success() && msg.contains("shard(s) 1 of 2 missing"),
-        "{msg}"
-    );
-    assert!(!out.exists());
+    assemble_refused(&parts, &out, "shard(s) 1 of 2 missing");
     // Shard 1 killed part-way: assemble names the missing blocks and the shard to re-run.
     let mut child = shard(1)
         .stdout(Stdio::null())
@@ -154,13 +159,7 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     child.kill().unwrap();
     let status = child.wait().unwrap();
     if !status.success() {
-        let o = assemble(&parts, &out).output().unwrap();
-        let msg = String::from_utf8_lossy(&o.stderr);
-        assert!(
-            !o.status.success() && msg.contains("re-run shard 1"),
-            "{msg}"
-        );
-        assert!(!out.exists());
+        assemble_refused(&parts, &out, "re-run shard 1");
     }
     // Restarted, it resumes from its journal.
     let stderr = run_ok(&mut shard(1));
@@ -189,13 +188,6 @@ fn parts_of_different_renders_are_refused() {
         &parts,
         &["--radius", "6", "--shard", "1/2", "--quiet"],
     ));
-    let o = assemble(&parts, &dir.path().join("o.tif"))
-        .output()
-        .unwrap();
-    let msg = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        !o.status.success() && msg.contains("another render"),
-        "{msg}"
-    );
+    let msg = assemble_refused(&parts, &dir.path().join("o.tif"), "another render");
     assert_eq!(msg.lines().count(), 1, "{msg}");
 }

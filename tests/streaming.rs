@@ -14,7 +14,7 @@ use common::{read_raster, render, run_ao, Raster};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::{dem_path, have_shared};
+use common::dem_path;
 use gdal::Dataset;
 
 const PYTHON: &str = "/usr/bin/python3";
@@ -68,16 +68,7 @@ fn parse_summary(stderr: &str) -> Option<Summary> {
 /// Runs the binary without `--quiet` (stderr is a pipe, so a summary line, no bar), asserts
 /// success, and returns the parsed summary.
 fn render_with_summary(dem: &Path, out: &Path, args: &[&str]) -> Summary {
-    let o = run_ao(dem, out, args);
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        o.status.success(),
-        "terrain-ao ao {} {} {args:?} failed ({}): {stderr}",
-        dem.display(),
-        out.display(),
-        o.status
-    );
-    assert!(out.is_file(), "{} was not written", out.display());
+    let stderr = common::ao_succeeds(dem, out, args);
     let s = parse_summary(&stderr)
         .unwrap_or_else(|| panic!("no parsable summary line on stderr of {args:?}: {stderr}"));
     assert_eq!(
@@ -105,6 +96,13 @@ fn dir_entries(dir: &Path) -> Vec<String> {
 
 fn usize_arg(v: usize) -> String {
     v.to_string()
+}
+
+/// `--window COL ROW WIDTH HEIGHT` for `win`.
+fn window_flag(win: &[usize; 4]) -> Vec<String> {
+    let mut v = vec!["--window".to_string()];
+    v.extend(win.iter().map(|&x| usize_arg(x)));
+    v
 }
 
 // ---- reading rasters ---------------------------------------------------------------------
@@ -136,30 +134,30 @@ fn geotransform(path: &Path) -> [f64; 6] {
 
 /// Asserts `a == b` cell for cell (bit for bit, any NaN equals any NaN).
 fn assert_same(a: &[f32], b: &[f32], width: usize, what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}: sizes differ");
-    let bad: Vec<(usize, usize, f32, f32)> = a
-        .iter()
-        .zip(b)
-        .enumerate()
-        .filter(|(_, (x, y))| !(x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan())))
-        .map(|(i, (x, y))| (i % width, i / width, *x, *y))
-        .collect();
-    assert!(
-        bad.is_empty(),
-        "{what}: {} of {} cells differ; first (col, row, a, b): {:?}",
-        bad.len(),
-        a.len(),
-        &bad[..bad.len().min(8)]
-    );
+    assert_cells_equal(a, b, width, what, |x, y| {
+        x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan())
+    });
 }
 
 fn assert_same_u8(a: &[u8], b: &[u8], width: usize, what: &str) {
+    assert_cells_equal(a, b, width, what, |x, y| x == y);
+}
+
+/// Asserts that `same` holds for every pair of cells of `a` and `b` (rasters `width` cells
+/// wide), naming the first cells where it does not.
+fn assert_cells_equal<T: Copy + std::fmt::Debug>(
+    a: &[T],
+    b: &[T],
+    width: usize,
+    what: &str,
+    same: impl Fn(T, T) -> bool,
+) {
     assert_eq!(a.len(), b.len(), "{what}: sizes differ");
-    let bad: Vec<(usize, usize, u8, u8)> = a
+    let bad: Vec<(usize, usize, T, T)> = a
         .iter()
         .zip(b)
         .enumerate()
-        .filter(|(_, (x, y))| x != y)
+        .filter(|(_, (x, y))| !same(**x, **y))
         .map(|(i, (x, y))| (i % width, i / width, *x, *y))
         .collect();
     assert!(
@@ -215,11 +213,9 @@ const PARAMS_B: &[&str] = &[
 /// Renders window `win` (None = whole raster) of `name` with every block size and thread
 /// count of the matrix and both parameter sets; all results must be identical.
 fn seamless(name: &str, win: Option<[usize; 4]>, expect_nodata: bool) {
-    if !have_shared(name) {
-        eprintln!("skipping {name}: not present");
+    let Some(input) = common::shared_dem(name) else {
         return;
-    }
-    let input = dem_path(name);
+    };
     let (rw, rh) = raster_size(&input);
     let [c, r, w, h] = win.unwrap_or([0, 0, rw, rh]);
     let holes = input_nodata(&input, c, r, w, h);
@@ -231,11 +227,7 @@ fn seamless(name: &str, win: Option<[usize; 4]>, expect_nodata: bool) {
         );
     }
     let win_args: Vec<String> = match win {
-        Some(w) => {
-            let mut v = vec!["--window".to_string()];
-            v.extend(w.iter().map(|&x| usize_arg(x)));
-            v
-        }
+        Some(w) => window_flag(&w),
         None => vec![],
     };
     let dir = tempfile::tempdir().expect("tempdir");
@@ -352,18 +344,7 @@ fn seamless_slovenia_nan_holes() {
 // ---- 2. COG structure of a multi-block output ----------------------------------------------
 
 fn gdalinfo(path: &Path) -> String {
-    let o = Command::new("gdalinfo")
-        .arg(path)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run gdalinfo");
-    assert!(
-        o.status.success(),
-        "gdalinfo {} failed: {}",
-        path.display(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8(o.stdout).expect("gdalinfo output is UTF-8")
+    common::gdalinfo(path, &[])
 }
 
 /// The lines of gdalinfo's text output between `start` and the first line starting with
@@ -398,17 +379,9 @@ fn tile_offsets(path: &Path, tiles_x: usize, tiles_y: usize) -> Vec<u64> {
          v = b.GetMetadataItem('BLOCK_OFFSET_%d_%d' % (x, y), 'TIFF')\n        \
          print(v if v is not None else 'MISSING')\n"
     );
-    let o = Command::new(PYTHON)
-        .arg("-c")
-        .arg(&script)
-        .arg(path)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run python3");
-    assert!(
-        o.status.success(),
-        "python tile offsets failed: {}",
-        String::from_utf8_lossy(&o.stderr)
+    let o = common::run_success(
+        Command::new(PYTHON).arg("-c").arg(&script).arg(path),
+        "python tile offsets",
     );
     let text = String::from_utf8(o.stdout).expect("utf-8");
     let offs: Vec<u64> = text
@@ -436,19 +409,7 @@ fn check_cog(input: &Path, out: &Path, f32_output: bool) {
     );
     // The validator.
     if let Some(validator) = common::cog_validator() {
-        let o = Command::new(PYTHON)
-            .arg(validator)
-            .arg(out)
-            .env("GDAL_PAM_ENABLED", "NO")
-            .output()
-            .expect("run the COG validator");
-        assert!(
-            o.status.success(),
-            "{what}: COG validator failed ({}): {}{}",
-            o.status,
-            String::from_utf8_lossy(&o.stdout),
-            String::from_utf8_lossy(&o.stderr)
-        );
+        common::assert_valid_cog(validator, out, &what);
     } else {
         eprintln!("skipping the COG validator: not installed");
     }
@@ -603,9 +564,8 @@ fn window_and_extent_are_crops_of_the_full_render() {
     for (i, (label, win)) in windows.iter().enumerate() {
         let file = format!("win{i}.tif");
         let out = dir.path().join(&file);
-        let wargs: Vec<String> = win.iter().map(|&v| usize_arg(v)).collect();
+        let wargs = window_flag(win);
         let mut args: Vec<&str> = common_args.to_vec();
-        args.push("--window");
         args.extend(wargs.iter().map(String::as_str));
         // A block size that does not divide the window, so the window has several blocks.
         args.extend(["--block", "64"]);
@@ -661,11 +621,9 @@ fn geographic_window_is_a_crop_of_the_full_render() {
     // Geographic input: per-row cell sizes; the reference cell (radius in cells) comes from
     // the raster's middle row, so a window must still be an exact crop of the full render.
     let name = "N44E005.hgt";
-    if !have_shared(name) {
-        eprintln!("skipping {name}: not present");
+    let Some(input) = common::shared_dem(name) else {
         return;
-    }
-    let input = dem_path(name);
+    };
     let dir = tempfile::tempdir().expect("tempdir");
     let args = ["--radius", "8", "--rays", "12", "--output-type", "f32"];
     let full_path = dir.path().join("full.tif");
@@ -674,9 +632,8 @@ fn geographic_window_is_a_crop_of_the_full_render() {
     let gt = full.geotransform;
     let win = [613usize, 97, 300, 260];
     let out = dir.path().join("win.tif");
-    let wargs: Vec<String> = win.iter().map(|&v| usize_arg(v)).collect();
+    let wargs = window_flag(&win);
     let mut a: Vec<&str> = args.to_vec();
-    a.push("--window");
     a.extend(wargs.iter().map(String::as_str));
     a.extend(["--block", "100"]);
     render(&input, &out, &a);
@@ -703,15 +660,8 @@ fn geographic_window_is_a_crop_of_the_full_render() {
 // ---- 4. VRT mosaic input ---------------------------------------------------------------------
 
 fn run_tool(cmd: &mut Command) {
-    let o = cmd
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .unwrap_or_else(|e| panic!("run {cmd:?}: {e}"));
-    assert!(
-        o.status.success(),
-        "{cmd:?} failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let what = format!("{cmd:?}");
+    common::run_success(cmd, &what);
 }
 
 #[test]
@@ -783,11 +733,9 @@ fn vrt_mosaic_renders_like_its_source() {
 #[test]
 fn all_nodata_blocks_are_skipped_without_changing_the_result() {
     let name = "ventoux_srtm_utm31_90m.tif";
-    if !have_shared(name) {
-        eprintln!("skipping {name}: not present");
+    let Some(input) = common::shared_dem(name) else {
         return;
-    }
-    let input = dem_path(name);
+    };
     let (w, h) = raster_size(&input);
     let holes = input_nodata(&input, 0, 0, w, h);
     // Blocks of 64 whose cells are all nodata in the input.

@@ -20,6 +20,13 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// A run refused before any work: exit code 1, stderr starting with `first_words`, no `out`.
+fn refused_before_any_work(o: &Output, out: &std::path::Path, first_words: &str) {
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(o).starts_with(first_words), "{}", stderr(o));
+    assert!(!out.exists());
+}
+
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
@@ -188,13 +195,7 @@ fn config_sets_gdal_options_and_debug_messages_reach_stderr() {
         .args(args(&["--config", "A=B", "C"]))
         .output()
         .unwrap();
-    assert_eq!(bad.status.code(), Some(1));
-    assert!(
-        stderr(&bad).starts_with("terrain-ao: error: invalid parameter --config"),
-        "{}",
-        stderr(&bad)
-    );
-    assert!(!out.exists());
+    refused_before_any_work(&bad, &out, "terrain-ao: error: invalid parameter --config");
 }
 
 #[test]
@@ -257,13 +258,11 @@ fn open_options_reach_gdal_and_unknown_ones_are_its_warning() {
     );
     // Not NAME=VALUE: refused before any work.
     let (o, out) = render("bad.tif", &["--oo", "BAD"]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(
-        stderr(&o).starts_with("terrain-ao: error: invalid parameter --oo: \"BAD\""),
-        "{}",
-        stderr(&o)
+    refused_before_any_work(
+        &o,
+        &out,
+        "terrain-ao: error: invalid parameter --oo: \"BAD\"",
     );
-    assert!(!out.exists());
 }
 
 #[test]

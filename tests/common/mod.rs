@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 
 use terrain_ao::engine::{ao_in_memory, NoProgress};
 use terrain_ao::grid::{CellSize, Orientation, Window};
@@ -38,6 +39,17 @@ pub fn skip(why: &str) {
 /// missing one fails the test instead of skipping it.
 pub fn have_shared(name: &str) -> bool {
     present_or_fail(&dem_path(name), under_ci())
+}
+
+/// The path of the shared DEM `name`, or `None` (said on stderr, and the caller returns) when
+/// it is absent outside CI; under CI a missing one fails the test.
+pub fn shared_dem(name: &str) -> Option<PathBuf> {
+    if have_shared(name) {
+        Some(dem_path(name))
+    } else {
+        eprintln!("skipping {name}: not present");
+        None
+    }
 }
 
 /// Whether `path` exists; when `strict`, a missing one panics instead.
@@ -173,6 +185,22 @@ pub fn compare(fast: &[f32], reference: &[f64]) -> (f64, f64) {
     (max, sum / n.max(1) as f64)
 }
 
+/// Float output (so comparisons are exact A values) in blocks of 128 cells, with a durable
+/// commit after every block: the flags of the renders that are killed, resumed or starved.
+pub const F32_COMMIT_EVERY_BLOCK: [&str; 6] = [
+    "--output-type",
+    "f32",
+    "--block",
+    "128",
+    "--checkpoint-secs",
+    "0",
+];
+
+/// [`F32_COMMIT_EVERY_BLOCK`] followed by `more`.
+pub fn committing_args(more: &[&'static str]) -> Vec<&'static str> {
+    [&F32_COMMIT_EVERY_BLOCK[..], more].concat()
+}
+
 /// The binary under test.
 pub fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_terrain-ao")
@@ -196,20 +224,27 @@ pub fn run_ao(dem: &Path, out: &Path, args: &[&str]) -> std::process::Output {
 pub fn render(dem: &Path, out: &Path, args: &[&str]) {
     let mut all = vec!["--quiet"];
     all.extend_from_slice(args);
-    let o = run_ao(dem, out, &all);
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        o.status.success(),
-        "terrain-ao ao {} {} {all:?} failed ({}): {stderr}",
-        dem.display(),
-        out.display(),
-        o.status
-    );
+    let stderr = ao_succeeds(dem, out, &all);
     assert!(
         stderr.trim().is_empty(),
         "--quiet run printed on stderr: {stderr}"
     );
+}
+
+/// Runs `terrain-ao ao DEM OUT ARGS...` ([`run_ao`]), asserting success and an output file;
+/// returns its stderr.
+pub fn ao_succeeds(dem: &Path, out: &Path, args: &[&str]) -> String {
+    let o = run_ao(dem, out, args);
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(
+        o.status.success(),
+        "terrain-ao ao {} {} {args:?} failed ({}): {stderr}",
+        dem.display(),
+        out.display(),
+        o.status
+    );
     assert!(out.is_file(), "{} was not written", out.display());
+    stderr
 }
 
 /// GDAL's COG validator script (python3-gdal ships it in one of two places), or `None` when
@@ -313,16 +348,79 @@ pub fn on_backend(kernel: AoKernel, backend: Backend) -> AoKernel {
 
 /// Runs a GDAL command-line tool quietly (no `.aux.xml` side files), asserting success.
 pub fn gdal_tool(tool: &str, args: &[&str]) {
-    let o = std::process::Command::new(tool)
-        .args(args)
+    run_success(
+        std::process::Command::new(tool).args(args),
+        &format!("{tool} {args:?}"),
+    );
+}
+
+/// Runs `cmd` without GDAL sidecar files (`.aux.xml`), asserting that it succeeds; the failure
+/// message names it as `what` and carries its stdout and stderr. Returns its output.
+pub fn run_success(cmd: &mut Command, what: &str) -> Output {
+    let o = cmd
         .env("GDAL_PAM_ENABLED", "NO")
         .output()
-        .unwrap_or_else(|e| panic!("run {tool}: {e}"));
+        .unwrap_or_else(|e| panic!("run {what}: {e}"));
     assert!(
         o.status.success(),
-        "{tool} {args:?}: {}",
+        "{what} failed ({}): {}{}",
+        o.status,
+        String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
+    o
+}
+
+/// Runs GDAL's COG validator script `validator` on `path`, asserting that it passes.
+pub fn assert_valid_cog(validator: &str, path: &Path, what: &str) {
+    run_success(
+        Command::new("/usr/bin/python3").arg(validator).arg(path),
+        &format!("{what}: COG validator"),
+    );
+}
+
+/// `gdalinfo ARGS PATH` (text, or JSON with `-json`), asserting success.
+pub fn gdalinfo(path: &Path, args: &[&str]) -> String {
+    let o = run_success(
+        Command::new("gdalinfo").args(args).arg(path),
+        &format!("gdalinfo {args:?} {}", path.display()),
+    );
+    String::from_utf8(o.stdout).expect("gdalinfo output is UTF-8")
+}
+
+/// Asserts a failed run: non-zero exit, exactly one error line on stderr (GDAL's warnings,
+/// which the tool passes through like GDAL's own tools, may stand before it), no panic or
+/// backtrace, and the line contains at least one of `needles` (case-insensitive). Returns
+/// the line.
+pub fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) -> String {
+    let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(
+        !o.status.success(),
+        "{what}: expected failure, got {}; stderr: {stderr}",
+        o.status
+    );
+    let lines: Vec<&str> = stderr
+        .lines()
+        .filter(|l| !l.starts_with("terrain-ao: GDAL warning: "))
+        .collect();
+    assert_eq!(
+        lines.len(),
+        1,
+        "{what}: expected exactly one line on stderr, got {}:\n{stderr}",
+        lines.len()
+    );
+    let lower = stderr.to_lowercase();
+    for bad in ["panicked", "backtrace", "rust_backtrace"] {
+        assert!(
+            !lower.contains(bad),
+            "{what}: stderr mentions {bad:?}: {stderr}"
+        );
+    }
+    assert!(
+        needles.iter().any(|n| lower.contains(&n.to_lowercase())),
+        "{what}: stderr does not mention any of {needles:?}: {stderr}"
+    );
+    lines[0].trim().to_string()
 }
 
 /// Band 1 of the raster `path`, as f32.
