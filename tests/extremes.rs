@@ -38,6 +38,27 @@ fn shared_pair(a: &str, b: &str) -> Option<(std::path::PathBuf, std::path::PathB
     Some((common::shared_dem(a)?, common::shared_dem(b)?))
 }
 
+/// The exact path is within the contract's bounds of the reference (max 5e-4, mean 5e-5) on
+/// `z` (square cells of `cell` metres), and every preset's output is sane.
+fn exact_matches_reference_and_presets_are_sane(
+    z: &[f32],
+    w: usize,
+    h: usize,
+    cell: f64,
+    p: &AoParams,
+) {
+    let r = reference_of(z, w, h, cell, p);
+    let a = run(z, w, h, cell, p, Quality::Exact);
+    let (max, mean) = compare(&a, &r);
+    assert!(
+        max <= 5e-4 && mean <= 5e-5,
+        "{p:?}: max {max:e} mean {mean:e}"
+    );
+    for q in PRESETS {
+        assert_sane(&run(z, w, h, cell, p, q), z, &format!("{q:?} {p:?}"));
+    }
+}
+
 /// Every valid output is a finite value in [0, 1]; NaN exactly where `z` is NaN.
 fn assert_sane(a: &[f32], z: &[f32], what: &str) {
     for (i, (v, e)) in a.iter().zip(z).enumerate() {
@@ -175,16 +196,7 @@ fn cliffs_spikes_and_pits_match_the_reference() {
             ..AoParams::default()
         },
     ] {
-        let r = reference_of(&z, w, h, 2.0, &p);
-        let a = run(&z, w, h, 2.0, &p, Quality::Exact);
-        let (max, mean) = compare(&a, &r);
-        assert!(
-            max <= 5e-4 && mean <= 5e-5,
-            "{p:?}: max {max:e} mean {mean:e}"
-        );
-        for q in PRESETS {
-            assert_sane(&run(&z, w, h, 2.0, &p, q), &z, &format!("{q:?} {p:?}"));
-        }
+        exact_matches_reference_and_presets_are_sane(&z, w, h, 2.0, &p);
     }
 }
 
@@ -341,16 +353,7 @@ fn flat_at_its_bound_matches_the_reference_and_beyond_is_refused() {
             ..AoParams::default()
         },
     ] {
-        let r = reference_of(&z, w, h, 5.0, &p);
-        let a = run(&z, w, h, 5.0, &p, Quality::Exact);
-        let (max, mean) = compare(&a, &r);
-        assert!(
-            max <= 5e-4 && mean <= 5e-5,
-            "{p:?}: max {max:e} mean {mean:e}"
-        );
-        for q in PRESETS {
-            assert_sane(&run(&z, w, h, 5.0, &p, q), &z, &format!("{q:?} {p:?}"));
-        }
+        exact_matches_reference_and_presets_are_sane(&z, w, h, 5.0, &p);
     }
     for flat in [MAX_FLAT.next_up(), 16_777_216.0, 1e9, 3.5e38, f64::MAX] {
         let p = AoParams {
