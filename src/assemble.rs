@@ -8,7 +8,9 @@
 //! be no part file, nor have an interrupted render's partial files beside it (they are that
 //! render's to resume), and is locked as a render's is ([`crate::io::guard`]). Then the blocks are
 //! copied shard by shard (one block in memory at a time) into a staging file that becomes the
-//! COG exactly as a single-process render does; a failed assembly removes that file.
+//! COG exactly as a single-process render does, with the creation options and provenance of
+//! the shards' manifest (`--compress`, `--blocksize`, ... are the render's, not the
+//! assembly's); a failed assembly removes that file.
 
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -171,7 +173,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
             ));
         }
     }
-    let (output_type, compression) = (manifest.plan.output_type, manifest.plan.compression);
+    let (output_type, cog) = (manifest.plan.output_type, manifest.plan.cog);
     let w = manifest.plan.window;
     let plan = BlockPlan::new(
         manifest.plan.raster_width,
@@ -280,8 +282,9 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         geotransform: gt,
         projection_wkt: first_ds.projection(),
         output_type,
-        compression,
+        cog,
         staging: Default::default(),
+        provenance: manifest.provenance(),
     };
     drop(first_ds);
     // A failed assembly leaves nothing: the staging file it created goes (nothing to resume).

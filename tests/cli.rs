@@ -327,6 +327,11 @@ fn integer_outputs_are_the_rounded_f32_output() {
         if a.is_nan() {
             assert_eq!(b.mask[i], 0, "u8 mask at f32-NaN cell {i}");
             assert_eq!(s.mask[i], 0, "u16 mask at f32-NaN cell {i}");
+            assert_eq!(
+                (b.data[i], s.data[i]),
+                (0.0, 0.0),
+                "nodata value at cell {i}"
+            );
             continue;
         }
         valid += 1;
@@ -335,7 +340,11 @@ fn integer_outputs_are_the_rounded_f32_output() {
         hi = hi.max(a);
         assert_eq!(b.mask[i], 255, "u8 mask at valid cell {i}");
         assert_eq!(s.mask[i], 255, "u16 mask at valid cell {i}");
-        let (e8, e16) = ((255.0 * a as f64).round(), (65535.0 * a as f64).round());
+        // Valid cells are at least 1: 0 is the nodata value.
+        let (e8, e16) = (
+            (255.0 * a as f64).round().max(1.0),
+            (65535.0 * a as f64).round().max(1.0),
+        );
         let (col, row) = (i % f.width, i / f.width);
         if b.data[i] as f64 != e8 {
             bad8.push((col, row, a, e8, b.data[i]));
@@ -347,8 +356,8 @@ fn integer_outputs_are_the_rounded_f32_output() {
     assert!(valid > 0, "no valid cells");
     assert!(
         bad8.is_empty() && bad16.is_empty(),
-        "of {valid} valid cells, {} u8 cells differ from round(255 A) and {} u16 cells from \
-         round(65535 A); first (col, row, A, expected, got): u8 {:?}, u16 {:?}",
+        "of {valid} valid cells, {} u8 cells differ from max(1, round(255 A)) and {} u16 cells \
+         from max(1, round(65535 A)); first (col, row, A, expected, got): u8 {:?}, u16 {:?}",
         bad8.len(),
         bad16.len(),
         &bad8[..bad8.len().min(3)],

@@ -6,7 +6,9 @@ use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::{Parser, Subcommand};
 
 use terrain_ao::engine::RenderJob;
-use terrain_ao::io::sink::{Compression, OutputType, StagingCodec};
+use terrain_ao::io::sink::{
+    CogOptions, Compression, OutputType, Overviews, Resampling, StagingCodec,
+};
 use terrain_ao::kernel::shade::{GradientAlg, HillshadeParams};
 use terrain_ao::kernel::{AoParams, Falloff, FastOptions, Quality, DEFAULT_DETAILS};
 
@@ -17,6 +19,20 @@ where
     T: std::str::FromStr<Err = terrain_ao::Error> + Clone + Send + Sync + 'static,
 {
     PossibleValuesParser::new(names).try_map(|name| name.parse::<T>())
+}
+
+/// [`named`] for flags whose values are taken in any case (`--compress ZSTD`): the arg sets
+/// `ignore_case`, and the name is lowercased before the library maps it.
+fn named_any_case<T>(names: &'static [&'static str]) -> impl TypedValueParser<Value = T>
+where
+    T: std::str::FromStr<Err = terrain_ao::Error> + Clone + Send + Sync + 'static,
+{
+    PossibleValuesParser::new(names).try_map(|name| name.to_ascii_lowercase().parse::<T>())
+}
+
+/// The library's defaults of the COG's creation options.
+fn cog_defaults() -> CogOptions {
+    CogOptions::default()
 }
 
 /// The library's defaults of the engine flags.
@@ -220,14 +236,52 @@ pub(crate) struct EngineArgs {
         help_heading = "Output"
     )]
     pub(crate) output_type: OutputType,
-    /// Compression of the output tiles.
+    /// Compression of the output tiles (any case).
     #[arg(
         long,
-        value_parser = named::<Compression>(Compression::NAMES),
-        default_value_t = job_defaults().compression,
+        value_parser = named_any_case::<Compression>(Compression::NAMES),
+        ignore_case = true,
+        default_value_t = cog_defaults().compression,
         help_heading = "Output"
     )]
     pub(crate) compress: Compression,
+    /// Compression level: deflate 1-12, zstd 1-22 (1 = fastest) [default: GDAL's, deflate 6,
+    /// zstd 9]; lzw and none have none.
+    #[arg(
+        long,
+        value_name = "N",
+        allow_negative_numbers = true,
+        help_heading = "Output"
+    )]
+    pub(crate) level: Option<u32>,
+    /// Tile side of the COG in cells: 256, 512 or 1024.
+    #[arg(
+        long,
+        default_value_t = cog_defaults().block_size,
+        value_name = "CELLS",
+        allow_negative_numbers = true,
+        help_heading = "Output"
+    )]
+    pub(crate) blocksize: usize,
+    /// Overviews of the COG: `auto` halves until a level fits in one tile, `none` writes the
+    /// full resolution only.
+    #[arg(
+        long,
+        value_parser = named_any_case::<Overviews>(Overviews::NAMES),
+        ignore_case = true,
+        default_value_t = cog_defaults().overviews,
+        help_heading = "Output"
+    )]
+    pub(crate) overviews: Overviews,
+    /// Resampling of the overviews (both skip nodata cells).
+    #[arg(
+        long,
+        value_parser = named_any_case::<Resampling>(Resampling::NAMES),
+        ignore_case = true,
+        default_value_t = cog_defaults().resampling,
+        help_heading = "Output"
+    )]
+    pub(crate) resampling: Resampling,
     /// Worker threads [default: all cores].
     #[arg(
         long,

@@ -8,7 +8,7 @@ use anyhow::Result;
 use terrain_ao::compose::recipe::{OutputMode, Recipe};
 use terrain_ao::engine::{self, Preview, Region, RenderJob, ResumeMode};
 use terrain_ao::grid::Window;
-use terrain_ao::io::sink::OutputType;
+use terrain_ao::io::sink::{CogOptions, OutputType};
 use terrain_ao::kernel::shade::{HillshadeParams, ShadeMode};
 use terrain_ao::kernel::{validate_antialias, AoParams, FastOptions};
 use terrain_ao::plan::Shard;
@@ -59,7 +59,13 @@ impl EngineArgs {
             zfactor: self.zfactor,
             product,
             output_type: self.output_type,
-            compression: self.compress,
+            cog: CogOptions {
+                compression: self.compress,
+                level: self.level,
+                block_size: self.blocksize,
+                overviews: self.overviews,
+                resampling: self.resampling,
+            },
             staging: self.staging,
             threads: self.threads,
             block_size: self.block,

@@ -8,7 +8,7 @@ use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::cog::{finishing_path, staging_path};
 use crate::io::journal;
-use crate::io::sink::{Compression, OutputType, StagingCodec};
+use crate::io::sink::{CogOptions, OutputType, StagingCodec};
 use crate::io::source::DemSource;
 use crate::io::{guard, preview};
 use crate::plan::Shard;
@@ -106,8 +106,8 @@ pub struct RenderJob {
     pub product: Product,
     /// Output encoding.
     pub output_type: OutputType,
-    /// Output compression.
-    pub compression: Compression,
+    /// The COG's creation options (codec, level, tile size, overviews).
+    pub cog: CogOptions,
     /// Storage of the staging file.
     pub staging: StagingCodec,
     /// Worker threads (`None` = all cores).
@@ -172,6 +172,7 @@ impl RenderJob {
             );
         }
         super::memory::memory_budget_bytes(self.memory_mib)?;
+        self.cog.validate()?;
         self.region.validate()?;
         if let Some(p) = &self.preview {
             if !PREVIEW_SIZES.contains(&p.max_size) {
@@ -199,7 +200,7 @@ impl RenderJob {
             zfactor: 1.0,
             product: Product::default(),
             output_type: OutputType::U8,
-            compression: Compression::Deflate,
+            cog: CogOptions::default(),
             staging: StagingCodec::Auto,
             threads: None,
             block_size: 1024,
@@ -482,6 +483,20 @@ mod tests {
             },
             "preview-size",
         );
+        let cog = |f: &dyn Fn(&mut CogOptions)| {
+            let mut j = job();
+            f(&mut j.cog);
+            j
+        };
+        refused(cog(&|c| c.level = Some(13)), "level");
+        refused(
+            cog(&|c| {
+                c.compression = crate::io::sink::Compression::Lzw;
+                c.level = Some(1)
+            }),
+            "level",
+        );
+        refused(cog(&|c| c.block_size = 2048), "blocksize");
     }
 
     #[test]

@@ -180,6 +180,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let _lock =
         guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
 
+    let mut fp = fingerprint(job, &src, &plan)?;
     let spec = OutputSpec {
         path: job.output.clone(),
         width: window.width,
@@ -187,10 +188,10 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         geotransform: georef.geotransform.for_window(&window),
         projection_wkt: src.projection_wkt().to_string(),
         output_type: job.output_type,
-        compression: job.compression,
+        cog: job.cog,
         staging: job.staging,
+        provenance: fp.provenance(),
     };
-    let mut fp = fingerprint(job, &src, &plan)?;
     if let Some(shard) = job.shard {
         fp.shard = Some(shard_line(shard, &owned));
     }

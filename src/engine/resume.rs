@@ -9,7 +9,7 @@ use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::cog::Staging;
 use crate::io::journal::{self, Existing, Journal, Manifest};
-use crate::io::sink::{Compression, OutputSpec, OutputType};
+use crate::io::sink::{CogOptions, OutputSpec, OutputType};
 use crate::io::source::DemSource;
 use crate::plan::{BlockPlan, Shard};
 use crate::plan::{PlannedBlock, TILE_SIZE};
@@ -35,14 +35,14 @@ pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Result
             open_options: job.open_options.clone(),
             geotransform: src.georef().geotransform.0,
         },
-        plan: plan_line(plan, job.output_type, job.compression),
+        plan: plan_line(plan, job.output_type, job.cog),
         shard: None,
         inputs: journal::input_identities(&job.input, &job.product.input_files()),
     })
 }
 
 /// The plan of a manifest (assemble rebuilds the plan from it).
-fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> journal::PlanRecord {
+fn plan_line(plan: &BlockPlan, t: OutputType, cog: CogOptions) -> journal::PlanRecord {
     let w = plan.window;
     journal::PlanRecord {
         raster_width: plan.raster_width,
@@ -50,7 +50,7 @@ fn plan_line(plan: &BlockPlan, t: OutputType, c: Compression) -> journal::PlanRe
         window: [w.col, w.row, w.width, w.height],
         block_size: plan.block_size,
         output_type: t,
-        compression: c,
+        cog,
     }
 }
 

@@ -2,7 +2,9 @@
 //!
 //! 1. **Staging**: a tiled (512 x 512), sparse GeoTIFF `OUT.partial.tif` receives each finished
 //!    block as it arrives (blocks need not align with tiles: GDAL merges partial tiles).
-//!    Integer outputs get an internal per-dataset mask band; `f32` gets NaN nodata. Blocks
+//!    `u8` and `u16` outputs get the nodata value 0 (valid cells are at least 1), RGB an
+//!    alpha band, `f32` NaN nodata ([`super::sink`]); no mask band, so the COG has none
+//!    either. Its metadata holds the [`super::sink::Provenance`]. Blocks
 //!    whose core is all nodata are never written: sparse tiles read back as nodata. The
 //!    staging file is uncompressed when its full size fits in a quarter of the free space of
 //!    its file system ([`staging_compressed`]), else ZSTD with a predictor. It is created at
@@ -15,7 +17,9 @@
 //!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
 //!    commit may the journal record the blocks written before it.
 //! 3. **Finish** ([`Staging::finish`]): GDAL's COG driver copies the staging file into
-//!    `OUT.partial.cog.tif` with AVERAGE overviews; that file is fsynced and renamed to `OUT`,
+//!    `OUT.partial.cog.tif` with the [`super::sink::CogOptions`] (codec, level, tile size,
+//!    overviews and their resampling; by default DEFLATE, 512, AVERAGE overviews) and the
+//!    staging file's metadata; that file is fsynced and renamed to `OUT`,
 //!    and the staging file and journal are removed. `OUT` therefore only ever appears
 //!    complete. An uncompressed COG that cannot fit in the free space is refused before the
 //!    copy; a copy that fails on a full disk says so (GDAL's own last message there is about
@@ -28,7 +32,7 @@ use std::path::{Path, PathBuf};
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
-use super::sink::{quantise_into, Compression, OutputSpec, OutputType, StagingCodec};
+use super::sink::{quantise_into, Compression, OutputSpec, OutputType, Overviews, StagingCodec};
 use super::{fsync_dir_of, fsync_path, gdal_message};
 use crate::engine::buffers::RenderBuffers;
 use crate::error::{Error, Result};
@@ -47,13 +51,14 @@ pub struct Tile {
 #[derive(Debug, Clone)]
 #[non_exhaustive]
 pub enum TileData {
-    /// `round(255 A)` and the mask (255 valid, 0 nodata).
-    U8(Vec<u8>, Vec<u8>),
-    /// `round(65535 A)` and the mask.
-    U16(Vec<u16>, Vec<u8>),
+    /// `max(1, round(255 A))`, 0 at nodata.
+    U8(Vec<u8>),
+    /// `max(1, round(65535 A))`, 0 at nodata.
+    U16(Vec<u16>),
     /// A, NaN at nodata.
     F32(Vec<f32>),
-    /// Red, green and blue planes (one after the other) and the mask.
+    /// Red, green and blue planes (one after the other) and the alpha plane (255 valid, 0
+    /// nodata).
     Rgb(Vec<u8>, Vec<u8>),
 }
 
@@ -129,7 +134,7 @@ impl Tile {
         Self::encode_in(window, a, output_type, &RenderBuffers::new(0))
     }
 
-    /// [`Tile::encode`] with the sample and mask buffers taken from `buffers`, to which `a`
+    /// [`Tile::encode`] with the sample and alpha buffers taken from `buffers`, to which `a`
     /// goes back when the tile does not keep it.
     pub fn encode_in(
         window: Window,
@@ -137,7 +142,7 @@ impl Tile {
         output_type: OutputType,
         buffers: &RenderBuffers,
     ) -> Tile {
-        let mask = |a: &[f32]| -> Vec<u8> {
+        let alpha = |a: &[f32]| -> Vec<u8> {
             let mut m = buffers.bytes.take(a.len(), 0);
             for (m, x) in m.iter_mut().zip(a) {
                 *m = if x.is_nan() { 0 } else { 255 };
@@ -154,12 +159,12 @@ impl Tile {
             OutputType::U8 => {
                 let mut v = buffers.bytes.take(a.len(), 0);
                 quantise_into(&a, &mut v);
-                TileData::U8(v, mask(&a))
+                TileData::U8(v)
             }
             OutputType::U16 => {
                 let mut v = vec![0u16; a.len()];
                 quantise_into(&a, &mut v);
-                TileData::U16(v, mask(&a))
+                TileData::U16(v)
             }
             OutputType::Rgb { light, shadow } => {
                 let n = a.len();
@@ -172,7 +177,7 @@ impl Tile {
                         }
                     }
                 }
-                TileData::Rgb(planes, mask(&a))
+                TileData::Rgb(planes, alpha(&a))
             }
         };
         buffers.values.give(a);
@@ -183,29 +188,25 @@ impl Tile {
     pub fn recycle(self, buffers: &RenderBuffers) {
         match self.data {
             TileData::F32(v) => buffers.values.give(v),
-            TileData::U8(v, m) => {
-                buffers.bytes.give(v);
-                buffers.bytes.give(m);
-            }
-            TileData::U16(_, m) | TileData::Rgb(_, m) => buffers.bytes.give(m),
+            TileData::U8(v) => buffers.bytes.give(v),
+            TileData::U16(_) => {}
+            TileData::Rgb(_, alpha) => buffers.bytes.give(alpha),
         }
     }
 
-    /// Checksum of the encoded samples (and mask), as the journal records it, so a resumed
-    /// render can verify that a block really is in the partial file: [`LaneHash`] over the
-    /// samples' little-endian bytes, then over the mask's. All NaNs of an f32 tile hash alike
-    /// (GDAL may not keep a NaN's payload).
+    /// Checksum of the encoded samples, as the journal records it, so a resumed render can
+    /// verify that a block really is in the partial file: [`LaneHash`] over the samples'
+    /// little-endian bytes (RGB: the colour planes, then the alpha plane). All NaNs of an f32
+    /// tile hash alike (GDAL may not keep a NaN's payload).
     pub fn checksum(&self) -> u64 {
         let mut h = LaneHash::new();
         match &self.data {
-            TileData::U8(v, m) | TileData::Rgb(v, m) => {
+            TileData::U8(v) => h.part(v),
+            TileData::Rgb(v, alpha) => {
                 h.part(v);
-                h.part(m);
+                h.part(alpha);
             }
-            TileData::U16(v, m) => {
-                h.part_of(v, |x| x.to_le_bytes());
-                h.part(m);
-            }
+            TileData::U16(v) => h.part_of(v, |x| x.to_le_bytes()),
             TileData::F32(v) => {
                 h.part_of(v, |x| if x.is_nan() { f32::NAN } else { x }.to_le_bytes());
             }
@@ -216,10 +217,10 @@ impl Tile {
     /// Heap bytes held by the tile.
     pub fn bytes(&self) -> usize {
         match &self.data {
-            TileData::U8(v, m) => v.len() + m.len(),
-            TileData::U16(v, m) => 2 * v.len() + m.len(),
+            TileData::U8(v) => v.len(),
+            TileData::U16(v) => 2 * v.len(),
             TileData::F32(v) => 4 * v.len(),
-            TileData::Rgb(v, m) => v.len() + m.len(),
+            TileData::Rgb(v, alpha) => v.len() + alpha.len(),
         }
     }
 }
@@ -265,7 +266,6 @@ impl Staging {
             message,
         };
         let _ = std::fs::remove_file(&path);
-        internal_masks()?;
         let driver =
             DriverManager::get_driver_by_name("GTiff").map_err(|e| werr(gdal_message(e)))?;
         let mut opts = RasterCreationOptions::new();
@@ -340,17 +340,23 @@ impl Staging {
             if !spec.projection_wkt.is_empty() {
                 ds.set_projection(&spec.projection_wkt)?;
             }
-            if let OutputType::Rgb { .. } = spec.output_type {
-                use gdal::raster::ColorInterpretation as Ci;
-                for (b, ci) in [(1, Ci::RedBand), (2, Ci::GreenBand), (3, Ci::BlueBand)] {
-                    ds.rasterband(b)?.set_color_interpretation(ci)?;
-                }
+            for (key, value) in spec.provenance.items() {
+                ds.set_metadata_item(key, value, "")?;
             }
-            let mut band = ds.rasterband(1)?;
-            if spec.output_type == OutputType::F32 {
-                band.set_no_data_value(Some(f64::NAN))?;
-            } else {
-                band.create_mask_band(true)?;
+            match spec.output_type {
+                OutputType::Rgb { .. } => {
+                    use gdal::raster::ColorInterpretation as Ci;
+                    for (b, ci) in [
+                        (1, Ci::RedBand),
+                        (2, Ci::GreenBand),
+                        (3, Ci::BlueBand),
+                        (4, Ci::AlphaBand),
+                    ] {
+                        ds.rasterband(b)?.set_color_interpretation(ci)?;
+                    }
+                }
+                OutputType::F32 => ds.rasterband(1)?.set_no_data_value(Some(f64::NAN))?,
+                _ => ds.rasterband(1)?.set_no_data_value(Some(0.0))?,
             }
             Ok::<(), gdal::errors::GdalError>(())
         })();
@@ -379,7 +385,6 @@ impl Staging {
     }
 
     fn open(&mut self) -> Result<()> {
-        internal_masks()?;
         let options = DatasetOptions {
             open_flags: GdalOpenFlags::GDAL_OF_RASTER
                 | GdalOpenFlags::GDAL_OF_UPDATE
@@ -423,25 +428,19 @@ impl Staging {
         }
         let r = (|| {
             let mut band = ds.rasterband(1)?;
-            let mask = |m: Vec<u8>| put(&mut ds.rasterband(1)?.open_mask_band()?, pos, size, m);
             let data = match tile.data {
                 TileData::F32(v) => TileData::F32(put(&mut band, pos, size, v)?),
-                TileData::U8(v, m) => {
-                    let v = put(&mut band, pos, size, v)?;
-                    TileData::U8(v, mask(m)?)
-                }
-                TileData::U16(v, m) => {
-                    let v = put(&mut band, pos, size, v)?;
-                    TileData::U16(v, mask(m)?)
-                }
-                TileData::Rgb(v, m) => {
+                TileData::U8(v) => TileData::U8(put(&mut band, pos, size, v)?),
+                TileData::U16(v) => TileData::U16(put(&mut band, pos, size, v)?),
+                TileData::Rgb(v, alpha) => {
                     let n = w.cells();
                     for b in 0..3 {
                         let plane = v[b * n..(b + 1) * n].to_vec();
                         ds.rasterband(b + 1)?
                             .write(pos, size, &mut Buffer::new(size, plane))?;
                     }
-                    TileData::Rgb(v, mask(m)?)
+                    let alpha = put(&mut ds.rasterband(4)?, pos, size, alpha)?;
+                    TileData::Rgb(v, alpha)
                 }
             };
             Ok::<Tile, gdal::errors::GdalError>(Tile { window: w, data })
@@ -513,27 +512,12 @@ impl Staging {
             message,
         };
         let _ = std::fs::remove_file(&fin);
-        let compress = match self.spec.compression {
-            Compression::Deflate => "DEFLATE",
-            Compression::Zstd => "ZSTD",
-            Compression::None => "NONE",
-        };
-        let mut opts = vec![
-            format!("COMPRESS={compress}"),
-            "BLOCKSIZE=512".into(),
-            "RESAMPLING=AVERAGE".into(),
-            "OVERVIEWS=AUTO".into(),
-            "BIGTIFF=IF_SAFER".into(),
-            "NUM_THREADS=ALL_CPUS".into(),
-        ];
-        if self.spec.compression != Compression::None {
-            opts.push("PREDICTOR=YES".into());
-        }
-        // Room for the COG: an uncompressed one takes its samples' bytes at least, whatever
-        // the mask's storage; a compressed one's size is only known once written, so that
-        // copy is tried and a failure on a short disk is named for what it is. The staging
-        // file (and a render's journal) stay either way: a re-run with room finishes.
-        let upper = cog_bytes(&self.spec, true);
+        let opts = self.spec.cog.gdal_options();
+        // Room for the COG: an uncompressed one takes its samples' bytes; a compressed one's
+        // size is only known once written, so that copy is tried and a failure on a short
+        // disk is named for what it is. The staging file (and a render's journal) stay
+        // either way: a re-run with room finishes.
+        let upper = cog_bytes(&self.spec);
         let free = free_space(&fin);
         let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
         let kept = "free some space and run the same command again (the rendered blocks are kept)";
@@ -542,11 +526,10 @@ impl Staging {
             detail,
         };
         if let Some(free) = free {
-            let lower = cog_bytes(&self.spec, false);
-            if self.spec.compression == Compression::None && lower > free {
+            if self.spec.cog.compression == Compression::None && upper > free {
                 return Err(no_space(format!(
                     "the COG needs at least {:.1} MiB, {:.1} MiB are free; {kept}",
-                    mib(lower),
+                    mib(upper),
                     mib(free)
                 )));
             }
@@ -616,27 +599,18 @@ fn last_gdal_failure() -> Option<String> {
     }
 }
 
-/// Bytes of an uncompressed COG of `spec`: whole 512 x 512 tiles of the full resolution and
-/// of each overview (halving until a level fits in one tile, as OVERVIEWS=AUTO makes them),
-/// samples and, `with_mask`, the mask of integer types.
-fn cog_bytes(spec: &OutputSpec, with_mask: bool) -> u64 {
-    let per_cell = if with_mask {
-        staging_bytes_per_cell(spec.output_type)
-    } else {
-        match spec.output_type {
-            OutputType::U8 => 1,
-            OutputType::U16 => 2,
-            OutputType::F32 => 4,
-            OutputType::Rgb { .. } => 3,
-        }
-    };
-    let tile = 512u64;
+/// Bytes of an uncompressed COG of `spec`: whole tiles of the COG's side at the full
+/// resolution and, with overviews, at each overview (halving until a level fits in one tile,
+/// as OVERVIEWS=AUTO makes them), every band's samples.
+fn cog_bytes(spec: &OutputSpec) -> u64 {
+    let per_cell = staging_bytes_per_cell(spec.output_type);
+    let tile = spec.cog.block_size as u64;
     let (mut w, mut h) = (spec.width as u64, spec.height as u64);
     let mut total = 0u64;
     loop {
         let tiles = w.div_ceil(tile).saturating_mul(h.div_ceil(tile));
         total = total.saturating_add(tiles.saturating_mul(tile * tile * per_cell));
-        if w <= tile && h <= tile {
+        if (w <= tile && h <= tile) || spec.cog.overviews == Overviews::None {
             return total;
         }
         w = w.div_ceil(2);
@@ -657,15 +631,10 @@ fn free_space(path: &Path) -> Option<u64> {
     u64::try_from(free).ok()
 }
 
-/// Bytes per cell of a staging file for `output_type`: the samples and, for integer types,
-/// the mask.
+/// Bytes per cell of a staging file (or an uncompressed COG) for `output_type`: every band's
+/// samples.
 fn staging_bytes_per_cell(output_type: OutputType) -> u64 {
-    match output_type {
-        OutputType::U8 => 2,
-        OutputType::U16 => 3,
-        OutputType::F32 => 4,
-        OutputType::Rgb { .. } => 4,
-    }
+    output_type.tile_bytes_per_cell() as u64
 }
 
 /// Whether the staging file for `spec` at `path` is compressed. [`StagingCodec::Auto`]: not
@@ -676,7 +645,7 @@ pub fn staging_compressed(spec: &OutputSpec, path: &Path) -> bool {
     match spec.staging {
         StagingCodec::Zstd => return true,
         StagingCodec::None => return false,
-        StagingCodec::Auto if spec.compression == Compression::None => return false,
+        StagingCodec::Auto if spec.cog.compression == Compression::None => return false,
         StagingCodec::Auto => {}
     }
     let raw = spec.width as u64 * spec.height as u64 * staging_bytes_per_cell(spec.output_type);
@@ -693,28 +662,13 @@ pub fn staging_compressed(spec: &OutputSpec, path: &Path) -> bool {
     free < 0 || raw.saturating_mul(4) > free as u64
 }
 
-/// GDAL 3.6 puts a GeoTIFF's dataset mask in an external `.msk` file by default; the staging
-/// file keeps it inside, so one file (one fsync, one rename) holds everything.
-fn internal_masks() -> Result<()> {
-    gdal::config::set_config_option("GDAL_TIFF_INTERNAL_MASK", "YES").map_err(|e| Error::Config {
-        option: "GDAL_TIFF_INTERNAL_MASK",
-        message: gdal_message(e),
-    })
-}
-
-/// Reads `window` of a staging or part file back as a [`Tile`] of `output_type` (values and,
-/// for integer types, the mask). Used to assemble shards.
+/// Reads `window` of a staging or part file back as a [`Tile`] of `output_type` (every band).
+/// Used to assemble shards.
 pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Result<Tile> {
     let pos = (window.col as isize, window.row as isize);
     let size = (window.width, window.height);
     let r = (|| {
         let band = ds.rasterband(1)?;
-        let mask = || -> gdal::errors::Result<Vec<u8>> {
-            let mut m = vec![0u8; window.cells()];
-            band.open_mask_band()?
-                .read_into_slice::<u8>(pos, size, size, &mut m, None)?;
-            Ok(m)
-        };
         Ok::<_, gdal::errors::GdalError>(match output_type {
             OutputType::F32 => {
                 let mut v = vec![0f32; window.cells()];
@@ -724,12 +678,12 @@ pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Resul
             OutputType::U8 => {
                 let mut v = vec![0u8; window.cells()];
                 band.read_into_slice::<u8>(pos, size, size, &mut v, None)?;
-                TileData::U8(v, mask()?)
+                TileData::U8(v)
             }
             OutputType::U16 => {
                 let mut v = vec![0u16; window.cells()];
                 band.read_into_slice::<u16>(pos, size, size, &mut v, None)?;
-                TileData::U16(v, mask()?)
+                TileData::U16(v)
             }
             OutputType::Rgb { .. } => {
                 let n = window.cells();
@@ -743,7 +697,10 @@ pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Resul
                         None,
                     )?;
                 }
-                TileData::Rgb(v, mask()?)
+                let mut alpha = vec![0u8; n];
+                ds.rasterband(4)?
+                    .read_into_slice::<u8>(pos, size, size, &mut alpha, None)?;
+                TileData::Rgb(v, alpha)
             }
         })
     })();
@@ -879,8 +836,12 @@ mod tests {
             geotransform: GeoTransform([0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
             projection_wkt: String::new(),
             output_type: OutputType::U8,
-            compression,
+            cog: crate::io::sink::CogOptions {
+                compression,
+                ..Default::default()
+            },
             staging: StagingCodec::Auto,
+            provenance: Default::default(),
         }
     }
 
@@ -892,7 +853,7 @@ mod tests {
         let full = |w: Window, v: f32| Tile::encode(w, vec![v; w.cells()], OutputType::U8);
         let mut st = Staging::create(&spec, &path).unwrap();
         st.write(full(Window::new(0, 0, 512, 512), 0.25)).unwrap();
-        st.commit().unwrap(); // tile (0, 0) and its mask first in the file
+        st.commit().unwrap(); // tile (0, 0) first in the file
         st.write(full(Window::new(512, 0, 512, 512), 0.5)).unwrap();
         st.commit().unwrap();
         // Cut the file inside tile (1, 0), as a write stopped by a full disk can.
@@ -923,22 +884,18 @@ mod tests {
         st.write(full(part, 0.75)).unwrap();
         st.commit().unwrap();
         let back = st.read_back(damaged).unwrap();
-        let TileData::U8(v, m) = back.data else {
+        let TileData::U8(v) = back.data else {
             panic!("u8 tile")
         };
         for r in 0..512 {
             for c in 0..512 {
                 let inside = r < 128 && c < 128;
-                let (want_v, want_m) = if inside { (191, 255) } else { (0, 0) };
-                assert_eq!(
-                    (v[r * 512 + c], m[r * 512 + c]),
-                    (want_v, want_m),
-                    "at {c}, {r}"
-                );
+                let want = if inside { 191 } else { 0 };
+                assert_eq!(v[r * 512 + c], want, "at {c}, {r}");
             }
         }
         // The intact tile kept its values.
-        let TileData::U8(v, _) = st.read_back(Window::new(0, 0, 512, 512)).unwrap().data else {
+        let TileData::U8(v) = st.read_back(Window::new(0, 0, 512, 512)).unwrap().data else {
             panic!("u8 tile")
         };
         assert!(v.iter().all(|&x| x == 64));

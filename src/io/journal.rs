@@ -5,9 +5,9 @@
 //! staging file:
 //!
 //! ```text
-//! terrain-ao journal 3
+//! terrain-ao journal 4
 //! manifest 750                  (byte length of the TOML manifest that follows)
-//! format = 3                    (the manifest, [`Manifest`], as `toml` writes it)
+//! format = 4                    (the manifest, [`Manifest`], as `toml` writes it)
 //! tool_version = "0.1.0"
 //! output = "/abs/out.tif"
 //!
@@ -15,7 +15,9 @@
 //! radius_cells = 60.0
 //! ...
 //! [raster]                      (band, zfactor, open_options, geotransform)
-//! [plan]                        (raster size, window, block_size, output_type, compression)
+//! [plan]                        (raster size, window, block_size, output_type)
+//! [plan.cog]                    (the COG's creation options: compression, level,
+//!                                block_size, overviews, resampling)
 //! [shard]                       (a part's: index, count, first_block, end_block)
 //! [[inputs]]                    (one per input file)
 //! path = "/abs/dem.tif"
@@ -29,8 +31,9 @@
 //! ```
 //!
 //! The first line names the format. A journal of another format (an older terrain-ao wrote
-//! format 2, with description lines instead of a manifest) is not resumed: that render starts
-//! over, and `--resume` refuses it.
+//! format 2, with description lines instead of a manifest, and format 3, with the compression
+//! alone for the output's options and a mask in the integer outputs' checksums) is not
+//! resumed: that render starts over, and `--resume` refuses it.
 //!
 //! The manifest says what the render is: the identity of every input file (the DEM, every file
 //! in GDAL's file list of it such as a VRT's sources, recursively, and every mask raster with
@@ -39,8 +42,8 @@
 //! number, which each node of a cluster assigns to its own mounts, so a shard or a requeued
 //! render on another node sees the same file under another device), the
 //! product's canonical parameters (no diagnostics such as recipe line numbers or paths as
-//! typed), band, z factor, open options, geotransform, block plan, output type, compression,
-//! output and shard. A journal whose manifest differs in anything is never resumed;
+//! typed), band, z factor, open options, geotransform, block plan, output type, the COG's
+//! creation options, output and shard. A journal whose manifest differs in anything is never resumed;
 //! [`Manifest::changes`] names what differs.
 //!
 //! A `done` line is appended (and the journal fsynced) only after the staging file holding
@@ -58,12 +61,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::io::guard;
-use crate::io::sink::{Compression, OutputType};
+use crate::io::sink::{CogOptions, OutputType, Provenance};
 
 /// The journal format this build writes and resumes.
-pub const FORMAT: u32 = 3;
+pub const FORMAT: u32 = 4;
 
-const MAGIC: &str = "terrain-ao journal 3";
+const MAGIC: &str = "terrain-ao journal 4";
 
 /// What a render is: everything a resume or an assembly must find unchanged.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -112,8 +115,8 @@ pub struct PlanRecord {
     pub block_size: usize,
     /// Output encoding.
     pub output_type: OutputType,
-    /// Output compression.
-    pub compression: Compression,
+    /// The COG's creation options.
+    pub cog: CogOptions,
 }
 
 /// Which blocks a shard owns.
@@ -372,11 +375,28 @@ impl Manifest {
             output_type_name(p.output_type),
             output_type_name(q.output_type),
         );
-        let compression = |c: Compression| format!("{c:?}").to_lowercase();
+        let (c, d) = (&p.cog, &q.cog);
         field(
-            "compression",
-            compression(p.compression),
-            compression(q.compression),
+            "compress",
+            c.compression.to_string(),
+            d.compression.to_string(),
+        );
+        let level = |l: Option<u32>| l.map_or("default".into(), |l| l.to_string());
+        field("level", level(c.level), level(d.level));
+        field(
+            "blocksize",
+            c.block_size.to_string(),
+            d.block_size.to_string(),
+        );
+        field(
+            "overviews",
+            c.overviews.to_string(),
+            d.overviews.to_string(),
+        );
+        field(
+            "resampling",
+            c.resampling.to_string(),
+            d.resampling.to_string(),
         );
         let shard = |s: &Option<ShardRecord>| match s {
             Some(s) => format!(
@@ -424,6 +444,12 @@ impl Manifest {
             [a, b] => format!("{a}; {b}"),
             [a, b, rest @ ..] => format!("{a}; {b}; and {} more", rest.len()),
         }
+    }
+
+    /// What the output's metadata records of this render: its product, canonical
+    /// parameters and tool version.
+    pub fn provenance(&self) -> Provenance {
+        Provenance::new(&self.product, &self.tool_version)
     }
 
     /// The manifest as the journal's TOML header.
@@ -669,7 +695,13 @@ mod tests {
                     light: [255, 250, 240],
                     shadow: [0, 10, 20],
                 },
-                compression: Compression::Zstd,
+                cog: CogOptions {
+                    compression: crate::io::sink::Compression::Zstd,
+                    level: Some(3),
+                    block_size: 1024,
+                    overviews: crate::io::sink::Overviews::None,
+                    resampling: crate::io::sink::Resampling::Nearest,
+                },
             },
             shard: Some(ShardRecord {
                 index: 1,
@@ -693,6 +725,43 @@ mod tests {
         let text = m.to_toml().unwrap();
         assert_eq!(Manifest::from_toml(&text).unwrap(), m);
         assert!(m.changes(&Manifest::from_toml(&text).unwrap()).is_empty());
+    }
+
+    #[test]
+    fn every_output_option_is_named_when_it_changes() {
+        use crate::io::sink::{Compression, Overviews, Resampling};
+        let a = manifest(30.0);
+        let with = |f: &dyn Fn(&mut CogOptions)| {
+            let mut b = manifest(30.0);
+            f(&mut b.plan.cog);
+            a.changes(&b)
+        };
+        assert_eq!(
+            with(&|c| c.compression = Compression::Lzw),
+            vec!["compress changed zstd -> lzw".to_string()]
+        );
+        assert_eq!(
+            with(&|c| c.level = None),
+            vec!["level changed 3 -> default".to_string()]
+        );
+        assert_eq!(
+            with(&|c| c.block_size = 256),
+            vec!["blocksize changed 1024 -> 256".to_string()]
+        );
+        assert_eq!(
+            with(&|c| c.overviews = Overviews::Auto),
+            vec!["overviews changed none -> auto".to_string()]
+        );
+        assert_eq!(
+            with(&|c| c.resampling = Resampling::Average),
+            vec!["resampling changed nearest -> average".to_string()]
+        );
+        // A default level is left out of the TOML and reads back as the default.
+        let mut m = manifest(30.0);
+        m.plan.cog.level = None;
+        let text = m.to_toml().unwrap();
+        assert!(!text.contains("level"), "{text}");
+        assert_eq!(Manifest::from_toml(&text).unwrap(), m);
     }
 
     #[test]
@@ -740,7 +809,19 @@ mod tests {
         );
         std::fs::write(&p, "garbage\n").unwrap();
         assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
-        // A journal of format 2 (an older terrain-ao) is not one this build resumes.
+        // A journal of format 3 (the output options were the compression alone) is not one
+        // this build resumes, whatever its manifest.
+        let mut j = Journal::create(&p, &manifest(1.0)).unwrap();
+        j.record(&[(1, 10)]).unwrap();
+        let text = std::fs::read_to_string(&p).unwrap();
+        std::fs::write(
+            &p,
+            text.replacen("terrain-ao journal 4", "terrain-ao journal 3", 1)
+                .replacen("format = 4", "format = 3", 1),
+        )
+        .unwrap();
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
+        // Nor is one of format 2 (an older terrain-ao still).
         std::fs::write(
             &p,
             "terrain-ao journal 2\nfingerprint 0123456789abcdef\ndescribe input a\ndone 0 1\n",

@@ -1,0 +1,724 @@
+//! The output as other tools see it: nodata that GDAL's statistics, `gdalwarp` (and rasterio,
+//! where installed) honour, the provenance in the GDAL metadata, and the COG's creation
+//! options (`--compress`, `--level`, `--blocksize`, `--overviews`, `--resampling`), also
+//! through shards and `assemble`, and in the resume manifest.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::{bin, cog_validator, dem_path, gdal_tool, read_band_f32, render};
+
+/// Runs the binary with `args` (no GDAL side files), returning the output.
+fn run(args: &[&str]) -> std::process::Output {
+    Command::new(bin())
+        .args(args)
+        .env("GDAL_PAM_ENABLED", "NO")
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .expect("run terrain-ao")
+}
+
+fn run_ok(args: &[&str]) {
+    let o = run(args);
+    assert!(
+        o.status.success(),
+        "terrain-ao {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// `gdalinfo ARGS PATH` (no side files), asserting success.
+fn gdalinfo(path: &Path, args: &[&str]) -> String {
+    let o = Command::new("gdalinfo")
+        .args(args)
+        .arg(path)
+        .env("GDAL_PAM_ENABLED", "NO")
+        .output()
+        .expect("run gdalinfo");
+    assert!(
+        o.status.success(),
+        "gdalinfo {}: {}",
+        path.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// The value of the first `KEY=` item in a gdalinfo listing.
+fn item<'a>(info: &'a str, key: &str) -> Option<&'a str> {
+    let prefix = format!("{key}=");
+    info.lines().find_map(|l| {
+        let l = l.trim();
+        l.strip_prefix(&prefix)
+            .map(|v| v.split(',').next().unwrap_or(v).trim())
+    })
+}
+
+fn number(info: &str, key: &str) -> f64 {
+    item(info, key)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no {key} in {info}"))
+}
+
+/// The overview sizes gdalinfo lists for band 1 ("" when none).
+fn overviews(info: &str) -> Vec<String> {
+    info.lines()
+        .find_map(|l| l.trim().strip_prefix("Overviews: "))
+        .map(|v| v.split(", ").map(str::to_string).collect())
+        .unwrap_or_default()
+}
+
+fn assert_valid_cog(path: &Path) {
+    let Some(validator) = cog_validator() else {
+        common::skip("the COG validator (python3-gdal) is not installed");
+        return;
+    };
+    let o = Command::new("/usr/bin/python3")
+        .arg(validator)
+        .arg("--full-check=yes")
+        .arg(path)
+        .output()
+        .expect("run the COG validator");
+    assert!(
+        o.status.success(),
+        "{} is not a valid COG: {}{}",
+        path.display(),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// The bundled mountain DEM with a nodata collar 40 cells wide on the left, 30 on top and
+/// 40 / 30 on the right and bottom (outside the source window), nodata -9999: 14.26 % of
+/// its cells.
+fn collar_dem(dir: &Path) -> PathBuf {
+    let out = dir.join("collar.tif");
+    let src = dem_path("bigtujunga_30m.tif");
+    gdal_tool(
+        "gdal_translate",
+        &[
+            "-q",
+            "-a_nodata",
+            "-9999",
+            "-srcwin",
+            "-40",
+            "-30",
+            "1277",
+            "703",
+            src.to_str().unwrap(),
+            out.to_str().unwrap(),
+        ],
+    );
+    out
+}
+
+/// Cells of `path`'s band 1 that are the nodata value -9999.
+fn collar_cells(path: &Path) -> Vec<bool> {
+    read_band_f32(path).iter().map(|&v| v == -9999.0).collect()
+}
+
+const FAST: [&str; 4] = ["--radius", "8", "--rays", "8"];
+
+#[test]
+fn integer_outputs_have_a_nodata_value_that_gdal_statistics_honour() {
+    let dir = tempfile::tempdir().unwrap();
+    let dem = collar_dem(dir.path());
+    let holes = collar_cells(&dem);
+    let n_holes = holes.iter().filter(|&&h| h).count();
+    assert!(n_holes > 0 && n_holes < holes.len());
+    let valid_percent = 100.0 * (holes.len() - n_holes) as f64 / holes.len() as f64;
+    for ty in ["u8", "u16"] {
+        let out = dir.path().join(format!("{ty}.tif"));
+        let mut args = FAST.to_vec();
+        args.extend(["--output-type", ty]);
+        render(&dem, &out, &args);
+        let info = gdalinfo(&out, &["-stats"]);
+        assert_eq!(item(&info, "NoData Value"), Some("0"), "{ty}: {info}");
+        assert!(
+            !info.contains("Mask Flags: PER_DATASET"),
+            "{ty}: a mask band is left: {info}"
+        );
+        let pct = number(&info, "STATISTICS_VALID_PERCENT");
+        assert!(
+            (pct - valid_percent).abs() < 0.01,
+            "{ty}: {pct} % valid, the DEM has {valid_percent} %"
+        );
+        assert!(number(&info, "Minimum") >= 1.0, "{ty}: {info}");
+        // Exactly the DEM's nodata cells hold 0.
+        let v = read_band_f32(&out);
+        let wrong = v
+            .iter()
+            .zip(&holes)
+            .filter(|(&v, &h)| (v == 0.0) != h)
+            .count();
+        assert_eq!(wrong, 0, "{ty}: cells where 0 is not the DEM's nodata");
+        assert_valid_cog(&out);
+    }
+}
+
+#[test]
+fn gdalwarp_keeps_the_nodata_of_a_u8_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let dem = collar_dem(dir.path());
+    let out = dir.path().join("ao.tif");
+    render(&dem, &out, &FAST);
+    let warped = dir.path().join("warped.tif");
+    gdal_tool(
+        "gdalwarp",
+        &[
+            "-q",
+            "-t_srs",
+            "EPSG:3857",
+            out.to_str().unwrap(),
+            warped.to_str().unwrap(),
+        ],
+    );
+    let info = gdalinfo(&warped, &["-stats"]);
+    assert_eq!(item(&info, "NoData Value"), Some("0"), "{info}");
+    assert!(
+        number(&info, "Minimum") >= 1.0,
+        "real zeros after the warp: {info}"
+    );
+    let pct = number(&info, "STATISTICS_VALID_PERCENT");
+    assert!(pct < 90.0 && pct > 50.0, "{pct} % valid after the warp");
+    // The top-left corner lies in the collar: nodata, not data.
+    let v = read_band_f32(&warped);
+    assert_eq!(v[0], 0.0);
+}
+
+const RGB_RECIPE: &str = "[output]\n\
+mode = \"rgb\"\n\
+light = [250, 245, 230]\n\
+shadow = [20, 30, 60]\n\
+\n\
+[[layer]]\n\
+kind = \"ao\"\n\
+blend = \"normal\"\n\
+radius = 8\n\
+rays = 8\n";
+
+/// Band `b` (1-based) of `path` as bytes.
+fn read_band_u8(path: &Path, b: usize) -> Vec<u8> {
+    let ds = gdal::Dataset::open(path).expect("open");
+    let (w, h) = ds.raster_size();
+    ds.rasterband(b)
+        .expect("band")
+        .read_as::<u8>((0, 0), (w, h), (w, h), None)
+        .expect("read")
+        .data()
+        .to_vec()
+}
+
+#[test]
+fn rgb_outputs_have_an_alpha_band_that_gdalwarp_carries() {
+    let dir = tempfile::tempdir().unwrap();
+    let dem = collar_dem(dir.path());
+    let holes = collar_cells(&dem);
+    let recipe = dir.path().join("rgb.toml");
+    std::fs::write(&recipe, RGB_RECIPE).unwrap();
+    let out = dir.path().join("rgb.tif");
+    run_ok(&[
+        "render",
+        recipe.to_str().unwrap(),
+        dem.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let info = gdalinfo(&out, &[]);
+    assert!(
+        info.contains("Band 4 Block=512x512 Type=Byte, ColorInterp=Alpha"),
+        "{info}"
+    );
+    assert!(info.contains("Mask Flags: PER_DATASET ALPHA"), "{info}");
+    let alpha = read_band_u8(&out, 4);
+    let wrong = alpha
+        .iter()
+        .zip(&holes)
+        .filter(|(&a, &h)| a != if h { 0 } else { 255 })
+        .count();
+    assert_eq!(
+        wrong, 0,
+        "alpha cells that are not 0 at nodata, 255 elsewhere"
+    );
+    assert_valid_cog(&out);
+
+    let warped = dir.path().join("warped.tif");
+    gdal_tool(
+        "gdalwarp",
+        &[
+            "-q",
+            "-t_srs",
+            "EPSG:3857",
+            out.to_str().unwrap(),
+            warped.to_str().unwrap(),
+        ],
+    );
+    let info = gdalinfo(&warped, &[]);
+    assert!(
+        info.contains("ColorInterp=Alpha"),
+        "no alpha after the warp: {info}"
+    );
+    let alpha = read_band_u8(&warped, 4);
+    let red = read_band_u8(&warped, 1);
+    assert_eq!(alpha[0], 0, "the collar is not transparent after the warp");
+    let opaque = alpha.iter().filter(|&&a| a == 255).count();
+    let clear = alpha.iter().filter(|&&a| a == 0).count();
+    assert!(
+        opaque > alpha.len() / 2 && clear > 0,
+        "{opaque} opaque, {clear} clear"
+    );
+    // Opaque cells carry colours between the shadow's and the light's red.
+    assert!(red
+        .iter()
+        .zip(&alpha)
+        .all(|(&r, &a)| a != 255 || (20..=250).contains(&r)));
+}
+
+#[test]
+fn rasterio_reads_the_nodata_as_masked_where_it_is_installed() {
+    // rasterio is not a requirement of the suite: this runs only where `import rasterio`
+    // works (pip install rasterio).
+    let has = Command::new("python3")
+        .args(["-c", "import rasterio"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !has {
+        eprintln!("skipping: rasterio is not installed for python3");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let dem = collar_dem(dir.path());
+    let n_holes = collar_cells(&dem).iter().filter(|&&h| h).count();
+    let out = dir.path().join("ao.tif");
+    render(&dem, &out, &FAST);
+    let recipe = dir.path().join("rgb.toml");
+    std::fs::write(&recipe, RGB_RECIPE).unwrap();
+    let rgb = dir.path().join("rgb.tif");
+    run_ok(&[
+        "render",
+        recipe.to_str().unwrap(),
+        dem.to_str().unwrap(),
+        rgb.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let script = "import sys, rasterio\n\
+                  for f in sys.argv[1:]:\n\
+                  \x20   with rasterio.open(f) as d:\n\
+                  \x20       print(int((d.read_masks(1) == 0).sum()))\n";
+    let o = Command::new("python3")
+        .args(["-c", script])
+        .arg(&out)
+        .arg(&rgb)
+        .output()
+        .expect("python3");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let counts: Vec<usize> = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| l.trim().parse().unwrap())
+        .collect();
+    assert_eq!(counts, vec![n_holes, n_holes], "masked cells (u8, rgb)");
+}
+
+/// The three provenance items of `path`.
+fn provenance(path: &Path) -> [String; 3] {
+    let info = gdalinfo(path, &[]);
+    [
+        "TERRAIN_AO_PRODUCT",
+        "TERRAIN_AO_PARAMS",
+        "TERRAIN_AO_VERSION",
+    ]
+    .map(|k| {
+        let prefix = format!("  {k}=");
+        info.lines()
+            .find_map(|l| l.strip_prefix(&prefix))
+            .unwrap_or_else(|| panic!("no {k} in {info}"))
+            .to_string()
+    })
+}
+
+/// The product table of the manifest in the journal at `path`.
+fn manifest_product(path: &Path) -> toml::Table {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.splitn(3, '\n');
+    assert!(lines.next().unwrap().starts_with("terrain-ao journal "));
+    let len: usize = lines
+        .next()
+        .unwrap()
+        .strip_prefix("manifest ")
+        .unwrap()
+        .parse()
+        .unwrap();
+    let rest = lines.next().unwrap();
+    let manifest: toml::Table = toml::from_str(&rest[..len]).unwrap();
+    manifest["product"].as_table().unwrap().clone()
+}
+
+#[test]
+fn the_output_records_its_product_parameters_and_version() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().unwrap();
+    let version = env!("CARGO_PKG_VERSION");
+    let ao = dir.path().join("ao.tif");
+    render(&dem, &ao, &["--radius", "7", "--rays", "6", "--flat", "3"]);
+    let [product, params, v] = provenance(&ao);
+    assert_eq!((product.as_str(), v.as_str()), ("ao", version));
+    let parsed: toml::Table = toml::from_str(&format!("p = {params}")).unwrap();
+    let p = &parsed["p"]["params"];
+    assert_eq!(p["radius_cells"].as_float(), Some(7.0));
+    assert_eq!(p["rays"].as_integer(), Some(6));
+    assert_eq!(p["flat"].as_float(), Some(3.0));
+
+    let hs = dir.path().join("hs.tif");
+    run_ok(&[
+        "hillshade",
+        dem.to_str().unwrap(),
+        hs.to_str().unwrap(),
+        "--azimuth",
+        "300",
+        "--quiet",
+    ]);
+    let [product, params, _] = provenance(&hs);
+    assert_eq!(product, "hillshade");
+    let parsed: toml::Table = toml::from_str(&format!("p = {params}")).unwrap();
+    assert_eq!(parsed["p"]["azimuth_deg"].as_float(), Some(300.0));
+
+    // Two shards and their assembly: the same items as the single render, and the params are
+    // the manifest's canonical form.
+    let parts = dir.path().join("parts");
+    for i in 0..2 {
+        run_ok(&[
+            "ao",
+            dem.to_str().unwrap(),
+            parts.to_str().unwrap(),
+            "--radius",
+            "7",
+            "--rays",
+            "6",
+            "--flat",
+            "3",
+            "--shard",
+            &format!("{i}/2"),
+            "--quiet",
+        ]);
+    }
+    let product_table = manifest_product(&parts.join("part-00000-of-00002.journal"));
+    let assembled = dir.path().join("assembled.tif");
+    run_ok(&[
+        "assemble",
+        parts.to_str().unwrap(),
+        assembled.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let got = provenance(&assembled);
+    assert_eq!(
+        got,
+        provenance(&ao),
+        "assembled vs single-process provenance"
+    );
+    let parsed: toml::Table = toml::from_str(&format!("p = {}", got[1])).unwrap();
+    assert_eq!(parsed["p"], product_table["Ao"], "params vs the manifest");
+}
+
+/// Renders the bundled DEM as u8 with `extra` options, returning the path and gdalinfo.
+fn render_with(dir: &Path, name: &str, extra: &[&str]) -> (PathBuf, String) {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let out = dir.join(name);
+    let mut args = FAST.to_vec();
+    args.extend_from_slice(extra);
+    render(&dem, &out, &args);
+    let info = gdalinfo(&out, &[]);
+    (out, info)
+}
+
+#[test]
+fn compress_and_level_are_the_cogs() {
+    let dir = tempfile::tempdir().unwrap();
+    for (flag, shown) in [
+        ("deflate", Some("DEFLATE")),
+        ("zstd", Some("ZSTD")),
+        ("LZW", Some("LZW")),
+        ("ZsTd", Some("ZSTD")),
+        ("none", None),
+    ] {
+        let (out, info) = render_with(dir.path(), &format!("{flag}.tif"), &["--compress", flag]);
+        assert_eq!(
+            item(&info, "COMPRESSION"),
+            shown,
+            "--compress {flag}: {info}"
+        );
+        assert_valid_cog(&out);
+    }
+    // A level reaches the codec: DEFLATE's fastest level compresses least; ZSTD's sizes
+    // on this raster are not monotonic in the level (GDAL's own COG of it with LEVEL=1, 9
+    // and 22 is 652.8, 659.1 and 652.0 kB), so there each level only gives another file.
+    let size = |codec: &str, level: Option<&str>| {
+        let mut extra = vec!["--compress", codec];
+        extra.extend(level.map(|l| ["--level", l]).into_iter().flatten());
+        let name = format!("{codec}-{}.tif", level.unwrap_or("default"));
+        let (out, _) = render_with(dir.path(), &name, &extra);
+        std::fs::metadata(out).unwrap().len()
+    };
+    let (d1, d12) = (size("deflate", Some("1")), size("deflate", Some("12")));
+    assert!(d1 > d12, "deflate: level 1 {d1} B, level 12 {d12} B");
+    let z = [None, Some("1"), Some("22")].map(|l| size("zstd", l));
+    assert!(
+        z[0] != z[1] && z[1] != z[2] && z[0] != z[2],
+        "zstd: default, level 1 and level 22 give {z:?} B"
+    );
+}
+
+#[test]
+fn blocksize_and_overviews_shape_the_cog() {
+    let dir = tempfile::tempdir().unwrap();
+    // 1197 x 643: halving until one tile holds a level.
+    for (size, levels) in [("256", 3), ("512", 2), ("1024", 1)] {
+        let (out, info) = render_with(dir.path(), &format!("b{size}.tif"), &["--blocksize", size]);
+        assert!(
+            info.contains(&format!("Block={size}x{size} ")),
+            "--blocksize {size}: {info}"
+        );
+        assert_eq!(overviews(&info).len(), levels, "--blocksize {size}: {info}");
+        assert_valid_cog(&out);
+    }
+    let (out, info) = render_with(dir.path(), "none.tif", &["--overviews", "none"]);
+    assert!(overviews(&info).is_empty(), "--overviews none: {info}");
+    assert_valid_cog(&out);
+    let (_, info) = render_with(dir.path(), "auto.tif", &["--overviews", "AUTO"]);
+    assert_eq!(overviews(&info), vec!["598x321", "299x160"]);
+}
+
+/// Band 1 of `path` and of its first overview, with their widths.
+fn base_and_overview(path: &Path) -> (Vec<u8>, usize, Vec<u8>, usize, usize) {
+    let ds = gdal::Dataset::open(path).unwrap();
+    let band = ds.rasterband(1).unwrap();
+    let (w, h) = ds.raster_size();
+    let base = band
+        .read_as::<u8>((0, 0), (w, h), (w, h), None)
+        .unwrap()
+        .data()
+        .to_vec();
+    let ov = band.overview(0).unwrap();
+    let (ow, oh) = ov.size();
+    let o = ov
+        .read_as::<u8>((0, 0), (ow, oh), (ow, oh), None)
+        .unwrap()
+        .data()
+        .to_vec();
+    (base, w, o, ow, oh)
+}
+
+#[test]
+fn overview_resampling_is_nearest_or_average() {
+    let dir = tempfile::tempdir().unwrap();
+    // 1024 x 512 cells: the first overview halves exactly, each cell has a 2 x 2 source.
+    let window = ["--window", "0", "0", "1024", "512"];
+    let (near, _) = render_with(
+        dir.path(),
+        "near.tif",
+        &[&window[..], &["--resampling", "nearest"]].concat(),
+    );
+    let (avg, _) = render_with(
+        dir.path(),
+        "avg.tif",
+        &[&window[..], &["--resampling", "average"]].concat(),
+    );
+    let (base, w, on, ow, oh) = base_and_overview(&near);
+    let (base2, _, oa, _, _) = base_and_overview(&avg);
+    assert_eq!((w, ow, oh), (1024, 512, 256));
+    assert_eq!(
+        base, base2,
+        "the full resolution does not depend on --resampling"
+    );
+    let (mut off_near, mut off_avg, mut differ) = (0, 0, 0);
+    for r in 0..oh {
+        for c in 0..ow {
+            let src: Vec<u8> = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                .iter()
+                .map(|(dc, dr)| base[(2 * r + dr) * w + 2 * c + dc])
+                .collect();
+            let (n, a) = (on[r * ow + c], oa[r * ow + c]);
+            if !src.contains(&n) {
+                off_near += 1;
+            }
+            let mean = src.iter().map(|&v| v as f64).sum::<f64>() / 4.0;
+            if (a as f64 - mean).abs() > 1.0 {
+                off_avg += 1;
+            }
+            differ += usize::from(n != a);
+        }
+    }
+    assert_eq!(
+        off_near, 0,
+        "nearest overview cells that are none of their sources"
+    );
+    assert_eq!(
+        off_avg, 0,
+        "average overview cells more than 1 from their sources' mean"
+    );
+    assert!(
+        differ > 1000,
+        "nearest and average overviews differ at {differ} cells only"
+    );
+}
+
+#[test]
+fn bad_output_options_are_refused_in_one_line_before_any_file() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.tif");
+    for (args, message) in [
+        (
+            vec!["--level", "13"],
+            "invalid parameter --level: 13; it must be between 1 and 12 for --compress deflate",
+        ),
+        (
+            vec!["--compress", "zstd", "--level", "0"],
+            "invalid parameter --level: 0; it must be between 1 and 22 for --compress zstd",
+        ),
+        (
+            vec!["--compress", "lzw", "--level", "3"],
+            "invalid parameter --level: 3; --compress lzw has no compression level",
+        ),
+        (
+            vec!["--compress", "none", "--level", "1"],
+            "invalid parameter --level: 1; --compress none has no compression level",
+        ),
+        (
+            vec!["--blocksize", "300"],
+            "invalid parameter --blocksize: 300; it must be one of 256, 512, 1024",
+        ),
+    ] {
+        let mut all = vec!["ao", dem.to_str().unwrap(), out.to_str().unwrap()];
+        all.extend(args.iter().copied());
+        let o = run(&all);
+        assert!(!o.status.success(), "{args:?} accepted");
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(
+            stderr.trim(),
+            format!("terrain-ao: error: {message}"),
+            "{args:?}"
+        );
+    }
+    let o = run(&[
+        "ao",
+        dem.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--compress",
+        "jpeg",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("[possible values: deflate, zstd, lzw, none]")
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        0,
+        "files were written"
+    );
+}
+
+#[test]
+fn output_options_are_in_the_manifest_resume_and_assemble_use_them() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let dir = tempfile::tempdir().unwrap();
+    let parts = dir.path().join("parts");
+    let shard = |i: usize, extra: &[&str]| {
+        let mut a = vec![
+            "ao",
+            dem.to_str().unwrap(),
+            parts.to_str().unwrap(),
+            "--radius",
+            "6",
+            "--rays",
+            "4",
+            "--block",
+            "256",
+            "--quiet",
+        ];
+        let s = format!("{i}/2");
+        a.extend(["--shard", &s]);
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    let opts = [
+        "--compress",
+        "zstd",
+        "--blocksize",
+        "256",
+        "--overviews",
+        "none",
+    ];
+    for i in 0..2 {
+        let o = shard(i, &opts);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    // A resume with other output options is refused, naming the option.
+    for (other, named) in [
+        (
+            vec![
+                "--compress",
+                "deflate",
+                "--blocksize",
+                "256",
+                "--overviews",
+                "none",
+            ],
+            "compress changed zstd -> deflate",
+        ),
+        (
+            vec![
+                "--compress",
+                "zstd",
+                "--blocksize",
+                "512",
+                "--overviews",
+                "none",
+            ],
+            "blocksize changed 256 -> 512",
+        ),
+        (
+            vec!["--compress", "zstd", "--blocksize", "256"],
+            "overviews changed none -> auto",
+        ),
+        (
+            vec![
+                "--compress",
+                "zstd",
+                "--blocksize",
+                "256",
+                "--overviews",
+                "none",
+                "--level",
+                "5",
+            ],
+            "level changed default -> 5",
+        ),
+        (
+            [opts.as_slice(), &["--resampling", "nearest"]].concat(),
+            "resampling changed average -> nearest",
+        ),
+    ] {
+        let mut a = other.clone();
+        a.push("--resume");
+        let o = shard(1, &a);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{other:?} resumed: {stderr}");
+        assert!(stderr.contains(named), "{other:?}: {stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    }
+    // The assembly is laid out as the shards' manifest says.
+    let out = dir.path().join("assembled.tif");
+    run_ok(&[
+        "assemble",
+        parts.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let info = gdalinfo(&out, &[]);
+    assert_eq!(item(&info, "COMPRESSION"), Some("ZSTD"), "{info}");
+    assert!(info.contains("Block=256x256 "), "{info}");
+    assert!(overviews(&info).is_empty(), "{info}");
+    assert_valid_cog(&out);
+}
