@@ -1,5 +1,5 @@
 //! Criterion benchmarks of the per-block work between kernel and writer: encoding a 1024 x 1024
-//! block of A values as u8 / u16 tiles with their masks ([`Tile::encode_in`] with recycled
+//! block of A values as u8 / u16 tiles, nodata 0 ([`Tile::encode_in`] with recycled
 //! buffers, on a worker thread in the pipeline) and the journal checksum of an encoded tile ([`Tile::checksum`], on the
 //! writer thread). Run with `cargo bench --bench tile`. The A values are the AO of the
 //! synthetic mountains (so the spread of values is real) with a nodata hole.
@@ -36,7 +36,7 @@ fn tile(c: &mut Criterion) {
     let mut g = c.benchmark_group("tile_1024x1024");
     g.throughput(Throughput::Elements((n * n) as u64));
     for (name, ty) in [("u8", OutputType::U8), ("u16", OutputType::U16)] {
-        // As in the pipeline: sample and mask buffers come back for the next block.
+        // As in the pipeline: sample buffers come back for the next block.
         let buffers = RenderBuffers::new(4);
         g.bench_with_input(BenchmarkId::new("encode", name), &ty, |b, &ty| {
             b.iter_batched(

@@ -12,7 +12,7 @@ fn recycled_bytes_outstanding_stay_within_the_plans_blocks_in_flight() {
     let dir = tempfile::tempdir().expect("tempdir");
     // 1197 x 643 cells in 128-cell blocks: 60 blocks, many more than the plan holds at once,
     // so every queue fills and buffers come back for reuse. The f32 output hands the A values
-    // to the writer; u8 encodes them into recycled sample and mask buffers.
+    // to the writer; u8 encodes them into recycled sample buffers.
     for (output_type, threads) in [
         (OutputType::U8, 2),
         (OutputType::F32, 1),

@@ -46,7 +46,15 @@ pub fn write_preview(src: &Path, png: &Path, max_size: usize) -> Result<()> {
         ((w as f64 * scale).round() as usize).max(1),
         ((h as f64 * scale).round() as usize).max(1),
     );
-    let bands = ds.raster_count();
+    // An RGB output's alpha band (its last) is not a colour: it reaches the PNG as band 1's
+    // mask, below.
+    let bands = (1..=ds.raster_count())
+        .filter(|&b| {
+            ds.rasterband(b).map_or(true, |b| {
+                b.color_interpretation() != ColorInterpretation::AlphaBand
+            })
+        })
+        .count();
     let mem = DriverManager::get_driver_by_name("MEM").map_err(|e| werr(gdal_message(e)))?;
     let out = mem
         .create_with_band_type::<u8, _>("", pw, ph, bands + 1)
