@@ -128,14 +128,17 @@ fn rgb_recipes_and_raster_masks() {
             .unwrap());
     }
     let (va, _, _, bands) = read_bands(&a);
-    assert_eq!(bands, 3);
+    // Red, green, blue and alpha.
+    assert_eq!(bands, 4);
     assert_eq!(
         va,
         read_bands(&b).0,
         "tiled RGB render with a blurred raster mask differs"
     );
     // Every pixel lies between the shadow and light colours.
-    let n = va.len() / 3;
+    let n = va.len() / 4;
+    // No nodata in this DEM: opaque everywhere.
+    assert!(va[3 * n..].iter().all(|&a| a == 255));
     for (ch, (lo, hi)) in [(30u8, 250u8), (40, 245), (70, 230)].iter().enumerate() {
         assert!(va[ch * n..(ch + 1) * n].iter().all(|v| v >= lo && v <= hi));
     }

@@ -490,13 +490,14 @@ fn check_cog(input: &Path, out: &Path, f32_output: bool) {
             "{what}: no `NoData Value=nan`:\n{band}"
         );
     } else {
+        // Nodata is the value 0 (valid cells are at least 1), with no mask band.
         assert!(
-            gdalinfo_line(&band, "Mask Flags: PER_DATASET").is_some(),
-            "{what}: no per-dataset mask band:\n{band}"
+            gdalinfo_line(&band, "NoData Value=0").is_some(),
+            "{what}: no `NoData Value=0`:\n{band}"
         );
         assert!(
-            gdalinfo_line(&band, "NoData Value").is_none(),
-            "{what}: u8 output has a nodata value as well as a mask:\n{band}"
+            gdalinfo_line(&band, "Mask Flags: PER_DATASET").is_none(),
+            "{what}: u8 output has a mask band as well as a nodata value:\n{band}"
         );
     }
 
