@@ -114,11 +114,17 @@ mod tests {
             idle < Duration::from_millis(50),
             "sleeping thread used {idle:?}"
         );
-        // ...while spinning for 300 ms of wall time shows here.
+        // ...while spinning shows here. The spin waits for the CPU time rather than a fixed
+        // wall time: on a loaded machine 300 ms of wall time can hold far less than 100 ms of
+        // this thread's CPU. The wall-time cap only stops a broken clock from hanging the test.
         let t = Instant::now();
         let mut x = 0u64;
-        while t.elapsed() < Duration::from_millis(300) {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+        while thread_cpu().unwrap() - before < Duration::from_millis(100)
+            && t.elapsed() < Duration::from_secs(30)
+        {
+            for _ in 0..10_000 {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+            }
         }
         std::hint::black_box(x);
         let spent = thread_cpu().unwrap() - before;
