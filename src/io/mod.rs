@@ -18,6 +18,8 @@ pub mod journal;
 pub mod preview;
 pub mod sink;
 pub mod source;
+#[doc(hidden)]
+pub mod tiff;
 
 use gdal::errors::GdalError;
 

@@ -1,0 +1,167 @@
+//! The next output stage (issue #13): a Cloud-Optimized GeoTIFF written by terrain-ao itself
+//! from tiles that are already encoded, so that the finish and the assembly of shards become
+//! byte copies. **Not yet used by the engine**: the engine still finishes through GDAL's COG
+//! driver ([`crate::io::cog`]); this module is public (and hidden from the docs) only so that
+//! the integration tests can drive it against GDAL until the engine switches over.
+//!
+//! - [`encode`]: one tile's samples to the bytes stored in the file (predictor, then codec): a
+//!   pure function, safe to call from every worker thread;
+//! - [`overview`]: the overview pyramid (AVERAGE over valid cells, or NEAREST), built
+//!   incrementally from base rows in row order, in bounded memory;
+//! - [`cog`]: the file itself: header, GDAL's structural metadata, every IFD, then the tile
+//!   data in COG order, from a source of encoded tiles that it never decodes.
+//!
+//! Conventions shared by the three: a tile is square, `tile` x `tile` pixels (256, 512 or
+//! 1024), row-major, pixel-interleaved (`PLANARCONFIG=CONTIG`: the `bands` samples of a pixel
+//! are adjacent), always full size: edge tiles are padded (with the nodata value) to the full
+//! tile, as TIFF requires. Level 0 is the full-resolution image, level `k` its `k`-th overview
+//! (`floor(W / 2^k)` x `floor(H / 2^k)`, as GDAL's COG driver sizes them). Tile `(col, row)`
+//! of a level covers pixels `col * tile ..` and rows `row * tile ..` of that level.
+
+pub mod cog;
+pub mod encode;
+pub mod overview;
+
+/// The sample type of an output: unsigned 8 or 16 bit integers or 32-bit IEEE floats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum SampleType {
+    /// Unsigned 8-bit.
+    U8,
+    /// Unsigned 16-bit.
+    U16,
+    /// 32-bit float.
+    F32,
+}
+
+crate::kernel::named_enum!(SampleType, "type", {
+    U8 => "u8",
+    U16 => "u16",
+    F32 => "f32",
+});
+
+impl SampleType {
+    /// Bytes per sample.
+    pub fn bytes(self) -> usize {
+        match self {
+            SampleType::U8 => 1,
+            SampleType::U16 => 2,
+            SampleType::F32 => 4,
+        }
+    }
+
+    /// TIFF SampleFormat (tag 339): 1 unsigned integer, 3 IEEE float.
+    pub fn sample_format(self) -> u16 {
+        match self {
+            SampleType::U8 | SampleType::U16 => 1,
+            SampleType::F32 => 3,
+        }
+    }
+
+    /// The predictor GDAL uses with `PREDICTOR=YES`: horizontal differencing for integers,
+    /// the floating-point predictor for floats.
+    pub fn gdal_predictor(self) -> Predictor {
+        match self {
+            SampleType::U8 | SampleType::U16 => Predictor::Horizontal,
+            SampleType::F32 => Predictor::FloatingPoint,
+        }
+    }
+}
+
+/// The compression of the stored tiles (TIFF Compression, tag 259).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Codec {
+    /// Uncompressed (1).
+    None,
+    /// DEFLATE with the zlib wrapper (8, "Adobe deflate"), as GDAL writes it.
+    Deflate,
+    /// Zstandard (50000).
+    Zstd,
+    /// LZW, TIFF flavour (5): MSB-first codes, early code-size change.
+    Lzw,
+}
+
+crate::kernel::named_enum!(Codec, "compress", {
+    None => "none",
+    Deflate => "deflate",
+    Zstd => "zstd",
+    Lzw => "lzw",
+});
+
+impl Codec {
+    /// The TIFF Compression tag value.
+    pub fn tiff_code(self) -> u16 {
+        match self {
+            Codec::None => 1,
+            Codec::Lzw => 5,
+            Codec::Deflate => 8,
+            Codec::Zstd => 50000,
+        }
+    }
+
+    /// The levels the codec takes (`None` when it takes none) and GDAL's default level:
+    /// DEFLATE 1..=12 (libdeflate's range, GDAL's `ZLEVEL`), default 6; ZSTD 1..=22
+    /// (`ZSTD_LEVEL`), default 9.
+    pub fn levels(self) -> Option<(std::ops::RangeInclusive<u32>, u32)> {
+        match self {
+            Codec::Deflate => Some((1..=12, 6)),
+            Codec::Zstd => Some((1..=22, 9)),
+            Codec::None | Codec::Lzw => None,
+        }
+    }
+}
+
+/// The TIFF predictor (tag 317) applied to each tile row before compression.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum Predictor {
+    /// No predictor (1).
+    None,
+    /// Horizontal differencing of samples (2), for integer samples.
+    Horizontal,
+    /// The floating-point predictor (3): byte planes of each row, then byte differencing.
+    FloatingPoint,
+}
+
+impl Predictor {
+    /// The TIFF Predictor tag value.
+    pub fn tiff_code(self) -> u16 {
+        match self {
+            Predictor::None => 1,
+            Predictor::Horizontal => 2,
+            Predictor::FloatingPoint => 3,
+        }
+    }
+}
+
+/// How overview cells are computed from the level below.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum Resampling {
+    /// Area-weighted mean of the valid source cells (GDAL's AVERAGE).
+    #[default]
+    Average,
+    /// The source cell under the centre of the overview cell (GDAL's NEAREST).
+    Nearest,
+}
+
+crate::kernel::named_enum!(Resampling, "resampling", {
+    Average => "average",
+    Nearest => "nearest",
+});
+
+/// The tile sizes the writer accepts (pixels per side).
+pub const TILE_SIZES: [usize; 3] = [256, 512, 1024];
+
+/// Refuses a tile size other than [`TILE_SIZES`].
+pub(crate) fn check_tile_size(tile: usize) -> crate::Result<()> {
+    if TILE_SIZES.contains(&tile) {
+        Ok(())
+    } else {
+        Err(crate::Error::InvalidParameter {
+            name: "blocksize",
+            message: format!("{tile}; it must be one of 256, 512, 1024"),
+        })
+    }
+}

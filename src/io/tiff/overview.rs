@@ -1,0 +1,693 @@
+//! The overview pyramid, built incrementally: fed the base image's rows in row order, a
+//! [`Pyramid`] hands out every full tile of every overview level (and, if asked, of the base)
+//! as soon as its last row is known, so overviews cost no pass after the last block.
+//!
+//! **Levels.** Level `k` is `floor(W / 2^(k))` x `floor(H / 2^(k))` (at least 1 x 1), halving
+//! until a level fits in one tile, as GDAL's COG driver does with `OVERVIEWS=AUTO`
+//! ([`level_sizes`]). Each level is computed from the level below (cascaded, as GDAL's
+//! `gdaladdo` does): integer levels are rounded before they feed the next one, as GDAL's are.
+//!
+//! **AVERAGE** is GDAL's: destination cell `i` covers source cells `[i r, (i+1) r)` with
+//! `r = source size / destination size` on each axis (exactly 2 but at odd sizes), and a
+//! source cell counts with the fraction of it inside that interval. Only valid source cells
+//! count, so nodata never pulls the mean; a cell is nodata when all of its sources are.
+//! Integers are rounded half up. Validity: for one band, a cell equal to the nodata value
+//! (any NaN when the nodata value is NaN) is nodata; for RGBA, the colour samples of a pixel
+//! are valid where its alpha is not 0, and alpha itself is averaged over all sources (GDAL
+//! uses the alpha band as the colour bands' mask, and alpha has none).
+//!
+//! **NEAREST** takes source cell `floor((i + 0.5) r)` of the level below (cascaded too, so it
+//! is a source cell of the base, though not always the one GDAL would pick from the base).
+//!
+//! **Memory.** Each level that emits tiles holds one band of `tile` rows of its width; each
+//! overview level holds at most 5 source rows of the level below (a destination row spans at
+//! most 4 source rows at a ratio below 3, plus the one just received). So, with `s` bytes per
+//! sample and `b` bands, at most `s b (tile (W_e + W_1 + W_2 + ...) + 5 (W_0 + W_1 + ...))`
+//! bytes of samples (`W_e` = `W_0` when base tiles are emitted, else 0), which is below
+//! `s b W (2 tile + 10)` with base tiles and `s b W (tile + 10)` without, plus one tile being
+//! cut and one row of `f64` sums per level. [`Pyramid::memory_bound_bytes`] gives the exact
+//! figure. The pyramid never holds a whole level.
+
+use std::collections::VecDeque;
+
+use super::encode::Samples;
+use super::{check_tile_size, Resampling, SampleType};
+use crate::error::{Error, Result};
+
+/// A sample type the pyramid works in.
+pub trait Sample: Copy + Send + Sync + PartialEq + 'static {
+    /// The TIFF sample type.
+    const TYPE: SampleType;
+    /// The value as `f64`.
+    fn to_f64(self) -> f64;
+    /// A mean back to the type: rounded half up and clamped for integers.
+    fn from_mean(m: f64) -> Self;
+    /// A value from a configured nodata value (an `f64`, checked to be representable).
+    fn from_nodata(v: f64) -> Self;
+    /// Whether this is the nodata value `nodata` (NaN matches any NaN).
+    fn is_nodata(self, nodata: Self) -> bool;
+    /// Whether the sample is zero (alpha "transparent").
+    fn is_zero(self) -> bool;
+    /// A slice of samples as the encoder takes them.
+    fn as_samples(s: &[Self]) -> Samples<'_>;
+}
+
+impl Sample for u8 {
+    const TYPE: SampleType = SampleType::U8;
+    fn as_samples(s: &[Self]) -> Samples<'_> {
+        Samples::U8(s)
+    }
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+    fn from_mean(m: f64) -> Self {
+        (m + 0.5).floor().clamp(0.0, 255.0) as u8
+    }
+    fn from_nodata(v: f64) -> Self {
+        v as u8
+    }
+    fn is_nodata(self, nodata: Self) -> bool {
+        self == nodata
+    }
+    fn is_zero(self) -> bool {
+        self == 0
+    }
+}
+
+impl Sample for u16 {
+    const TYPE: SampleType = SampleType::U16;
+    fn as_samples(s: &[Self]) -> Samples<'_> {
+        Samples::U16(s)
+    }
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+    fn from_mean(m: f64) -> Self {
+        (m + 0.5).floor().clamp(0.0, 65535.0) as u16
+    }
+    fn from_nodata(v: f64) -> Self {
+        v as u16
+    }
+    fn is_nodata(self, nodata: Self) -> bool {
+        self == nodata
+    }
+    fn is_zero(self) -> bool {
+        self == 0
+    }
+}
+
+impl Sample for f32 {
+    const TYPE: SampleType = SampleType::F32;
+    fn as_samples(s: &[Self]) -> Samples<'_> {
+        Samples::F32(s)
+    }
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+    fn from_mean(m: f64) -> Self {
+        m as f32
+    }
+    fn from_nodata(v: f64) -> Self {
+        v as f32
+    }
+    fn is_nodata(self, nodata: Self) -> bool {
+        self == nodata || (self.is_nan() && nodata.is_nan())
+    }
+    fn is_zero(self) -> bool {
+        self == 0.0
+    }
+}
+
+/// What a [`Pyramid`] builds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PyramidConfig {
+    /// Base width (pixels).
+    pub width: usize,
+    /// Base height (pixels).
+    pub height: usize,
+    /// Tile size (256, 512 or 1024).
+    pub tile: usize,
+    /// Samples per pixel: 1, or 4 for RGBA (alpha last).
+    pub bands: usize,
+    /// The nodata value of a one-band image (`None`: every cell is valid). Must be `None`
+    /// for RGBA, whose alpha says what is valid.
+    pub nodata: Option<f64>,
+    /// Overview resampling.
+    pub resampling: Resampling,
+    /// Whether to build overviews at all (without them only base tiles can come out).
+    pub overviews: bool,
+    /// Whether to cut and hand out the base level's tiles too.
+    pub emit_base: bool,
+}
+
+impl Default for PyramidConfig {
+    fn default() -> Self {
+        Self {
+            width: 1,
+            height: 1,
+            tile: 512,
+            bands: 1,
+            nodata: None,
+            resampling: Resampling::Average,
+            overviews: true,
+            emit_base: false,
+        }
+    }
+}
+
+/// A full tile of one level, padded with the fill value (nodata, else 0) past the level's
+/// edges: `tile * tile * bands` samples, row-major, pixel-interleaved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LevelTile<T> {
+    /// Level (0 = base).
+    pub level: usize,
+    /// Tile column.
+    pub col: usize,
+    /// Tile row.
+    pub row: usize,
+    /// The samples.
+    pub samples: Vec<T>,
+}
+
+/// The sizes of the base (first) and of every overview level: halving (rounding down, at
+/// least 1) until a level fits in one `tile` x `tile` tile, as GDAL's COG driver does.
+pub fn level_sizes(
+    width: usize,
+    height: usize,
+    tile: usize,
+    overviews: bool,
+) -> Vec<(usize, usize)> {
+    let mut v = vec![(width, height)];
+    let (mut w, mut h) = (width, height);
+    while overviews && (w > tile || h > tile) {
+        w = (w / 2).max(1);
+        h = (h / 2).max(1);
+        v.push((w, h));
+    }
+    v
+}
+
+/// How the cells of one axis of a level come from the level below.
+#[derive(Debug, Clone)]
+struct Axis {
+    /// Source size.
+    src: usize,
+    /// Source over destination size.
+    ratio: f64,
+}
+
+impl Axis {
+    fn new(src: usize, dst: usize) -> Self {
+        Self {
+            src,
+            ratio: src as f64 / dst as f64,
+        }
+    }
+
+    /// The source cells `[start, end)` of destination cell `i` for AVERAGE, with GDAL's
+    /// epsilon against rounding noise.
+    fn span(&self, i: usize) -> (usize, usize) {
+        let lo = i as f64 * self.ratio;
+        let hi = (i + 1) as f64 * self.ratio;
+        let start = (lo + 1e-8).floor() as usize;
+        let end = ((hi - 1e-8).ceil() as usize).clamp(start + 1, self.src);
+        (start.min(self.src - 1), end)
+    }
+
+    /// The weight of source cell `s` in destination cell `i`: the part of `[s, s+1)` inside
+    /// `[i r, (i+1) r)`.
+    fn weight(&self, i: usize, s: usize) -> f64 {
+        let lo = i as f64 * self.ratio;
+        let hi = (i + 1) as f64 * self.ratio;
+        let w = (s as f64 + 1.0).min(hi) - (s as f64).max(lo);
+        // Integer ratios give exact weights of 1; guard the epsilon cases to stay positive.
+        if w <= 0.0 {
+            0.0
+        } else {
+            w
+        }
+    }
+
+    /// The source cell NEAREST takes for destination cell `i`.
+    fn nearest(&self, i: usize) -> usize {
+        (((i as f64 + 0.5) * self.ratio) as usize).min(self.src - 1)
+    }
+}
+
+/// One overview level under construction.
+#[derive(Debug)]
+struct Level<T> {
+    /// Width of the level below.
+    src_width: usize,
+    width: usize,
+    height: usize,
+    /// Columns: per destination column the first source column and the weights of its
+    /// source columns (AVERAGE), or the source column (NEAREST, one weight of 1).
+    cols: Vec<(usize, Vec<f64>)>,
+    rows: Axis,
+    /// Source rows not yet consumed, with their indices.
+    src: VecDeque<(usize, Vec<T>)>,
+    /// Next destination row to produce.
+    next: usize,
+}
+
+/// Tiles under construction for a level that emits them.
+#[derive(Debug)]
+struct Band<T> {
+    width: usize,
+    height: usize,
+    /// `tile` rows of `width * bands` samples.
+    rows: Vec<T>,
+}
+
+/// The incremental pyramid builder (see the module docs).
+#[derive(Debug)]
+pub struct Pyramid<T: Sample> {
+    config: PyramidConfig,
+    sizes: Vec<(usize, usize)>,
+    fill: T,
+    nodata: Option<T>,
+    /// Overview levels 1.. (index 0 is level 1).
+    levels: Vec<Level<T>>,
+    /// Tile bands, per level (`None` for a level whose tiles are not emitted).
+    bands: Vec<Option<Band<T>>>,
+    rows_in: usize,
+}
+
+impl<T: Sample> Pyramid<T> {
+    /// A builder for `config` (checked: sizes, tile size, bands, nodata representable).
+    pub fn new(config: PyramidConfig) -> Result<Self> {
+        check_tile_size(config.tile)?;
+        if config.width == 0 || config.height == 0 {
+            return Err(invalid(
+                "size",
+                format!("{} x {} is empty", config.width, config.height),
+            ));
+        }
+        if config.bands != 1 && config.bands != 4 {
+            return Err(invalid("bands", format!("{}; 1 or 4 (RGBA)", config.bands)));
+        }
+        if config.bands == 4 && (config.nodata.is_some() || T::TYPE != SampleType::U8) {
+            return Err(invalid(
+                "bands",
+                "RGBA is u8 with alpha and no nodata value".to_string(),
+            ));
+        }
+        let nodata = match config.nodata {
+            None => None,
+            Some(v) => {
+                let t = T::from_nodata(v);
+                let back = t.to_f64();
+                if !(back == v || (v.is_nan() && back.is_nan())) {
+                    return Err(invalid("nodata", format!("{v} is not a {} value", T::TYPE)));
+                }
+                Some(t)
+            }
+        };
+        config
+            .width
+            .checked_mul(config.bands)
+            .and_then(|n| n.checked_mul(config.tile))
+            .and_then(|n| n.checked_mul(2 * T::TYPE.bytes()))
+            .ok_or_else(|| invalid("size", format!("{} columns are too many", config.width)))?;
+        let fill = nodata.unwrap_or(T::from_mean(0.0));
+        let sizes = level_sizes(config.width, config.height, config.tile, config.overviews);
+        let levels = sizes
+            .windows(2)
+            .map(|p| {
+                let ((sw, sh), (w, h)) = (p[0], p[1]);
+                let x = Axis::new(sw, w);
+                let cols = (0..w)
+                    .map(|i| match config.resampling {
+                        Resampling::Nearest => (x.nearest(i), vec![1.0]),
+                        Resampling::Average => {
+                            let (a, b) = x.span(i);
+                            (a, (a..b).map(|s| x.weight(i, s)).collect())
+                        }
+                    })
+                    .collect();
+                Level {
+                    src_width: sw,
+                    width: w,
+                    height: h,
+                    cols,
+                    rows: Axis::new(sh, h),
+                    src: VecDeque::new(),
+                    next: 0,
+                }
+            })
+            .collect();
+        let bands = sizes
+            .iter()
+            .enumerate()
+            .map(|(k, &(w, h))| {
+                (k > 0 || config.emit_base).then(|| Band {
+                    width: w,
+                    height: h,
+                    rows: vec![fill; config.tile * w * config.bands],
+                })
+            })
+            .collect();
+        Ok(Self {
+            config,
+            sizes,
+            fill,
+            nodata,
+            levels,
+            bands,
+            rows_in: 0,
+        })
+    }
+
+    /// The sizes of the base and of every overview level.
+    pub fn sizes(&self) -> &[(usize, usize)] {
+        &self.sizes
+    }
+
+    /// The most bytes of samples the builder holds at once (see the module docs), excluding
+    /// the tile being handed out and the per-row sums.
+    pub fn memory_bound_bytes(&self) -> usize {
+        let s = T::TYPE.bytes() * self.config.bands;
+        let tiles: usize = self
+            .bands
+            .iter()
+            .flatten()
+            .map(|b| self.config.tile * b.width)
+            .sum();
+        let src: usize = self.levels.iter().map(|l| 5 * l.src_width).sum();
+        s * (tiles + src)
+    }
+
+    /// Whether every base row has been pushed.
+    pub fn is_complete(&self) -> bool {
+        self.rows_in == self.config.height
+    }
+
+    /// Pushes the next base row (`width * bands` samples, pixel-interleaved) and hands every
+    /// tile it completes to `out`, in the order they complete (for one level: row-major).
+    pub fn push_row<E>(
+        &mut self,
+        row: &[T],
+        out: &mut impl FnMut(LevelTile<T>) -> std::result::Result<(), E>,
+    ) -> std::result::Result<(), E>
+    where
+        E: From<Error>,
+    {
+        let cfg = &self.config;
+        if row.len() != cfg.width * cfg.bands {
+            return Err(invalid(
+                "row",
+                format!(
+                    "a row has {} samples, not {}",
+                    cfg.width * cfg.bands,
+                    row.len()
+                ),
+            )
+            .into());
+        }
+        if self.rows_in >= cfg.height {
+            return Err(invalid("row", format!("all {} rows were pushed", cfg.height)).into());
+        }
+        let mut work = vec![(0usize, self.rows_in, row.to_vec())];
+        self.rows_in += 1;
+        while let Some((level, index, samples)) = work.pop() {
+            self.into_band(level, index, &samples, out)?;
+            if level + 1 < self.sizes.len() {
+                let l = &mut self.levels[level];
+                l.src.push_back((index, samples));
+                while let Some((j, r)) = self.produce(level) {
+                    work.push((level + 1, j, r));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Copies row `index` of `level` into that level's tile band and hands out the band's
+    /// tiles when it is full or the level's last row came.
+    fn into_band<E: From<Error>>(
+        &mut self,
+        level: usize,
+        index: usize,
+        samples: &[T],
+        out: &mut impl FnMut(LevelTile<T>) -> std::result::Result<(), E>,
+    ) -> std::result::Result<(), E> {
+        let tile = self.config.tile;
+        let nb = self.config.bands;
+        let fill = self.fill;
+        let Some(band) = self.bands[level].as_mut() else {
+            return Ok(());
+        };
+        let stride = band.width * nb;
+        let r = index % tile;
+        band.rows[r * stride..(r + 1) * stride].copy_from_slice(samples);
+        if r + 1 < tile && index + 1 < band.height {
+            return Ok(());
+        }
+        let tile_row = index / tile;
+        let cols = band.width.div_ceil(tile);
+        for c in 0..cols {
+            let x0 = c * tile;
+            let w = tile.min(band.width - x0);
+            let mut t = vec![fill; tile * tile * nb];
+            for y in 0..=r {
+                let src = &band.rows[y * stride + x0 * nb..y * stride + (x0 + w) * nb];
+                t[y * tile * nb..y * tile * nb + w * nb].copy_from_slice(src);
+            }
+            out(LevelTile {
+                level,
+                col: c,
+                row: tile_row,
+                samples: t,
+            })?;
+        }
+        band.rows.fill(fill);
+        Ok(())
+    }
+
+    /// The next row of level `below + 1`, if its source rows (of level `below`) have all
+    /// come; drops the source rows no later row needs.
+    fn produce(&mut self, below: usize) -> Option<(usize, Vec<T>)> {
+        let nb = self.config.bands;
+        let resampling = self.config.resampling;
+        let nodata = self.nodata;
+        let fill = self.fill;
+        let l = &mut self.levels[below];
+        if l.next >= l.height {
+            return None;
+        }
+        let j = l.next;
+        let last_in = l.src.back().map(|(i, _)| *i)?;
+        let (start, end) = match resampling {
+            Resampling::Average => l.rows.span(j),
+            Resampling::Nearest => {
+                let s = l.rows.nearest(j);
+                (s, s + 1)
+            }
+        };
+        if last_in + 1 < end {
+            return None;
+        }
+        let mut out = vec![fill; l.width * nb];
+        match resampling {
+            Resampling::Nearest => {
+                let src = &l.src.iter().find(|(i, _)| *i == start)?.1;
+                for (i, (c, _)) in l.cols.iter().enumerate() {
+                    out[i * nb..(i + 1) * nb].copy_from_slice(&src[c * nb..(c + 1) * nb]);
+                }
+            }
+            Resampling::Average => {
+                let rows: Vec<(f64, &Vec<T>)> = l
+                    .src
+                    .iter()
+                    .filter(|(i, _)| (start..end).contains(i))
+                    .map(|(i, r)| (l.rows.weight(j, *i), r))
+                    .collect();
+                let alpha = nb == 4;
+                let mut tot = [0f64; 4];
+                let mut wt = [0f64; 4];
+                for (i, (c0, wx)) in l.cols.iter().enumerate() {
+                    tot.fill(0.0);
+                    wt.fill(0.0);
+                    for &(wy, r) in &rows {
+                        for (k, &w) in wx.iter().enumerate() {
+                            let px = &r[(c0 + k) * nb..(c0 + k + 1) * nb];
+                            let w = w * wy;
+                            for b in 0..nb {
+                                let valid = if alpha {
+                                    b == 3 || !px[3].is_zero()
+                                } else {
+                                    nodata.is_none_or(|n| !px[b].is_nodata(n))
+                                };
+                                if valid {
+                                    tot[b] += px[b].to_f64() * w;
+                                    wt[b] += w;
+                                }
+                            }
+                        }
+                    }
+                    for b in 0..nb {
+                        if wt[b] > 0.0 {
+                            out[i * nb + b] = T::from_mean(tot[b] / wt[b]);
+                        }
+                    }
+                }
+            }
+        }
+        l.next += 1;
+        // Rows below the first one the next destination row reads are no longer needed.
+        let keep_from = if l.next < l.height {
+            match resampling {
+                Resampling::Average => l.rows.span(l.next).0,
+                Resampling::Nearest => l.rows.nearest(l.next),
+            }
+        } else {
+            usize::MAX
+        };
+        while l.src.front().is_some_and(|(i, _)| *i < keep_from) {
+            l.src.pop_front();
+        }
+        Some((j, out))
+    }
+}
+
+fn invalid(name: &'static str, message: String) -> Error {
+    Error::InvalidParameter { name, message }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn build(cfg: PyramidConfig, base: &[u8]) -> Vec<LevelTile<u8>> {
+        let mut p = Pyramid::<u8>::new(cfg.clone()).unwrap();
+        let mut tiles = Vec::new();
+        for r in base.chunks_exact(cfg.width * cfg.bands) {
+            p.push_row(r, &mut |t| {
+                tiles.push(t);
+                Ok::<(), Error>(())
+            })
+            .unwrap();
+        }
+        assert!(p.is_complete());
+        tiles
+    }
+
+    #[test]
+    fn sizes_halve_down_until_one_tile() {
+        assert_eq!(
+            level_sizes(922, 1262, 512, true),
+            vec![(922, 1262), (461, 631), (230, 315)]
+        );
+        assert_eq!(level_sizes(512, 512, 512, true), vec![(512, 512)]);
+        assert_eq!(level_sizes(2000, 1, 256, true).last(), Some(&(250, 1)));
+        assert_eq!(level_sizes(922, 1262, 512, false).len(), 1);
+    }
+
+    #[test]
+    fn average_skips_nodata_and_weights_odd_ratios() {
+        // 514 x 2 base: level 1 is 257 x 1 (ratio 2): cells average their valid sources.
+        let w = 514;
+        let mut base = vec![0u8; w * 2];
+        base[0] = 10; // (0,0) valid, others of cell 0 nodata -> 10
+        base[2] = 1;
+        base[3] = 2;
+        base[w + 2] = 2;
+        base[w + 3] = 2; // cell 1: (1 + 2 + 2 + 2) / 4 = 1.75 -> 2
+        let cfg = PyramidConfig {
+            width: w,
+            height: 2,
+            tile: 256,
+            nodata: Some(0.0),
+            ..Default::default()
+        };
+        let tiles = build(cfg, &base);
+        let l1: Vec<_> = tiles.iter().filter(|t| t.level == 1).collect();
+        assert_eq!(l1.len(), 2);
+        assert_eq!(&l1[0].samples[..3], &[10, 2, 0]);
+        // Padding past the level's edge is the nodata value.
+        assert_eq!(l1[1].samples[1], 0);
+    }
+
+    #[test]
+    fn weights_of_a_non_integer_ratio_match_gdal() {
+        // GDAL 3.6 RegenerateOverview AVERAGE of 1, 10, ..., 1e6 (7 cells) into 3:
+        // 19, 3314.2856, 472857.16.
+        let x = Axis::new(7, 3);
+        let v = [1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6];
+        let got: Vec<f64> = (0..3)
+            .map(|i| {
+                let (a, b) = x.span(i);
+                let (t, w) = (a..b).fold((0.0, 0.0), |(t, w), s| {
+                    (t + v[s] * x.weight(i, s), w + x.weight(i, s))
+                });
+                t / w
+            })
+            .collect();
+        assert!((got[0] - 19.0).abs() < 1e-6, "{got:?}");
+        assert!((got[1] - 3314.2857).abs() < 1e-3, "{got:?}");
+        assert!((got[2] - 472857.14).abs() < 1e-1, "{got:?}");
+    }
+
+    #[test]
+    fn rgba_colour_ignores_transparent_pixels() {
+        let w = 514;
+        let mut base = vec![0u8; w * 2 * 4];
+        base[..4].copy_from_slice(&[100, 50, 20, 255]);
+        base[4..8].copy_from_slice(&[9, 9, 9, 0]);
+        let cfg = PyramidConfig {
+            width: w,
+            height: 2,
+            tile: 256,
+            bands: 4,
+            ..Default::default()
+        };
+        let tiles = build(cfg, &base);
+        let t = tiles.iter().find(|t| t.level == 1 && t.col == 0).unwrap();
+        // Colour from the one opaque pixel; alpha the mean of 255, 0, 0, 0 = 63.75 -> 64.
+        assert_eq!(&t.samples[..4], &[100, 50, 20, 64]);
+    }
+
+    #[test]
+    fn memory_stays_within_the_bound() {
+        let cfg = PyramidConfig {
+            width: 3000,
+            height: 3000,
+            tile: 256,
+            emit_base: true,
+            ..Default::default()
+        };
+        let p = Pyramid::<u8>::new(cfg).unwrap();
+        assert!(p.memory_bound_bytes() <= 3000 * (2 * 256 + 10));
+    }
+
+    #[test]
+    fn every_tile_of_every_level_comes_once() {
+        let (w, h) = (1300, 700);
+        let base: Vec<u8> = (0..w * h).map(|i| (i % 251) as u8 + 1).collect();
+        let cfg = PyramidConfig {
+            width: w,
+            height: h,
+            tile: 256,
+            emit_base: true,
+            ..Default::default()
+        };
+        let sizes = level_sizes(w, h, 256, true);
+        let tiles = build(cfg, &base);
+        let mut seen = std::collections::HashSet::new();
+        for t in &tiles {
+            assert!(seen.insert((t.level, t.col, t.row)));
+        }
+        let want: usize = sizes
+            .iter()
+            .map(|&(a, b)| a.div_ceil(256) * b.div_ceil(256))
+            .sum();
+        assert_eq!(tiles.len(), want);
+        // Base tiles carry the base.
+        let t = tiles
+            .iter()
+            .find(|t| (t.level, t.col, t.row) == (0, 1, 2))
+            .unwrap();
+        assert_eq!(t.samples[3 * 256 + 5], base[(512 + 3) * w + 256 + 5]);
+    }
+}
