@@ -306,7 +306,10 @@ fn check_file<T: Sample + GdalType + std::fmt::Debug>(
         }
         assert!(band.overview_count().expect("overviews") >= 1);
         if w.path.to_string_lossy().contains("t512") {
-            assert_eq!(band.overview_count().expect("overviews"), sizes.len() - 1);
+            assert_eq!(
+                band.overview_count().expect("overviews") as usize,
+                sizes.len() - 1
+            );
             for (i, &(ow, oh)) in sizes[1..].iter().enumerate() {
                 let o = band.overview(i).expect("overview");
                 assert_eq!(o.size(), (ow, oh));

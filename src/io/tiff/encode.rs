@@ -11,7 +11,8 @@
 //!   each byte minus the byte `bands` places before it (wrapping).
 //!
 //! Codecs: DEFLATE through libdeflate with the zlib wrapper (GDAL 3.6 itself compresses DEFLATE
-//! tiles with libdeflate, so sizes match), ZSTD through the system libzstd, LZW through
+//! tiles with libdeflate, so sizes match), ZSTD through the system libzstd, streamed as
+//! libtiff does, LZW through
 //! `weezl` in TIFF's flavour (MSB-first codes, the early change of code size libtiff uses).
 
 use super::{Codec, Predictor, SampleType};
@@ -248,9 +249,11 @@ fn compress(raw: Vec<u8>, encoding: &TileEncoding) -> Result<Vec<u8>> {
             out.truncate(n);
             Ok(out)
         }
-        Codec::Zstd => {
-            zstd::bulk::compress(&raw, level as i32).map_err(|e| encode_failed("ZSTD", &e))
-        }
+        // Streamed without a pledged size, as libtiff (so GDAL) compresses: zstd then picks
+        // its parameters for an unknown size, not the small-input table a known 256 KiB tile
+        // would select, which compresses AO tiles worse at the default level.
+        Codec::Zstd => zstd::stream::encode_all(raw.as_slice(), level as i32)
+            .map_err(|e| encode_failed("ZSTD", &e)),
         Codec::Lzw => weezl::encode::Encoder::with_tiff_size_switch(weezl::BitOrder::Msb, 8)
             .encode(&raw)
             .map_err(|e| encode_failed("LZW", &e)),
