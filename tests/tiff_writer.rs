@@ -17,6 +17,7 @@ use terrain_ao::io::tiff::cog::{
     write_cog, BigTiff, CogConfig, CogSummary, GeoTags, Georeferencing,
 };
 use terrain_ao::io::tiff::encode::{encode_tile, TileEncoding};
+use terrain_ao::io::tiff::from_staging::{write_cog_from_staging, StagingCogOptions};
 use terrain_ao::io::tiff::overview::{level_sizes, Pyramid, PyramidConfig, Sample};
 use terrain_ao::io::tiff::{Codec, Resampling, SampleType};
 
@@ -683,5 +684,148 @@ fn file_sizes_are_within_5_percent_of_gdal_cog() {
                 assert!((o / g - 1.0).abs() <= 0.05, "{tag}: ours {o} vs GDAL {g}");
             }
         }
+    }
+}
+
+fn read_levels<T: GdalType + Copy>(path: &Path) -> Vec<(usize, usize, Vec<T>)> {
+    let ds = Dataset::open(path).expect("open");
+    let n = ds
+        .rasterband(1)
+        .expect("band")
+        .overview_count()
+        .expect("overviews") as usize;
+    (0..n).map(|i| read_overview::<T>(path, i)).collect()
+}
+
+/// Runs `write_cog_from_staging` on `staging` into `out`, checking the progress it reports.
+fn from_staging(staging: &Path, out: &Path, options: &StagingCogOptions) -> CogSummary {
+    let ds = Dataset::open(staging).expect("open staging");
+    let mut f = std::io::BufWriter::new(std::fs::File::create(out).expect("create"));
+    let mut last = 0.0;
+    let summary = write_cog_from_staging(&ds, &mut f, out, options, &mut |p| {
+        assert!(p >= last && p <= 1.0, "progress {p} after {last}");
+        last = p;
+    })
+    .expect("COG from staging");
+    drop(f);
+    assert_eq!(last, 1.0, "progress ends at 1");
+    summary
+}
+
+#[test]
+fn from_staging_matches_the_gdal_cog_driver() {
+    let Some(b) = base() else { return };
+    let u8s = to_u8(&b.a);
+    let options = StagingCogOptions {
+        metadata: vec![
+            ("TERRAIN_AO_PRODUCT".into(), "ao".into()),
+            ("TERRAIN_AO_PARAMS".into(), "radius=30 rays=20".into()),
+        ],
+        ..Default::default()
+    };
+    for name in ["u8", "f32"] {
+        let staging = b.dir.join(format!("staging_{name}.tif"));
+        let ours = b.dir.join(format!("fromstaging_{name}_t512.tif"));
+        let theirs = b.dir.join(format!("fromstaging_gdal_{name}.tif"));
+        if name == "u8" {
+            gdal_base(b, &u8s, b.width, b.height, Some(0.0), &staging);
+        } else {
+            gdal_base(b, &b.a, b.width, b.height, Some(f64::NAN), &staging);
+        }
+        let summary = from_staging(&staging, &ours, &options);
+        cog_driver(&staging, &theirs, "DEFLATE", None, 512);
+        let written = Written {
+            path: ours.clone(),
+            summary,
+        };
+        let worst = if name == "u8" {
+            check_file(b, &written, &u8s, 1, Some(0.0));
+            assert_eq!(common::read_band_f32(&ours), common::read_band_f32(&theirs));
+            compare_levels(&read_levels::<u8>(&ours), &theirs, 0u8, 1.0)
+        } else {
+            check_file(b, &written, &b.a, 1, Some(f64::NAN));
+            compare_levels(&read_levels::<f32>(&ours), &theirs, f32::NAN, 1e-6)
+        };
+        let (o, g) = (
+            written.summary.bytes,
+            std::fs::metadata(&theirs).expect("stat").len(),
+        );
+        eprintln!("from staging {name}: overviews within {worst} of GDAL's COG driver; {o} bytes vs GDAL's {g}");
+    }
+}
+
+/// Not a test: the time of `write_cog_from_staging` against `gdal_translate -of COG` on the
+/// same staging file (the AO tiled 5 x 4 times, 4610 x 5048 u8 and f32). Run with
+/// `cargo test --release --test tiff_writer bench_ -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn bench_from_staging_against_the_cog_driver() {
+    let Some(b) = base() else { return };
+    let (rx, ry) = (5, 4);
+    let (w, h) = (b.width * rx, b.height * ry);
+    let big_f32: Vec<f32> = (0..h)
+        .flat_map(|r| {
+            let src = &b.a[(r % b.height) * b.width..(r % b.height + 1) * b.width];
+            (0..rx).flat_map(move |_| src.iter().copied())
+        })
+        .collect();
+    let big_u8 = to_u8(&big_f32);
+    let big = Base {
+        width: w,
+        height: h,
+        a: Vec::new(),
+        wkt: b.wkt.clone(),
+        gt: b.gt,
+        dir: b.dir.clone(),
+    };
+    for name in ["u8", "f32"] {
+        let staging = b.dir.join(format!("bench_staging_{name}.tif"));
+        if name == "u8" {
+            gdal_base(&big, &big_u8, w, h, Some(0.0), &staging);
+        } else {
+            gdal_base(&big, &big_f32, w, h, Some(f64::NAN), &staging);
+        }
+        for threads in ["1", "ALL_CPUS"] {
+            let theirs = b.dir.join(format!("bench_gdal_{name}.tif"));
+            let t = std::time::Instant::now();
+            let o = Command::new("gdal_translate")
+                .args([
+                    "-q",
+                    "-of",
+                    "COG",
+                    "-co",
+                    "COMPRESS=DEFLATE",
+                    "-co",
+                    "PREDICTOR=YES",
+                    "-co",
+                    "BLOCKSIZE=512",
+                ])
+                .args([
+                    "-co",
+                    "RESAMPLING=AVERAGE",
+                    "-co",
+                    "OVERVIEWS=AUTO",
+                    "-co",
+                    &format!("NUM_THREADS={threads}"),
+                ])
+                .arg(&staging)
+                .arg(&theirs)
+                .env("GDAL_PAM_ENABLED", "NO")
+                .output()
+                .expect("gdal_translate");
+            assert!(o.status.success());
+            eprintln!(
+                "{name} {w}x{h}: gdal_translate -of COG (NUM_THREADS={threads}) {:.2} s",
+                t.elapsed().as_secs_f64()
+            );
+        }
+        let ours = b.dir.join(format!("bench_ours_{name}.tif"));
+        let t = std::time::Instant::now();
+        from_staging(&staging, &ours, &StagingCogOptions::default());
+        eprintln!(
+            "{name} {w}x{h}: write_cog_from_staging ({} rayon threads) {:.2} s",
+            rayon::current_num_threads(),
+            t.elapsed().as_secs_f64()
+        );
     }
 }

@@ -9,7 +9,9 @@
 //! - [`overview`]: the overview pyramid (AVERAGE over valid cells, or NEAREST), built
 //!   incrementally from base rows in row order, in bounded memory;
 //! - [`cog`]: the file itself: header, GDAL's structural metadata, every IFD, then the tile
-//!   data in COG order, from a source of encoded tiles that it never decodes.
+//!   data in COG order, from a source of encoded tiles that it never decodes;
+//! - [`from_staging`]: the three together on a finished staging GeoTIFF (read through GDAL,
+//!   tiles encoded on the rayon pool), the finish the engine can switch to.
 //!
 //! Conventions shared by the three: a tile is square, `tile` x `tile` pixels (256, 512 or
 //! 1024), row-major, pixel-interleaved (`PLANARCONFIG=CONTIG`: the `bands` samples of a pixel
@@ -20,6 +22,7 @@
 
 pub mod cog;
 pub mod encode;
+pub mod from_staging;
 pub mod overview;
 
 /// The sample type of an output: unsigned 8 or 16 bit integers or 32-bit IEEE floats.
