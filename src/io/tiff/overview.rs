@@ -378,6 +378,19 @@ impl<T: Sample> Pyramid<T> {
         s * (tiles + src)
     }
 
+    /// The bytes of samples held now (tile bands and buffered source rows): never above
+    /// [`Self::memory_bound_bytes`].
+    pub fn held_bytes(&self) -> usize {
+        let s = T::TYPE.bytes();
+        let tiles: usize = self.bands.iter().flatten().map(|b| b.rows.len()).sum();
+        let src: usize = self
+            .levels
+            .iter()
+            .flat_map(|l| l.src.iter().map(|(_, r)| r.len()))
+            .sum();
+        s * (tiles + src)
+    }
+
     /// Whether every base row has been pushed.
     pub fn is_complete(&self) -> bool {
         self.rows_in == self.config.height
@@ -650,15 +663,58 @@ mod tests {
 
     #[test]
     fn memory_stays_within_the_bound() {
+        // Odd sizes at every level, so that ratios are not exactly 2 and spans reach 3 rows.
+        for (w, h, emit_base) in [(3001, 2999, true), (1537, 1025, false)] {
+            let cfg = PyramidConfig {
+                width: w,
+                height: h,
+                tile: 256,
+                nodata: Some(0.0),
+                emit_base,
+                ..Default::default()
+            };
+            let mut p = Pyramid::<u8>::new(cfg).unwrap();
+            let bound = p.memory_bound_bytes();
+            let per_row = if emit_base { 2 * 256 + 10 } else { 256 + 10 };
+            assert!(bound <= w * per_row, "{bound}");
+            let row: Vec<u8> = (0..w).map(|i| (i % 200) as u8).collect();
+            let mut most = 0;
+            for _ in 0..h {
+                p.push_row(&row, &mut |_| Ok::<(), Error>(())).unwrap();
+                most = most.max(p.held_bytes());
+            }
+            assert!(most <= bound, "held {most} > bound {bound}");
+        }
+    }
+
+    #[test]
+    fn nearest_takes_a_source_cell() {
+        // Base cell values encode their position: every overview cell must be one of them,
+        // the one under its centre, cascaded.
+        let (w, h) = (1030, 600);
+        let base: Vec<u16> = (0..w * h).map(|i| (i % 65521) as u16).collect();
         let cfg = PyramidConfig {
-            width: 3000,
-            height: 3000,
+            width: w,
+            height: h,
             tile: 256,
-            emit_base: true,
+            resampling: Resampling::Nearest,
             ..Default::default()
         };
-        let p = Pyramid::<u8>::new(cfg).unwrap();
-        assert!(p.memory_bound_bytes() <= 3000 * (2 * 256 + 10));
+        let mut p = Pyramid::<u16>::new(cfg).unwrap();
+        let mut level1 = Vec::new();
+        for r in base.chunks_exact(w) {
+            p.push_row(r, &mut |t| {
+                if t.level == 1 {
+                    level1.push(t);
+                }
+                Ok::<(), Error>(())
+            })
+            .unwrap();
+        }
+        // Level 1 is 515 x 300 (ratio 2): cell (x, y) is base (2x + 1, 2y + 1).
+        let t = level1.iter().find(|t| (t.col, t.row) == (1, 1)).unwrap();
+        let (x, y) = (256 + 7, 256 + 3);
+        assert_eq!(t.samples[3 * 256 + 7], base[(2 * y + 1) * w + 2 * x + 1]);
     }
 
     #[test]
