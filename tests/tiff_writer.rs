@@ -456,6 +456,57 @@ fn forced_bigtiff_is_valid_and_reads_back() {
     check_file(b, &w, &data, 4, None);
 }
 
+#[test]
+fn a_sparse_tile_reads_as_nodata() {
+    let Some(b) = base() else { return };
+    let data = to_u8(&b.a);
+    let enc = encoding(Codec::Deflate, SampleType::U8);
+    let tiles = encode_all(&data, b.width, b.height, 1, 256, enc, Some(0.0));
+    let geo = GeoTags::from_gdal(
+        &Georeferencing {
+            srs: Some(b.wkt.clone()),
+            geotransform: Some(b.gt),
+            nodata: Some(0.0),
+            metadata: Vec::new(),
+        },
+        SampleType::U8,
+        1,
+    )
+    .expect("geotags");
+    let cfg = CogConfig {
+        width: b.width,
+        height: b.height,
+        tile: 256,
+        encoding: enc,
+        geo,
+        ..Default::default()
+    };
+    let path = b.dir.join("u8_sparse.tif");
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&path).expect("create"));
+    // Base tile (1, 2) is left out.
+    let summary = write_cog(&mut f, &path, &cfg, &mut |l: usize, c: usize, r: usize| {
+        Ok(if (l, c, r) == (0, 1, 2) {
+            Vec::new()
+        } else {
+            tiles[&(l, c, r)].clone()
+        })
+    })
+    .expect("write");
+    drop(f);
+    assert_eq!(summary.tiles, tiles.len() - 1);
+    validate(&path);
+    let got = common::read_band_f32(&path);
+    for (i, (g, d)) in got.iter().zip(&data).enumerate() {
+        let (x, y) = (i % b.width, i / b.width);
+        let want = if (256..512).contains(&x) && (512..768).contains(&y) {
+            0.0
+        } else {
+            f32::from(*d)
+        };
+        assert_eq!(*g, want, "cell {x},{y}");
+    }
+}
+
 /// Writes `data` as a plain tiled GeoTIFF through GDAL (the oracle's input).
 fn gdal_base<T: GdalType + Copy>(
     b: &Base,

@@ -624,3 +624,48 @@ fn ifd_entries(
     e.sort_by_key(|x| x.tag);
     Ok(e)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_and_structural_metadata_are_gdals() {
+        // GDAL 3.6's COG: the first IFD at 192 (classic); the text is 140 bytes.
+        assert_eq!(STRUCTURAL.len(), 140);
+        assert_eq!(header_len(false), 192);
+        assert_eq!(header_len(true), 200);
+        let h = header(false, 192);
+        assert_eq!(&h[..8], &[0x49, 0x49, 42, 0, 192, 0, 0, 0]);
+        assert!(h[8..]
+            .starts_with(b"GDAL_STRUCTURAL_METADATA_SIZE=000140 bytes\nLAYOUT=IFDS_BEFORE_DATA\n"));
+        assert_eq!(h.len(), 192);
+    }
+
+    #[test]
+    fn bigtiff_only_when_the_bound_needs_it() {
+        let small = CogConfig {
+            width: 20_000,
+            height: 20_000,
+            ..Default::default()
+        };
+        assert!(!small.is_bigtiff());
+        let f32_none = CogConfig {
+            width: 40_000,
+            height: 40_000,
+            sample_type: SampleType::F32,
+            encoding: TileEncoding {
+                codec: Codec::None,
+                level: None,
+                predictor: super::super::Predictor::None,
+            },
+            ..Default::default()
+        };
+        assert!(f32_none.is_bigtiff());
+        let forced = CogConfig {
+            bigtiff: BigTiff::Yes,
+            ..Default::default()
+        };
+        assert!(forced.is_bigtiff());
+    }
+}

@@ -424,7 +424,7 @@ impl<T: Sample> Pyramid<T> {
         let mut work = vec![(0usize, self.rows_in, row.to_vec())];
         self.rows_in += 1;
         while let Some((level, index, samples)) = work.pop() {
-            self.into_band(level, index, &samples, out)?;
+            self.fill_band(level, index, &samples, out)?;
             if level + 1 < self.sizes.len() {
                 let l = &mut self.levels[level];
                 l.src.push_back((index, samples));
@@ -438,7 +438,7 @@ impl<T: Sample> Pyramid<T> {
 
     /// Copies row `index` of `level` into that level's tile band and hands out the band's
     /// tiles when it is full or the level's last row came.
-    fn into_band<E: From<Error>>(
+    fn fill_band<E: From<Error>>(
         &mut self,
         level: usize,
         index: usize,
