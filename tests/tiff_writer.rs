@@ -805,6 +805,85 @@ fn from_staging_matches_the_gdal_cog_driver() {
     }
 }
 
+#[test]
+fn rgba_from_staging_matches_the_gdal_cog_driver() {
+    let Some(b) = base() else { return };
+    let data = to_rgba(&b.a);
+    let staging = b.dir.join("staging_rgba.tif");
+    let driver = DriverManager::get_driver_by_name("GTiff").expect("GTiff");
+    let opts = RasterCreationOptions::from_iter(["TILED=YES", "PHOTOMETRIC=RGB", "ALPHA=YES"]);
+    let mut ds = driver
+        .create_with_band_type_with_options::<u8, _>(&staging, b.width, b.height, 4, &opts)
+        .expect("create staging");
+    ds.set_geo_transform(&b.gt).expect("gt");
+    ds.set_spatial_ref(&gdal::spatial_ref::SpatialRef::from_wkt(&b.wkt).expect("srs"))
+        .expect("srs");
+    for k in 0..4 {
+        let plane: Vec<u8> = data.iter().skip(k).step_by(4).copied().collect();
+        let mut buf = gdal::raster::Buffer::new((b.width, b.height), plane);
+        ds.rasterband(k + 1)
+            .expect("band")
+            .write((0, 0), (b.width, b.height), &mut buf)
+            .expect("write");
+    }
+    drop(ds);
+    let ours = b.dir.join("fromstaging_rgba_t512.tif");
+    let theirs = b.dir.join("fromstaging_gdal_rgba.tif");
+    let options = StagingCogOptions {
+        metadata: vec![
+            ("TERRAIN_AO_PRODUCT".into(), "ao".into()),
+            ("TERRAIN_AO_PARAMS".into(), "radius=30 rays=20".into()),
+        ],
+        ..Default::default()
+    };
+    let summary = from_staging(&staging, &ours, &options);
+    check_file(
+        b,
+        &Written {
+            path: ours.clone(),
+            summary,
+        },
+        &data,
+        4,
+        None,
+    );
+    cog_driver(&staging, &theirs, "DEFLATE", None, 512);
+    let (o, g) = (
+        Dataset::open(&ours).expect("open"),
+        Dataset::open(&theirs).expect("open"),
+    );
+    let mut worst = 0i32;
+    for k in 1..=4 {
+        let (ob, gb) = (
+            o.rasterband(k).expect("band"),
+            g.rasterband(k).expect("band"),
+        );
+        let n = ob.overview_count().expect("overviews");
+        assert_eq!(n, gb.overview_count().expect("overviews"));
+        for i in 0..n as usize {
+            let (oo, go) = (ob.overview(i).expect("ovr"), gb.overview(i).expect("ovr"));
+            assert_eq!(oo.size(), go.size());
+            let (w, h) = oo.size();
+            let a = oo
+                .read_as::<u8>((0, 0), (w, h), (w, h), None)
+                .expect("read")
+                .into_shape_and_vec()
+                .1;
+            let c = go
+                .read_as::<u8>((0, 0), (w, h), (w, h), None)
+                .expect("read")
+                .into_shape_and_vec()
+                .1;
+            for (j, (x, y)) in a.iter().zip(&c).enumerate() {
+                let d = (i32::from(*x) - i32::from(*y)).abs();
+                worst = worst.max(d);
+                assert!(d <= 1, "band {k} overview {i} cell {j}: ours {x}, GDAL {y}");
+            }
+        }
+    }
+    eprintln!("RGBA from staging: overviews within {worst} of GDAL's COG driver");
+}
+
 /// Not a test: the time of `write_cog_from_staging` against `gdal_translate -of COG` on the
 /// same staging file (the AO tiled 5 x 4 times, 4610 x 5048 u8 and f32). Run with
 /// `cargo test --release --test tiff_writer bench_ -- --ignored --nocapture`.

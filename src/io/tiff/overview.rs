@@ -12,9 +12,11 @@
 //! source cell counts with the fraction of it inside that interval. Only valid source cells
 //! count, so nodata never pulls the mean; a cell is nodata when all of its sources are.
 //! Integers are rounded half up. Validity: for one band, a cell equal to the nodata value
-//! (any NaN when the nodata value is NaN) is nodata; for RGBA, the colour samples of a pixel
-//! are valid where its alpha is not 0, and alpha itself is averaged over all sources (GDAL
-//! uses the alpha band as the colour bands' mask, and alpha has none).
+//! (any NaN when the nodata value is NaN) is nodata; for RGBA, a pixel (its alpha included)
+//! is valid where its alpha is not 0, so an overview pixel is transparent only when all of
+//! its sources are, and its colour is not darkened by transparent neighbours. This is what
+//! GDAL 3.6's COG driver does with an alpha band (checked against it in
+//! `tests/tiff_writer.rs`).
 //!
 //! **NEAREST** takes source cell `floor((i + 0.5) r)` of the level below (cascaded too, so it
 //! is a source cell of the base, though not always the one GDAL would pick from the base).
@@ -209,9 +211,9 @@ impl Axis {
     fn span(&self, i: usize) -> (usize, usize) {
         let lo = i as f64 * self.ratio;
         let hi = (i + 1) as f64 * self.ratio;
-        let start = (lo + 1e-8).floor() as usize;
+        let start = ((lo + 1e-8).floor() as usize).min(self.src - 1);
         let end = ((hi - 1e-8).ceil() as usize).clamp(start + 1, self.src);
-        (start.min(self.src - 1), end)
+        (start, end)
     }
 
     /// The weight of source cell `s` in destination cell `i`: the part of `[s, s+1)` inside
@@ -528,7 +530,7 @@ impl<T: Sample> Pyramid<T> {
                             let w = w * wy;
                             for b in 0..nb {
                                 let valid = if alpha {
-                                    b == 3 || !px[3].is_zero()
+                                    !px[3].is_zero()
                                 } else {
                                     nodata.is_none_or(|n| !px[b].is_nodata(n))
                                 };
@@ -657,8 +659,8 @@ mod tests {
         };
         let tiles = build(cfg, &base);
         let t = tiles.iter().find(|t| t.level == 1 && t.col == 0).unwrap();
-        // Colour from the one opaque pixel; alpha the mean of 255, 0, 0, 0 = 63.75 -> 64.
-        assert_eq!(&t.samples[..4], &[100, 50, 20, 64]);
+        // Colour and alpha from the one opaque pixel, as GDAL's COG driver does.
+        assert_eq!(&t.samples[..4], &[100, 50, 20, 255]);
     }
 
     #[test]
