@@ -62,6 +62,7 @@ pub use job::{
 pub use memory::{
     gdal_cache_bytes, memory_budget_bytes, MemoryPlan, PlanSizes, COMPUTE_BLOCKS, MAX_MEMORY_MIB,
 };
+use progress::Marks;
 pub use progress::{NoProgress, Progress};
 use report::thread_cpu;
 pub use report::RenderReport;
@@ -83,6 +84,8 @@ use buffers::RenderBuffers;
 /// Renders the AO of `job.input` into `job.output` through the block pipeline.
 pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderReport> {
     let t0 = Instant::now();
+    let marks = Marks::from_env(t0);
+    marks.mark("render starts");
     job.validate()?;
     let paths = OutputPaths::of(job);
     if let Some(p) = &job.preview {
@@ -108,6 +111,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         }
     }
     let src = DemSource::open_with_options(&job.input, job.band, job.zfactor, &job.open_options)?;
+    marks.mark("input open (elevation origin from the approximate range included)");
     let (rw, rh) = (src.width(), src.height());
     let georef = *src.georef();
     let kernel = job.product.bind(
@@ -117,6 +121,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         src.projection_wkt(),
         Backend::detect(),
     )?;
+    marks.mark("product bound");
     let mask_rasters = kernel.mask_rasters();
     let window = resolve_region(job.region, &src)?;
     let plan = BlockPlan::new(rw, rh, window, job.block_size, |rows| {
@@ -130,6 +135,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         .map(|b| b.block.core.cells())
         .max()
         .unwrap_or(0);
+    marks.mark("block plan made");
     check_threads(job.threads)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(job.threads.unwrap_or(0))
@@ -152,6 +158,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         },
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
+    marks.mark("worker pool built, memory planned");
 
     // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.
     let owned = match job.shard {
@@ -194,8 +201,10 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     if let Some(shard) = job.shard {
         fp.shard = Some(shard_line(shard, &owned));
     }
+    marks.mark("output checked and locked, fingerprint taken");
     let (staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
+    marks.mark("staging output and journal open");
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
         for &d in &done {
@@ -227,6 +236,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         .iter()
         .map(|p| DemSource::open_values(p))
         .collect::<Result<Vec<_>>>()?;
+    marks.mark("reader's dataset open");
     progress.start("ambient occlusion", pending.len() as u64, "blocks");
     // Every block buffer in flight may come back for reuse.
     let buffers = RenderBuffers::new(mem.read_queue + mem.compute_blocks + mem.write_queue);
@@ -241,6 +251,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         };
         let pending = &pending;
         let buffers = &buffers;
+        let marks = &marks;
         let reader = std::thread::Builder::new()
             .name("ao-reader".into())
             .spawn_scoped(scope, move || {
@@ -250,6 +261,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     pending,
                     tx: read_tx,
                     buffers,
+                    marks,
                 }
                 .run();
                 (r, thread_cpu())
@@ -287,12 +299,15 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             compute_blocks: mem.compute_blocks,
             buffers,
             progress,
+            marks,
         }
         .run(&mut report);
+        marks.mark("every block computed and handed to the writer");
         let (read_result, reader_cpu) = reader
             .join()
             .unwrap_or_else(|_| (Err(panicked("reader")), None));
         let write_result = writer.join().unwrap_or_else(|_| Err(panicked("writer")));
+        marks.mark("writer done (last commits and the COG)");
         report.reader_cpu = reader_cpu;
         report.writer_cpu = write_result.as_ref().ok().copied().flatten();
         let write_result = write_result.map(|_| ());
@@ -308,6 +323,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         preview::write_preview(cog, &p.path, p.max_size)?;
     }
     report.total_time = t0.elapsed();
+    marks.mark("render ends");
     Ok(report)
 }
 

@@ -1,4 +1,8 @@
-//! Progress events: what the engine tells a user interface while it works.
+//! Progress events: what the engine tells a user interface while it works, and the
+//! timestamps of a render's phases for profiling ([`Marks`]).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 /// Receives progress events. Implementations must be cheap and thread-safe.
 pub trait Progress: Sync {
@@ -16,3 +20,49 @@ pub trait Progress: Sync {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct NoProgress;
 impl Progress for NoProgress {}
+
+/// Timestamps of a render's phases, for measuring its fixed costs (`docs/performance.md`):
+/// with `TERRAIN_AO_TIMINGS` set (read once, by [`Marks::from_env`]), each mark prints one
+/// line to stderr, `timing: +MS ms (unix SECONDS) WHAT`, milliseconds since the render began
+/// and the wall clock, so that a script can put the process's start and exit around them.
+/// Without it a mark costs a branch.
+#[derive(Debug)]
+pub(crate) struct Marks {
+    t0: Instant,
+    on: bool,
+    /// Whether each [`Marks::first`] slot has printed.
+    once: [AtomicBool; Marks::SLOTS],
+}
+
+impl Marks {
+    /// Slots of [`Marks::first`].
+    pub(crate) const SLOTS: usize = 4;
+
+    /// Marks relative to `t0`, printed if `TERRAIN_AO_TIMINGS` is set.
+    pub(crate) fn from_env(t0: Instant) -> Self {
+        Self {
+            t0,
+            on: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),
+            once: Default::default(),
+        }
+    }
+
+    /// Prints the mark `what`, if enabled.
+    pub(crate) fn mark(&self, what: &str) {
+        if self.on {
+            let ms = self.t0.elapsed().as_secs_f64() * 1e3;
+            let unix = SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64());
+            eprintln!("timing: +{ms:.1} ms (unix {unix:.6}) {what}");
+        }
+    }
+
+    /// Prints `what` the first time slot `slot` (below [`Marks::SLOTS`]) is marked, from any
+    /// thread; later marks of the slot print nothing.
+    pub(crate) fn first(&self, slot: usize, what: &str) {
+        if self.on && !self.once[slot].swap(true, Ordering::Relaxed) {
+            self.mark(what);
+        }
+    }
+}

@@ -37,6 +37,30 @@ const MIN_EXIT_STEPS: usize = 40;
 /// footprint, so conservative for each strip in it): fewer tile-maxima lookups per sample.
 const EXIT_GROUP: usize = 128;
 
+/// Steps of one ray that a row sweep takes for every pair of vectors before the next steps
+/// (see [`Job::sweep`]): a multiple of [`EXIT_CHUNK`], and few enough that the cache lines
+/// those steps read for one pair are still in L1 when the next pair reads them again.
+const SWEEP_STEPS: usize = 32;
+
+/// Rows of a band that a sweep takes together (see [`Job::sweep`]): the rows below share most
+/// of the cache lines a row reads, one row down.
+const BAND_ROWS: usize = 8;
+
+/// Per-band state of a sweep ([`Job::sweep`]), kept between rows to reuse its memory.
+#[derive(Debug, Default)]
+struct Sweep {
+    /// Per cell of the band: the occlusion sum over the rays and steps taken so far.
+    acc: Vec<f32>,
+    /// Per cell of the band: the current ray's (doubled) horizon sine.
+    s: Vec<f32>,
+    /// Per pair of vectors of the band: whether the early exit stopped the current ray.
+    stopped: Vec<bool>,
+    /// Early-exit bounds of each group of cells ([`Job::exit_bounds`]), concatenated.
+    bounds: Vec<f32>,
+    /// Per pair of vectors of the band: its group in `bounds`.
+    group: Vec<usize>,
+}
+
 /// One (ray, step) sample of a row, packed for the interior loop.
 #[derive(Debug, Clone, Copy, Default)]
 struct Tap {
@@ -618,19 +642,44 @@ impl Job<'_> {
         let tables = if subs.len() == 1 { self.interleave } else { 1 };
         let mut tables: Vec<RowTaps> = (0..tables).map(|_| RowTaps::default()).collect();
         let flat = self.plan.flat.map(FlatConsts::from);
-        let mut g = vec![0.0f32; width];
-        let mut z0_row = vec![0.0f32; width];
+        let mut g = vec![0.0f32; BAND_ROWS * width];
+        let mut z0 = vec![0.0f32; BAND_ROWS * width];
         let mut sub_out = vec![0.0f32; width];
-        for (ri, r) in self.rows.clone().enumerate() {
-            let global_row = self.dem.core_in_raster().row + r;
-            let out_row = &mut out[ri * width..(ri + 1) * width];
-            // Normalised gradient g = min(G / Gmax, 1), squared.
-            if let (Some(slope), Some(f)) = (self.slope, flat) {
-                for (gi, s) in g.iter_mut().zip(&slope[ri * width..(ri + 1) * width]) {
-                    let v = (s * f.inv_gmax).min(1.0);
-                    *gi = v * v;
+        let mut sweep = Sweep::default();
+        // Rows are taken in bands where consecutive rows share one table and nothing else
+        // differs between them: one origin, every ray, level 0 only, no early exit (the
+        // exact contract, with or without the flat reduction), and equal cell sizes.
+        let banded = subs.len() == 1
+            && self.interleave == 1
+            && self.levels.len() == 1
+            && self.tiles.is_none();
+        let n_rows = self.rows.len();
+        let mut ri = 0;
+        while ri < n_rows {
+            let r = self.rows.start + ri;
+            let mut b = 1;
+            while banded && b < BAND_ROWS && ri + b < n_rows && self.cells[r + b] == self.cells[r] {
+                b += 1;
+            }
+            if b > 1 {
+                let taps = &mut tables[0];
+                taps.build(self.plan, self.cells[r], self.dem.width(), 0, 1, subs[0]);
+                if taps.coarse.is_empty() {
+                    for i in 0..b {
+                        let band_row = i * width..(i + 1) * width;
+                        self.gradient_row(ri + i, flat, &mut g[band_row.clone()]);
+                        self.origin_row(r + i, subs[0], &mut z0[band_row]);
+                    }
+                    let out_band = &mut out[ri * width..(ri + b) * width];
+                    let (z0b, gb) = (&z0[..b * width], &g[..b * width]);
+                    self.band::<L>(taps, r, b, z0b, gb, flat, out_band, &mut sweep);
+                    ri += b;
+                    continue;
                 }
             }
+            let global_row = self.dem.core_in_raster().row + r;
+            let out_row = &mut out[ri * width..(ri + 1) * width];
+            self.gradient_row(ri, flat, &mut g[..width]);
             let phase = global_row % self.interleave;
             let n_tables = tables.len();
             let taps = &mut tables[phase % n_tables];
@@ -647,9 +696,10 @@ impl Job<'_> {
                     let by = (self.dem.core().row + r) as isize;
                     taps.set_row(&self.levels, by, global_row as isize);
                 }
-                self.origin_row(r, shift, &mut z0_row);
+                self.origin_row(r, shift, &mut z0[..width]);
                 let target: &mut [f32] = if si == 0 { out_row } else { &mut sub_out };
-                self.row::<L>(taps, r, &z0_row, &g, flat, target);
+                let (z0r, gr) = (&z0[..width], &g[..width]);
+                self.band::<L>(taps, r, 1, z0r, gr, flat, target, &mut sweep);
                 if si > 0 {
                     for (o, v) in out_row.iter_mut().zip(&sub_out) {
                         *o += v;
@@ -661,6 +711,19 @@ impl Job<'_> {
                 for v in out_row.iter_mut() {
                     *v /= n;
                 }
+            }
+            ri += 1;
+        }
+    }
+
+    /// The normalised gradient squared, `g^2 = min(G / Gmax, 1)^2`, of the `ri`-th row of the
+    /// job into `g` (left as it is without the flat reduction).
+    fn gradient_row(&self, ri: usize, flat: Option<FlatConsts>, g: &mut [f32]) {
+        if let (Some(slope), Some(f)) = (self.slope, flat) {
+            let width = g.len();
+            for (gi, s) in g.iter_mut().zip(&slope[ri * width..(ri + 1) * width]) {
+                let v = (s * f.inv_gmax).min(1.0);
+                *gi = v * v;
             }
         }
     }
@@ -721,72 +784,109 @@ impl Job<'_> {
         }
     }
 
-    /// One core row for one ray table and origin row.
+    /// Core rows `r0 .. r0 + b` for one ray table (which must serve each of them: the same
+    /// table with no per-row coarse offsets when `b > 1`), with their origin elevations `z0`
+    /// and squared gradients `g` (`b` rows of the core's width each) into `out` (as many).
     #[inline(always)]
-    fn row<L: Lanes>(
+    #[allow(clippy::too_many_arguments)]
+    fn band<L: Lanes>(
         &self,
         taps: &RowTaps,
-        r: usize,
-        z0_row: &[f32],
+        r0: usize,
+        b: usize,
+        z0: &[f32],
         g: &[f32],
         flat: Option<FlatConsts>,
-        out_row: &mut [f32],
+        out: &mut [f32],
+        sweep: &mut Sweep,
     ) {
         let width = self.dem.core().width;
-        let mut c0 = 0;
+        assert!(z0.len() == b * width && g.len() == b * width && out.len() == b * width);
+        debug_assert!(b == 1 || taps.coarse.is_empty());
         // The exact contract needs neither levels nor exit checks in its hot loop.
         let plain = self.levels.len() == 1 && self.tiles.is_none();
-        let (mut bounds, mut bounds_end) = (Vec::new(), 0);
-        // Pairs of vectors where every sample stays inside the buffer.
-        while c0 + 2 * L::LANES <= width && self.is_interior(taps, r, c0, 2 * L::LANES) {
-            if self.tiles.is_some() && c0 + 2 * L::LANES > bounds_end {
-                let n = EXIT_GROUP.max(2 * L::LANES).min(width - c0);
-                self.exit_bounds(taps, r, c0, n, &mut bounds);
-                bounds_end = c0 + n;
+        // The leading pairs of vectors of row r where every sample stays inside the buffer.
+        let pairs_of = |r: usize| {
+            let mut pairs = 0;
+            while (pairs + 1) * 2 * L::LANES <= width
+                && self.is_interior(taps, r, pairs * 2 * L::LANES, 2 * L::LANES)
+            {
+                pairs += 1;
             }
-            let b = &bounds;
+            pairs
+        };
+        // One sweep over the band if its rows have as many interior pairs (all but the rows
+        // next to a clipped halo), else one per row.
+        let first = pairs_of(r0);
+        let (sweeps, rows) = if (1..b).all(|i| pairs_of(r0 + i) == first) {
+            (1, b)
+        } else {
+            (b, 1)
+        };
+        let mut tails = [0usize; BAND_ROWS];
+        for k in 0..sweeps {
+            let r = r0 + k * rows;
+            let part = k * rows * width..(k + 1) * rows * width;
+            let pairs = if sweeps == 1 { first } else { pairs_of(r) };
+            for t in &mut tails[k * rows..(k + 1) * rows] {
+                *t = pairs * 2 * L::LANES;
+            }
+            if pairs == 0 {
+                continue;
+            }
+            let (t, s, o) = (taps, &mut *sweep, &mut out[part.clone()]);
+            let (z0, g) = (&z0[part.clone()], &g[part]);
             match (flat, plain, self.approx) {
                 (Some(f), true, false) => {
-                    self.strip_pair::<L, true, false, false>(taps, r, c0, z0_row, g, b, f, out_row)
+                    self.sweep::<L, true, false, false>(t, r, rows, pairs, z0, g, f, o, s)
                 }
                 (Some(f), true, true) => {
-                    self.strip_pair::<L, true, false, true>(taps, r, c0, z0_row, g, b, f, out_row)
+                    self.sweep::<L, true, false, true>(t, r, rows, pairs, z0, g, f, o, s)
                 }
                 (Some(f), false, false) => {
-                    self.strip_pair::<L, true, true, false>(taps, r, c0, z0_row, g, b, f, out_row)
+                    self.sweep::<L, true, true, false>(t, r, rows, pairs, z0, g, f, o, s)
                 }
                 (Some(f), false, true) => {
-                    self.strip_pair::<L, true, true, true>(taps, r, c0, z0_row, g, b, f, out_row)
+                    self.sweep::<L, true, true, true>(t, r, rows, pairs, z0, g, f, o, s)
                 }
-                (None, true, false) => self.strip_pair::<L, false, false, false>(
-                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
-                ),
-                (None, true, true) => self.strip_pair::<L, false, false, true>(
-                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
-                ),
-                (None, false, false) => self.strip_pair::<L, false, true, false>(
-                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
-                ),
-                (None, false, true) => self.strip_pair::<L, false, true, true>(
-                    taps, r, c0, z0_row, g, b, NO_FLAT, out_row,
-                ),
+                (None, true, false) => {
+                    self.sweep::<L, false, false, false>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
+                }
+                (None, true, true) => {
+                    self.sweep::<L, false, false, true>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
+                }
+                (None, false, false) => {
+                    self.sweep::<L, false, true, false>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
+                }
+                (None, false, true) => {
+                    self.sweep::<L, false, true, true>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
+                }
             }
-            c0 += 2 * L::LANES;
         }
-        while c0 < width {
-            let (start, lanes) = if c0 + L::LANES <= width {
-                (c0, L::LANES)
-            } else if width >= L::LANES {
-                // Last strip overlaps the previous one; cells are recomputed identically.
-                (width - L::LANES, L::LANES)
-            } else {
-                (c0, width - c0)
-            };
-            match flat {
-                Some(f) => self.strip::<L, true>(taps, r, start, lanes, z0_row, g, f, out_row),
-                None => self.strip::<L, false>(taps, r, start, lanes, z0_row, g, NO_FLAT, out_row),
+        // The rest of each row, strip by strip.
+        for (i, &tail) in tails.iter().enumerate().take(b) {
+            let r = r0 + i;
+            let row = i * width..(i + 1) * width;
+            let (z0_row, g_row, out_row) = (&z0[row.clone()], &g[row.clone()], &mut out[row]);
+            let mut c0 = tail;
+            while c0 < width {
+                let (start, lanes) = if c0 + L::LANES <= width {
+                    (c0, L::LANES)
+                } else if width >= L::LANES {
+                    // Last strip overlaps the previous one; cells are recomputed identically.
+                    (width - L::LANES, L::LANES)
+                } else {
+                    (c0, width - c0)
+                };
+                match flat {
+                    Some(f) => {
+                        self.strip::<L, true>(taps, r, start, lanes, z0_row, g_row, f, out_row)
+                    }
+                    None => self
+                        .strip::<L, false>(taps, r, start, lanes, z0_row, g_row, NO_FLAT, out_row),
+                }
+                c0 = start + lanes;
             }
-            c0 = start + lanes;
         }
     }
 
@@ -864,146 +964,259 @@ impl Job<'_> {
         !L::any_gt(lhs, rhs)
     }
 
-    /// Computes cells `start .. start + 2 LANES` of core row `r`, all of whose samples lie
-    /// inside the buffer, with two vectors in flight. Same arithmetic as [`Job::strip`].
+    /// Computes cells `0 .. pairs * 2 LANES` of core rows `r0 .. r0 + rows` (`z0`, `g2` and
+    /// `out` hold `rows` rows of the core's width), all of whose samples lie inside the
+    /// buffer, ray by ray and [`SWEEP_STEPS`] steps at a time across the run of pairs, the
+    /// rows of the band one after the other at each pair, each cell's horizon and sum kept in
+    /// `sweep` between visits.
+    ///
+    /// Why this order: a pair of vectors reads a few cache lines per sample, and the next pair
+    /// reads mostly the same lines one vector to the right, as does the row below one row
+    /// down. Taking every ray and step of a pair before the next one puts all of a pair's
+    /// samples between those reads, a working set that grows with rays x radius and leaves L2
+    /// at large radii; sweeping a few steps of one ray along a band of rows keeps it to those
+    /// steps' lines at any radius, and reads each line once for the whole band. Each cell still
+    /// sees the same operations in the same order (rays in order, steps in order, its horizon
+    /// reset per ray), only spilled to `sweep` and reloaded exactly between chunks, so the
+    /// result is bit-identical to a pair computed in one go.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn strip_pair<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
+    fn sweep<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
         &self,
         taps: &RowTaps,
-        r: usize,
-        start: usize,
-        z0_row: &[f32],
+        r0: usize,
+        rows: usize,
+        pairs: usize,
+        z0: &[f32],
         g2: &[f32],
-        bounds: &[f32],
         flat: FlatConsts,
-        out_row: &mut [f32],
+        out: &mut [f32],
+        sweep: &mut Sweep,
     ) {
         let dem = self.dem;
         let core = dem.core();
-        let w = dem.width() as isize;
-        let n_steps = self.plan.steps.len();
         let n = L::LANES;
+        let cells = pairs * 2 * n;
+        let width = core.width;
+        let n_steps = self.plan.steps.len();
         let per_ray = n_steps.div_ceil(EXIT_CHUNK) + 1;
-        let base_z = self.levels[0].data;
-        let base = (core.row + r) * dem.width() + core.col + start;
-        assert!(start + 2 * n <= g2.len() && start + 2 * n <= z0_row.len());
-        assert!(base + 2 * n <= base_z.len());
+        let row_base = |i: usize| (core.row + r0 + i) * dem.width() + core.col;
+        assert!(cells <= width && z0.len() == rows * width && g2.len() == rows * width);
+        assert!(out.len() == rows * width);
+        assert!(rows >= 1 && row_base(rows - 1) + cells <= self.levels[0].data.len());
         assert!(self
             .levels
             .iter()
             .all(|l| l.data.len() == l.coarse.map_or(dem.height(), |c| c.rows) * dem.width()));
-        // SAFETY: `start .. start + 2n` lies in `z0_row` and `g2` (asserted above).
-        let (z0a, z0b, g2a, g2b) = unsafe {
-            (
-                L::load(z0_row.as_ptr().add(start)),
-                L::load(z0_row.as_ptr().add(start + n)),
-                L::load(g2.as_ptr().add(start)),
-                L::load(g2.as_ptr().add(start + n)),
-            )
-        };
-        let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
-        let one = L::splat(1.0);
-        let am1 = L::splat(flat.a_minus_1);
-        for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
-            let suffix: &[f32] = if FAST && !bounds.is_empty() {
-                &bounds[j * per_ray..(j + 1) * per_ray]
-            } else {
-                &[]
-            };
-            let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
-            for (k, tap) in ray.iter().enumerate() {
-                if FAST && k % EXIT_CHUNK == 0 && k > 0 && !suffix.is_empty() {
-                    let top = suffix[k / EXIT_CHUNK];
-                    let half = L::splat(Self::exit_half(APPROX));
-                    if Self::can_stop::<L>(Self::exit_h2::<L>(top, z0a), L::mul(sa, half), tap.d2)
-                        && Self::can_stop::<L>(
-                            Self::exit_h2::<L>(top, z0b),
-                            L::mul(sb, half),
-                            tap.d2,
-                        )
-                    {
-                        break;
+        let Sweep {
+            acc,
+            s,
+            stopped,
+            bounds,
+            group,
+        } = sweep;
+        // Per row i of the band: cells at `i * cells ..` of `acc` and `s`, pairs at
+        // `i * pairs ..` of `stopped` and `group`.
+        acc.clear();
+        acc.resize(rows * cells, 0.0);
+        s.clear();
+        s.resize(rows * cells, 0.0);
+        stopped.clear();
+        stopped.resize(rows * pairs, false);
+        // Early-exit bounds per group of EXIT_GROUP cells, as a pair-at-a-time walk along the
+        // row would compute them (a group starts at the first pair that leaves the previous).
+        bounds.clear();
+        group.clear();
+        let stride = taps.rays * per_ray;
+        if FAST && self.tiles.is_some() {
+            let mut one = Vec::new();
+            for i in 0..rows {
+                let mut end = 0;
+                for p in 0..pairs {
+                    let c0 = p * 2 * n;
+                    if c0 + 2 * n > end {
+                        let len = EXIT_GROUP.max(2 * n).min(width - c0);
+                        self.exit_bounds(taps, r0 + i, c0, len, &mut one);
+                        debug_assert_eq!(one.len(), stride);
+                        bounds.extend_from_slice(&one);
+                        end = c0 + len;
                     }
-                }
-                let off = base as isize + tap.off;
-                let fx = L::splat(tap.fx);
-                let fy = L::splat(tap.fy);
-                let p = if FAST {
-                    self.levels[tap.level as usize].data.as_ptr()
-                } else {
-                    base_z.as_ptr()
-                };
-                let (za, zb);
-                // SAFETY: the caller checked with `is_interior` that rows by+iy .. by+iy+1
-                // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap of level 0,
-                // and (`coarse_ok`) that every coarse tap's rows `row .. row + 1` are stored
-                // rows of its level, whose rows have the buffer's width (asserted above);
-                // `off` points there (`RowTaps::set_row`), so each load reads n floats within
-                // the level.
-                // Degenerate corners skip the interpolation terms that would add exactly 0
-                // (`bilinear_rel` with equal corners gives the same bits).
-                unsafe {
-                    let q = p.offset(off);
-                    let (a0, a1) = (L::load(q), L::load(q.add(n)));
-                    match tap.kind {
-                        0 => (za, zb) = (L::sub(a0, z0a), L::sub(a1, z0b)),
-                        1 => {
-                            za = L::mul_add(fx, L::sub(L::load(q.add(1)), a0), L::sub(a0, z0a));
-                            zb = L::mul_add(fx, L::sub(L::load(q.add(n + 1)), a1), L::sub(a1, z0b));
-                        }
-                        2 => {
-                            let ta = L::sub(a0, z0a);
-                            let tb = L::sub(a1, z0b);
-                            let ca = L::sub(L::load(q.offset(w)), z0a);
-                            let cb = L::sub(L::load(q.offset(w).add(n)), z0b);
-                            za = L::mul_add(fy, L::sub(ca, ta), ta);
-                            zb = L::mul_add(fy, L::sub(cb, tb), tb);
-                        }
-                        _ => {
-                            let b0 = L::load(q.add(1));
-                            let b1 = L::load(q.add(n + 1));
-                            let c0 = L::load(q.offset(w));
-                            let c1 = L::load(q.offset(w).add(n));
-                            let d0 = L::load(q.offset(w + 1));
-                            let d1 = L::load(q.offset(w + 1).add(n));
-                            za = bilinear_rel::<L>(a0, b0, c0, d0, z0a, fx, fy);
-                            zb = bilinear_rel::<L>(a1, b1, c1, d1, z0b, fx, fy);
-                        }
-                    }
-                }
-                let d2 = L::splat(tap.d2);
-                let weight = L::splat(tap.weight);
-                let (sina, sinb) = if APPROX {
-                    (
-                        L::sine2_approx(za, L::mul_add(za, za, d2)),
-                        L::sine2_approx(zb, L::mul_add(zb, zb, d2)),
-                    )
-                } else {
-                    (
-                        L::sine2(za, L::mul_add(za, za, d2)),
-                        L::sine2(zb, L::mul_add(zb, zb, d2)),
-                    )
-                };
-                if FLAT && tap.dn2 < 1.0 {
-                    let dn2 = L::splat(tap.dn2);
-                    let fa = flat_factor::<L>(g2a, dn2, am1, one, weight);
-                    let fb = flat_factor::<L>(g2b, dn2, am1, one, weight);
-                    L::horizon_step(&mut sa, &mut acca, sina, fa);
-                    L::horizon_step(&mut sb, &mut accb, sinb, fb);
-                } else {
-                    L::horizon_step(&mut sa, &mut acca, sina, weight);
-                    L::horizon_step(&mut sb, &mut accb, sinb, weight);
+                    group.push(bounds.len() / stride.max(1) - 1);
                 }
             }
         }
-        let mut accbuf = [0.0f32; 32];
-        // SAFETY: `accbuf` holds 32 >= 2n floats.
-        unsafe {
-            L::store(accbuf.as_mut_ptr(), acca);
-            L::store(accbuf.as_mut_ptr().add(n), accb);
+        let one = L::splat(1.0);
+        let am1 = L::splat(flat.a_minus_1);
+        for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
+            s.fill(0.0);
+            stopped.fill(false);
+            for k0 in (0..n_steps).step_by(SWEEP_STEPS) {
+                let chunk = &ray[k0..(k0 + SWEEP_STEPS).min(n_steps)];
+                for p in 0..pairs {
+                    let start = p * 2 * n;
+                    for i in 0..rows {
+                        if FAST && stopped[i * pairs + p] {
+                            continue;
+                        }
+                        let suffix: &[f32] = if FAST && !bounds.is_empty() {
+                            let g = group[i * pairs + p] * stride;
+                            &bounds[g + j * per_ray..g + (j + 1) * per_ray]
+                        } else {
+                            &[]
+                        };
+                        let (row, cell) = (i * width + start, i * cells + start);
+                        // SAFETY: `start + 2n <= cells <= width`, so `row + 2n` lies in `z0`
+                        // and `g2` (`rows` rows of `width`, asserted above) and `cell + 2n`
+                        // in `acc` and `s` (`rows * cells` each).
+                        let (z0a, z0b, g2a, g2b, mut sa, mut sb, mut acca, mut accb) = unsafe {
+                            (
+                                L::load(z0.as_ptr().add(row)),
+                                L::load(z0.as_ptr().add(row + n)),
+                                L::load(g2.as_ptr().add(row)),
+                                L::load(g2.as_ptr().add(row + n)),
+                                L::load(s.as_ptr().add(cell)),
+                                L::load(s.as_ptr().add(cell + n)),
+                                L::load(acc.as_ptr().add(cell)),
+                                L::load(acc.as_ptr().add(cell + n)),
+                            )
+                        };
+                        let stop = self.pair_steps::<L, FLAT, FAST, APPROX>(
+                            chunk,
+                            k0,
+                            row_base(i) + start,
+                            suffix,
+                            [z0a, z0b, g2a, g2b, am1, one],
+                            [&mut sa, &mut sb, &mut acca, &mut accb],
+                        );
+                        // SAFETY: as for the loads.
+                        unsafe {
+                            L::store(s.as_mut_ptr().add(cell), sa);
+                            L::store(s.as_mut_ptr().add(cell + n), sb);
+                            L::store(acc.as_mut_ptr().add(cell), acca);
+                            L::store(acc.as_mut_ptr().add(cell + n), accb);
+                        }
+                        if FAST {
+                            stopped[i * pairs + p] = stop;
+                        }
+                    }
+                }
+            }
         }
-        finish_cells(dem, r, start, &accbuf[..2 * n], taps.rays, out_row);
+        for i in 0..rows {
+            let sums = &acc[i * cells..(i + 1) * cells];
+            finish_cells(
+                dem,
+                r0 + i,
+                0,
+                sums,
+                taps.rays,
+                &mut out[i * width..(i + 1) * width],
+            );
+        }
+    }
+
+    /// Steps `k0 .. k0 + chunk.len()` of one ray for the pair of vectors whose first cell is
+    /// buffer element `base`, all of whose samples lie inside the buffer (the caller checked
+    /// with `is_interior`): `c` is `[z0a, z0b, g2a, g2b, a - 1, 1]`, `st` the horizons and sums
+    /// `[sa, sb, acca, accb]`. Returns whether the early exit stopped the ray. Same arithmetic
+    /// as [`Job::strip`].
+    #[inline(always)]
+    fn pair_steps<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
+        &self,
+        chunk: &[Tap],
+        k0: usize,
+        base: usize,
+        suffix: &[f32],
+        c: [L::V; 6],
+        st: [&mut L::V; 4],
+    ) -> bool {
+        let [z0a, z0b, g2a, g2b, am1, one] = c;
+        let [sa, sb, acca, accb] = st;
+        let n = L::LANES;
+        let w = self.dem.width() as isize;
+        let base_z = self.levels[0].data;
+        for (i, tap) in chunk.iter().enumerate() {
+            let k = k0 + i;
+            if FAST && k.is_multiple_of(EXIT_CHUNK) && k > 0 && !suffix.is_empty() {
+                let top = suffix[k / EXIT_CHUNK];
+                let half = L::splat(Self::exit_half(APPROX));
+                if Self::can_stop::<L>(Self::exit_h2::<L>(top, z0a), L::mul(*sa, half), tap.d2)
+                    && Self::can_stop::<L>(Self::exit_h2::<L>(top, z0b), L::mul(*sb, half), tap.d2)
+                {
+                    return true;
+                }
+            }
+            let off = base as isize + tap.off;
+            let fx = L::splat(tap.fx);
+            let fy = L::splat(tap.fy);
+            let p = if FAST {
+                self.levels[tap.level as usize].data.as_ptr()
+            } else {
+                base_z.as_ptr()
+            };
+            let (za, zb);
+            // SAFETY: the caller checked with `is_interior` that rows by+iy .. by+iy+1
+            // and columns bx+ix .. bx+2n+ix lie in the buffer for every tap of level 0,
+            // and (`coarse_ok`) that every coarse tap's rows `row .. row + 1` are stored
+            // rows of its level, whose rows have the buffer's width (asserted by the caller);
+            // `off` points there (`RowTaps::set_row`), so each load reads n floats within
+            // the level.
+            // Degenerate corners skip the interpolation terms that would add exactly 0
+            // (`bilinear_rel` with equal corners gives the same bits).
+            unsafe {
+                let q = p.offset(off);
+                let (a0, a1) = (L::load(q), L::load(q.add(n)));
+                match tap.kind {
+                    0 => (za, zb) = (L::sub(a0, z0a), L::sub(a1, z0b)),
+                    1 => {
+                        za = L::mul_add(fx, L::sub(L::load(q.add(1)), a0), L::sub(a0, z0a));
+                        zb = L::mul_add(fx, L::sub(L::load(q.add(n + 1)), a1), L::sub(a1, z0b));
+                    }
+                    2 => {
+                        let ta = L::sub(a0, z0a);
+                        let tb = L::sub(a1, z0b);
+                        let ca = L::sub(L::load(q.offset(w)), z0a);
+                        let cb = L::sub(L::load(q.offset(w).add(n)), z0b);
+                        za = L::mul_add(fy, L::sub(ca, ta), ta);
+                        zb = L::mul_add(fy, L::sub(cb, tb), tb);
+                    }
+                    _ => {
+                        let b0 = L::load(q.add(1));
+                        let b1 = L::load(q.add(n + 1));
+                        let c0 = L::load(q.offset(w));
+                        let c1 = L::load(q.offset(w).add(n));
+                        let d0 = L::load(q.offset(w + 1));
+                        let d1 = L::load(q.offset(w + 1).add(n));
+                        za = bilinear_rel::<L>(a0, b0, c0, d0, z0a, fx, fy);
+                        zb = bilinear_rel::<L>(a1, b1, c1, d1, z0b, fx, fy);
+                    }
+                }
+            }
+            let d2 = L::splat(tap.d2);
+            let weight = L::splat(tap.weight);
+            let (sina, sinb) = if APPROX {
+                (
+                    L::sine2_approx(za, L::mul_add(za, za, d2)),
+                    L::sine2_approx(zb, L::mul_add(zb, zb, d2)),
+                )
+            } else {
+                (
+                    L::sine2(za, L::mul_add(za, za, d2)),
+                    L::sine2(zb, L::mul_add(zb, zb, d2)),
+                )
+            };
+            if FLAT && tap.dn2 < 1.0 {
+                let dn2 = L::splat(tap.dn2);
+                let fa = flat_factor::<L>(g2a, dn2, am1, one, weight);
+                let fb = flat_factor::<L>(g2b, dn2, am1, one, weight);
+                L::horizon_step(sa, acca, sina, fa);
+                L::horizon_step(sb, accb, sinb, fb);
+            } else {
+                L::horizon_step(sa, acca, sina, weight);
+                L::horizon_step(sb, accb, sinb, weight);
+            }
+        }
+        false
     }
 
     /// Computes cells `start .. start + lanes` of core row `r` into `out_row`.
@@ -1314,6 +1527,60 @@ mod tests {
     use super::*;
     use crate::kernel::simd::Scalar;
     use crate::kernel::MAX_FLAT;
+
+    /// Bits of A for the core rows `rows` of a whole-raster block, computed `per` rows a call.
+    fn rows_in_calls(k: &AoKernel, dem: &DemBlock, cells: &[CellSize], per: usize) -> Vec<u32> {
+        let w = dem.core().width;
+        let h = dem.core().height;
+        let prep = k.prepare(dem, cells);
+        let mut out = vec![0.0f32; w * h];
+        for (i, chunk) in out.chunks_mut(per * w).enumerate() {
+            let r0 = i * per;
+            k.run_prepared(dem, &prep, cells, r0..r0 + chunk.len() / w, chunk)
+                .unwrap();
+        }
+        out.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn bands_of_rows_give_the_bits_of_rows_taken_one_at_a_time() {
+        // A band sweeps several rows per ray and chunk of steps; one row per call can only
+        // sweep that row: every back-end, exact with and without the flat reduction (the
+        // banded paths), a preset (single-row sweeps with early exit and coarse levels), radii
+        // below and above one chunk of steps, and calls of 5 rows (bands cut short).
+        let (w, h) = (61, 29);
+        let z = crate::synth::mountains(w, h, 7);
+        let cells = vec![CellSize { dx: 10.0, dy: 10.0 }; h];
+        for backend in Backend::available() {
+            for (radius, flat, fast) in [
+                (12.0, 1.0, FastOptions::default()),
+                (45.0, 3.0, FastOptions::default()),
+                (45.0, 1.0, super::super::Quality::Fast.options()),
+            ] {
+                let params = AoParams {
+                    radius_cells: radius,
+                    flat,
+                    ..AoParams::default()
+                };
+                let k = AoKernel::with_fast(&params, 10.0, Orientation::default(), fast)
+                    .unwrap()
+                    .with_backend(backend);
+                let halo = k.halo_for(cells.iter().copied()).min(w.max(h) + 2);
+                let dem = DemBlock::whole(&z, w, h, halo);
+                let whole = rows_in_calls(&k, &dem, &cells, h);
+                let single = rows_in_calls(&k, &dem, &cells, 1);
+                let odd = rows_in_calls(&k, &dem, &cells, 5);
+                assert!(
+                    whole == single,
+                    "{backend:?} r{radius} flat {flat}: bands vs rows"
+                );
+                assert!(
+                    whole == odd,
+                    "{backend:?} r{radius} flat {flat}: bands of 5"
+                );
+            }
+        }
+    }
 
     #[test]
     fn flat_factor_keeps_its_precision_up_to_the_largest_flat() {

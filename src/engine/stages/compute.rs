@@ -9,7 +9,7 @@ use crate::engine::buffers::RenderBuffers;
 use crate::engine::compute::Split;
 use crate::engine::memory::serial_blocks;
 use crate::engine::panicked;
-use crate::engine::progress::Progress;
+use crate::engine::progress::{Marks, Progress};
 use crate::engine::report::{busy_time, pool_cpu, thread_cpu, RenderReport};
 use crate::engine::stages::read::ReadMsg;
 use crate::engine::stages::write::WriteMsg;
@@ -55,6 +55,8 @@ pub(crate) struct ComputeStage<'a> {
     pub buffers: &'a RenderBuffers,
     /// Progress of the blocks.
     pub progress: &'a dyn Progress,
+    /// Phase timestamps (the first block received, started and computed).
+    pub marks: &'a Marks,
 }
 
 impl ComputeStage<'_> {
@@ -74,6 +76,7 @@ impl ComputeStage<'_> {
             compute_blocks,
             buffers,
             progress,
+            marks,
         } = self;
         let (rx, tx) = (&rx, &tx);
         let writer_gone = || Error::Internal {
@@ -99,6 +102,7 @@ impl ComputeStage<'_> {
         };
         let outcome = pool.in_place_scope(|scope| -> Result<()> {
             for msg in rx {
+                marks.first(1, "first block received by the compute stage");
                 handled += 1;
                 match msg? {
                     ReadMsg::Empty(pb) => {
@@ -130,12 +134,14 @@ impl ComputeStage<'_> {
                                 // The kernel writes every core cell.
                                 let mut a = buffers.values.take(core.cells(), 0.0);
                                 let started = Instant::now();
+                                marks.first(2, "first block's kernel starts");
                                 let inputs = BlockInputs {
                                     dem: &dem,
                                     masks: &masks,
                                 };
                                 kernel.compute_inputs(&inputs, &cells, &mut a, split)?;
                                 let ended = Instant::now();
+                                marks.first(3, "first block's kernel ends");
                                 buffers.dem.give(dem.into_data());
                                 for m in masks {
                                     buffers.dem.give(m.into_data());

@@ -4,6 +4,7 @@
 use crossbeam_channel::Sender;
 
 use crate::engine::buffers::RenderBuffers;
+use crate::engine::progress::Marks;
 use crate::error::Result;
 use crate::io::source::DemSource;
 use crate::kernel::{clipped_window, DemBlock, Serial};
@@ -29,6 +30,8 @@ pub(crate) struct ReadStage<'a> {
     pub tx: Sender<Result<ReadMsg>>,
     /// Where block buffers come from.
     pub buffers: &'a RenderBuffers,
+    /// Phase timestamps (the first block read).
+    pub marks: &'a Marks,
 }
 
 impl ReadStage<'_> {
@@ -41,6 +44,7 @@ impl ReadStage<'_> {
             pending,
             tx,
             buffers,
+            marks,
         } = self;
         let (rw, rh) = (src.width(), src.height());
         let mut raw: Vec<f32> = Vec::new();
@@ -77,6 +81,7 @@ impl ReadStage<'_> {
                 }
                 ReadMsg::Block(*pb, dem, mask_blocks)
             };
+            marks.first(0, "first block read and padded");
             if tx.send(Ok(msg)).is_err() {
                 break; // the compute stage stopped (an error elsewhere)
             }
