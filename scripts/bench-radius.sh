@@ -45,7 +45,7 @@ for run in 1 2 3; do
   end=$(date +%s.%N)
   echo "run $run:"
   awk -v s="$start" -v e="$end" '
-    /^timing:/ { u = $4; gsub(/\)/, "", u); what = $0; sub(/^timing: [^)]*\) /, "", what);
+    /^timing:/ { u = $5; gsub(/\)/, "", u); what = $0; sub(/^timing: [^)]*\) /, "", what);
                  if (!first) { printf "  %8.1f ms  process start to render start\n", (u - s) * 1e3; first = u; prev = u }
                  printf "  %8.1f ms  %s (+%.1f ms)\n", (u - first) * 1e3, what, (u - prev) * 1e3; prev = u }
     END { printf "  %8.1f ms  process exit (+%.1f ms after the render), %.1f ms in all\n", (e - first) * 1e3, (e - prev) * 1e3, (e - s) * 1e3 }

@@ -3,8 +3,12 @@
 //! For a fixed ray direction and distance, the sample offset in cells is the same for every
 //! cell of a row (for every cell of the raster on a projected CRS), so the bilinear weights are
 //! shared and a row of samples is four shifted contiguous loads and three FMAs. The kernel
-//! walks a row in strips of `LANES` cells; for each strip it keeps the horizon sine `S` and the
-//! occlusion sum in registers across all steps of a ray and all rays, and writes the strip once.
+//! computes pairs of `LANES`-cell strips: it sweeps a band of rows (or one row) ray by ray, a
+//! chunk of steps at a time, across every pair, keeping a pair's horizon sine `S` and occlusion
+//! sum in registers through a chunk and in a per-band array between chunks, so that the cache
+//! lines one pair reads are still cached when the next pair and the next row read them
+//! ([`Job::sweep`]). The order of the operations on each cell is fixed (rays in order, steps in
+//! order), whatever the band, chunk or strip.
 //!
 //! Strips whose samples all fall inside the buffer (the usual case: the halo covers the ray
 //! reach) load directly. Other strips (a core narrower than a vector, a halo clipped at extreme
