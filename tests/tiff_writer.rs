@@ -19,10 +19,15 @@ use terrain_ao::io::tiff::cog::{
 use terrain_ao::io::tiff::encode::{encode_tile, TileEncoding};
 use terrain_ao::io::tiff::from_staging::{write_cog_from_staging, StagingCogOptions};
 use terrain_ao::io::tiff::overview::{level_sizes, Pyramid, PyramidConfig, Sample};
-use terrain_ao::io::tiff::{Codec, Resampling, SampleType};
+use terrain_ao::io::tiff::{Compression, Resampling, SampleType};
 
 const DEM: &str = "ventoux_srtm_utm31_90m.tif";
-const CODECS: [Codec; 4] = [Codec::None, Codec::Deflate, Codec::Zstd, Codec::Lzw];
+const CODECS: [Compression; 4] = [
+    Compression::None,
+    Compression::Deflate,
+    Compression::Zstd,
+    Compression::Lzw,
+];
 
 /// The AO (f32, NaN nodata) of the DEM, rendered once by the CLI, with its georeferencing.
 struct Base {
@@ -338,7 +343,7 @@ fn check_file<T: Sample + GdalType + std::fmt::Debug>(
     }
 }
 
-fn encoding(codec: Codec, st: SampleType) -> TileEncoding {
+fn encoding(codec: Compression, st: SampleType) -> TileEncoding {
     TileEncoding::gdal(codec, st)
 }
 
@@ -431,7 +436,7 @@ fn forced_bigtiff_is_valid_and_reads_back() {
         SampleType::F32,
         1,
         512,
-        encoding(Codec::Deflate, SampleType::F32),
+        encoding(Compression::Deflate, SampleType::F32),
         Some(f64::NAN),
         BigTiff::Yes,
         "f32_big_t512.tif",
@@ -447,7 +452,7 @@ fn forced_bigtiff_is_valid_and_reads_back() {
         SampleType::U8,
         4,
         512,
-        encoding(Codec::Zstd, SampleType::U8),
+        encoding(Compression::Zstd, SampleType::U8),
         None,
         BigTiff::Yes,
         "rgba_big_t512.tif",
@@ -460,7 +465,7 @@ fn forced_bigtiff_is_valid_and_reads_back() {
 fn a_sparse_tile_reads_as_nodata() {
     let Some(b) = base() else { return };
     let data = to_u8(&b.a);
-    let enc = encoding(Codec::Deflate, SampleType::U8);
+    let enc = encoding(Compression::Deflate, SampleType::U8);
     let tiles = encode_all(&data, b.width, b.height, 1, 256, enc, Some(0.0));
     let geo = GeoTags::from_gdal(
         &Georeferencing {
@@ -681,9 +686,13 @@ fn file_sizes_are_within_5_percent_of_gdal_cog() {
     gdal_base(b, &u8s, b.width, b.height, Some(0.0), &src_u8);
     gdal_base(b, &b.a, b.width, b.height, Some(f64::NAN), &src_f32);
     for (codec, gdal_name, levels) in [
-        (Codec::Deflate, "DEFLATE", vec![None, Some(1), Some(9)]),
-        (Codec::Zstd, "ZSTD", vec![None, Some(1), Some(15)]),
-        (Codec::Lzw, "LZW", vec![None]),
+        (
+            Compression::Deflate,
+            "DEFLATE",
+            vec![None, Some(1), Some(9)],
+        ),
+        (Compression::Zstd, "ZSTD", vec![None, Some(1), Some(15)]),
+        (Compression::Lzw, "LZW", vec![None]),
     ] {
         for level in levels {
             for st in [SampleType::U8, SampleType::F32] {

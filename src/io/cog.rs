@@ -26,13 +26,18 @@
 //!    a directory or block it could not read back). Either way the finishing file goes and
 //!    the staging file and journal stay, so a re-run with room finishes.
 
-use std::ffi::{c_int, c_void, CString};
+use std::ffi::CString;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
-use super::sink::{quantise_into, Compression, OutputSpec, OutputType, Overviews, StagingCodec};
+use super::sink::{
+    quantise_into, CogOptions, Compression, OutputSpec, OutputType, Overviews, StagingCodec,
+};
+use super::tiff::cog::BigTiff;
+use super::tiff::from_staging::{write_cog_from_staging, StagingCogOptions};
 use super::{fsync_dir_of, fsync_path, gdal_message};
 use crate::engine::buffers::RenderBuffers;
 use crate::error::{Error, Result};
@@ -512,7 +517,6 @@ impl Staging {
             message,
         };
         let _ = std::fs::remove_file(&fin);
-        let opts = self.spec.cog.gdal_options();
         // Room for the COG: an uncompressed one takes its samples' bytes; a compressed one's
         // size is only known once written, so that copy is tried and a failure on a short
         // disk is named for what it is. The staging file (and a render's journal) stay
@@ -536,17 +540,14 @@ impl Staging {
         }
         let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
         let _ = super::take_gdal_errors();
-        let result = create_copy_with_progress("COG", &src, &fin, &opts, progress);
+        let result = write_finishing(&src, &fin, &self.spec.cog, progress);
         drop(src);
-        if let Err(message) = result {
+        if let Err(e) = result {
             let _ = std::fs::remove_file(&fin);
-            // GDAL's last message is often a consequence (a directory or block it could not
-            // read back); the cause is among the earlier ones (errno's text), or shows as a
-            // disk that had less room than the COG might take.
-            let said_full = super::take_gdal_errors()
-                .iter()
-                .chain([&message])
-                .any(|m| m.contains("No space left on device"));
+            let said_full = match &e {
+                Error::Io { cause, .. } => cause.kind() == std::io::ErrorKind::StorageFull,
+                e => e.to_string().contains("No space left on device"),
+            };
             if said_full || free.is_some_and(|f| f < upper) {
                 return Err(no_space(format!(
                     "{} MiB were free for a COG of up to {:.1} MiB; {kept}",
@@ -554,7 +555,7 @@ impl Staging {
                     mib(upper)
                 )));
             }
-            return Err(werr(message));
+            return Err(e);
         }
         let io_err = |what: &str, e: std::io::Error| {
             if e.kind() == std::io::ErrorKind::StorageFull {
@@ -575,6 +576,49 @@ impl Staging {
         let _ = std::fs::remove_file(&self.path);
         Ok(())
     }
+}
+
+/// Writes the COG of the staging dataset `src` to `fin` with terrain-ao's own writer
+/// ([`super::tiff`]): tiles read once, overviews built from them, every tile encoded on the
+/// rayon pool, then laid out in COG order. The staging file's metadata items (the
+/// provenance) go into the COG.
+fn write_finishing(
+    src: &Dataset,
+    fin: &Path,
+    cog: &CogOptions,
+    progress: &mut dyn FnMut(f64),
+) -> Result<()> {
+    let io = |cause| Error::Io {
+        path: fin.to_path_buf(),
+        cause,
+    };
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .read(true)
+        .create_new(true)
+        .open(fin)
+        .map_err(io)?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    let metadata = src
+        .metadata_domain("")
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|item| item.split_once('='))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    let options = StagingCogOptions {
+        tile: cog.block_size,
+        codec: cog.compression,
+        level: cog.level,
+        predictor: true,
+        overviews: cog.overviews == Overviews::Auto,
+        resampling: cog.resampling,
+        bigtiff: BigTiff::Auto,
+        metadata,
+    };
+    write_cog_from_staging(src, &mut out, fin, &options, progress)?;
+    out.flush().map_err(io)?;
+    Ok(())
 }
 
 /// GDAL's last error on this thread if it was a failure (since the last `CPLErrorReset`).
@@ -710,75 +754,6 @@ pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Resul
         message: gdal_message(e),
     })?;
     Ok(Tile { window, data })
-}
-
-/// GDALCreateCopy with a progress callback (the `gdal` crate's `create_copy` has none).
-fn create_copy_with_progress(
-    driver: &str,
-    src: &Dataset,
-    dst: &Path,
-    options: &[String],
-    progress: &mut dyn FnMut(f64),
-) -> std::result::Result<(), String> {
-    let driver = DriverManager::get_driver_by_name(driver).map_err(gdal_message)?;
-    let c_dst = CString::new(dst.to_string_lossy().as_bytes()).map_err(|e| e.to_string())?;
-    let c_opts: Vec<CString> = options
-        .iter()
-        .map(|o| CString::new(o.as_str()).map_err(|e| e.to_string()))
-        .collect::<std::result::Result<_, _>>()?;
-    let mut ptrs: Vec<*mut std::ffi::c_char> =
-        c_opts.iter().map(|c| c.as_ptr() as *mut _).collect();
-    ptrs.push(std::ptr::null_mut());
-
-    unsafe extern "C" fn on_progress(
-        complete: f64,
-        _message: *const std::ffi::c_char,
-        arg: *mut c_void,
-    ) -> c_int {
-        // SAFETY: `arg` is the `&mut &mut dyn FnMut(f64)` passed below, alive for the whole
-        // GDALCreateCopy call that invokes this callback, on the same thread.
-        let f = unsafe { &mut *(arg as *mut &mut dyn FnMut(f64)) };
-        f(complete);
-        1
-    }
-    let mut progress_ref: &mut dyn FnMut(f64) = progress;
-    // SAFETY: all pointers are valid for the call: the driver and source handles come from
-    // live `gdal` objects, `c_dst` and `ptrs` (a NULL-terminated list of C strings owned by
-    // `c_opts`) outlive it, and the progress argument points at `progress_ref` (see above).
-    let handle = unsafe {
-        gdal_sys::GDALCreateCopy(
-            driver.c_driver(),
-            c_dst.as_ptr(),
-            src.c_dataset(),
-            0,
-            ptrs.as_mut_ptr(),
-            Some(on_progress),
-            &mut progress_ref as *mut &mut dyn FnMut(f64) as *mut c_void,
-        )
-    };
-    if handle.is_null() {
-        // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated
-        // string owned by GDAL, valid until the next GDAL call on this thread.
-        let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }
-            .to_string_lossy()
-            .into_owned();
-        return Err(if msg.is_empty() {
-            "GDAL could not create the COG".into()
-        } else {
-            msg
-        });
-    }
-    // SAFETY: `handle` is a dataset GDALCreateCopy just returned; closing it once is how its
-    // ownership ends. GDALClose flushes and reports errors through CPLGetLastErrorType.
-    let err = unsafe {
-        gdal_sys::CPLErrorReset();
-        gdal_sys::GDALClose(handle);
-        gdal_sys::CPLGetLastErrorType()
-    };
-    if err == gdal_sys::CPLErr::CE_Failure || err == gdal_sys::CPLErr::CE_Fatal {
-        return Err("GDAL failed while closing the COG".into());
-    }
-    Ok(())
 }
 
 #[cfg(test)]

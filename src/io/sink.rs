@@ -144,6 +144,26 @@ impl Compression {
             Compression::Lzw | Compression::None => None,
         }
     }
+
+    /// GDAL's level when none is given (DEFLATE 6, ZSTD 9), `None` for codecs without levels.
+    pub fn default_level(self) -> Option<u32> {
+        match self {
+            Compression::Deflate => Some(6),
+            Compression::Zstd => Some(9),
+            Compression::Lzw | Compression::None => None,
+        }
+    }
+
+    /// The TIFF Compression tag value (259): 1 none, 5 LZW, 8 DEFLATE ("Adobe deflate", with
+    /// the zlib wrapper, as GDAL writes it), 50000 ZSTD.
+    pub fn tiff_code(self) -> u16 {
+        match self {
+            Compression::None => 1,
+            Compression::Lzw => 5,
+            Compression::Deflate => 8,
+            Compression::Zstd => 50000,
+        }
+    }
 }
 
 /// Whether the COG has overviews (`--overviews`).
@@ -263,31 +283,6 @@ impl CogOptions {
             );
         }
         Ok(())
-    }
-
-    /// The COG driver's creation options for these settings (and BigTIFF when needed).
-    pub fn gdal_options(&self) -> Vec<String> {
-        let mut opts = vec![
-            format!("COMPRESS={}", self.compression.gdal_name()),
-            format!("BLOCKSIZE={}", self.block_size),
-            format!("RESAMPLING={}", self.resampling.gdal_name()),
-            format!(
-                "OVERVIEWS={}",
-                match self.overviews {
-                    Overviews::Auto => "AUTO",
-                    Overviews::None => "NONE",
-                }
-            ),
-            "BIGTIFF=IF_SAFER".into(),
-            "NUM_THREADS=ALL_CPUS".into(),
-        ];
-        if self.compression != Compression::None {
-            opts.push("PREDICTOR=YES".into());
-        }
-        if let Some(level) = self.level {
-            opts.push(format!("LEVEL={level}"));
-        }
-        opts
     }
 }
 

@@ -49,7 +49,7 @@ use gdal::{DriverManager, Metadata};
 
 use super::encode::TileEncoding;
 use super::overview::level_sizes;
-use super::{check_tile_size, Codec, SampleType};
+use super::{check_tile_size, Compression, SampleType};
 use crate::error::{Error, Result};
 use crate::io::gdal_message;
 
@@ -306,9 +306,9 @@ impl CogConfig {
             .map(|&(w, h)| w.div_ceil(self.tile) * h.div_ceil(self.tile))
             .sum();
         let factor = match self.encoding.codec {
-            Codec::None => 1.0,
-            Codec::Deflate | Codec::Zstd => 1.01,
-            Codec::Lzw => 1.5,
+            Compression::None => 1.0,
+            Compression::Deflate | Compression::Zstd => 1.01,
+            Compression::Lzw => 1.5,
         };
         // Data, leaders and trailers, and (generously) the directories.
         let bound = tiles as f64 * (tile_bytes * factor + 8.0 + 1024.0 + 16.0) + 65536.0;
@@ -655,7 +655,7 @@ mod tests {
             height: 40_000,
             sample_type: SampleType::F32,
             encoding: TileEncoding {
-                codec: Codec::None,
+                codec: Compression::None,
                 level: None,
                 predictor: super::super::Predictor::None,
             },

@@ -15,7 +15,7 @@
 //! libtiff does, LZW through
 //! `weezl` in TIFF's flavour (MSB-first codes, the early change of code size libtiff uses).
 
-use super::{Codec, Predictor, SampleType};
+use super::{Compression, Predictor, SampleType};
 use crate::error::{Error, Result};
 
 /// A tile's samples, row-major and pixel-interleaved, `tile * tile * bands` of them.
@@ -59,8 +59,8 @@ impl Samples<'_> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TileEncoding {
     /// The codec.
-    pub codec: Codec,
-    /// The codec's level; `None` is GDAL's default for the codec ([`Codec::levels`]). Must be
+    pub codec: Compression,
+    /// The codec's level; `None` is GDAL's default for the codec ([`Compression::levels`]). Must be
     /// `None` for a codec without levels.
     pub level: Option<u32>,
     /// The predictor; must be [`Predictor::None`] without compression, and match the sample
@@ -72,7 +72,7 @@ impl Default for TileEncoding {
     /// DEFLATE at GDAL's default level, without a predictor.
     fn default() -> Self {
         Self {
-            codec: Codec::Deflate,
+            codec: Compression::Deflate,
             level: None,
             predictor: Predictor::None,
         }
@@ -82,9 +82,9 @@ impl Default for TileEncoding {
 impl TileEncoding {
     /// `codec` at its default level with GDAL's predictor for `sample_type` (none when
     /// uncompressed), as GDAL's COG driver writes with `PREDICTOR=YES`.
-    pub fn gdal(codec: Codec, sample_type: SampleType) -> Self {
+    pub fn gdal(codec: Compression, sample_type: SampleType) -> Self {
         let predictor = match codec {
-            Codec::None => Predictor::None,
+            Compression::None => Predictor::None,
             _ => sample_type.gdal_predictor(),
         };
         Self {
@@ -96,9 +96,7 @@ impl TileEncoding {
 
     /// The level used: the given one or the codec's default (0 for codecs without levels).
     pub fn effective_level(&self) -> u32 {
-        self.level
-            .or(self.codec.levels().map(|(_, d)| d))
-            .unwrap_or(0)
+        self.level.or(self.codec.default_level()).unwrap_or(0)
     }
 
     /// Checks the level against the codec and the predictor against the codec and
@@ -106,8 +104,8 @@ impl TileEncoding {
     pub fn validate(&self, sample_type: SampleType) -> Result<()> {
         match (self.codec.levels(), self.level) {
             (_, None) => {}
-            (Some((range, _)), Some(l)) if range.contains(&l) => {}
-            (Some((range, _)), Some(l)) => {
+            (Some(range), Some(l)) if range.contains(&l) => {}
+            (Some(range), Some(l)) => {
                 return Err(Error::InvalidParameter {
                     name: "level",
                     message: format!(
@@ -130,7 +128,7 @@ impl TileEncoding {
             Predictor::Horizontal => sample_type != SampleType::F32,
             Predictor::FloatingPoint => sample_type == SampleType::F32,
         };
-        if !fits || (self.codec == Codec::None && self.predictor != Predictor::None) {
+        if !fits || (self.codec == Compression::None && self.predictor != Predictor::None) {
             return Err(Error::InvalidParameter {
                 name: "predictor",
                 message: format!(
@@ -233,8 +231,8 @@ fn predicted_bytes(
 fn compress(raw: Vec<u8>, encoding: &TileEncoding) -> Result<Vec<u8>> {
     let level = encoding.effective_level();
     match encoding.codec {
-        Codec::None => Ok(raw),
-        Codec::Deflate => {
+        Compression::None => Ok(raw),
+        Compression::Deflate => {
             let lvl = libdeflater::CompressionLvl::new(level as i32).map_err(|_| {
                 Error::InvalidParameter {
                     name: "level",
@@ -252,9 +250,9 @@ fn compress(raw: Vec<u8>, encoding: &TileEncoding) -> Result<Vec<u8>> {
         // Streamed without a pledged size, as libtiff (so GDAL) compresses: zstd then picks
         // its parameters for an unknown size, not the small-input table a known 256 KiB tile
         // would select, which compresses AO tiles worse at the default level.
-        Codec::Zstd => zstd::stream::encode_all(raw.as_slice(), level as i32)
+        Compression::Zstd => zstd::stream::encode_all(raw.as_slice(), level as i32)
             .map_err(|e| encode_failed("ZSTD", &e)),
-        Codec::Lzw => weezl::encode::Encoder::with_tiff_size_switch(weezl::BitOrder::Msb, 8)
+        Compression::Lzw => weezl::encode::Encoder::with_tiff_size_switch(weezl::BitOrder::Msb, 8)
             .encode(&raw)
             .map_err(|e| encode_failed("LZW", &e)),
     }
@@ -297,7 +295,7 @@ mod tests {
     #[test]
     fn bad_size_level_and_predictor_are_refused() {
         let s = vec![0u8; 256 * 256];
-        let e = TileEncoding::gdal(Codec::Deflate, SampleType::U8);
+        let e = TileEncoding::gdal(Compression::Deflate, SampleType::U8);
         assert!(encode_tile(Samples::U8(&s), 256, 2, &e).is_err());
         let bad = TileEncoding {
             level: Some(13),
@@ -305,7 +303,7 @@ mod tests {
         };
         assert!(encode_tile(Samples::U8(&s), 256, 1, &bad).is_err());
         let lzw = TileEncoding {
-            codec: Codec::Lzw,
+            codec: Compression::Lzw,
             level: Some(3),
             ..e
         };

@@ -8,13 +8,14 @@
 //! bands, the fourth being alpha (RGBA). CRS and geotransform come from the staging dataset.
 //!
 //! Memory: the pyramid's bound ([`Pyramid::memory_bound_bytes`]), one strip of samples (a
-//! tile row of the base, `tile * W * bands` samples), the raw tiles of the strip being encoded,
-//! and **every encoded tile** until the file is written: the COG puts the smallest overview
-//! first, and its last tile is known only after the last base row. That is the compressed
-//! size of the output; the append-only tile store of issue #13 is what will take it out of
-//! memory (the writer already takes its tiles from a source that can read them back).
+//! tile row of the base, `tile * W * bands` samples), the raw and encoded tiles of the strip
+//! being encoded, and 16 bytes of index per tile. The COG puts the smallest overview first,
+//! and its last tile is known only after the last base row, so encoded tiles are appended to
+//! an unnamed spill file beside the output (`O_TMPFILE`: no name that could meet an input,
+//! gone with the process whatever happens) and copied from there, undecoded, into the COG.
+//! Disk: the spill holds the compressed output once more until the COG is written.
 
-use std::io::{Seek, Write};
+use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -25,7 +26,7 @@ use rayon::prelude::*;
 use super::cog::{write_cog, BigTiff, CogConfig, CogSummary, GeoTags, Georeferencing};
 use super::encode::{encode_tile, TileEncoding};
 use super::overview::{LevelTile, Pyramid, PyramidConfig, Sample};
-use super::{Codec, Resampling};
+use super::{Compression, Resampling};
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::gdal_message;
@@ -35,9 +36,9 @@ use crate::io::gdal_message;
 pub struct StagingCogOptions {
     /// Tile size: 256, 512 or 1024.
     pub tile: usize,
-    /// Codec.
-    pub codec: Codec,
-    /// Codec level (`None`: GDAL's default for the codec).
+    /// Compression.
+    pub codec: Compression,
+    /// Compression level (`None`: GDAL's default for the codec).
     pub level: Option<u32>,
     /// Whether to use GDAL's predictor for the sample type (ignored without compression).
     pub predictor: bool,
@@ -57,7 +58,7 @@ impl Default for StagingCogOptions {
     fn default() -> Self {
         Self {
             tile: 512,
-            codec: Codec::Deflate,
+            codec: Compression::Deflate,
             level: None,
             predictor: true,
             overviews: true,
@@ -113,6 +114,26 @@ fn read_error(staging: &Dataset, window: Option<Window>, e: gdal::errors::GdalEr
 /// The key of a tile: level, column, row.
 type Key = (usize, usize, usize);
 
+/// Encoded tiles waiting for the COG: appended to an unnamed file, found by their key.
+struct Spill {
+    file: std::io::BufWriter<std::fs::File>,
+    /// Where each tile's bytes start in the file, and how many there are.
+    index: std::collections::HashMap<Key, (u64, usize)>,
+    end: u64,
+}
+
+impl Spill {
+    fn append(&mut self, key: Key, bytes: &[u8], dir: &Path) -> Result<()> {
+        self.file.write_all(bytes).map_err(|cause| Error::Io {
+            path: dir.to_path_buf(),
+            cause,
+        })?;
+        self.index.insert(key, (self.end, bytes.len()));
+        self.end += bytes.len() as u64;
+        Ok(())
+    }
+}
+
 fn run<T: Sample + GdalType, W: Write + Seek>(
     staging: &Dataset,
     out: &mut W,
@@ -166,7 +187,19 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
         nb,
     )?;
 
-    let encoded: Mutex<std::collections::HashMap<Key, Vec<u8>>> = Mutex::default();
+    let spill_dir = match out_path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let spill = tempfile::tempfile_in(&spill_dir).map_err(|cause| Error::Io {
+        path: spill_dir.clone(),
+        cause,
+    })?;
+    let encoded: Mutex<Spill> = Mutex::new(Spill {
+        file: std::io::BufWriter::with_capacity(1 << 20, spill),
+        index: std::collections::HashMap::new(),
+        end: 0,
+    });
     let failed: Mutex<Option<Error>> = Mutex::default();
     let encode_batch = |batch: Vec<LevelTile<T>>| {
         let done: Vec<(Key, Result<Vec<u8>>)> = batch
@@ -176,12 +209,10 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
                 ((t.level, t.col, t.row), bytes)
             })
             .collect();
-        let mut map = encoded.lock().unwrap_or_else(|p| p.into_inner());
+        let mut spill = encoded.lock().unwrap_or_else(|p| p.into_inner());
         for (k, r) in done {
-            match r {
-                Ok(b) => {
-                    map.insert(k, b);
-                }
+            match r.and_then(|b| spill.append(k, &b, &spill_dir)) {
+                Ok(()) => {}
                 Err(e) => {
                     let mut f = failed.lock().unwrap_or_else(|p| p.into_inner());
                     f.get_or_insert(e);
@@ -233,7 +264,15 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
         row0 = (row0 + tile).min(height);
         progress(row0 as f64 / height as f64);
     }
-    let mut map = encoded.into_inner().unwrap_or_else(|p| p.into_inner());
+    let mut spill = encoded.into_inner().unwrap_or_else(|p| p.into_inner());
+    let spill_io = |cause| Error::Io {
+        path: spill_dir.clone(),
+        cause,
+    };
+    let mut file = spill
+        .file
+        .into_inner()
+        .map_err(|e| spill_io(e.into_error()))?;
     let config = CogConfig {
         width,
         height,
@@ -250,10 +289,14 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
         out_path,
         &config,
         &mut |l: usize, c: usize, r: usize| {
-            map.remove(&(l, c, r)).ok_or_else(|| Error::Write {
+            let (at, len) = spill.index.remove(&(l, c, r)).ok_or_else(|| Error::Write {
                 path: out_path.to_path_buf(),
                 message: format!("tile {c},{r} of level {l} was never encoded"),
-            })
+            })?;
+            let mut bytes = vec![0u8; len];
+            file.seek(SeekFrom::Start(at)).map_err(spill_io)?;
+            file.read_exact(&mut bytes).map_err(spill_io)?;
+            Ok(bytes)
         },
     )
 }

@@ -20,6 +20,8 @@
 //! (`floor(W / 2^k)` x `floor(H / 2^k)`, as GDAL's COG driver sizes them). Tile `(col, row)`
 //! of a level covers pixels `col * tile ..` and rows `row * tile ..` of that level.
 
+pub use crate::io::sink::{Compression, Resampling, COG_BLOCK_SIZES};
+
 pub mod cog;
 pub mod encode;
 pub mod from_staging;
@@ -71,50 +73,6 @@ impl SampleType {
     }
 }
 
-/// The compression of the stored tiles (TIFF Compression, tag 259).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[non_exhaustive]
-pub enum Codec {
-    /// Uncompressed (1).
-    None,
-    /// DEFLATE with the zlib wrapper (8, "Adobe deflate"), as GDAL writes it.
-    Deflate,
-    /// Zstandard (50000).
-    Zstd,
-    /// LZW, TIFF flavour (5): MSB-first codes, early code-size change.
-    Lzw,
-}
-
-crate::kernel::named_enum!(Codec, "compress", {
-    None => "none",
-    Deflate => "deflate",
-    Zstd => "zstd",
-    Lzw => "lzw",
-});
-
-impl Codec {
-    /// The TIFF Compression tag value.
-    pub fn tiff_code(self) -> u16 {
-        match self {
-            Codec::None => 1,
-            Codec::Lzw => 5,
-            Codec::Deflate => 8,
-            Codec::Zstd => 50000,
-        }
-    }
-
-    /// The levels the codec takes (`None` when it takes none) and GDAL's default level:
-    /// DEFLATE 1..=12 (libdeflate's range, GDAL's `ZLEVEL`), default 6; ZSTD 1..=22
-    /// (`ZSTD_LEVEL`), default 9.
-    pub fn levels(self) -> Option<(std::ops::RangeInclusive<u32>, u32)> {
-        match self {
-            Codec::Deflate => Some((1..=12, 6)),
-            Codec::Zstd => Some((1..=22, 9)),
-            Codec::None | Codec::Lzw => None,
-        }
-    }
-}
-
 /// The TIFF predictor (tag 317) applied to each tile row before compression.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[non_exhaustive]
@@ -138,28 +96,9 @@ impl Predictor {
     }
 }
 
-/// How overview cells are computed from the level below.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-#[non_exhaustive]
-pub enum Resampling {
-    /// Area-weighted mean of the valid source cells (GDAL's AVERAGE).
-    #[default]
-    Average,
-    /// The source cell under the centre of the overview cell (GDAL's NEAREST).
-    Nearest,
-}
-
-crate::kernel::named_enum!(Resampling, "resampling", {
-    Average => "average",
-    Nearest => "nearest",
-});
-
-/// The tile sizes the writer accepts (pixels per side).
-pub const TILE_SIZES: [usize; 3] = [256, 512, 1024];
-
-/// Refuses a tile size other than [`TILE_SIZES`].
+/// Refuses a tile size other than [`COG_BLOCK_SIZES`].
 pub(crate) fn check_tile_size(tile: usize) -> crate::Result<()> {
-    if TILE_SIZES.contains(&tile) {
+    if COG_BLOCK_SIZES.contains(&tile) {
         Ok(())
     } else {
         Err(crate::Error::InvalidParameter {
