@@ -330,7 +330,9 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         }
     }
     progress.finish();
-    finish_cog(staging, progress)?;
+    // Assembly takes no `--memory`: the COG phase gets a render's default budget.
+    let budget = crate::engine::memory_budget_bytes(crate::engine::DEFAULT_MEMORY_MIB)?;
+    finish_cog(staging, budget, progress)?;
     created.keep();
     Ok(AssembleReport {
         shards: n,

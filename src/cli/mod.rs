@@ -126,8 +126,14 @@ fn run_product(cfg: Config) -> Result<()> {
             ),
             _ => String::new(),
         };
+        let cog = match report.cog_writer {
+            Some(terrain_ao::io::cog::FinishedBy::Gdal) => {
+                "; COG by GDAL's driver (its rows would not fit in --memory)"
+            }
+            _ => "",
+        };
         eprintln!(
-            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s busy{kernel_cpu}{rate}{threads}",
+            "wrote {} ({} x {} cells, {} blocks: {} computed, {} all-nodata, {} resumed) in {:.2} s; kernel {:.2} s busy{kernel_cpu}{rate}{threads}{cog}",
             what,
             report.width,
             report.height,

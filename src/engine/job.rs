@@ -100,6 +100,9 @@ pub enum ResumeMode {
     Required,
 }
 
+/// The memory budget (`--memory`, MiB) of a render that names none, and of an assembly.
+pub const DEFAULT_MEMORY_MIB: usize = 1024;
+
 /// A validated `ao` job.
 #[derive(Debug, Clone)]
 pub struct RenderJob {
@@ -215,7 +218,7 @@ impl RenderJob {
             staging: StagingCodec::Auto,
             threads: None,
             block_size: 1024,
-            memory_mib: 1024,
+            memory_mib: DEFAULT_MEMORY_MIB,
             region: Region::Whole,
             resume: ResumeMode::Auto,
             checkpoint: Duration::from_secs(5),

@@ -56,8 +56,8 @@ pub use compute::{ao_in_memory, compute_block, halo_for_raster, Split};
 pub(crate) use job::{check_render_files, cog_written_files};
 pub use job::{
     check_threads, checkpoint_from_secs, lock_path, max_threads, part_stem, resolve_region,
-    OutputPaths, Preview, Region, RenderJob, ResumeMode, DEFAULT_PREVIEW_SIZE, MAX_BLOCK,
-    MAX_CHECKPOINT_SECS, MIN_BLOCK, PREVIEW_SIZES,
+    OutputPaths, Preview, Region, RenderJob, ResumeMode, DEFAULT_MEMORY_MIB, DEFAULT_PREVIEW_SIZE,
+    MAX_BLOCK, MAX_CHECKPOINT_SECS, MIN_BLOCK, PREVIEW_SIZES,
 };
 pub use memory::{
     gdal_cache_bytes, memory_budget_bytes, MemoryPlan, PlanSizes, COMPUTE_BLOCKS, MAX_MEMORY_MIB,
@@ -158,6 +158,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         },
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
+    let finish_budget = memory_budget_bytes(job.memory_mib)?;
     marks.mark("worker pool built, memory planned");
 
     // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.
@@ -282,6 +283,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     output_type: job.output_type,
                     aligned: job.block_size.is_multiple_of(TILE_SIZE),
                     progress,
+                    budget: finish_budget,
                 }
                 .run()
             })
@@ -310,7 +312,10 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         let write_result = writer.join().unwrap_or_else(|_| Err(panicked("writer")));
         marks.mark("writer done (last commits and the COG)");
         report.reader_cpu = reader_cpu;
-        report.writer_cpu = write_result.as_ref().ok().copied().flatten();
+        if let Ok((cpu, by)) = &write_result {
+            report.writer_cpu = *cpu;
+            report.cog_writer = *by;
+        }
         let write_result = write_result.map(|_| ());
         // The first real cause wins: a writer failure makes the compute stage's send fail.
         write_result.and(computed).and(read_result)

@@ -41,6 +41,9 @@ pub struct RenderReport {
     /// CPU time of the writer thread in the AO phase (staging writes, commits, journal; not
     /// the COG), where reported.
     pub writer_cpu: Option<Duration>,
+    /// Which writer made the COG: terrain-ao's own, or GDAL's COG driver when the own one's
+    /// rows would not fit in the memory budget (`None`: no COG was made, e.g. a shard).
+    pub cog_writer: Option<crate::io::cog::FinishedBy>,
     /// The most bytes of recycled block buffers (elevations, A values, encoded tiles) out at
     /// once during the blocks.
     pub recycled_peak_bytes: usize,

@@ -16,17 +16,22 @@
 //! 2. **Commit** ([`Staging::commit`]): close the dataset (this, not `FlushCache`, is what
 //!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
 //!    commit may the journal record the blocks written before it.
-//! 3. **Finish** ([`Staging::finish`]): GDAL's COG driver copies the staging file into
-//!    `OUT.partial.cog.tif` with the [`super::sink::CogOptions`] (codec, level, tile size,
-//!    overviews and their resampling; by default DEFLATE, 512, AVERAGE overviews) and the
-//!    staging file's metadata; that file is fsynced and renamed to `OUT`,
+//! 3. **Finish** ([`Staging::finish`]): the staging file becomes `OUT.partial.cog.tif` with
+//!    the [`super::sink::CogOptions`] (codec, level, tile size, overviews and their
+//!    resampling; by default DEFLATE, 512, AVERAGE overviews) and the staging file's metadata,
+//!    written by terrain-ao's own COG writer ([`super::tiff`]: the staging file read once, the
+//!    overviews built from its rows, every tile encoded on the rayon pool, the file laid out
+//!    from the encoded tiles). When that writer's rows (a few tile rows of the full width,
+//!    [`staging_cog_memory`]) would not fit in the memory budget beside GDAL's cache, GDAL's
+//!    COG driver makes the file instead, within its block cache ([`FinishedBy`] says which,
+//!    and the CLI's summary names GDAL's). The file is fsynced and renamed to `OUT`,
 //!    and the staging file and journal are removed. `OUT` therefore only ever appears
 //!    complete. An uncompressed COG that cannot fit in the free space is refused before the
 //!    copy; a copy that fails on a full disk says so (GDAL's own last message there is about
 //!    a directory or block it could not read back). Either way the finishing file goes and
 //!    the staging file and journal stay, so a re-run with room finishes.
 
-use std::ffi::CString;
+use std::ffi::{c_int, c_void, CString};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -508,7 +513,7 @@ impl Staging {
     /// Turns the staging file into the final COG at `spec.path` (see the module docs) and
     /// deletes the staging file.
     /// `progress(fraction)` is called as GDAL copies.
-    pub fn finish(mut self, progress: &mut dyn FnMut(f64)) -> Result<()> {
+    pub fn finish(mut self, budget: usize, progress: &mut dyn FnMut(f64)) -> Result<FinishedBy> {
         self.close()?;
         let out = self.spec.path.clone();
         let fin = finishing_path(&out);
@@ -540,13 +545,41 @@ impl Staging {
         }
         let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
         let _ = super::take_gdal_errors();
-        let result = write_finishing(&src, &fin, &self.spec.cog, progress);
+        // terrain-ao's writer holds a few tile rows of the full width (see
+        // `tiff::from_staging`); when those do not fit in what the budget leaves beside GDAL's
+        // cache (outputs very wide for their `--memory`), GDAL's COG driver makes the file
+        // within its block cache instead, at its (slower, serial) pace.
+        let bytes_per_cell = self.spec.output_type.tile_bytes_per_cell();
+        let need = staging_cog_memory(self.spec.width, bytes_per_cell, self.spec.cog.block_size);
+        let room = budget.saturating_sub(crate::engine::gdal_cache_bytes(budget));
+        let by = if need <= room {
+            FinishedBy::TerrainAo
+        } else {
+            FinishedBy::Gdal
+        };
+        let result = match by {
+            FinishedBy::TerrainAo => write_finishing(&src, &fin, &self.spec.cog, progress),
+            FinishedBy::Gdal => create_copy_with_progress(
+                "COG",
+                &src,
+                &fin,
+                &self.spec.cog.gdal_options(),
+                progress,
+            )
+            .map_err(werr),
+        };
         drop(src);
         if let Err(e) = result {
             let _ = std::fs::remove_file(&fin);
+            // GDAL's last message is often a consequence (a directory or block it could not
+            // read back); the cause is among the earlier ones (errno's text), or shows as a
+            // disk that had less room than the COG might take.
             let said_full = match &e {
                 Error::Io { cause, .. } => cause.kind() == std::io::ErrorKind::StorageFull,
-                e => e.to_string().contains("No space left on device"),
+                e => super::take_gdal_errors()
+                    .iter()
+                    .chain([&e.to_string()])
+                    .any(|m| m.contains("No space left on device")),
             };
             if said_full || free.is_some_and(|f| f < upper) {
                 return Err(no_space(format!(
@@ -574,8 +607,28 @@ impl Staging {
         })?;
         fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
         let _ = std::fs::remove_file(&self.path);
-        Ok(())
+        Ok(by)
     }
+}
+
+/// Which writer made a finished COG.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum FinishedBy {
+    /// terrain-ao's own ([`super::tiff`]): tiles encoded in parallel, overviews from a pyramid.
+    TerrainAo,
+    /// GDAL's COG driver: when the own writer's rows would not fit in the memory budget.
+    Gdal,
+}
+
+/// Bytes terrain-ao's writer holds to make a COG `width` cells wide of `bytes_per_cell`
+/// (all bands) with `tile`-sided tiles: the strip read from the staging file and its
+/// interleaved copy (a tile row each), the strip's raw tiles and their encoded bytes being
+/// handed to the encoder (at most a tile row each, the overviews' adding under a half), and
+/// the pyramid's bands (under `width * (2 tile + 10)` cells, [`super::tiff::overview`]).
+pub fn staging_cog_memory(width: usize, bytes_per_cell: usize, tile: usize) -> usize {
+    let row = width.saturating_mul(bytes_per_cell);
+    row.saturating_mul(tile.saturating_mul(6).saturating_add(10))
 }
 
 /// Writes the COG of the staging dataset `src` to `fin` with terrain-ao's own writer
@@ -754,6 +807,75 @@ pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Resul
         message: gdal_message(e),
     })?;
     Ok(Tile { window, data })
+}
+
+/// GDALCreateCopy with a progress callback (the `gdal` crate's `create_copy` has none).
+fn create_copy_with_progress(
+    driver: &str,
+    src: &Dataset,
+    dst: &Path,
+    options: &[String],
+    progress: &mut dyn FnMut(f64),
+) -> std::result::Result<(), String> {
+    let driver = DriverManager::get_driver_by_name(driver).map_err(gdal_message)?;
+    let c_dst = CString::new(dst.to_string_lossy().as_bytes()).map_err(|e| e.to_string())?;
+    let c_opts: Vec<CString> = options
+        .iter()
+        .map(|o| CString::new(o.as_str()).map_err(|e| e.to_string()))
+        .collect::<std::result::Result<_, _>>()?;
+    let mut ptrs: Vec<*mut std::ffi::c_char> =
+        c_opts.iter().map(|c| c.as_ptr() as *mut _).collect();
+    ptrs.push(std::ptr::null_mut());
+
+    unsafe extern "C" fn on_progress(
+        complete: f64,
+        _message: *const std::ffi::c_char,
+        arg: *mut c_void,
+    ) -> c_int {
+        // SAFETY: `arg` is the `&mut &mut dyn FnMut(f64)` passed below, alive for the whole
+        // GDALCreateCopy call that invokes this callback, on the same thread.
+        let f = unsafe { &mut *(arg as *mut &mut dyn FnMut(f64)) };
+        f(complete);
+        1
+    }
+    let mut progress_ref: &mut dyn FnMut(f64) = progress;
+    // SAFETY: all pointers are valid for the call: the driver and source handles come from
+    // live `gdal` objects, `c_dst` and `ptrs` (a NULL-terminated list of C strings owned by
+    // `c_opts`) outlive it, and the progress argument points at `progress_ref` (see above).
+    let handle = unsafe {
+        gdal_sys::GDALCreateCopy(
+            driver.c_driver(),
+            c_dst.as_ptr(),
+            src.c_dataset(),
+            0,
+            ptrs.as_mut_ptr(),
+            Some(on_progress),
+            &mut progress_ref as *mut &mut dyn FnMut(f64) as *mut c_void,
+        )
+    };
+    if handle.is_null() {
+        // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated
+        // string owned by GDAL, valid until the next GDAL call on this thread.
+        let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }
+            .to_string_lossy()
+            .into_owned();
+        return Err(if msg.is_empty() {
+            "GDAL could not create the COG".into()
+        } else {
+            msg
+        });
+    }
+    // SAFETY: `handle` is a dataset GDALCreateCopy just returned; closing it once is how its
+    // ownership ends. GDALClose flushes and reports errors through CPLGetLastErrorType.
+    let err = unsafe {
+        gdal_sys::CPLErrorReset();
+        gdal_sys::GDALClose(handle);
+        gdal_sys::CPLGetLastErrorType()
+    };
+    if err == gdal_sys::CPLErr::CE_Failure || err == gdal_sys::CPLErr::CE_Fatal {
+        return Err("GDAL failed while closing the COG".into());
+    }
+    Ok(())
 }
 
 #[cfg(test)]

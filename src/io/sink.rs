@@ -284,6 +284,31 @@ impl CogOptions {
         }
         Ok(())
     }
+
+    /// The COG driver's creation options for these settings (and BigTIFF when needed).
+    pub fn gdal_options(&self) -> Vec<String> {
+        let mut opts = vec![
+            format!("COMPRESS={}", self.compression.gdal_name()),
+            format!("BLOCKSIZE={}", self.block_size),
+            format!("RESAMPLING={}", self.resampling.gdal_name()),
+            format!(
+                "OVERVIEWS={}",
+                match self.overviews {
+                    Overviews::Auto => "AUTO",
+                    Overviews::None => "NONE",
+                }
+            ),
+            "BIGTIFF=IF_SAFER".into(),
+            "NUM_THREADS=ALL_CPUS".into(),
+        ];
+        if self.compression != Compression::None {
+            opts.push("PREDICTOR=YES".into());
+        }
+        if let Some(level) = self.level {
+            opts.push(format!("LEVEL={level}"));
+        }
+        opts
+    }
 }
 
 /// What made an output, as its GDAL metadata records it (default domain, visible in

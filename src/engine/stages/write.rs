@@ -10,7 +10,7 @@ use crate::engine::progress::Progress;
 use crate::engine::report::thread_cpu;
 use crate::error::Result;
 use crate::grid::Window;
-use crate::io::cog::{Staging, Tile};
+use crate::io::cog::{FinishedBy, Staging, Tile};
 use crate::io::journal::Journal;
 use crate::io::sink::OutputType;
 
@@ -48,13 +48,15 @@ pub(crate) struct WriteStage<'a> {
     pub aligned: bool,
     /// Progress of the COG phase.
     pub progress: &'a dyn Progress,
+    /// The memory budget (bytes): what the COG phase may hold once the blocks are done.
+    pub budget: usize,
 }
 
 impl WriteStage<'_> {
     /// Writes and journals every tile received, then makes the COG if every block came.
     /// Returns the thread's CPU time up to the end of the AO phase (before the COG), if
-    /// reported.
-    pub(crate) fn run(self) -> Result<Option<Duration>> {
+    /// reported, and which writer made the COG (`None` when none was made).
+    pub(crate) fn run(self) -> Result<(Option<Duration>, Option<FinishedBy>)> {
         let WriteStage {
             mut staging,
             mut journal,
@@ -65,6 +67,7 @@ impl WriteStage<'_> {
             output_type,
             aligned,
             progress,
+            budget,
         } = self;
         let mut pending: Vec<(usize, u64)> = Vec::new();
         let mut last = Instant::now();
@@ -109,24 +112,28 @@ impl WriteStage<'_> {
         journal.record(&pending)?;
         let ao_cpu = thread_cpu();
         if !complete {
-            return Ok(ao_cpu);
+            return Ok((ao_cpu, None));
         }
         progress.finish();
         if cog.is_none() {
             // A shard: its part file and journal stay for `assemble`.
-            return Ok(ao_cpu);
+            return Ok((ao_cpu, None));
         }
-        finish_cog(staging, progress)?;
+        let by = finish_cog(staging, budget, progress)?;
         journal.remove()?;
-        Ok(ao_cpu)
+        Ok((ao_cpu, Some(by)))
     }
 }
 
 /// Turns a complete staging file into the COG, as a progress phase of its own.
-pub(crate) fn finish_cog(staging: Staging, progress: &dyn Progress) -> Result<()> {
+pub(crate) fn finish_cog(
+    staging: Staging,
+    budget: usize,
+    progress: &dyn Progress,
+) -> Result<FinishedBy> {
     progress.start("writing COG", 1000, "permille");
     let mut done = 0u64;
-    staging.finish(&mut |f| {
+    let by = staging.finish(budget, &mut |f| {
         let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
         if now > done {
             progress.advance(now - done, 0);
@@ -134,5 +141,5 @@ pub(crate) fn finish_cog(staging: Staging, progress: &dyn Progress) -> Result<()
         }
     })?;
     progress.finish();
-    Ok(())
+    Ok(by)
 }

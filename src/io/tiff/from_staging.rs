@@ -1,8 +1,8 @@
 //! A COG from a finished staging GeoTIFF, without GDAL's COG driver: the staging file's rows
 //! are read through GDAL in strips of one tile row, fed to the [`Pyramid`] (base tiles and
 //! overviews at once), the tiles each strip completes are encoded on the rayon pool while the
-//! next strip is read, and [`write_cog`] lays the file out. The entry point the engine's
-//! finish can switch to; not used by it yet.
+//! next strip is read, and [`write_cog`] lays the file out. The engine's finish
+//! ([`crate::io::cog::Staging::finish`]) when these rows fit in its memory budget.
 //!
 //! Input: one band of u8, u16 or f32 (its nodata value, if any, is the output's), or four u8
 //! bands, the fourth being alpha (RGBA). CRS and geotransform come from the staging dataset.

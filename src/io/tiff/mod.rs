@@ -1,8 +1,9 @@
 //! The next output stage (issue #13): a Cloud-Optimized GeoTIFF written by terrain-ao itself
 //! from tiles that are already encoded, so that the finish and the assembly of shards become
-//! byte copies. **Not yet used by the engine**: the engine still finishes through GDAL's COG
-//! driver ([`crate::io::cog`]); this module is public (and hidden from the docs) only so that
-//! the integration tests can drive it against GDAL until the engine switches over.
+//! byte copies. Today the engine's finish uses it on the staging file
+//! ([`crate::io::cog::Staging::finish`], through [`from_staging`]); encoding at the workers,
+//! the tile store and byte-copy assembly are the next steps. The module is public (and hidden
+//! from the docs) so that the integration tests can drive it against GDAL.
 //!
 //! - [`encode`]: one tile's samples to the bytes stored in the file (predictor, then codec): a
 //!   pure function, safe to call from every worker thread;
