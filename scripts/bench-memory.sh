@@ -15,6 +15,7 @@
 #   - the kernel's busy wall time (some block in the kernel), which the reader, writer and
 #     encoding stretch by sharing the cores: an in-run figure that hides most of their cost.
 # Exits 1 if peak RSS >= 512 MiB.
+# BENCH_MEMORY_BIN=PATH runs another build's binary (to compare two builds on the same DEM).
 #
 # Temporary data (tile, VRT, output: a few GB at most) goes to a fresh directory under WORKDIR
 # (default: a mktemp directory) and is removed at the end. Needs /usr/bin/python3 with numpy and
@@ -57,8 +58,13 @@ cleanup() {
 }
 trap cleanup EXIT
 
-cargo build --release --quiet
-BIN=$PWD/target/release/terrain-ao
+# BENCH_MEMORY_BIN: another build's binary, to compare two builds on the same DEM.
+if [ -n "${BENCH_MEMORY_BIN:-}" ]; then
+  BIN=$BENCH_MEMORY_BIN
+else
+  cargo build --release --quiet
+  BIN=$PWD/target/release/terrain-ao
+fi
 
 echo "bench-memory: building the ${SIZE} x ${SIZE} DEM in $WORK" >&2
 "$PY" - "$WORK" "$SIZE" "$TILE" <<'EOF'
