@@ -53,6 +53,7 @@
 //! (a commit the file system lost, a torn write) is computed again instead of trusted.
 
 use std::collections::BTreeMap;
+use std::fmt::Display;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -320,84 +321,54 @@ impl Manifest {
     /// same render.
     pub fn changes(&self, now: &Manifest) -> Vec<String> {
         let mut out = Vec::new();
-        let mut field = |name: &str, a: String, b: String| {
+        // Fields are compared as they are shown, so a phrase never says `x changed x -> x`.
+        let mut field = |name: &str, a: &dyn Display, b: &dyn Display| {
+            let (a, b) = (a.to_string(), b.to_string());
             if a != b {
                 out.push(format!("{name} changed {a} -> {b}"));
             }
         };
-        field(
-            "journal format",
-            self.format.to_string(),
-            now.format.to_string(),
-        );
-        field(
-            "tool version",
-            self.tool_version.clone(),
-            now.tool_version.clone(),
-        );
-        field("output", self.output.clone(), now.output.clone());
-        field(
-            "band",
-            self.raster.band.to_string(),
-            now.raster.band.to_string(),
-        );
+        field("journal format", &self.format, &now.format);
+        field("tool version", &self.tool_version, &now.tool_version);
+        field("output", &self.output, &now.output);
+        field("band", &self.raster.band, &now.raster.band);
         if self.raster.zfactor.to_bits() != now.raster.zfactor.to_bits() {
-            field(
-                "zfactor",
-                self.raster.zfactor.to_string(),
-                now.raster.zfactor.to_string(),
-            );
+            field("zfactor", &self.raster.zfactor, &now.raster.zfactor);
         }
         field(
             "open options",
-            format!("[{}]", self.raster.open_options.join(" ")),
-            format!("[{}]", now.raster.open_options.join(" ")),
+            &format!("[{}]", self.raster.open_options.join(" ")),
+            &format!("[{}]", now.raster.open_options.join(" ")),
         );
         let bits = |g: &[f64; 6]| g.map(f64::to_bits);
         if bits(&self.raster.geotransform) != bits(&now.raster.geotransform) {
             field(
                 "geotransform",
-                format!("{:?}", self.raster.geotransform),
-                format!("{:?}", now.raster.geotransform),
+                &format!("{:?}", self.raster.geotransform),
+                &format!("{:?}", now.raster.geotransform),
             );
         }
         let (p, q) = (&self.plan, &now.plan);
         field(
             "raster size",
-            format!("{}x{}", p.raster_width, p.raster_height),
-            format!("{}x{}", q.raster_width, q.raster_height),
+            &format!("{}x{}", p.raster_width, p.raster_height),
+            &format!("{}x{}", q.raster_width, q.raster_height),
         );
         let win = |w: &[usize; 4]| format!("{},{} {}x{}", w[0], w[1], w[2], w[3]);
-        field("window", win(&p.window), win(&q.window));
-        field("block", p.block_size.to_string(), q.block_size.to_string());
+        field("window", &win(&p.window), &win(&q.window));
+        field("block", &p.block_size, &q.block_size);
         field(
             "output type",
-            output_type_name(p.output_type),
-            output_type_name(q.output_type),
+            &output_type_name(p.output_type),
+            &output_type_name(q.output_type),
         );
         let (c, d) = (&p.cog, &q.cog);
-        field(
-            "compress",
-            c.compression.to_string(),
-            d.compression.to_string(),
-        );
+        field("compress", &c.compression, &d.compression);
         let level = |l: Option<u32>| l.map_or("default".into(), |l| l.to_string());
-        field("level", level(c.level), level(d.level));
-        field(
-            "blocksize",
-            c.block_size.to_string(),
-            d.block_size.to_string(),
-        );
-        field(
-            "overviews",
-            c.overviews.to_string(),
-            d.overviews.to_string(),
-        );
-        field(
-            "resampling",
-            c.resampling.to_string(),
-            d.resampling.to_string(),
-        );
+        field("level", &level(c.level), &level(d.level));
+        field("blocksize", &c.block_size, &d.block_size);
+        field("overviews", &c.overviews, &d.overviews);
+        field("resampling", &c.resampling, &d.resampling);
         let shard = |s: &Option<ShardRecord>| match s {
             Some(s) => format!(
                 "{}/{} (blocks {}..{})",
@@ -405,7 +376,7 @@ impl Manifest {
             ),
             None => "none".into(),
         };
-        field("shard", shard(&self.shard), shard(&now.shard));
+        field("shard", &shard(&self.shard), &shard(&now.shard));
         let (a, b) = (
             toml::Value::Table(self.product.clone()),
             toml::Value::Table(now.product.clone()),

@@ -54,49 +54,36 @@ pub trait Sample: Copy + Send + Sync + PartialEq + 'static {
     fn as_samples(s: &[Self]) -> Samples<'_>;
 }
 
-impl Sample for u8 {
-    const TYPE: SampleType = SampleType::U8;
-    fn as_samples(s: &[Self]) -> Samples<'_> {
-        Samples::U8(s)
-    }
-    fn to_f64(self) -> f64 {
-        f64::from(self)
-    }
-    fn from_mean(m: f64) -> Self {
-        (m + 0.5).floor().clamp(0.0, 255.0) as u8
-    }
-    fn from_nodata(v: f64) -> Self {
-        v as u8
-    }
-    fn is_nodata(self, nodata: Self) -> bool {
-        self == nodata
-    }
-    fn is_zero(self) -> bool {
-        self == 0
-    }
+/// [`Sample`] for an unsigned integer type `$t` (variant `$variant` of [`SampleType`] and
+/// [`Samples`]): means rounded half up and clamped to `0..=$t::MAX`, nodata compared exactly.
+macro_rules! unsigned_sample {
+    ($t:ty, $variant:ident) => {
+        impl Sample for $t {
+            const TYPE: SampleType = SampleType::$variant;
+            fn as_samples(s: &[Self]) -> Samples<'_> {
+                Samples::$variant(s)
+            }
+            fn to_f64(self) -> f64 {
+                f64::from(self)
+            }
+            fn from_mean(m: f64) -> Self {
+                (m + 0.5).floor().clamp(0.0, f64::from(<$t>::MAX)) as $t
+            }
+            fn from_nodata(v: f64) -> Self {
+                v as $t
+            }
+            fn is_nodata(self, nodata: Self) -> bool {
+                self == nodata
+            }
+            fn is_zero(self) -> bool {
+                self == 0
+            }
+        }
+    };
 }
 
-impl Sample for u16 {
-    const TYPE: SampleType = SampleType::U16;
-    fn as_samples(s: &[Self]) -> Samples<'_> {
-        Samples::U16(s)
-    }
-    fn to_f64(self) -> f64 {
-        f64::from(self)
-    }
-    fn from_mean(m: f64) -> Self {
-        (m + 0.5).floor().clamp(0.0, 65535.0) as u16
-    }
-    fn from_nodata(v: f64) -> Self {
-        v as u16
-    }
-    fn is_nodata(self, nodata: Self) -> bool {
-        self == nodata
-    }
-    fn is_zero(self) -> bool {
-        self == 0
-    }
-}
+unsigned_sample!(u8, U8);
+unsigned_sample!(u16, U16);
 
 impl Sample for f32 {
     const TYPE: SampleType = SampleType::F32;
