@@ -8,7 +8,10 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::{bin, cog_validator, dem_path, gdal_tool, read_band_f32, render};
+use common::{
+    assert_full_cog, bin, dem_path, gdal_convert, gdalinfo, read_band_f32, read_whole, render,
+    run_success,
+};
 
 /// Runs the binary with `args` (no GDAL side files), returning the output.
 fn run(args: &[&str]) -> std::process::Output {
@@ -27,23 +30,6 @@ fn run_ok(args: &[&str]) {
         "terrain-ao {args:?}: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-}
-
-/// `gdalinfo ARGS PATH` (no side files), asserting success.
-fn gdalinfo(path: &Path, args: &[&str]) -> String {
-    let o = Command::new("gdalinfo")
-        .args(args)
-        .arg(path)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run gdalinfo");
-    assert!(
-        o.status.success(),
-        "gdalinfo {}: {}",
-        path.display(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
 /// The value of the first `KEY=` item in a gdalinfo listing.
@@ -70,47 +56,23 @@ fn overviews(info: &str) -> Vec<String> {
         .unwrap_or_default()
 }
 
-fn assert_valid_cog(path: &Path) {
-    let Some(validator) = cog_validator() else {
-        common::skip("the COG validator (python3-gdal) is not installed");
-        return;
-    };
-    let o = Command::new("/usr/bin/python3")
-        .arg(validator)
-        .arg("--full-check=yes")
-        .arg(path)
-        .output()
-        .expect("run the COG validator");
-    assert!(
-        o.status.success(),
-        "{} is not a valid COG: {}{}",
-        path.display(),
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
-
 /// The bundled mountain DEM with a nodata collar 40 cells wide on the left, 30 on top and
 /// 40 / 30 on the right and bottom (outside the source window), nodata -9999: 14.26 % of
 /// its cells.
 fn collar_dem(dir: &Path) -> PathBuf {
     let out = dir.join("collar.tif");
     let src = dem_path("bigtujunga_30m.tif");
-    gdal_tool(
-        "gdal_translate",
-        &[
-            "-q",
-            "-a_nodata",
-            "-9999",
-            "-srcwin",
-            "-40",
-            "-30",
-            "1277",
-            "703",
-            src.to_str().unwrap(),
-            out.to_str().unwrap(),
-        ],
-    );
+    let args = [
+        "-q",
+        "-a_nodata",
+        "-9999",
+        "-srcwin",
+        "-40",
+        "-30",
+        "1277",
+        "703",
+    ];
+    gdal_convert("gdal_translate", &args, &src, &out);
     out
 }
 
@@ -120,6 +82,57 @@ fn collar_cells(path: &Path) -> Vec<bool> {
 }
 
 const FAST: [&str; 4] = ["--radius", "8", "--rays", "8"];
+
+/// `path` warped to EPSG:3857 by `gdalwarp` (its defaults: nearest, the source's nodata or
+/// alpha carried), as `warped.tif` in `dir`.
+fn warp_to_3857(dir: &Path, path: &Path) -> PathBuf {
+    let warped = dir.join("warped.tif");
+    gdal_convert("gdalwarp", &["-q", "-t_srs", "EPSG:3857"], path, &warped);
+    warped
+}
+
+/// `dem` rendered by [`RGB_RECIPE`] as `rgb.tif` in `dir`.
+fn render_rgb(dir: &Path, dem: &Path) -> PathBuf {
+    let recipe = dir.join("rgb.toml");
+    std::fs::write(&recipe, RGB_RECIPE).unwrap();
+    let out = dir.join("rgb.tif");
+    run_ok(&[
+        "render",
+        recipe.to_str().unwrap(),
+        dem.to_str().unwrap(),
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    out
+}
+
+/// `terrain-ao CMD INPUT OUTPUT --quiet ARGS...` (no GDAL side files).
+fn quiet_command(cmd: &str, input: &Path, output: &Path, args: &[&str]) -> Command {
+    let mut c = Command::new(bin());
+    c.args([
+        cmd,
+        input.to_str().unwrap(),
+        output.to_str().unwrap(),
+        "--quiet",
+    ])
+    .args(args)
+    .env("RUST_BACKTRACE", "1")
+    .env("GDAL_PAM_ENABLED", "NO");
+    c
+}
+
+/// [`quiet_command`] run, returning its output.
+fn run_quiet(cmd: &str, input: &Path, output: &Path, args: &[&str]) -> std::process::Output {
+    quiet_command(cmd, input, output, args)
+        .output()
+        .expect("run terrain-ao")
+}
+
+/// [`quiet_command`] run, asserting success.
+fn run_quiet_ok(cmd: &str, input: &Path, output: &Path, args: &[&str]) {
+    let what = format!("terrain-ao {cmd} {args:?}");
+    run_success(&mut quiet_command(cmd, input, output, args), &what);
+}
 
 #[test]
 fn integer_outputs_have_a_nodata_value_that_gdal_statistics_honour() {
@@ -154,7 +167,7 @@ fn integer_outputs_have_a_nodata_value_that_gdal_statistics_honour() {
             .filter(|(&v, &h)| (v == 0.0) != h)
             .count();
         assert_eq!(wrong, 0, "{ty}: cells where 0 is not the DEM's nodata");
-        assert_valid_cog(&out);
+        assert_full_cog(&out);
     }
 }
 
@@ -164,17 +177,7 @@ fn gdalwarp_keeps_the_nodata_of_a_u8_output() {
     let dem = collar_dem(dir.path());
     let out = dir.path().join("ao.tif");
     render(&dem, &out, &FAST);
-    let warped = dir.path().join("warped.tif");
-    gdal_tool(
-        "gdalwarp",
-        &[
-            "-q",
-            "-t_srs",
-            "EPSG:3857",
-            out.to_str().unwrap(),
-            warped.to_str().unwrap(),
-        ],
-    );
+    let warped = warp_to_3857(dir.path(), &out);
     let info = gdalinfo(&warped, &["-stats"]);
     assert_eq!(item(&info, "NoData Value"), Some("0"), "{info}");
     assert!(
@@ -202,13 +205,7 @@ rays = 8\n";
 /// Band `b` (1-based) of `path` as bytes.
 fn read_band_u8(path: &Path, b: usize) -> Vec<u8> {
     let ds = gdal::Dataset::open(path).expect("open");
-    let (w, h) = ds.raster_size();
-    ds.rasterband(b)
-        .expect("band")
-        .read_as::<u8>((0, 0), (w, h), (w, h), None)
-        .expect("read")
-        .data()
-        .to_vec()
+    read_whole(&ds.rasterband(b).expect("band"))
 }
 
 #[test]
@@ -216,16 +213,7 @@ fn rgb_outputs_have_an_alpha_band_that_gdalwarp_carries() {
     let dir = tempfile::tempdir().unwrap();
     let dem = collar_dem(dir.path());
     let holes = collar_cells(&dem);
-    let recipe = dir.path().join("rgb.toml");
-    std::fs::write(&recipe, RGB_RECIPE).unwrap();
-    let out = dir.path().join("rgb.tif");
-    run_ok(&[
-        "render",
-        recipe.to_str().unwrap(),
-        dem.to_str().unwrap(),
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let out = render_rgb(dir.path(), &dem);
     let info = gdalinfo(&out, &[]);
     assert!(
         info.contains("Band 4 Block=512x512 Type=Byte, ColorInterp=Alpha"),
@@ -242,19 +230,9 @@ fn rgb_outputs_have_an_alpha_band_that_gdalwarp_carries() {
         wrong, 0,
         "alpha cells that are not 0 at nodata, 255 elsewhere"
     );
-    assert_valid_cog(&out);
+    assert_full_cog(&out);
 
-    let warped = dir.path().join("warped.tif");
-    gdal_tool(
-        "gdalwarp",
-        &[
-            "-q",
-            "-t_srs",
-            "EPSG:3857",
-            out.to_str().unwrap(),
-            warped.to_str().unwrap(),
-        ],
-    );
+    let warped = warp_to_3857(dir.path(), &out);
     let info = gdalinfo(&warped, &[]);
     assert!(
         info.contains("ColorInterp=Alpha"),
@@ -293,16 +271,7 @@ fn rasterio_reads_the_nodata_as_masked_where_it_is_installed() {
     let n_holes = collar_cells(&dem).iter().filter(|&&h| h).count();
     let out = dir.path().join("ao.tif");
     render(&dem, &out, &FAST);
-    let recipe = dir.path().join("rgb.toml");
-    std::fs::write(&recipe, RGB_RECIPE).unwrap();
-    let rgb = dir.path().join("rgb.tif");
-    run_ok(&[
-        "render",
-        recipe.to_str().unwrap(),
-        dem.to_str().unwrap(),
-        rgb.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let rgb = render_rgb(dir.path(), &dem);
     let script = "import sys, rasterio\n\
                   for f in sys.argv[1:]:\n\
                   \x20   with rasterio.open(f) as d:\n\
@@ -319,6 +288,12 @@ fn rasterio_reads_the_nodata_as_masked_where_it_is_installed() {
         .map(|l| l.trim().parse().unwrap())
         .collect();
     assert_eq!(counts, vec![n_holes, n_holes], "masked cells (u8, rgb)");
+}
+
+/// A `TERRAIN_AO_PARAMS` value (an inline TOML table) parsed.
+fn parse_params(params: &str) -> toml::Value {
+    let mut parsed: toml::Table = toml::from_str(&format!("p = {params}")).unwrap();
+    parsed.remove("p").unwrap()
 }
 
 /// The three provenance items of `path`.
@@ -364,61 +339,40 @@ fn the_output_records_its_product_parameters_and_version() {
     render(&dem, &ao, &["--radius", "7", "--rays", "6", "--flat", "3"]);
     let [product, params, v] = provenance(&ao);
     assert_eq!((product.as_str(), v.as_str()), ("ao", version));
-    let parsed: toml::Table = toml::from_str(&format!("p = {params}")).unwrap();
-    let p = &parsed["p"]["params"];
+    let p = &parse_params(&params)["params"];
     assert_eq!(p["radius_cells"].as_float(), Some(7.0));
     assert_eq!(p["rays"].as_integer(), Some(6));
     assert_eq!(p["flat"].as_float(), Some(3.0));
 
     let hs = dir.path().join("hs.tif");
-    run_ok(&[
-        "hillshade",
-        dem.to_str().unwrap(),
-        hs.to_str().unwrap(),
-        "--azimuth",
-        "300",
-        "--quiet",
-    ]);
+    run_quiet_ok("hillshade", &dem, &hs, &["--azimuth", "300"]);
     let [product, params, _] = provenance(&hs);
     assert_eq!(product, "hillshade");
-    let parsed: toml::Table = toml::from_str(&format!("p = {params}")).unwrap();
-    assert_eq!(parsed["p"]["azimuth_deg"].as_float(), Some(300.0));
+    assert_eq!(parse_params(&params)["azimuth_deg"].as_float(), Some(300.0));
 
     // Two shards and their assembly: the same items as the single render, and the params are
     // the manifest's canonical form.
     let parts = dir.path().join("parts");
-    for i in 0..2 {
-        run_ok(&[
-            "ao",
-            dem.to_str().unwrap(),
-            parts.to_str().unwrap(),
-            "--radius",
-            "7",
-            "--rays",
-            "6",
-            "--flat",
-            "3",
-            "--shard",
-            &format!("{i}/2"),
-            "--quiet",
-        ]);
+    for shard in ["0/2", "1/2"] {
+        let args = [
+            "--radius", "7", "--rays", "6", "--flat", "3", "--shard", shard,
+        ];
+        run_quiet_ok("ao", &dem, &parts, &args);
     }
     let product_table = manifest_product(&parts.join("part-00000-of-00002.journal"));
     let assembled = dir.path().join("assembled.tif");
-    run_ok(&[
-        "assemble",
-        parts.to_str().unwrap(),
-        assembled.to_str().unwrap(),
-        "--quiet",
-    ]);
+    run_quiet_ok("assemble", &parts, &assembled, &[]);
     let got = provenance(&assembled);
     assert_eq!(
         got,
         provenance(&ao),
         "assembled vs single-process provenance"
     );
-    let parsed: toml::Table = toml::from_str(&format!("p = {}", got[1])).unwrap();
-    assert_eq!(parsed["p"], product_table["Ao"], "params vs the manifest");
+    assert_eq!(
+        parse_params(&got[1]),
+        product_table["Ao"],
+        "params vs the manifest"
+    );
 }
 
 /// Renders the bundled DEM as u8 with `extra` options, returning the path and gdalinfo.
@@ -448,7 +402,7 @@ fn compress_and_level_are_the_cogs() {
             shown,
             "--compress {flag}: {info}"
         );
-        assert_valid_cog(&out);
+        assert_full_cog(&out);
     }
     // A level reaches the codec: DEFLATE's fastest level compresses least; ZSTD's sizes
     // on this raster are not monotonic in the level (GDAL's own COG of it with LEVEL=1, 9
@@ -480,11 +434,11 @@ fn blocksize_and_overviews_shape_the_cog() {
             "--blocksize {size}: {info}"
         );
         assert_eq!(overviews(&info).len(), levels, "--blocksize {size}: {info}");
-        assert_valid_cog(&out);
+        assert_full_cog(&out);
     }
     let (out, info) = render_with(dir.path(), "none.tif", &["--overviews", "none"]);
     assert!(overviews(&info).is_empty(), "--overviews none: {info}");
-    assert_valid_cog(&out);
+    assert_full_cog(&out);
     let (_, info) = render_with(dir.path(), "auto.tif", &["--overviews", "AUTO"]);
     assert_eq!(overviews(&info), vec!["598x321", "299x160"]);
 }
@@ -493,20 +447,9 @@ fn blocksize_and_overviews_shape_the_cog() {
 fn base_and_overview(path: &Path) -> (Vec<u8>, usize, Vec<u8>, usize, usize) {
     let ds = gdal::Dataset::open(path).unwrap();
     let band = ds.rasterband(1).unwrap();
-    let (w, h) = ds.raster_size();
-    let base = band
-        .read_as::<u8>((0, 0), (w, h), (w, h), None)
-        .unwrap()
-        .data()
-        .to_vec();
     let ov = band.overview(0).unwrap();
-    let (ow, oh) = ov.size();
-    let o = ov
-        .read_as::<u8>((0, 0), (ow, oh), (ow, oh), None)
-        .unwrap()
-        .data()
-        .to_vec();
-    (base, w, o, ow, oh)
+    let ((w, _), (ow, oh)) = (band.size(), ov.size());
+    (read_whole(&band), w, read_whole(&ov), ow, oh)
 }
 
 #[test]
@@ -624,23 +567,11 @@ fn output_options_are_in_the_manifest_resume_and_assemble_use_them() {
     let dem = dem_path("bigtujunga_30m.tif");
     let dir = tempfile::tempdir().unwrap();
     let parts = dir.path().join("parts");
-    let shard = |i: usize, extra: &[&str]| {
-        let mut a = vec![
-            "ao",
-            dem.to_str().unwrap(),
-            parts.to_str().unwrap(),
-            "--radius",
-            "6",
-            "--rays",
-            "4",
-            "--block",
-            "256",
-            "--quiet",
+    let shard = |shard: &str, extra: &[&str]| {
+        let fixed = [
+            "--radius", "6", "--rays", "4", "--block", "256", "--shard", shard,
         ];
-        let s = format!("{i}/2");
-        a.extend(["--shard", &s]);
-        a.extend_from_slice(extra);
-        run(&a)
+        run_quiet("ao", &dem, &parts, &[&fixed[..], extra].concat())
     };
     let opts = [
         "--compress",
@@ -650,49 +581,27 @@ fn output_options_are_in_the_manifest_resume_and_assemble_use_them() {
         "--overviews",
         "none",
     ];
-    for i in 0..2 {
+    for i in ["0/2", "1/2"] {
         let o = shard(i, &opts);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
     // A resume with other output options is refused, naming the option.
+    // `opts` with the value after `flag` replaced.
+    let with = |flag: &str, value: &'static str| -> Vec<&str> {
+        let mut a = opts.to_vec();
+        let at = a.iter().position(|&f| f == flag).unwrap() + 1;
+        a[at] = value;
+        a
+    };
     for (other, named) in [
         (
-            vec![
-                "--compress",
-                "deflate",
-                "--blocksize",
-                "256",
-                "--overviews",
-                "none",
-            ],
+            with("--compress", "deflate"),
             "compress changed zstd -> deflate",
         ),
+        (with("--blocksize", "512"), "blocksize changed 256 -> 512"),
+        (opts[..4].to_vec(), "overviews changed none -> auto"),
         (
-            vec![
-                "--compress",
-                "zstd",
-                "--blocksize",
-                "512",
-                "--overviews",
-                "none",
-            ],
-            "blocksize changed 256 -> 512",
-        ),
-        (
-            vec!["--compress", "zstd", "--blocksize", "256"],
-            "overviews changed none -> auto",
-        ),
-        (
-            vec![
-                "--compress",
-                "zstd",
-                "--blocksize",
-                "256",
-                "--overviews",
-                "none",
-                "--level",
-                "5",
-            ],
+            [opts.as_slice(), &["--level", "5"]].concat(),
             "level changed default -> 5",
         ),
         (
@@ -702,7 +611,7 @@ fn output_options_are_in_the_manifest_resume_and_assemble_use_them() {
     ] {
         let mut a = other.clone();
         a.push("--resume");
-        let o = shard(1, &a);
+        let o = shard("1/2", &a);
         let stderr = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success(), "{other:?} resumed: {stderr}");
         assert!(stderr.contains(named), "{other:?}: {stderr}");
@@ -710,15 +619,10 @@ fn output_options_are_in_the_manifest_resume_and_assemble_use_them() {
     }
     // The assembly is laid out as the shards' manifest says.
     let out = dir.path().join("assembled.tif");
-    run_ok(&[
-        "assemble",
-        parts.to_str().unwrap(),
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
+    run_quiet_ok("assemble", &parts, &out, &[]);
     let info = gdalinfo(&out, &[]);
     assert_eq!(item(&info, "COMPRESSION"), Some("ZSTD"), "{info}");
     assert!(info.contains("Block=256x256 "), "{info}");
     assert!(overviews(&info).is_empty(), "{info}");
-    assert_valid_cog(&out);
+    assert_full_cog(&out);
 }

@@ -67,28 +67,23 @@ fn base() -> Option<&'static Base> {
     .as_ref()
 }
 
+/// A scaled to `0..=full` and rounded, with 0 for nodata (NaN) and at least 1 elsewhere.
+fn quantized(a: &[f32], full: f32) -> impl Iterator<Item = f32> + '_ {
+    a.iter().map(move |&v| {
+        if v.is_nan() {
+            0.0
+        } else {
+            (full * v).round().max(1.0)
+        }
+    })
+}
+
 fn to_u8(a: &[f32]) -> Vec<u8> {
-    a.iter()
-        .map(|&v| {
-            if v.is_nan() {
-                0
-            } else {
-                (255.0 * v).round().max(1.0) as u8
-            }
-        })
-        .collect()
+    quantized(a, 255.0).map(|v| v as u8).collect()
 }
 
 fn to_u16(a: &[f32]) -> Vec<u16> {
-    a.iter()
-        .map(|&v| {
-            if v.is_nan() {
-                0
-            } else {
-                (65535.0 * v).round().max(1.0) as u16
-            }
-        })
-        .collect()
+    quantized(a, 65535.0).map(|v| v as u16).collect()
 }
 
 /// A colour ramp of A with alpha 255 on valid cells, 0 (and black) on nodata.
@@ -238,38 +233,6 @@ fn write<T: Sample>(
     Written { path, summary }
 }
 
-/// GDAL's COG validator with `--full-check=yes` passes.
-fn validate(path: &Path) {
-    let Some(validator) = common::cog_validator() else {
-        common::skip("the COG validator (python3-gdal) is not installed");
-        return;
-    };
-    let o = Command::new("/usr/bin/python3")
-        .arg(validator)
-        .arg("--full-check=yes")
-        .arg(path)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("run the COG validator");
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success() && stdout.contains("is a valid cloud optimized GeoTIFF"),
-        "{}: {stdout} {}",
-        path.display(),
-        String::from_utf8_lossy(&o.stderr)
-    );
-}
-
-fn gdalinfo(path: &Path) -> String {
-    let o = Command::new("gdalinfo")
-        .arg(path)
-        .env("GDAL_PAM_ENABLED", "NO")
-        .output()
-        .expect("gdalinfo");
-    assert!(o.status.success(), "gdalinfo {}", path.display());
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
 /// gdalinfo and GDAL's API see the layout, CRS, geotransform, nodata, overviews and
 /// metadata; every cell of every band reads back equal to `data`.
 fn check_file<T: Sample + GdalType + std::fmt::Debug>(
@@ -279,8 +242,8 @@ fn check_file<T: Sample + GdalType + std::fmt::Debug>(
     bands: usize,
     nodata: Option<f64>,
 ) {
-    validate(&w.path);
-    let info = gdalinfo(&w.path);
+    common::assert_full_cog(&w.path);
+    let info = common::gdalinfo(&w.path, &[]);
     for want in [
         "LAYOUT=COG",
         "TERRAIN_AO_PRODUCT=ao",
@@ -347,84 +310,62 @@ fn encoding(codec: Compression, st: SampleType) -> TileEncoding {
     TileEncoding::gdal(codec, st)
 }
 
+/// `data` written with every codec in [`CODECS`] (one band unless RGBA), tiles of `tile`, as
+/// `{name}_{codec}_t{tile}.tif`, each file checked by [`check_file`]; returns what was written.
+fn every_codec<T: Sample + GdalType + std::fmt::Debug>(
+    b: &Base,
+    data: &[T],
+    bands: usize,
+    tile: usize,
+    nodata: Option<f64>,
+    name: &str,
+) -> Vec<Written> {
+    CODECS
+        .into_iter()
+        .map(|codec| {
+            let file = format!("{name}_{codec}_t{tile}.tif");
+            let enc = encoding(codec, T::TYPE);
+            let w = write(
+                b,
+                data,
+                T::TYPE,
+                bands,
+                tile,
+                enc,
+                nodata,
+                BigTiff::Auto,
+                &file,
+            );
+            check_file(b, &w, data, bands, nodata);
+            w
+        })
+        .collect()
+}
+
 #[test]
 fn u8_every_codec_is_a_valid_cog_read_back_exactly() {
     let Some(b) = base() else { return };
-    let data = to_u8(&b.a);
-    for codec in CODECS {
-        let w = write(
-            b,
-            &data,
-            SampleType::U8,
-            1,
-            512,
-            encoding(codec, SampleType::U8),
-            Some(0.0),
-            BigTiff::Auto,
-            &format!("u8_{codec}_t512.tif"),
-        );
-        assert!(!w.summary.bigtiff);
-        check_file(b, &w, &data, 1, Some(0.0));
+    for w in every_codec(b, &to_u8(&b.a), 1, 512, Some(0.0), "u8") {
+        assert!(!w.summary.bigtiff, "{}", w.path.display());
     }
 }
 
 #[test]
 fn u16_every_codec_is_a_valid_cog_read_back_exactly() {
     let Some(b) = base() else { return };
-    let data = to_u16(&b.a);
-    for codec in CODECS {
-        let w = write(
-            b,
-            &data,
-            SampleType::U16,
-            1,
-            256,
-            encoding(codec, SampleType::U16),
-            Some(0.0),
-            BigTiff::Auto,
-            &format!("u16_{codec}_t256.tif"),
-        );
-        check_file(b, &w, &data, 1, Some(0.0));
-    }
+    every_codec(b, &to_u16(&b.a), 1, 256, Some(0.0), "u16");
 }
 
 #[test]
 fn f32_every_codec_is_a_valid_cog_read_back_exactly() {
     let Some(b) = base() else { return };
-    for codec in CODECS {
-        let w = write(
-            b,
-            &b.a,
-            SampleType::F32,
-            1,
-            512,
-            encoding(codec, SampleType::F32),
-            Some(f64::NAN),
-            BigTiff::Auto,
-            &format!("f32_{codec}_t512.tif"),
-        );
-        check_file(b, &w, &b.a, 1, Some(f64::NAN));
-    }
+    every_codec(b, &b.a, 1, 512, Some(f64::NAN), "f32");
 }
 
 #[test]
 fn rgba_every_codec_is_a_valid_cog_read_back_exactly() {
     let Some(b) = base() else { return };
-    let data = to_rgba(&b.a);
-    for codec in CODECS {
-        let w = write(
-            b,
-            &data,
-            SampleType::U8,
-            4,
-            1024,
-            encoding(codec, SampleType::U8),
-            None,
-            BigTiff::Auto,
-            &format!("rgba_{codec}_t1024.tif"),
-        );
-        check_file(b, &w, &data, 4, None);
-    }
+    every_codec(b, &to_rgba(&b.a), 4, 1024, None, "rgba");
 }
 
 #[test]
@@ -499,7 +440,7 @@ fn a_sparse_tile_reads_as_nodata() {
     .expect("write");
     drop(f);
     assert_eq!(summary.tiles, tiles.len() - 1);
-    validate(&path);
+    common::assert_full_cog(&path);
     let got = common::read_band_f32(&path);
     for (i, (g, d)) in got.iter().zip(&data).enumerate() {
         let (x, y) = (i % b.width, i / b.width);
@@ -546,12 +487,7 @@ fn read_overview<T: GdalType + Copy>(path: &Path, i: usize) -> (usize, usize, Ve
     let band = ds.rasterband(1).expect("band");
     let o = band.overview(i).expect("overview");
     let (w, h) = o.size();
-    let v = o
-        .read_as::<T>((0, 0), (w, h), (w, h), None)
-        .expect("read")
-        .into_shape_and_vec()
-        .1;
-    (w, h, v)
+    (w, h, common::read_whole(&o))
 }
 
 /// Ours against GDAL's: sizes equal, nodata exactly where GDAL has it, values within `tol`;
@@ -593,62 +529,59 @@ fn average_overviews_match_gdaladdo_and_the_cog_driver() {
     let cu8 = crop(&u8s, b.width, cw, ch);
     let cf32 = crop(&b.a, b.width, cw, ch);
     assert!(cu8.contains(&0), "the crop has a nodata collar");
+    let addo = |path: &Path| {
+        let args = ["-q", "-r", "average", path.to_str().unwrap(), "2", "4"];
+        common::gdal_tool("gdaladdo", &args);
+    };
     for (name, tol) in [("u8", 1.0), ("f32", 1e-6)] {
         let path = b.dir.join(format!("addo_{name}.tif"));
         let worst = if name == "u8" {
-            gdal_base(b, &cu8, cw, ch, Some(0.0), &path);
-            common::gdal_tool(
-                "gdaladdo",
-                &["-q", "-r", "average", path.to_str().unwrap(), "2", "4"],
-            );
-            compare_levels(
-                &overview_levels(&cu8, cw, ch, 256, Some(0.0)),
-                &path,
-                0u8,
-                tol,
-            )
+            levels_vs_gdal(b, &cu8, (cw, ch, 256), 0u8, tol, &path, &path, addo)
         } else {
-            gdal_base(b, &cf32, cw, ch, Some(f64::NAN), &path);
-            common::gdal_tool(
-                "gdaladdo",
-                &["-q", "-r", "average", path.to_str().unwrap(), "2", "4"],
-            );
-            compare_levels(
-                &overview_levels(&cf32, cw, ch, 256, Some(f64::NAN)),
-                &path,
-                f32::NAN,
-                tol,
-            )
+            levels_vs_gdal(b, &cf32, (cw, ch, 256), f32::NAN, tol, &path, &path, addo)
         };
         eprintln!("{name} {cw}x{ch} vs gdaladdo -r average: largest difference {worst}");
     }
+    let whole = (b.width, b.height, 512);
     for (name, tol) in [("u8", 1.0), ("f32", 1e-6)] {
         let src = b.dir.join(format!("cogsrc_{name}.tif"));
         let cog = b.dir.join(format!("cogdrv_{name}.tif"));
+        let driver = |src: &Path| cog_driver(src, &cog, "NONE", None, 512);
         let worst = if name == "u8" {
-            gdal_base(b, &u8s, b.width, b.height, Some(0.0), &src);
-            cog_driver(&src, &cog, "NONE", None, 512);
-            compare_levels(
-                &overview_levels(&u8s, b.width, b.height, 512, Some(0.0)),
-                &cog,
-                0u8,
-                tol,
-            )
+            levels_vs_gdal(b, &u8s, whole, 0u8, tol, &src, &cog, driver)
         } else {
-            gdal_base(b, &b.a, b.width, b.height, Some(f64::NAN), &src);
-            cog_driver(&src, &cog, "NONE", None, 512);
-            compare_levels(
-                &overview_levels(&b.a, b.width, b.height, 512, Some(f64::NAN)),
-                &cog,
-                f32::NAN,
-                tol,
-            )
+            levels_vs_gdal(b, &b.a, whole, f32::NAN, tol, &src, &cog, driver)
         };
         eprintln!(
             "{name} {}x{} vs the COG driver's AVERAGE: largest difference {worst}",
             b.width, b.height
         );
     }
+}
+
+/// Our overviews of `data` (`(width, height, tile)`, nodata `nodata`) against GDAL's: the
+/// same base written by GDAL to `src`, `overviews` run on it, the levels read from
+/// `gdal_file` ([`compare_levels`] within `tol`); returns the largest difference.
+#[allow(clippy::too_many_arguments)]
+fn levels_vs_gdal<T: Sample + GdalType + std::fmt::Debug>(
+    b: &Base,
+    data: &[T],
+    (w, h, tile): (usize, usize, usize),
+    nodata: T,
+    tol: f64,
+    src: &Path,
+    gdal_file: &Path,
+    overviews: impl FnOnce(&Path),
+) -> f64 {
+    let nd = Some(nodata.to_f64());
+    gdal_base(b, data, w, h, nd, src);
+    overviews(src);
+    compare_levels(
+        &overview_levels(data, w, h, tile, nd),
+        gdal_file,
+        nodata,
+        tol,
+    )
 }
 
 fn cog_driver(src: &Path, out: &Path, compress: &str, level: Option<u32>, tile: usize) {
@@ -872,17 +805,7 @@ fn rgba_from_staging_matches_the_gdal_cog_driver() {
         for i in 0..n as usize {
             let (oo, go) = (ob.overview(i).expect("ovr"), gb.overview(i).expect("ovr"));
             assert_eq!(oo.size(), go.size());
-            let (w, h) = oo.size();
-            let a = oo
-                .read_as::<u8>((0, 0), (w, h), (w, h), None)
-                .expect("read")
-                .into_shape_and_vec()
-                .1;
-            let c = go
-                .read_as::<u8>((0, 0), (w, h), (w, h), None)
-                .expect("read")
-                .into_shape_and_vec()
-                .1;
+            let (a, c) = (common::read_whole::<u8>(&oo), common::read_whole::<u8>(&go));
             for (j, (x, y)) in a.iter().zip(&c).enumerate() {
                 let d = (i32::from(*x) - i32::from(*y)).abs();
                 worst = worst.max(d);

@@ -354,6 +354,14 @@ pub fn gdal_tool(tool: &str, args: &[&str]) {
     );
 }
 
+/// Runs the GDAL tool `tool ARGS... SRC DST` without side files, asserting success.
+pub fn gdal_convert(tool: &str, args: &[&str], src: &Path, dst: &Path) {
+    run_success(
+        Command::new(tool).args(args).arg(src).arg(dst),
+        &format!("{tool} {args:?} {} {}", src.display(), dst.display()),
+    );
+}
+
 /// Runs `cmd` without GDAL sidecar files (`.aux.xml`), asserting that it succeeds; the failure
 /// message names it as `what` and carries its stdout and stderr. Returns its output.
 pub fn run_success(cmd: &mut Command, what: &str) -> Output {
@@ -426,11 +434,37 @@ pub fn assert_one_line_failure(what: &str, o: &Output, needles: &[&str]) -> Stri
 /// Band 1 of the raster `path`, as f32.
 pub fn read_band_f32(path: &Path) -> Vec<f32> {
     let ds = gdal::Dataset::open(path).expect("open raster");
-    let (w, h) = ds.raster_size();
-    ds.rasterband(1)
-        .expect("band 1")
-        .read_as::<f32>((0, 0), (w, h), (w, h), None)
-        .expect("read band 1")
-        .data()
-        .to_vec()
+    read_whole(&ds.rasterband(1).expect("band 1"))
+}
+
+/// All of `band` (a band or one of its overviews) as `T`, row-major.
+pub fn read_whole<T: gdal::raster::GdalType + Copy>(band: &gdal::raster::RasterBand) -> Vec<T> {
+    let size = band.size();
+    band.read_as::<T>((0, 0), size, size, None)
+        .expect("read band")
+        .into_shape_and_vec()
+        .1
+}
+
+/// GDAL's COG validator with `--full-check=yes` (tiles and overviews read, not only the
+/// layout) on `path`: it must exit 0 and call the file a valid cloud optimized GeoTIFF.
+/// Without python3-gdal this is a skip ([`cog_validator`] makes it a failure under CI).
+pub fn assert_full_cog(path: &Path) {
+    let Some(validator) = cog_validator() else {
+        skip("the COG validator (python3-gdal) is not installed");
+        return;
+    };
+    let o = run_success(
+        Command::new("/usr/bin/python3")
+            .arg(validator)
+            .arg("--full-check=yes")
+            .arg(path),
+        &format!("COG validator (--full-check=yes) on {}", path.display()),
+    );
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("is a valid cloud optimized GeoTIFF"),
+        "{}: {stdout}",
+        path.display()
+    );
 }
