@@ -33,17 +33,8 @@ PY=/usr/bin/python3
 "$PY" -c 'import numpy, osgeo.gdal' 2>/dev/null \
   || { echo "bench-memory: $PY needs numpy and osgeo (apt-get install python3-numpy python3-gdal)" >&2; exit 2; }
 
-if [ ! -x /usr/bin/time ]; then
-  echo "bench-memory: installing /usr/bin/time (package time)" >&2
-  sudo=""
-  if [ "$(id -u)" -ne 0 ]; then
-    command -v sudo >/dev/null 2>&1 || { echo "bench-memory: need root or sudo to apt-get install time" >&2; exit 2; }
-    sudo="sudo"
-  fi
-  export DEBIAN_FRONTEND=noninteractive
-  $sudo apt-get update -qq
-  $sudo apt-get install -y -qq --no-install-recommends time >/dev/null
-fi
+source scripts/setup.sh
+[ -x /usr/bin/time ] || apt_install time
 
 if [ $# -ge 1 ]; then
   mkdir -p "$1"

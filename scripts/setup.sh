@@ -13,16 +13,22 @@ command -v gdalinfo >/dev/null 2>&1 || need+=(gdal-bin)
   || [ -f /usr/lib/python3/dist-packages/osgeo_utils/samples/validate_cloud_optimized_geotiff.py ] \
   || need+=(python3-gdal)
 
-if [ ${#need[@]} -gt 0 ]; then
-  echo "setup: installing ${need[*]}" >&2
-  sudo=""
+# apt_install PKG...: installs Debian packages (as root, or through sudo), quietly. Scripts
+# that source this file use it for their own extra tools.
+apt_install() {
+  echo "setup: installing $*" >&2
+  local sudo=""
   if [ "$(id -u)" -ne 0 ]; then
-    command -v sudo >/dev/null 2>&1 || { echo "setup: need root or sudo to apt-get install ${need[*]}" >&2; exit 1; }
+    command -v sudo >/dev/null 2>&1 || { echo "setup: need root or sudo to apt-get install $*" >&2; exit 1; }
     sudo="sudo"
   fi
   export DEBIAN_FRONTEND=noninteractive
   $sudo apt-get update -qq
-  $sudo apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
+  $sudo apt-get install -y -qq --no-install-recommends "$@" >/dev/null
+}
+
+if [ ${#need[@]} -gt 0 ]; then
+  apt_install "${need[@]}"
 fi
 
 if ! command -v cargo >/dev/null 2>&1; then

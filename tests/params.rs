@@ -91,12 +91,11 @@ fn huge_zfactors_are_refused_and_printed_readably() {
     );
     // The recipe's hillshade layer has the same bound.
     let dir = tempfile::tempdir().unwrap();
-    let recipe = dir.path().join("r.toml");
-    std::fs::write(
-        &recipe,
+    let recipe = common::write_recipe(
+        dir.path(),
+        "r.toml",
         "[[layer]]\nkind = \"hillshade\"\nzfactor = 1e300\n",
-    )
-    .unwrap();
+    );
     let out = dir.path().join("out.tif");
     let o = run(&[
         os("render"),

@@ -198,12 +198,11 @@ fn a_mask_raster_on_another_grid_says_what_differs() {
 #[test]
 fn curve_points_with_three_coordinates_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let recipe = dir.path().join("curve.toml");
-    std::fs::write(
-        &recipe,
+    let recipe = common::write_recipe(
+        dir.path(),
+        "curve.toml",
         "[[layer]]\nkind = \"hillshade\"\ncurve = [\n  [0, 0],\n  [0.5, 0.7, 9],\n  [1, 1]]\n",
-    )
-    .unwrap();
+    );
     let dem = dem_path("volcano.tif");
     fails_with(
         dir.path(),
@@ -235,8 +234,11 @@ fn a_recipe_and_the_command_line_refuse_details_with_the_same_reason() {
         "{stderr}"
     );
 
-    let recipe = dir.path().join("r.toml");
-    std::fs::write(&recipe, "[[layer]]\nkind = \"ao\"\ndetails = 2\n").unwrap();
+    let recipe = common::write_recipe(
+        dir.path(),
+        "r.toml",
+        "[[layer]]\nkind = \"ao\"\ndetails = 2\n",
+    );
     fails_with(
         dir.path(),
         &recipe,

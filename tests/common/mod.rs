@@ -468,3 +468,10 @@ pub fn assert_full_cog(path: &Path) {
         path.display()
     );
 }
+
+/// Writes `text` as the recipe `name` in `dir`; returns its path.
+pub fn write_recipe(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap_or_else(|e| panic!("write {}: {e}", path.display()));
+    path
+}
