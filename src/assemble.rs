@@ -331,8 +331,8 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
     }
     progress.finish();
     // Assembly takes no `--memory`: the COG phase gets a render's default budget.
-    let budget = crate::engine::memory_budget_bytes(crate::engine::DEFAULT_MEMORY_MIB)?;
-    finish_cog(staging, budget, progress)?;
+    let room = crate::engine::finish_room_bytes(crate::engine::DEFAULT_MEMORY_MIB)?;
+    finish_cog(staging, room, progress)?;
     created.keep();
     Ok(AssembleReport {
         shards: n,

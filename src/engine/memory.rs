@@ -62,6 +62,13 @@ pub fn memory_budget_bytes(memory_mib: usize) -> Result<usize> {
         })
 }
 
+/// What the COG phase may hold of a budget of `memory_mib` besides GDAL's block cache (the
+/// blocks' buffers are freed before it starts).
+pub(crate) fn finish_room_bytes(memory_mib: usize) -> Result<usize> {
+    let budget = memory_budget_bytes(memory_mib)?;
+    Ok(budget.saturating_sub(gdal_cache_bytes(budget)))
+}
+
 /// GDAL's block cache for a budget of `budget` bytes: a quarter of it, 16 to 256 MiB.
 pub fn gdal_cache_bytes(budget: usize) -> usize {
     (budget / 4).clamp(16 << 20, 256 << 20)

@@ -59,6 +59,7 @@ pub use job::{
     OutputPaths, Preview, Region, RenderJob, ResumeMode, DEFAULT_MEMORY_MIB, DEFAULT_PREVIEW_SIZE,
     MAX_BLOCK, MAX_CHECKPOINT_SECS, MIN_BLOCK, PREVIEW_SIZES,
 };
+pub(crate) use memory::finish_room_bytes;
 pub use memory::{
     gdal_cache_bytes, memory_budget_bytes, MemoryPlan, PlanSizes, COMPUTE_BLOCKS, MAX_MEMORY_MIB,
 };
@@ -158,7 +159,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         },
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
-    let finish_budget = memory_budget_bytes(job.memory_mib)?;
+    let finish_room = finish_room_bytes(job.memory_mib)?;
     marks.mark("worker pool built, memory planned");
 
     // The blocks this run owns: all of them, or the shard's contiguous, weight-balanced run.
@@ -283,7 +284,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     output_type: job.output_type,
                     aligned: job.block_size.is_multiple_of(TILE_SIZE),
                     progress,
-                    budget: finish_budget,
+                    finish_room,
                 }
                 .run()
             })

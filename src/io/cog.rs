@@ -22,7 +22,7 @@
 //!    written by terrain-ao's own COG writer ([`super::tiff`]: the staging file read once, the
 //!    overviews built from its rows, every tile encoded on the rayon pool, the file laid out
 //!    from the encoded tiles). When that writer's rows (a few tile rows of the full width,
-//!    [`staging_cog_memory`]) would not fit in the memory budget beside GDAL's cache, GDAL's
+//!    [`memory_bytes`]) would not fit in the memory budget beside GDAL's cache, GDAL's
 //!    COG driver makes the file instead, within its block cache ([`FinishedBy`] says which,
 //!    and the CLI's summary names GDAL's). The file is fsynced and renamed to `OUT`,
 //!    and the staging file and journal are removed. `OUT` therefore only ever appears
@@ -42,7 +42,7 @@ use super::sink::{
     quantise_into, CogOptions, Compression, OutputSpec, OutputType, Overviews, StagingCodec,
 };
 use super::tiff::cog::BigTiff;
-use super::tiff::from_staging::{write_cog_from_staging, StagingCogOptions};
+use super::tiff::from_staging::{memory_bytes, write_cog_from_staging, StagingCogOptions};
 use super::{fsync_dir_of, fsync_path, gdal_message};
 use crate::engine::buffers::RenderBuffers;
 use crate::error::{Error, Result};
@@ -513,7 +513,7 @@ impl Staging {
     /// Turns the staging file into the final COG at `spec.path` (see the module docs) and
     /// deletes the staging file.
     /// `progress(fraction)` is called as GDAL copies.
-    pub fn finish(mut self, budget: usize, progress: &mut dyn FnMut(f64)) -> Result<FinishedBy> {
+    pub fn finish(mut self, room: usize, progress: &mut dyn FnMut(f64)) -> Result<FinishedBy> {
         self.close()?;
         let out = self.spec.path.clone();
         let fin = finishing_path(&out);
@@ -545,13 +545,14 @@ impl Staging {
         }
         let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
         let _ = super::take_gdal_errors();
-        // terrain-ao's writer holds a few tile rows of the full width (see
-        // `tiff::from_staging`); when those do not fit in what the budget leaves beside GDAL's
-        // cache (outputs very wide for their `--memory`), GDAL's COG driver makes the file
+        // terrain-ao's writer holds a few tile rows of the full width; when those do not fit
+        // in `room` (outputs very wide for their `--memory`), GDAL's COG driver makes the file
         // within its block cache instead, at its (slower, serial) pace.
-        let bytes_per_cell = self.spec.output_type.tile_bytes_per_cell();
-        let need = staging_cog_memory(self.spec.width, bytes_per_cell, self.spec.cog.block_size);
-        let room = budget.saturating_sub(crate::engine::gdal_cache_bytes(budget));
+        let need = memory_bytes(
+            self.spec.width,
+            self.spec.output_type.tile_bytes_per_cell(),
+            self.spec.cog.block_size,
+        );
         let by = if need <= room {
             FinishedBy::TerrainAo
         } else {
@@ -619,16 +620,6 @@ pub enum FinishedBy {
     TerrainAo,
     /// GDAL's COG driver: when the own writer's rows would not fit in the memory budget.
     Gdal,
-}
-
-/// Bytes terrain-ao's writer holds to make a COG `width` cells wide of `bytes_per_cell`
-/// (all bands) with `tile`-sided tiles: the strip read from the staging file and its
-/// interleaved copy (a tile row each), the strip's raw tiles and their encoded bytes being
-/// handed to the encoder (at most a tile row each, the overviews' adding under a half), and
-/// the pyramid's bands (under `width * (2 tile + 10)` cells, [`super::tiff::overview`]).
-pub fn staging_cog_memory(width: usize, bytes_per_cell: usize, tile: usize) -> usize {
-    let row = width.saturating_mul(bytes_per_cell);
-    row.saturating_mul(tile.saturating_mul(6).saturating_add(10))
 }
 
 /// Writes the COG of the staging dataset `src` to `fin` with terrain-ao's own writer

@@ -48,8 +48,8 @@ pub(crate) struct WriteStage<'a> {
     pub aligned: bool,
     /// Progress of the COG phase.
     pub progress: &'a dyn Progress,
-    /// The memory budget (bytes): what the COG phase may hold once the blocks are done.
-    pub budget: usize,
+    /// What the COG phase may hold (bytes) besides GDAL's cache, once the blocks are done.
+    pub finish_room: usize,
 }
 
 impl WriteStage<'_> {
@@ -67,7 +67,7 @@ impl WriteStage<'_> {
             output_type,
             aligned,
             progress,
-            budget,
+            finish_room,
         } = self;
         let mut pending: Vec<(usize, u64)> = Vec::new();
         let mut last = Instant::now();
@@ -119,7 +119,7 @@ impl WriteStage<'_> {
             // A shard: its part file and journal stay for `assemble`.
             return Ok((ao_cpu, None));
         }
-        let by = finish_cog(staging, budget, progress)?;
+        let by = finish_cog(staging, finish_room, progress)?;
         journal.remove()?;
         Ok((ao_cpu, Some(by)))
     }
@@ -128,12 +128,12 @@ impl WriteStage<'_> {
 /// Turns a complete staging file into the COG, as a progress phase of its own.
 pub(crate) fn finish_cog(
     staging: Staging,
-    budget: usize,
+    room: usize,
     progress: &dyn Progress,
 ) -> Result<FinishedBy> {
     progress.start("writing COG", 1000, "permille");
     let mut done = 0u64;
-    let by = staging.finish(budget, &mut |f| {
+    let by = staging.finish(room, &mut |f| {
         let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
         if now > done {
             progress.advance(now - done, 0);

@@ -69,6 +69,16 @@ impl Default for StagingCogOptions {
     }
 }
 
+/// Bytes [`write_cog_from_staging`] holds to make a COG `width` cells wide of `bytes_per_cell`
+/// (all bands) with `tile`-sided tiles: the strip read from the staging file and its
+/// interleaved copy (a tile row each), the strip's raw tiles and their encoded bytes being
+/// handed to the encoder (at most a tile row each, the overviews' adding under a half), and
+/// the pyramid's bands (under `width * (2 tile + 10)` cells, [`super::overview`]).
+pub fn memory_bytes(width: usize, bytes_per_cell: usize, tile: usize) -> usize {
+    let row = width.saturating_mul(bytes_per_cell);
+    row.saturating_mul(tile.saturating_mul(6).saturating_add(10))
+}
+
 /// Writes the COG of `staging` to `out` (`out_path` names it in errors). `progress` gets the
 /// fraction of rows read so far, in [0, 1].
 pub fn write_cog_from_staging<W: Write + Seek>(
