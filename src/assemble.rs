@@ -23,6 +23,7 @@ use crate::engine::{cog_written_files, finish_cog, lock_path, part_stem};
 use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
 use crate::io::cog::{read_tile, staging_path, Staging};
+use crate::io::cog_stream::CogStream;
 use crate::io::journal::{self, Contents, Manifest};
 use crate::io::sink::{self, OutputSpec};
 use crate::io::{gdal_message, guard};
@@ -300,6 +301,17 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         }
     };
     let created = guard::Created::new(&staging_file);
+    // Assembly takes no `--memory`: it gets a render's default budget, for the COG built as
+    // the blocks are copied (one block is held at a time) and then for the finish.
+    let room = crate::engine::finish_room_bytes(crate::engine::DEFAULT_MEMORY_MIB)?;
+    let mut stream = CogStream::new(
+        (spec.width, spec.height),
+        output_type,
+        &cog,
+        staging.cog_tags()?,
+        room,
+        output,
+    )?;
     progress.start("assembling", plan.len() as u64, "blocks");
     for p in parts.values() {
         let ds = open_part(&part_path(p.shard))?;
@@ -325,14 +337,19 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
                     ));
                 }
             }
+            if let Some(s) = stream.as_mut() {
+                // A stream that fails or outgrows its room only means the finish reads the
+                // staging file instead.
+                if !matches!(s.put(&tile), Ok(true)) {
+                    stream = None;
+                }
+            }
             staging.write(tile)?;
             progress.advance(1, w.cells() as u64);
         }
     }
     progress.finish();
-    // Assembly takes no `--memory`: the COG phase gets a render's default budget.
-    let room = crate::engine::finish_room_bytes(crate::engine::DEFAULT_MEMORY_MIB)?;
-    finish_cog(staging, room, progress)?;
+    finish_cog(staging, room, stream, progress)?;
     created.keep();
     Ok(AssembleReport {
         shards: n,

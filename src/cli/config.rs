@@ -79,6 +79,7 @@ impl EngineArgs {
             checkpoint,
             shard,
             preview: None,
+            stream_cog: true,
         };
         // Every setting checked by the library, before any I/O (the memory budget's lower
         // bound depends on the blocks: the plan names it once the DEM is open).

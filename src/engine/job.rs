@@ -143,6 +143,10 @@ pub struct RenderJob {
     /// with the render's own files before anything is written, so that it cannot be an input
     /// or the output.
     pub preview: Option<Preview>,
+    /// Whether a fresh render builds its COG as the blocks come ([`crate::io::cog_stream`]),
+    /// so that the finish only copies encoded tiles. `false` makes the finish read the
+    /// staging file, as a resumed render's does: the same bytes, later (for comparisons).
+    pub stream_cog: bool,
 }
 
 /// A quick-look PNG of a render's output (`render --preview PNG --preview-size N`).
@@ -224,6 +228,7 @@ impl RenderJob {
             checkpoint: Duration::from_secs(5),
             shard: None,
             preview: None,
+            stream_cog: true,
         }
     }
 }

@@ -21,6 +21,10 @@ pub struct MemoryPlan {
     /// written, with their encoded tiles), GDAL's cache, the overhead and the scratch aside:
     /// what the recycled buffers of a render must stay within.
     pub block_bytes: usize,
+    /// Bytes left once the blocks, GDAL's cache, the overhead and the scratch are paid: the
+    /// writer's share while the blocks come, for the COG it builds as they do
+    /// ([`crate::io::cog_stream`]).
+    pub writer_bytes: usize,
 }
 
 /// What the memory plan needs to know of a render.
@@ -167,12 +171,18 @@ impl MemoryPlan {
         // Saturating like the sums above: a plan that got here fits its budget.
         let block_bytes =
             (fixed_blocks(compute_blocks) + read_queue + write_slots).saturating_mul(per_block);
+        let writer_bytes = budget
+            .saturating_sub(gdal_cache)
+            .saturating_sub(FIXED_OVERHEAD_MIB << 20)
+            .saturating_sub(compute_blocks.saturating_mul(scratch_each))
+            .saturating_sub(block_bytes);
         Ok(Self {
             gdal_cache,
             read_queue,
             write_queue,
             compute_blocks,
             block_bytes,
+            writer_bytes,
         })
     }
 }

@@ -22,7 +22,10 @@
 //!   to the writer; meanwhile the reader prefetches the next blocks.
 //! - Exactly one writer thread owns the output: staging GeoTIFF, periodic commits (close,
 //!   fsync, reopen) followed by journal appends, and finally the COG. Its queue holds encoded
-//!   tiles (many per block slot of memory), so the workers ride through a commit.
+//!   tiles (many per block slot of memory), so the workers ride through a commit. In a fresh
+//!   render it also lays each block into the COG's strips, whose tiles and overviews are
+//!   encoded on rayon's global pool as the strips complete ([`crate::io::cog_stream`]), so
+//!   the finish only copies them.
 //!
 //! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
@@ -33,7 +36,9 @@
 //! cell; the pre-smoothed copy: 20). One block is being read, up to [`COMPUTE_BLOCKS`] (or
 //! threads + 2) computed (as many as fit, at least 2) and one written; the queues between
 //! the stages get what remains (at most 8 blocks, at least one each; the writer's share as
-//! encoded tiles, up to 64). A budget that cannot hold that is an error naming what the
+//! encoded tiles, up to 64). What is left (`MemoryPlan::writer_bytes`) is the writer's for the
+//! COG it builds as the blocks come: the stream is not made, or dropped, when it would hold
+//! more (the finish then reads the staging file). A budget that cannot hold that is an error naming what the
 //! fixed part (GDAL's cache and the overhead) takes and the smallest budget that holds the
 //! blocks, or a smaller `--block`; budgets whose bytes would not fit a `usize` are refused. Recycled buffers never outnumber those once in use at the same time
 //! ([`buffers`]). Not covered: GDAL's own overhead outside its cache (drivers, VRT
@@ -75,6 +80,7 @@ pub(crate) use stages::write::finish_cog;
 use stages::write::{WriteMsg, WriteStage};
 
 use crate::error::{Error, Result};
+use crate::io::cog_stream::CogStream;
 use crate::io::sink::{self, OutputSpec};
 use crate::io::source::DemSource;
 use crate::io::{guard, preview};
@@ -207,6 +213,19 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     marks.mark("output checked and locked, fingerprint taken");
     let (staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
+    // A fresh render builds its COG as the blocks come; a resume's blocks already done are
+    // only in the staging file, which its finish reads instead.
+    let stream = match &paths.cog {
+        Some(cog) if job.stream_cog && done.is_empty() => CogStream::new(
+            (spec.width, spec.height),
+            spec.output_type,
+            &spec.cog,
+            staging.cog_tags()?,
+            mem.writer_bytes,
+            cog,
+        )?,
+        _ => None,
+    };
     marks.mark("staging output and journal open");
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
@@ -285,6 +304,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     aligned: job.block_size.is_multiple_of(TILE_SIZE),
                     progress,
                     finish_room,
+                    stream,
                 }
                 .run()
             })

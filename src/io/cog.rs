@@ -19,9 +19,12 @@
 //! 3. **Finish** ([`Staging::finish`]): the staging file becomes `OUT.partial.cog.tif` with
 //!    the [`super::sink::CogOptions`] (codec, level, tile size, overviews and their
 //!    resampling; by default DEFLATE, 512, AVERAGE overviews) and the staging file's metadata,
-//!    written by terrain-ao's own COG writer ([`super::tiff`]: the staging file read once, the
-//!    overviews built from its rows, every tile encoded on the rayon pool, the file laid out
-//!    from the encoded tiles). When that writer's rows (a few tile rows of the full width,
+//!    written by terrain-ao's own COG writer ([`super::tiff`]). A fresh render has built it
+//!    as its blocks came ([`super::cog_stream`]: tiles and overviews encoded on the rayon
+//!    pool while the kernel ran), so the finish only copies encoded tiles. Otherwise (a
+//!    resumed render, an assembly whose stream did not fit) the staging file is read once,
+//!    the overviews built from its rows and every tile encoded on the rayon pool; the bytes
+//!    are the same either way. When that writer's rows (a few tile rows of the full width,
 //!    [`memory_bytes`]) would not fit in the memory budget beside GDAL's cache, GDAL's
 //!    COG driver makes the file instead, within its block cache ([`FinishedBy`] says which,
 //!    and the CLI's summary names GDAL's). The file is fsynced and renamed to `OUT`,
@@ -38,11 +41,16 @@ use std::path::{Path, PathBuf};
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
+use super::cog_stream::CogStream;
 use super::sink::{
     quantise_into, CogOptions, Compression, OutputSpec, OutputType, Overviews, StagingCodec,
 };
 use super::tiff::cog::BigTiff;
-use super::tiff::from_staging::{memory_bytes, write_cog_from_staging, StagingCogOptions};
+use super::tiff::cog::GeoTags;
+use super::tiff::from_staging::{
+    memory_bytes, staging_geo, write_cog_from_staging, StagingCogOptions,
+};
+use super::tiff::SampleType;
 use super::{fsync_dir_of, fsync_path, gdal_message};
 use crate::engine::buffers::RenderBuffers;
 use crate::error::{Error, Result};
@@ -510,10 +518,27 @@ impl Staging {
         read_tile(ds, window, self.spec.output_type)
     }
 
+    /// What a [`CogStream`] of this output needs: the COG's georeferencing and metadata tags
+    /// and the nodata value, read from the staging file as its finish reads them.
+    pub fn cog_tags(&self) -> Result<(GeoTags, Option<f64>)> {
+        let ds = self.ds.as_ref().expect("open staging dataset");
+        staging_geo(
+            ds,
+            sample_type_of(self.spec.output_type),
+            dataset_metadata(ds),
+        )
+    }
+
     /// Turns the staging file into the final COG at `spec.path` (see the module docs) and
-    /// deletes the staging file.
-    /// `progress(fraction)` is called as GDAL copies.
-    pub fn finish(mut self, room: usize, progress: &mut dyn FnMut(f64)) -> Result<FinishedBy> {
+    /// deletes the staging file. With a complete `stream` (a fresh render's, [`CogStream`])
+    /// the COG is a copy of its encoded tiles; else it is made from the staging file.
+    /// `progress(fraction)` is called as the COG is made.
+    pub fn finish(
+        mut self,
+        room: usize,
+        stream: Option<CogStream>,
+        progress: &mut dyn FnMut(f64),
+    ) -> Result<FinishedBy> {
         self.close()?;
         let out = self.spec.path.clone();
         let fin = finishing_path(&out);
@@ -543,8 +568,7 @@ impl Staging {
                 )));
             }
         }
-        let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
-        let _ = super::take_gdal_errors();
+        let stream = stream.filter(CogStream::is_complete);
         // terrain-ao's writer holds a few tile rows of the full width; when those do not fit
         // in `room` (outputs very wide for their `--memory`), GDAL's COG driver makes the file
         // within its block cache instead, at its (slower, serial) pace.
@@ -553,23 +577,31 @@ impl Staging {
             self.spec.output_type.tile_bytes_per_cell(),
             self.spec.cog.block_size,
         );
-        let by = if need <= room {
+        let by = if stream.is_some() {
+            FinishedBy::Streamed
+        } else if need <= room {
             FinishedBy::TerrainAo
         } else {
             FinishedBy::Gdal
         };
-        let result = match by {
-            FinishedBy::TerrainAo => write_finishing(&src, &fin, &self.spec.cog, progress),
-            FinishedBy::Gdal => create_copy_with_progress(
-                "COG",
-                &src,
-                &fin,
-                &self.spec.cog.gdal_options(),
-                progress,
-            )
-            .map_err(werr),
+        let result = match stream {
+            Some(stream) => write_streamed(stream, &fin),
+            None => {
+                let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
+                let _ = super::take_gdal_errors();
+                match by {
+                    FinishedBy::Gdal => create_copy_with_progress(
+                        "COG",
+                        &src,
+                        &fin,
+                        &self.spec.cog.gdal_options(),
+                        progress,
+                    )
+                    .map_err(werr),
+                    _ => write_finishing(&src, &fin, &self.spec.cog, progress),
+                }
+            }
         };
-        drop(src);
         if let Err(e) = result {
             let _ = std::fs::remove_file(&fin);
             // GDAL's last message is often a consequence (a directory or block it could not
@@ -616,7 +648,11 @@ impl Staging {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[non_exhaustive]
 pub enum FinishedBy {
-    /// terrain-ao's own ([`super::tiff`]): tiles encoded in parallel, overviews from a pyramid.
+    /// terrain-ao's own, from tiles encoded while the blocks came ([`CogStream`]): the finish
+    /// only copied them.
+    Streamed,
+    /// terrain-ao's own ([`super::tiff`]) from the staging file: tiles encoded in parallel,
+    /// overviews from a pyramid.
     TerrainAo,
     /// GDAL's COG driver: when the own writer's rows would not fit in the memory budget.
     Gdal,
@@ -643,13 +679,7 @@ fn write_finishing(
         .open(fin)
         .map_err(io)?;
     let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
-    let metadata = src
-        .metadata_domain("")
-        .unwrap_or_default()
-        .iter()
-        .filter_map(|item| item.split_once('='))
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .collect();
+    let metadata = dataset_metadata(src);
     let options = StagingCogOptions {
         tile: cog.block_size,
         codec: cog.compression,
@@ -663,6 +693,43 @@ fn write_finishing(
     write_cog_from_staging(src, &mut out, fin, &options, progress)?;
     out.flush().map_err(io)?;
     Ok(())
+}
+
+/// Writes the COG of a complete `stream` to `fin`: a copy of its encoded tiles.
+fn write_streamed(stream: CogStream, fin: &Path) -> Result<()> {
+    let io = |cause| Error::Io {
+        path: fin.to_path_buf(),
+        cause,
+    };
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .read(true)
+        .create_new(true)
+        .open(fin)
+        .map_err(io)?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    stream.write(&mut out, fin)?;
+    out.flush().map_err(io)?;
+    Ok(())
+}
+
+/// The metadata items of `ds`'s default domain (the provenance), as the COG records them.
+fn dataset_metadata(ds: &Dataset) -> Vec<(String, String)> {
+    ds.metadata_domain("")
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|item| item.split_once('='))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect()
+}
+
+/// The TIFF sample type of an output type's samples.
+fn sample_type_of(t: OutputType) -> SampleType {
+    match t {
+        OutputType::U8 | OutputType::Rgb { .. } => SampleType::U8,
+        OutputType::U16 => SampleType::U16,
+        OutputType::F32 => SampleType::F32,
+    }
 }
 
 /// GDAL's last error on this thread if it was a failure (since the last `CPLErrorReset`).

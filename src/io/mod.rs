@@ -5,6 +5,8 @@
 //!   u16, f32, RGB), compression, the output's description and name checks;
 //! - [`cog`]: the staging GeoTIFF, encoded tiles and their checksums, the COG finish and its
 //!   atomic rename;
+//! - [`cog_stream`]: a fresh render's COG built as its blocks arrive (tiles encoded on the
+//!   pool while the kernel runs), so that the finish is a copy;
 //! - [`journal`]: the resume journal beside the staging file;
 //! - [`guard`]: file identity, the inputs a run reads, special files, the output lock;
 //! - [`preview`]: quick-look PNGs of finished outputs.
@@ -13,6 +15,7 @@
 //! how they were made.
 
 pub mod cog;
+pub mod cog_stream;
 pub mod guard;
 pub mod journal;
 pub mod preview;

@@ -11,6 +11,7 @@ use crate::engine::report::thread_cpu;
 use crate::error::Result;
 use crate::grid::Window;
 use crate::io::cog::{FinishedBy, Staging, Tile};
+use crate::io::cog_stream::CogStream;
 use crate::io::journal::Journal;
 use crate::io::sink::OutputType;
 
@@ -50,6 +51,10 @@ pub(crate) struct WriteStage<'a> {
     pub progress: &'a dyn Progress,
     /// What the COG phase may hold (bytes) besides GDAL's cache, once the blocks are done.
     pub finish_room: usize,
+    /// A fresh render's COG, built as the blocks come (`None` for a resume or a shard, or
+    /// when it would not fit in its share of the budget): dropped as soon as it would hold
+    /// more than that share or fails, the finish then reading the staging file instead.
+    pub stream: Option<CogStream>,
 }
 
 impl WriteStage<'_> {
@@ -68,7 +73,15 @@ impl WriteStage<'_> {
             aligned,
             progress,
             finish_room,
+            mut stream,
         } = self;
+        // The stream is an optimisation beside the staging file, which stays the durable
+        // state: whatever goes wrong with it only means the finish reads the staging file.
+        let feed = |stream: &mut Option<CogStream>, r: Result<bool>| {
+            if !matches!(r, Ok(true)) {
+                *stream = None;
+            }
+        };
         let mut pending: Vec<(usize, u64)> = Vec::new();
         let mut last = Instant::now();
         let mut unflushed = 0usize;
@@ -78,6 +91,10 @@ impl WriteStage<'_> {
                 WriteMsg::Tile(index, tile) => {
                     let crc = tile.checksum();
                     let cells = tile.window.cells();
+                    if let Some(s) = stream.as_mut() {
+                        let r = s.put(&tile);
+                        feed(&mut stream, r);
+                    }
                     staging.write(tile)?.recycle(buffers);
                     pending.push((index, crc));
                     // Compress as we go, not all at the next commit. Blocks aligned to the 512
@@ -90,6 +107,10 @@ impl WriteStage<'_> {
                     }
                 }
                 WriteMsg::Skip(index, window) => {
+                    if let Some(s) = stream.as_mut() {
+                        let r = s.skip(window);
+                        feed(&mut stream, r);
+                    }
                     let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
                     pending.push((index, empty.checksum()));
                 }
@@ -119,21 +140,23 @@ impl WriteStage<'_> {
             // A shard: its part file and journal stay for `assemble`.
             return Ok((ao_cpu, None));
         }
-        let by = finish_cog(staging, finish_room, progress)?;
+        let by = finish_cog(staging, finish_room, stream, progress)?;
         journal.remove()?;
         Ok((ao_cpu, Some(by)))
     }
 }
 
-/// Turns a complete staging file into the COG, as a progress phase of its own.
+/// Turns a complete staging file (and its complete `stream`, if any) into the COG, as a
+/// progress phase of its own.
 pub(crate) fn finish_cog(
     staging: Staging,
     room: usize,
+    stream: Option<CogStream>,
     progress: &dyn Progress,
 ) -> Result<FinishedBy> {
     progress.start("writing COG", 1000, "permille");
     let mut done = 0u64;
-    let by = staging.finish(room, &mut |f| {
+    let by = staging.finish(room, stream, &mut |f| {
         let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
         if now > done {
             progress.advance(now - done, 0);

@@ -1,9 +1,10 @@
-//! The next output stage (issue #13): a Cloud-Optimized GeoTIFF written by terrain-ao itself
-//! from tiles that are already encoded, so that the finish and the assembly of shards become
-//! byte copies. Today the engine's finish uses it on the staging file
-//! ([`crate::io::cog::Staging::finish`], through [`from_staging`]); encoding at the workers,
-//! the tile store and byte-copy assembly are the next steps. The module is public (and hidden
-//! from the docs) so that the integration tests can drive it against GDAL.
+//! The output stage's own COG writer (issue #13): a Cloud-Optimized GeoTIFF written by
+//! terrain-ao itself from tiles that are already encoded, so that the finish becomes a byte
+//! copy. A fresh render feeds a [`builder`] as its blocks arrive
+//! ([`crate::io::cog_stream`]); a resumed render's finish reads its staging file
+//! ([`from_staging`]). An append-only store of the encoded tiles (the durable state in place
+//! of the staging GeoTIFF) and byte-copy assembly of shards are the next steps. The module is
+//! public (and hidden from the docs) so that the integration tests can drive it against GDAL.
 //!
 //! - [`encode`]: one tile's samples to the bytes stored in the file (predictor, then codec): a
 //!   pure function, safe to call from every worker thread;
@@ -11,6 +12,8 @@
 //!   incrementally from base rows in row order, in bounded memory;
 //! - [`cog`]: the file itself: header, GDAL's structural metadata, every IFD, then the tile
 //!   data in COG order, from a source of encoded tiles that it never decodes;
+//! - [`builder`]: the COG from base rows pushed in order (pyramid, background encodes on the
+//!   rayon pool, spill of encoded tiles, layout), fed by the engine's writer as blocks arrive;
 //! - [`from_staging`]: the three together on a finished staging GeoTIFF (read through GDAL,
 //!   tiles encoded on the rayon pool), the finish the engine can switch to.
 //!
@@ -23,6 +26,7 @@
 
 pub use crate::io::sink::{Compression, Resampling, COG_BLOCK_SIZES};
 
+pub mod builder;
 pub mod cog;
 pub mod encode;
 pub mod from_staging;

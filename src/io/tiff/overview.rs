@@ -380,6 +380,11 @@ impl<T: Sample> Pyramid<T> {
         s * (tiles + src)
     }
 
+    /// Base rows pushed so far.
+    pub fn rows_in(&self) -> usize {
+        self.rows_in
+    }
+
     /// Whether every base row has been pushed.
     pub fn is_complete(&self) -> bool {
         self.rows_in == self.config.height

@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# bench-output.sh: what the output stage costs on top of the kernel (issue #13). For each size
+# (BENCH_OUTPUT_SIZES, default "5000"; add 20000 for the issue's second case) a synthetic
+# float32 DEM (the formula of scripts/bench-radius.sh, tiled DEFLATE) is rendered with
+# `ao --radius 30 --rays 20` and default flags, TERRAIN_AO_TIMINGS=1, BENCH_OUTPUT_RUNS times
+# (default 3), alternating the binaries given in BENCH_OUTPUT_BINS (default: this checkout's
+# release build; e.g. "/path/old /path/new" to compare in one run). Per run: the process's wall
+# time, the kernel's busy time (summary line), the finish (the time from the last block handed
+# over to the writer being done), and the ratios the issue asks about.
+# With BENCH_OUTPUT_ASSEMBLE=N (e.g. 10000) it also renders 4 shards of an N x N DEM
+# (--quality fast) and times `assemble` against `cp` of the parts' bytes on the same disk.
+# Work files go to BENCH_OUTPUT_DIR (default: a temporary directory, removed at the end).
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+echo "# $(date -u '+%Y-%m-%d %H:%M UTC'), $(lscpu | sed -n 's/^Model name: *//p'), $(nproc) CPUs; load: $(cut -d' ' -f1-3 /proc/loadavg)"
+if [ -z "${BENCH_OUTPUT_BINS:-}" ]; then
+  cargo build --release -q
+  BENCH_OUTPUT_BINS=$root/target/release/terrain-ao
+fi
+if [ -n "${BENCH_OUTPUT_DIR:-}" ]; then
+  tmp=$BENCH_OUTPUT_DIR; mkdir -p "$tmp"
+else
+  tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT
+fi
+python3=/usr/bin/python3
+[ -x "$python3" ] || python3=python3
+make_dem() { # make_dem N PATH
+  [ -s "$2" ] && return 0
+  "$python3" - "$1" "$2" <<'PY'
+import sys
+import numpy as np
+from osgeo import gdal, osr
+n, path = int(sys.argv[1]), sys.argv[2]
+d = gdal.GetDriverByName('GTiff').Create(path, n, n, 1, gdal.GDT_Float32,
+                                         ['TILED=YES', 'COMPRESS=DEFLATE', 'BIGTIFF=IF_SAFER'])
+d.SetGeoTransform([500000, 10, 0, 5000000, 0, -10])
+s = osr.SpatialReference()
+s.ImportFromEPSG(32631)
+d.SetProjection(s.ExportToWkt())
+band = d.GetRasterBand(1)
+step = 1024
+for r0 in range(0, n, step):
+    h = min(step, n - r0)
+    y, x = np.mgrid[r0:r0 + h, 0:n].astype(np.float64)
+    z = (800 + 300 * np.sin(x / 97.0) * np.cos(y / 131.0) + 120 * np.sin((x + 2 * y) / 37.0)
+         + 40 * np.cos((3 * x - y) / 13.0) + 0.5 * ((x * 7 + y * 13) % 17))
+    band.WriteArray(z.astype(np.float32), 0, r0)
+d = None
+PY
+}
+# One render with the phase marks: prints "wall kernel finish".
+one_run() { # one_run BIN DEM OUT
+  rm -f "$3"
+  local start end
+  start=$(date +%s.%N)
+  TERRAIN_AO_TIMINGS=1 "$1" ao "$2" "$3" --radius 30 --rays 20 2> "$tmp/err" > /dev/null
+  end=$(date +%s.%N)
+  awk -v s="$start" -v e="$end" '
+    /^timing:/ && /every block computed/ { last = $5 }
+    /^timing:/ && /writer done/ { done = $5 }
+    /^wrote/ { for (i = 1; i <= NF; i++) if ($i == "kernel") k = $(i + 1) }
+    END { gsub(/\)/, "", last); gsub(/\)/, "", done); printf "%.3f %.3f %.3f\n", e - s, k, done - last }
+  ' "$tmp/err"
+}
+for n in ${BENCH_OUTPUT_SIZES:-5000}; do
+  dem=$tmp/dem$n.tif
+  make_dem "$n" "$dem"
+  echo
+  echo "$n x $n synthetic float32 DEM, ao --radius 30 --rays 20, default flags (u8 DEFLATE COG):"
+  printf '  %-40s %4s %8s %8s %8s %12s %10s\n' binary run wall_s kernel_s finish_s process/kernel finish/wall
+  for run in $(seq 1 "${BENCH_OUTPUT_RUNS:-3}"); do
+    for bin in $BENCH_OUTPUT_BINS; do
+      read -r wall kernel finish < <(one_run "$bin" "$dem" "$tmp/out.tif")
+      awk -v b="$bin" -v r="$run" -v w="$wall" -v k="$kernel" -v f="$finish" \
+        'BEGIN { printf "  %-40s %4d %8.2f %8.2f %8.3f %12.3fx %9.1f%%\n", b, r, w, k, f, w / k, 100 * f / w }'
+    done
+  done
+done
+if [ -n "${BENCH_OUTPUT_ASSEMBLE:-}" ]; then
+  n=$BENCH_OUTPUT_ASSEMBLE
+  dem=$tmp/dem$n.tif
+  make_dem "$n" "$dem"
+  echo
+  echo "assemble of 4 shards of $n x $n (ao --quality fast), against cp of the parts' bytes:"
+  for bin in $BENCH_OUTPUT_BINS; do
+    parts=$tmp/parts; rm -rf "$parts" "$tmp/assembled.tif" "$tmp/copy"; mkdir -p "$tmp/copy"
+    for i in 0 1 2 3; do
+      "$bin" ao "$dem" "$parts" --quality fast --shard "$i/4" -q 2>/dev/null || "$bin" ao "$dem" "$parts" --quality fast --shard "$i/4" > /dev/null 2>&1
+    done
+    bytes=$(cat "$parts"/*.tif | wc -c)
+    sync
+    s=$(date +%s.%N); cp "$parts"/*.tif "$tmp/copy/"; sync; e=$(date +%s.%N)
+    cp_s=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.2f", e - s }')
+    s=$(date +%s.%N); "$bin" assemble "$parts" "$tmp/assembled.tif" > /dev/null 2>&1; sync; e=$(date +%s.%N)
+    awk -v b="$bin" -v s="$s" -v e="$e" -v c="$cp_s" -v by="$bytes" \
+      'BEGIN { t = e - s; printf "  %-40s assemble %.2f s (%.0f MB/s of parts), cp %.2f s: %.1fx cp\n", b, t, by / t / 1e6, c, t / c }'
+  done
+fi

@@ -1,0 +1,172 @@
+//! The COG a fresh render builds as its blocks arrive (`io::cog_stream`) is, byte for byte,
+//! the COG its finish makes from the staging file (what a resumed render gets), whatever the
+//! block size (aligned with the COG's tiles or not), tile size, codec, overviews, output type
+//! and nodata; and a render whose stream does not fit in its memory share still finishes, from
+//! the staging file, with the same bytes.
+
+mod common;
+
+use std::path::Path;
+
+use terrain_ao::engine::{render_ao, NoProgress, RenderJob};
+use terrain_ao::io::cog::FinishedBy;
+use terrain_ao::io::sink::{CogOptions, Compression, OutputType, Overviews, Resampling};
+
+/// Renders `input` into `out` with the job `edit` makes of the defaults (radius 6 AO, 2
+/// threads), the COG streamed or not; returns who wrote the COG.
+fn render(input: &Path, out: &Path, stream: bool, edit: &dyn Fn(&mut RenderJob)) -> FinishedBy {
+    let mut job = RenderJob::new(input, out);
+    job.threads = Some(2);
+    if let terrain_ao::products::Product::Ao { params, .. } = &mut job.product {
+        params.radius_cells = 6.0;
+    }
+    edit(&mut job);
+    job.stream_cog = stream;
+    let report = render_ao(&job, &NoProgress).expect("render");
+    report.cog_writer.expect("a COG was written")
+}
+
+#[test]
+fn the_streamed_cog_is_the_cog_of_the_staging_file_byte_for_byte() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // bigtujunga: 1197 x 643, edges cut every tile size; the Slovenian lidar crop has a nodata
+    // hole (NaN) and a collar.
+    let bigtujunga = common::dem_path("bigtujunga_30m.tif");
+    let holes = common::dem_path("slovenia_lidar_1m_nan.tif");
+    let rgb = OutputType::Rgb {
+        light: [250, 245, 235],
+        shadow: [20, 30, 60],
+    };
+    type Case = (&'static str, usize, OutputType, CogOptions);
+    let cog = |compression, block_size, overviews, resampling| CogOptions {
+        compression,
+        level: None,
+        block_size,
+        overviews,
+        resampling,
+    };
+    let cases: Vec<(&Path, Case)> = vec![
+        (
+            &bigtujunga,
+            (
+                "f32, aligned blocks",
+                1024,
+                OutputType::F32,
+                CogOptions::default(),
+            ),
+        ),
+        (
+            &bigtujunga,
+            (
+                "u8, unaligned blocks",
+                300,
+                OutputType::U8,
+                CogOptions::default(),
+            ),
+        ),
+        (
+            &bigtujunga,
+            (
+                "u16, small blocks, 256 tiles, zstd",
+                128,
+                OutputType::U16,
+                cog(Compression::Zstd, 256, Overviews::Auto, Resampling::Average),
+            ),
+        ),
+        (
+            &bigtujunga,
+            (
+                "rgb, 1024 tiles, lzw, nearest",
+                700,
+                rgb,
+                cog(Compression::Lzw, 1024, Overviews::Auto, Resampling::Nearest),
+            ),
+        ),
+        (
+            &holes,
+            (
+                "f32 with nodata, unaligned, no overviews",
+                200,
+                OutputType::F32,
+                cog(
+                    Compression::Deflate,
+                    512,
+                    Overviews::None,
+                    Resampling::Average,
+                ),
+            ),
+        ),
+        (
+            &holes,
+            (
+                "u8 with nodata, aligned",
+                512,
+                OutputType::U8,
+                CogOptions::default(),
+            ),
+        ),
+        (
+            &holes,
+            (
+                "rgb with nodata, uncompressed",
+                333,
+                rgb,
+                cog(Compression::None, 256, Overviews::Auto, Resampling::Average),
+            ),
+        ),
+    ];
+    for (input, (what, block, output_type, cog)) in cases {
+        let edit = |job: &mut RenderJob| {
+            job.block_size = block;
+            job.output_type = output_type;
+            job.cog = cog;
+        };
+        let streamed = dir.path().join("streamed.tif");
+        let staged = dir.path().join("staged.tif");
+        for p in [&streamed, &staged] {
+            let _ = std::fs::remove_file(p);
+        }
+        assert_eq!(
+            render(input, &streamed, true, &edit),
+            FinishedBy::Streamed,
+            "{what}: the fresh render should stream its COG"
+        );
+        assert_eq!(
+            render(input, &staged, false, &edit),
+            FinishedBy::TerrainAo,
+            "{what}: without the stream the finish reads the staging file"
+        );
+        let (a, b) = (
+            std::fs::read(&streamed).unwrap(),
+            std::fs::read(&staged).unwrap(),
+        );
+        assert!(a.len() > 1000, "{what}: a COG of {} bytes", a.len());
+        assert!(
+            a == b,
+            "{what}: the streamed COG differs from the staging file's"
+        );
+        common::assert_full_cog(&streamed);
+    }
+}
+
+#[test]
+fn a_stream_that_does_not_fit_its_share_leaves_the_finish_to_the_staging_file() {
+    // 1024-cell blocks of bigtujunga at the smallest budget that holds them (--memory 166):
+    // the blocks in flight take what GDAL's cache and the overhead leave, so the stream (the
+    // pyramid's bands of the full width and the tiles being encoded) has no room and the
+    // finish reads the staging file.
+    let dir = tempfile::tempdir().expect("tempdir");
+    let input = common::dem_path("bigtujunga_30m.tif");
+    let small = dir.path().join("small.tif");
+    let roomy = dir.path().join("roomy.tif");
+    let by = render(&input, &small, true, &|job| {
+        job.output_type = OutputType::F32;
+        job.memory_mib = 166;
+    });
+    assert_eq!(by, FinishedBy::TerrainAo, "no room for the stream");
+    let by = render(&input, &roomy, true, &|job| {
+        job.output_type = OutputType::F32
+    });
+    assert_eq!(by, FinishedBy::Streamed);
+    assert!(std::fs::read(&small).unwrap() == std::fs::read(&roomy).unwrap());
+}
