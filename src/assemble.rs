@@ -349,7 +349,8 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         }
     }
     progress.finish();
-    finish_cog(staging, room, stream, progress)?;
+    // Nothing to journal: a failed assembly leaves nothing to resume.
+    finish_cog(staging, room, stream, &mut || Ok(()), progress)?;
     created.keep();
     Ok(AssembleReport {
         shards: n,

@@ -1047,7 +1047,11 @@ fn full_disk_in_the_cog_phase_names_the_cause_and_keeps_the_staging_file() {
     let dem = dem_path("bigtujunga_30m.tif");
     // bigtujunga (1197 x 643) as f32: an uncompressed staging file of 6 tiles (6 MiB); the
     // uncompressed COG adds two overview levels (9 MiB in all), the deflate one about 3 MB.
-    let cases: [(&str, &str, [&str; 6]); 2] = [
+    // The third case leaves room for the staging file and the tiles the render encoded as
+    // its blocks came (about the deflate COG's size), not for the COG: a streamed finish
+    // fails, and must first make the staging file durable and journal the blocks since the
+    // last commit (the re-run resumes every block).
+    let cases: [(&str, &str, [&str; 6]); 3] = [
         (
             "uncompressed COG",
             "size=12m",
@@ -1063,6 +1067,11 @@ fn full_disk_in_the_cog_phase_names_the_cause_and_keeps_the_staging_file() {
         (
             "deflate COG",
             "size=7m",
+            ["--output-type", "f32", "--staging", "none", "--radius", "5"],
+        ),
+        (
+            "deflate COG, streamed",
+            "size=10m",
             ["--output-type", "f32", "--staging", "none", "--radius", "5"],
         ),
     ];

@@ -533,13 +533,55 @@ impl Staging {
     /// deletes the staging file. With a complete `stream` (a fresh render's, [`CogStream`])
     /// the COG is a copy of its encoded tiles; else it is made from the staging file.
     /// `progress(fraction)` is called as the COG is made.
+    ///
+    /// A streamed finish needs no commit before it (the staging file is only there for a
+    /// re-run, and the stream holds every block): the caller skips its last commit, and
+    /// only if the finish fails is the staging file closed and fsynced and `durable` called,
+    /// for the caller to journal the blocks written since its last commit.
     pub fn finish(
         mut self,
         room: usize,
         stream: Option<CogStream>,
+        durable: &mut dyn FnMut() -> Result<()>,
         progress: &mut dyn FnMut(f64),
     ) -> Result<FinishedBy> {
-        self.close()?;
+        let stream = stream.filter(CogStream::is_complete);
+        let streamed = stream.is_some();
+        if !streamed {
+            self.close()?;
+        }
+        match self.make_cog(room, stream, progress) {
+            Ok(by) => {
+                if streamed {
+                    // Its last blocks are only in GDAL's cache: written, never fsynced, and
+                    // deleted with the file.
+                    if let Some(ds) = self.ds.take() {
+                        let _ = ds.close();
+                        let _ = super::take_gdal_errors();
+                    }
+                }
+                let _ = std::fs::remove_file(&self.path);
+                Ok(by)
+            }
+            Err(e) => {
+                // The staging file and journal stay for a re-run; a streamed finish makes the
+                // blocks since the last commit durable first (the journal may only name
+                // blocks that are on disk), or leaves them for the re-run to compute.
+                if streamed && self.close().is_ok() {
+                    let _ = durable();
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// The COG of [`Staging::finish`], fsynced and renamed into place.
+    fn make_cog(
+        &self,
+        room: usize,
+        stream: Option<CogStream>,
+        progress: &mut dyn FnMut(f64),
+    ) -> Result<FinishedBy> {
         let out = self.spec.path.clone();
         let fin = finishing_path(&out);
         let werr = |message: String| Error::Write {
@@ -568,7 +610,6 @@ impl Staging {
                 )));
             }
         }
-        let stream = stream.filter(CogStream::is_complete);
         // terrain-ao's writer holds a few tile rows of the full width; when those do not fit
         // in `room` (outputs very wide for their `--memory`), GDAL's COG driver makes the file
         // within its block cache instead, at its (slower, serial) pace.
@@ -639,7 +680,6 @@ impl Staging {
             io_err("renaming the finished file into place", e)
         })?;
         fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
-        let _ = std::fs::remove_file(&self.path);
         Ok(by)
     }
 }

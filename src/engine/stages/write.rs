@@ -128,9 +128,16 @@ impl WriteStage<'_> {
         }
         // Every tile is in (or the render failed): the idle buffers go before the COG phase.
         buffers.clear();
-        // Keep what was written, finished or not: a resume starts from here.
-        staging.commit()?;
-        journal.record(&pending)?;
+        // Keep what was written, finished or not: a resume starts from here. A streamed
+        // finish needs no commit first: the staging file is only made durable (and the
+        // rest journaled) if that finish fails.
+        let streamed =
+            complete && cog.is_some() && stream.as_ref().is_some_and(CogStream::is_complete);
+        if !streamed {
+            staging.commit()?;
+            journal.record(&pending)?;
+            pending.clear();
+        }
         let ao_cpu = thread_cpu();
         if !complete {
             return Ok((ao_cpu, None));
@@ -140,7 +147,13 @@ impl WriteStage<'_> {
             // A shard: its part file and journal stay for `assemble`.
             return Ok((ao_cpu, None));
         }
-        let by = finish_cog(staging, finish_room, stream, progress)?;
+        let by = finish_cog(
+            staging,
+            finish_room,
+            stream,
+            &mut || journal.record(&pending),
+            progress,
+        )?;
         journal.remove()?;
         Ok((ao_cpu, Some(by)))
     }
@@ -152,11 +165,12 @@ pub(crate) fn finish_cog(
     staging: Staging,
     room: usize,
     stream: Option<CogStream>,
+    durable: &mut dyn FnMut() -> Result<()>,
     progress: &dyn Progress,
 ) -> Result<FinishedBy> {
     progress.start("writing COG", 1000, "permille");
     let mut done = 0u64;
-    let by = staging.finish(room, stream, &mut |f| {
+    let by = staging.finish(room, stream, durable, &mut |f| {
         let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
         if now > done {
             progress.advance(now - done, 0);
