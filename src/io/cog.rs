@@ -626,7 +626,7 @@ impl Staging {
             FinishedBy::Gdal
         };
         let result = match stream {
-            Some(stream) => write_streamed(stream, &fin),
+            Some(stream) => write_streamed(stream, &fin, progress),
             None => {
                 let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
                 let _ = super::take_gdal_errors();
@@ -736,7 +736,7 @@ fn write_finishing(
 }
 
 /// Writes the COG of a complete `stream` to `fin`: a copy of its encoded tiles.
-fn write_streamed(stream: CogStream, fin: &Path) -> Result<()> {
+fn write_streamed(stream: CogStream, fin: &Path, progress: &mut dyn FnMut(f64)) -> Result<()> {
     let io = |cause| Error::Io {
         path: fin.to_path_buf(),
         cause,
@@ -748,7 +748,7 @@ fn write_streamed(stream: CogStream, fin: &Path) -> Result<()> {
         .open(fin)
         .map_err(io)?;
     let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
-    stream.write(&mut out, fin)?;
+    stream.write(&mut out, fin, progress)?;
     out.flush().map_err(io)?;
     Ok(())
 }

@@ -304,8 +304,14 @@ impl CogStream {
         with_strips!(&self.strips, s => s.is_complete())
     }
 
-    /// Writes the COG to `out` (`out_path` names it in errors): a copy of the encoded tiles.
-    pub fn write<W: Write + Seek>(self, out: &mut W, out_path: &Path) -> Result<CogSummary> {
-        with_strips!(self.strips, s => s.builder.write(out, out_path))
+    /// Writes the COG to `out` (`out_path` names it in errors): a copy of the encoded tiles,
+    /// `progress` told the fraction copied.
+    pub fn write<W: Write + Seek>(
+        self,
+        out: &mut W,
+        out_path: &Path,
+        progress: &mut dyn FnMut(f64),
+    ) -> Result<CogSummary> {
+        with_strips!(self.strips, s => s.builder.write(out, out_path, progress))
     }
 }

@@ -309,8 +309,14 @@ impl<T: Sample> CogBuilder<T> {
     }
 
     /// Writes the COG to `out` (`out_path` names it in errors) once every row was pushed:
-    /// waits for the encodes, then copies the tiles in COG order.
-    pub fn write<W: Write + Seek>(mut self, out: &mut W, out_path: &Path) -> Result<CogSummary> {
+    /// waits for the encodes, then copies the tiles in COG order, calling `progress` with the
+    /// fraction of tiles copied.
+    pub fn write<W: Write + Seek>(
+        mut self,
+        out: &mut W,
+        out_path: &Path,
+        progress: &mut dyn FnMut(f64),
+    ) -> Result<CogSummary> {
         if !self.pyramid.is_complete() {
             return Err(Error::Internal {
                 stage: "COG builder",
@@ -339,11 +345,17 @@ impl<T: Sample> CogBuilder<T> {
             })?
             .into_inner()
             .map_err(|e| spill_io(e.into_error()))?;
+        let total = index.len().max(1) as f64;
+        let mut copied = 0usize;
         write_cog(
             out,
             out_path,
             &self.config,
             &mut |l: usize, c: usize, r: usize| {
+                copied += 1;
+                if copied.is_multiple_of(64) {
+                    progress(copied as f64 / total);
+                }
                 let (at, len) = index.remove(&(l, c, r)).ok_or_else(|| Error::Write {
                     path: out_path.to_path_buf(),
                     message: format!("tile {c},{r} of level {l} was never encoded"),

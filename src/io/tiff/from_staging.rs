@@ -210,7 +210,8 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
         // The builder encodes this strip's tiles in the background while the next is read.
         builder.push_rows(&rows[..h * width * nb])?;
         row0 += h;
-        progress(row0 as f64 / height as f64);
+        // Reading is most of the work; the copy of the encoded tiles is the last tenth.
+        progress(0.9 * row0 as f64 / height as f64);
     }
-    builder.write(out, out_path)
+    builder.write(out, out_path, &mut |f| progress(0.9 + 0.1 * f))
 }
