@@ -347,7 +347,7 @@ impl<T: Sample> CogBuilder<T> {
             .map_err(|e| spill_io(e.into_error()))?;
         let total = index.len().max(1) as f64;
         let mut copied = 0usize;
-        write_cog(
+        let summary = write_cog(
             out,
             out_path,
             &self.config,
@@ -365,7 +365,9 @@ impl<T: Sample> CogBuilder<T> {
                 file.read_exact(&mut bytes).map_err(spill_io)?;
                 Ok(bytes)
             },
-        )
+        )?;
+        progress(1.0);
+        Ok(summary)
     }
 }
 
