@@ -7,6 +7,8 @@
 //!
 //! - [`encode`]: one tile's samples to the bytes stored in the file (predictor, then codec): a
 //!   pure function, safe to call from every worker thread;
+//! - [`decode`]: its exact inverse, stored bytes back to a tile's samples (what GDAL writes
+//!   with the same codecs and predictors too), for the resume and the shard assembly;
 //! - [`overview`]: the overview pyramid (AVERAGE over valid cells, or NEAREST), built
 //!   incrementally from base rows in row order, in bounded memory;
 //! - [`cog`]: the file itself: header, GDAL's structural metadata, every IFD, then the tile
@@ -24,6 +26,7 @@
 pub use crate::io::sink::{Compression, Resampling, COG_BLOCK_SIZES};
 
 pub mod cog;
+pub mod decode;
 pub mod encode;
 pub mod from_staging;
 pub mod overview;

@@ -32,7 +32,8 @@
 
 use std::collections::VecDeque;
 
-use super::encode::Samples;
+use super::decode::DecodeError;
+use super::encode::{Samples, TileEncoding};
 use super::{check_tile_size, Resampling, SampleType};
 use crate::error::{Error, Result};
 
@@ -52,16 +53,32 @@ pub trait Sample: Copy + Send + Sync + PartialEq + 'static {
     fn is_zero(self) -> bool;
     /// A slice of samples as the encoder takes them.
     fn as_samples(s: &[Self]) -> Samples<'_>;
+    /// One stored tile decoded to samples of this type ([`super::decode::decode_tile_as`]).
+    fn decode_tile(
+        bytes: &[u8],
+        tile: usize,
+        bands: usize,
+        encoding: &TileEncoding,
+    ) -> std::result::Result<Vec<Self>, DecodeError>;
 }
 
 /// [`Sample`] for an unsigned integer type `$t` (variant `$variant` of [`SampleType`] and
-/// [`Samples`]): means rounded half up and clamped to `0..=$t::MAX`, nodata compared exactly.
+/// [`Samples`], decoded by `$decode`): means rounded half up and clamped to `0..=$t::MAX`,
+/// nodata compared exactly.
 macro_rules! unsigned_sample {
-    ($t:ty, $variant:ident) => {
+    ($t:ty, $variant:ident, $decode:ident) => {
         impl Sample for $t {
             const TYPE: SampleType = SampleType::$variant;
             fn as_samples(s: &[Self]) -> Samples<'_> {
                 Samples::$variant(s)
+            }
+            fn decode_tile(
+                bytes: &[u8],
+                tile: usize,
+                bands: usize,
+                encoding: &TileEncoding,
+            ) -> std::result::Result<Vec<Self>, DecodeError> {
+                super::decode::$decode(bytes, tile, bands, encoding)
             }
             fn to_f64(self) -> f64 {
                 f64::from(self)
@@ -82,13 +99,21 @@ macro_rules! unsigned_sample {
     };
 }
 
-unsigned_sample!(u8, U8);
-unsigned_sample!(u16, U16);
+unsigned_sample!(u8, U8, decode_u8);
+unsigned_sample!(u16, U16, decode_u16);
 
 impl Sample for f32 {
     const TYPE: SampleType = SampleType::F32;
     fn as_samples(s: &[Self]) -> Samples<'_> {
         Samples::F32(s)
+    }
+    fn decode_tile(
+        bytes: &[u8],
+        tile: usize,
+        bands: usize,
+        encoding: &TileEncoding,
+    ) -> std::result::Result<Vec<Self>, DecodeError> {
+        super::decode::decode_f32(bytes, tile, bands, encoding)
     }
     fn to_f64(self) -> f64 {
         f64::from(self)
