@@ -22,6 +22,11 @@
 //! ZSTD frames without a checksum) decodes to other values of the right size, as it would in
 //! GDAL. The level of a [`TileEncoding`] plays no part in decoding and is not checked. A
 //! sparse tile (byte count 0 in the file) is the caller's to fill; here it is an error.
+//!
+//! Shapes: a tile is one of [`COG_BLOCK_SIZES`] pixels square, of 1 to [`MAX_BANDS`] samples
+//! per pixel; anything else is refused before the output (allocated before the stream is read)
+//! is. Memory per call: the output, plus one scratch buffer of the decoded bytes for u16 and
+//! f32.
 
 use std::cell::RefCell;
 
@@ -123,9 +128,18 @@ pub enum DecodeError {
         stored: usize,
         /// The decoded length the tile must have.
         expected: usize,
-        /// What the stream decoded to: its length, or `expected + 1` for "more than expected"
-        /// when the codec stopped at the overflow.
+        /// What the stream decoded to.
         decoded: usize,
+    },
+    /// The stream goes on after the tile is full (the codec stops at the overflow).
+    #[error("{codec} tile of {stored} stored bytes decodes to more than the {expected} bytes of the tile")]
+    Overflow {
+        /// The codec.
+        codec: Compression,
+        /// The stored (compressed) length.
+        stored: usize,
+        /// The decoded length the tile must have.
+        expected: usize,
     },
 }
 
@@ -343,6 +357,11 @@ fn decompress_into(
         expected,
         decoded,
     };
+    let overflow = || DecodeError::Overflow {
+        codec,
+        stored,
+        expected,
+    };
     let decoded = match codec {
         Compression::None => {
             exact(bytes, expected)?;
@@ -354,9 +373,7 @@ fn decompress_into(
             let d = slot.get_or_insert_with(libdeflater::Decompressor::new);
             match d.zlib_decompress(bytes, out) {
                 Ok(n) => Ok(n),
-                Err(libdeflater::DecompressionError::InsufficientSpace) => {
-                    Err(length(expected + 1))
-                }
+                Err(libdeflater::DecompressionError::InsufficientSpace) => Err(overflow()),
                 Err(e) => Err(stream(e.to_string())),
             }
         })?,
@@ -373,7 +390,7 @@ fn decompress_into(
                 // SAFETY: ZSTD_getErrorCode only maps the integer it is given to an enum value.
                 let kind = unsafe { zstd_safe::zstd_sys::ZSTD_getErrorCode(code) };
                 if kind == zstd_safe::zstd_sys::ZSTD_ErrorCode::ZSTD_error_dstSize_tooSmall {
-                    length(expected + 1)
+                    overflow()
                 } else {
                     stream(zstd_safe::get_error_name(code).to_string())
                 }
@@ -381,7 +398,7 @@ fn decompress_into(
         })?,
         Compression::Lzw => lzw_into(bytes, out).map_err(|e| match e {
             LzwFailure::Stream(m) => stream(m),
-            LzwFailure::Length(n) => length(n),
+            LzwFailure::Overflow => overflow(),
         })?,
     };
     if decoded == expected {
@@ -391,10 +408,10 @@ fn decompress_into(
     }
 }
 
-/// How an LZW stream failed: a bad code, or a decoded length (`out.len() + 1` for "more").
+/// How an LZW stream failed: a bad code, or more codes after the tile is full.
 enum LzwFailure {
     Stream(String),
-    Length(usize),
+    Overflow,
 }
 
 /// Decodes TIFF-flavoured LZW into `out`; returns the bytes written.
@@ -425,7 +442,7 @@ fn lzw_into(bytes: &[u8], out: &mut [u8]) -> std::result::Result<usize, LzwFailu
         let r = d.decode_bytes(input, &mut probe);
         input = &input[r.consumed_in..];
         if r.consumed_out > 0 {
-            return Err(LzwFailure::Length(out.len() + 1));
+            return Err(LzwFailure::Overflow);
         }
         match r.status {
             Err(e) => return Err(LzwFailure::Stream(e.to_string())),
@@ -704,11 +721,19 @@ mod tests {
             let e = TileEncoding::gdal(codec, SampleType::U8);
             let x = tile_of((SampleType::U8, 4), 256, true, 3);
             let bytes = encode_tile(x.as_samples(), 256, 4, &e).unwrap();
-            // Too short for a 512 tile, too long for 1, 2 or 3 bands.
+            // Too short for a 512 tile, too long for 1, 2 or 3 bands (for NONE, a wrong
+            // byte count either way).
             for (tile, bands) in [(512, 4), (256, 1), (256, 2), (256, 3)] {
                 let r = decode_tile(&bytes, SampleType::U8, tile, bands, &e);
+                let ok = match r {
+                    Err(DecodeError::Length { decoded, .. }) => {
+                        decoded == 256 * 256 * 4 && (tile == 512 || codec == Compression::None)
+                    }
+                    Err(DecodeError::Overflow { .. }) => tile == 256 && codec != Compression::None,
+                    _ => false,
+                };
                 assert!(
-                    matches!(r, Err(DecodeError::Length { .. })),
+                    ok,
                     "{codec}: 256 x 256 x 4 read as {tile} x {tile} x {bands}: {r:?}"
                 );
             }
