@@ -9,17 +9,18 @@
 //! - [`encode`]: one tile's samples to the bytes stored in the file (predictor, then codec): a
 //!   pure function, safe to call from every worker thread;
 //! - [`decode`]: its exact inverse, stored bytes back to a tile's samples (what GDAL writes
-//!   with the same codecs and predictors too), for the resume and the shard assembly;
+//!   with the same codecs and predictors too), for the tile store's resume and the shard
+//!   assembly to come (tested against GDAL, not yet called by the engine);
 //! - [`overview`]: the overview pyramid (AVERAGE over valid cells, or NEAREST), built
 //!   incrementally from base rows in row order, in bounded memory;
 //! - [`cog`]: the file itself: header, GDAL's structural metadata, every IFD, then the tile
 //!   data in COG order, from a source of encoded tiles that it never decodes;
 //! - [`builder`]: the COG from base rows pushed in order (pyramid, background encodes on the
 //!   rayon pool, spill of encoded tiles, layout), fed by the engine's writer as blocks arrive;
-//! - [`from_staging`]: the three together on a finished staging GeoTIFF (read through GDAL,
-//!   tiles encoded on the rayon pool), the finish the engine can switch to.
+//! - [`from_staging`]: a builder fed the rows of a finished staging GeoTIFF (read through
+//!   GDAL), the finish of a resumed render.
 //!
-//! Conventions shared by the three: a tile is square, `tile` x `tile` pixels (256, 512 or
+//! Conventions shared by them all: a tile is square, `tile` x `tile` pixels (256, 512 or
 //! 1024), row-major, pixel-interleaved (`PLANARCONFIG=CONTIG`: the `bands` samples of a pixel
 //! are adjacent), always full size: edge tiles are padded (with the nodata value) to the full
 //! tile, as TIFF requires. Level 0 is the full-resolution image, level `k` its `k`-th overview
