@@ -7,10 +7,14 @@
 //! Missing shards, blocks or part files are named, with the shard to re-run; the output may
 //! be no part file, nor have an interrupted render's partial files beside it (they are that
 //! render's to resume), and is locked as a render's is ([`crate::io::guard`]). Then the blocks are
-//! copied shard by shard (one block in memory at a time) into a staging file that becomes the
-//! COG exactly as a single-process render does, with the creation options and provenance of
-//! the shards' manifest (`--compress`, `--blocksize`, ... are the render's, not the
-//! assembly's); a failed assembly removes that file.
+//! copied shard by shard, in plan order, into the COG built as they come
+//! ([`crate::io::cog_stream`]: tiles and overviews encoded on the rayon pool while the parts
+//! are read), with the creation options and provenance of the shards' manifest
+//! (`--compress`, `--blocksize`, ... are the render's, not the assembly's); the same bytes as
+//! a single-process render of the plan. Only an output too wide for that builder's bands in
+//! the default memory budget goes through a staging file the finish reads, as a resumed
+//! render's does; a failed assembly removes that file. The parts' cells are still decoded
+//! and every tile encoded again (no byte copy of the shards' tiles yet).
 
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -19,10 +23,10 @@ use std::path::{Path, PathBuf};
 use gdal::Dataset;
 
 use crate::engine::Progress;
-use crate::engine::{cog_written_files, finish_cog, lock_path, part_stem};
+use crate::engine::{cog_phase, cog_written_files, finish_cog, lock_path, part_stem};
 use crate::error::{Error, Result};
 use crate::grid::{GeoTransform, Window};
-use crate::io::cog::{read_tile, staging_path, Staging};
+use crate::io::cog::{cog_tags_for, finish_stream, read_tile, staging_path, Staging};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal::{self, Contents, Manifest};
 use crate::io::sink::{self, OutputSpec};
@@ -288,30 +292,38 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         provenance: manifest.provenance(),
     };
     drop(first_ds);
-    // A failed assembly leaves nothing: the staging file it created goes (nothing to resume).
-    let staging_file = staging_path(output);
-    let was_there = std::fs::symlink_metadata(&staging_file).is_ok();
-    let mut staging = match Staging::create(&spec, &staging_file) {
-        Ok(s) => s,
-        Err(e) => {
-            if !was_there {
-                let _ = std::fs::remove_file(&staging_file);
-            }
-            return Err(e);
-        }
-    };
-    let created = guard::Created::new(&staging_file);
-    // Assembly takes no `--memory`: it gets a render's default budget, for the COG built as
-    // the blocks are copied (one block is held at a time) and then for the finish.
+    // Assembly takes no `--memory`: it gets a render's default budget. With the blocks
+    // copied in plan order the COG is built as they come ([`CogStream`]: the builder's
+    // bands and at most a block row of strips), and nothing else is written until the
+    // finish; if even the builder does not fit (very wide outputs), the blocks go through
+    // a staging file and the finish reads it.
     let room = crate::engine::finish_room_bytes(crate::engine::DEFAULT_MEMORY_MIB)?;
-    let mut stream = CogStream::new(
+    let stream = CogStream::new(
         (spec.width, spec.height),
         output_type,
         &cog,
-        staging.cog_tags()?,
+        cog_tags_for(&spec)?,
         room,
         output,
     )?;
+    let mut sink = match stream {
+        Some(stream) => Sink::Stream(stream),
+        None => {
+            // A failed assembly leaves nothing: the staging file it created goes (nothing
+            // to resume).
+            let staging_file = staging_path(output);
+            let was_there = std::fs::symlink_metadata(&staging_file).is_ok();
+            match Staging::create(&spec, &staging_file) {
+                Ok(s) => Sink::Staging(s, guard::Created::new(&staging_file)),
+                Err(e) => {
+                    if !was_there {
+                        let _ = std::fs::remove_file(&staging_file);
+                    }
+                    return Err(e);
+                }
+            }
+        }
+    };
     progress.start("assembling", plan.len() as u64, "blocks");
     for p in parts.values() {
         let ds = open_part(&part_path(p.shard))?;
@@ -337,27 +349,42 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
                     ));
                 }
             }
-            if let Some(s) = stream.as_mut() {
-                // A stream that fails or outgrows its room only means the finish reads the
-                // staging file instead.
-                if !matches!(s.put(&tile), Ok(true)) {
-                    stream = None;
+            match &mut sink {
+                // Blocks in plan order hold at most a block row of strips: the stream's
+                // room was checked for its builder, and the strips are not let grow.
+                Sink::Stream(s) => {
+                    s.put(&tile)?;
+                }
+                Sink::Staging(s, _) => {
+                    s.write(tile)?;
                 }
             }
-            staging.write(tile)?;
             progress.advance(1, w.cells() as u64);
         }
     }
     progress.finish();
-    // Nothing to journal: a failed assembly leaves nothing to resume.
-    finish_cog(staging, room, stream, &mut || Ok(()), progress)?;
-    created.keep();
+    match sink {
+        Sink::Stream(stream) => {
+            cog_phase(progress, |p| finish_stream(&spec, stream, p))?;
+        }
+        Sink::Staging(staging, created) => {
+            // Nothing to journal: a failed assembly leaves nothing to resume.
+            finish_cog(staging, room, None, &mut || Ok(()), progress)?;
+            created.keep();
+        }
+    }
     Ok(AssembleReport {
         shards: n,
         blocks: plan.len(),
         width: spec.width,
         height: spec.height,
     })
+}
+
+/// Where an assembly's blocks go: the COG built as they come, or a staging file.
+enum Sink {
+    Stream(CogStream),
+    Staging(Staging, guard::Created),
 }
 
 fn open_part(path: &Path) -> Result<Dataset> {

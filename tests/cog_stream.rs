@@ -170,3 +170,60 @@ fn a_stream_that_does_not_fit_its_share_leaves_the_finish_to_the_staging_file() 
     assert_eq!(by, FinishedBy::Streamed);
     assert!(std::fs::read(&small).unwrap() == std::fs::read(&roomy).unwrap());
 }
+
+#[test]
+fn an_assembly_is_the_single_render_byte_for_byte() {
+    // The assembly builds its COG as it copies the parts' blocks in plan order: the same
+    // rows reach the same builder as in one process, so the files are equal, metadata and
+    // all (the shards' manifest carries the render's parameters).
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dem = common::dem_path("slovenia_lidar_1m_nan.tif");
+    for (what, args) in [
+        (
+            "u8, unaligned blocks",
+            vec!["--radius", "6", "--block", "300"],
+        ),
+        (
+            "u16, 256 tiles, zstd",
+            vec![
+                "--radius",
+                "6",
+                "--block",
+                "256",
+                "--output-type",
+                "u16",
+                "--blocksize",
+                "256",
+                "--compress",
+                "zstd",
+            ],
+        ),
+    ] {
+        let whole = dir.path().join("whole.tif");
+        let parts = dir.path().join("parts");
+        let assembled = dir.path().join("assembled.tif");
+        let _ = std::fs::remove_file(&whole);
+        let _ = std::fs::remove_file(&assembled);
+        let _ = std::fs::remove_dir_all(&parts);
+        common::render(&dem, &whole, &args);
+        for i in 0..3 {
+            let shard = format!("{i}/3");
+            let mut a = args.clone();
+            a.extend(["--shard", &shard, "--quiet"]);
+            let o = common::run_ao(&dem, &parts, &a);
+            assert!(o.status.success(), "{what}: shard {shard}: {o:?}");
+        }
+        let o = std::process::Command::new(common::bin())
+            .arg("assemble")
+            .arg(&parts)
+            .arg(&assembled)
+            .env("GDAL_PAM_ENABLED", "NO")
+            .output()
+            .expect("run assemble");
+        assert!(o.status.success(), "{what}: assemble: {o:?}");
+        assert!(
+            std::fs::read(&whole).unwrap() == std::fs::read(&assembled).unwrap(),
+            "{what}: the assembled COG differs from the single render's"
+        );
+    }
+}

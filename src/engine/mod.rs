@@ -76,7 +76,7 @@ use resume::open_output;
 pub use resume::{fingerprint, shard_line};
 use stages::compute::ComputeStage;
 use stages::read::{ReadMsg, ReadStage};
-pub(crate) use stages::write::finish_cog;
+pub(crate) use stages::write::{cog_phase, finish_cog};
 use stages::write::{WriteMsg, WriteStage};
 
 use crate::error::{Error, Result};

@@ -353,32 +353,7 @@ impl Staging {
     fn init_metadata(&mut self) -> Result<()> {
         let spec = self.spec.clone();
         let ds = self.ds.as_mut().expect("open staging dataset");
-        let r = (|| {
-            ds.set_geo_transform(&spec.geotransform.0)?;
-            if !spec.projection_wkt.is_empty() {
-                ds.set_projection(&spec.projection_wkt)?;
-            }
-            for (key, value) in spec.provenance.items() {
-                ds.set_metadata_item(key, value, "")?;
-            }
-            match spec.output_type {
-                OutputType::Rgb { .. } => {
-                    use gdal::raster::ColorInterpretation as Ci;
-                    for (b, ci) in [
-                        (1, Ci::RedBand),
-                        (2, Ci::GreenBand),
-                        (3, Ci::BlueBand),
-                        (4, Ci::AlphaBand),
-                    ] {
-                        ds.rasterband(b)?.set_color_interpretation(ci)?;
-                    }
-                }
-                OutputType::F32 => ds.rasterband(1)?.set_no_data_value(Some(f64::NAN))?,
-                _ => ds.rasterband(1)?.set_no_data_value(Some(0.0))?,
-            }
-            Ok::<(), gdal::errors::GdalError>(())
-        })();
-        r.map_err(|e| self.err(gdal_message(e)))
+        set_output_metadata(ds, &spec).map_err(|e| self.err(gdal_message(e)))
     }
 
     /// Reopens the existing staging file at `path` to resume a render; checks its size.
@@ -550,7 +525,7 @@ impl Staging {
         if !streamed {
             self.close()?;
         }
-        match self.make_cog(room, stream, progress) {
+        match make_cog(&self.spec, &self.path, room, stream, progress) {
             Ok(by) => {
                 if streamed {
                     // Its last blocks are only in GDAL's cache: written, never fsynced, and
@@ -574,114 +549,197 @@ impl Staging {
             }
         }
     }
+}
 
-    /// The COG of [`Staging::finish`], fsynced and renamed into place.
-    fn make_cog(
-        &self,
-        room: usize,
-        stream: Option<CogStream>,
-        progress: &mut dyn FnMut(f64),
-    ) -> Result<FinishedBy> {
-        let out = self.spec.path.clone();
-        let fin = finishing_path(&out);
-        let werr = |message: String| Error::Write {
-            path: out.clone(),
-            message,
-        };
-        let _ = std::fs::remove_file(&fin);
-        // Room for the COG: an uncompressed one takes its samples' bytes; a compressed one's
-        // size is only known once written, so that copy is tried and a failure on a short
-        // disk is named for what it is. The staging file (and a render's journal) stay
-        // either way: a re-run with room finishes.
-        let upper = cog_bytes(&self.spec);
-        let free = free_space(&fin);
-        let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
-        let kept = "free some space and run the same command again (the rendered blocks are kept)";
-        let no_space = |detail: String| Error::NoSpace {
-            path: out.clone(),
-            detail,
-        };
-        if let Some(free) = free {
-            if self.spec.cog.compression == Compression::None && upper > free {
-                return Err(no_space(format!(
-                    "the COG needs at least {:.1} MiB, {:.1} MiB are free; {kept}",
-                    mib(upper),
-                    mib(free)
-                )));
-            }
+/// The COG of `spec` (from `stream`, else from the staging file at `staging`), fsynced
+/// and renamed into place: the work of [`Staging::finish`] and [`finish_stream`].
+fn make_cog(
+    spec: &OutputSpec,
+    staging: &Path,
+    room: usize,
+    stream: Option<CogStream>,
+    progress: &mut dyn FnMut(f64),
+) -> Result<FinishedBy> {
+    let out = spec.path.clone();
+    let fin = finishing_path(&out);
+    let werr = |message: String| Error::Write {
+        path: out.clone(),
+        message,
+    };
+    let _ = std::fs::remove_file(&fin);
+    // Room for the COG: an uncompressed one takes its samples' bytes; a compressed one's
+    // size is only known once written, so that copy is tried and a failure on a short
+    // disk is named for what it is. The staging file (and a render's journal) stay
+    // either way: a re-run with room finishes.
+    let upper = cog_bytes(&spec);
+    let free = free_space(&fin);
+    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+    let kept = "free some space and run the same command again (the rendered blocks are kept)";
+    let no_space = |detail: String| Error::NoSpace {
+        path: out.clone(),
+        detail,
+    };
+    if let Some(free) = free {
+        if spec.cog.compression == Compression::None && upper > free {
+            return Err(no_space(format!(
+                "the COG needs at least {:.1} MiB, {:.1} MiB are free; {kept}",
+                mib(upper),
+                mib(free)
+            )));
         }
-        // terrain-ao's writer holds a few tile rows of the full width; when those do not fit
-        // in `room` (outputs very wide for their `--memory`), GDAL's COG driver makes the file
-        // within its block cache instead, at its (slower, serial) pace.
-        let need = memory_bytes(
-            self.spec.width,
-            self.spec.output_type.tile_bytes_per_cell(),
-            self.spec.cog.block_size,
-        );
-        let by = if stream.is_some() {
-            FinishedBy::Streamed
-        } else if need <= room {
-            FinishedBy::TerrainAo
-        } else {
-            FinishedBy::Gdal
-        };
-        let result = match stream {
-            Some(stream) => write_streamed(stream, &fin, progress),
-            None => {
-                let src = Dataset::open(&self.path).map_err(|e| werr(gdal_message(e)))?;
-                let _ = super::take_gdal_errors();
-                match by {
-                    FinishedBy::Gdal => create_copy_with_progress(
-                        "COG",
-                        &src,
-                        &fin,
-                        &self.spec.cog.gdal_options(),
-                        progress,
-                    )
-                    .map_err(werr),
-                    _ => write_finishing(&src, &fin, &self.spec.cog, progress),
-                }
-            }
-        };
-        if let Err(e) = result {
-            let _ = std::fs::remove_file(&fin);
-            // GDAL's last message is often a consequence (a directory or block it could not
-            // read back); the cause is among the earlier ones (errno's text), or shows as a
-            // disk that had less room than the COG might take.
-            let said_full = match &e {
-                Error::Io { cause, .. } => cause.kind() == std::io::ErrorKind::StorageFull,
-                e => super::take_gdal_errors()
-                    .iter()
-                    .chain([&e.to_string()])
-                    .any(|m| m.contains("No space left on device")),
-            };
-            if said_full || free.is_some_and(|f| f < upper) {
-                return Err(no_space(format!(
-                    "{} MiB were free for a COG of up to {:.1} MiB; {kept}",
-                    free.map_or("?".to_string(), |f| format!("{:.1}", mib(f))),
-                    mib(upper)
-                )));
-            }
-            return Err(e);
-        }
-        let io_err = |what: &str, e: std::io::Error| {
-            if e.kind() == std::io::ErrorKind::StorageFull {
-                no_space(format!("{what}: {e}; {kept}"))
-            } else {
-                werr(format!("{what}: {e}"))
-            }
-        };
-        fsync_path(&fin).map_err(|e| {
-            let _ = std::fs::remove_file(&fin);
-            io_err("fsync", e)
-        })?;
-        std::fs::rename(&fin, &out).map_err(|e| {
-            let _ = std::fs::remove_file(&fin);
-            io_err("renaming the finished file into place", e)
-        })?;
-        fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
-        Ok(by)
     }
+    // terrain-ao's writer holds a few tile rows of the full width; when those do not fit
+    // in `room` (outputs very wide for their `--memory`), GDAL's COG driver makes the file
+    // within its block cache instead, at its (slower, serial) pace.
+    let need = memory_bytes(
+        spec.width,
+        spec.output_type.tile_bytes_per_cell(),
+        spec.cog.block_size,
+    );
+    let by = if stream.is_some() {
+        FinishedBy::Streamed
+    } else if need <= room {
+        FinishedBy::TerrainAo
+    } else {
+        FinishedBy::Gdal
+    };
+    let result = match stream {
+        Some(stream) => write_streamed(stream, &fin, progress),
+        None => {
+            let src = Dataset::open(staging).map_err(|e| werr(gdal_message(e)))?;
+            let _ = super::take_gdal_errors();
+            match by {
+                FinishedBy::Gdal => {
+                    create_copy_with_progress("COG", &src, &fin, &spec.cog.gdal_options(), progress)
+                        .map_err(werr)
+                }
+                _ => write_finishing(&src, &fin, &spec.cog, progress),
+            }
+        }
+    };
+    if let Err(e) = result {
+        let _ = std::fs::remove_file(&fin);
+        // GDAL's last message is often a consequence (a directory or block it could not
+        // read back); the cause is among the earlier ones (errno's text), or shows as a
+        // disk that had less room than the COG might take.
+        let said_full = match &e {
+            Error::Io { cause, .. } => cause.kind() == std::io::ErrorKind::StorageFull,
+            e => super::take_gdal_errors()
+                .iter()
+                .chain([&e.to_string()])
+                .any(|m| m.contains("No space left on device")),
+        };
+        if said_full || free.is_some_and(|f| f < upper) {
+            return Err(no_space(format!(
+                "{} MiB were free for a COG of up to {:.1} MiB; {kept}",
+                free.map_or("?".to_string(), |f| format!("{:.1}", mib(f))),
+                mib(upper)
+            )));
+        }
+        return Err(e);
+    }
+    let io_err = |what: &str, e: std::io::Error| {
+        if e.kind() == std::io::ErrorKind::StorageFull {
+            no_space(format!("{what}: {e}; {kept}"))
+        } else {
+            werr(format!("{what}: {e}"))
+        }
+    };
+    fsync_path(&fin).map_err(|e| {
+        let _ = std::fs::remove_file(&fin);
+        io_err("fsync", e)
+    })?;
+    std::fs::rename(&fin, &out).map_err(|e| {
+        let _ = std::fs::remove_file(&fin);
+        io_err("renaming the finished file into place", e)
+    })?;
+    fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
+    Ok(by)
+}
+
+/// Makes the COG of `spec` from a complete `stream` alone (an assembly, which keeps no
+/// staging file when its stream fits): fsynced and renamed into place.
+pub fn finish_stream(
+    spec: &OutputSpec,
+    stream: CogStream,
+    progress: &mut dyn FnMut(f64),
+) -> Result<FinishedBy> {
+    if !stream.is_complete() {
+        return Err(Error::Internal {
+            stage: "COG finish",
+            message: "the stream is missing blocks".into(),
+        });
+    }
+    make_cog(spec, Path::new(""), 0, Some(stream), progress)
+}
+
+/// Sets the georeferencing, provenance, nodata and colour interpretation of `spec` on a new
+/// staging dataset (or on the stand-in of [`cog_tags_for`]).
+fn set_output_metadata(
+    ds: &mut Dataset,
+    spec: &OutputSpec,
+) -> std::result::Result<(), gdal::errors::GdalError> {
+    ds.set_geo_transform(&spec.geotransform.0)?;
+    if !spec.projection_wkt.is_empty() {
+        ds.set_projection(&spec.projection_wkt)?;
+    }
+    for (key, value) in spec.provenance.items() {
+        ds.set_metadata_item(key, value, "")?;
+    }
+    match spec.output_type {
+        OutputType::Rgb { .. } => {
+            use gdal::raster::ColorInterpretation as Ci;
+            for (b, ci) in [
+                (1, Ci::RedBand),
+                (2, Ci::GreenBand),
+                (3, Ci::BlueBand),
+                (4, Ci::AlphaBand),
+            ] {
+                ds.rasterband(b)?.set_color_interpretation(ci)?;
+            }
+        }
+        OutputType::F32 => ds.rasterband(1)?.set_no_data_value(Some(f64::NAN))?,
+        _ => ds.rasterband(1)?.set_no_data_value(Some(0.0))?,
+    }
+    Ok(())
+}
+
+/// The COG tags of `spec` and its nodata value, as [`Staging::cog_tags`] reads them from a
+/// staging file, without one: from a 1 x 1 stand-in in GDAL's memory file system with the
+/// same metadata (so the CRS makes the same round trip through GeoTIFF keys).
+pub fn cog_tags_for(spec: &OutputSpec) -> Result<(GeoTags, Option<f64>)> {
+    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let name = format!(
+        "/vsimem/terrain-ao-tags-{}-{}.tif",
+        std::process::id(),
+        NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    );
+    let werr = |e: gdal::errors::GdalError| Error::Write {
+        path: spec.path.clone(),
+        message: format!("recording the georeferencing: {}", gdal_message(e)),
+    };
+    let driver = DriverManager::get_driver_by_name("GTiff").map_err(werr)?;
+    let bands = spec.output_type.bands();
+    let result = (|| {
+        let mut ds = match spec.output_type {
+            OutputType::U8 | OutputType::Rgb { .. } => {
+                driver.create_with_band_type::<u8, _>(&name, 1, 1, bands)
+            }
+            OutputType::U16 => driver.create_with_band_type::<u16, _>(&name, 1, 1, 1),
+            OutputType::F32 => driver.create_with_band_type::<f32, _>(&name, 1, 1, 1),
+        }
+        .map_err(werr)?;
+        set_output_metadata(&mut ds, spec).map_err(werr)?;
+        ds.flush_cache().map_err(werr)?;
+        drop(ds);
+        let ds = Dataset::open(&name).map_err(werr)?;
+        staging_geo(&ds, sample_type_of(spec.output_type), dataset_metadata(&ds))
+    })();
+    if let Ok(c) = CString::new(name) {
+        // SAFETY: VSIUnlink takes a NUL-terminated path and only removes that in-memory file.
+        unsafe { gdal_sys::VSIUnlink(c.as_ptr()) };
+    }
+    result
 }
 
 /// Which writer made a finished COG.

@@ -168,9 +168,18 @@ pub(crate) fn finish_cog(
     durable: &mut dyn FnMut() -> Result<()>,
     progress: &dyn Progress,
 ) -> Result<FinishedBy> {
+    cog_phase(progress, |p| staging.finish(room, stream, durable, p))
+}
+
+/// Runs `make` (given a progress callback taking the fraction done) as the "writing COG"
+/// progress phase.
+pub(crate) fn cog_phase<T>(
+    progress: &dyn Progress,
+    make: impl FnOnce(&mut dyn FnMut(f64)) -> Result<T>,
+) -> Result<T> {
     progress.start("writing COG", 1000, "permille");
     let mut done = 0u64;
-    let by = staging.finish(room, stream, durable, &mut |f| {
+    let r = make(&mut |f| {
         let now = (f.clamp(0.0, 1.0) * 1000.0) as u64;
         if now > done {
             progress.advance(now - done, 0);
@@ -178,5 +187,5 @@ pub(crate) fn finish_cog(
         }
     })?;
     progress.finish();
-    Ok(by)
+    Ok(r)
 }
