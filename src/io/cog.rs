@@ -571,7 +571,7 @@ fn make_cog(
     // size is only known once written, so that copy is tried and a failure on a short
     // disk is named for what it is. The staging file (and a render's journal) stay
     // either way: a re-run with room finishes.
-    let upper = cog_bytes(&spec);
+    let upper = cog_bytes(spec);
     let free = free_space(&fin);
     let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
     let kept = "free some space and run the same command again (the rendered blocks are kept)";
