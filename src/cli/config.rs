@@ -79,6 +79,8 @@ impl EngineArgs {
             checkpoint,
             shard,
             preview: None,
+            // The one place the environment switches the phase marks on.
+            timings: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),
         };
         // Every setting checked by the library, before any I/O (the memory budget's lower
         // bound depends on the blocks: the plan names it once the DEM is open).

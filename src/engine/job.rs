@@ -143,6 +143,9 @@ pub struct RenderJob {
     /// with the render's own files before anything is written, so that it cannot be an input
     /// or the output.
     pub preview: Option<Preview>,
+    /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
+    /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).
+    pub timings: bool,
 }
 
 /// A quick-look PNG of a render's output (`render --preview PNG --preview-size N`).
@@ -224,6 +227,7 @@ impl RenderJob {
             checkpoint: Duration::from_secs(5),
             shard: None,
             preview: None,
+            timings: false,
         }
     }
 }

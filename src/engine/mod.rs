@@ -85,7 +85,7 @@ use buffers::RenderBuffers;
 /// Renders the AO of `job.input` into `job.output` through the block pipeline.
 pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderReport> {
     let t0 = Instant::now();
-    let marks = Marks::from_env(t0);
+    let marks = Marks::new(t0, job.timings);
     marks.mark("render starts");
     job.validate()?;
     let paths = OutputPaths::of(job);
@@ -260,6 +260,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             .spawn_scoped(scope, move || {
                 let r = ReadStage {
                     src: reader_src,
+                    // The first open's dataset helps read the first block, then closes.
+                    helper: Some(src),
                     masks,
                     pending,
                     tx: read_tx,

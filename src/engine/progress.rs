@@ -22,8 +22,8 @@ pub struct NoProgress;
 impl Progress for NoProgress {}
 
 /// Timestamps of a render's phases, for measuring its fixed costs (`docs/performance.md`):
-/// with `TERRAIN_AO_TIMINGS` set (read once, by [`Marks::from_env`]), each mark prints one
-/// line to stderr, `timing: +MS ms (unix SECONDS) WHAT`, milliseconds since the render began
+/// when the job asks for them ([`super::RenderJob::timings`], which the CLI sets from
+/// `TERRAIN_AO_TIMINGS`), each mark prints one line to stderr, `timing: +MS ms (unix SECONDS) WHAT`, milliseconds since the render began
 /// and the wall clock, so that a script can put the process's start and exit around them.
 /// Without it a mark costs a branch.
 #[derive(Debug)]
@@ -38,11 +38,11 @@ impl Marks {
     /// Slots of [`Marks::first`].
     pub(crate) const SLOTS: usize = 4;
 
-    /// Marks relative to `t0`, printed if `TERRAIN_AO_TIMINGS` is set.
-    pub(crate) fn from_env(t0: Instant) -> Self {
+    /// Marks relative to `t0`, printed if `on`.
+    pub(crate) fn new(t0: Instant, on: bool) -> Self {
         Self {
             t0,
-            on: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),
+            on,
             once: Default::default(),
         }
     }
@@ -54,7 +54,9 @@ impl Marks {
             let unix = SystemTime::now()
                 .duration_since(UNIX_EPOCH)
                 .map_or(0.0, |d| d.as_secs_f64());
-            eprintln!("timing: +{ms:.1} ms (unix {unix:.6}) {what}");
+            // One write (stderr is unbuffered): marks from several threads do not interleave.
+            let line = format!("timing: +{ms:.1} ms (unix {unix:.6}) {what}\n");
+            let _ = std::io::Write::write_all(&mut std::io::stderr().lock(), line.as_bytes());
         }
     }
 

@@ -243,6 +243,106 @@ impl DemSource {
                 count,
             });
         }
+        // GDAL's approximate range (the elevation origin's statistics pass, which decodes part
+        // of the raster) is computed on a dataset of its own in a helper thread while this one
+        // reads the georeferencing (the CRS costs PROJ's set-up) and the band's metadata: the
+        // same call on the same band of the same file, hence the same range as one after the
+        // other.
+        let (described, range_beside) = std::thread::scope(|scope| {
+            let beside = (!values)
+                .then(|| {
+                    std::thread::Builder::new()
+                        .name("ao-range".into())
+                        .spawn_scoped(scope, || {
+                            let ds = open_read_only(path, open_options).ok()?;
+                            let rb = ds.rasterband(band).ok()?;
+                            Some(approximate_range(&rb))
+                        })
+                        .ok()
+                })
+                .flatten();
+            let described = Self::describe(&dataset, path, band, zfactor, values);
+            // `None`: the helper could not start or open its dataset; the range then comes
+            // from this dataset, below.
+            (described, beside.and_then(|h| h.join().ok().flatten()))
+        });
+        let Described {
+            width,
+            height,
+            georef,
+            projection_wkt,
+            nodata,
+            use_mask,
+            raw_scale,
+            raw_offset,
+            data_type,
+        } = described?;
+        let range = match range_beside {
+            _ if values => None,
+            Some(range) => range,
+            None => dataset
+                .rasterband(band)
+                .ok()
+                .and_then(|rb| approximate_range(&rb)),
+        };
+        // A raster-wide origin keeps f32 elevations small (1e5 m offsets lose centimetres in
+        // f32 otherwise): the midpoint of GDAL's approximate range, rounded to 1000 m so that
+        // it is the same for every reader of the file. Results depend only on differences.
+        // An undeclared sentinel (say -3.4e38) must not become the origin: use the plausible
+        // end(s) of the range only.
+        let plausible_ends: Vec<f64> = match range {
+            Some((min, max)) => [min, max]
+                .iter()
+                .map(|v| v * raw_scale + raw_offset)
+                .filter(|v| v.abs() <= PLAUSIBLE_ELEVATION_M)
+                .collect(),
+            None => Vec::new(),
+        };
+        let mut source = Self {
+            path: path_buf,
+            dataset,
+            band,
+            width,
+            height,
+            georef,
+            projection_wkt,
+            nodata,
+            use_mask,
+            raw_scale,
+            raw_offset,
+            origin_m: 0.0,
+            data_type,
+            open_options: open_options.to_vec(),
+        };
+        // With no plausible end (every elevation far beyond 1e7 m, or sentinels at both ends),
+        // the data themselves say where the elevations are: the valid cells of a sample.
+        let mid = if values {
+            0.0
+        } else if plausible_ends.is_empty() {
+            source.sampled_mid_range()?
+        } else {
+            plausible_ends.iter().sum::<f64>() / plausible_ends.len() as f64
+        };
+        let origin_m = if mid.abs() >= 1000.0 {
+            (mid / 1000.0).round() * 1000.0
+        } else {
+            0.0
+        };
+        source.origin_m = origin_m;
+        source.raw_offset = raw_offset - origin_m;
+        Ok(source)
+    }
+
+    /// Everything [`DemSource::open_as`] reads from `dataset` but the elevation origin: size,
+    /// georeferencing and CRS, the band's unit, scaling, nodata and mask use.
+    fn describe(
+        dataset: &Dataset,
+        path: &Path,
+        band: usize,
+        zfactor: f64,
+        values: bool,
+    ) -> Result<Described> {
+        let path_buf = path.to_path_buf();
         let (width, height) = dataset.raster_size();
         let gt = match dataset.geo_transform() {
             Ok(g) => GeoTransform(g),
@@ -265,7 +365,7 @@ impl DemSource {
             });
         }
         let projection_wkt = dataset.projection();
-        let units = horizontal_units(&dataset, &path_buf)?;
+        let units = horizontal_units(dataset, &path_buf)?;
         let georef = Georef {
             geotransform: gt,
             units,
@@ -318,24 +418,7 @@ impl DemSource {
         let data_type = rb.band_type();
         let raw_scale = scale * metres * zfactor;
         let raw_offset = offset * metres * zfactor;
-        // A raster-wide origin keeps f32 elevations small (1e5 m offsets lose centimetres in
-        // f32 otherwise): the midpoint of GDAL's approximate range, rounded to 1000 m so that
-        // it is the same for every reader of the file. Results depend only on differences.
-        // An undeclared sentinel (say -3.4e38) must not become the origin: use the plausible
-        // end(s) of the range only.
-        let plausible_ends: Vec<f64> = match rb.compute_raster_min_max(true) {
-            _ if values => Vec::new(),
-            Ok(mm) => [mm.min, mm.max]
-                .iter()
-                .map(|v| v * raw_scale + raw_offset)
-                .filter(|v| v.abs() <= PLAUSIBLE_ELEVATION_M)
-                .collect(),
-            Err(_) => Vec::new(),
-        };
-        let mut source = Self {
-            path: path_buf,
-            dataset,
-            band,
+        Ok(Described {
             width,
             height,
             georef,
@@ -344,27 +427,8 @@ impl DemSource {
             use_mask,
             raw_scale,
             raw_offset,
-            origin_m: 0.0,
             data_type,
-            open_options: open_options.to_vec(),
-        };
-        // With no plausible end (every elevation far beyond 1e7 m, or sentinels at both ends),
-        // the data themselves say where the elevations are: the valid cells of a sample.
-        let mid = if values {
-            0.0
-        } else if plausible_ends.is_empty() {
-            source.sampled_mid_range()?
-        } else {
-            plausible_ends.iter().sum::<f64>() / plausible_ends.len() as f64
-        };
-        let origin_m = if mid.abs() >= 1000.0 {
-            (mid / 1000.0).round() * 1000.0
-        } else {
-            0.0
-        };
-        source.origin_m = origin_m;
-        source.raw_offset = raw_offset - origin_m;
-        Ok(source)
+        })
     }
 
     /// Midpoint of the valid elevations (metres, before any origin) of a nearest-neighbour
@@ -457,6 +521,24 @@ impl DemSource {
         self.data_type
     }
 
+    /// Rows of the band's storage blocks (tiles or strips), at least 1.
+    pub fn block_rows(&self) -> usize {
+        self.dataset
+            .rasterband(self.band)
+            .map_or(1, |rb| rb.block_size().1.max(1))
+    }
+
+    /// Whether reading a window in parts gives the values of reading it whole: true for
+    /// drivers that return the stored cells of a full-resolution request (GeoTIFF and the raw
+    /// and text grids), not for those that compute cells per request (a warped VRT's
+    /// approximate transformer, say, depends on the request's window).
+    pub fn reads_stored_cells(&self) -> bool {
+        matches!(
+            self.dataset.driver().short_name().as_str(),
+            "GTiff" | "COG" | "SRTMHGT" | "EHdr" | "ENVI" | "AAIGrid"
+        )
+    }
+
     /// Reads `window` (must lie inside the raster) as elevations in metres, row-major,
     /// NaN for nodata.
     pub fn read_window(&self, window: Window) -> Result<Vec<f32>> {
@@ -535,6 +617,26 @@ impl DemSource {
         }
         Ok(())
     }
+}
+
+/// What [`DemSource::open`] reads from a dataset besides the elevation origin.
+struct Described {
+    width: usize,
+    height: usize,
+    georef: Georef,
+    projection_wkt: String,
+    nodata: Option<f64>,
+    use_mask: bool,
+    raw_scale: f64,
+    raw_offset: f64,
+    data_type: GdalDataType,
+}
+
+/// GDAL's approximate range (raw values) of a band, `None` when GDAL gives none.
+fn approximate_range(rb: &gdal::raster::RasterBand) -> Option<(f64, f64)> {
+    rb.compute_raster_min_max(true)
+        .ok()
+        .map(|mm| (mm.min, mm.max))
 }
 
 fn horizontal_units(dataset: &Dataset, path: &Path) -> Result<HorizontalUnits> {

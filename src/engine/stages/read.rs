@@ -1,11 +1,18 @@
 //! The reader stage: one thread owning its own dataset reads the blocks in plan order and
 //! pads them into recycled block buffers.
+//!
+//! The first block is read while every worker waits: when the stage has a second dataset of
+//! the input ([`ReadStage::helper`]) and the driver returns stored cells
+//! ([`DemSource::reads_stored_cells`]), its window is read as two row ranges at once (split
+//! on a storage block boundary, so no tile is decoded twice), one on each dataset; the cells
+//! are those of one read. The helper's dataset is closed after that block.
 
 use crossbeam_channel::Sender;
 
 use crate::engine::buffers::RenderBuffers;
 use crate::engine::progress::Marks;
-use crate::error::Result;
+use crate::error::{Error, Result};
+use crate::grid::Window;
 use crate::io::source::DemSource;
 use crate::kernel::{clipped_window, DemBlock, Serial};
 use crate::plan::PlannedBlock;
@@ -22,6 +29,9 @@ pub(crate) enum ReadMsg {
 pub(crate) struct ReadStage<'a> {
     /// The reader's own dataset.
     pub src: DemSource,
+    /// Another dataset of the same band (with the same derived parameters), to read the first
+    /// block's window in two parts at once; `None` reads it whole.
+    pub helper: Option<DemSource>,
     /// The product's mask rasters (co-registered with `src`), read over every block too.
     pub masks: Vec<DemSource>,
     /// The blocks to read, in plan order.
@@ -40,6 +50,7 @@ impl ReadStage<'_> {
     pub(crate) fn run(self) -> Result<()> {
         let ReadStage {
             src,
+            mut helper,
             masks,
             pending,
             tx,
@@ -51,7 +62,12 @@ impl ReadStage<'_> {
         for pb in pending {
             let clip = clipped_window(&pb.block, rw, rh);
             raw.resize(clip.cells(), 0.0);
-            if let Err(e) = src.read_window_into(clip, &mut raw) {
+            // Only the first block has a helper: it is closed once that block is read.
+            let read = match helper.take() {
+                Some(h) => read_in_two(&src, h, clip, &mut raw),
+                None => src.read_window_into(clip, &mut raw),
+            };
+            if let Err(e) = read {
                 let _ = tx.send(Err(e));
                 return Ok(());
             }
@@ -87,5 +103,94 @@ impl ReadStage<'_> {
             }
         }
         Ok(())
+    }
+}
+
+/// Reads `clip` into `raw` as [`DemSource::read_window_into`] does, the rows above a storage
+/// block boundary near the middle on `helper` in a thread of its own (which closes it) and
+/// the rest on `src`, when the driver allows it and such a boundary lies inside the window
+/// (else whole, on `src`). A read error names the whole window, as one read's would.
+fn read_in_two(src: &DemSource, helper: DemSource, clip: Window, raw: &mut [f32]) -> Result<()> {
+    let top = match split_rows(clip, src.block_rows()) {
+        Some(top) if src.reads_stored_cells() => top,
+        _ => return src.read_window_into(clip, raw),
+    };
+    let upper = Window::new(clip.col, clip.row, clip.width, top);
+    let lower = Window::new(clip.col, clip.row + top, clip.width, clip.height - top);
+    let (up, down) = raw.split_at_mut(upper.cells());
+    let result = std::thread::scope(|scope| {
+        let handle = std::thread::Builder::new()
+            .name("ao-reader-2".into())
+            .spawn_scoped(scope, move || helper.read_window_into(upper, up))
+            .ok()?;
+        let below = src.read_window_into(lower, down);
+        let above = handle
+            .join()
+            .unwrap_or_else(|_| Err(crate::engine::panicked("reader")));
+        Some(above.and(below))
+    });
+    // No thread to be had: one read, whole.
+    let result = result.unwrap_or_else(|| src.read_window_into(clip, raw));
+    result.map_err(|e| match e {
+        Error::Read { path, message, .. } => Error::Read {
+            path,
+            window: clip,
+            message,
+        },
+        other => other,
+    })
+}
+
+/// Rows of `clip` above the storage block boundary (a multiple of `block_rows` in raster
+/// rows) nearest its middle, `None` when no boundary lies strictly inside it.
+fn split_rows(clip: Window, block_rows: usize) -> Option<usize> {
+    let b = block_rows.max(1);
+    let middle = clip.row + clip.height / 2;
+    let boundary = (middle + b / 2) / b * b;
+    let top = boundary.checked_sub(clip.row)?;
+    (top > 0 && top < clip.height).then_some(top)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_split_falls_on_a_block_boundary_inside_the_window() {
+        let w = |row, height| Window::new(0, row, 10, height);
+        // 1088 rows from 0, tiles of 256: the boundary at 512 (middle 544).
+        assert_eq!(split_rows(w(0, 1088), 256), Some(512));
+        // From row 992 (a block's halo above its core), 1088 rows: middle 1536, a boundary.
+        assert_eq!(split_rows(w(992, 1088), 256), Some(544));
+        // Scanlines: the middle itself.
+        assert_eq!(split_rows(w(3, 11), 1), Some(5));
+        // One strip holds the window: no boundary inside, read whole.
+        assert_eq!(split_rows(w(0, 100), 4096), None);
+        assert_eq!(split_rows(w(0, 1), 1), None);
+        assert_eq!(split_rows(w(0, 0), 1), None);
+    }
+
+    #[test]
+    fn a_window_read_in_two_has_the_cells_of_one_read() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/bigtujunga_30m.tif");
+        let src = DemSource::open(&path, 1, 1.0).expect("open");
+        assert!(src.reads_stored_cells());
+        for clip in [
+            Window::new(0, 0, src.width(), src.height()),
+            Window::new(17, 5, 301, 400),
+            Window::new(100, 600, 50, 1),
+        ] {
+            let whole = src.read_window(clip).expect("read");
+            let mut two = vec![0.0f32; clip.cells()];
+            let helper = src.reopen().expect("reopen");
+            read_in_two(&src, helper, clip, &mut two).expect("read in two");
+            assert!(
+                whole
+                    .iter()
+                    .zip(&two)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{clip:?}"
+            );
+        }
     }
 }
