@@ -4,7 +4,10 @@
 //! Nodata comes from the band's nodata value, from NaN cells, and from a GDAL mask band or
 //! alpha band when the file has one (a mask value of 0 is nodata). Elevations are scaled to
 //! metres (band scale/offset, then the unit rule of [`crate::units`], then the z-factor).
-//! A `Dataset` is not `Sync`: open one `DemSource` per reader thread.
+//! A `Dataset` is not `Sync`: open one `DemSource` per reader thread. Opening an elevation
+//! band computes GDAL's approximate range (the elevation origin's statistics pass) on a second
+//! dataset in a helper thread while the first reads the CRS (PROJ's set-up on first use) and the
+//! band's metadata; the range, hence the origin, is the one a single dataset gives.
 
 use std::path::{Path, PathBuf};
 
