@@ -107,7 +107,7 @@ impl ReadStage<'_> {
 }
 
 /// Reads `clip` into `raw` as [`DemSource::read_window_into`] does, the rows above a storage
-/// block boundary near the middle on `helper` in a thread of its own (which closes it) and
+/// block boundary near the middle ([`split_rows`]) on `helper` in a thread of its own (which closes it) and
 /// the rest on `src`, when the driver allows it and such a boundary lies inside the window
 /// (else whole, on `src`). A read error names the whole window, as one read's would.
 fn read_in_two(src: &DemSource, helper: DemSource, clip: Window, raw: &mut [f32]) -> Result<()> {
@@ -141,14 +141,19 @@ fn read_in_two(src: &DemSource, helper: DemSource, clip: Window, raw: &mut [f32]
     })
 }
 
-/// Rows of `clip` above the storage block boundary (a multiple of `block_rows` in raster
-/// rows) nearest its middle, `None` when no boundary lies strictly inside it.
+/// Rows of `clip` above the split: the first storage block boundary (a multiple of
+/// `block_rows` in raster rows) at or after its middle row, else the last one before it;
+/// `None` when no boundary lies strictly inside the window. Rounding towards the bottom gives
+/// the helper (the upper part) the larger share of the blocks: the reader, which pads the
+/// block afterwards, decodes fewer.
 fn split_rows(clip: Window, block_rows: usize) -> Option<usize> {
     let b = block_rows.max(1);
     let middle = clip.row + clip.height / 2;
-    let boundary = (middle + b / 2) / b * b;
-    let top = boundary.checked_sub(clip.row)?;
-    (top > 0 && top < clip.height).then_some(top)
+    let inside = |boundary: usize| {
+        let top = boundary.checked_sub(clip.row)?;
+        (top > 0 && top < clip.height).then_some(top)
+    };
+    inside(middle.div_ceil(b) * b).or_else(|| inside(middle / b * b))
 }
 
 #[cfg(test)]
@@ -158,10 +163,14 @@ mod tests {
     #[test]
     fn the_split_falls_on_a_block_boundary_inside_the_window() {
         let w = |row, height| Window::new(0, row, 10, height);
-        // 1088 rows from 0, tiles of 256: the boundary at 512 (middle 544).
-        assert_eq!(split_rows(w(0, 1088), 256), Some(512));
+        // 1088 rows from 0 (5 rows of 256-row tiles), middle 544: 3 tile rows above, 2 below.
+        assert_eq!(split_rows(w(0, 1088), 256), Some(768));
         // From row 992 (a block's halo above its core), 1088 rows: middle 1536, a boundary.
         assert_eq!(split_rows(w(992, 1088), 256), Some(544));
+        // The window's only inner boundary, after the middle (row 150).
+        assert_eq!(split_rows(w(0, 300), 256), Some(256));
+        // The only inner boundary lies before the middle (row 275).
+        assert_eq!(split_rows(w(250, 50), 256), Some(6));
         // Scanlines: the middle itself.
         assert_eq!(split_rows(w(3, 11), 1), Some(5));
         // One strip holds the window: no boundary inside, read whole.
