@@ -147,6 +147,9 @@ pub struct RenderJob {
     /// so that the finish only copies encoded tiles. `false` makes the finish read the
     /// staging file, as a resumed render's does: the same bytes, later (for comparisons).
     pub stream_cog: bool,
+    /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
+    /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).
+    pub timings: bool,
 }
 
 /// A quick-look PNG of a render's output (`render --preview PNG --preview-size N`).
@@ -229,6 +232,7 @@ impl RenderJob {
             shard: None,
             preview: None,
             stream_cog: true,
+            timings: false,
         }
     }
 }
