@@ -7,8 +7,11 @@
 //! chunk of steps at a time, across every pair, keeping a pair's horizon sine `S` and occlusion
 //! sum in registers through a chunk and in a per-band array between chunks, so that the cache
 //! lines one pair reads are still cached when the next pair and the next row read them
-//! ([`Job::sweep`]). The order of the operations on each cell is fixed (rays in order, steps in
-//! order), whatever the band, chunk or strip.
+//! ([`Job::sweep`]). Short rays (at most [`AoKernel::pair_order_max_steps`] samples) are taken
+//! a pair at a time through every ray instead, `S` and the sum staying in registers: their
+//! working set stays cached anyway, and the spills would cost more than they save. The order
+//! of the operations on each cell is fixed (rays in order, steps in order), whatever the
+//! order, band, chunk or strip, so every loop order gives the same bits.
 //!
 //! Strips whose samples all fall inside the buffer (the usual case: the halo covers the ray
 //! reach) load directly. Other strips (a core narrower than a vector, a halo clipped at extreme
@@ -49,6 +52,14 @@ const SWEEP_STEPS: usize = 32;
 /// Rows of a band that a sweep takes together (see [`Job::sweep`]): the rows below share most
 /// of the cache lines a row reads, one row down.
 const BAND_ROWS: usize = 8;
+
+/// Steps per ray up to which [`Job::sweep`] takes each pair of vectors through all its rays
+/// at once (sums and horizons in registers) instead of sweeping the band ray by ray: a ray
+/// that fits in one chunk of the sweep has too few samples to pay for saving and reloading
+/// every cell's sum and horizon per ray, and its working set stays cached for the next pair
+/// anyway. Measured (`docs/performance.md`, "The small-radius regression of the band sweep"):
+/// taking whole rays is faster up to about 30 steps, even around 32, slower from 50.
+const PAIR_ORDER_MAX_STEPS: usize = SWEEP_STEPS;
 
 /// Per-band state of a sweep ([`Job::sweep`]), kept between rows to reuse its memory.
 #[derive(Debug, Default)]
@@ -269,6 +280,9 @@ pub struct AoKernel {
     plan: RayPlan,
     fast: FastOptions,
     backend: Backend,
+    /// Rays of at most this many steps are taken pair by pair, all rays at once
+    /// ([`Job::sweep`]).
+    pair_order_max_steps: usize,
 }
 
 /// What a block needs besides its elevations for the chosen fast paths (see
@@ -295,6 +309,7 @@ impl AoKernel {
             plan: RayPlan::new(params, reference_cell_m, orientation)?,
             fast: FastOptions::default(),
             backend: Backend::best(),
+            pair_order_max_steps: PAIR_ORDER_MAX_STEPS,
         })
     }
 
@@ -331,6 +346,7 @@ impl AoKernel {
             plan: RayPlan::with_sampling(params, reference_cell_m, orientation, fast.sampling)?,
             fast,
             backend: Backend::best(),
+            pair_order_max_steps: PAIR_ORDER_MAX_STEPS,
         })
     }
 
@@ -454,6 +470,29 @@ impl AoKernel {
         self
     }
 
+    /// The same kernel with another loop order threshold: rays of at most `steps` samples
+    /// are taken a pair of vectors at a time through all rays, longer ones by the band sweep
+    /// (see [`AoKernel::pair_order_max_steps`]). Any value is valid (0: always the band sweep,
+    /// as every ray has a sample; `usize::MAX`: never) and the outputs are bit-identical
+    /// whatever it is, only the speed changes. For benchmarks and tests: the default is the
+    /// measured one.
+    pub fn with_pair_order_max_steps(mut self, steps: usize) -> Self {
+        self.pair_order_max_steps = steps;
+        self
+    }
+
+    /// The loop order threshold, in samples per ray (see
+    /// [`AoKernel::with_pair_order_max_steps`]).
+    pub fn pair_order_max_steps(&self) -> usize {
+        self.pair_order_max_steps
+    }
+
+    /// Whether this kernel's rays are short enough to be taken a pair at a time through all
+    /// rays (see [`AoKernel::with_pair_order_max_steps`]).
+    fn whole_rays(&self) -> bool {
+        self.plan.steps.len() <= self.pair_order_max_steps
+    }
+
     /// The back-end in use.
     pub fn backend(&self) -> Backend {
         self.backend
@@ -561,6 +600,7 @@ impl AoKernel {
             interleave: self.fast.interleave,
             antialias: self.fast.antialias,
             approx: self.fast.approx_sine,
+            whole_rays: self.whole_rays(),
         };
         match self.backend {
             Backend::Scalar => job.run::<Scalar>(out),
@@ -612,6 +652,9 @@ struct Job<'a> {
     antialias: usize,
     /// Sines from the unrefined reciprocal square root (`FastOptions::approx_sine`).
     approx: bool,
+    /// Whether [`Job::sweep`] takes each pair through all its rays at once (short rays)
+    /// rather than sweeping the band ray by ray.
+    whole_rays: bool,
 }
 
 /// Flat-reduction constants as `f32` lanes inputs.
@@ -983,6 +1026,11 @@ impl Job<'_> {
     /// sees the same operations in the same order (rays in order, steps in order, its horizon
     /// reset per ray), only spilled to `sweep` and reloaded exactly between chunks, so the
     /// result is bit-identical to a pair computed in one go.
+    ///
+    /// Rays of at most the kernel's threshold of steps ([`AoKernel::pair_order_max_steps`],
+    /// `whole_rays`) are computed in that one go, pair by pair through every ray: their few
+    /// samples per ray do not pay for the spills, and a pair's whole working set is small
+    /// enough to stay cached for the next pair.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn sweep<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
@@ -1023,10 +1071,6 @@ impl Job<'_> {
         // `i * pairs ..` of `stopped` and `group`.
         acc.clear();
         acc.resize(rows * cells, 0.0);
-        s.clear();
-        s.resize(rows * cells, 0.0);
-        stopped.clear();
-        stopped.resize(rows * pairs, false);
         // Early-exit bounds per group of EXIT_GROUP cells, as a pair-at-a-time walk along the
         // row would compute them (a group starts at the first pair that leaves the previous).
         bounds.clear();
@@ -1051,6 +1095,59 @@ impl Job<'_> {
         }
         let one = L::splat(1.0);
         let am1 = L::splat(flat.a_minus_1);
+        let suffix_of = |i: usize, p: usize, j: usize| -> &[f32] {
+            if FAST && !bounds.is_empty() {
+                let g = group[i * pairs + p] * stride;
+                &bounds[g + j * per_ray..g + (j + 1) * per_ray]
+            } else {
+                &[]
+            }
+        };
+        if self.whole_rays {
+            // Short rays: each pair through every ray and step in one go, its horizons and sums
+            // in registers (the same operations per cell as the sweep below, without the
+            // spills), row by row.
+            for i in 0..rows {
+                for p in 0..pairs {
+                    let start = p * 2 * n;
+                    let (row, cell) = (i * width + start, i * cells + start);
+                    // SAFETY: `start + 2n <= cells <= width`, so `row + 2n` lies in `z0` and
+                    // `g2` (`rows` rows of `width`, asserted above).
+                    let (z0a, z0b, g2a, g2b) = unsafe {
+                        (
+                            L::load(z0.as_ptr().add(row)),
+                            L::load(z0.as_ptr().add(row + n)),
+                            L::load(g2.as_ptr().add(row)),
+                            L::load(g2.as_ptr().add(row + n)),
+                        )
+                    };
+                    let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
+                    for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
+                        let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
+                        // A stop ends the ray, which is all a stop means here.
+                        self.pair_steps::<L, FLAT, FAST, APPROX>(
+                            ray,
+                            0,
+                            row_base(i) + start,
+                            suffix_of(i, p, j),
+                            [z0a, z0b, g2a, g2b, am1, one],
+                            [&mut sa, &mut sb, &mut acca, &mut accb],
+                        );
+                    }
+                    // SAFETY: `cell + 2n <= rows * cells`, the length of `acc`.
+                    unsafe {
+                        L::store(acc.as_mut_ptr().add(cell), acca);
+                        L::store(acc.as_mut_ptr().add(cell + n), accb);
+                    }
+                }
+            }
+            self.finish_band(taps, r0, rows, cells, acc, out);
+            return;
+        }
+        s.clear();
+        s.resize(rows * cells, 0.0);
+        stopped.clear();
+        stopped.resize(rows * pairs, false);
         for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
             s.fill(0.0);
             stopped.fill(false);
@@ -1062,12 +1159,7 @@ impl Job<'_> {
                         if FAST && stopped[i * pairs + p] {
                             continue;
                         }
-                        let suffix: &[f32] = if FAST && !bounds.is_empty() {
-                            let g = group[i * pairs + p] * stride;
-                            &bounds[g + j * per_ray..g + (j + 1) * per_ray]
-                        } else {
-                            &[]
-                        };
+                        let suffix = suffix_of(i, p, j);
                         let (row, cell) = (i * width + start, i * cells + start);
                         // SAFETY: `start + 2n <= cells <= width`, so `row + 2n` lies in `z0`
                         // and `g2` (`rows` rows of `width`, asserted above) and `cell + 2n`
@@ -1106,10 +1198,25 @@ impl Job<'_> {
                 }
             }
         }
+        self.finish_band(taps, r0, rows, cells, acc, out);
+    }
+
+    /// Turns the sums `acc` of cells `0 .. cells` of core rows `r0 .. r0 + rows` (`cells`
+    /// per row) into A in `out` (`rows` rows of the core's width).
+    fn finish_band(
+        &self,
+        taps: &RowTaps,
+        r0: usize,
+        rows: usize,
+        cells: usize,
+        acc: &[f32],
+        out: &mut [f32],
+    ) {
+        let width = self.dem.core().width;
         for i in 0..rows {
             let sums = &acc[i * cells..(i + 1) * cells];
             finish_cells(
-                dem,
+                self.dem,
                 r0 + i,
                 0,
                 sums,
@@ -1582,6 +1689,57 @@ mod tests {
                     whole == odd,
                     "{backend:?} r{radius} flat {flat}: bands of 5"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn both_sides_of_the_pair_order_threshold_give_the_same_bits() {
+        // The same kernel with every pair taken through all its rays at once and with the band
+        // sweep, forced at each radius: every back-end, exact with and without the flat
+        // reduction, a preset (early exit from 40 steps, coarse levels), rays shorter and
+        // longer than one chunk of steps, blocks taken whole and in calls of 3 rows.
+        let (w, h) = (67, 23);
+        let z = crate::synth::mountains(w, h, 11);
+        let cells = vec![CellSize { dx: 10.0, dy: 10.0 }; h];
+        for backend in Backend::available() {
+            for (radius, flat, fast) in [
+                (5.0, 1.0, FastOptions::default()),
+                (10.0, 3.0, FastOptions::default()),
+                (20.0, 1.0, FastOptions::default()),
+                (32.0, 1.0, FastOptions::default()),
+                (33.0, 3.0, FastOptions::default()),
+                (40.0, 1.0, FastOptions::default()),
+                (45.0, 3.0, super::super::Quality::Fast.options()),
+                (45.0, 1.0, super::super::Quality::Balanced.options()),
+            ] {
+                let params = AoParams {
+                    radius_cells: radius,
+                    flat,
+                    ..AoParams::default()
+                };
+                let k = AoKernel::with_fast(&params, 10.0, Orientation::default(), fast)
+                    .unwrap()
+                    .with_backend(backend);
+                let halo = k.halo_for(cells.iter().copied()).min(w.max(h) + 2);
+                let dem = DemBlock::whole(&z, w, h, halo);
+                let pairs = k.clone().with_pair_order_max_steps(usize::MAX);
+                let bands = k.clone().with_pair_order_max_steps(0);
+                assert!(
+                    pairs.whole_rays() && !bands.whole_rays(),
+                    "orders not forced"
+                );
+                for per in [h, 3] {
+                    let a = rows_in_calls(&pairs, &dem, &cells, per);
+                    let b = rows_in_calls(&bands, &dem, &cells, per);
+                    assert!(
+                        a == b,
+                        "{backend:?} r{radius} flat {flat} calls of {per} rows: orders differ"
+                    );
+                    assert!(a.iter().any(|&v| f32::from_bits(v) < 1.0), "no occlusion");
+                    let default = rows_in_calls(&k, &dem, &cells, per);
+                    assert!(a == default, "{backend:?} r{radius}: default order differs");
+                }
             }
         }
     }
