@@ -1071,6 +1071,10 @@ impl Job<'_> {
         // `i * pairs ..` of `stopped` and `group`.
         acc.clear();
         acc.resize(rows * cells, 0.0);
+        s.clear();
+        s.resize(rows * cells, 0.0);
+        stopped.clear();
+        stopped.resize(rows * pairs, false);
         // Early-exit bounds per group of EXIT_GROUP cells, as a pair-at-a-time walk along the
         // row would compute them (a group starts at the first pair that leaves the previous).
         bounds.clear();
@@ -1095,59 +1099,11 @@ impl Job<'_> {
         }
         let one = L::splat(1.0);
         let am1 = L::splat(flat.a_minus_1);
-        let suffix_of = |i: usize, p: usize, j: usize| -> &[f32] {
-            if FAST && !bounds.is_empty() {
-                let g = group[i * pairs + p] * stride;
-                &bounds[g + j * per_ray..g + (j + 1) * per_ray]
-            } else {
-                &[]
-            }
-        };
         if self.whole_rays {
-            // Short rays: each pair through every ray and step in one go, its horizons and sums
-            // in registers (the same operations per cell as the sweep below, without the
-            // spills), row by row.
-            for i in 0..rows {
-                for p in 0..pairs {
-                    let start = p * 2 * n;
-                    let (row, cell) = (i * width + start, i * cells + start);
-                    // SAFETY: `start + 2n <= cells <= width`, so `row + 2n` lies in `z0` and
-                    // `g2` (`rows` rows of `width`, asserted above).
-                    let (z0a, z0b, g2a, g2b) = unsafe {
-                        (
-                            L::load(z0.as_ptr().add(row)),
-                            L::load(z0.as_ptr().add(row + n)),
-                            L::load(g2.as_ptr().add(row)),
-                            L::load(g2.as_ptr().add(row + n)),
-                        )
-                    };
-                    let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
-                    for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
-                        let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
-                        // A stop ends the ray, which is all a stop means here.
-                        self.pair_steps::<L, FLAT, FAST, APPROX>(
-                            ray,
-                            0,
-                            row_base(i) + start,
-                            suffix_of(i, p, j),
-                            [z0a, z0b, g2a, g2b, am1, one],
-                            [&mut sa, &mut sb, &mut acca, &mut accb],
-                        );
-                    }
-                    // SAFETY: `cell + 2n <= rows * cells`, the length of `acc`.
-                    unsafe {
-                        L::store(acc.as_mut_ptr().add(cell), acca);
-                        L::store(acc.as_mut_ptr().add(cell + n), accb);
-                    }
-                }
-            }
-            self.finish_band(taps, r0, rows, cells, acc, out);
+            self.whole_pairs::<L, FLAT, FAST, APPROX>(taps, r0, rows, pairs, z0, g2, flat, sweep);
+            self.finish_band(taps, r0, rows, cells, &sweep.acc, out);
             return;
         }
-        s.clear();
-        s.resize(rows * cells, 0.0);
-        stopped.clear();
-        stopped.resize(rows * pairs, false);
         for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
             s.fill(0.0);
             stopped.fill(false);
@@ -1159,7 +1115,12 @@ impl Job<'_> {
                         if FAST && stopped[i * pairs + p] {
                             continue;
                         }
-                        let suffix = suffix_of(i, p, j);
+                        let suffix: &[f32] = if FAST && !bounds.is_empty() {
+                            let g = group[i * pairs + p] * stride;
+                            &bounds[g + j * per_ray..g + (j + 1) * per_ray]
+                        } else {
+                            &[]
+                        };
                         let (row, cell) = (i * width + start, i * cells + start);
                         // SAFETY: `start + 2n <= cells <= width`, so `row + 2n` lies in `z0`
                         // and `g2` (`rows` rows of `width`, asserted above) and `cell + 2n`
@@ -1199,6 +1160,82 @@ impl Job<'_> {
             }
         }
         self.finish_band(taps, r0, rows, cells, acc, out);
+    }
+
+    /// [`Job::sweep`] for short rays: each pair of cells `0 .. pairs * 2 LANES` of core rows
+    /// `r0 .. r0 + rows` through every ray and step in one go, row by row, its horizons and
+    /// sums in registers (the same operations per cell as the band sweep, without the
+    /// spills), the sums into `sweep.acc` (`pairs * 2 LANES` per row) with the early-exit
+    /// bounds `sweep` holds.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn whole_pairs<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
+        &self,
+        taps: &RowTaps,
+        r0: usize,
+        rows: usize,
+        pairs: usize,
+        z0: &[f32],
+        g2: &[f32],
+        flat: FlatConsts,
+        sweep: &mut Sweep,
+    ) {
+        let dem = self.dem;
+        let core = dem.core();
+        let n = L::LANES;
+        let cells = pairs * 2 * n;
+        let width = core.width;
+        let n_steps = self.plan.steps.len();
+        let per_ray = n_steps.div_ceil(EXIT_CHUNK) + 1;
+        let stride = taps.rays * per_ray;
+        let row_base = |i: usize| (core.row + r0 + i) * dem.width() + core.col;
+        let Sweep {
+            acc, bounds, group, ..
+        } = sweep;
+        assert!(cells <= width && z0.len() == rows * width && g2.len() == rows * width);
+        assert!(acc.len() == rows * cells);
+        let one = L::splat(1.0);
+        let am1 = L::splat(flat.a_minus_1);
+        for i in 0..rows {
+            for p in 0..pairs {
+                let start = p * 2 * n;
+                let (row, cell) = (i * width + start, i * cells + start);
+                // SAFETY: `start + 2n <= cells <= width`, so `row + 2n` lies in `z0` and `g2`
+                // (`rows` rows of `width`, asserted above).
+                let (z0a, z0b, g2a, g2b) = unsafe {
+                    (
+                        L::load(z0.as_ptr().add(row)),
+                        L::load(z0.as_ptr().add(row + n)),
+                        L::load(g2.as_ptr().add(row)),
+                        L::load(g2.as_ptr().add(row + n)),
+                    )
+                };
+                let (mut acca, mut accb) = (L::splat(0.0), L::splat(0.0));
+                for (j, ray) in taps.packed.chunks_exact(n_steps).enumerate() {
+                    let suffix: &[f32] = if FAST && !bounds.is_empty() {
+                        let g = group[i * pairs + p] * stride;
+                        &bounds[g + j * per_ray..g + (j + 1) * per_ray]
+                    } else {
+                        &[]
+                    };
+                    let (mut sa, mut sb) = (L::splat(0.0), L::splat(0.0));
+                    // A stop ends the ray, which is all a stop means here.
+                    self.pair_steps::<L, FLAT, FAST, APPROX>(
+                        ray,
+                        0,
+                        row_base(i) + start,
+                        suffix,
+                        [z0a, z0b, g2a, g2b, am1, one],
+                        [&mut sa, &mut sb, &mut acca, &mut accb],
+                    );
+                }
+                // SAFETY: `cell + 2n <= rows * cells`, the length of `acc` (asserted above).
+                unsafe {
+                    L::store(acc.as_mut_ptr().add(cell), acca);
+                    L::store(acc.as_mut_ptr().add(cell + n), accb);
+                }
+            }
+        }
     }
 
     /// Turns the sums `acc` of cells `0 .. cells` of core rows `r0 .. r0 + rows` (`cells`
