@@ -8,8 +8,9 @@
 //! sum in registers through a chunk and in a per-band array between chunks, so that the cache
 //! lines one pair reads are still cached when the next pair and the next row read them
 //! ([`Job::sweep`]). Short rays (at most [`AoKernel::pair_order_max_steps`] samples) are taken
-//! a pair at a time through every ray instead, `S` and the sum staying in registers: their
-//! working set stays cached anyway, and the spills would cost more than they save. The order
+//! a pair at a time through every ray instead, `S` and the sum staying in registers: a pair's
+//! samples over all rays stay cached for the next pair, and the spills would cost more than
+//! they save. The order
 //! of the operations on each cell is fixed (rays in order, steps in order), whatever the
 //! order, band, chunk or strip, so every loop order gives the same bits.
 //!
@@ -56,9 +57,10 @@ const BAND_ROWS: usize = 8;
 /// Steps per ray up to which [`Job::sweep`] takes each pair of vectors through all its rays
 /// at once (sums and horizons in registers) instead of sweeping the band ray by ray: a ray
 /// that fits in one chunk of the sweep has too few samples to pay for saving and reloading
-/// every cell's sum and horizon per ray, and its working set stays cached for the next pair
-/// anyway. Measured (`docs/performance.md`, "The small-radius regression of the band sweep"):
-/// taking whole rays is faster up to about 30 steps, even around 32, slower from 50.
+/// every cell's sum and horizon per ray (the band's arrays do not stay in L1 from one ray to
+/// the next), and a pair's samples over all its rays are few enough to stay cached for the
+/// next pair. The break-even is measured in `docs/performance.md` ("The small-radius
+/// regression of the band sweep").
 const PAIR_ORDER_MAX_STEPS: usize = SWEEP_STEPS;
 
 /// Per-band state of a sweep ([`Job::sweep`]), kept between rows to reuse its memory.
@@ -1028,9 +1030,9 @@ impl Job<'_> {
     /// result is bit-identical to a pair computed in one go.
     ///
     /// Rays of at most the kernel's threshold of steps ([`AoKernel::pair_order_max_steps`],
-    /// `whole_rays`) are computed in that one go, pair by pair through every ray: their few
-    /// samples per ray do not pay for the spills, and a pair's whole working set is small
-    /// enough to stay cached for the next pair.
+    /// `whole_rays`) are computed in that one go, pair by pair through every ray
+    /// ([`Job::whole_pairs`]): their few samples per ray do not pay for the spills, and a
+    /// pair's samples over all rays are few enough to stay cached for the next pair.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     fn sweep<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
