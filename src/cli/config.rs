@@ -79,7 +79,7 @@ impl EngineArgs {
             checkpoint,
             shard,
             preview: None,
-            stream_cog: true,
+            stream_cog: false,
             // The one place the environment switches the phase marks on.
             timings: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),
         };

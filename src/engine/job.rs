@@ -144,8 +144,11 @@ pub struct RenderJob {
     /// or the output.
     pub preview: Option<Preview>,
     /// Whether a fresh render builds its COG as the blocks come ([`crate::io::cog_stream`]),
-    /// so that the finish only copies encoded tiles. `false` makes the finish read the
-    /// staging file, as a resumed render's does: the same bytes, later (for comparisons).
+    /// so that the finish only copies encoded tiles; else (the default) the finish reads the
+    /// staging file, as a resumed render's does. The same bytes either way. Off by default:
+    /// on a machine whose cores the kernel keeps busy the encodes only move into the kernel's
+    /// time, and there cost more than they do after it (the exact path at radius 30 ran
+    /// about 5 % longer in all, a cheap preset about 7 % shorter; docs/performance.md).
     pub stream_cog: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
     /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).
@@ -231,7 +234,7 @@ impl RenderJob {
             checkpoint: Duration::from_secs(5),
             shard: None,
             preview: None,
-            stream_cog: true,
+            stream_cog: false,
             timings: false,
         }
     }

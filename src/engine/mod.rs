@@ -22,10 +22,10 @@
 //!   to the writer; meanwhile the reader prefetches the next blocks.
 //! - Exactly one writer thread owns the output: staging GeoTIFF, periodic commits (close,
 //!   fsync, reopen) followed by journal appends, and finally the COG. Its queue holds encoded
-//!   tiles (many per block slot of memory), so the workers ride through a commit. In a fresh
-//!   render it also lays each block into the COG's strips, whose tiles and overviews are
-//!   encoded on rayon's global pool as the strips complete ([`crate::io::cog_stream`]), so
-//!   the finish only copies them.
+//!   tiles (many per block slot of memory), so the workers ride through a commit. With
+//!   `RenderJob::stream_cog` a fresh render's writer also lays each block into the COG's
+//!   strips, whose tiles and overviews are encoded on rayon's global pool as the strips
+//!   complete ([`crate::io::cog_stream`]), so the finish only copies them.
 //!
 //! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
@@ -37,8 +37,8 @@
 //! threads + 2) computed (as many as fit, at least 2) and one written; the queues between
 //! the stages get what remains (at most 8 blocks, at least one each; the writer's share as
 //! encoded tiles, up to 64). What is left (`MemoryPlan::writer_bytes`) is the writer's for the
-//! COG it builds as the blocks come: the stream is not made, or dropped, when it would hold
-//! more (the finish then reads the staging file). A budget that cannot hold that is an error naming what the
+//! COG it may build as the blocks come: that stream is not made, or dropped, when it would
+//! hold more (the finish then reads the staging file). A budget that cannot hold that is an error naming what the
 //! fixed part (GDAL's cache and the overhead) takes and the smallest budget that holds the
 //! blocks, or a smaller `--block`; budgets whose bytes would not fit a `usize` are refused. Recycled buffers never outnumber those once in use at the same time
 //! ([`buffers`]). Not covered: GDAL's own overhead outside its cache (drivers, VRT
@@ -213,8 +213,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     marks.mark("output checked and locked, fingerprint taken");
     let (staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
-    // A fresh render builds its COG as the blocks come; a resume's blocks already done are
-    // only in the staging file, which its finish reads instead.
+    // A fresh render may build its COG as the blocks come (`stream_cog`); a resume's blocks
+    // already done are only in the staging file, which its finish reads instead.
     let stream = match &paths.cog {
         Some(cog) if job.stream_cog && done.is_empty() => CogStream::new(
             (spec.width, spec.height),

@@ -19,10 +19,10 @@
 //! 3. **Finish** ([`Staging::finish`]): the staging file becomes `OUT.partial.cog.tif` with
 //!    the [`super::sink::CogOptions`] (codec, level, tile size, overviews and their
 //!    resampling; by default DEFLATE, 512, AVERAGE overviews) and the staging file's metadata,
-//!    written by terrain-ao's own COG writer ([`super::tiff`]). A fresh render has built it
-//!    as its blocks came ([`super::cog_stream`]: tiles and overviews encoded on the rayon
-//!    pool while the kernel ran), so the finish only copies encoded tiles. Otherwise (a
-//!    resumed render, an assembly whose stream did not fit) the staging file is read once,
+//!    written by terrain-ao's own COG writer ([`super::tiff`]). An assembly (and a render
+//!    with `stream_cog`) has built it as its blocks came ([`super::cog_stream`]: tiles and
+//!    overviews encoded on the rayon pool meanwhile), so the finish only copies encoded
+//!    tiles. Otherwise (a render by default, a resumed one) the staging file is read once,
 //!    the overviews built from its rows and every tile encoded on the rayon pool; the bytes
 //!    are the same either way. When that writer's rows (a few tile rows of the full width,
 //!    [`memory_bytes`]) would not fit in the memory budget beside GDAL's cache, GDAL's

@@ -51,8 +51,8 @@ pub(crate) struct WriteStage<'a> {
     pub progress: &'a dyn Progress,
     /// What the COG phase may hold (bytes) besides GDAL's cache, once the blocks are done.
     pub finish_room: usize,
-    /// A fresh render's COG, built as the blocks come (`None` for a resume or a shard, or
-    /// when it would not fit in its share of the budget): dropped as soon as it would hold
+    /// A fresh render's COG, built as the blocks come (`None` unless the job asks for it,
+    /// and for a resume or a shard, or when it would not fit in its share of the budget): dropped as soon as it would hold
     /// more than that share or fails, the finish then reading the staging file instead.
     pub stream: Option<CogStream>,
 }
