@@ -41,11 +41,10 @@ use std::path::{Path, PathBuf};
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
-use super::cog_stream::CogStream;
+use super::cog_stream::{build_options, CogStream};
 use super::sink::{
     quantise_into, CogOptions, Compression, OutputSpec, OutputType, Overviews, StagingCodec,
 };
-use super::tiff::cog::BigTiff;
 use super::tiff::cog::GeoTags;
 use super::tiff::from_staging::{
     memory_bytes, staging_geo, write_cog_from_staging, StagingCogOptions,
@@ -766,35 +765,32 @@ fn write_finishing(
     cog: &CogOptions,
     progress: &mut dyn FnMut(f64),
 ) -> Result<()> {
-    let io = |cause| Error::Io {
-        path: fin.to_path_buf(),
-        cause,
-    };
-    let file = std::fs::OpenOptions::new()
-        .write(true)
-        .read(true)
-        .create_new(true)
-        .open(fin)
-        .map_err(io)?;
-    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
-    let metadata = dataset_metadata(src);
+    let b = build_options(cog);
     let options = StagingCogOptions {
-        tile: cog.block_size,
-        codec: cog.compression,
-        level: cog.level,
-        predictor: true,
-        overviews: cog.overviews == Overviews::Auto,
-        resampling: cog.resampling,
-        bigtiff: BigTiff::Auto,
-        metadata,
+        tile: b.tile,
+        codec: b.codec,
+        level: b.level,
+        predictor: b.predictor,
+        overviews: b.overviews,
+        resampling: b.resampling,
+        bigtiff: b.bigtiff,
+        metadata: dataset_metadata(src),
     };
-    write_cog_from_staging(src, &mut out, fin, &options, progress)?;
-    out.flush().map_err(io)?;
-    Ok(())
+    write_new_file(fin, |out| {
+        write_cog_from_staging(src, out, fin, &options, progress).map(|_| ())
+    })
 }
 
 /// Writes the COG of a complete `stream` to `fin`: a copy of its encoded tiles.
 fn write_streamed(stream: CogStream, fin: &Path, progress: &mut dyn FnMut(f64)) -> Result<()> {
+    write_new_file(fin, |out| stream.write(out, fin, progress).map(|_| ()))
+}
+
+/// Creates `fin` (which must not exist), has `write` fill it through a buffer, and flushes it.
+fn write_new_file(
+    fin: &Path,
+    write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> Result<()>,
+) -> Result<()> {
     let io = |cause| Error::Io {
         path: fin.to_path_buf(),
         cause,
@@ -806,9 +802,8 @@ fn write_streamed(stream: CogStream, fin: &Path, progress: &mut dyn FnMut(f64)) 
         .open(fin)
         .map_err(io)?;
     let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
-    stream.write(&mut out, fin, progress)?;
-    out.flush().map_err(io)?;
-    Ok(())
+    write(&mut out)?;
+    out.flush().map_err(io)
 }
 
 /// The metadata items of `ds`'s default domain (the provenance), as the COG records them.
