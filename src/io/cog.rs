@@ -765,15 +765,8 @@ fn write_finishing(
     cog: &CogOptions,
     progress: &mut dyn FnMut(f64),
 ) -> Result<()> {
-    let b = build_options(cog);
     let options = StagingCogOptions {
-        tile: b.tile,
-        codec: b.codec,
-        level: b.level,
-        predictor: b.predictor,
-        overviews: b.overviews,
-        resampling: b.resampling,
-        bigtiff: b.bigtiff,
+        build: build_options(cog),
         metadata: dataset_metadata(src),
     };
     write_new_file(fin, |out| {

@@ -18,49 +18,22 @@ use gdal::raster::{GdalDataType, GdalType};
 use gdal::Dataset;
 
 use super::builder::{BuildOptions, CogBuilder};
-use super::cog::{BigTiff, CogSummary, GeoTags, Georeferencing};
+use super::cog::{CogSummary, GeoTags, Georeferencing};
 use super::overview::Sample;
-use super::{Compression, Resampling, SampleType};
+use super::SampleType;
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::gdal_message;
 
-/// How the COG is made from the staging file.
-#[derive(Debug, Clone, PartialEq)]
+/// How the COG is made from the staging file: the builder's options (by default 512 tiles,
+/// DEFLATE at level 6 with the predictor, AVERAGE overviews, what the engine's finish asks
+/// GDAL's COG driver for) and the metadata items to write.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct StagingCogOptions {
-    /// Tile size: 256, 512 or 1024.
-    pub tile: usize,
-    /// Compression.
-    pub codec: Compression,
-    /// Compression level (`None`: GDAL's default for the codec).
-    pub level: Option<u32>,
-    /// Whether to use GDAL's predictor for the sample type (ignored without compression).
-    pub predictor: bool,
-    /// Whether to build overviews.
-    pub overviews: bool,
-    /// Overview resampling.
-    pub resampling: Resampling,
-    /// BigTIFF or not.
-    pub bigtiff: BigTiff,
+    /// Layout and encoding.
+    pub build: BuildOptions,
     /// Dataset metadata items written into the COG (e.g. the provenance items).
     pub metadata: Vec<(String, String)>,
-}
-
-impl Default for StagingCogOptions {
-    /// 512 tiles, DEFLATE at level 6 with the predictor, AVERAGE overviews: what the engine's
-    /// finish asks GDAL's COG driver for.
-    fn default() -> Self {
-        Self {
-            tile: 512,
-            codec: Compression::Deflate,
-            level: None,
-            predictor: true,
-            overviews: true,
-            resampling: Resampling::Average,
-            bigtiff: BigTiff::Auto,
-            metadata: Vec::new(),
-        }
-    }
 }
 
 /// Bytes [`write_cog_from_staging`] holds to make a COG `width` cells wide of `bytes_per_cell`
@@ -115,21 +88,6 @@ fn read_error(staging: &Dataset, window: Option<Window>, e: gdal::errors::GdalEr
     }
 }
 
-impl StagingCogOptions {
-    /// The builder's share of the options.
-    pub fn build_options(&self) -> BuildOptions {
-        BuildOptions {
-            tile: self.tile,
-            codec: self.codec,
-            level: self.level,
-            predictor: self.predictor,
-            overviews: self.overviews,
-            resampling: self.resampling,
-            bigtiff: self.bigtiff,
-        }
-    }
-}
-
 /// The georeferencing, nodata and metadata tags of `staging` for its COG, and its nodata
 /// value (one band only).
 pub fn staging_geo(
@@ -177,13 +135,13 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
     let (width, height) = staging.raster_size();
     let nb = staging.raster_count();
     let (geo, nodata) = staging_geo(staging, T::TYPE, options.metadata.clone())?;
-    let tile = options.tile;
+    let tile = options.build.tile;
     let mut builder = CogBuilder::<T>::new(
         (width, height),
         nb,
         nodata,
         geo,
-        &options.build_options(),
+        &options.build,
         &spill_dir_of(out_path),
     )?;
     let mut strip = vec![T::from_mean(0.0); tile * width];
