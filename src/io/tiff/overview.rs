@@ -36,6 +36,7 @@ use super::decode::DecodeError;
 use super::encode::{Samples, TileEncoding};
 use super::{check_tile_size, Resampling, SampleType};
 use crate::error::{Error, Result};
+use crate::grid::Window;
 
 /// A sample type the pyramid works in.
 pub trait Sample: Copy + Send + Sync + PartialEq + 'static {
@@ -248,17 +249,201 @@ impl Axis {
     }
 }
 
+/// How one overview level is computed from the level below it: per destination column its
+/// first source column and the weights of its source columns (AVERAGE), or the source column
+/// (NEAREST, one weight of 1), and the row axis. [`Pyramid`] uses it row by row as the rows
+/// come; [`LevelStep::reduce_window`] computes any window of the level from a window of the
+/// level below with the same arithmetic, cell for cell, so a level built tile by tile (as an
+/// assembly of shards does) is the same, bit for bit, as one built from rows.
+#[derive(Debug, Clone)]
+pub struct LevelStep {
+    /// Size of the level below.
+    src: (usize, usize),
+    /// Size of this level.
+    dst: (usize, usize),
+    resampling: Resampling,
+    cols: Vec<(usize, Vec<f64>)>,
+    rows: Axis,
+}
+
+impl LevelStep {
+    /// The step from a level of `src` (width, height) to one of `dst`.
+    pub fn new(src: (usize, usize), dst: (usize, usize), resampling: Resampling) -> Self {
+        let x = Axis::new(src.0, dst.0);
+        let cols = (0..dst.0)
+            .map(|i| match resampling {
+                Resampling::Nearest => (x.nearest(i), vec![1.0]),
+                Resampling::Average => {
+                    let (a, b) = x.span(i);
+                    (a, (a..b).map(|s| x.weight(i, s)).collect())
+                }
+            })
+            .collect();
+        Self {
+            src,
+            dst,
+            resampling,
+            cols,
+            rows: Axis::new(src.1, dst.1),
+        }
+    }
+
+    /// The steps between the levels of `sizes` ([`level_sizes`]): entry `k` makes level
+    /// `k + 1` from level `k`.
+    pub fn all(sizes: &[(usize, usize)], resampling: Resampling) -> Vec<Self> {
+        sizes
+            .windows(2)
+            .map(|p| Self::new(p[0], p[1], resampling))
+            .collect()
+    }
+
+    /// Size of the level this step makes.
+    pub fn size(&self) -> (usize, usize) {
+        self.dst
+    }
+
+    /// The source rows `[start, end)` destination row `j` reads.
+    fn row_span(&self, j: usize) -> (usize, usize) {
+        match self.resampling {
+            Resampling::Average => self.rows.span(j),
+            Resampling::Nearest => {
+                let s = self.rows.nearest(j);
+                (s, s + 1)
+            }
+        }
+    }
+
+    /// The window of the level below that the cells of `dst` (a non-empty window of this
+    /// level) read: spans only grow with the destination index, so the first and the last
+    /// row and column bound it.
+    pub fn source_window(&self, dst: Window) -> Window {
+        let (r0, _) = self.row_span(dst.row);
+        let (_, r1) = self.row_span(dst.row_end() - 1);
+        let c0 = self.cols[dst.col].0;
+        let (last, w) = &self.cols[dst.col_end() - 1];
+        Window::new(c0, r0, last + w.len() - c0, r1 - r0)
+    }
+
+    /// Destination row `j`, columns `cols`, into `out` (`cols.len() * nb` samples, left as
+    /// they are where no source is valid) from the source rows `src` (ascending row index,
+    /// each the samples of source columns `x0..` of that row, pixel-interleaved). `false`
+    /// when a row it reads is not in `src`.
+    #[allow(clippy::too_many_arguments)]
+    fn reduce_row<T: Sample>(
+        &self,
+        j: usize,
+        cols: std::ops::Range<usize>,
+        src: &[(usize, &[T])],
+        x0: usize,
+        nb: usize,
+        nodata: Option<T>,
+        out: &mut [T],
+    ) -> bool {
+        let (start, end) = self.row_span(j);
+        match self.resampling {
+            Resampling::Nearest => {
+                let Some((_, row)) = src.iter().find(|(i, _)| *i == start) else {
+                    return false;
+                };
+                for (o, i) in cols.enumerate() {
+                    let c = self.cols[i].0 - x0;
+                    out[o * nb..(o + 1) * nb].copy_from_slice(&row[c * nb..(c + 1) * nb]);
+                }
+            }
+            Resampling::Average => {
+                let rows: Vec<(f64, &[T])> = src
+                    .iter()
+                    .filter(|(i, _)| (start..end).contains(i))
+                    .map(|(i, r)| (self.rows.weight(j, *i), *r))
+                    .collect();
+                if rows.len() != end - start {
+                    return false;
+                }
+                let alpha = nb == 4;
+                let mut tot = [0f64; 4];
+                let mut wt = [0f64; 4];
+                for (o, i) in cols.enumerate() {
+                    let (c0, wx) = &self.cols[i];
+                    let c0 = c0 - x0;
+                    tot.fill(0.0);
+                    wt.fill(0.0);
+                    for &(wy, r) in &rows {
+                        for (k, &w) in wx.iter().enumerate() {
+                            let px = &r[(c0 + k) * nb..(c0 + k + 1) * nb];
+                            let w = w * wy;
+                            for b in 0..nb {
+                                let valid = if alpha {
+                                    !px[3].is_zero()
+                                } else {
+                                    nodata.is_none_or(|n| !px[b].is_nodata(n))
+                                };
+                                if valid {
+                                    tot[b] += px[b].to_f64() * w;
+                                    wt[b] += w;
+                                }
+                            }
+                        }
+                    }
+                    for b in 0..nb {
+                        if wt[b] > 0.0 {
+                            out[o * nb + b] = T::from_mean(tot[b] / wt[b]);
+                        }
+                    }
+                }
+            }
+        }
+        true
+    }
+
+    /// The cells of `dst` (a window of this level), row-major, `nb` samples per pixel, from
+    /// `src`: the cells of `src_win` of the level below, which must hold
+    /// [`Self::source_window`] of `dst`. Cells without a valid source are `fill`. The same
+    /// values as [`Pyramid`] gives those cells.
+    pub fn reduce_window<T: Sample>(
+        &self,
+        dst: Window,
+        src: &[T],
+        src_win: Window,
+        nb: usize,
+        nodata: Option<T>,
+        fill: T,
+    ) -> Result<Vec<T>> {
+        let need = self.source_window(dst);
+        let inside = need.col >= src_win.col
+            && need.row >= src_win.row
+            && need.col_end() <= src_win.col_end()
+            && need.row_end() <= src_win.row_end();
+        if !inside || src.len() != src_win.cells() * nb {
+            return Err(invalid(
+                "window",
+                format!("{src_win} ({} samples) does not hold {need}", src.len()),
+            ));
+        }
+        let stride = src_win.width * nb;
+        let rows: Vec<(usize, &[T])> = (need.row..need.row_end())
+            .map(|r| {
+                let at = (r - src_win.row) * stride;
+                (r, &src[at..at + stride])
+            })
+            .collect();
+        let mut out = vec![fill; dst.cells() * nb];
+        for (y, j) in (dst.row..dst.row_end()).enumerate() {
+            let o = &mut out[y * dst.width * nb..(y + 1) * dst.width * nb];
+            if !self.reduce_row(j, dst.col..dst.col_end(), &rows, src_win.col, nb, nodata, o) {
+                return Err(invalid(
+                    "window",
+                    format!("{src_win} misses rows of {need}"),
+                ));
+            }
+        }
+        Ok(out)
+    }
+}
+
 /// One overview level under construction.
 #[derive(Debug)]
 struct Level<T> {
-    /// Width of the level below.
-    src_width: usize,
-    width: usize,
-    height: usize,
-    /// Columns: per destination column the first source column and the weights of its
-    /// source columns (AVERAGE), or the source column (NEAREST, one weight of 1).
-    cols: Vec<(usize, Vec<f64>)>,
-    rows: Axis,
+    step: LevelStep,
     /// Source rows not yet consumed, with their indices.
     src: VecDeque<(usize, Vec<T>)>,
     /// Next destination row to produce.
@@ -326,29 +511,12 @@ impl<T: Sample> Pyramid<T> {
             .ok_or_else(|| invalid("size", format!("{} columns are too many", config.width)))?;
         let fill = nodata.unwrap_or(T::from_mean(0.0));
         let sizes = level_sizes(config.width, config.height, config.tile, config.overviews);
-        let levels = sizes
-            .windows(2)
-            .map(|p| {
-                let ((sw, sh), (w, h)) = (p[0], p[1]);
-                let x = Axis::new(sw, w);
-                let cols = (0..w)
-                    .map(|i| match config.resampling {
-                        Resampling::Nearest => (x.nearest(i), vec![1.0]),
-                        Resampling::Average => {
-                            let (a, b) = x.span(i);
-                            (a, (a..b).map(|s| x.weight(i, s)).collect())
-                        }
-                    })
-                    .collect();
-                Level {
-                    src_width: sw,
-                    width: w,
-                    height: h,
-                    cols,
-                    rows: Axis::new(sh, h),
-                    src: VecDeque::new(),
-                    next: 0,
-                }
+        let levels = LevelStep::all(&sizes, config.resampling)
+            .into_iter()
+            .map(|step| Level {
+                step,
+                src: VecDeque::new(),
+                next: 0,
             })
             .collect();
         let bands = sizes
@@ -388,7 +556,7 @@ impl<T: Sample> Pyramid<T> {
             .flatten()
             .map(|b| self.config.tile * b.width)
             .sum();
-        let src: usize = self.levels.iter().map(|l| 5 * l.src_width).sum();
+        let src: usize = self.levels.iter().map(|l| 5 * l.step.src.0).sum();
         s * (tiles + src)
     }
 
@@ -501,78 +669,31 @@ impl<T: Sample> Pyramid<T> {
     /// come; drops the source rows no later row needs.
     fn produce(&mut self, below: usize) -> Option<(usize, Vec<T>)> {
         let nb = self.config.bands;
-        let resampling = self.config.resampling;
         let nodata = self.nodata;
         let fill = self.fill;
         let l = &mut self.levels[below];
-        if l.next >= l.height {
+        let (width, height) = l.step.dst;
+        if l.next >= height {
             return None;
         }
         let j = l.next;
         let last_in = l.src.back().map(|(i, _)| *i)?;
-        let (start, end) = match resampling {
-            Resampling::Average => l.rows.span(j),
-            Resampling::Nearest => {
-                let s = l.rows.nearest(j);
-                (s, s + 1)
-            }
-        };
+        let (_, end) = l.step.row_span(j);
         if last_in + 1 < end {
             return None;
         }
-        let mut out = vec![fill; l.width * nb];
-        match resampling {
-            Resampling::Nearest => {
-                let src = &l.src.iter().find(|(i, _)| *i == start)?.1;
-                for (i, (c, _)) in l.cols.iter().enumerate() {
-                    out[i * nb..(i + 1) * nb].copy_from_slice(&src[c * nb..(c + 1) * nb]);
-                }
-            }
-            Resampling::Average => {
-                let rows: Vec<(f64, &Vec<T>)> = l
-                    .src
-                    .iter()
-                    .filter(|(i, _)| (start..end).contains(i))
-                    .map(|(i, r)| (l.rows.weight(j, *i), r))
-                    .collect();
-                let alpha = nb == 4;
-                let mut tot = [0f64; 4];
-                let mut wt = [0f64; 4];
-                for (i, (c0, wx)) in l.cols.iter().enumerate() {
-                    tot.fill(0.0);
-                    wt.fill(0.0);
-                    for &(wy, r) in &rows {
-                        for (k, &w) in wx.iter().enumerate() {
-                            let px = &r[(c0 + k) * nb..(c0 + k + 1) * nb];
-                            let w = w * wy;
-                            for b in 0..nb {
-                                let valid = if alpha {
-                                    !px[3].is_zero()
-                                } else {
-                                    nodata.is_none_or(|n| !px[b].is_nodata(n))
-                                };
-                                if valid {
-                                    tot[b] += px[b].to_f64() * w;
-                                    wt[b] += w;
-                                }
-                            }
-                        }
-                    }
-                    for b in 0..nb {
-                        if wt[b] > 0.0 {
-                            out[i * nb + b] = T::from_mean(tot[b] / wt[b]);
-                        }
-                    }
-                }
-            }
+        let mut out = vec![fill; width * nb];
+        let src: Vec<(usize, &[T])> = l.src.iter().map(|(i, r)| (*i, r.as_slice())).collect();
+        if !l
+            .step
+            .reduce_row(j, 0..width, &src, 0, nb, nodata, &mut out)
+        {
+            return None;
         }
         l.next += 1;
         // Rows below the first one the next destination row reads are no longer needed.
-        let keep_from = if l.next < l.height {
-            match resampling {
-                Resampling::Average => l.rows.span(l.next).0,
-                Resampling::Nearest => l.rows.nearest(l.next),
-            }
+        let keep_from = if l.next < height {
+            l.step.row_span(l.next).0
         } else {
             usize::MAX
         };
@@ -764,5 +885,111 @@ mod tests {
             .find(|t| (t.level, t.col, t.row) == (0, 1, 2))
             .unwrap();
         assert_eq!(t.samples[3 * 256 + 5], base[(512 + 3) * w + 256 + 5]);
+    }
+
+    /// Every level as a whole image, from the pyramid's tiles.
+    fn levels_of<T: Sample>(cfg: &PyramidConfig, tiles: &[LevelTile<T>]) -> Vec<Vec<T>> {
+        let sizes = level_sizes(cfg.width, cfg.height, cfg.tile, cfg.overviews);
+        let (t, nb) = (cfg.tile, cfg.bands);
+        let mut out: Vec<Vec<T>> = sizes
+            .iter()
+            .map(|&(w, h)| Vec::with_capacity(w * h * nb))
+            .collect();
+        for (k, &(w, h)) in sizes.iter().enumerate() {
+            let mut img = vec![None; w * h * nb];
+            for tile in tiles.iter().filter(|x| x.level == k) {
+                for y in 0..t.min(h.saturating_sub(tile.row * t)) {
+                    for x in 0..t.min(w.saturating_sub(tile.col * t)) {
+                        for b in 0..nb {
+                            let (gx, gy) = (tile.col * t + x, tile.row * t + y);
+                            img[(gy * w + gx) * nb + b] = Some(tile.samples[(y * t + x) * nb + b]);
+                        }
+                    }
+                }
+            }
+            out[k] = img.into_iter().map(|v| v.expect("every cell")).collect();
+        }
+        out
+    }
+
+    #[test]
+    fn windows_reduce_to_the_pyramids_cells() {
+        // Odd sizes (ratios just above 2, spans of 3 cells), nodata, both resamplings, RGBA:
+        // any window computed from the level below equals the pyramid's rows, bit for bit.
+        for (w, h, bands, resampling) in [
+            (1283, 1031, 1, Resampling::Average),
+            (1283, 1031, 1, Resampling::Nearest),
+            (1024, 768, 4, Resampling::Average),
+            (777, 1301, 4, Resampling::Average),
+        ] {
+            let cfg = PyramidConfig {
+                width: w,
+                height: h,
+                tile: 256,
+                bands,
+                nodata: (bands == 1).then_some(0.0),
+                resampling,
+                emit_base: true,
+                ..Default::default()
+            };
+            let base: Vec<u8> = (0..w * h * bands)
+                .map(|i| {
+                    let v = (i * 7919 + i / 13) % 257;
+                    if v > 240 {
+                        0
+                    } else {
+                        v as u8
+                    }
+                })
+                .collect();
+            let levels = levels_of(&cfg, &build(cfg.clone(), &base));
+            assert_eq!(levels[0], base);
+            let sizes = level_sizes(w, h, 256, true);
+            let steps = LevelStep::all(&sizes, resampling);
+            let nodata = cfg.nodata.map(|v| v as u8);
+            for (k, step) in steps.iter().enumerate() {
+                let (dw, dh) = step.size();
+                let (sw, _) = sizes[k];
+                for dst in [
+                    Window::new(0, 0, dw, dh),
+                    Window::new(0, 0, 256.min(dw), 256.min(dh)),
+                    Window::new(dw / 3, dh / 2, dw - dw / 3, dh - dh / 2),
+                    Window::new(dw - 1, dh - 1, 1, 1),
+                    Window::new(5, 7, 1, dh - 7),
+                ] {
+                    let src_win = step.source_window(dst);
+                    let mut src = Vec::with_capacity(src_win.cells() * bands);
+                    for r in src_win.row..src_win.row_end() {
+                        let a = (r * sw + src_win.col) * bands;
+                        src.extend_from_slice(&levels[k][a..a + src_win.width * bands]);
+                    }
+                    let got = step
+                        .reduce_window(dst, &src, src_win, bands, nodata, 0)
+                        .unwrap();
+                    for y in 0..dst.height {
+                        let a = ((dst.row + y) * dw + dst.col) * bands;
+                        assert_eq!(
+                            &got[y * dst.width * bands..(y + 1) * dst.width * bands],
+                            &levels[k + 1][a..a + dst.width * bands],
+                            "{w}x{h} bands {bands} {resampling:?} level {} window {dst} row {y}",
+                            k + 1
+                        );
+                    }
+                    // A source window that misses a row or column it reads is refused.
+                    if src_win.height > 1 {
+                        let short = Window::new(
+                            src_win.col,
+                            src_win.row,
+                            src_win.width,
+                            src_win.height - 1,
+                        );
+                        let n = short.cells() * bands;
+                        assert!(step
+                            .reduce_window(dst, &src[..n], short, bands, nodata, 0)
+                            .is_err());
+                    }
+                }
+            }
+        }
     }
 }
