@@ -23,6 +23,7 @@ pub mod sink;
 pub mod source;
 #[doc(hidden)]
 pub mod tiff;
+pub mod tile_store;
 
 use gdal::errors::GdalError;
 

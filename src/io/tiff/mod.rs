@@ -35,6 +35,7 @@ pub mod decode;
 pub mod encode;
 pub mod from_staging;
 pub mod overview;
+pub mod tiling;
 
 /// The sample type of an output: unsigned 8 or 16 bit integers or 32-bit IEEE floats.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,0 +1,452 @@
+//! COG tiles made tile by tile, level by level, from tiles already encoded: what a shard's
+//! tile pack and an assembly of shards are made with ([`make_tiles`]).
+//!
+//! Where [`super::builder`] runs the whole base through the row [`super::overview::Pyramid`],
+//! this makes only the tiles asked for: a base tile from the base cells ([`BaseCells`]), an
+//! overview tile from the tiles of the level below that its cells read
+//! ([`LevelStep::source_window`]), decoded from a store of encoded tiles (the shards' packs,
+//! or the tiles this run made before) and reduced with [`LevelStep::reduce_window`], the
+//! pyramid's own per-cell arithmetic. So a tile made here is the same, bit for bit, as the
+//! one the row pyramid and the same encoder make: an assembly copies the tiles the shards
+//! made and makes only those none of them could (overview tiles straddling shards, and the
+//! levels above), and its COG is the single render's, byte for byte.
+//!
+//! Levels are made in order, base first, each level's tiles in parallel on the rayon pool;
+//! a level's tiles are all stored before the next level reads them. Memory: per tile being
+//! made, the source window (under `(2 tile + 2)^2` pixels) and the decoded tiles it reads,
+//! one at a time.
+
+use rayon::prelude::*;
+
+use super::encode::{encode_tile, TileEncoding};
+use super::overview::{level_sizes, LevelStep, Sample};
+use super::Resampling;
+use crate::error::{Error, Result};
+use crate::grid::Window;
+use crate::io::tile_store::{TileFile, TileKey};
+
+/// The tiles of every level of a COG.
+#[derive(Debug, Clone)]
+pub struct TileGrid {
+    /// Base and overview sizes ([`level_sizes`]).
+    sizes: Vec<(usize, usize)>,
+    /// Entry `k` makes level `k + 1` from level `k`.
+    steps: Vec<LevelStep>,
+    tile: usize,
+    bands: usize,
+}
+
+impl TileGrid {
+    /// The grid of a `width` x `height` COG with `tile`-sided tiles of `bands` samples per
+    /// pixel, with overviews (`resampling`) or without.
+    pub fn new(
+        (width, height): (usize, usize),
+        tile: usize,
+        bands: usize,
+        overviews: bool,
+        resampling: Resampling,
+    ) -> Self {
+        let sizes = level_sizes(width, height, tile, overviews);
+        let steps = LevelStep::all(&sizes, resampling);
+        Self {
+            sizes,
+            steps,
+            tile,
+            bands,
+        }
+    }
+
+    /// Levels, the base included.
+    pub fn levels(&self) -> usize {
+        self.sizes.len()
+    }
+
+    /// Tile side (pixels).
+    pub fn tile(&self) -> usize {
+        self.tile
+    }
+
+    /// Tile columns and rows of `level`.
+    pub fn tiles(&self, level: usize) -> (usize, usize) {
+        let (w, h) = self.sizes[level];
+        (w.div_ceil(self.tile), h.div_ceil(self.tile))
+    }
+
+    /// The pixels of tile `key` inside its level.
+    pub fn window(&self, (level, col, row): TileKey) -> Window {
+        let (w, h) = self.sizes[level];
+        let t = self.tile;
+        Window::new(col * t, row * t, t.min(w - col * t), t.min(h - row * t))
+    }
+
+    /// The keys of the tiles of `level - 1` that tile `key` of `level >= 1` reads.
+    pub fn sources(&self, key: TileKey) -> Vec<TileKey> {
+        let (level, _, _) = key;
+        let src = self.steps[level - 1].source_window(self.window(key));
+        let t = self.tile;
+        let mut keys = Vec::new();
+        for r in src.row / t..src.row_end().div_ceil(t) {
+            for c in src.col / t..src.col_end().div_ceil(t) {
+                keys.push((level - 1, c, r));
+            }
+        }
+        keys
+    }
+}
+
+/// The base cells of a COG being made, however they are stored.
+pub trait BaseCells<T>: Sync {
+    /// The cells of `window` (base pixels), row-major, pixel-interleaved.
+    fn read(&self, window: Window) -> Result<Vec<T>>;
+}
+
+/// Encoded tiles found elsewhere (the shards' packs): the bytes of tile `key`, if there.
+pub trait StoredTiles: Sync {
+    /// The bytes of tile `key`, checked, or `None` if it is not stored.
+    fn get(&self, key: TileKey) -> Result<Option<Vec<u8>>>;
+}
+
+/// How the tiles are encoded and padded.
+#[derive(Debug, Clone, Copy)]
+pub struct TileStyle<T> {
+    /// The encoding of every tile (stored ones included).
+    pub encoding: TileEncoding,
+    /// The nodata value of a one-band image (`None`: every cell is valid, or RGBA).
+    pub nodata: Option<T>,
+}
+
+impl<T: Sample> TileStyle<T> {
+    /// What pads a tile past its level's edge and marks cells without a valid source: the
+    /// nodata value, else 0 (as the row pyramid pads).
+    pub fn fill(&self) -> T {
+        self.nodata.unwrap_or(T::from_mean(0.0))
+    }
+}
+
+/// Makes, level by level, every tile for which `wanted` says yes, into `out`: a base tile
+/// from `base`, an overview tile from the tiles of the level below, found in `stored` or
+/// else in `out` (so every tile an overview tile reads must be stored or wanted). Base
+/// tiles an overview reads come from `stored` if there, else from `base`. `progress(n)` is
+/// told each tile made. Base tiles are made in groups of `group` x `group` tiles (the tiles
+/// of one block of the caller's storage, read together).
+#[allow(clippy::too_many_arguments)]
+pub fn make_tiles<T: Sample>(
+    grid: &TileGrid,
+    style: &TileStyle<T>,
+    base: &dyn BaseCells<T>,
+    stored: &dyn StoredTiles,
+    wanted: &(dyn Fn(TileKey) -> bool + Sync),
+    group: usize,
+    out: &TileFile,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<()> {
+    let group = group.max(1);
+    for level in 0..grid.levels() {
+        let (cols, rows) = grid.tiles(level);
+        let mut work: Vec<TileKey> = (0..rows)
+            .flat_map(|r| (0..cols).map(move |c| (level, c, r)))
+            .filter(|&k| wanted(k))
+            .collect();
+        if level == 0 {
+            work.sort_by_key(|&(_, c, r)| (r / group, c / group, r, c));
+        }
+        work.par_iter().try_for_each(|&key| {
+            let cells = if level == 0 {
+                base.read(grid.window(key))?
+            } else {
+                overview_cells(grid, style, base, stored, out, key)?
+            };
+            let bytes = encode_tile(
+                T::as_samples(&padded(grid, style.fill(), key, &cells)),
+                grid.tile,
+                grid.bands,
+                &style.encoding,
+            )?;
+            out.put(key, &bytes)?;
+            progress(1);
+            Ok::<(), Error>(())
+        })?;
+    }
+    Ok(())
+}
+
+/// The cells of overview tile `key` (its window of its level).
+fn overview_cells<T: Sample>(
+    grid: &TileGrid,
+    style: &TileStyle<T>,
+    base: &dyn BaseCells<T>,
+    stored: &dyn StoredTiles,
+    out: &TileFile,
+    key: TileKey,
+) -> Result<Vec<T>> {
+    let (level, _, _) = key;
+    let dst = grid.window(key);
+    let step = &grid.steps[level - 1];
+    let src_win = step.source_window(dst);
+    let nb = grid.bands;
+    let fill = style.fill();
+    let mut src = vec![fill; src_win.cells() * nb];
+    for s in grid.sources(key) {
+        let sw = grid.window(s);
+        let part = intersection(sw, src_win);
+        let bytes = match stored.get(s)? {
+            Some(b) => Some(b),
+            None if s.0 == 0 => None,
+            None => out.get(s)?,
+        };
+        match bytes {
+            Some(b) => {
+                let t = T::decode_tile(&b, grid.tile, nb, &style.encoding).map_err(|e| {
+                    Error::Internal {
+                        stage: "tile pyramid",
+                        message: format!("decoding tile {:?}: {e}", s),
+                    }
+                })?;
+                copy_rows(&t, grid.tile, part.shifted(sw), &mut src, src_win, part, nb);
+            }
+            None if s.0 == 0 => {
+                let cells = base.read(part)?;
+                let whole = Window::new(0, 0, part.width, part.height);
+                copy_rows(&cells, part.width, whole, &mut src, src_win, part, nb);
+            }
+            None => {
+                return Err(Error::Internal {
+                    stage: "tile pyramid",
+                    message: format!("tile {key:?} reads tile {s:?}, which was not made"),
+                })
+            }
+        }
+    }
+    step.reduce_window(dst, &src, src_win, nb, style.nodata, fill)
+}
+
+trait Shift {
+    /// This window relative to the origin of `outer`.
+    fn shifted(self, outer: Window) -> Window;
+}
+
+impl Shift for Window {
+    fn shifted(self, outer: Window) -> Window {
+        Window::new(
+            self.col - outer.col,
+            self.row - outer.row,
+            self.width,
+            self.height,
+        )
+    }
+}
+
+/// The overlap of two windows that overlap.
+fn intersection(a: Window, b: Window) -> Window {
+    let (c0, r0) = (a.col.max(b.col), a.row.max(b.row));
+    let (c1, r1) = (a.col_end().min(b.col_end()), a.row_end().min(b.row_end()));
+    Window::new(c0, r0, c1.saturating_sub(c0), r1.saturating_sub(r0))
+}
+
+/// Copies `from_win` (a window of a buffer `from_stride` pixels wide) of `from` into the
+/// buffer `to` of window `to_win`, at `at` (a window of the same level as `to_win`).
+fn copy_rows<T: Copy>(
+    from: &[T],
+    from_stride: usize,
+    from_win: Window,
+    to: &mut [T],
+    to_win: Window,
+    at: Window,
+    nb: usize,
+) {
+    for y in 0..at.height {
+        let s = ((from_win.row + y) * from_stride + from_win.col) * nb;
+        let d = ((at.row - to_win.row + y) * to_win.width + (at.col - to_win.col)) * nb;
+        to[d..d + at.width * nb].copy_from_slice(&from[s..s + at.width * nb]);
+    }
+}
+
+/// The tile-sized samples of tile `key` from the cells of its window, padded with `fill`.
+fn padded<T: Sample>(grid: &TileGrid, fill: T, key: TileKey, cells: &[T]) -> Vec<T> {
+    let w = grid.window(key);
+    let (t, nb) = (grid.tile, grid.bands);
+    if w.width == t && w.height == t {
+        return cells.to_vec();
+    }
+    let mut out = vec![fill; t * t * nb];
+    let whole = Window::new(0, 0, w.width, w.height);
+    let at = Window::new(w.col, w.row, w.width, w.height);
+    copy_rows(
+        cells,
+        w.width,
+        whole,
+        &mut out,
+        Window::new(w.col, w.row, t, t),
+        at,
+        nb,
+    );
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::overview::{Pyramid, PyramidConfig};
+    use super::*;
+    use std::collections::HashMap;
+
+    struct Image {
+        width: usize,
+        bands: usize,
+        cells: Vec<u8>,
+    }
+
+    impl BaseCells<u8> for Image {
+        fn read(&self, w: Window) -> Result<Vec<u8>> {
+            let mut v = Vec::with_capacity(w.cells() * self.bands);
+            for r in w.row..w.row_end() {
+                let a = (r * self.width + w.col) * self.bands;
+                v.extend_from_slice(&self.cells[a..a + w.width * self.bands]);
+            }
+            Ok(v)
+        }
+    }
+
+    struct Map(HashMap<TileKey, Vec<u8>>);
+
+    impl StoredTiles for Map {
+        fn get(&self, key: TileKey) -> Result<Option<Vec<u8>>> {
+            Ok(self.0.get(&key).cloned())
+        }
+    }
+
+    /// The row pyramid's encoded tiles, the reference.
+    fn reference(
+        cfg: &PyramidConfig,
+        encoding: &TileEncoding,
+        cells: &[u8],
+    ) -> HashMap<TileKey, Vec<u8>> {
+        let mut p = Pyramid::<u8>::new(cfg.clone()).unwrap();
+        let mut tiles = HashMap::new();
+        for row in cells.chunks_exact(cfg.width * cfg.bands) {
+            p.push_row(row, &mut |t| {
+                let b =
+                    encode_tile(u8::as_samples(&t.samples), cfg.tile, cfg.bands, encoding).unwrap();
+                tiles.insert((t.level, t.col, t.row), b);
+                Ok::<(), Error>(())
+            })
+            .unwrap();
+        }
+        tiles
+    }
+
+    #[test]
+    fn tiles_made_from_some_stored_tiles_are_the_row_pyramids() {
+        // Odd sizes (fractional ratios, spans reaching into neighbouring tiles), nodata, both
+        // resamplings and RGBA; tiles stored for a "shard" that owns a band of rows, the rest
+        // made here: every tile equals the row pyramid's, byte for byte.
+        for (w, h, bands, resampling) in [
+            (1283, 1031, 1, Resampling::Average),
+            (1100, 900, 1, Resampling::Nearest),
+            (1024, 1024, 4, Resampling::Average),
+        ] {
+            let cfg = PyramidConfig {
+                width: w,
+                height: h,
+                tile: 256,
+                bands,
+                nodata: (bands == 1).then_some(0.0),
+                resampling,
+                overviews: true,
+                emit_base: true,
+            };
+            let encoding = TileEncoding::gdal(super::super::Compression::Deflate, u8::TYPE);
+            let cells: Vec<u8> = (0..w * h * bands)
+                .map(|i| {
+                    let v = (i * 7919 + i / 31) % 263;
+                    if v > 250 {
+                        0
+                    } else {
+                        v as u8
+                    }
+                })
+                .collect();
+            let want = reference(&cfg, &encoding, &cells);
+            let grid = TileGrid::new((w, h), 256, bands, true, resampling);
+            let image = Image {
+                width: w,
+                bands,
+                cells,
+            };
+            let style = TileStyle {
+                encoding,
+                nodata: cfg.nodata.map(|v| v as u8),
+            };
+            let dir = tempfile::tempdir().unwrap();
+            // Nothing stored: every tile made.
+            let all = TileFile::unnamed_in(dir.path()).unwrap();
+            let none = Map(HashMap::new());
+            make_tiles(&grid, &style, &image, &none, &|_| true, 2, &all, &|_| {}).unwrap();
+            assert_eq!(all.len(), want.len());
+            for (k, b) in &want {
+                assert_eq!(
+                    &all.get(*k).unwrap().unwrap(),
+                    b,
+                    "{w}x{h} {resampling:?} {k:?}"
+                );
+            }
+            // A "shard" owning the base rows from 512 on stores the tiles wholly its own: the base
+            // tiles of those rows and every overview tile whose sources are all its own.
+            let mut own: HashMap<TileKey, bool> = HashMap::new();
+            for level in 0..grid.levels() {
+                let (tc, tr) = grid.tiles(level);
+                for r in 0..tr {
+                    for c in 0..tc {
+                        let k = (level, c, r);
+                        let mine = if level == 0 {
+                            r >= 2
+                        } else {
+                            grid.sources(k).iter().all(|s| own[s])
+                        };
+                        own.insert(k, mine);
+                    }
+                }
+            }
+            assert!(
+                own.iter().any(|(k, &m)| m && k.0 == 1),
+                "a level-1 tile is own"
+            );
+            let shard = TileFile::unnamed_in(dir.path()).unwrap();
+            make_tiles(
+                &grid,
+                &style,
+                &image,
+                &none,
+                &|k| own[&k],
+                2,
+                &shard,
+                &|_| {},
+            )
+            .unwrap();
+            let stored = Map(own
+                .iter()
+                .filter(|(_, &m)| m)
+                .map(|(k, _)| (*k, shard.get(*k).unwrap().unwrap()))
+                .collect());
+            // The rest, made from those and the base: the same bytes.
+            let rest = TileFile::unnamed_in(dir.path()).unwrap();
+            make_tiles(
+                &grid,
+                &style,
+                &image,
+                &stored,
+                &|k| !own[&k],
+                2,
+                &rest,
+                &|_| {},
+            )
+            .unwrap();
+            for (k, b) in &want {
+                let got = match stored.get(*k).unwrap() {
+                    Some(s) => s,
+                    None => rest.get(*k).unwrap().unwrap(),
+                };
+                assert_eq!(&got, b, "{w}x{h} {resampling:?} {k:?} (own {})", own[k]);
+            }
+        }
+    }
+}
