@@ -70,13 +70,18 @@ fn run_assemble(args: AssembleArgs) -> Result<()> {
         })?;
     if !args.quiet {
         eprintln!(
-            "wrote {} ({} x {} cells) from {} shards, {} blocks, in {:.2} s",
+            "wrote {} ({} x {} cells) from {} shards, {} blocks, in {:.2} s: {} of {} tiles \
+             copied from {} shard tile packs, {} made",
             args.out.display(),
             report.width,
             report.height,
             report.shards,
             report.blocks,
-            t.elapsed().as_secs_f64()
+            t.elapsed().as_secs_f64(),
+            report.tiles.copied,
+            report.tiles.total,
+            report.tiles.packs,
+            report.tiles.total - report.tiles.copied,
         );
     }
     Ok(())

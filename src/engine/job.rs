@@ -297,6 +297,13 @@ impl OutputPaths {
             None => vec![
                 (self.staging.clone(), "part file"),
                 (guard::aux_path(&self.staging), "side file"),
+                (crate::assemble::pack_path(&self.staging), "tile pack"),
+                (
+                    crate::io::tile_store::pack_temporary_path(&crate::assemble::pack_path(
+                        &self.staging,
+                    )),
+                    "tile pack's temporary file",
+                ),
                 (self.journal.clone(), "part journal"),
                 (
                     journal::temporary_path(&self.journal),

@@ -76,11 +76,14 @@ use resume::open_output;
 pub use resume::{fingerprint, shard_line};
 use stages::compute::ComputeStage;
 use stages::read::{ReadMsg, ReadStage};
-pub(crate) use stages::write::{cog_phase, finish_cog};
+pub(crate) use stages::write::cog_phase;
 use stages::write::{WriteMsg, WriteStage};
 
+use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
 use crate::io::cog_stream::CogStream;
+use crate::io::journal;
+use crate::io::tile_store::pack_temporary_path;
 use crate::io::sink::{self, OutputSpec};
 use crate::io::source::DemSource;
 use crate::io::{guard, preview};
@@ -227,6 +230,24 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         _ => None,
     };
     marks.mark("staging output and journal open");
+    if job.shard.is_some() {
+        if done.len() < owned.len() {
+            // The blocks about to be computed would make a pack left by an earlier run
+            // stale; it goes before any of them is written (the assembly would not use it
+            // anyway: its digest is of the journal it was made under).
+            for f in [
+                pack_path(&paths.staging),
+                pack_temporary_path(&pack_path(&paths.staging)),
+            ] {
+                match std::fs::remove_file(&f) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                        return Err(Error::Io { path: f, cause: e })
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
         for &d in &done {
@@ -347,6 +368,29 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     report.block_budget_bytes = mem.block_bytes;
     outcome?;
     progress.finish();
+    if let Some(shard) = job.shard {
+        // The shard's own tiles, encoded once here, for `assemble` to copy.
+        let contents = match journal::read(&paths.journal)? {
+            Some(Ok(c)) => c,
+            _ => {
+                return Err(Error::Write {
+                    path: paths.journal.clone(),
+                    message: "the part journal cannot be read back".into(),
+                })
+            }
+        };
+        // On the render's pool, so `--threads` holds here too.
+        report.pack = Some(pool.install(|| {
+            write_shard_pack(
+                &paths.staging,
+                shard.index,
+                &contents,
+                owned.clone(),
+                progress,
+            )
+        })?);
+        marks.mark("shard's tile pack written");
+    }
     // Still under the lock, so two renders sharing a preview cannot interleave its writes.
     if let (Some(p), Some(cog)) = (&job.preview, &paths.cog) {
         preview::write_preview(cog, &p.path, p.max_size)?;

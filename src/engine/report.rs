@@ -33,6 +33,8 @@ pub struct RenderReport {
     pub finish_time: Duration,
     /// Total wall time.
     pub total_time: Duration,
+    /// A shard's tile pack ([`crate::assemble::pack_path`]), once written or found valid.
+    pub pack: Option<crate::assemble::PackReport>,
     /// Ray samples evaluated (cells x rays x samples per ray).
     pub samples: u64,
     /// CPU time of the reader thread (reading and decoding the input, padding blocks), where

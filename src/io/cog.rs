@@ -524,7 +524,10 @@ impl Staging {
         if !streamed {
             self.close()?;
         }
-        match make_cog(&self.spec, &self.path, room, stream, progress) {
+        let encoded = stream.map(|s| -> Box<WriteEncoded<'_>> {
+            Box::new(move |out, fin, p| s.write(out, fin, p).map(|_| ()))
+        });
+        match make_cog(&self.spec, &self.path, room, encoded, progress) {
             Ok(by) => {
                 if streamed {
                     // Its last blocks are only in GDAL's cache: written, never fsynced, and
@@ -550,13 +553,19 @@ impl Staging {
     }
 }
 
-/// The COG of `spec` (from `stream`, else from the staging file at `staging`), fsynced
-/// and renamed into place: the work of [`Staging::finish`] and [`finish_stream`].
+/// Writes a COG of tiles already encoded into the new file `out` (named `fin`), telling
+/// `progress` the fraction written: a [`CogStream`]'s, or an assembly's from the shards'
+/// tiles.
+pub type WriteEncoded<'a> = dyn FnOnce(&mut std::io::BufWriter<std::fs::File>, &Path, &mut dyn FnMut(f64)) -> Result<()>
+    + 'a;
+
+/// The COG of `spec` (from `encoded` tiles, else from the staging file at `staging`),
+/// fsynced and renamed into place: the work of [`Staging::finish`] and [`finish_encoded`].
 fn make_cog(
     spec: &OutputSpec,
     staging: &Path,
     room: usize,
-    stream: Option<CogStream>,
+    encoded: Option<Box<WriteEncoded<'_>>>,
     progress: &mut dyn FnMut(f64),
 ) -> Result<FinishedBy> {
     let out = spec.path.clone();
@@ -595,15 +604,15 @@ fn make_cog(
         spec.output_type.tile_bytes_per_cell(),
         spec.cog.block_size,
     );
-    let by = if stream.is_some() {
+    let by = if encoded.is_some() {
         FinishedBy::Streamed
     } else if need <= room {
         FinishedBy::TerrainAo
     } else {
         FinishedBy::Gdal
     };
-    let result = match stream {
-        Some(stream) => write_streamed(stream, &fin, progress),
+    let result = match encoded {
+        Some(write) => write_new_file(&fin, |out| write(out, &fin, progress)),
         None => {
             let src = Dataset::open(staging).map_err(|e| werr(gdal_message(e)))?;
             let _ = super::take_gdal_errors();
@@ -656,20 +665,14 @@ fn make_cog(
     Ok(by)
 }
 
-/// Makes the COG of `spec` from a complete `stream` alone (an assembly, which keeps no
-/// staging file when its stream fits): fsynced and renamed into place.
-pub fn finish_stream(
+/// Makes the COG of `spec` with `write` alone, from tiles already encoded (an assembly's,
+/// which keeps no staging file): fsynced and renamed into place.
+pub fn finish_encoded(
     spec: &OutputSpec,
-    stream: CogStream,
+    write: Box<WriteEncoded<'_>>,
     progress: &mut dyn FnMut(f64),
 ) -> Result<FinishedBy> {
-    if !stream.is_complete() {
-        return Err(Error::Internal {
-            stage: "COG finish",
-            message: "the stream is missing blocks".into(),
-        });
-    }
-    make_cog(spec, Path::new(""), 0, Some(stream), progress)
+    make_cog(spec, Path::new(""), 0, Some(write), progress)
 }
 
 /// Sets the georeferencing, provenance, nodata and colour interpretation of `spec` on a new
@@ -772,11 +775,6 @@ fn write_finishing(
     write_new_file(fin, |out| {
         write_cog_from_staging(src, out, fin, &options, progress).map(|_| ())
     })
-}
-
-/// Writes the COG of a complete `stream` to `fin`: a copy of its encoded tiles.
-fn write_streamed(stream: CogStream, fin: &Path, progress: &mut dyn FnMut(f64)) -> Result<()> {
-    write_new_file(fin, |out| stream.write(out, fin, progress).map(|_| ()))
 }
 
 /// Creates `fin` (which must not exist), has `write` fill it through a buffer, and flushes it.

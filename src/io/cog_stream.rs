@@ -33,7 +33,7 @@ use crate::error::{Error, Result};
 use crate::grid::Window;
 
 /// A sample type the stream lays blocks out in, with the planes a [`TileData`] holds of it.
-trait StreamSample: Sample {
+pub(crate) trait StreamSample: Sample {
     /// Band `b` of `data` (cells of its window, row-major), if `data` is of this type.
     fn band(data: &TileData, b: usize) -> Option<&[Self]>;
 }
@@ -68,6 +68,26 @@ impl StreamSample for f32 {
             _ => None,
         }
     }
+}
+
+/// The samples of `data` (`cells` cells of `bands` planes) pixel-interleaved, if `data` is
+/// of type `T` and that size.
+pub(crate) fn interleaved<T: StreamSample>(
+    data: &TileData,
+    cells: usize,
+    bands: usize,
+) -> Option<Vec<T>> {
+    let planes = (0..bands)
+        .map(|b| T::band(data, b).filter(|p| p.len() == cells))
+        .collect::<Option<Vec<_>>>()?;
+    if let [one] = planes.as_slice() {
+        return Some(one.to_vec());
+    }
+    let mut out = Vec::with_capacity(cells * bands);
+    for i in 0..cells {
+        out.extend(planes.iter().map(|p| p[i]));
+    }
+    Some(out)
 }
 
 /// One tile row of the output being filled.

@@ -151,6 +151,11 @@ impl TileFile {
         self.index().tiles.contains_key(&key)
     }
 
+    /// The keys of the tiles stored.
+    pub fn keys(&self) -> Vec<TileKey> {
+        self.index().tiles.keys().copied().collect()
+    }
+
     /// Tiles stored.
     pub fn len(&self) -> usize {
         self.index().tiles.len()
@@ -183,11 +188,15 @@ impl TileFile {
     }
 
     fn damaged(&self, (level, col, row): TileKey, what: &str) -> Error {
-        Error::Write {
+        Error::Io {
             path: self.path.clone(),
-            message: format!(
-                "tile {col},{row} of level {level} does not match {what}: the tile pack is \
-                 damaged; delete it and run its shard again"
+            cause: std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!(
+                    "tile {col},{row} of level {level} does not match {what}: the tile store is \
+                     damaged (a shard's pack: delete it and run that shard again, which only \
+                     rewrites the pack)"
+                ),
             ),
         }
     }

@@ -74,7 +74,7 @@ impl Default for BuildOptions {
 
 impl BuildOptions {
     /// The tile encoding for samples of type `T`.
-    fn encoding<T: Sample>(&self) -> TileEncoding {
+    pub fn encoding<T: Sample>(&self) -> TileEncoding {
         let base = if self.predictor {
             TileEncoding::gdal(self.codec, T::TYPE)
         } else {
@@ -88,6 +88,31 @@ impl BuildOptions {
             level: self.level,
             ..base
         }
+    }
+}
+
+impl BuildOptions {
+    /// The layout of a `width` x `height` COG of `bands` samples of `T` per pixel with these
+    /// options and `geo`'s tags, checked.
+    pub fn cog_config<T: Sample>(
+        &self,
+        (width, height): (usize, usize),
+        bands: usize,
+        geo: GeoTags,
+    ) -> Result<CogConfig> {
+        let config = CogConfig {
+            width,
+            height,
+            tile: self.tile,
+            sample_type: T::TYPE,
+            bands,
+            encoding: self.encoding::<T>(),
+            overviews: self.overviews,
+            bigtiff: self.bigtiff,
+            geo,
+        };
+        config.validate()?;
+        Ok(config)
     }
 }
 
@@ -171,18 +196,7 @@ impl<T: Sample> CogBuilder<T> {
             overviews: options.overviews,
             emit_base: true,
         })?;
-        let config = CogConfig {
-            width,
-            height,
-            tile: options.tile,
-            sample_type: T::TYPE,
-            bands,
-            encoding,
-            overviews: options.overviews,
-            bigtiff: options.bigtiff,
-            geo,
-        };
-        config.validate()?;
+        let config = options.cog_config::<T>((width, height), bands, geo)?;
         let spill = tempfile::tempfile_in(spill_dir).map_err(|cause| Error::Io {
             path: spill_dir.to_path_buf(),
             cause,

@@ -16,22 +16,34 @@
 //! render's does; a failed assembly removes that file. The parts' cells are still decoded
 //! and every tile encoded again (no byte copy of the shards' tiles yet).
 
-use std::collections::BTreeMap;
+mod cells;
+mod pack;
+
+pub use pack::{pack_path, PackReport};
+pub(crate) use pack::write_shard_pack;
+
+use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use gdal::Dataset;
 
 use crate::engine::Progress;
-use crate::engine::{cog_phase, cog_written_files, finish_cog, lock_path, part_stem};
+use crate::engine::{cog_phase, cog_written_files, lock_path, part_stem};
 use crate::error::{Error, Result};
-use crate::grid::{GeoTransform, Window};
-use crate::io::cog::{cog_tags_for, finish_stream, read_tile, staging_path, Staging};
-use crate::io::cog_stream::CogStream;
+use crate::grid::GeoTransform;
+use crate::io::cog::{cog_tags_for, finish_encoded, staging_path};
+use crate::io::cog_stream::{build_options, StreamSample};
 use crate::io::journal::{self, Contents, Manifest};
-use crate::io::sink::{self, OutputSpec};
+use crate::io::sink::{self, OutputSpec, OutputType};
+use crate::io::tiff::cog::write_cog;
+use crate::io::tiff::from_staging::spill_dir_of;
+use crate::io::tiff::tiling::{make_tiles, StoredTiles, TileGrid};
+use crate::io::tile_store::{TileFile, TileKey};
 use crate::io::{gdal_message, guard};
 use crate::plan::{BlockPlan, Shard};
+use cells::{Part as PartFile, PartCells};
+use pack::{grid_of, pack_digest, plan_of, style_of};
 
 /// What assembling did.
 #[derive(Debug, Clone, Default)]
@@ -44,6 +56,8 @@ pub struct AssembleReport {
     pub width: usize,
     /// Output size (cells).
     pub height: usize,
+    /// Tiles copied from the shards' packs and made.
+    pub tiles: AssembledTiles,
 }
 
 /// Parts and journals of `dir` that do not make one output.
@@ -179,14 +193,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         }
     }
     let (output_type, cog) = (manifest.plan.output_type, manifest.plan.cog);
-    let w = manifest.plan.window;
-    let plan = BlockPlan::new(
-        manifest.plan.raster_width,
-        manifest.plan.raster_height,
-        Window::new(w[0], w[1], w[2], w[3]),
-        manifest.plan.block_size,
-        |_| 0,
-    )
+    let plan = plan_of(&manifest)
     .map_err(|e| bad(dir, format!("the journals' plan is not valid: {e}")))?;
     // The shards' runs must partition the plan, and each block be done exactly once.
     let mut expected_start = 0;
@@ -292,99 +299,192 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         provenance: manifest.provenance(),
     };
     drop(first_ds);
-    // Assembly takes no `--memory`: it gets a render's default budget. With the blocks
-    // copied in plan order the COG is built as they come ([`CogStream`]: the builder's
-    // bands and at most a block row of strips), and nothing else is written until the
-    // finish; if even the builder does not fit (very wide outputs), the blocks go through
-    // a staging file and the finish reads it.
-    let room = crate::engine::finish_room_bytes(crate::engine::DEFAULT_MEMORY_MIB)?;
-    let stream = CogStream::new(
-        (spec.width, spec.height),
-        output_type,
-        &cog,
-        cog_tags_for(&spec)?,
-        room,
-        output,
-    )?;
-    let mut sink = match stream {
-        Some(stream) => Sink::Stream(stream),
-        None => {
-            // A failed assembly leaves nothing: the staging file it created goes (nothing
-            // to resume).
-            let staging_file = staging_path(output);
-            let was_there = std::fs::symlink_metadata(&staging_file).is_ok();
-            match Staging::create(&spec, &staging_file) {
-                Ok(s) => Sink::Staging(s, guard::Created::new(&staging_file)),
-                Err(e) => {
-                    if !was_there {
-                        let _ = std::fs::remove_file(&staging_file);
-                    }
-                    return Err(e);
-                }
-            }
-        }
+    let job = Job {
+        dir,
+        spec: &spec,
+        manifest: &manifest,
+        plan,
+        parts: &parts,
+        part_path: &part_path,
     };
-    progress.start("assembling", plan.len() as u64, "blocks");
-    for p in parts.values() {
-        let ds = open_part(&part_path(p.shard))?;
-        if ds.raster_size() != (spec.width, spec.height) {
-            return Err(bad(
-                dir,
-                format!("{} has the wrong size", part_path(p.shard).display()),
-            ));
-        }
-        for b in &plan.blocks[p.blocks.clone()] {
-            let w: Window = b.output_window(&plan.window);
-            let tile = read_tile(&ds, w, output_type)?;
-            if let Some(&crc) = p.contents.checksums.get(&b.index) {
-                if tile.checksum() != crc {
+    let tiles = match output_type {
+        OutputType::U8 | OutputType::Rgb { .. } => job.run::<u8>(progress)?,
+        OutputType::U16 => job.run::<u16>(progress)?,
+        OutputType::F32 => job.run::<f32>(progress)?,
+    };
+    Ok(AssembleReport {
+        shards: n,
+        blocks: job.plan.len(),
+        width: spec.width,
+        height: spec.height,
+        tiles,
+    })
+}
+
+/// What an assembly works from, once its parts are checked.
+struct Job<'a> {
+    dir: &'a Path,
+    spec: &'a OutputSpec,
+    manifest: &'a Manifest,
+    plan: BlockPlan,
+    parts: &'a BTreeMap<usize, Part>,
+    part_path: &'a dyn Fn(Shard) -> PathBuf,
+}
+
+impl Job<'_> {
+    /// The shards' packs that belong to their journals, and which pack holds each tile.
+    fn packs(&self, grid: &TileGrid) -> Result<Packs> {
+        let mut packs = Packs::default();
+        for p in self.parts.values() {
+            let path = pack_path(&(self.part_path)(p.shard));
+            let Some((store, digest)) = TileFile::open_pack(&path)? else {
+                continue;
+            };
+            if digest != pack_digest(&p.contents)? {
+                // Left by another run of this shard: its tiles are made again.
+                continue;
+            }
+            let i = packs.stores.len();
+            for key in store.keys() {
+                let (level, col, row) = key;
+                let inside = level < grid.levels() && {
+                    let (c, r) = grid.tiles(level);
+                    col < c && row < r
+                };
+                if !inside {
                     return Err(bad(
-                        dir,
+                        self.dir,
+                        format!("{} holds tile {key:?}, outside the output", path.display()),
+                    ));
+                }
+                if let Some(j) = packs.holder.insert(key, i) {
+                    return Err(bad(
+                        self.dir,
                         format!(
-                            "block {} in {} does not match its journal: re-run shard {}",
-                            b.index,
-                            part_path(p.shard).display(),
-                            p.shard.index
+                            "tile {key:?} is in two packs ({} and {})",
+                            packs.paths[j].display(),
+                            path.display()
                         ),
                     ));
                 }
             }
-            match &mut sink {
-                // Blocks in plan order hold at most a block row of strips: the stream's
-                // room was checked for its builder, and the strips are not let grow.
-                Sink::Stream(s) => {
-                    s.put(&tile)?;
-                }
-                Sink::Staging(s, _) => {
-                    s.write(tile)?;
-                }
-            }
-            progress.advance(1, w.cells() as u64);
+            packs.stores.push(store);
+            packs.paths.push(path);
         }
+        Ok(packs)
     }
-    progress.finish();
-    match sink {
-        Sink::Stream(stream) => {
-            cog_phase(progress, |p| finish_stream(&spec, stream, p))?;
-        }
-        Sink::Staging(staging, created) => {
-            // Nothing to journal: a failed assembly leaves nothing to resume.
-            finish_cog(staging, room, None, &mut || Ok(()), progress)?;
-            created.keep();
-        }
+
+    /// Makes the tiles no pack holds, then lays out the COG from both; returns the counts.
+    fn run<T: StreamSample>(&self, progress: &dyn Progress) -> Result<AssembledTiles> {
+        let grid = grid_of(self.manifest);
+        let style = style_of::<T>(self.manifest);
+        let packs = self.packs(&grid)?;
+        let runs = self
+            .parts
+            .values()
+            .map(|p| {
+                (
+                    PartFile {
+                        path: (self.part_path)(p.shard),
+                        shard_index: p.shard.index,
+                        checksums: p.contents.checksums.clone(),
+                    },
+                    p.blocks.clone(),
+                )
+            })
+            .collect();
+        let cells = PartCells::<T>::open(self.dir, self.plan.clone(), self.spec.output_type, runs)?;
+        let made = TileFile::unnamed_in(&spill_dir_of(&self.spec.path))?;
+        let total: usize = (0..grid.levels())
+            .map(|l| {
+                let (c, r) = grid.tiles(l);
+                c * r
+            })
+            .sum();
+        let copied = packs.holder.len();
+        progress.start("assembling", (total - copied) as u64, "tiles");
+        let group = self.plan.block_size.div_ceil(grid.tile());
+        let cells_per_tile = (grid.tile() * grid.tile()) as u64;
+        make_tiles(
+            &grid,
+            &style,
+            &cells,
+            &packs,
+            &|k| !packs.holder.contains_key(&k),
+            group,
+            &made,
+            &|n| progress.advance(n as u64, n as u64 * cells_per_tile),
+        )?;
+        progress.finish();
+        drop(cells);
+        let options = build_options(&self.spec.cog);
+        let (geo, _) = cog_tags_for(self.spec)?;
+        let config = options.cog_config::<T>(
+            (self.spec.width, self.spec.height),
+            self.spec.output_type.bands(),
+            geo,
+        )?;
+        let total_f = total.max(1) as f64;
+        cog_phase(progress, |p| {
+            finish_encoded(
+                self.spec,
+                Box::new(|out, fin, p: &mut dyn FnMut(f64)| {
+                    let mut n = 0usize;
+                    write_cog(out, fin, &config, &mut |l, c, r| {
+                        n += 1;
+                        if n.is_multiple_of(64) {
+                            p(n as f64 / total_f);
+                        }
+                        let found = match packs.get((l, c, r))? {
+                            Some(b) => Some(b),
+                            None => made.get((l, c, r))?,
+                        };
+                        found.ok_or_else(|| Error::Internal {
+                            stage: "assembly",
+                            message: format!("tile {c},{r} of level {l} was never made"),
+                        })
+                    })?;
+                    p(1.0);
+                    Ok(())
+                }),
+                p,
+            )
+        })?;
+        Ok(AssembledTiles {
+            total,
+            copied,
+            packs: packs.stores.len(),
+        })
     }
-    Ok(AssembleReport {
-        shards: n,
-        blocks: plan.len(),
-        width: spec.width,
-        height: spec.height,
-    })
 }
 
-/// Where an assembly's blocks go: the COG built as they come, or a staging file.
-enum Sink {
-    Stream(CogStream),
-    Staging(Staging, guard::Created),
+/// Tile counts of an assembly.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct AssembledTiles {
+    /// Tiles in the COG (every level).
+    pub total: usize,
+    /// Tiles copied from the shards' packs, undecoded.
+    pub copied: usize,
+    /// Shards whose pack was used.
+    pub packs: usize,
+}
+
+/// The shards' packs in use.
+#[derive(Default)]
+struct Packs {
+    stores: Vec<TileFile>,
+    paths: Vec<PathBuf>,
+    /// Which store holds each tile.
+    holder: HashMap<TileKey, usize>,
+}
+
+impl StoredTiles for Packs {
+    fn get(&self, key: TileKey) -> Result<Option<Vec<u8>>> {
+        match self.holder.get(&key) {
+            Some(&i) => self.stores[i].get(key),
+            None => Ok(None),
+        }
+    }
 }
 
 fn open_part(path: &Path) -> Result<Dataset> {

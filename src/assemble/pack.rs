@@ -1,0 +1,241 @@
+//! A shard's tile pack: the COG tiles that lie wholly inside its share of the plan, encoded
+//! once by the shard itself, so that `assemble` copies them as they are
+//! ([`crate::io::tile_store`] has the file format).
+//!
+//! **Which tiles.** A base tile is the shard's when every block under it is (with block
+//! sizes that are multiples of the tile size, every base tile lies in one block); an overview
+//! tile is when every tile of the level below that its cells read is
+//! ([`TileGrid::sources`]). These are exactly the tiles the shard can make from its own
+//! cells; the assembly makes the others (those straddling shards, and the levels above).
+//!
+//! **When.** After the shard's last block is journaled (and on a re-run of a complete shard
+//! whose pack is missing or stale). The pack's source digest is that of the shard's journal
+//! ([`pack_digest`]: manifest and block checksums), so a pack left by an earlier run of other
+//! inputs or parameters is never used; a shard that (re)starts computing removes its pack
+//! first. The cells are read from the shard's part file, checked against the journal.
+
+use std::path::{Path, PathBuf};
+
+use super::cells::{Part, PartCells};
+use crate::engine::Progress;
+use crate::error::{Error, Result};
+use crate::grid::Window;
+use crate::io::cog::LaneHash;
+use crate::io::cog_stream::{build_options, StreamSample};
+use crate::io::journal::{Contents, Manifest};
+use crate::io::sink::{OutputType, Overviews};
+use crate::io::tiff::overview::Sample;
+use crate::io::tiff::tiling::{make_tiles, StoredTiles, TileGrid, TileStyle};
+use crate::io::tile_store::{pack_temporary_path, TileFile, TileKey};
+use crate::plan::BlockPlan;
+
+/// The pack beside the part file `part` (`part-I-of-N.tif` -> `part-I-of-N.tiles`).
+pub fn pack_path(part: &Path) -> PathBuf {
+    part.with_extension("tiles")
+}
+
+/// The digest that ties a pack to the journal it was made under: its manifest and every
+/// block recorded done, with its checksum.
+pub(crate) fn pack_digest(contents: &Contents) -> Result<u64> {
+    let text = contents.manifest.to_toml().map_err(|e| Error::Internal {
+        stage: "tile pack",
+        message: format!("the manifest does not serialise: {e}"),
+    })?;
+    let mut h = LaneHash::new();
+    h.part(text.as_bytes());
+    for &b in &contents.done {
+        let crc = contents.checksums.get(&b).copied();
+        let mut rec = [0u8; 17];
+        rec[..8].copy_from_slice(&(b as u64).to_le_bytes());
+        rec[8] = u8::from(crc.is_some());
+        rec[9..].copy_from_slice(&crc.unwrap_or(0).to_le_bytes());
+        h.part(&rec);
+    }
+    Ok(h.finish())
+}
+
+/// The block plan a manifest records (halos aside: only the cores matter here).
+pub(crate) fn plan_of(manifest: &Manifest) -> Result<BlockPlan> {
+    let p = &manifest.plan;
+    let w = p.window;
+    BlockPlan::new(
+        p.raster_width,
+        p.raster_height,
+        Window::new(w[0], w[1], w[2], w[3]),
+        p.block_size,
+        |_| 0,
+    )
+}
+
+/// The tile grid of the output a manifest records.
+pub(crate) fn grid_of(manifest: &Manifest) -> TileGrid {
+    let p = &manifest.plan;
+    TileGrid::new(
+        (p.window[2], p.window[3]),
+        p.cog.block_size,
+        p.output_type.bands(),
+        p.cog.overviews == Overviews::Auto,
+        p.cog.resampling,
+    )
+}
+
+/// The style (encoding, nodata) of tiles of `T` for the output a manifest records: the
+/// nodata value as the part files and the COG have it (0 for u8 and u16, NaN for f32, none
+/// for RGBA, whose alpha says).
+pub(crate) fn style_of<T: Sample>(manifest: &Manifest) -> TileStyle<T> {
+    let p = &manifest.plan;
+    let nodata = match p.output_type {
+        OutputType::Rgb { .. } => None,
+        OutputType::F32 => Some(T::from_nodata(f64::NAN)),
+        OutputType::U8 | OutputType::U16 => Some(T::from_nodata(0.0)),
+    };
+    TileStyle {
+        encoding: build_options(&p.cog).encoding::<T>(),
+        nodata,
+    }
+}
+
+/// Per level, per tile (row-major), whether the blocks `run` alone make it (see the module
+/// docs).
+pub(crate) fn own_tiles(grid: &TileGrid, plan: &BlockPlan, run: &std::ops::Range<usize>) -> Vec<Vec<bool>> {
+    let mut own: Vec<Vec<bool>> = Vec::with_capacity(grid.levels());
+    let bs = plan.block_size;
+    for level in 0..grid.levels() {
+        let (cols, rows) = grid.tiles(level);
+        let mut v = vec![false; cols * rows];
+        for r in 0..rows {
+            for c in 0..cols {
+                let key = (level, c, r);
+                v[r * cols + c] = if level == 0 {
+                    let w = grid.window(key);
+                    (w.row / bs..=(w.row_end() - 1) / bs).all(|br| {
+                        (w.col / bs..=(w.col_end() - 1) / bs)
+                            .all(|bc| run.contains(&(br * plan.cols + bc)))
+                    })
+                } else {
+                    let below = grid.tiles(level - 1).0;
+                    grid.sources(key)
+                        .iter()
+                        .all(|&(_, sc, sr)| own[level - 1][sr * below + sc])
+                };
+            }
+        }
+        own.push(v);
+    }
+    own
+}
+
+/// Looks a tile up in a per-level table made by [`own_tiles`].
+pub(crate) fn is_own(grid: &TileGrid, own: &[Vec<bool>], (level, col, row): TileKey) -> bool {
+    own[level][row * grid.tiles(level).0 + col]
+}
+
+struct Nothing;
+
+impl StoredTiles for Nothing {
+    fn get(&self, _: TileKey) -> Result<Option<Vec<u8>>> {
+        Ok(None)
+    }
+}
+
+/// What writing a shard's pack did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PackReport {
+    /// Tiles in the pack.
+    pub tiles: usize,
+    /// Bytes of tile data.
+    pub bytes: u64,
+    /// Whether a valid pack was already there (nothing was written).
+    pub kept: bool,
+}
+
+/// Writes the pack of the complete shard whose part file is `part` and journal `contents`
+/// (blocks `run` of the plan), unless a pack of this journal is already there, as a progress
+/// phase of its own.
+pub(crate) fn write_shard_pack(
+    part: &Path,
+    shard_index: usize,
+    contents: &Contents,
+    run: std::ops::Range<usize>,
+    progress: &dyn Progress,
+) -> Result<PackReport> {
+    let path = pack_path(part);
+    let digest = pack_digest(contents)?;
+    if let Some((pack, d)) = TileFile::open_pack(&path)? {
+        if d == digest {
+            return Ok(PackReport {
+                tiles: pack.len(),
+                bytes: pack.data_bytes(),
+                kept: true,
+            });
+        }
+    }
+    let tmp = pack_temporary_path(&path);
+    let _ = std::fs::remove_file(&tmp);
+    let manifest = &contents.manifest;
+    let made = match manifest.plan.output_type {
+        OutputType::U8 | OutputType::Rgb { .. } => {
+            make_pack::<u8>(part, shard_index, contents, run, &tmp, progress)
+        }
+        OutputType::U16 => make_pack::<u16>(part, shard_index, contents, run, &tmp, progress),
+        OutputType::F32 => make_pack::<f32>(part, shard_index, contents, run, &tmp, progress),
+    };
+    let store = match made {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
+    let report = PackReport {
+        tiles: store.len(),
+        bytes: store.data_bytes(),
+        kept: false,
+    };
+    store.seal(digest, &path)?;
+    Ok(report)
+}
+
+fn make_pack<T: StreamSample>(
+    part: &Path,
+    shard_index: usize,
+    contents: &Contents,
+    run: std::ops::Range<usize>,
+    tmp: &Path,
+    progress: &dyn Progress,
+) -> Result<TileFile> {
+    let manifest = &contents.manifest;
+    let plan = plan_of(manifest)?;
+    let grid = grid_of(manifest);
+    let own = own_tiles(&grid, &plan, &run);
+    let group = plan.block_size.div_ceil(grid.tile());
+    let cells = PartCells::<T>::open(
+        part.parent().unwrap_or(Path::new(".")),
+        plan,
+        manifest.plan.output_type,
+        vec![(
+            Part {
+                path: part.to_path_buf(),
+                shard_index,
+                checksums: contents.checksums.clone(),
+            },
+            run,
+        )],
+    )?;
+    let store = TileFile::create_pack(tmp)?;
+    let count: usize = own.iter().map(|l| l.iter().filter(|&&o| o).count()).sum();
+    let cells_per_tile = (grid.tile() * grid.tile()) as u64;
+    progress.start("encoding the shard's tiles", count as u64, "tiles");
+    make_tiles(
+        &grid,
+        &style_of::<T>(manifest),
+        &cells,
+        &Nothing,
+        &|k| is_own(&grid, &own, k),
+        group,
+        &store,
+        &|n| progress.advance(n as u64, n as u64 * cells_per_tile),
+    )?;
+    progress.finish();
+    Ok(store)
+}
