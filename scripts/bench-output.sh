@@ -8,7 +8,8 @@
 # time, the kernel's busy time (summary line), the finish (the time from the last block handed
 # over to the writer being done), and the ratios the issue asks about.
 # With BENCH_OUTPUT_ASSEMBLE=N (e.g. 10000) it also renders 4 shards of an N x N DEM
-# (--quality fast) and times `assemble` against `cp` of the parts' bytes on the same disk.
+# (--quality fast), times the shards, and `assemble` against `cp` of the part files and of the
+# shards' tile packs on the same disk (BENCH_OUTPUT_RUNS rounds, binaries alternating).
 # Work files go to BENCH_OUTPUT_DIR (default: a temporary directory, removed at the end).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -63,7 +64,7 @@ one_run() { # one_run BIN DEM OUT
     END { gsub(/\)/, "", last); gsub(/\)/, "", done); printf "%.3f %.3f %.3f\n", e - s, k, done - last }
   ' "$tmp/err"
 }
-for n in ${BENCH_OUTPUT_SIZES:-5000}; do
+for n in ${BENCH_OUTPUT_SIZES-5000}; do
   dem=$tmp/dem$n.tif
   make_dem "$n" "$dem"
   echo
@@ -82,18 +83,31 @@ if [ -n "${BENCH_OUTPUT_ASSEMBLE:-}" ]; then
   dem=$tmp/dem$n.tif
   make_dem "$n" "$dem"
   echo
-  echo "assemble of 4 shards of $n x $n (ao --quality fast), against cp of the parts' bytes:"
+  echo "assemble of 4 shards of $n x $n (ao --quality fast), against cp of what it reads:"
+  echo "  (shards_s: the 4 shards one after the other; packs: the shards' tile packs, parts: their part files)"
+  for run in $(seq 1 "${BENCH_OUTPUT_RUNS:-1}"); do
   for bin in $BENCH_OUTPUT_BINS; do
     parts=$tmp/parts; rm -rf "$parts" "$tmp/assembled.tif" "$tmp/copy"; mkdir -p "$tmp/copy"
+    s=$(date +%s.%N)
     for i in 0 1 2 3; do
       "$bin" ao "$dem" "$parts" --quality fast --shard "$i/4" -q 2>/dev/null || "$bin" ao "$dem" "$parts" --quality fast --shard "$i/4" > /dev/null 2>&1
     done
-    bytes=$(cat "$parts"/*.tif | wc -c)
+    e=$(date +%s.%N); shards_s=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.2f", e - s }')
+    tif_bytes=$(cat "$parts"/*.tif | wc -c)
+    pack_bytes=$(cat "$parts"/*.tiles 2>/dev/null | wc -c)
     sync
     s=$(date +%s.%N); cp "$parts"/*.tif "$tmp/copy/"; sync; e=$(date +%s.%N)
-    cp_s=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.2f", e - s }')
+    cp_parts=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.3f", e - s }')
+    cp_packs=0
+    if [ "$pack_bytes" -gt 0 ]; then
+      s=$(date +%s.%N); cp "$parts"/*.tiles "$tmp/copy/"; sync; e=$(date +%s.%N)
+      cp_packs=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.3f", e - s }')
+    fi
+    rm -rf "$tmp/copy"
     s=$(date +%s.%N); "$bin" assemble "$parts" "$tmp/assembled.tif" > /dev/null 2>&1; sync; e=$(date +%s.%N)
-    awk -v b="$bin" -v s="$s" -v e="$e" -v c="$cp_s" -v by="$bytes" \
-      'BEGIN { t = e - s; printf "  %-40s assemble %.2f s (%.0f MB/s of parts), cp %.2f s: %.1fx cp\n", b, t, by / t / 1e6, c, t / c }'
+    out_bytes=$(wc -c < "$tmp/assembled.tif")
+    awk -v b="$bin" -v s="$s" -v e="$e" -v cpt="$cp_parts" -v cpk="$cp_packs" -v tb="$tif_bytes" -v pb="$pack_bytes" -v ob="$out_bytes" -v sh="$shards_s" \
+      'BEGIN { t = e - s; printf "  %-40s shards_s %6.2f  assemble %.3f s (%4.0f MB/s of output)  cp parts %.3f s (%.0f MB)  cp packs %.3f s (%.0f MB)  assemble/cp-of-packs %.1fx\n", b, sh, t, ob / t / 1e6, cpt, tb / 1e6, cpk, pb / 1e6, (cpk > 0 ? t / cpk : 0) }'
+  done
   done
 fi

@@ -124,12 +124,19 @@ fn assembled_from_packs_or_from_parts_alone_it_is_the_single_render() {
         let _ = std::fs::remove_dir_all(&parts);
         common::render(&dem, &whole, &args);
         shards(&dem, &parts, &args, shard_count);
-        assert_eq!(packs(&parts).len(), shard_count, "{what}: one pack per shard");
+        assert_eq!(
+            packs(&parts).len(),
+            shard_count,
+            "{what}: one pack per shard"
+        );
         let o = assemble(&parts, &assembled);
         assert!(o.status.success(), "{what}: assemble: {o:?}");
         let said = String::from_utf8_lossy(&o.stderr);
         assert!(said.contains("copied from"), "{what}: {said}");
-        assert!(same_file(&whole, &assembled), "{what}: differs from the single render");
+        assert!(
+            same_file(&whole, &assembled),
+            "{what}: differs from the single render"
+        );
 
         // Without the packs every tile is made from the part files: the same bytes.
         for p in packs(&parts) {

@@ -128,12 +128,11 @@ impl<T: StreamSample> PartCells<T> {
                 )));
             }
         }
-        let cells = interleaved::<T>(&tile.data, w.cells(), self.bands).ok_or_else(|| {
-            Error::Internal {
+        let cells =
+            interleaved::<T>(&tile.data, w.cells(), self.bands).ok_or_else(|| Error::Internal {
                 stage: "assembly",
                 message: format!("block {b} read as another sample type"),
-            }
-        })?;
+            })?;
         let cells = Arc::new(cells);
         let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
         if !cache.iter().any(|(i, _)| *i == b) {

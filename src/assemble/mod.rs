@@ -19,8 +19,8 @@
 mod cells;
 mod pack;
 
-pub use pack::{pack_path, PackReport};
 pub(crate) use pack::write_shard_pack;
+pub use pack::{pack_path, PackReport};
 
 use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
@@ -194,7 +194,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
     }
     let (output_type, cog) = (manifest.plan.output_type, manifest.plan.cog);
     let plan = plan_of(&manifest)
-    .map_err(|e| bad(dir, format!("the journals' plan is not valid: {e}")))?;
+        .map_err(|e| bad(dir, format!("the journals' plan is not valid: {e}")))?;
     // The shards' runs must partition the plan, and each block be done exactly once.
     let mut expected_start = 0;
     for p in parts.values() {

@@ -97,7 +97,11 @@ pub(crate) fn style_of<T: Sample>(manifest: &Manifest) -> TileStyle<T> {
 
 /// Per level, per tile (row-major), whether the blocks `run` alone make it (see the module
 /// docs).
-pub(crate) fn own_tiles(grid: &TileGrid, plan: &BlockPlan, run: &std::ops::Range<usize>) -> Vec<Vec<bool>> {
+pub(crate) fn own_tiles(
+    grid: &TileGrid,
+    plan: &BlockPlan,
+    run: &std::ops::Range<usize>,
+) -> Vec<Vec<bool>> {
     let mut own: Vec<Vec<bool>> = Vec::with_capacity(grid.levels());
     let bs = plan.block_size;
     for level in 0..grid.levels() {

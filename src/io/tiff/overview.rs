@@ -85,7 +85,11 @@ macro_rules! unsigned_sample {
                 f64::from(self)
             }
             fn from_mean(m: f64) -> Self {
-                (m + 0.5).floor().clamp(0.0, f64::from(<$t>::MAX)) as $t
+                // `floor` then clamp, as one saturating cast: `as` truncates towards zero
+                // (the floor for every value at or above 0, and 0 either way below it),
+                // saturates at the type's bounds and makes NaN 0, which is what the clamp
+                // did; without SSE4.1, `floor` is a call per cell.
+                (m + 0.5) as $t
             }
             fn from_nodata(v: f64) -> Self {
                 v as $t
@@ -264,6 +268,8 @@ pub struct LevelStep {
     resampling: Resampling,
     cols: Vec<(usize, Vec<f64>)>,
     rows: Axis,
+    /// See [`Self::halves`].
+    halves: bool,
 }
 
 impl LevelStep {
@@ -285,6 +291,7 @@ impl LevelStep {
             resampling,
             cols,
             rows: Axis::new(src.1, dst.1),
+            halves: src.0 == 2 * dst.0 && src.1 == 2 * dst.1,
         }
     }
 
@@ -295,6 +302,13 @@ impl LevelStep {
             .windows(2)
             .map(|p| Self::new(p[0], p[1], resampling))
             .collect()
+    }
+
+    /// Whether the AVERAGE weights may be skipped: this level is exactly half the one below
+    /// on both axes (every weight is then exactly 1: destination cell `i` is source cells
+    /// `2i` and `2i + 1`).
+    fn halves(&self) -> bool {
+        self.halves
     }
 
     /// Size of the level this step makes.
@@ -362,6 +376,36 @@ impl LevelStep {
                 let alpha = nb == 4;
                 let mut tot = [0f64; 4];
                 let mut wt = [0f64; 4];
+                if self.halves() {
+                    // Every weight is exactly 1 (so `v * w == v`): the loop below, in the same
+                    // order, without the weights.
+                    for (o, i) in cols.enumerate() {
+                        let c0 = 2 * i - x0;
+                        tot.fill(0.0);
+                        wt.fill(0.0);
+                        for &(_, r) in &rows {
+                            for px in r[c0 * nb..(c0 + 2) * nb].chunks_exact(nb) {
+                                for b in 0..nb {
+                                    let valid = if alpha {
+                                        !px[3].is_zero()
+                                    } else {
+                                        nodata.is_none_or(|n| !px[b].is_nodata(n))
+                                    };
+                                    if valid {
+                                        tot[b] += px[b].to_f64();
+                                        wt[b] += 1.0;
+                                    }
+                                }
+                            }
+                        }
+                        for b in 0..nb {
+                            if wt[b] > 0.0 {
+                                out[o * nb + b] = T::from_mean(tot[b] / wt[b]);
+                            }
+                        }
+                    }
+                    return true;
+                }
                 for (o, i) in cols.enumerate() {
                     let (c0, wx) = &self.cols[i];
                     let c0 = c0 - x0;
@@ -990,6 +1034,101 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn halving_without_weights_is_the_weighted_average_bit_for_bit() {
+        // The weightless path against the weighted one on the same halving step: u8 with
+        // nodata, f32 with NaN and fractions, RGBA with transparent pixels.
+        fn both<T: Sample + std::fmt::Debug>(
+            src: &[T],
+            (w, h): (usize, usize),
+            nb: usize,
+            nodata: Option<T>,
+            fill: T,
+        ) {
+            let fast = LevelStep::new((w, h), (w / 2, h / 2), Resampling::Average);
+            assert!(fast.halves());
+            let slow = LevelStep {
+                halves: false,
+                ..fast.clone()
+            };
+            let all = Window::new(0, 0, w, h);
+            for dst in [
+                Window::new(0, 0, w / 2, h / 2),
+                Window::new(3, 1, w / 2 - 5, h / 2 - 2),
+            ] {
+                let a = fast.reduce_window(dst, src, all, nb, nodata, fill).unwrap();
+                let b = slow.reduce_window(dst, src, all, nb, nodata, fill).unwrap();
+                let same = a
+                    .iter()
+                    .zip(&b)
+                    .all(|(x, y)| x == y || (x.to_f64().is_nan() && y.to_f64().is_nan()));
+                assert!(same && a.len() == b.len(), "{dst}");
+            }
+        }
+        let (w, h) = (64, 48);
+        let u: Vec<u8> = (0..w * h).map(|i| ((i * 37) % 11) as u8 * 23).collect();
+        both(&u, (w, h), 1, Some(0u8), 0);
+        let f: Vec<f32> = (0..w * h)
+            .map(|i| {
+                if i % 7 == 0 {
+                    f32::NAN
+                } else {
+                    (i as f32 * 0.318).sin() * 1e3 + 1e-3
+                }
+            })
+            .collect();
+        both(&f, (w, h), 1, Some(f32::NAN), f32::NAN);
+        let rgba: Vec<u8> = (0..w * h * 4)
+            .map(|i| {
+                if i % 4 == 3 {
+                    if (i / 4) % 3 == 0 {
+                        0
+                    } else {
+                        255
+                    }
+                } else {
+                    (i * 13 % 256) as u8
+                }
+            })
+            .collect();
+        both(&rgba, (w, h), 4, None, 0);
+    }
+
+    #[test]
+    fn means_round_half_up_and_clamp() {
+        let reference = |m: f64| (m + 0.5).floor().clamp(0.0, 255.0) as u8;
+        for m in [
+            -3.0,
+            -1.0,
+            -0.75,
+            -0.5,
+            -0.25,
+            0.0,
+            0.25,
+            0.4999,
+            0.5,
+            1.5,
+            2.5,
+            127.49,
+            254.5,
+            254.499,
+            255.0,
+            255.7,
+            300.0,
+            1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ] {
+            assert_eq!(u8::from_mean(m), reference(m), "{m}");
+        }
+        for i in 0..=(4 * 65536) {
+            let m = i as f64 / 4.0 - 1.0;
+            let r = (m + 0.5).floor().clamp(0.0, 65535.0) as u16;
+            assert_eq!(u16::from_mean(m), r, "{m}");
         }
     }
 }
