@@ -1,5 +1,6 @@
-//! The COG a fresh render builds as its blocks arrive (`io::cog_stream`) is, byte for byte,
-//! the COG its finish makes from the staging file (what a resumed render gets), whatever the
+//! The COG a fresh render builds as its blocks arrive (`io::cog_stream`), and the one made
+//! from the base tiles its workers encoded (`io::block_tiles`), are, byte for byte, the COG
+//! its finish makes from the staging file (what a resumed render gets), whatever the
 //! block size (aligned with the COG's tiles or not), tile size, codec, overviews, output type
 //! and nodata; and a render whose stream does not fit in its memory share still finishes, from
 //! the staging file, with the same bytes.
@@ -12,16 +13,28 @@ use terrain_ao::engine::{render_ao, NoProgress, RenderJob};
 use terrain_ao::io::cog::FinishedBy;
 use terrain_ao::io::sink::{CogOptions, Compression, OutputType, Overviews, Resampling};
 
+/// How a render's COG is made.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Mode {
+    /// Built as the blocks come (`stream_cog`).
+    Stream,
+    /// Base tiles encoded by the workers, the rest from the staging file (the default).
+    Workers,
+    /// Every tile from the staging file.
+    Staging,
+}
+
 /// Renders `input` into `out` with the job `edit` makes of the defaults (radius 6 AO, 2
-/// threads), the COG streamed or not; returns who wrote the COG.
-fn render(input: &Path, out: &Path, stream: bool, edit: &dyn Fn(&mut RenderJob)) -> FinishedBy {
+/// threads), the COG made as `mode` says; returns who wrote the COG.
+fn render(input: &Path, out: &Path, mode: Mode, edit: &dyn Fn(&mut RenderJob)) -> FinishedBy {
     let mut job = RenderJob::new(input, out);
     job.threads = Some(2);
     if let terrain_ao::products::Product::Ao { params, .. } = &mut job.product {
         params.radius_cells = 6.0;
     }
     edit(&mut job);
-    job.stream_cog = stream;
+    job.stream_cog = mode == Mode::Stream;
+    job.encode_on_workers = mode == Mode::Workers;
     let report = render_ao(&job, &NoProgress).expect("render");
     report.cog_writer.expect("a COG was written")
 }
@@ -108,6 +121,29 @@ fn the_streamed_cog_is_the_cog_of_the_staging_file_byte_for_byte() {
         (
             &holes,
             (
+                "rgb with nodata, aligned, 256 tiles, zstd",
+                512,
+                rgb,
+                cog(Compression::Zstd, 256, Overviews::Auto, Resampling::Average),
+            ),
+        ),
+        (
+            &bigtujunga,
+            (
+                "u16, aligned, nearest",
+                1024,
+                OutputType::U16,
+                cog(
+                    Compression::Deflate,
+                    512,
+                    Overviews::Auto,
+                    Resampling::Nearest,
+                ),
+            ),
+        ),
+        (
+            &holes,
+            (
                 "rgb with nodata, uncompressed",
                 333,
                 rgb,
@@ -123,27 +159,44 @@ fn the_streamed_cog_is_the_cog_of_the_staging_file_byte_for_byte() {
         };
         let streamed = dir.path().join("streamed.tif");
         let staged = dir.path().join("staged.tif");
-        for p in [&streamed, &staged] {
+        let workers = dir.path().join("workers.tif");
+        for p in [&streamed, &staged, &workers] {
             let _ = std::fs::remove_file(p);
         }
         assert_eq!(
-            render(input, &streamed, true, &edit),
+            render(input, &streamed, Mode::Stream, &edit),
             FinishedBy::Streamed,
             "{what}: the fresh render should stream its COG"
         );
         assert_eq!(
-            render(input, &staged, false, &edit),
+            render(input, &staged, Mode::Staging, &edit),
             FinishedBy::TerrainAo,
             "{what}: without the stream the finish reads the staging file"
         );
-        let (a, b) = (
+        // The workers encode the base tiles only when every tile lies in one block.
+        let aligned = block % cog.block_size == 0;
+        assert_eq!(
+            render(input, &workers, Mode::Workers, &edit),
+            if aligned {
+                FinishedBy::WorkerTiles
+            } else {
+                FinishedBy::TerrainAo
+            },
+            "{what}: the workers' tiles"
+        );
+        let (a, b, c) = (
             std::fs::read(&streamed).unwrap(),
             std::fs::read(&staged).unwrap(),
+            std::fs::read(&workers).unwrap(),
         );
         assert!(a.len() > 1000, "{what}: a COG of {} bytes", a.len());
         assert!(
             a == b,
             "{what}: the streamed COG differs from the staging file's"
+        );
+        assert!(
+            c == b,
+            "{what}: the COG from the workers' tiles differs from the staging file's"
         );
         common::assert_full_cog(&streamed);
     }
@@ -159,12 +212,12 @@ fn a_stream_that_does_not_fit_its_share_leaves_the_finish_to_the_staging_file() 
     let input = common::dem_path("bigtujunga_30m.tif");
     let small = dir.path().join("small.tif");
     let roomy = dir.path().join("roomy.tif");
-    let by = render(&input, &small, true, &|job| {
+    let by = render(&input, &small, Mode::Stream, &|job| {
         job.output_type = OutputType::F32;
         job.memory_mib = 166;
     });
     assert_eq!(by, FinishedBy::TerrainAo, "no room for the stream");
-    let by = render(&input, &roomy, true, &|job| {
+    let by = render(&input, &roomy, Mode::Stream, &|job| {
         job.output_type = OutputType::F32
     });
     assert_eq!(by, FinishedBy::Streamed);

@@ -16,7 +16,6 @@
 //! render's does; a failed assembly removes that file. The parts' cells are still decoded
 //! and every tile encoded again (no byte copy of the shards' tiles yet).
 
-mod cells;
 mod pack;
 
 pub(crate) use pack::write_shard_pack;
@@ -36,13 +35,13 @@ use crate::io::cog::{cog_tags_for, finish_encoded, staging_path};
 use crate::io::cog_stream::{build_options, StreamSample};
 use crate::io::journal::{self, Contents, Manifest};
 use crate::io::sink::{self, OutputSpec, OutputType};
+use crate::io::staged_cells::{Part as PartFile, PartCells};
 use crate::io::tiff::cog::write_cog;
 use crate::io::tiff::from_staging::spill_dir_of;
 use crate::io::tiff::tiling::{make_tiles, StoredTiles, TileGrid};
 use crate::io::tile_store::{TileFile, TileKey};
 use crate::io::{gdal_message, guard};
 use crate::plan::{BlockPlan, Shard};
-use cells::{Part as PartFile, PartCells};
 use pack::{grid_of, pack_digest, plan_of, style_of};
 
 /// What assembling did.

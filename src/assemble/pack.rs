@@ -16,14 +16,15 @@
 
 use std::path::{Path, PathBuf};
 
-use super::cells::{Part, PartCells};
 use crate::engine::Progress;
 use crate::error::{Error, Result};
 use crate::grid::Window;
+use crate::io::block_tiles::{grid_for, style_for};
 use crate::io::cog::LaneHash;
-use crate::io::cog_stream::{build_options, StreamSample};
+use crate::io::cog_stream::StreamSample;
 use crate::io::journal::{Contents, Manifest};
-use crate::io::sink::{OutputType, Overviews};
+use crate::io::sink::OutputType;
+use crate::io::staged_cells::{Part, PartCells};
 use crate::io::tiff::overview::Sample;
 use crate::io::tiff::tiling::{make_tiles, StoredTiles, TileGrid, TileStyle};
 use crate::io::tile_store::{pack_temporary_path, TileFile, TileKey};
@@ -70,29 +71,12 @@ pub(crate) fn plan_of(manifest: &Manifest) -> Result<BlockPlan> {
 /// The tile grid of the output a manifest records.
 pub(crate) fn grid_of(manifest: &Manifest) -> TileGrid {
     let p = &manifest.plan;
-    TileGrid::new(
-        (p.window[2], p.window[3]),
-        p.cog.block_size,
-        p.output_type.bands(),
-        p.cog.overviews == Overviews::Auto,
-        p.cog.resampling,
-    )
+    grid_for((p.window[2], p.window[3]), p.output_type, &p.cog)
 }
 
-/// The style (encoding, nodata) of tiles of `T` for the output a manifest records: the
-/// nodata value as the part files and the COG have it (0 for u8 and u16, NaN for f32, none
-/// for RGBA, whose alpha says).
+/// The style (encoding, nodata) of tiles of `T` for the output a manifest records.
 pub(crate) fn style_of<T: Sample>(manifest: &Manifest) -> TileStyle<T> {
-    let p = &manifest.plan;
-    let nodata = match p.output_type {
-        OutputType::Rgb { .. } => None,
-        OutputType::F32 => Some(T::from_nodata(f64::NAN)),
-        OutputType::U8 | OutputType::U16 => Some(T::from_nodata(0.0)),
-    };
-    TileStyle {
-        encoding: build_options(&p.cog).encoding::<T>(),
-        nodata,
-    }
+    style_for(manifest.plan.output_type, &manifest.plan.cog)
 }
 
 /// Per level, per tile (row-major), whether the blocks `run` alone make it (see the module

@@ -80,6 +80,7 @@ impl EngineArgs {
             shard,
             preview: None,
             stream_cog: false,
+            encode_on_workers: true,
             // The one place the environment switches the phase marks on.
             timings: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),
         };

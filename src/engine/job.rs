@@ -150,6 +150,13 @@ pub struct RenderJob {
     /// time, and there cost more than they do after it (the exact path at radius 30 ran
     /// about 5 % longer in all, a cheap preset about 7 % shorter; docs/performance.md).
     pub stream_cog: bool,
+    /// Whether the workers encode the COG's base tiles of each block they compute, right
+    /// after its kernel ([`crate::io::block_tiles`]), so that the finish makes only the
+    /// overviews (and the tiles of blocks a resume found done) from the staging file; else
+    /// the finish makes every tile from it. The same bytes either way; only for block sizes
+    /// that are multiples of the COG's tile size. On by default (`stream_cog` wins when both
+    /// are set).
+    pub encode_on_workers: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
     /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).
     pub timings: bool,
@@ -235,6 +242,7 @@ impl RenderJob {
             shard: None,
             preview: None,
             stream_cog: false,
+            encode_on_workers: true,
             timings: false,
         }
     }

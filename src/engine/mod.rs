@@ -81,6 +81,7 @@ use stages::write::{WriteMsg, WriteStage};
 
 use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
+use crate::io::block_tiles::BlockTiles;
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
 use crate::io::sink::{self, OutputSpec};
@@ -229,6 +230,18 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         )?,
         _ => None,
     };
+    // Else the workers may encode the base tiles as they go (a resume's too: the finish
+    // makes those of the blocks already done).
+    let block_tiles = match &paths.cog {
+        Some(cog) if stream.is_none() && job.encode_on_workers => BlockTiles::new(
+            (spec.width, spec.height),
+            spec.output_type,
+            &spec.cog,
+            job.block_size,
+            cog,
+        )?,
+        _ => None,
+    };
     marks.mark("staging output and journal open");
     if job.shard.is_some() {
         if done.len() < owned.len() {
@@ -313,6 +326,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             })
             .map_err(|e| spawn_failed("reader", e))?;
         let paths = &paths;
+        let block_tiles = block_tiles.as_ref();
+        let plan = &plan;
         let writer = std::thread::Builder::new()
             .name("ao-writer".into())
             .spawn_scoped(scope, move || {
@@ -328,6 +343,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     progress,
                     finish_room,
                     stream,
+                    tiles: block_tiles.map(|t| (t, plan)),
                 }
                 .run()
             })
@@ -347,6 +363,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             buffers,
             progress,
             marks,
+            tiles: block_tiles,
         }
         .run(&mut report);
         marks.mark("every block computed and handed to the writer");

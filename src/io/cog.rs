@@ -553,6 +553,28 @@ impl Staging {
     }
 }
 
+impl Staging {
+    /// Turns the complete staging file into the COG at `spec.path` with the base tiles the
+    /// workers encoded (`tiles`; the rest made from the staging file, whose blocks are those
+    /// of `plan`), then deletes the staging file. On failure the staging file (committed)
+    /// stays for a re-run.
+    pub fn finish_tiles(
+        mut self,
+        tiles: &super::block_tiles::BlockTiles,
+        plan: &crate::plan::BlockPlan,
+        progress: &mut dyn FnMut(f64),
+    ) -> Result<FinishedBy> {
+        self.close()?;
+        let (geo, _) = cog_tags_for(&self.spec)?;
+        let path = self.path.clone();
+        let write: Box<WriteEncoded<'_>> =
+            Box::new(move |out, fin, p| tiles.write_cog(&path, plan, geo, (out, fin), p));
+        make_cog(&self.spec, &self.path, 0, Some(write), progress)?;
+        let _ = std::fs::remove_file(&self.path);
+        Ok(FinishedBy::WorkerTiles)
+    }
+}
+
 /// Writes a COG of tiles already encoded into the new file `out` (named `fin`), telling
 /// `progress` the fraction written: a [`CogStream`]'s, or an assembly's from the shards'
 /// tiles.
@@ -751,6 +773,9 @@ pub enum FinishedBy {
     /// terrain-ao's own, from tiles encoded while the blocks came ([`CogStream`]): the finish
     /// only copied them.
     Streamed,
+    /// terrain-ao's own, from the base tiles the workers encoded as the blocks came
+    /// ([`super::block_tiles`]) and overview tiles made from the staging file.
+    WorkerTiles,
     /// terrain-ao's own ([`super::tiff`]) from the staging file: tiles encoded in parallel,
     /// overviews from a pyramid.
     TerrainAo,

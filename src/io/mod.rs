@@ -14,6 +14,7 @@
 //! Nothing here computes a product: the encodings take values in [0, 1] and know nothing of
 //! how they were made.
 
+pub mod block_tiles;
 pub mod cog;
 pub mod cog_stream;
 pub mod guard;
@@ -21,6 +22,7 @@ pub mod journal;
 pub mod preview;
 pub mod sink;
 pub mod source;
+pub(crate) mod staged_cells;
 #[doc(hidden)]
 pub mod tiff;
 pub mod tile_store;

@@ -15,6 +15,7 @@ use crate::engine::stages::read::ReadMsg;
 use crate::engine::stages::write::WriteMsg;
 use crate::error::{Error, Result};
 use crate::grid::{CellSize, Window};
+use crate::io::block_tiles::BlockTiles;
 use crate::io::cog::Tile;
 use crate::io::sink::OutputType;
 use crate::products::{BlockInputs, BlockKernel};
@@ -31,6 +32,8 @@ struct Computed {
 /// Compute stage (calling thread): up to `compute_blocks` blocks at a time as tasks on the
 /// pool (the kernel's row tasks nest inside), each encoded and handed to the writer.
 pub(crate) struct ComputeStage<'a> {
+    /// Where the workers encode each block's base tiles, if they do.
+    pub tiles: Option<&'a BlockTiles>,
     /// The product's kernel, bound to the raster.
     pub kernel: &'a dyn BlockKernel,
     /// The raster's georeferencing (cell sizes by row).
@@ -64,6 +67,7 @@ impl ComputeStage<'_> {
     /// handed over.
     pub(crate) fn run(self, report: &mut RenderReport) -> Result<()> {
         let ComputeStage {
+            tiles,
             kernel,
             georef,
             window,
@@ -155,6 +159,9 @@ impl ComputeStage<'_> {
                                     output_type,
                                     buffers,
                                 );
+                                if let Some(t) = tiles {
+                                    t.put(&tile);
+                                }
                                 tx.send(WriteMsg::Tile(pb.index, tile))
                                     .map_err(|_| writer_gone())?;
                                 let handover_cpu = cpu0.zip(thread_cpu()).map(|(a, b)| b - a);

@@ -10,10 +10,12 @@ use crate::engine::progress::Progress;
 use crate::engine::report::thread_cpu;
 use crate::error::Result;
 use crate::grid::Window;
+use crate::io::block_tiles::BlockTiles;
 use crate::io::cog::{FinishedBy, Staging, Tile};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal::Journal;
 use crate::io::sink::OutputType;
+use crate::plan::BlockPlan;
 
 /// Cells written between flushes of the staging file when blocks do not align with tiles.
 const FLUSH_CELLS: usize = 8 << 20;
@@ -55,6 +57,9 @@ pub(crate) struct WriteStage<'a> {
     /// and for a resume or a shard, or when it would not fit in its share of the budget): dropped as soon as it would hold
     /// more than that share or fails, the finish then reading the staging file instead.
     pub stream: Option<CogStream>,
+    /// The base tiles the workers encoded, and the plan (whose blocks the staging file
+    /// holds), for a finish that makes only the rest.
+    pub tiles: Option<(&'a BlockTiles, &'a BlockPlan)>,
 }
 
 impl WriteStage<'_> {
@@ -74,6 +79,7 @@ impl WriteStage<'_> {
             progress,
             finish_room,
             mut stream,
+            tiles,
         } = self;
         // The stream is an optimisation beside the staging file, which stays the durable
         // state: whatever goes wrong with it only means the finish reads the staging file.
@@ -147,13 +153,16 @@ impl WriteStage<'_> {
             // A shard: its part file and journal stay for `assemble`.
             return Ok((ao_cpu, None));
         }
-        let by = finish_cog(
-            staging,
-            finish_room,
-            stream,
-            &mut || journal.record(&pending),
-            progress,
-        )?;
+        let by = match tiles.filter(|(t, _)| !streamed && t.usable()) {
+            Some((t, plan)) => cog_phase(progress, |p| staging.finish_tiles(t, plan, p))?,
+            None => finish_cog(
+                staging,
+                finish_room,
+                stream,
+                &mut || journal.record(&pending),
+                progress,
+            )?,
+        };
         journal.remove()?;
         Ok((ao_cpu, Some(by)))
     }

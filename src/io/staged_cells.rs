@@ -1,11 +1,12 @@
-//! The base cells of a sharded render as its part files hold them: any window of the output,
-//! read block by block from the part of the shard that owns each block, every block checked
-//! against the checksum its shard's journal recorded before any of its cells is used.
+//! The cells of an output as staging GeoTIFFs hold them: any window, read block by block from
+//! the file that holds each block, every block checked against the checksum its journal
+//! recorded (where one is given) before any of its cells is used. The files are a sharded
+//! render's part files (full-size, sparse: a shard writes only its own blocks), or a render's
+//! own staging file (one part holding every block).
 //!
-//! Part files are the shards' staging GeoTIFFs (full-size, sparse: a shard writes only its
-//! own blocks), read through GDAL, one dataset per part, behind a lock each (a GDAL dataset
-//! is not to be read from two threads at once). Blocks read are kept in a small cache, so the
-//! base tiles of one block, made one after the other, read it once.
+//! Each file is read through GDAL, one dataset per file behind a lock (a GDAL dataset is not
+//! to be read from two threads at once). Blocks read are kept in a small cache, so the base
+//! tiles of one block, made one after the other, read it once.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -28,7 +29,7 @@ fn cache_blocks() -> usize {
 }
 
 /// One shard's part file and what its journal says of its blocks.
-pub(crate) struct Part {
+pub struct Part {
     /// The part file (named in errors).
     pub path: PathBuf,
     /// Its shard (named in errors: the one to re-run).
@@ -39,7 +40,7 @@ pub(crate) struct Part {
 }
 
 /// The cells of the output from its parts (see the module docs).
-pub(crate) struct PartCells<T> {
+pub struct PartCells<T> {
     plan: BlockPlan,
     output_type: OutputType,
     bands: usize,
@@ -53,8 +54,8 @@ pub(crate) struct PartCells<T> {
 }
 
 impl<T: StreamSample> PartCells<T> {
-    /// The cells of the output of `plan` from `parts`, each holding the blocks
-    /// `runs[i]` (block index ranges in plan order).
+    /// The cells of the output of `plan` from `parts`, each with the blocks it holds (a
+    /// range of block indices, plan order); `dir` is named in errors.
     pub fn open(
         dir: &Path,
         plan: BlockPlan,
