@@ -1037,6 +1037,44 @@ fn full_disk_fails_cleanly_and_a_rerun_with_room_succeeds() {
     assert!(problems.is_empty(), "{}", problems.join("\n"));
 }
 
+/// The disk fills up while aligned blocks are written to an uncompressed staging file: the
+/// tile writes GDAL defers to the flush after each block fail there, and the failure must
+/// stop the render before that block is journaled (GDAL 3.6's flush reports nothing itself).
+/// The journal is never ahead of the file: the re-run with room finds no recorded block
+/// that fails verification.
+#[test]
+fn full_disk_while_aligned_blocks_are_written_journals_no_damaged_block() {
+    let dem = dem_path("bigtujunga_30m.tif");
+    let args = [
+        "--output-type",
+        "f32",
+        "--staging",
+        "none",
+        "--radius",
+        "5",
+        "--block",
+        "512",
+    ];
+    let dir = tempfile::tempdir().expect("tempdir");
+    // 2.5 MiB: the staging file's first two 1 MiB tiles fit, the third does not.
+    let Some(mount) = Mount::tmpfs(dir.path(), "size=2560k") else {
+        return;
+    };
+    let clean = reference(&dem, &args);
+    let out = dir.path().join("ao.tif");
+    let o = run_ao(&dem, &out, &args);
+    let line = assert_one_line_failure("full disk", &o, &["ao.tif"]);
+    assert!(line.contains("No space left on device"), "{line}");
+    assert!(!out.exists());
+    mount.remount("size=64m");
+    let (_, stderr) = render_ok("after the full disk", &dem, &out, &args);
+    assert!(
+        !stderr.contains("failed verification"),
+        "the journal recorded a block the full disk damaged: {stderr}"
+    );
+    assert_same("after the full disk", &Raster::read(&out), &clean.raster);
+}
+
 /// The disk fills up in the COG phase, after the whole staging file was written: one line
 /// that names the cause and OUT, no final output and no finishing file, the staging file and
 /// its journal kept; with room again the same command finishes from them. `--compress none`

@@ -82,6 +82,7 @@ use stages::write::{WriteMsg, WriteStage};
 use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
 use crate::io::block_tiles::BlockTiles;
+use crate::io::cog::room_for_worker_tiles;
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
 use crate::io::sink::{self, OutputSpec};
@@ -233,13 +234,15 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     // Else the workers may encode the base tiles as they go (a resume's too: the finish
     // makes those of the blocks already done).
     let block_tiles = match &paths.cog {
-        Some(cog) if stream.is_none() && job.encode_on_workers => BlockTiles::new(
-            (spec.width, spec.height),
-            spec.output_type,
-            &spec.cog,
-            job.block_size,
-            cog,
-        )?,
+        Some(cog) if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) => {
+            BlockTiles::new(
+                (spec.width, spec.height),
+                spec.output_type,
+                &spec.cog,
+                job.block_size,
+                cog,
+            )?
+        }
         _ => None,
     };
     marks.mark("staging output and journal open");

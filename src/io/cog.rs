@@ -392,12 +392,26 @@ impl Staging {
     /// while the workers compute, instead of all at the next commit. Never a commit: nothing
     /// is journaled on the strength of it (GDAL's `FlushCache` does not make a file durable).
     pub fn flush(&mut self) -> Result<()> {
+        // GDALFlushCache reports nothing before GDAL 3.7 (the `gdal` crate's `flush_cache`
+        // then always succeeds), and a commit's close finds nothing left to write: a tile
+        // write that failed here (a full disk) would go unnoticed and its block be
+        // journaled. Read GDAL's error state around it instead, as `close` does.
+        // SAFETY: CPLErrorReset only clears this thread's error state.
+        unsafe { gdal_sys::CPLErrorReset() };
+        let _ = super::take_gdal_errors();
         let r = self
             .ds
             .as_mut()
             .expect("open staging dataset")
             .flush_cache();
-        r.map_err(|e| self.err(gdal_message(e)))
+        r.map_err(|e| self.err(gdal_message(e)))?;
+        if let Some(last) = last_gdal_failure() {
+            let mut all = super::take_gdal_errors();
+            all.dedup();
+            let message = if all.is_empty() { last } else { all.join("; ") };
+            return Err(self.err(format!("writing the partial output: {message}")));
+        }
+        Ok(())
     }
 
     /// Writes a tile into the staging file (not yet durable: see [`Staging::commit`]) and
@@ -899,6 +913,20 @@ fn free_space(path: &Path) -> Option<u64> {
 /// samples.
 fn staging_bytes_per_cell(output_type: OutputType) -> u64 {
     output_type.tile_bytes_per_cell() as u64
+}
+
+/// Whether the disk under `spec.path` has room for the workers' encoded base tiles
+/// ([`super::block_tiles`]) besides what the render needs without them: the staging file
+/// and the COG, each counted uncompressed, and the tiles (at most the COG's size) once
+/// more. The tiles only save time; on a disk without that room they would take space the
+/// staging file needs, so the finish then makes every tile from the staging file. Unknown
+/// free space means no room.
+pub fn room_for_worker_tiles(spec: &OutputSpec) -> bool {
+    let staging = (spec.width as u64)
+        .saturating_mul(spec.height as u64)
+        .saturating_mul(staging_bytes_per_cell(spec.output_type));
+    let need = staging.saturating_add(cog_bytes(spec).saturating_mul(2));
+    free_space(&spec.path).is_some_and(|free| free >= need)
 }
 
 /// Whether the staging file for `spec` at `path` is compressed. [`StagingCodec::Auto`]: not
