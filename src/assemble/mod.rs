@@ -6,15 +6,22 @@
 //! shards' block runs partition the plan, and every block is recorded done exactly once.
 //! Missing shards, blocks or part files are named, with the shard to re-run; the output may
 //! be no part file, nor have an interrupted render's partial files beside it (they are that
-//! render's to resume), and is locked as a render's is ([`crate::io::guard`]). Then the blocks are
-//! copied shard by shard, in plan order, into the COG built as they come
-//! ([`crate::io::cog_stream`]: tiles and overviews encoded on the rayon pool while the parts
-//! are read), with the creation options and provenance of the shards' manifest
-//! (`--compress`, `--blocksize`, ... are the render's, not the assembly's); the same bytes as
-//! a single-process render of the plan. Only an output too wide for that builder's bands in
-//! the default memory budget goes through a staging file the finish reads, as a resumed
-//! render's does; a failed assembly removes that file. The parts' cells are still decoded
-//! and every tile encoded again (no byte copy of the shards' tiles yet).
+//! render's to resume), and is locked as a render's is ([`crate::io::guard`]).
+//!
+//! Then the COG is laid out from tiles that are already encoded. Each shard left a **tile
+//! pack** beside its part file ([`pack`]): the tiles wholly its own, base and overviews,
+//! encoded once by the shard. Packs are used only if they belong to their journal (source
+//! digest); their tiles are copied undecoded, each checked against its checksum (a damaged
+//! one is an error naming the pack: re-running that complete shard only rewrites it). The
+//! tiles no pack holds (overview tiles straddling shards and the levels above them, or
+//! every tile of a shard without a valid pack, e.g. from an older terrain-ao) are made with
+//! [`crate::io::tiff::tiling`]: from the tiles of the level below, decoded from a pack or
+//! made before, and from the part files' cells, each block checked against its journal
+//! ([`crate::io::staged_cells`]). Creation options and provenance are the shards' manifest's
+//! (`--compress`, `--blocksize`, ... are the render's, not the assembly's); the COG is the
+//! same, byte for byte, as a single-process render of the plan. Memory does not grow with
+//! the output's width: per tile being made, its source window and the tiles it reads, a
+//! few blocks of the parts, and an index of 56 bytes or so per tile.
 
 mod pack;
 

@@ -246,21 +246,19 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         _ => None,
     };
     marks.mark("staging output and journal open");
-    if job.shard.is_some() {
-        if done.len() < owned.len() {
-            // The blocks about to be computed would make a pack left by an earlier run
-            // stale; it goes before any of them is written (the assembly would not use it
-            // anyway: its digest is of the journal it was made under).
-            for f in [
-                pack_path(&paths.staging),
-                pack_temporary_path(&pack_path(&paths.staging)),
-            ] {
-                match std::fs::remove_file(&f) {
-                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-                        return Err(Error::Io { path: f, cause: e })
-                    }
-                    _ => {}
+    if job.shard.is_some() && done.len() < owned.len() {
+        // The blocks about to be computed would make a pack left by an earlier run
+        // stale; it goes before any of them is written (the assembly would not use it
+        // anyway: its digest is of the journal it was made under).
+        for f in [
+            pack_path(&paths.staging),
+            pack_temporary_path(&pack_path(&paths.staging)),
+        ] {
+            match std::fs::remove_file(&f) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(Error::Io { path: f, cause: e })
                 }
+                _ => {}
             }
         }
     }

@@ -1076,7 +1076,7 @@ mod tests {
                 if i % 7 == 0 {
                     f32::NAN
                 } else {
-                    (i as f32 * 0.318).sin() * 1e3 + 1e-3
+                    (i as f32 * 0.271).sin() * 1e3 + 1e-3
                 }
             })
             .collect();
