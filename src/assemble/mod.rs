@@ -9,7 +9,7 @@
 //! render's to resume), and is locked as a render's is ([`crate::io::guard`]).
 //!
 //! Then the COG is laid out from tiles that are already encoded. Each shard left a **tile
-//! pack** beside its part file ([`pack`]): the tiles wholly its own, base and overviews,
+//! pack** beside its part file ([`pack_path`]): the tiles wholly its own, base and overviews,
 //! encoded once by the shard. Packs are used only if they belong to their journal (source
 //! digest); their tiles are copied undecoded, each checked against its checksum (a damaged
 //! one is an error naming the pack: re-running that complete shard only rewrites it). The
@@ -17,7 +17,7 @@
 //! every tile of a shard without a valid pack, e.g. from an older terrain-ao) are made with
 //! [`crate::io::tiff::tiling`]: from the tiles of the level below, decoded from a pack or
 //! made before, and from the part files' cells, each block checked against its journal
-//! ([`crate::io::staged_cells`]). Creation options and provenance are the shards' manifest's
+//! (`io::staged_cells`). Creation options and provenance are the shards' manifest's
 //! (`--compress`, `--blocksize`, ... are the render's, not the assembly's); the COG is the
 //! same, byte for byte, as a single-process render of the plan. Memory does not grow with
 //! the output's width: per tile being made, its source window and the tiles it reads, a
