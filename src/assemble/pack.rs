@@ -139,18 +139,24 @@ pub struct PackReport {
 
 /// Writes the pack of the complete shard whose part file is `part` and journal `contents`
 /// (blocks `run` of the plan), unless a pack of this journal is already there, as a progress
-/// phase of its own.
+/// phase of its own. `workers` is the pack being written at its temporary name with the
+/// base tiles this run's workers encoded ([`crate::io::block_tiles`]), if they did: only the
+/// rest is made here.
 pub(crate) fn write_shard_pack(
     part: &Path,
     shard_index: usize,
     contents: &Contents,
     run: std::ops::Range<usize>,
+    workers: Option<TileFile>,
     progress: &dyn Progress,
 ) -> Result<PackReport> {
     let path = pack_path(part);
+    let tmp = pack_temporary_path(&path);
     let digest = pack_digest(contents)?;
     if let Some((pack, d)) = TileFile::open_pack(&path)? {
         if d == digest {
+            drop(workers);
+            let _ = std::fs::remove_file(&tmp);
             return Ok(PackReport {
                 tiles: pack.len(),
                 bytes: pack.data_bytes(),
@@ -158,15 +164,20 @@ pub(crate) fn write_shard_pack(
             });
         }
     }
-    let tmp = pack_temporary_path(&path);
-    let _ = std::fs::remove_file(&tmp);
+    let store = match workers {
+        Some(s) => s,
+        None => {
+            let _ = std::fs::remove_file(&tmp);
+            TileFile::create_pack(&tmp)?
+        }
+    };
     let manifest = &contents.manifest;
     let made = match manifest.plan.output_type {
         OutputType::U8 | OutputType::Rgb { .. } => {
-            make_pack::<u8>(part, shard_index, contents, run, &tmp, progress)
+            make_pack::<u8>(part, shard_index, contents, run, store, progress)
         }
-        OutputType::U16 => make_pack::<u16>(part, shard_index, contents, run, &tmp, progress),
-        OutputType::F32 => make_pack::<f32>(part, shard_index, contents, run, &tmp, progress),
+        OutputType::U16 => make_pack::<u16>(part, shard_index, contents, run, store, progress),
+        OutputType::F32 => make_pack::<f32>(part, shard_index, contents, run, store, progress),
     };
     let store = match made {
         Ok(s) => s,
@@ -189,7 +200,7 @@ fn make_pack<T: StreamSample>(
     shard_index: usize,
     contents: &Contents,
     run: std::ops::Range<usize>,
-    tmp: &Path,
+    store: TileFile,
     progress: &dyn Progress,
 ) -> Result<TileFile> {
     let manifest = &contents.manifest;
@@ -210,8 +221,8 @@ fn make_pack<T: StreamSample>(
             run,
         )],
     )?;
-    let store = TileFile::create_pack(tmp)?;
     let count: usize = own.iter().map(|l| l.iter().filter(|&&o| o).count()).sum();
+    let count = count.saturating_sub(store.len());
     let cells_per_tile = (grid.tile() * grid.tile()) as u64;
     progress.start("encoding the shard's tiles", count as u64, "tiles");
     make_tiles(
@@ -219,7 +230,7 @@ fn make_pack<T: StreamSample>(
         &style_of::<T>(manifest),
         &cells,
         &Nothing,
-        &|k| is_own(&grid, &own, k),
+        &|k| is_own(&grid, &own, k) && !store.contains(k),
         group,
         &store,
         &|n| progress.advance(n as u64, n as u64 * cells_per_tile),

@@ -231,21 +231,6 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         )?,
         _ => None,
     };
-    // Else the workers may encode the base tiles as they go (a resume's too: the finish
-    // makes those of the blocks already done).
-    let block_tiles = match &paths.cog {
-        Some(cog) if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) => {
-            BlockTiles::new(
-                (spec.width, spec.height),
-                spec.output_type,
-                &spec.cog,
-                job.block_size,
-                cog,
-            )?
-        }
-        _ => None,
-    };
-    marks.mark("staging output and journal open");
     if job.shard.is_some() && done.len() < owned.len() {
         // The blocks about to be computed would make a pack left by an earlier run
         // stale; it goes before any of them is written (the assembly would not use it
@@ -262,6 +247,35 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             }
         }
     }
+    // Else the workers may encode the base tiles as they go (a resume's too: the finish
+    // makes those of the blocks already done).
+    let block_tiles = match &paths.cog {
+        Some(cog) if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) => {
+            BlockTiles::new(
+                (spec.width, spec.height),
+                spec.output_type,
+                &spec.cog,
+                job.block_size,
+                cog,
+            )?
+        }
+        // A shard's workers encode into its pack (their blocks' tiles are all its own).
+        None if job.shard.is_some()
+            && done.len() < owned.len()
+            && job.encode_on_workers
+            && room_for_worker_tiles(&spec) =>
+        {
+            BlockTiles::for_pack(
+                (spec.width, spec.height),
+                spec.output_type,
+                &spec.cog,
+                job.block_size,
+                &pack_temporary_path(&pack_path(&paths.staging)),
+            )?
+        }
+        _ => None,
+    };
+    marks.mark("staging output and journal open");
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
         for &d in &done {
@@ -404,6 +418,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                 shard.index,
                 &contents,
                 owned.clone(),
+                block_tiles.and_then(BlockTiles::into_store),
                 progress,
             )
         })?);

@@ -130,6 +130,34 @@ impl BlockTiles {
         }))
     }
 
+    /// The same for a shard, whose tiles go into its pack being written at `pack_tmp`
+    /// ([`crate::assemble`]: the pack then gets the shard's overview tiles too).
+    pub fn for_pack(
+        size: (usize, usize),
+        output_type: OutputType,
+        cog: &CogOptions,
+        block_size: usize,
+        pack_tmp: &Path,
+    ) -> Result<Option<Self>> {
+        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
+            return Ok(None);
+        }
+        let _ = std::fs::remove_file(pack_tmp);
+        Ok(Some(Self {
+            store: TileFile::create_pack(pack_tmp)?,
+            grid: grid_for(size, output_type, cog),
+            size,
+            output_type,
+            cog: *cog,
+            failed: std::sync::atomic::AtomicBool::new(false),
+        }))
+    }
+
+    /// The store, if every put succeeded.
+    pub fn into_store(self) -> Option<TileFile> {
+        self.usable().then_some(self.store)
+    }
+
     /// Encodes the base tiles of a computed block (on the calling worker) into the store.
     /// A failure (a full disk under the store, say) only makes the store unusable: the
     /// staging file holds the block, and the finish then reads it for every tile.
