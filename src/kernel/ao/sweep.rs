@@ -45,7 +45,8 @@ impl Job<'_> {
     /// reset per ray), only spilled to `sweep` and reloaded exactly between chunks, so the
     /// result is bit-identical to a pair computed in one go.
     ///
-    /// Rays of at most the kernel's threshold of steps ([`AoKernel::pair_order_max_steps`],
+    /// Rays of at most the kernel's threshold of steps
+    /// ([`AoKernel::pair_order_max_steps`](super::AoKernel::pair_order_max_steps),
     /// `whole_rays`) are computed in that one go, pair by pair through every ray
     /// ([`Job::whole_pairs`]): their few samples per ray do not pay for the spills, and a
     /// pair's samples over all rays are few enough to stay cached for the next pair.
