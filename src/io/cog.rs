@@ -25,35 +25,37 @@
 //!    tiles. Otherwise (a render by default, a resumed one) the staging file is read once,
 //!    the overviews built from its rows and every tile encoded on the rayon pool; the bytes
 //!    are the same either way. When that writer's rows (a few tile rows of the full width,
-//!    [`memory_bytes`]) would not fit in the memory budget beside GDAL's cache, GDAL's
-//!    COG driver makes the file instead, within its block cache ([`FinishedBy`] says which,
+//!    [`memory_bytes`](super::tiff::from_staging::memory_bytes)) would not fit in the memory
+//!    budget beside GDAL's cache, GDAL's COG driver makes the file instead, within its block
+//!    cache ([`FinishedBy`] says which,
 //!    and the CLI's summary names GDAL's). The file is fsynced and renamed to `OUT`,
 //!    and the staging file and journal are removed. `OUT` therefore only ever appears
 //!    complete. An uncompressed COG that cannot fit in the free space is refused before the
 //!    copy; a copy that fails on a full disk says so (GDAL's own last message there is about
 //!    a directory or block it could not read back). Either way the finishing file goes and
 //!    the staging file and journal stay, so a re-run with room finishes.
+//!
+//! This module owns steps 1 and 2 (the staging file, the encoded [`Tile`]s and their
+//! checksums, reading tiles back); step 3's work is in the crate-private `io::finish`, whose
+//! public names ([`finish_stream`], [`cog_tags_for`], [`FinishedBy`]) are re-exported here.
 
-use std::ffi::{c_int, c_void, CString};
-use std::io::Write;
+use std::ffi::CString;
 use std::path::{Path, PathBuf};
 
 use gdal::raster::{Buffer, RasterCreationOptions};
 use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 
-use super::cog_stream::{build_options, CogStream};
-use super::sink::{
-    quantise_into, CogOptions, Compression, OutputSpec, OutputType, Overviews, StagingCodec,
-};
+use super::cog_stream::CogStream;
+use super::finish::{dataset_metadata, make_cog, sample_type_of, set_output_metadata};
+use super::sink::{quantise_into, Compression, OutputSpec, OutputType, StagingCodec};
 use super::tiff::cog::GeoTags;
-use super::tiff::from_staging::{
-    memory_bytes, staging_geo, write_cog_from_staging, StagingCogOptions,
-};
-use super::tiff::SampleType;
-use super::{fsync_dir_of, fsync_path, gdal_message};
+use super::tiff::from_staging::staging_geo;
+use super::{fsync_path, gdal_message};
 use crate::engine::buffers::RenderBuffers;
 use crate::error::{Error, Result};
 use crate::grid::Window;
+
+pub use super::finish::{cog_tags_for, finish_stream, FinishedBy};
 
 /// A finished block, encoded for the output type.
 #[derive(Debug, Clone)]
@@ -550,274 +552,6 @@ impl Staging {
     }
 }
 
-/// The COG of `spec` (from `stream`, else from the staging file at `staging`), fsynced
-/// and renamed into place: the work of [`Staging::finish`] and [`finish_stream`].
-fn make_cog(
-    spec: &OutputSpec,
-    staging: &Path,
-    room: usize,
-    stream: Option<CogStream>,
-    progress: &mut dyn FnMut(f64),
-) -> Result<FinishedBy> {
-    let out = spec.path.clone();
-    let fin = finishing_path(&out);
-    let werr = |message: String| Error::Write {
-        path: out.clone(),
-        message,
-    };
-    let _ = std::fs::remove_file(&fin);
-    // Room for the COG: an uncompressed one takes its samples' bytes; a compressed one's
-    // size is only known once written, so that copy is tried and a failure on a short
-    // disk is named for what it is. The staging file (and a render's journal) stay
-    // either way: a re-run with room finishes.
-    let upper = cog_bytes(spec);
-    let free = free_space(&fin);
-    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
-    let kept = "free some space and run the same command again (the rendered blocks are kept)";
-    let no_space = |detail: String| Error::NoSpace {
-        path: out.clone(),
-        detail,
-    };
-    if let Some(free) = free {
-        if spec.cog.compression == Compression::None && upper > free {
-            return Err(no_space(format!(
-                "the COG needs at least {:.1} MiB, {:.1} MiB are free; {kept}",
-                mib(upper),
-                mib(free)
-            )));
-        }
-    }
-    // terrain-ao's writer holds a few tile rows of the full width; when those do not fit
-    // in `room` (outputs very wide for their `--memory`), GDAL's COG driver makes the file
-    // within its block cache instead, at its (slower, serial) pace.
-    let need = memory_bytes(
-        spec.width,
-        spec.output_type.tile_bytes_per_cell(),
-        spec.cog.block_size,
-    );
-    let by = if stream.is_some() {
-        FinishedBy::Streamed
-    } else if need <= room {
-        FinishedBy::TerrainAo
-    } else {
-        FinishedBy::Gdal
-    };
-    let result = match stream {
-        Some(stream) => write_streamed(stream, &fin, progress),
-        None => {
-            let src = Dataset::open(staging).map_err(|e| werr(gdal_message(e)))?;
-            let _ = super::take_gdal_errors();
-            match by {
-                FinishedBy::Gdal => {
-                    create_copy_with_progress("COG", &src, &fin, &spec.cog.gdal_options(), progress)
-                        .map_err(werr)
-                }
-                _ => write_finishing(&src, &fin, &spec.cog, progress),
-            }
-        }
-    };
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&fin);
-        // GDAL's last message is often a consequence (a directory or block it could not
-        // read back); the cause is among the earlier ones (errno's text), or shows as a
-        // disk that had less room than the COG might take.
-        let said_full = match &e {
-            Error::Io { cause, .. } => cause.kind() == std::io::ErrorKind::StorageFull,
-            e => super::take_gdal_errors()
-                .iter()
-                .chain([&e.to_string()])
-                .any(|m| m.contains("No space left on device")),
-        };
-        if said_full || free.is_some_and(|f| f < upper) {
-            return Err(no_space(format!(
-                "{} MiB were free for a COG of up to {:.1} MiB; {kept}",
-                free.map_or("?".to_string(), |f| format!("{:.1}", mib(f))),
-                mib(upper)
-            )));
-        }
-        return Err(e);
-    }
-    let io_err = |what: &str, e: std::io::Error| {
-        if e.kind() == std::io::ErrorKind::StorageFull {
-            no_space(format!("{what}: {e}; {kept}"))
-        } else {
-            werr(format!("{what}: {e}"))
-        }
-    };
-    fsync_path(&fin).map_err(|e| {
-        let _ = std::fs::remove_file(&fin);
-        io_err("fsync", e)
-    })?;
-    std::fs::rename(&fin, &out).map_err(|e| {
-        let _ = std::fs::remove_file(&fin);
-        io_err("renaming the finished file into place", e)
-    })?;
-    fsync_dir_of(&out).map_err(|e| werr(format!("fsync of the directory: {e}")))?;
-    Ok(by)
-}
-
-/// Makes the COG of `spec` from a complete `stream` alone (an assembly, which keeps no
-/// staging file when its stream fits): fsynced and renamed into place.
-pub fn finish_stream(
-    spec: &OutputSpec,
-    stream: CogStream,
-    progress: &mut dyn FnMut(f64),
-) -> Result<FinishedBy> {
-    if !stream.is_complete() {
-        return Err(Error::Internal {
-            stage: "COG finish",
-            message: "the stream is missing blocks".into(),
-        });
-    }
-    make_cog(spec, Path::new(""), 0, Some(stream), progress)
-}
-
-/// Sets the georeferencing, provenance, nodata and colour interpretation of `spec` on a new
-/// staging dataset (or on the stand-in of [`cog_tags_for`]).
-fn set_output_metadata(
-    ds: &mut Dataset,
-    spec: &OutputSpec,
-) -> std::result::Result<(), gdal::errors::GdalError> {
-    ds.set_geo_transform(&spec.geotransform.0)?;
-    if !spec.projection_wkt.is_empty() {
-        ds.set_projection(&spec.projection_wkt)?;
-    }
-    for (key, value) in spec.provenance.items() {
-        ds.set_metadata_item(key, value, "")?;
-    }
-    match spec.output_type {
-        OutputType::Rgb { .. } => {
-            use gdal::raster::ColorInterpretation as Ci;
-            for (b, ci) in [
-                (1, Ci::RedBand),
-                (2, Ci::GreenBand),
-                (3, Ci::BlueBand),
-                (4, Ci::AlphaBand),
-            ] {
-                ds.rasterband(b)?.set_color_interpretation(ci)?;
-            }
-        }
-        OutputType::F32 => ds.rasterband(1)?.set_no_data_value(Some(f64::NAN))?,
-        _ => ds.rasterband(1)?.set_no_data_value(Some(0.0))?,
-    }
-    Ok(())
-}
-
-/// The COG tags of `spec` and its nodata value, as [`Staging::cog_tags`] reads them from a
-/// staging file, without one: from a 1 x 1 stand-in in GDAL's memory file system with the
-/// same metadata (so the CRS makes the same round trip through GeoTIFF keys).
-pub fn cog_tags_for(spec: &OutputSpec) -> Result<(GeoTags, Option<f64>)> {
-    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-    let name = format!(
-        "/vsimem/terrain-ao-tags-{}-{}.tif",
-        std::process::id(),
-        NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
-    );
-    let werr = |e: gdal::errors::GdalError| Error::Write {
-        path: spec.path.clone(),
-        message: format!("recording the georeferencing: {}", gdal_message(e)),
-    };
-    let driver = DriverManager::get_driver_by_name("GTiff").map_err(werr)?;
-    let bands = spec.output_type.bands();
-    let result = (|| {
-        let mut ds = match spec.output_type {
-            OutputType::U8 | OutputType::Rgb { .. } => {
-                driver.create_with_band_type::<u8, _>(&name, 1, 1, bands)
-            }
-            OutputType::U16 => driver.create_with_band_type::<u16, _>(&name, 1, 1, 1),
-            OutputType::F32 => driver.create_with_band_type::<f32, _>(&name, 1, 1, 1),
-        }
-        .map_err(werr)?;
-        set_output_metadata(&mut ds, spec).map_err(werr)?;
-        ds.flush_cache().map_err(werr)?;
-        drop(ds);
-        let ds = Dataset::open(&name).map_err(werr)?;
-        staging_geo(&ds, sample_type_of(spec.output_type), dataset_metadata(&ds))
-    })();
-    if let Ok(c) = CString::new(name) {
-        // SAFETY: VSIUnlink takes a NUL-terminated path and only removes that in-memory file.
-        unsafe { gdal_sys::VSIUnlink(c.as_ptr()) };
-    }
-    result
-}
-
-/// Which writer made a finished COG.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[non_exhaustive]
-pub enum FinishedBy {
-    /// terrain-ao's own, from tiles encoded while the blocks came ([`CogStream`]): the finish
-    /// only copied them.
-    Streamed,
-    /// terrain-ao's own ([`super::tiff`]) from the staging file: tiles encoded in parallel,
-    /// overviews from a pyramid.
-    TerrainAo,
-    /// GDAL's COG driver: when the own writer's rows would not fit in the memory budget.
-    Gdal,
-}
-
-/// Writes the COG of the staging dataset `src` to `fin` with terrain-ao's own writer
-/// ([`super::tiff`]): tiles read once, overviews built from them, every tile encoded on the
-/// rayon pool, then laid out in COG order. The staging file's metadata items (the
-/// provenance) go into the COG.
-fn write_finishing(
-    src: &Dataset,
-    fin: &Path,
-    cog: &CogOptions,
-    progress: &mut dyn FnMut(f64),
-) -> Result<()> {
-    let options = StagingCogOptions {
-        build: build_options(cog),
-        metadata: dataset_metadata(src),
-    };
-    write_new_file(fin, |out| {
-        write_cog_from_staging(src, out, fin, &options, progress).map(|_| ())
-    })
-}
-
-/// Writes the COG of a complete `stream` to `fin`: a copy of its encoded tiles.
-fn write_streamed(stream: CogStream, fin: &Path, progress: &mut dyn FnMut(f64)) -> Result<()> {
-    write_new_file(fin, |out| stream.write(out, fin, progress).map(|_| ()))
-}
-
-/// Creates `fin` (which must not exist), has `write` fill it through a buffer, and flushes it.
-fn write_new_file(
-    fin: &Path,
-    write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> Result<()>,
-) -> Result<()> {
-    let io = |cause| Error::Io {
-        path: fin.to_path_buf(),
-        cause,
-    };
-    let file = std::fs::OpenOptions::new()
-        .write(true)
-        .read(true)
-        .create_new(true)
-        .open(fin)
-        .map_err(io)?;
-    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
-    write(&mut out)?;
-    out.flush().map_err(io)
-}
-
-/// The metadata items of `ds`'s default domain (the provenance), as the COG records them.
-fn dataset_metadata(ds: &Dataset) -> Vec<(String, String)> {
-    ds.metadata_domain("")
-        .unwrap_or_default()
-        .iter()
-        .filter_map(|item| item.split_once('='))
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .collect()
-}
-
-/// The TIFF sample type of an output type's samples.
-fn sample_type_of(t: OutputType) -> SampleType {
-    match t {
-        OutputType::U8 | OutputType::Rgb { .. } => SampleType::U8,
-        OutputType::U16 => SampleType::U16,
-        OutputType::F32 => SampleType::F32,
-    }
-}
-
 /// GDAL's last error on this thread if it was a failure (since the last `CPLErrorReset`).
 fn last_gdal_failure() -> Option<String> {
     // SAFETY: CPLGetLastErrorType/Msg read this thread's error state; the message pointer is
@@ -840,41 +574,9 @@ fn last_gdal_failure() -> Option<String> {
     }
 }
 
-/// Bytes of an uncompressed COG of `spec`: whole tiles of the COG's side at the full
-/// resolution and, with overviews, at each overview (halving until a level fits in one tile,
-/// as OVERVIEWS=AUTO makes them), every band's samples.
-fn cog_bytes(spec: &OutputSpec) -> u64 {
-    let per_cell = staging_bytes_per_cell(spec.output_type);
-    let tile = spec.cog.block_size as u64;
-    let (mut w, mut h) = (spec.width as u64, spec.height as u64);
-    let mut total = 0u64;
-    loop {
-        let tiles = w.div_ceil(tile).saturating_mul(h.div_ceil(tile));
-        total = total.saturating_add(tiles.saturating_mul(tile * tile * per_cell));
-        if (w <= tile && h <= tile) || spec.cog.overviews == Overviews::None {
-            return total;
-        }
-        w = w.div_ceil(2);
-        h = h.div_ceil(2);
-    }
-}
-
-/// Free bytes on the file system of `path`'s directory, where GDAL can tell.
-fn free_space(path: &Path) -> Option<u64> {
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let c = CString::new(dir.as_os_str().as_encoded_bytes()).ok()?;
-    // SAFETY: `c` is a valid NUL-terminated string that outlives the call; the function only
-    // reads it and returns a number (negative when unknown).
-    let free = unsafe { gdal_sys::VSIGetDiskFreeSpace(c.as_ptr()) };
-    u64::try_from(free).ok()
-}
-
 /// Bytes per cell of a staging file (or an uncompressed COG) for `output_type`: every band's
 /// samples.
-fn staging_bytes_per_cell(output_type: OutputType) -> u64 {
+pub(super) fn staging_bytes_per_cell(output_type: OutputType) -> u64 {
     output_type.tile_bytes_per_cell() as u64
 }
 
@@ -953,222 +655,5 @@ pub fn read_tile(ds: &Dataset, window: Window, output_type: OutputType) -> Resul
     Ok(Tile { window, data })
 }
 
-/// GDALCreateCopy with a progress callback (the `gdal` crate's `create_copy` has none).
-fn create_copy_with_progress(
-    driver: &str,
-    src: &Dataset,
-    dst: &Path,
-    options: &[String],
-    progress: &mut dyn FnMut(f64),
-) -> std::result::Result<(), String> {
-    let driver = DriverManager::get_driver_by_name(driver).map_err(gdal_message)?;
-    let c_dst = CString::new(dst.to_string_lossy().as_bytes()).map_err(|e| e.to_string())?;
-    let c_opts: Vec<CString> = options
-        .iter()
-        .map(|o| CString::new(o.as_str()).map_err(|e| e.to_string()))
-        .collect::<std::result::Result<_, _>>()?;
-    let mut ptrs: Vec<*mut std::ffi::c_char> =
-        c_opts.iter().map(|c| c.as_ptr() as *mut _).collect();
-    ptrs.push(std::ptr::null_mut());
-
-    unsafe extern "C" fn on_progress(
-        complete: f64,
-        _message: *const std::ffi::c_char,
-        arg: *mut c_void,
-    ) -> c_int {
-        // SAFETY: `arg` is the `&mut &mut dyn FnMut(f64)` passed below, alive for the whole
-        // GDALCreateCopy call that invokes this callback, on the same thread.
-        let f = unsafe { &mut *(arg as *mut &mut dyn FnMut(f64)) };
-        f(complete);
-        1
-    }
-    let mut progress_ref: &mut dyn FnMut(f64) = progress;
-    // SAFETY: all pointers are valid for the call: the driver and source handles come from
-    // live `gdal` objects, `c_dst` and `ptrs` (a NULL-terminated list of C strings owned by
-    // `c_opts`) outlive it, and the progress argument points at `progress_ref` (see above).
-    let handle = unsafe {
-        gdal_sys::GDALCreateCopy(
-            driver.c_driver(),
-            c_dst.as_ptr(),
-            src.c_dataset(),
-            0,
-            ptrs.as_mut_ptr(),
-            Some(on_progress),
-            &mut progress_ref as *mut &mut dyn FnMut(f64) as *mut c_void,
-        )
-    };
-    if handle.is_null() {
-        // SAFETY: CPLGetLastErrorMsg returns a pointer to a thread-local, NUL-terminated
-        // string owned by GDAL, valid until the next GDAL call on this thread.
-        let msg = unsafe { std::ffi::CStr::from_ptr(gdal_sys::CPLGetLastErrorMsg()) }
-            .to_string_lossy()
-            .into_owned();
-        return Err(if msg.is_empty() {
-            "GDAL could not create the COG".into()
-        } else {
-            msg
-        });
-    }
-    // SAFETY: `handle` is a dataset GDALCreateCopy just returned; closing it once is how its
-    // ownership ends. GDALClose flushes and reports errors through CPLGetLastErrorType.
-    let err = unsafe {
-        gdal_sys::CPLErrorReset();
-        gdal_sys::GDALClose(handle);
-        gdal_sys::CPLGetLastErrorType()
-    };
-    if err == gdal_sys::CPLErr::CE_Failure || err == gdal_sys::CPLErr::CE_Fatal {
-        return Err("GDAL failed while closing the COG".into());
-    }
-    Ok(())
-}
-
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::grid::GeoTransform;
-
-    fn lane_hash(parts: &[&[u8]]) -> u64 {
-        let mut h = LaneHash::new();
-        for p in parts {
-            h.part(p);
-        }
-        h.finish()
-    }
-
-    #[test]
-    fn the_checksum_sees_every_byte_order_length_and_part_boundary() {
-        let base: Vec<u8> = (0..1000u32).map(|i| (i * 7 % 251) as u8).collect();
-        let h0 = lane_hash(&[&base]);
-        // Any one byte, in full groups of 32 and in the padded tail.
-        for i in [0, 1, 7, 8, 31, 32, 500, 991, 999] {
-            let mut b = base.clone();
-            b[i] ^= 1;
-            assert_ne!(lane_hash(&[&b]), h0, "byte {i}");
-        }
-        // Two words swapped, in the same lane (i and i + 32) and across lanes.
-        for (i, j) in [(0, 32), (0, 8), (64, 96)] {
-            let mut b = base.clone();
-            for k in 0..8 {
-                b.swap(i + k, j + k);
-            }
-            assert_ne!(lane_hash(&[&b]), h0, "words at {i} and {j}");
-        }
-        // Trailing zeros are not the same as the zero padding, nor is a moved boundary.
-        let mut longer = base.clone();
-        longer.push(0);
-        assert_ne!(lane_hash(&[&longer]), h0);
-        assert_ne!(lane_hash(&[&base[..500], &base[500..]]), h0);
-        assert_ne!(
-            lane_hash(&[&base[..500], &base[500..]]),
-            lane_hash(&[&base[..501], &base[501..]])
-        );
-        // Deterministic, and pinned: a change of the hash must come with a new journal format
-        // (journal::MAGIC), since journals of the old one would no longer verify.
-        assert_eq!(lane_hash(&[&base]), h0);
-        assert_eq!(lane_hash(&[b"terrain-ao", b""]), PINNED);
-    }
-    const PINNED: u64 = 0x9cbb_c979_239e_1b66;
-
-    fn spec(width: usize, compression: Compression) -> OutputSpec {
-        OutputSpec {
-            path: PathBuf::from("out.tif"),
-            width,
-            height: width,
-            geotransform: GeoTransform([0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
-            projection_wkt: String::new(),
-            output_type: OutputType::U8,
-            cog: crate::io::sink::CogOptions {
-                compression,
-                ..Default::default()
-            },
-            staging: StagingCodec::Auto,
-            provenance: Default::default(),
-        }
-    }
-
-    #[test]
-    fn a_truncated_tile_is_cleared_on_resume_and_can_be_written_again() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("x.partial.tif");
-        let spec = spec(1024, Compression::Deflate);
-        let full = |w: Window, v: f32| Tile::encode(w, vec![v; w.cells()], OutputType::U8);
-        let mut st = Staging::create(&spec, &path).unwrap();
-        st.write(full(Window::new(0, 0, 512, 512), 0.25)).unwrap();
-        st.commit().unwrap(); // tile (0, 0) first in the file
-        st.write(full(Window::new(512, 0, 512, 512), 0.5)).unwrap();
-        st.commit().unwrap();
-        // Cut the file inside tile (1, 0), as a write stopped by a full disk can.
-        let offset: u64 = {
-            let ds = st.ds.as_ref().unwrap();
-            let band = ds.rasterband(1).unwrap();
-            band.metadata_item("BLOCK_OFFSET_1_0", "TIFF")
-                .and_then(|v| v.parse().ok())
-                .expect("tile (1, 0) is written")
-        };
-        drop(st);
-        let file = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
-        file.set_len(offset + 100).unwrap();
-        drop(file);
-        let mut st = Staging::reopen(&spec, &path).unwrap();
-        let damaged = Window::new(512, 0, 512, 512);
-        assert!(
-            st.read_back(damaged).is_err(),
-            "the cut tile should not read back"
-        );
-        // Without clearing, a block that covers part of the tile cannot be written.
-        let part = Window::new(512, 0, 128, 128);
-        assert_eq!(
-            st.clear_unreadable(&[Window::new(0, 0, 512, 512), damaged])
-                .unwrap(),
-            1
-        );
-        st.write(full(part, 0.75)).unwrap();
-        st.commit().unwrap();
-        let back = st.read_back(damaged).unwrap();
-        let TileData::U8(v) = back.data else {
-            panic!("u8 tile")
-        };
-        for r in 0..512 {
-            for c in 0..512 {
-                let inside = r < 128 && c < 128;
-                let want = if inside { 191 } else { 0 };
-                assert_eq!(v[r * 512 + c], want, "at {c}, {r}");
-            }
-        }
-        // The intact tile kept its values.
-        let TileData::U8(v) = st.read_back(Window::new(0, 0, 512, 512)).unwrap().data else {
-            panic!("u8 tile")
-        };
-        assert!(v.iter().all(|&x| x == 64));
-    }
-
-    #[test]
-    fn staging_is_compressed_only_when_space_is_short() {
-        let dir = std::env::temp_dir();
-        let at = dir.join("x.partial.tif");
-        // Uncompressed outputs never get a compressed staging file.
-        assert!(!staging_compressed(
-            &spec(10_000_000, Compression::None),
-            &at
-        ));
-        // A small raster fits a quarter of any working disk: uncompressed.
-        assert!(!staging_compressed(&spec(100, Compression::Deflate), &at));
-        // 10^7 x 10^7 cells (200 TB uncompressed) does not: compressed.
-        assert!(staging_compressed(
-            &spec(10_000_000, Compression::Deflate),
-            &at
-        ));
-        // Free space unknown (no such directory): compressed.
-        assert!(staging_compressed(
-            &spec(100, Compression::Zstd),
-            Path::new("/nonexistent-dir-terrain-ao/x.tif")
-        ));
-        // Explicit choices win.
-        let mut s = spec(100, Compression::Deflate);
-        s.staging = StagingCodec::Zstd;
-        assert!(staging_compressed(&s, &at));
-        let mut s = spec(10_000_000, Compression::Deflate);
-        s.staging = StagingCodec::None;
-        assert!(!staging_compressed(&s, &at));
-    }
-}
+mod tests;

@@ -16,6 +16,7 @@
 
 pub mod cog;
 pub mod cog_stream;
+mod finish;
 pub mod guard;
 pub mod journal;
 pub mod preview;
