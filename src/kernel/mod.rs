@@ -19,6 +19,11 @@
 //!
 //! `ao`, `prefilter` and `flat` are private to the crate: their tap tables, row loops and
 //! levels are implementation details of [`AoKernel`].
+//!
+//! The rest is defined in private modules and re-exported here: `params` the parameters, the
+//! fast-path options and their bounds and checks ([`AoParams`], [`FastOptions`], [`Quality`],
+//! `validate_*`); `rays` the ray plan (directions, sample distances, offsets in cells);
+//! `block` the blocks of elevations ([`DemBlock`], [`RasterEdges`], [`clipped_window`]).
 
 /// Defines the names of a plain parameter enum in one place: `NAMES` (in order, for the
 /// command line's possible values and for messages), `ACCEPTED` (the names, then the aliases a

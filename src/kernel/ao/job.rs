@@ -147,7 +147,7 @@ impl Job<'_> {
 
     /// The normalised gradient squared, `g^2 = min(G / Gmax, 1)^2`, of the `ri`-th row of the
     /// job into `g` (left as it is without the flat reduction).
-    pub(super) fn gradient_row(&self, ri: usize, flat: Option<FlatConsts>, g: &mut [f32]) {
+    fn gradient_row(&self, ri: usize, flat: Option<FlatConsts>, g: &mut [f32]) {
         if let (Some(slope), Some(f)) = (self.slope, flat) {
             let width = g.len();
             for (gi, s) in g.iter_mut().zip(&slope[ri * width..(ri + 1) * width]) {
@@ -159,7 +159,7 @@ impl Job<'_> {
 
     /// Ray origins within a cell, in cells from its centre: the centre, or an N x N grid
     /// (anti-aliasing).
-    pub(super) fn sub_origins(&self) -> Vec<(f64, f64)> {
+    fn sub_origins(&self) -> Vec<(f64, f64)> {
         let n = self.antialias.max(1);
         if n == 1 {
             return vec![(0.0, 0.0)];
@@ -173,7 +173,7 @@ impl Job<'_> {
     /// Centre elevations of core row `r` for rays starting `shift` cells from the cell
     /// centres: the base level interpolated there (clamped to the raster; nodata corners take
     /// the cell's own value), or the base row itself without a shift.
-    pub(super) fn origin_row(&self, r: usize, shift: (f64, f64), z0_row: &mut [f32]) {
+    fn origin_row(&self, r: usize, shift: (f64, f64), z0_row: &mut [f32]) {
         let dem = self.dem;
         let core = dem.core();
         let w = dem.width();
@@ -218,7 +218,7 @@ impl Job<'_> {
     /// and squared gradients `g` (`b` rows of the core's width each) into `out` (as many).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn band<L: Lanes>(
+    fn band<L: Lanes>(
         &self,
         taps: &RowTaps,
         r0: usize,

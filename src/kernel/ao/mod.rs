@@ -24,6 +24,11 @@
 //! `WAO += W(d) (sin - S) / f`, `S = sin`; finally `A = clamp(1 - WAO / N, 0, 1)`. The loop
 //! carries doubled sines and halved weights (`(2 sin - 2 S) W/2` is exactly `(sin - S) W`),
 //! which saves a multiply in the refined reciprocal square root.
+//!
+//! This module holds the public face, [`AoKernel`] (construction, block preparation, the halo,
+//! and the choice of back-end whose `#[target_feature]` entry points are here), and the loop
+//! constants; `taps` builds the per-row sample tables, `job` runs the rows of one call,
+//! `sweep` the interior loops and `strip` the remaining strips and the arithmetic they share.
 
 mod job;
 mod strip;

@@ -157,7 +157,7 @@ impl Job<'_> {
     /// Lanes past `lanes` repeat the last cell.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    pub(super) fn gather(
+    fn gather(
         &self,
         z: &[f32],
         taps: &RowTaps,
@@ -210,7 +210,7 @@ impl Job<'_> {
     /// sample). Lanes past `lanes` repeat the last cell.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    pub(super) fn gather_coarse(
+    fn gather_coarse(
         &self,
         level: &CoarseLevel,
         taps: &RowTaps,

@@ -17,15 +17,15 @@ use crate::kernel::simd::Lanes;
 #[derive(Debug, Default)]
 pub(super) struct Sweep {
     /// Per cell of the band: the occlusion sum over the rays and steps taken so far.
-    pub(super) acc: Vec<f32>,
+    acc: Vec<f32>,
     /// Per cell of the band: the current ray's (doubled) horizon sine.
-    pub(super) s: Vec<f32>,
+    s: Vec<f32>,
     /// Per pair of vectors of the band: whether the early exit stopped the current ray.
-    pub(super) stopped: Vec<bool>,
+    stopped: Vec<bool>,
     /// Early-exit bounds of each group of cells ([`Job::exit_bounds`]), concatenated.
-    pub(super) bounds: Vec<f32>,
+    bounds: Vec<f32>,
     /// Per pair of vectors of the band: its group in `bounds`.
-    pub(super) group: Vec<usize>,
+    group: Vec<usize>,
 }
 
 impl Job<'_> {
@@ -188,7 +188,7 @@ impl Job<'_> {
     /// bounds `sweep` holds.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    pub(super) fn whole_pairs<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
+    fn whole_pairs<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
         &self,
         taps: &RowTaps,
         r0: usize,
@@ -259,7 +259,7 @@ impl Job<'_> {
 
     /// Turns the sums `acc` of cells `0 .. cells` of core rows `r0 .. r0 + rows` (`cells`
     /// per row) into A in `out` (`rows` rows of the core's width).
-    pub(super) fn finish_band(
+    fn finish_band(
         &self,
         taps: &RowTaps,
         r0: usize,
@@ -288,7 +288,7 @@ impl Job<'_> {
     /// `[sa, sb, acca, accb]`. Returns whether the early exit stopped the ray. Same arithmetic
     /// as [`Job::strip`].
     #[inline(always)]
-    pub(super) fn pair_steps<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
+    fn pair_steps<L: Lanes, const FLAT: bool, const FAST: bool, const APPROX: bool>(
         &self,
         chunk: &[Tap],
         k0: usize,

@@ -36,7 +36,7 @@ pub(super) struct Tap {
 pub(super) struct RowTaps {
     /// Packed taps for the interior loop (offsets valid for `packed_width`).
     pub(super) packed: Vec<Tap>,
-    pub(super) packed_width: usize,
+    packed_width: usize,
     /// Column offset, integer part (cells).
     pub(super) ix: Vec<isize>,
     /// Row offset, integer part (cells).
@@ -59,7 +59,7 @@ pub(super) struct RowTaps {
     /// Level per tap.
     pub(super) level: Vec<u8>,
     /// Row offset before splitting (cells, origin shift included), for coarse levels.
-    pub(super) oy: Vec<f64>,
+    oy: Vec<f64>,
     /// Taps that read a coarse level.
     pub(super) coarse: Vec<usize>,
     /// Per tap, for the current row (coarse taps only): stored coarse row and fraction.
@@ -73,7 +73,7 @@ pub(super) struct RowTaps {
     /// max iy + 1]`, the corners its samples can touch (for the early-exit bound).
     pub(super) chunks: Vec<[isize; 4]>,
     /// The cell size, interleave phase and origin shift (bits) the table was built for.
-    pub(super) key: Option<(CellSize, usize, u64, u64)>,
+    key: Option<(CellSize, usize, u64, u64)>,
 }
 
 impl RowTaps {
