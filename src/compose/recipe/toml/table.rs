@@ -19,7 +19,7 @@ use crate::error::Error;
 /// a key has the form "`key` in TABLE: what" (or "missing key `key` in TABLE: why") and is built
 /// here.
 pub(super) struct Table<'a> {
-    pub(super) ctx: &'a Ctx<'a>,
+    ctx: &'a Ctx<'a>,
     pub(super) section: String,
     pub(super) header: Range<usize>,
 }
@@ -97,7 +97,7 @@ impl<'a> Table<'a> {
         }
     }
 
-    pub(super) fn finite(&self, v: &Spanned<f64>, key: &str) -> Result<f64, RecipeError> {
+    fn finite(&self, v: &Spanned<f64>, key: &str) -> Result<f64, RecipeError> {
         let x = *v.get_ref();
         if x.is_finite() {
             Ok(x)
