@@ -17,6 +17,7 @@
 pub mod block_tiles;
 pub mod cog;
 pub mod cog_stream;
+mod finish;
 pub mod guard;
 pub mod journal;
 pub mod preview;
