@@ -24,10 +24,24 @@ fn assemble(parts: &Path, out: &Path) -> std::process::Output {
 }
 
 fn shard(dem: &Path, parts: &Path, args: &[&str], i: usize, n: usize) {
+    shard_with(dem, parts, args, i, n, false);
+}
+
+/// Shard `i` of `n`; `workers`: its workers encode their blocks' base tiles into the pack
+/// as they go (`TERRAIN_AO_WORKER_TILES=1`), else the shard makes every tile at its end.
+fn shard_with(dem: &Path, parts: &Path, args: &[&str], i: usize, n: usize, workers: bool) {
     let shard = format!("{i}/{n}");
-    let mut a = args.to_vec();
-    a.extend(["--shard", &shard, "--quiet"]);
-    let o = common::run_ao(dem, parts, &a);
+    let o = Command::new(common::bin())
+        .arg("ao")
+        .arg(dem)
+        .arg(parts)
+        .args(args)
+        .args(["--shard", &shard, "--quiet"])
+        .env("RUST_BACKTRACE", "1")
+        .env("GDAL_PAM_ENABLED", "NO")
+        .env("TERRAIN_AO_WORKER_TILES", if workers { "1" } else { "0" })
+        .output()
+        .expect("run terrain-ao");
     assert!(o.status.success(), "shard {shard} {args:?}: {o:?}");
 }
 
@@ -136,6 +150,25 @@ fn assembled_from_packs_or_from_parts_alone_it_is_the_single_render() {
         assert!(
             same_file(&whole, &assembled),
             "{what}: differs from the single render"
+        );
+
+        // Shards whose workers encoded their base tiles into the packs: the same packs'
+        // tiles, the same bytes.
+        let parts_w = dir.path().join("parts-workers");
+        let _ = std::fs::remove_dir_all(&parts_w);
+        for i in 0..shard_count {
+            shard_with(&dem, &parts_w, &args, i, shard_count, true);
+        }
+        let assembled_w = dir.path().join("assembled-workers.tif");
+        let _ = std::fs::remove_file(&assembled_w);
+        let o = assemble(&parts_w, &assembled_w);
+        assert!(
+            o.status.success(),
+            "{what}: assemble (workers' packs): {o:?}"
+        );
+        assert!(
+            same_file(&whole, &assembled_w),
+            "{what}: with the workers' packs, differs from the single render"
         );
 
         // Without the packs every tile is made from the part files: the same bytes.

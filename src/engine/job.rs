@@ -153,9 +153,12 @@ pub struct RenderJob {
     /// Whether the workers encode the COG's base tiles of each block they compute, right
     /// after its kernel ([`crate::io::block_tiles`]), so that the finish makes only the
     /// overviews (and the tiles of blocks a resume found done) from the staging file; else
-    /// the finish makes every tile from it. The same bytes either way; only for block sizes
-    /// that are multiples of the COG's tile size. On by default (`stream_cog` wins when both
-    /// are set).
+    /// the finish makes every tile from it; a shard's workers encode into its tile pack
+    /// likewise. The same bytes either way; only for block sizes that are multiples of the
+    /// COG's tile size and a disk with room for the tiles (`stream_cog` wins when both are
+    /// set). Off by default: on a machine whose cores both phases keep busy it only moves
+    /// the encoding from the finish into the kernel's phase, for the same wall time (a cheap
+    /// preset ran about 3 % longer; docs/performance.md).
     pub encode_on_workers: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
     /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).
@@ -242,7 +245,7 @@ impl RenderJob {
             shard: None,
             preview: None,
             stream_cog: false,
-            encode_on_workers: true,
+            encode_on_workers: false,
             timings: false,
         }
     }
