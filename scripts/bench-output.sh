@@ -94,7 +94,7 @@ if [ -n "${BENCH_OUTPUT_ASSEMBLE:-}" ]; then
     done
     e=$(date +%s.%N); shards_s=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.2f", e - s }')
     tif_bytes=$(cat "$parts"/*.tif | wc -c)
-    pack_bytes=$(cat "$parts"/*.tiles 2>/dev/null | wc -c)
+    pack_bytes=$( (cat "$parts"/*.tiles 2>/dev/null || true) | wc -c)
     sync
     s=$(date +%s.%N); cp "$parts"/*.tif "$tmp/copy/"; sync; e=$(date +%s.%N)
     cp_parts=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.3f", e - s }')
