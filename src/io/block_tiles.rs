@@ -120,14 +120,24 @@ impl BlockTiles {
             return Ok(None);
         }
         let dir = super::tiff::from_staging::spill_dir_of(output);
-        Ok(Some(Self {
-            store: TileFile::unnamed_in(&dir)?,
+        let store = TileFile::unnamed_in(&dir)?;
+        Ok(Some(Self::with_store(store, size, output_type, cog)))
+    }
+
+    fn with_store(
+        store: TileFile,
+        size: (usize, usize),
+        output_type: OutputType,
+        cog: &CogOptions,
+    ) -> Self {
+        Self {
+            store,
             grid: grid_for(size, output_type, cog),
             size,
             output_type,
             cog: *cog,
             failed: std::sync::atomic::AtomicBool::new(false),
-        }))
+        }
     }
 
     /// The same for a shard, whose tiles go into its pack being written at `pack_tmp`
@@ -143,14 +153,8 @@ impl BlockTiles {
             return Ok(None);
         }
         let _ = std::fs::remove_file(pack_tmp);
-        Ok(Some(Self {
-            store: TileFile::create_pack(pack_tmp)?,
-            grid: grid_for(size, output_type, cog),
-            size,
-            output_type,
-            cog: *cog,
-            failed: std::sync::atomic::AtomicBool::new(false),
-        }))
+        let store = TileFile::create_pack(pack_tmp)?;
+        Ok(Some(Self::with_store(store, size, output_type, cog)))
     }
 
     /// The store, if every put succeeded.

@@ -377,25 +377,15 @@ impl LevelStep {
                 let mut tot = [0f64; 4];
                 let mut wt = [0f64; 4];
                 if self.halves() {
-                    // Every weight is exactly 1 (so `v * w == v`): the loop below, in the same
-                    // order, without the weights.
+                    // Every weight is exactly 1: the loop below, in the same order, without
+                    // looking the weights up.
                     for (o, i) in cols.enumerate() {
                         let c0 = 2 * i - x0;
                         tot.fill(0.0);
                         wt.fill(0.0);
                         for &(_, r) in &rows {
                             for px in r[c0 * nb..(c0 + 2) * nb].chunks_exact(nb) {
-                                for b in 0..nb {
-                                    let valid = if alpha {
-                                        !px[3].is_zero()
-                                    } else {
-                                        nodata.is_none_or(|n| !px[b].is_nodata(n))
-                                    };
-                                    if valid {
-                                        tot[b] += px[b].to_f64();
-                                        wt[b] += 1.0;
-                                    }
-                                }
+                                add_pixel(px, 1.0, alpha, nodata, &mut tot, &mut wt);
                             }
                         }
                         for b in 0..nb {
@@ -414,18 +404,7 @@ impl LevelStep {
                     for &(wy, r) in &rows {
                         for (k, &w) in wx.iter().enumerate() {
                             let px = &r[(c0 + k) * nb..(c0 + k + 1) * nb];
-                            let w = w * wy;
-                            for b in 0..nb {
-                                let valid = if alpha {
-                                    !px[3].is_zero()
-                                } else {
-                                    nodata.is_none_or(|n| !px[b].is_nodata(n))
-                                };
-                                if valid {
-                                    tot[b] += px[b].to_f64() * w;
-                                    wt[b] += w;
-                                }
-                            }
+                            add_pixel(px, w * wy, alpha, nodata, &mut tot, &mut wt);
                         }
                     }
                     for b in 0..nb {
@@ -481,6 +460,31 @@ impl LevelStep {
             }
         }
         Ok(out)
+    }
+}
+
+/// Adds the valid samples of one source pixel `px` (its bands), each weighted `w`, to the
+/// sums `tot` and weights `wt` of its bands. A weight of exactly 1 leaves each sample as it
+/// is (`v * 1 == v`), so an exact halving gives the bits the weighted loop gives.
+#[inline(always)]
+fn add_pixel<T: Sample>(
+    px: &[T],
+    w: f64,
+    alpha: bool,
+    nodata: Option<T>,
+    tot: &mut [f64; 4],
+    wt: &mut [f64; 4],
+) {
+    for (b, &v) in px.iter().enumerate() {
+        let valid = if alpha {
+            !px[3].is_zero()
+        } else {
+            nodata.is_none_or(|n| !v.is_nodata(n))
+        };
+        if valid {
+            tot[b] += v.to_f64() * w;
+            wt[b] += w;
+        }
     }
 }
 
