@@ -1,5 +1,6 @@
-//! The COG of an assembly (or of a fresh render that asks for it, `RenderJob::stream_cog`),
-//! built while its blocks arrive: each finished block's samples are
+//! The COG of a fresh render that asks for it (`RenderJob::stream_cog`), built while its
+//! blocks arrive (an assembly copies the shards' tiles instead: [`crate::assemble`]): each
+//! finished block's samples are
 //! laid into strips of one tile row of the full width, and each strip, once every block over
 //! it has come (blocks arrive in any order), goes to a [`CogBuilder`], which encodes its tiles
 //! and the overview tiles it completes on the rayon pool while the kernel goes on. The finish
