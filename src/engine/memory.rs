@@ -211,7 +211,7 @@ fn max_compute_blocks(threads: usize) -> usize {
 }
 
 /// Whether `compute_blocks` blocks in compute let each of `threads` threads run whole blocks
-/// ([`Split::Serial`]): a block that finishes or waits to be handed over leaves its thread
+/// ([`Split::Serial`](crate::engine::Split::Serial)): a block that finishes or waits to be handed over leaves its thread
 /// another block to start. Otherwise every block splits its rows over the pool.
 pub(crate) fn serial_blocks(compute_blocks: usize, threads: usize) -> bool {
     compute_blocks >= threads + 2
