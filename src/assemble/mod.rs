@@ -38,12 +38,12 @@ use crate::engine::Progress;
 use crate::engine::{cog_phase, cog_written_files, lock_path, part_stem};
 use crate::error::{Error, Result};
 use crate::grid::GeoTransform;
+use crate::io::block_tiles::copy_cog;
 use crate::io::cog::{cog_tags_for, finish_encoded, staging_path};
-use crate::io::cog_stream::{build_options, StreamSample};
+use crate::io::cog_stream::StreamSample;
 use crate::io::journal::{self, Contents, Manifest};
 use crate::io::sink::{self, OutputSpec, OutputType};
 use crate::io::staged_cells::{Part as PartFile, PartCells};
-use crate::io::tiff::cog::write_cog;
 use crate::io::tiff::from_staging::spill_dir_of;
 use crate::io::tiff::tiling::{make_tiles, StoredTiles, TileGrid};
 use crate::io::tile_store::{TileFile, TileKey};
@@ -401,12 +401,7 @@ impl Job<'_> {
             .collect();
         let cells = PartCells::<T>::open(self.dir, self.plan.clone(), self.spec.output_type, runs)?;
         let made = TileFile::unnamed_in(&spill_dir_of(&self.spec.path))?;
-        let total: usize = (0..grid.levels())
-            .map(|l| {
-                let (c, r) = grid.tiles(l);
-                c * r
-            })
-            .sum();
+        let total = grid.total();
         let copied = packs.holder.len();
         progress.start("assembling", (total - copied) as u64, "tiles");
         let group = self.plan.block_size.div_ceil(grid.tile());
@@ -423,35 +418,23 @@ impl Job<'_> {
         )?;
         progress.finish();
         drop(cells);
-        let options = build_options(&self.spec.cog);
         let (geo, _) = cog_tags_for(self.spec)?;
-        let config = options.cog_config::<T>(
-            (self.spec.width, self.spec.height),
-            self.spec.output_type.bands(),
-            geo,
-        )?;
-        let total_f = total.max(1) as f64;
+        let spec = self.spec;
         cog_phase(progress, |p| {
             finish_encoded(
-                self.spec,
+                spec,
                 Box::new(|out, fin, p: &mut dyn FnMut(f64)| {
-                    let mut n = 0usize;
-                    write_cog(out, fin, &config, &mut |l, c, r| {
-                        n += 1;
-                        if n.is_multiple_of(64) {
-                            p(n as f64 / total_f);
-                        }
-                        let found = match packs.get((l, c, r))? {
-                            Some(b) => Some(b),
-                            None => made.get((l, c, r))?,
-                        };
-                        found.ok_or_else(|| Error::Internal {
-                            stage: "assembly",
-                            message: format!("tile {c},{r} of level {l} was never made"),
-                        })
-                    })?;
-                    p(1.0);
-                    Ok(())
+                    copy_cog::<T, _>(
+                        out,
+                        fin,
+                        ((spec.width, spec.height), spec.output_type, &spec.cog),
+                        geo,
+                        &|k| match packs.get(k)? {
+                            Some(b) => Ok(Some(b)),
+                            None => made.get(k),
+                        },
+                        p,
+                    )
                 }),
                 p,
             )

@@ -26,7 +26,7 @@ use crate::io::journal::{Contents, Manifest};
 use crate::io::sink::OutputType;
 use crate::io::staged_cells::{Part, PartCells};
 use crate::io::tiff::overview::Sample;
-use crate::io::tiff::tiling::{make_tiles, StoredTiles, TileGrid, TileStyle};
+use crate::io::tiff::tiling::{make_tiles, NoStoredTiles, TileGrid, TileStyle};
 use crate::io::tile_store::{pack_temporary_path, TileFile, TileKey};
 use crate::plan::BlockPlan;
 
@@ -116,14 +116,6 @@ pub(crate) fn own_tiles(
 /// Looks a tile up in a per-level table made by [`own_tiles`].
 pub(crate) fn is_own(grid: &TileGrid, own: &[Vec<bool>], (level, col, row): TileKey) -> bool {
     own[level][row * grid.tiles(level).0 + col]
-}
-
-struct Nothing;
-
-impl StoredTiles for Nothing {
-    fn get(&self, _: TileKey) -> Result<Option<Vec<u8>>> {
-        Ok(None)
-    }
 }
 
 /// What writing a shard's pack did.
@@ -229,7 +221,7 @@ fn make_pack<T: StreamSample>(
         &grid,
         &style_of::<T>(manifest),
         &cells,
-        &Nothing,
+        &NoStoredTiles,
         &|k| is_own(&grid, &own, k) && !store.contains(k),
         group,
         &store,

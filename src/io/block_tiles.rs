@@ -21,7 +21,7 @@ use super::staged_cells::{Part, PartCells};
 use super::tiff::cog::{write_cog, GeoTags};
 use super::tiff::encode::encode_tile;
 use super::tiff::overview::Sample;
-use super::tiff::tiling::{make_tiles, StoredTiles, TileGrid, TileStyle};
+use super::tiff::tiling::{make_tiles, NoStoredTiles, TileGrid, TileStyle};
 use super::tile_store::{TileFile, TileKey};
 use crate::error::{Error, Result};
 use crate::plan::BlockPlan;
@@ -64,13 +64,7 @@ pub fn copy_cog<T: Sample, W: Write + Seek>(
     progress: &mut dyn FnMut(f64),
 ) -> Result<()> {
     let config = build_options(cog).cog_config::<T>(size, output_type.bands(), geo)?;
-    let grid = grid_for(size, output_type, cog);
-    let total: usize = (0..grid.levels())
-        .map(|l| {
-            let (c, r) = grid.tiles(l);
-            c * r
-        })
-        .sum();
+    let total = grid_for(size, output_type, cog).total();
     let mut n = 0usize;
     write_cog(out, fin, &config, &mut |l, c, r| {
         n += 1;
@@ -96,14 +90,6 @@ pub struct BlockTiles {
     cog: CogOptions,
     /// Set when a put failed: the store is then not used (the staging file has every block).
     failed: std::sync::atomic::AtomicBool,
-}
-
-struct Nothing;
-
-impl StoredTiles for Nothing {
-    fn get(&self, _: TileKey) -> Result<Option<Vec<u8>>> {
-        Ok(None)
-    }
 }
 
 impl BlockTiles {
@@ -277,7 +263,7 @@ impl BlockTiles {
             &self.grid,
             &style_for::<T>(self.output_type, &self.cog),
             &cells,
-            &Nothing,
+            &NoStoredTiles,
             &|k| !self.store.contains(k),
             group,
             &self.store,

@@ -399,23 +399,10 @@ impl Staging {
         // GDALFlushCache reports nothing before GDAL 3.7 (the `gdal` crate's `flush_cache`
         // then always succeeds), and a commit's close finds nothing left to write: a tile
         // write that failed here (a full disk) would go unnoticed and its block be
-        // journaled. Read GDAL's error state around it instead, as `close` does.
-        // SAFETY: CPLErrorReset only clears this thread's error state.
-        unsafe { gdal_sys::CPLErrorReset() };
-        let _ = super::take_gdal_errors();
-        let r = self
-            .ds
-            .as_mut()
-            .expect("open staging dataset")
-            .flush_cache();
-        r.map_err(|e| self.err(gdal_message(e)))?;
-        if let Some(last) = last_gdal_failure() {
-            let mut all = super::take_gdal_errors();
-            all.dedup();
-            let message = if all.is_empty() { last } else { all.join("; ") };
-            return Err(self.err(format!("writing the partial output: {message}")));
-        }
-        Ok(())
+        // journaled. So GDAL's error state is read around it, as around `close`.
+        let ds = self.ds.as_mut().expect("open staging dataset");
+        let r = checked_by_error_state(|| ds.flush_cache().map_err(gdal_message));
+        r.map_err(|m| self.err(format!("writing the partial output: {m}")))
     }
 
     /// Writes a tile into the staging file (not yet durable: see [`Staging::commit`]) and
@@ -490,16 +477,8 @@ impl Staging {
             // GDALClose reports nothing before GDAL 3.7 (the `gdal` crate's `close` then
             // always succeeds), yet it is where deferred tile writes fail, e.g. on a full
             // disk. Read GDAL's error state around it instead.
-            // SAFETY: CPLErrorReset only clears this thread's error state.
-            unsafe { gdal_sys::CPLErrorReset() };
-            let _ = super::take_gdal_errors();
-            ds.close().map_err(|e| self.err(gdal_message(e)))?;
-            if let Some(last) = last_gdal_failure() {
-                let mut all = super::take_gdal_errors();
-                all.dedup();
-                let message = if all.is_empty() { last } else { all.join("; ") };
-                return Err(self.err(format!("closing the partial output: {message}")));
-            }
+            checked_by_error_state(|| ds.close().map_err(gdal_message))
+                .map_err(|m| self.err(format!("closing the partial output: {m}")))?;
         }
         fsync_path(&self.path).map_err(|e| self.err(format!("fsync: {e}")))
     }
@@ -590,6 +569,26 @@ impl Staging {
         make_cog(&self.spec, &self.path, 0, Some(write), progress)?;
         let _ = std::fs::remove_file(&self.path);
         Ok(FinishedBy::WorkerTiles)
+    }
+}
+
+/// Runs a GDAL call whose failures GDAL 3.6 may only leave in this thread's error state
+/// (`GDALClose`, `GDALFlushCache`): the state is cleared first, and a failure it records
+/// afterwards is an error, every message GDAL emitted meanwhile joined.
+fn checked_by_error_state(
+    call: impl FnOnce() -> std::result::Result<(), String>,
+) -> std::result::Result<(), String> {
+    // SAFETY: CPLErrorReset only clears this thread's error state.
+    unsafe { gdal_sys::CPLErrorReset() };
+    let _ = super::take_gdal_errors();
+    call()?;
+    match last_gdal_failure() {
+        None => Ok(()),
+        Some(last) => {
+            let mut all = super::take_gdal_errors();
+            all.dedup();
+            Err(if all.is_empty() { last } else { all.join("; ") })
+        }
     }
 }
 

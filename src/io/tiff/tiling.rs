@@ -66,6 +66,16 @@ impl TileGrid {
         self.tile
     }
 
+    /// Tiles in every level, the base included.
+    pub fn total(&self) -> usize {
+        (0..self.levels())
+            .map(|l| {
+                let (c, r) = self.tiles(l);
+                c * r
+            })
+            .sum()
+    }
+
     /// Tile columns and rows of `level`.
     pub fn tiles(&self, level: usize) -> (usize, usize) {
         let (w, h) = self.sizes[level];
@@ -104,6 +114,16 @@ pub trait BaseCells<T>: Sync {
 pub trait StoredTiles: Sync {
     /// The bytes of tile `key`, checked, or `None` if it is not stored.
     fn get(&self, key: TileKey) -> Result<Option<Vec<u8>>>;
+}
+
+/// No tiles stored elsewhere: every tile read is made.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoStoredTiles;
+
+impl StoredTiles for NoStoredTiles {
+    fn get(&self, _: TileKey) -> Result<Option<Vec<u8>>> {
+        Ok(None)
+    }
 }
 
 /// How the tiles are encoded and padded.
