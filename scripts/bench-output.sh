@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # bench-output.sh: what the output stage costs on top of the kernel (issue #13). For each size
 # (BENCH_OUTPUT_SIZES, default "5000"; add 20000 for the issue's second case) a synthetic
-# float32 DEM (the formula of scripts/bench-radius.sh, tiled DEFLATE) is rendered with
+# float32 DEM (scripts/synthetic-dem.py) is rendered with
 # `ao --radius 30 --rays 20` and default flags, TERRAIN_AO_TIMINGS=1, BENCH_OUTPUT_RUNS times
 # (default 3), alternating the binaries given in BENCH_OUTPUT_BINS (default: this checkout's
 # release build; e.g. "/path/old /path/new" to compare in one run). Per run: the process's wall
-# time, the kernel's busy time (summary line), the finish (the time from the last block handed
-# over to the writer being done), and the ratios the issue asks about.
+# time, the kernel's busy time (summary line: some block in its kernel), the kernel's own time
+# (its CPU time over the threads, encoding excluded: what the kernel alone would take on idle
+# cores; the busy time also counts the encoding that runs on one worker while the other is in
+# a kernel), the finish (the time from the last block handed over to the writer being done),
+# and the ratios the issue asks about.
 # With BENCH_OUTPUT_ASSEMBLE=N (e.g. 10000) it also renders 4 shards of an N x N DEM
 # (--quality fast), times the shards, and `assemble` against `cp` of the part files and of the
 # shards' tile packs on the same disk (BENCH_OUTPUT_RUNS rounds, binaries alternating).
@@ -28,29 +31,9 @@ python3=/usr/bin/python3
 [ -x "$python3" ] || python3=python3
 make_dem() { # make_dem N PATH
   [ -s "$2" ] && return 0
-  "$python3" - "$1" "$2" <<'PY'
-import sys
-import numpy as np
-from osgeo import gdal, osr
-n, path = int(sys.argv[1]), sys.argv[2]
-d = gdal.GetDriverByName('GTiff').Create(path, n, n, 1, gdal.GDT_Float32,
-                                         ['TILED=YES', 'COMPRESS=DEFLATE', 'BIGTIFF=IF_SAFER'])
-d.SetGeoTransform([500000, 10, 0, 5000000, 0, -10])
-s = osr.SpatialReference()
-s.ImportFromEPSG(32631)
-d.SetProjection(s.ExportToWkt())
-band = d.GetRasterBand(1)
-step = 1024
-for r0 in range(0, n, step):
-    h = min(step, n - r0)
-    y, x = np.mgrid[r0:r0 + h, 0:n].astype(np.float64)
-    z = (800 + 300 * np.sin(x / 97.0) * np.cos(y / 131.0) + 120 * np.sin((x + 2 * y) / 37.0)
-         + 40 * np.cos((3 * x - y) / 13.0) + 0.5 * ((x * 7 + y * 13) % 17))
-    band.WriteArray(z.astype(np.float32), 0, r0)
-d = None
-PY
+  "$python3" "$root/scripts/synthetic-dem.py" "$1" "$2"
 }
-# One render with the phase marks: prints "wall kernel finish".
+# One render with the phase marks: prints "wall kernel finish kernel_own".
 one_run() { # one_run BIN DEM OUT
   rm -f "$3"
   local start end
@@ -60,8 +43,8 @@ one_run() { # one_run BIN DEM OUT
   awk -v s="$start" -v e="$end" '
     /^timing:/ && /every block computed/ { last = $5 }
     /^timing:/ && /writer done/ { done = $5 }
-    /^wrote/ { for (i = 1; i <= NF; i++) if ($i == "kernel") k = $(i + 1) }
-    END { gsub(/\)/, "", last); gsub(/\)/, "", done); printf "%.3f %.3f %.3f\n", e - s, k, done - last }
+    /^wrote/ { for (i = 1; i <= NF; i++) { if ($i == "kernel") k = $(i + 1); if ($i == "CPU-s" && $(i + 1) == "on") { c = $(i - 1); t = $(i + 2) } } }
+    END { gsub(/\)/, "", last); gsub(/\)/, "", done); printf "%.3f %.3f %.3f %.3f\n", e - s, k, done - last, (t > 0) ? c / t : k }
   ' "$tmp/err"
 }
 for n in ${BENCH_OUTPUT_SIZES-5000}; do
@@ -69,12 +52,12 @@ for n in ${BENCH_OUTPUT_SIZES-5000}; do
   make_dem "$n" "$dem"
   echo
   echo "$n x $n synthetic float32 DEM, ao --radius 30 --rays 20, default flags (u8 DEFLATE COG):"
-  printf '  %-40s %4s %8s %8s %8s %12s %10s\n' binary run wall_s kernel_s finish_s process/kernel finish/wall
+  printf '  %-32s %4s %7s %9s %8s %8s %15s %13s %10s\n' binary run wall_s kernel_s own_s finish_s process/kernel process/own finish/wall
   for run in $(seq 1 "${BENCH_OUTPUT_RUNS:-3}"); do
     for bin in $BENCH_OUTPUT_BINS; do
-      read -r wall kernel finish < <(one_run "$bin" "$dem" "$tmp/out.tif")
-      awk -v b="$bin" -v r="$run" -v w="$wall" -v k="$kernel" -v f="$finish" \
-        'BEGIN { printf "  %-40s %4d %8.2f %8.2f %8.3f %12.3fx %9.1f%%\n", b, r, w, k, f, w / k, 100 * f / w }'
+      read -r wall kernel finish own < <(one_run "$bin" "$dem" "$tmp/out.tif")
+      awk -v b="$bin" -v r="$run" -v w="$wall" -v k="$kernel" -v f="$finish" -v o="$own" \
+        'BEGIN { printf "  %-32s %4d %7.2f %9.2f %8.2f %8.3f %14.3fx %12.3fx %9.1f%%\n", b, r, w, k, o, f, w / k, w / o, 100 * f / w }'
     done
   done
 done

@@ -80,10 +80,10 @@ impl EngineArgs {
             shard,
             preview: None,
             stream_cog: false,
-            // A measurement switch, as TERRAIN_AO_SIMD is: `1` has the workers encode the
-            // base tiles (the same bytes; docs/performance.md), to compare in one binary.
-            encode_on_workers: std::env::var_os("TERRAIN_AO_WORKER_TILES")
-                .is_some_and(|v| v == "1"),
+            // A measurement switch, as TERRAIN_AO_SIMD is: `0` has the finish make every
+            // tile from the staging file (the same bytes; docs/performance.md), to compare in
+            // one binary.
+            encode_on_workers: std::env::var_os("TERRAIN_AO_WORKER_TILES").is_none_or(|v| v != "0"),
             // The one place the environment switches the phase marks on (the worker tiles'
             // switch above aside).
             timings: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),

@@ -150,15 +150,16 @@ pub struct RenderJob {
     /// time, and there cost more than they do after it (the exact path at radius 30 ran
     /// about 5 % longer in all, a cheap preset about 7 % shorter; docs/performance.md).
     pub stream_cog: bool,
-    /// Whether the workers encode the COG's base tiles of each block they compute, right
-    /// after its kernel ([`crate::io::block_tiles`]), so that the finish makes only the
-    /// overviews (and the tiles of blocks a resume found done) from the staging file; else
-    /// the finish makes every tile from it; a shard's workers encode into its tile pack
-    /// likewise. The same bytes either way; only for block sizes that are multiples of the
-    /// COG's tile size and a disk with room for the tiles (`stream_cog` wins when both are
-    /// set). Off by default: on a machine whose cores both phases keep busy it only moves
-    /// the encoding from the finish into the kernel's phase, for the same wall time (a cheap
-    /// preset ran about 3 % longer; docs/performance.md).
+    /// Whether the workers encode the COG's tiles of each block they compute, right after
+    /// its kernel ([`crate::io::block_tiles`]): its base tiles and the overview tiles made
+    /// of its cells alone (level 1 for blocks of twice the tile size), so that the finish
+    /// makes only the overview tiles that straddle blocks (and the tiles of blocks a resume
+    /// found done) and copies; else the finish makes every tile from the staging file. A
+    /// shard's workers encode into its tile pack likewise. The same bytes either way; only
+    /// for block sizes that are multiples of the COG's tile size and a disk with room for
+    /// the tiles (`stream_cog` wins when both are set). On by default: the work is the
+    /// same, but the time after the last block shrinks to about 3 % of a render
+    /// (docs/performance.md).
     pub encode_on_workers: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
     /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).
@@ -245,7 +246,7 @@ impl RenderJob {
             shard: None,
             preview: None,
             stream_cog: false,
-            encode_on_workers: false,
+            encode_on_workers: true,
             timings: false,
         }
     }

@@ -216,8 +216,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         fp.shard = Some(shard_line(shard, &owned));
     }
     marks.mark("output checked and locked, fingerprint taken");
-    let (staging, journal, done) =
+    let (mut staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
+    if paths.cog.is_some() {
+        // Here PROJ is warm (the input's CRS was read on this thread); on the writer's
+        // thread it would first open its database, while the first block is read.
+        staging.prepare_finish();
+    }
     // A fresh render may build its COG as the blocks come (`stream_cog`); a resume's blocks
     // already done are only in the staging file, which its finish reads instead.
     let stream = match &paths.cog {

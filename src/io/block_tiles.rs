@@ -1,15 +1,20 @@
 //! A render's COG tiles encoded by the workers, block by block: each block computed is cut
-//! into the COG's base tiles and they are encoded on the worker that computed it, right
-//! after its kernel (so the encoding shares the core with nothing), into an unnamed
-//! [`TileFile`] beside the output. The finish then makes only what the workers did not
-//! (the overview tiles, and the base tiles of blocks a resume found done or that were all
-//! nodata) from the staging file, with [`make_tiles`], and lays out the COG by copying
-//! ([`BlockTiles::write_cog`]): the same bytes as a finish from the staging file alone.
+//! into the COG's base tiles, and reduced into the overview tiles that its cells alone make
+//! (level 1 for blocks of twice the tile size, level 2 for four times: [`tiles_within`]),
+//! all encoded on the worker that computed it, right after its kernel (so the encoding
+//! shares the core with nothing), into an unnamed [`TileFile`] beside the output. The
+//! finish then makes only what the workers did not (the overview tiles that straddle
+//! blocks and the levels above, made from the tiles below; the tiles of blocks a resume
+//! found done or that were all nodata, from the staging file) with [`make_tiles`], and lays
+//! out the COG by copying ([`BlockTiles::write_cog`]): the same bytes as a finish from the
+//! staging file alone.
 //!
 //! Only for block sizes that are multiples of the tile size (every base tile then lies in
 //! one block, [`crate::plan`]); else the finish reads the staging file for every tile, as
 //! before. The staging file and its journal stay the durable state a resume starts from:
-//! the tiles here are only an early copy, gone with the process.
+//! the tiles here are only an early copy, gone with the process. Memory per worker, beyond
+//! its block: a copy of the block's samples for several bands (one band is read in place),
+//! the overview cells of one tile at a time and one tile's encoding.
 
 use std::io::{Seek, Write};
 use std::path::Path;
@@ -19,9 +24,8 @@ use super::cog_stream::{build_options, interleaved, StreamSample};
 use super::sink::{CogOptions, OutputType, Overviews};
 use super::staged_cells::{Part, PartCells};
 use super::tiff::cog::{write_cog, GeoTags};
-use super::tiff::encode::encode_tile;
 use super::tiff::overview::Sample;
-use super::tiff::tiling::{make_tiles, NoStoredTiles, TileGrid, TileStyle};
+use super::tiff::tiling::{make_tiles, tiles_within, NoStoredTiles, TileGrid, TileStyle};
 use super::tile_store::{TileFile, TileKey};
 use crate::error::{Error, Result};
 use crate::plan::BlockPlan;
@@ -148,7 +152,8 @@ impl BlockTiles {
         self.usable().then_some(self.store)
     }
 
-    /// Encodes the base tiles of a computed block (on the calling worker) into the store.
+    /// Encodes the tiles of a computed block (on the calling worker) into the store: its
+    /// base tiles and the overview tiles made of its cells alone ([`tiles_within`]).
     /// A failure (a full disk under the store, say) only makes the store unusable: the
     /// staging file holds the block, and the finish then reads it for every tile.
     pub fn put(&self, tile: &Tile) {
@@ -185,31 +190,8 @@ impl BlockTiles {
             message: format!("block {w} has samples of another type or size"),
         })?;
         let style = style_for::<T>(self.output_type, &self.cog);
-        let t = self.grid.tile();
-        let fill = style.fill();
-        for r in w.row / t..w.row_end().div_ceil(t) {
-            for c in w.col / t..w.col_end().div_ceil(t) {
-                let key = (0, c, r);
-                let tw = self.grid.window(key);
-                let inside = tw.col >= w.col
-                    && tw.row >= w.row
-                    && tw.col_end() <= w.col_end()
-                    && tw.row_end() <= w.row_end();
-                if !inside {
-                    return Err(Error::Internal {
-                        stage: "block tiles",
-                        message: format!("tile {c},{r} is not inside block {w}"),
-                    });
-                }
-                let mut samples = vec![fill; t * t * nb];
-                for y in 0..tw.height {
-                    let s = ((tw.row - w.row + y) * w.width + (tw.col - w.col)) * nb;
-                    samples[y * t * nb..(y * t + tw.width) * nb]
-                        .copy_from_slice(&cells[s..s + tw.width * nb]);
-                }
-                let bytes = encode_tile(T::as_samples(&samples), t, nb, &style.encoding)?;
-                self.store.put(key, &bytes)?;
-            }
+        for (key, bytes) in tiles_within(&self.grid, &style, w, &cells)? {
+            self.store.put(key, &bytes)?;
         }
         Ok(())
     }

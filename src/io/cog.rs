@@ -48,7 +48,6 @@ use gdal::{Dataset, DatasetOptions, DriverManager, GdalOpenFlags, Metadata};
 use super::cog_stream::CogStream;
 use super::finish::{dataset_metadata, make_cog, sample_type_of, set_output_metadata};
 use super::sink::{quantise_into, Compression, OutputSpec, OutputType, StagingCodec};
-use super::tiff::cog::GeoTags;
 use super::tiff::from_staging::staging_geo;
 use super::{fsync_path, gdal_message};
 use crate::engine::buffers::RenderBuffers;
@@ -56,7 +55,7 @@ use crate::error::{Error, Result};
 use crate::grid::Window;
 
 pub use super::finish::{
-    cog_tags_for, finish_encoded, room_for_worker_tiles, FinishedBy, WriteEncoded,
+    cog_tags_for, finish_encoded, room_for_worker_tiles, CogTags, FinishedBy, WriteEncoded,
 };
 
 /// A finished block, encoded for the output type.
@@ -251,6 +250,9 @@ pub struct Staging {
     spec: OutputSpec,
     path: PathBuf,
     ds: Option<Dataset>,
+    /// The COG's georeferencing tags and nodata value, made ahead of the finish
+    /// ([`Staging::prepare_finish`]).
+    tags: Option<CogTags>,
 }
 
 impl std::fmt::Debug for Staging {
@@ -347,6 +349,7 @@ impl Staging {
             spec: spec.clone(),
             path,
             ds: Some(ds),
+            tags: None,
         };
         staging.init_metadata()?;
         staging.commit()?;
@@ -366,6 +369,7 @@ impl Staging {
             spec: spec.clone(),
             path,
             ds: None,
+            tags: None,
         };
         s.open()?;
         let ds = s.ds.as_ref().expect("opened");
@@ -472,7 +476,30 @@ impl Staging {
         self.open()
     }
 
+    /// The last commit of a render that makes no COG now (a shard, or one that failed
+    /// elsewhere): everything written durable, and the file left closed for a re-run or
+    /// `assemble`.
+    pub fn seal(&mut self) -> Result<()> {
+        self.close()
+    }
+
+    /// Makes the COG's georeferencing tags now ([`cog_tags_for`]: GDAL and PROJ turn the
+    /// CRS into GeoTIFF keys, tens of milliseconds on a thread's first use of PROJ), so that
+    /// the finish, after the last block, does not. Called on the thread that read the
+    /// input's CRS. A failure here is only retried, and reported, by the finish.
+    pub fn prepare_finish(&mut self) {
+        if self.tags.is_none() {
+            self.tags = cog_tags_for(&self.spec).ok();
+        }
+    }
+
     fn close(&mut self) -> Result<()> {
+        self.close_unsynced()?;
+        fsync_path(&self.path).map_err(|e| self.err(format!("fsync: {e}")))
+    }
+
+    /// Closes the dataset (every tile written to the file, not yet durable).
+    fn close_unsynced(&mut self) -> Result<()> {
         if let Some(ds) = self.ds.take() {
             // GDALClose reports nothing before GDAL 3.7 (the `gdal` crate's `close` then
             // always succeeds), yet it is where deferred tile writes fail, e.g. on a full
@@ -480,7 +507,7 @@ impl Staging {
             checked_by_error_state(|| ds.close().map_err(gdal_message))
                 .map_err(|m| self.err(format!("closing the partial output: {m}")))?;
         }
-        fsync_path(&self.path).map_err(|e| self.err(format!("fsync: {e}")))
+        Ok(())
     }
 
     /// Reads `window` back from the (open) staging file as a tile of the spec's type.
@@ -491,7 +518,7 @@ impl Staging {
 
     /// What a [`CogStream`] of this output needs: the COG's georeferencing and metadata tags
     /// and the nodata value, read from the staging file as its finish reads them.
-    pub fn cog_tags(&self) -> Result<(GeoTags, Option<f64>)> {
+    pub fn cog_tags(&self) -> Result<CogTags> {
         let ds = self.ds.as_ref().expect("open staging dataset");
         staging_geo(
             ds,
@@ -505,10 +532,12 @@ impl Staging {
     /// the COG is a copy of its encoded tiles; else it is made from the staging file.
     /// `progress(fraction)` is called as the COG is made.
     ///
-    /// A streamed finish needs no commit before it (the staging file is only there for a
-    /// re-run, and the stream holds every block): the caller skips its last commit, and
-    /// only if the finish fails is the staging file closed and fsynced and `durable` called,
-    /// for the caller to journal the blocks written since its last commit.
+    /// The finish needs no commit before it (the staging file is only there for a re-run):
+    /// the caller skips its last commit, and only if the finish fails is the staging file
+    /// made durable and `durable` called, for the caller to journal the blocks written
+    /// since its last commit. A kill meanwhile leaves the journal behind the file, never
+    /// ahead: a re-run computes those blocks again. A complete stream needs not even the
+    /// file closed; else it is closed (every tile written) for the finish to read.
     pub fn finish(
         mut self,
         room: usize,
@@ -519,12 +548,13 @@ impl Staging {
         let stream = stream.filter(CogStream::is_complete);
         let streamed = stream.is_some();
         if !streamed {
-            self.close()?;
+            self.close_unsynced()?;
         }
         let encoded = stream.map(|s| -> Box<WriteEncoded<'_>> {
             Box::new(move |out, fin, p| s.write(out, fin, p).map(|_| ()))
         });
-        match make_cog(&self.spec, &self.path, room, encoded, progress) {
+        let tags = self.tags.take();
+        match make_cog(&self.spec, &self.path, room, encoded, tags, progress) {
             Ok(by) => {
                 if streamed {
                     // Its last blocks are only in GDAL's cache: written, never fsynced, and
@@ -538,10 +568,10 @@ impl Staging {
                 Ok(by)
             }
             Err(e) => {
-                // The staging file and journal stay for a re-run; a streamed finish makes the
-                // blocks since the last commit durable first (the journal may only name
-                // blocks that are on disk), or leaves them for the re-run to compute.
-                if streamed && self.close().is_ok() {
+                // The staging file and journal stay for a re-run; the blocks since the last
+                // commit are made durable first (the journal may only name blocks that are
+                // on disk), or left for the re-run to compute.
+                if self.close().is_ok() {
                     let _ = durable();
                 }
                 Err(e)
@@ -553,22 +583,39 @@ impl Staging {
 impl Staging {
     /// Turns the complete staging file into the COG at `spec.path` with the base tiles the
     /// workers encoded (`tiles`; the rest made from the staging file, whose blocks are those
-    /// of `plan`), then deletes the staging file. On failure the staging file (committed)
-    /// stays for a re-run.
+    /// of `plan`), then deletes the staging file. Uncommitted before, as for
+    /// [`Staging::finish`]: on failure the staging file is made durable and `durable`
+    /// called, and both stay for a re-run.
     pub fn finish_tiles(
         mut self,
         tiles: &super::block_tiles::BlockTiles,
         plan: &crate::plan::BlockPlan,
+        durable: &mut dyn FnMut() -> Result<()>,
         progress: &mut dyn FnMut(f64),
     ) -> Result<FinishedBy> {
-        self.close()?;
-        let (geo, _) = cog_tags_for(&self.spec)?;
-        let path = self.path.clone();
-        let write: Box<WriteEncoded<'_>> =
-            Box::new(move |out, fin, p| tiles.write_cog(&path, plan, geo, (out, fin), p));
-        make_cog(&self.spec, &self.path, 0, Some(write), progress)?;
-        let _ = std::fs::remove_file(&self.path);
-        Ok(FinishedBy::WorkerTiles)
+        self.close_unsynced()?;
+        let result = (|| {
+            let (geo, _) = match self.tags.take() {
+                Some(tags) => tags,
+                None => cog_tags_for(&self.spec)?,
+            };
+            let path = self.path.clone();
+            let write: Box<WriteEncoded<'_>> =
+                Box::new(move |out, fin, p| tiles.write_cog(&path, plan, geo, (out, fin), p));
+            make_cog(&self.spec, &self.path, 0, Some(write), None, progress)
+        })();
+        match result {
+            Ok(_) => {
+                let _ = std::fs::remove_file(&self.path);
+                Ok(FinishedBy::WorkerTiles)
+            }
+            Err(e) => {
+                if self.close().is_ok() {
+                    let _ = durable();
+                }
+                Err(e)
+            }
+        }
     }
 }
 

@@ -72,23 +72,23 @@ impl StreamSample for f32 {
 }
 
 /// The samples of `data` (`cells` cells of `bands` planes) pixel-interleaved, if `data` is
-/// of type `T` and that size.
+/// of type `T` and that size: one band as it is, several interleaved into a copy.
 pub(crate) fn interleaved<T: StreamSample>(
     data: &TileData,
     cells: usize,
     bands: usize,
-) -> Option<Vec<T>> {
+) -> Option<std::borrow::Cow<'_, [T]>> {
     let planes = (0..bands)
         .map(|b| T::band(data, b).filter(|p| p.len() == cells))
         .collect::<Option<Vec<_>>>()?;
     if let [one] = planes.as_slice() {
-        return Some(one.to_vec());
+        return Some(std::borrow::Cow::Borrowed(one));
     }
     let mut out = Vec::with_capacity(cells * bands);
     for i in 0..cells {
         out.extend(planes.iter().map(|p| p[i]));
     }
-    Some(out)
+    Some(std::borrow::Cow::Owned(out))
 }
 
 /// One tile row of the output being filled.

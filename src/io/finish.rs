@@ -33,14 +33,19 @@ use crate::error::{Error, Result};
 pub type WriteEncoded<'a> = dyn FnOnce(&mut std::io::BufWriter<std::fs::File>, &Path, &mut dyn FnMut(f64)) -> Result<()>
     + 'a;
 
-/// The COG of `spec` (from `encoded` tiles, else from the staging file at `staging`),
-/// fsynced and renamed into place: the work of
+/// The georeferencing, provenance and nodata tags of a COG, and its nodata value
+/// ([`cog_tags_for`]).
+pub type CogTags = (GeoTags, Option<f64>);
+
+/// The COG of `spec` (from `encoded` tiles, else from the staging file at `staging`, with
+/// `tags` if already made, else read from that file), fsynced and renamed into place: the work of
 /// [`Staging::finish`](super::cog::Staging::finish) and [`finish_encoded`].
 pub(super) fn make_cog(
     spec: &OutputSpec,
     staging: &Path,
     room: usize,
     encoded: Option<Box<WriteEncoded<'_>>>,
+    tags: Option<CogTags>,
     progress: &mut dyn FnMut(f64),
 ) -> Result<FinishedBy> {
     let out = spec.path.clone();
@@ -96,7 +101,7 @@ pub(super) fn make_cog(
                     create_copy_with_progress("COG", &src, &fin, &spec.cog.gdal_options(), progress)
                         .map_err(werr)
                 }
-                _ => write_finishing(&src, &fin, &spec.cog, progress),
+                _ => write_finishing(&src, &fin, &spec.cog, tags, progress),
             }
         }
     };
@@ -147,7 +152,7 @@ pub fn finish_encoded(
     write: Box<WriteEncoded<'_>>,
     progress: &mut dyn FnMut(f64),
 ) -> Result<FinishedBy> {
-    make_cog(spec, Path::new(""), 0, Some(write), progress)
+    make_cog(spec, Path::new(""), 0, Some(write), None, progress)
 }
 
 /// Sets the georeferencing, provenance, nodata and colour interpretation of `spec` on a new
@@ -185,7 +190,7 @@ pub(super) fn set_output_metadata(
 /// [`Staging::cog_tags`](super::cog::Staging::cog_tags) reads them from a
 /// staging file, without one: from a 1 x 1 stand-in in GDAL's memory file system with the
 /// same metadata (so the CRS makes the same round trip through GeoTIFF keys).
-pub fn cog_tags_for(spec: &OutputSpec) -> Result<(GeoTags, Option<f64>)> {
+pub fn cog_tags_for(spec: &OutputSpec) -> Result<CogTags> {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let name = format!(
         "/vsimem/terrain-ao-tags-{}-{}.tif",
@@ -245,11 +250,13 @@ fn write_finishing(
     src: &Dataset,
     fin: &Path,
     cog: &CogOptions,
+    tags: Option<CogTags>,
     progress: &mut dyn FnMut(f64),
 ) -> Result<()> {
     let options = StagingCogOptions {
         build: build_options(cog),
         metadata: dataset_metadata(src),
+        tags,
     };
     write_new_file(fin, |out| {
         write_cog_from_staging(src, out, fin, &options, progress).map(|_| ())

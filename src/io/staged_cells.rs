@@ -134,7 +134,7 @@ impl<T: StreamSample> PartCells<T> {
                 stage: "assembly",
                 message: format!("block {b} read as another sample type"),
             })?;
-        let cells = Arc::new(cells);
+        let cells = Arc::new(cells.into_owned());
         let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
         if !cache.iter().any(|(i, _)| *i == b) {
             if cache.len() >= cache_blocks() {

@@ -134,13 +134,13 @@ impl WriteStage<'_> {
         }
         // Every tile is in (or the render failed): the idle buffers go before the COG phase.
         buffers.clear();
-        // Keep what was written, finished or not: a resume starts from here. A streamed
-        // finish needs no commit first: the staging file is only made durable (and the
-        // rest journaled) if that finish fails.
-        let streamed =
-            complete && cog.is_some() && stream.as_ref().is_some_and(CogStream::is_complete);
-        if !streamed {
-            staging.commit()?;
+        // Keep what was written, finished or not: a resume starts from here. A finish
+        // needs no commit first: the staging file is only made durable (and the rest
+        // journaled) if that finish fails.
+        let finishing = complete && cog.is_some();
+        let streamed = finishing && stream.as_ref().is_some_and(CogStream::is_complete);
+        if !finishing {
+            staging.seal()?;
             journal.record(&pending)?;
             pending.clear();
         }
@@ -154,7 +154,9 @@ impl WriteStage<'_> {
             return Ok((ao_cpu, None));
         }
         let by = match tiles.filter(|(t, _)| !streamed && t.usable()) {
-            Some((t, plan)) => cog_phase(progress, |p| staging.finish_tiles(t, plan, p))?,
+            Some((t, plan)) => cog_phase(progress, |p| {
+                staging.finish_tiles(t, plan, &mut || journal.record(&pending), p)
+            })?,
             None => finish_cog(
                 staging,
                 finish_room,

@@ -226,13 +226,47 @@ pub(crate) fn decode_u8(
     let mut out = vec![0u8; s.samples];
     decompress_into(bytes, encoding.codec, &mut out)?;
     if encoding.predictor == Predictor::Horizontal {
-        for r in out.chunks_exact_mut(s.row) {
-            for i in s.bands..r.len() {
-                r[i] = r[i].wrapping_add(r[i - s.bands]);
+        undo_horizontal(&mut out, s.row, s.bands);
+    }
+    Ok(out)
+}
+
+/// Undoes the horizontal predictor in `rows` (rows of `row` samples of `bands` each): a
+/// running sum per band along each row.
+fn undo_horizontal<T: Copy + WrappingAdd>(rows: &mut [T], row: usize, bands: usize) {
+    for r in rows.chunks_exact_mut(row) {
+        if bands == 1 {
+            // One running sum, without an index per sample.
+            if let Some((first, rest)) = r.split_first_mut() {
+                let mut acc = *first;
+                for v in rest {
+                    acc = acc.wrapping_add_(*v);
+                    *v = acc;
+                }
+            }
+        } else {
+            for i in bands..r.len() {
+                r[i] = r[i].wrapping_add_(r[i - bands]);
             }
         }
     }
-    Ok(out)
+}
+
+/// Wrapping addition of the integer sample types.
+trait WrappingAdd {
+    fn wrapping_add_(self, other: Self) -> Self;
+}
+
+impl WrappingAdd for u8 {
+    fn wrapping_add_(self, other: Self) -> Self {
+        self.wrapping_add(other)
+    }
+}
+
+impl WrappingAdd for u16 {
+    fn wrapping_add_(self, other: Self) -> Self {
+        self.wrapping_add(other)
+    }
 }
 
 /// Decodes a u16 tile: the little-endian bytes (the input itself when uncompressed) to
@@ -259,11 +293,7 @@ pub(crate) fn decode_u16(
         .map(|b| u16::from_le_bytes([b[0], b[1]]))
         .collect();
     if encoding.predictor == Predictor::Horizontal {
-        for r in out.chunks_exact_mut(s.row) {
-            for i in s.bands..r.len() {
-                r[i] = r[i].wrapping_add(r[i - s.bands]);
-            }
-        }
+        undo_horizontal(&mut out, s.row, s.bands);
     }
     Ok(out)
 }

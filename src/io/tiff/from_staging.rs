@@ -34,6 +34,9 @@ pub struct StagingCogOptions {
     pub build: BuildOptions,
     /// Dataset metadata items written into the COG (e.g. the provenance items).
     pub metadata: Vec<(String, String)>,
+    /// The georeferencing tags and nodata value, when already known (made while the blocks
+    /// were computed, [`crate::io::cog::cog_tags_for`]); else read from the staging file.
+    pub tags: Option<(GeoTags, Option<f64>)>,
 }
 
 /// Bytes [`write_cog_from_staging`] holds to make a COG `width` cells wide of `bytes_per_cell`
@@ -134,7 +137,10 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
 ) -> Result<CogSummary> {
     let (width, height) = staging.raster_size();
     let nb = staging.raster_count();
-    let (geo, nodata) = staging_geo(staging, T::TYPE, options.metadata.clone())?;
+    let (geo, nodata) = match &options.tags {
+        Some(tags) => tags.clone(),
+        None => staging_geo(staging, T::TYPE, options.metadata.clone())?,
+    };
     let tile = options.build.tile;
     let mut builder = CogBuilder::<T>::new(
         (width, height),

@@ -42,6 +42,8 @@ use crate::grid::Window;
 pub trait Sample: Copy + Send + Sync + PartialEq + 'static {
     /// The TIFF sample type.
     const TYPE: SampleType;
+    /// Whether the type is an integer (any sum of a few of its values is exact in `f64`).
+    const INTEGER: bool;
     /// The value as `f64`.
     fn to_f64(self) -> f64;
     /// A mean back to the type: rounded half up and clamped for integers.
@@ -70,6 +72,7 @@ macro_rules! unsigned_sample {
     ($t:ty, $variant:ident, $decode:ident) => {
         impl Sample for $t {
             const TYPE: SampleType = SampleType::$variant;
+            const INTEGER: bool = true;
             fn as_samples(s: &[Self]) -> Samples<'_> {
                 Samples::$variant(s)
             }
@@ -109,6 +112,7 @@ unsigned_sample!(u16, U16, decode_u16);
 
 impl Sample for f32 {
     const TYPE: SampleType = SampleType::F32;
+    const INTEGER: bool = false;
     fn as_samples(s: &[Self]) -> Samples<'_> {
         Samples::F32(s)
     }
@@ -376,6 +380,25 @@ impl LevelStep {
                 let alpha = nb == 4;
                 let mut tot = [0f64; 4];
                 let mut wt = [0f64; 4];
+                if self.halves() && nb == 1 && T::INTEGER {
+                    // One band of integers, two rows of two: their sum is exact in f64 in any
+                    // order, with or without the invalid ones added as 0, so this branch-free
+                    // loop gives the general loop's values, bit for bit.
+                    let (a, b) = (rows[0].1, rows[1].1);
+                    for (o, i) in cols.enumerate() {
+                        let c = 2 * i - x0;
+                        let (mut sum, mut n) = (0f64, 0f64);
+                        for v in [a[c], a[c + 1], b[c], b[c + 1]] {
+                            let ok = nodata.is_none_or(|nd| !v.is_nodata(nd));
+                            sum += if ok { v.to_f64() } else { 0.0 };
+                            n += if ok { 1.0 } else { 0.0 };
+                        }
+                        if n > 0.0 {
+                            out[o] = T::from_mean(sum / n);
+                        }
+                    }
+                    return true;
+                }
                 if self.halves() {
                     // Every weight is exactly 1: the loop below, in the same order, without
                     // looking the weights up.

@@ -190,6 +190,113 @@ pub fn make_tiles<T: Sample>(
     Ok(())
 }
 
+/// Every tile, of every level, whose cells depend only on the base cells of `w`: the base
+/// tiles inside `w`, and the overview tiles whose sources, down to the base, all lie inside
+/// it. `cells` are those of `w` (row-major, pixel-interleaved). Each tile is made as
+/// [`make_tiles`] makes it (the same arithmetic on the same cells: the same bytes) and
+/// encoded: what a worker makes of the block it computed, so that a finish or an assembly
+/// makes only the tiles that straddle blocks. On the calling thread.
+pub fn tiles_within<T: Sample>(
+    grid: &TileGrid,
+    style: &TileStyle<T>,
+    w: Window,
+    cells: &[T],
+) -> Result<Vec<(TileKey, Vec<u8>)>> {
+    let nb = grid.bands;
+    if cells.len() != w.cells() * nb || w.cells() == 0 {
+        return Err(Error::Internal {
+            stage: "tile pyramid",
+            message: format!("{} samples for the cells of {w}", cells.len()),
+        });
+    }
+    let work = chains_within(grid, w);
+    let make = |chain: &(TileKey, Vec<Window>)| -> Result<(TileKey, Vec<u8>)> {
+        let (key, chain) = chain;
+        let tile_cells = if key.0 == 0 {
+            let mut v = vec![style.fill(); chain[0].cells() * nb];
+            let at = Window::new(0, 0, chain[0].width, chain[0].height);
+            copy_rows(cells, w.width, chain[0].shifted(w), &mut v, at, at, nb);
+            v
+        } else {
+            let mut src_win = w;
+            let mut src = std::borrow::Cow::Borrowed(cells);
+            for (l, &dst) in chain.iter().enumerate().skip(1) {
+                let next = grid.steps[l - 1].reduce_window(
+                    dst,
+                    &src,
+                    src_win,
+                    nb,
+                    style.nodata,
+                    style.fill(),
+                )?;
+                src = std::borrow::Cow::Owned(next);
+                src_win = dst;
+            }
+            src.into_owned()
+        };
+        let bytes = encode_tile(
+            T::as_samples(&padded(grid, style.fill(), *key, &tile_cells)),
+            grid.tile,
+            nb,
+            &style.encoding,
+        )?;
+        Ok((*key, bytes))
+    };
+    work.iter().map(make).collect()
+}
+
+/// The tiles of [`tiles_within`] for base window `w`, each with the windows it reads, level
+/// by level from the base up to its own.
+fn chains_within(grid: &TileGrid, w: Window) -> Vec<(TileKey, Vec<Window>)> {
+    let contains = |outer: Window, inner: Window| {
+        inner.col >= outer.col
+            && inner.row >= outer.row
+            && inner.col_end() <= outer.col_end()
+            && inner.row_end() <= outer.row_end()
+    };
+    let mut out = Vec::new();
+    let (w0, h0) = grid.sizes[0];
+    for level in 0..grid.levels() {
+        // The tiles that can lie inside: those over `w` scaled to this level, one more on
+        // each side for spans that reach past the scaled edge.
+        let (wl, hl) = grid.sizes[level];
+        let t = grid.tile;
+        let (cols, rows) = grid.tiles(level);
+        let c0 = (w.col * wl / w0 / t).saturating_sub(1);
+        let r0 = (w.row * hl / h0 / t).saturating_sub(1);
+        let c1 = (w.col_end() * wl)
+            .div_ceil(w0)
+            .div_ceil(t)
+            .saturating_add(1)
+            .min(cols);
+        let r1 = (w.row_end() * hl)
+            .div_ceil(h0)
+            .div_ceil(t)
+            .saturating_add(1)
+            .min(rows);
+        let before = out.len();
+        for r in r0..r1 {
+            for c in c0..c1 {
+                let key = (level, c, r);
+                let mut chain = vec![grid.window(key)];
+                for l in (0..level).rev() {
+                    let above = chain[chain.len() - 1];
+                    chain.push(grid.steps[l].source_window(above));
+                }
+                chain.reverse();
+                if contains(w, chain[0]) {
+                    out.push((key, chain));
+                }
+            }
+        }
+        // Footprints only grow with the level: none inside here, none above.
+        if out.len() == before {
+            break;
+        }
+    }
+    out
+}
+
 /// The cells of overview tile `key` (its window of its level).
 fn overview_cells<T: Sample>(
     grid: &TileGrid,
@@ -354,16 +461,17 @@ mod tests {
         tiles
     }
 
-    #[test]
-    fn tiles_made_from_some_stored_tiles_are_the_row_pyramids() {
-        // Odd sizes (fractional ratios, spans reaching into neighbouring tiles), nodata, both
-        // resamplings and RGBA; tiles stored for a "shard" that owns a band of rows, the rest
-        // made here: every tile equals the row pyramid's, byte for byte.
-        for (w, h, bands, resampling) in [
-            (1283, 1031, 1, Resampling::Average),
-            (1100, 900, 1, Resampling::Nearest),
-            (1024, 1024, 4, Resampling::Average),
-        ] {
+    /// A test image (`w` x `h`, 256 tiles, nodata 0 for one band, a few cells nodata), its
+    /// grid and style, and the row pyramid's tiles of it.
+    struct Case {
+        want: HashMap<TileKey, Vec<u8>>,
+        grid: TileGrid,
+        image: Image,
+        style: TileStyle<u8>,
+    }
+
+    impl Case {
+        fn new(w: usize, h: usize, bands: usize, resampling: Resampling) -> Self {
             let cfg = PyramidConfig {
                 width: w,
                 height: h,
@@ -385,17 +493,38 @@ mod tests {
                     }
                 })
                 .collect();
-            let want = reference(&cfg, &encoding, &cells);
-            let grid = TileGrid::new((w, h), 256, bands, true, resampling);
-            let image = Image {
-                width: w,
-                bands,
-                cells,
-            };
-            let style = TileStyle {
-                encoding,
-                nodata: cfg.nodata.map(|v| v as u8),
-            };
+            Case {
+                want: reference(&cfg, &encoding, &cells),
+                grid: TileGrid::new((w, h), 256, bands, true, resampling),
+                image: Image {
+                    width: w,
+                    bands,
+                    cells,
+                },
+                style: TileStyle {
+                    encoding,
+                    nodata: (bands == 1).then_some(0),
+                },
+            }
+        }
+    }
+
+    #[test]
+    fn tiles_made_from_some_stored_tiles_are_the_row_pyramids() {
+        // Odd sizes (fractional ratios, spans reaching into neighbouring tiles), nodata, both
+        // resamplings and RGBA; tiles stored for a "shard" that owns a band of rows, the rest
+        // made here: every tile equals the row pyramid's, byte for byte.
+        for (w, h, bands, resampling) in [
+            (1283, 1031, 1, Resampling::Average),
+            (1100, 900, 1, Resampling::Nearest),
+            (1024, 1024, 4, Resampling::Average),
+        ] {
+            let Case {
+                want,
+                grid,
+                image,
+                style,
+            } = Case::new(w, h, bands, resampling);
             let dir = tempfile::tempdir().unwrap();
             // Nothing stored: every tile made.
             let all = TileFile::unnamed_in(dir.path()).unwrap();
@@ -466,6 +595,66 @@ mod tests {
                     None => rest.get(*k).unwrap().unwrap(),
                 };
                 assert_eq!(&got, b, "{w}x{h} {resampling:?} {k:?} (own {})", own[k]);
+            }
+        }
+    }
+
+    #[test]
+    fn tiles_within_blocks_are_the_row_pyramids() {
+        // Blocks of 2, 4 and 3 x 5 tiles over odd sizes (fractional ratios whose spans reach
+        // past a block's scaled edge), nodata, both resamplings and RGBA: every tile a block
+        // makes of its own cells equals the row pyramid's, byte for byte; the blocks make
+        // every base tile and some overview tiles (of level 2 too, for blocks of 4 tiles), and
+        // no tile whose sources leave the block.
+        for (w, h, bands, resampling, (bw, bh)) in [
+            (1283, 1031, 1, Resampling::Average, (512, 512)),
+            (1283, 1031, 1, Resampling::Average, (1024, 1024)),
+            (1100, 900, 1, Resampling::Nearest, (768, 1280)),
+            (1024, 1024, 4, Resampling::Average, (512, 512)),
+        ] {
+            let Case {
+                want,
+                grid,
+                image,
+                style,
+            } = Case::new(w, h, bands, resampling);
+            let mut made: HashMap<TileKey, Window> = HashMap::new();
+            for r in (0..h).step_by(bh) {
+                for c in (0..w).step_by(bw) {
+                    let block = Window::new(c, r, bw.min(w - c), bh.min(h - r));
+                    let block_cells = image.read(block).unwrap();
+                    for (k, b) in tiles_within(&grid, &style, block, &block_cells).unwrap() {
+                        assert_eq!(b, want[&k], "{w}x{h} {resampling:?} block {block} {k:?}");
+                        assert!(made.insert(k, block).is_none(), "{k:?} made twice");
+                    }
+                }
+            }
+            let (tc, tr) = grid.tiles(0);
+            let base = made.keys().filter(|k| k.0 == 0).count();
+            assert_eq!(base, tc * tr, "{w}x{h}: every base tile");
+            assert!(made.keys().any(|k| k.0 == 1), "{w}x{h}: level-1 tiles");
+            if bw == 1024 {
+                assert!(made.keys().any(|k| k.0 == 2), "{w}x{h}: level-2 tiles");
+            }
+            // Every overview tile not made is one whose base sources leave each block.
+            for level in 1..grid.levels() {
+                let (tc, tr) = grid.tiles(level);
+                for r in 0..tr {
+                    for c in 0..tc {
+                        let k = (level, c, r);
+                        let mut src = vec![k];
+                        while src[0].0 > 0 {
+                            src = src.iter().flat_map(|&s| grid.sources(s)).collect();
+                        }
+                        let blocks: std::collections::HashSet<_> =
+                            src.iter().map(|s| made[s]).collect();
+                        assert_eq!(
+                            made.contains_key(&k),
+                            blocks.len() == 1,
+                            "{w}x{h} {k:?}: made by a block iff its base tiles are one block's"
+                        );
+                    }
+                }
             }
         }
     }

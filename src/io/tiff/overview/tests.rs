@@ -281,8 +281,9 @@ fn windows_reduce_to_the_pyramids_cells() {
 
 #[test]
 fn halving_without_weights_is_the_weighted_average_bit_for_bit() {
-    // The weightless path against the weighted one on the same halving step: u8 with
-    // nodata, f32 with NaN and fractions, RGBA with transparent pixels.
+    // The weightless paths against the weighted one on the same halving step: u8 with and
+    // without nodata, u16 near its top, f32 with NaN and fractions, RGBA with transparent
+    // pixels.
     fn both<T: Sample + std::fmt::Debug>(
         src: &[T],
         (w, h): (usize, usize),
@@ -313,6 +314,13 @@ fn halving_without_weights_is_the_weighted_average_bit_for_bit() {
     let (w, h) = (64, 48);
     let u: Vec<u8> = (0..w * h).map(|i| ((i * 37) % 11) as u8 * 23).collect();
     both(&u, (w, h), 1, Some(0u8), 0);
+    both(&u, (w, h), 1, None, 0);
+    // u16 up to its top (sums past 2^16), nodata 0 and another nodata value.
+    let u16s: Vec<u16> = (0..w * h)
+        .map(|i| [0, 1, 65535, 65534, 40000, 7][(i * 7 + i / 5) % 6])
+        .collect();
+    both(&u16s, (w, h), 1, Some(0u16), 0);
+    both(&u16s, (w, h), 1, Some(65535u16), 65535);
     let f: Vec<f32> = (0..w * h)
         .map(|i| {
             if i % 7 == 0 {
