@@ -5,11 +5,14 @@
 //! **Which tiles.** A base tile is the shard's when every block under it is (with block
 //! sizes that are multiples of the tile size, every base tile lies in one block); an overview
 //! tile is when every tile of the level below that its cells read is
-//! ([`TileGrid::sources`]). These are exactly the tiles the shard can make from its own
-//! cells; the assembly makes the others (those straddling shards, and the levels above).
+//! ([`TileGrid::sources`]). The shard's workers, encoding as its blocks come
+//! ([`crate::io::block_tiles`]), may add overview tiles whose cells (not whole source
+//! tiles) lie in one of its blocks: also its own, and the same bytes. The assembly makes
+//! the others (those straddling shards, and the levels above).
 //!
-//! **When.** After the shard's last block is journaled (and on a re-run of a complete shard
-//! whose pack is missing or stale). The pack's source digest is that of the shard's journal
+//! **When.** The workers write their tiles into the pack's temporary file as the blocks
+//! come; the rest is made after the shard's last block is journaled (and on a re-run of a
+//! complete shard whose pack is missing or stale), then the pack is sealed. The pack's source digest is that of the shard's journal
 //! ([`pack_digest`]: manifest and block checksums), so a pack left by an earlier run of other
 //! inputs or parameters is never used; a shard that (re)starts computing removes its pack
 //! first. The cells are read from the shard's part file, checked against the journal.
@@ -132,8 +135,9 @@ pub struct PackReport {
 /// Writes the pack of the complete shard whose part file is `part` and journal `contents`
 /// (blocks `run` of the plan), unless a pack of this journal is already there, as a progress
 /// phase of its own. `workers` is the pack being written at its temporary name with the
-/// base tiles this run's workers encoded ([`crate::io::block_tiles`]), if they did: only the
-/// rest is made here.
+/// tiles this run's workers encoded as its blocks came ([`crate::io::block_tiles`]: base
+/// tiles and the overview tiles of one block's cells), if they did: only the rest is made
+/// here.
 pub(crate) fn write_shard_pack(
     part: &Path,
     shard_index: usize,
@@ -213,8 +217,17 @@ fn make_pack<T: StreamSample>(
             run,
         )],
     )?;
-    let count: usize = own.iter().map(|l| l.iter().filter(|&&o| o).count()).sum();
-    let count = count.saturating_sub(store.len());
+    // The own tiles the workers did not make (they may have made others too: their rule is
+    // the cells', finer than the whole tiles of `own_tiles`).
+    let mut count = 0usize;
+    for (level, own) in own.iter().enumerate() {
+        let (cols, _) = grid.tiles(level);
+        count += own
+            .iter()
+            .enumerate()
+            .filter(|&(i, &o)| o && !store.contains((level, i % cols, i / cols)))
+            .count();
+    }
     let cells_per_tile = (grid.tile() * grid.tile()) as u64;
     progress.start("encoding the shard's tiles", count as u64, "tiles");
     make_tiles(

@@ -80,10 +80,14 @@ impl EngineArgs {
             shard,
             preview: None,
             stream_cog: false,
-            // A measurement switch, as TERRAIN_AO_SIMD is: `0` has the finish make every
-            // tile from the staging file (the same bytes; docs/performance.md), to compare in
-            // one binary.
-            encode_on_workers: std::env::var_os("TERRAIN_AO_WORKER_TILES").is_none_or(|v| v != "0"),
+            // A measurement switch, as TERRAIN_AO_SIMD is: `0` (or `off`, `false`, `no`) has
+            // the finish make every tile from the staging file (the same bytes;
+            // docs/performance.md), to compare in one binary.
+            encode_on_workers: std::env::var_os("TERRAIN_AO_WORKER_TILES").is_none_or(|v| {
+                !["0", "off", "false", "no"]
+                    .iter()
+                    .any(|off| v.eq_ignore_ascii_case(off))
+            }),
             // The one place the environment switches the phase marks on (the worker tiles'
             // switch above aside).
             timings: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),

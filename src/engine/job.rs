@@ -144,8 +144,8 @@ pub struct RenderJob {
     /// or the output.
     pub preview: Option<Preview>,
     /// Whether a fresh render builds its COG as the blocks come ([`crate::io::cog_stream`]),
-    /// so that the finish only copies encoded tiles; else (the default) the finish reads the
-    /// staging file, as a resumed render's does. The same bytes either way. Off by default:
+    /// so that the finish only copies encoded tiles; else the finish uses the workers' tiles
+    /// (`encode_on_workers`) or reads the staging file. The same bytes either way. Off by default:
     /// on a machine whose cores the kernel keeps busy the encodes only move into the kernel's
     /// time, and there cost more than they do after it (the exact path at radius 30 ran
     /// about 5 % longer in all, a cheap preset about 7 % shorter; docs/performance.md).
@@ -156,10 +156,10 @@ pub struct RenderJob {
     /// makes only the overview tiles that straddle blocks (and the tiles of blocks a resume
     /// found done) and copies; else the finish makes every tile from the staging file. A
     /// shard's workers encode into its tile pack likewise. The same bytes either way; only
-    /// for block sizes that are multiples of the COG's tile size and a disk with room for
-    /// the tiles (`stream_cog` wins when both are set). On by default: the work is the
-    /// same, but the time after the last block shrinks to about 3 % of a render
-    /// (docs/performance.md).
+    /// for block sizes that are multiples of the COG's tile size, outputs whose first
+    /// overview level is half the base (even sizes) and a disk with room for the tiles
+    /// (`stream_cog` wins when both are set). On by default: the work is the same, but the
+    /// time after the last block shrinks to about 3 % of a render (docs/performance.md).
     pub encode_on_workers: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
     /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).

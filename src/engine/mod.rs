@@ -252,8 +252,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             }
         }
     }
-    // Else the workers may encode the base tiles as they go (a resume's too: the finish
-    // makes those of the blocks already done).
+    // Else the workers may encode the tiles as they go (a resume's too: the finish makes
+    // those of the blocks already done).
     let block_tiles = match &paths.cog {
         Some(cog) if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) => {
             BlockTiles::new(

@@ -25,7 +25,8 @@ pub struct RenderReport {
     /// time its tasks spent encoding tiles and handing them to the writer (Linux; includes
     /// the pool's own scheduling and any spinning while idle, which is small).
     pub kernel_cpu: Option<Duration>,
-    /// CPU time the pool's tasks spent encoding tiles and handing them to the writer.
+    /// CPU time the pool's tasks spent encoding tiles (the workers' COG tiles included, with
+    /// the overview cells they reduce) and handing them to the writer.
     pub encode_cpu: Option<Duration>,
     /// Worker threads in the pool.
     pub threads: usize,

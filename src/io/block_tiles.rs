@@ -3,15 +3,18 @@
 //! (level 1 for blocks of twice the tile size, level 2 for four times: [`tiles_within`]),
 //! all encoded on the worker that computed it, right after its kernel (so the encoding
 //! shares the core with nothing), into an unnamed [`TileFile`] beside the output. The
-//! finish then makes only what the workers did not (the overview tiles that straddle
-//! blocks and the levels above, made from the tiles below; the tiles of blocks a resume
-//! found done or that were all nodata, from the staging file) with [`make_tiles`], and lays
-//! out the COG by copying ([`BlockTiles::write_cog`]): the same bytes as a finish from the
-//! staging file alone.
+//! finish then makes only what the workers did not with [`make_tiles`] (the overview tiles
+//! that straddle blocks and the levels above them: a level-1 tile from the staging file's
+//! cells, higher ones from the tiles below; the tiles of blocks a resume found done or that
+//! were all nodata, from the staging file), and lays out the COG by copying
+//! ([`BlockTiles::write_cog`]): the same bytes as a finish from the staging file alone.
 //!
 //! Only for block sizes that are multiples of the tile size (every base tile then lies in
-//! one block, [`crate::plan`]); else the finish reads the staging file for every tile, as
-//! before. The staging file and its journal stay the durable state a resume starts from:
+//! one block, [`crate::plan`]) and outputs whose first overview level is half the base
+//! (even sizes, [`TileGrid::first_level_halves`]: at odd sizes the level-1 spans drift
+//! across tile edges, the workers could make only base tiles, and the finish then made the
+//! overviews tile by tile from the staging file's cells more slowly than it reads its rows
+//! once); else the finish reads the staging file for every tile, as before. The staging file and its journal stay the durable state a resume starts from:
 //! the tiles here are only an early copy, gone with the process. Memory per worker, beyond
 //! its block: a copy of the block's samples for several bands (one band is read in place),
 //! the overview cells of one tile at a time and one tile's encoding.
@@ -84,7 +87,7 @@ pub fn copy_cog<T: Sample, W: Write + Seek>(
     Ok(())
 }
 
-/// The base tiles the workers encoded (see the module docs).
+/// The tiles the workers encoded (see the module docs).
 #[derive(Debug)]
 pub struct BlockTiles {
     store: TileFile,
@@ -98,7 +101,11 @@ pub struct BlockTiles {
 
 impl BlockTiles {
     /// The store for a `size` output of `output_type` with `cog`'s layout, rendered in
-    /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles.
+    /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles,
+    /// or when the first overview level is not half the base (odd sizes): the workers could
+    /// then make only the base tiles, and a finish making the overviews from the staging
+    /// file's cells, tile by tile, costs more than one reading its rows once
+    /// (docs/performance.md).
     pub fn new(
         size: (usize, usize),
         output_type: OutputType,
@@ -106,7 +113,10 @@ impl BlockTiles {
         block_size: usize,
         output: &Path,
     ) -> Result<Option<Self>> {
-        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
+        if block_size == 0
+            || !block_size.is_multiple_of(cog.block_size)
+            || !grid_for(size, output_type, cog).first_level_halves()
+        {
             return Ok(None);
         }
         let dir = super::tiff::from_staging::spill_dir_of(output);
@@ -157,7 +167,12 @@ impl BlockTiles {
     /// A failure (a full disk under the store, say) only makes the store unusable: the
     /// staging file holds the block, and the finish then reads it for every tile.
     pub fn put(&self, tile: &Tile) {
-        if self.usable() && self.try_put(tile).is_err() {
+        if !self.usable() {
+            return;
+        }
+        // A panic here would be a bug in an optimisation: it too only unuses the store.
+        let put = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.try_put(tile)));
+        if !matches!(put, Ok(Ok(()))) {
             self.failed
                 .store(true, std::sync::atomic::Ordering::Relaxed);
         }
@@ -190,10 +205,9 @@ impl BlockTiles {
             message: format!("block {w} has samples of another type or size"),
         })?;
         let style = style_for::<T>(self.output_type, &self.cog);
-        for (key, bytes) in tiles_within(&self.grid, &style, w, &cells)? {
-            self.store.put(key, &bytes)?;
-        }
-        Ok(())
+        tiles_within(&self.grid, &style, w, &cells, &mut |key, bytes| {
+            self.store.put(key, bytes)
+        })
     }
 
     /// Makes the tiles the workers did not from the staging file at `staging` (every block
@@ -270,7 +284,7 @@ mod tests {
     use crate::grid::Window;
 
     #[test]
-    fn blocks_that_do_not_hold_whole_tiles_get_no_store() {
+    fn blocks_that_do_not_hold_whole_tiles_or_odd_sizes_get_no_store() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("o.tif");
         let cog = CogOptions::default();
@@ -278,6 +292,15 @@ mod tests {
             let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, block, &out).unwrap();
             assert_eq!(s.is_some(), some, "block {block}");
         }
+        // An odd size: the first overview level is not half the base.
+        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &cog, 1024, &out).unwrap();
+        assert!(odd.is_none(), "odd width");
+        let none = CogOptions {
+            overviews: Overviews::None,
+            ..cog
+        };
+        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &none, 1024, &out).unwrap();
+        assert!(odd.is_some(), "odd width without overviews");
         let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, 1024, &out)
             .unwrap()
             .unwrap();

@@ -15,14 +15,19 @@
 //!    kernel, hence no compression whenever the disk allows.
 //! 2. **Commit** ([`Staging::commit`]): close the dataset (this, not `FlushCache`, is what
 //!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
-//!    commit may the journal record the blocks written before it.
-//! 3. **Finish** ([`Staging::finish`]): the staging file becomes `OUT.partial.cog.tif` with
-//!    the [`super::sink::CogOptions`] (codec, level, tile size, overviews and their
-//!    resampling; by default DEFLATE, 512, AVERAGE overviews) and the staging file's metadata,
-//!    written by terrain-ao's own COG writer ([`super::tiff`]). An assembly (and a render
-//!    with `stream_cog`) has built it as its blocks came ([`super::cog_stream`]: tiles and
-//!    overviews encoded on the rayon pool meanwhile), so the finish only copies encoded
-//!    tiles. Otherwise (a render by default, a resumed one) the staging file is read once,
+//!    commit may the journal record the blocks written before it. A render that makes its
+//!    COG skips the last commit: the finish follows at once, and only if it fails is the file
+//!    made durable and the rest journaled ([`Staging::finish`]).
+//! 3. **Finish** ([`Staging::finish`], [`Staging::finish_tiles`]): the staging file becomes
+//!    `OUT.partial.cog.tif` with the [`super::sink::CogOptions`] (codec, level, tile size,
+//!    overviews and their resampling; by default DEFLATE, 512, AVERAGE overviews) and the
+//!    staging file's metadata, written by terrain-ao's own COG writer ([`super::tiff`]). By
+//!    default the workers have encoded each block's base tiles and the overview tiles its
+//!    cells alone make ([`super::block_tiles`]), so the finish makes only the tiles that
+//!    straddle blocks (and those of blocks a resume found done) and copies. An assembly
+//!    copies its shards' tiles likewise, and a render with `stream_cog` has built the COG
+//!    as its blocks came ([`super::cog_stream`]). Otherwise (block sizes that are not
+//!    multiples of the tile size, or `encode_on_workers` off) the staging file is read once,
 //!    the overviews built from its rows and every tile encoded on the rayon pool; the bytes
 //!    are the same either way. When that writer's rows (a few tile rows of the full width,
 //!    [`memory_bytes`](super::tiff::from_staging::memory_bytes)) would not fit in the memory
@@ -581,9 +586,10 @@ impl Staging {
 }
 
 impl Staging {
-    /// Turns the complete staging file into the COG at `spec.path` with the base tiles the
-    /// workers encoded (`tiles`; the rest made from the staging file, whose blocks are those
-    /// of `plan`), then deletes the staging file. Uncommitted before, as for
+    /// Turns the complete staging file into the COG at `spec.path` with the tiles the workers
+    /// encoded (`tiles`: base tiles and the overview tiles of one block's cells; the rest
+    /// made from those and the staging file, whose blocks are those of `plan`), then deletes
+    /// the staging file. Uncommitted before, as for
     /// [`Staging::finish`]: on failure the staging file is made durable and `durable`
     /// called, and both stay for a re-run.
     pub fn finish_tiles(

@@ -232,8 +232,9 @@ pub enum FinishedBy {
     /// terrain-ao's own, from tiles encoded while the blocks came ([`CogStream`](super::cog_stream::CogStream)): the finish
     /// only copied them.
     Streamed,
-    /// terrain-ao's own, from the base tiles the workers encoded as the blocks came
-    /// ([`super::block_tiles`]) and overview tiles made from the staging file.
+    /// terrain-ao's own, from the tiles the workers encoded as the blocks came (base tiles
+    /// and the overview tiles of one block's cells, [`super::block_tiles`]) and the rest made
+    /// from those and the staging file.
     WorkerTiles,
     /// terrain-ao's own ([`super::tiff`]) from the staging file: tiles encoded in parallel,
     /// overviews from a pyramid.

@@ -32,7 +32,8 @@ struct Computed {
 /// Compute stage (calling thread): up to `compute_blocks` blocks at a time as tasks on the
 /// pool (the kernel's row tasks nest inside), each encoded and handed to the writer.
 pub(crate) struct ComputeStage<'a> {
-    /// Where the workers encode each block's base tiles, if they do.
+    /// Where the workers encode each block's tiles (base, and the overview tiles of its
+    /// cells alone), if they do.
     pub tiles: Option<&'a BlockTiles>,
     /// The product's kernel, bound to the raster.
     pub kernel: &'a dyn BlockKernel,

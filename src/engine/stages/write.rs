@@ -57,7 +57,7 @@ pub(crate) struct WriteStage<'a> {
     /// and for a resume or a shard, or when it would not fit in its share of the budget): dropped as soon as it would hold
     /// more than that share or fails, the finish then reading the staging file instead.
     pub stream: Option<CogStream>,
-    /// The base tiles the workers encoded, and the plan (whose blocks the staging file
+    /// The tiles the workers encoded, and the plan (whose blocks the staging file
     /// holds), for a finish that makes only the rest.
     pub tiles: Option<(&'a BlockTiles, &'a BlockPlan)>,
 }

@@ -311,7 +311,7 @@ impl LevelStep {
     /// Whether the AVERAGE weights may be skipped: this level is exactly half the one below
     /// on both axes (every weight is then exactly 1: destination cell `i` is source cells
     /// `2i` and `2i + 1`).
-    fn halves(&self) -> bool {
+    pub(crate) fn halves(&self) -> bool {
         self.halves
     }
 

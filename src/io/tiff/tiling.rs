@@ -15,6 +15,10 @@
 //! a level's tiles are all stored before the next level reads them. Memory: per tile being
 //! made, the source window (under `(2 tile + 2)^2` pixels) and the decoded tiles it reads,
 //! one at a time.
+//!
+//! Also [`tiles_within`]: the tiles one block's cells alone make, with the same arithmetic,
+//! made serially on the calling thread from those cells (a worker's, right after the
+//! block's kernel: [`crate::io::block_tiles`]).
 
 use rayon::prelude::*;
 
@@ -54,6 +58,13 @@ impl TileGrid {
             tile,
             bands,
         }
+    }
+
+    /// Whether the first overview level (if any) is exactly half the base each way: then
+    /// every overview tile of it lies over whole base tiles ([`tiles_within`] makes them
+    /// from blocks of twice the tile size); else its spans drift across tile edges.
+    pub fn first_level_halves(&self) -> bool {
+        self.steps.first().is_none_or(LevelStep::halves)
     }
 
     /// Levels, the base included.
@@ -194,14 +205,21 @@ pub fn make_tiles<T: Sample>(
 /// tiles inside `w`, and the overview tiles whose sources, down to the base, all lie inside
 /// it. `cells` are those of `w` (row-major, pixel-interleaved). Each tile is made as
 /// [`make_tiles`] makes it (the same arithmetic on the same cells: the same bytes) and
-/// encoded: what a worker makes of the block it computed, so that a finish or an assembly
-/// makes only the tiles that straddle blocks. On the calling thread.
+/// encoded and handed to `put` one at a time: what a worker makes of the block it
+/// computed, so that a finish or an assembly makes only the tiles that straddle blocks. On
+/// the calling thread. Memory: a tile's cells and its encoding, and the cells of its source
+/// window one level down.
+///
+/// The rule is the cells' own ([`LevelStep::source_window`] down to the base), finer than
+/// the whole tiles of [`TileGrid::sources`]: a tile can be made here whose source tiles
+/// reach past `w` where its cells do not.
 pub fn tiles_within<T: Sample>(
     grid: &TileGrid,
     style: &TileStyle<T>,
     w: Window,
     cells: &[T],
-) -> Result<Vec<(TileKey, Vec<u8>)>> {
+    put: &mut dyn FnMut(TileKey, &[u8]) -> Result<()>,
+) -> Result<()> {
     let nb = grid.bands;
     if cells.len() != w.cells() * nb || w.cells() == 0 {
         return Err(Error::Internal {
@@ -210,7 +228,7 @@ pub fn tiles_within<T: Sample>(
         });
     }
     let work = chains_within(grid, w);
-    let make = |chain: &(TileKey, Vec<Window>)| -> Result<(TileKey, Vec<u8>)> {
+    let make = |chain: &(TileKey, Vec<Window>)| -> Result<Vec<u8>> {
         let (key, chain) = chain;
         let tile_cells = if key.0 == 0 {
             let mut v = vec![style.fill(); chain[0].cells() * nb];
@@ -234,15 +252,17 @@ pub fn tiles_within<T: Sample>(
             }
             src.into_owned()
         };
-        let bytes = encode_tile(
+        encode_tile(
             T::as_samples(&padded(grid, style.fill(), *key, &tile_cells)),
             grid.tile,
             nb,
             &style.encoding,
-        )?;
-        Ok((*key, bytes))
+        )
     };
-    work.iter().map(make).collect()
+    for chain in &work {
+        put(chain.0, &make(chain)?)?;
+    }
+    Ok(())
 }
 
 /// The tiles of [`tiles_within`] for base window `w`, each with the windows it reads, level
@@ -274,7 +294,6 @@ fn chains_within(grid: &TileGrid, w: Window) -> Vec<(TileKey, Vec<Window>)> {
             .div_ceil(t)
             .saturating_add(1)
             .min(rows);
-        let before = out.len();
         for r in r0..r1 {
             for c in c0..c1 {
                 let key = (level, c, r);
@@ -288,10 +307,6 @@ fn chains_within(grid: &TileGrid, w: Window) -> Vec<(TileKey, Vec<Window>)> {
                     out.push((key, chain));
                 }
             }
-        }
-        // Footprints only grow with the level: none inside here, none above.
-        if out.len() == before {
-            break;
         }
     }
     out
@@ -601,14 +616,15 @@ mod tests {
 
     #[test]
     fn tiles_within_blocks_are_the_row_pyramids() {
-        // Blocks of 2, 4 and 3 x 5 tiles over odd sizes (fractional ratios whose spans reach
-        // past a block's scaled edge), nodata, both resamplings and RGBA: every tile a block
-        // makes of its own cells equals the row pyramid's, byte for byte; the blocks make
-        // every base tile and some overview tiles (of level 2 too, for blocks of 4 tiles), and
-        // no tile whose sources leave the block.
+        // Blocks of 2, 4, 5 and 3 x 5 tiles over odd sizes (fractional ratios whose spans
+        // reach past a block's scaled edge), nodata, both resamplings and RGBA: every tile a
+        // block makes of its own cells equals the row pyramid's, byte for byte, and is made
+        // once; the blocks make every base tile, some overview tiles (of level 2 too, for
+        // blocks of 4 tiles) and at least every tile whose source tiles are one block's.
         for (w, h, bands, resampling, (bw, bh)) in [
             (1283, 1031, 1, Resampling::Average, (512, 512)),
             (1283, 1031, 1, Resampling::Average, (1024, 1024)),
+            (1283, 1031, 1, Resampling::Average, (1280, 1280)),
             (1100, 900, 1, Resampling::Nearest, (768, 1280)),
             (1024, 1024, 4, Resampling::Average, (512, 512)),
         ] {
@@ -623,10 +639,12 @@ mod tests {
                 for c in (0..w).step_by(bw) {
                     let block = Window::new(c, r, bw.min(w - c), bh.min(h - r));
                     let block_cells = image.read(block).unwrap();
-                    for (k, b) in tiles_within(&grid, &style, block, &block_cells).unwrap() {
+                    tiles_within(&grid, &style, block, &block_cells, &mut |k, b| {
                         assert_eq!(b, want[&k], "{w}x{h} {resampling:?} block {block} {k:?}");
                         assert!(made.insert(k, block).is_none(), "{k:?} made twice");
-                    }
+                        Ok(())
+                    })
+                    .unwrap();
                 }
             }
             let (tc, tr) = grid.tiles(0);
@@ -636,7 +654,10 @@ mod tests {
             if bw == 1024 {
                 assert!(made.keys().any(|k| k.0 == 2), "{w}x{h}: level-2 tiles");
             }
-            // Every overview tile not made is one whose base sources leave each block.
+            // Every overview tile whose source tiles, down to the base, are one block's is
+            // made by that block; the cells' finer rule may make more (their bytes were
+            // checked above).
+            let mut finer = 0;
             for level in 1..grid.levels() {
                 let (tc, tr) = grid.tiles(level);
                 for r in 0..tr {
@@ -648,13 +669,16 @@ mod tests {
                         }
                         let blocks: std::collections::HashSet<_> =
                             src.iter().map(|s| made[s]).collect();
-                        assert_eq!(
-                            made.contains_key(&k),
-                            blocks.len() == 1,
-                            "{w}x{h} {k:?}: made by a block iff its base tiles are one block's"
-                        );
+                        if blocks.len() == 1 {
+                            assert_eq!(made.get(&k), blocks.iter().next().copied().as_ref());
+                        } else if made.contains_key(&k) {
+                            finer += 1;
+                        }
                     }
                 }
+            }
+            if bw == 1280 {
+                assert!(finer > 0, "{w}x{h}: a tile only the cells' rule makes");
             }
         }
     }
