@@ -354,6 +354,8 @@ enum Kill {
     After(Duration),
     /// As soon as the journal lists at least this many done blocks.
     Done(usize),
+    /// As soon as the finish's file (`OUT.partial.cog.tif`) exists: every block is in.
+    Finishing,
 }
 
 /// What a killed run left.
@@ -381,6 +383,7 @@ fn spawn_and_kill(dem: &Path, out: &Path, args: &[&str], when: Kill) -> Killed {
         let due = match when {
             Kill::After(d) => t0.elapsed() >= d,
             Kill::Done(k) => journal_done(out).is_some_and(|d| d.len() >= k),
+            Kill::Finishing => suffixed(out, ".partial.cog.tif").exists(),
         };
         if due {
             break false;
@@ -614,6 +617,86 @@ fn kill_and_resume(staging: &'static str) {
         max_resumed > 0,
         "no trial resumed any block: the kills never came after a commit"
     );
+}
+
+/// A kill in the finish, with blocks written since the last commit (a commit every 0.1 s,
+/// not after every block): the finish starts without a last commit, so the journal lists
+/// fewer blocks than the file holds (never more), and the re-run resumes what it lists and
+/// computes the rest. Through the staging file's finish (unaligned blocks, odd size) and the
+/// workers' tiles (aligned blocks of an even-sized DEM). (That the journal follows the
+/// fsync is not observable by a kill, which keeps the page cache: only a power cut is.)
+#[test]
+fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
+    let (fixture, _, _) = kill_fixture();
+    let slovenia = dem_path("slovenia_lidar_1m_nan.tif");
+    let cases: [(&str, &Path, Vec<&str>, usize); 2] = [
+        (
+            "staging file's finish",
+            &fixture,
+            vec!["--output-type", "f32", "--block", "128", "--radius", "40"],
+            128,
+        ),
+        (
+            "workers' tiles",
+            &slovenia,
+            vec![
+                "--output-type",
+                "f32",
+                "--block",
+                "256",
+                "--blocksize",
+                "256",
+                "--radius",
+                "40",
+            ],
+            256,
+        ),
+    ];
+    for (what, dem, mut args, block) in cases {
+        args.extend(["--checkpoint-secs", "0.1"]);
+        let clean = reference(dem, &args);
+        let n = n_blocks(&clean.raster, block);
+        // The finish is short, and a commit may fall just after the last block: a few tries
+        // to kill inside a finish that has blocks not yet journaled.
+        let mut killed = None;
+        for attempt in 0..8 {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let out = dir.path().join("ao.tif");
+            let k = spawn_and_kill(dem, &out, &args, Kill::Finishing);
+            if k.finished || out.exists() {
+                eprintln!("{what}: attempt {attempt} finished before the kill");
+                continue;
+            }
+            let journaled = k.done.as_ref().map_or(0, |d| d.len());
+            if journaled == n {
+                eprintln!("{what}: attempt {attempt}: a commit came after the last block");
+                continue;
+            }
+            killed = Some((dir, out, k));
+            break;
+        }
+        let (_dir, out, k) = killed.unwrap_or_else(|| {
+            panic!("{what}: never killed in a finish with blocks not yet journaled")
+        });
+        let damaged = check_killed_state(what, &out, &k, block, &clean.raster).is_some();
+        let journaled = k.done.as_ref().map_or(0, |d| d.len());
+        eprintln!("{what}: killed in the finish, {journaled} of {n} blocks journaled");
+        assert!(
+            journaled > 0,
+            "{what}: no commit before the finish: nothing to resume"
+        );
+        let (s, stderr) = render_ok(&format!("{what}: re-run"), dem, &out, &args);
+        if damaged {
+            assert!(
+                s.resumed < journaled,
+                "{what}: damaged blocks resumed: {stderr}"
+            );
+        } else {
+            assert_eq!(s.resumed, journaled, "{what}: {stderr}");
+        }
+        assert_eq!(s.blocks, n, "{what}: {stderr}");
+        assert_same(what, &Raster::read(&out), &clean.raster);
+    }
 }
 
 // ---- 2. --resume refusals -----------------------------------------------------------------
