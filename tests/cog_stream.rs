@@ -118,6 +118,30 @@ fn the_streamed_cog_is_the_cog_of_the_staging_file_byte_for_byte() {
                 CogOptions::default(),
             ),
         ),
+        // Even-sized, blocks of two tiles: the workers make the level-1 tiles too.
+        (
+            &holes,
+            (
+                "u16 with nodata, aligned, 256 tiles",
+                512,
+                OutputType::U16,
+                cog(
+                    Compression::Deflate,
+                    256,
+                    Overviews::Auto,
+                    Resampling::Average,
+                ),
+            ),
+        ),
+        (
+            &holes,
+            (
+                "f32 with nodata, aligned, 256 tiles, lzw, nearest",
+                512,
+                OutputType::F32,
+                cog(Compression::Lzw, 256, Overviews::Auto, Resampling::Nearest),
+            ),
+        ),
         (
             &holes,
             (
