@@ -219,15 +219,13 @@ fn make_pack<T: StreamSample>(
     )?;
     // The own tiles the workers did not make (they may have made others too: their rule is
     // the cells', finer than the whole tiles of `own_tiles`).
-    let mut count = 0usize;
-    for (level, own) in own.iter().enumerate() {
-        let (cols, _) = grid.tiles(level);
-        count += own
-            .iter()
-            .enumerate()
-            .filter(|&(i, &o)| o && !store.contains((level, i % cols, i / cols)))
-            .count();
-    }
+    let count = (0..grid.levels())
+        .flat_map(|l| {
+            let (cols, rows) = grid.tiles(l);
+            (0..rows).flat_map(move |r| (0..cols).map(move |c| (l, c, r)))
+        })
+        .filter(|&k| is_own(&grid, &own, k) && !store.contains(k))
+        .count();
     let cells_per_tile = (grid.tile() * grid.tile()) as u64;
     progress.start("encoding the shard's tiles", count as u64, "tiles");
     make_tiles(

@@ -218,11 +218,6 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     marks.mark("output checked and locked, fingerprint taken");
     let (mut staging, journal, done) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
-    if paths.cog.is_some() {
-        // Here PROJ is warm (the input's CRS was read on this thread); on the writer's
-        // thread it would first open its database, while the first block is read.
-        staging.prepare_finish();
-    }
     // A fresh render may build its COG as the blocks come (`stream_cog`); a resume's blocks
     // already done are only in the staging file, which its finish reads instead.
     let stream = match &paths.cog {
@@ -236,6 +231,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         )?,
         _ => None,
     };
+    if paths.cog.is_some() && stream.is_none() {
+        // Here PROJ is warm (the input's CRS was read on this thread); on the writer's
+        // thread it would first open its database, while the first block is read. (A
+        // stream has its tags already.)
+        staging.prepare_finish();
+    }
     if job.shard.is_some() && done.len() < owned.len() {
         // The blocks about to be computed would make a pack left by an earlier run
         // stale; it goes before any of them is written (the assembly would not use it

@@ -544,7 +544,7 @@ impl Staging {
     /// ahead: a re-run computes those blocks again. A complete stream needs not even the
     /// file closed; else it is closed (every tile written) for the finish to read.
     pub fn finish(
-        mut self,
+        self,
         room: usize,
         stream: Option<CogStream>,
         durable: &mut dyn FnMut() -> Result<()>,
@@ -552,30 +552,42 @@ impl Staging {
     ) -> Result<FinishedBy> {
         let stream = stream.filter(CogStream::is_complete);
         let streamed = stream.is_some();
-        if !streamed {
-            self.close_unsynced()?;
-        }
         let encoded = stream.map(|s| -> Box<WriteEncoded<'_>> {
             Box::new(move |out, fin, p| s.write(out, fin, p).map(|_| ()))
         });
-        let tags = self.tags.take();
-        match make_cog(&self.spec, &self.path, room, encoded, tags, progress) {
+        self.finish_with(!streamed, durable, |s| {
+            let tags = s.tags.take();
+            make_cog(&s.spec, &s.path, room, encoded, tags, progress)
+        })
+    }
+
+    /// The frame of every finish: the staging file closed first if `close` (every tile
+    /// written to it for the finish to read; not fsynced: no commit before the finish),
+    /// then `make`; the staging file deleted after, or on failure made durable and
+    /// `durable` called, both left for a re-run.
+    fn finish_with(
+        mut self,
+        close: bool,
+        durable: &mut dyn FnMut() -> Result<()>,
+        make: impl FnOnce(&mut Self) -> Result<FinishedBy>,
+    ) -> Result<FinishedBy> {
+        if close {
+            self.close_unsynced()?;
+        }
+        match make(&mut self) {
             Ok(by) => {
-                if streamed {
-                    // Its last blocks are only in GDAL's cache: written, never fsynced, and
-                    // deleted with the file.
-                    if let Some(ds) = self.ds.take() {
-                        let _ = ds.close();
-                        let _ = super::take_gdal_errors();
-                    }
+                // A streamed finish's last blocks are only in GDAL's cache: written, never
+                // fsynced, and deleted with the file.
+                if let Some(ds) = self.ds.take() {
+                    let _ = ds.close();
+                    let _ = super::take_gdal_errors();
                 }
                 let _ = std::fs::remove_file(&self.path);
                 Ok(by)
             }
             Err(e) => {
-                // The staging file and journal stay for a re-run; the blocks since the last
-                // commit are made durable first (the journal may only name blocks that are
-                // on disk), or left for the re-run to compute.
+                // The blocks since the last commit are made durable first (the journal may
+                // only name blocks that are on disk), or left for the re-run to compute.
                 if self.close().is_ok() {
                     let _ = durable();
                 }
@@ -593,35 +605,23 @@ impl Staging {
     /// [`Staging::finish`]: on failure the staging file is made durable and `durable`
     /// called, and both stay for a re-run.
     pub fn finish_tiles(
-        mut self,
+        self,
         tiles: &super::block_tiles::BlockTiles,
         plan: &crate::plan::BlockPlan,
         durable: &mut dyn FnMut() -> Result<()>,
         progress: &mut dyn FnMut(f64),
     ) -> Result<FinishedBy> {
-        self.close_unsynced()?;
-        let result = (|| {
-            let (geo, _) = match self.tags.take() {
+        self.finish_with(true, durable, |s| {
+            let (geo, _) = match s.tags.take() {
                 Some(tags) => tags,
-                None => cog_tags_for(&self.spec)?,
+                None => cog_tags_for(&s.spec)?,
             };
-            let path = self.path.clone();
+            let path = s.path.clone();
             let write: Box<WriteEncoded<'_>> =
                 Box::new(move |out, fin, p| tiles.write_cog(&path, plan, geo, (out, fin), p));
-            make_cog(&self.spec, &self.path, 0, Some(write), None, progress)
-        })();
-        match result {
-            Ok(_) => {
-                let _ = std::fs::remove_file(&self.path);
-                Ok(FinishedBy::WorkerTiles)
-            }
-            Err(e) => {
-                if self.close().is_ok() {
-                    let _ = durable();
-                }
-                Err(e)
-            }
-        }
+            make_cog(&s.spec, &s.path, 0, Some(write), None, progress)?;
+            Ok(FinishedBy::WorkerTiles)
+        })
     }
 }
 

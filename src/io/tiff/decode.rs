@@ -226,46 +226,29 @@ pub(crate) fn decode_u8(
     let mut out = vec![0u8; s.samples];
     decompress_into(bytes, encoding.codec, &mut out)?;
     if encoding.predictor == Predictor::Horizontal {
-        undo_horizontal(&mut out, s.row, s.bands);
+        undo_horizontal(&mut out, s.row, s.bands, u8::wrapping_add);
     }
     Ok(out)
 }
 
 /// Undoes the horizontal predictor in `rows` (rows of `row` samples of `bands` each): a
-/// running sum per band along each row.
-fn undo_horizontal<T: Copy + WrappingAdd>(rows: &mut [T], row: usize, bands: usize) {
+/// running sum per band along each row (`add`: the samples' wrapping addition).
+fn undo_horizontal<T: Copy>(rows: &mut [T], row: usize, bands: usize, add: fn(T, T) -> T) {
     for r in rows.chunks_exact_mut(row) {
         if bands == 1 {
             // One running sum, without an index per sample.
             if let Some((first, rest)) = r.split_first_mut() {
                 let mut acc = *first;
                 for v in rest {
-                    acc = acc.wrapping_add_(*v);
+                    acc = add(acc, *v);
                     *v = acc;
                 }
             }
         } else {
             for i in bands..r.len() {
-                r[i] = r[i].wrapping_add_(r[i - bands]);
+                r[i] = add(r[i], r[i - bands]);
             }
         }
-    }
-}
-
-/// Wrapping addition of the integer sample types.
-trait WrappingAdd {
-    fn wrapping_add_(self, other: Self) -> Self;
-}
-
-impl WrappingAdd for u8 {
-    fn wrapping_add_(self, other: Self) -> Self {
-        self.wrapping_add(other)
-    }
-}
-
-impl WrappingAdd for u16 {
-    fn wrapping_add_(self, other: Self) -> Self {
-        self.wrapping_add(other)
     }
 }
 
@@ -293,7 +276,7 @@ pub(crate) fn decode_u16(
         .map(|b| u16::from_le_bytes([b[0], b[1]]))
         .collect();
     if encoding.predictor == Predictor::Horizontal {
-        undo_horizontal(&mut out, s.row, s.bands);
+        undo_horizontal(&mut out, s.row, s.bands, u16::wrapping_add);
     }
     Ok(out)
 }

@@ -268,12 +268,6 @@ pub fn tiles_within<T: Sample>(
 /// The tiles of [`tiles_within`] for base window `w`, each with the windows it reads, level
 /// by level from the base up to its own.
 fn chains_within(grid: &TileGrid, w: Window) -> Vec<(TileKey, Vec<Window>)> {
-    let contains = |outer: Window, inner: Window| {
-        inner.col >= outer.col
-            && inner.row >= outer.row
-            && inner.col_end() <= outer.col_end()
-            && inner.row_end() <= outer.row_end()
-    };
     let mut out = Vec::new();
     let (w0, h0) = grid.sizes[0];
     for level in 0..grid.levels() {
@@ -303,7 +297,7 @@ fn chains_within(grid: &TileGrid, w: Window) -> Vec<(TileKey, Vec<Window>)> {
                     chain.push(grid.steps[l].source_window(above));
                 }
                 chain.reverse();
-                if contains(w, chain[0]) {
+                if w.contains(&chain[0]) {
                     out.push((key, chain));
                 }
             }
