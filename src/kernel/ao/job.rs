@@ -8,7 +8,7 @@
 
 use std::ops::Range;
 
-use super::sweep::Sweep;
+use super::sweep::{Sweep, SweepLanes};
 use super::taps::{Level, RowTaps};
 use super::{BAND_ROWS, EXIT_CHUNK};
 use crate::grid::CellSize;
@@ -62,7 +62,7 @@ impl From<FlatPlan> for FlatConsts {
 
 impl Job<'_> {
     #[inline(always)]
-    pub(super) fn run<L: Lanes>(&self, out: &mut [f32]) {
+    pub(super) fn run<L: SweepLanes>(&self, out: &mut [f32]) {
         let core = self.dem.core();
         let width = core.width;
         let subs = self.sub_origins();
@@ -218,7 +218,7 @@ impl Job<'_> {
     /// and squared gradients `g` (`b` rows of the core's width each) into `out` (as many).
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn band<L: Lanes>(
+    fn band<L: SweepLanes>(
         &self,
         taps: &RowTaps,
         r0: usize,
@@ -267,29 +267,57 @@ impl Job<'_> {
             let (z0, g) = (&z0[part.clone()], &g[part]);
             match (flat, plain, self.approx) {
                 (Some(f), true, false) => {
-                    self.sweep::<L, true, false, false>(t, r, rows, pairs, z0, g, f, o, s)
+                    L::sweep_band::<true, false, false>(self, t, (r, rows, pairs), z0, g, f, o, s)
                 }
                 (Some(f), true, true) => {
-                    self.sweep::<L, true, false, true>(t, r, rows, pairs, z0, g, f, o, s)
+                    L::sweep_band::<true, false, true>(self, t, (r, rows, pairs), z0, g, f, o, s)
                 }
                 (Some(f), false, false) => {
-                    self.sweep::<L, true, true, false>(t, r, rows, pairs, z0, g, f, o, s)
+                    L::sweep_band::<true, true, false>(self, t, (r, rows, pairs), z0, g, f, o, s)
                 }
                 (Some(f), false, true) => {
-                    self.sweep::<L, true, true, true>(t, r, rows, pairs, z0, g, f, o, s)
+                    L::sweep_band::<true, true, true>(self, t, (r, rows, pairs), z0, g, f, o, s)
                 }
-                (None, true, false) => {
-                    self.sweep::<L, false, false, false>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
-                }
-                (None, true, true) => {
-                    self.sweep::<L, false, false, true>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
-                }
-                (None, false, false) => {
-                    self.sweep::<L, false, true, false>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
-                }
-                (None, false, true) => {
-                    self.sweep::<L, false, true, true>(t, r, rows, pairs, z0, g, NO_FLAT, o, s)
-                }
+                (None, true, false) => L::sweep_band::<false, false, false>(
+                    self,
+                    t,
+                    (r, rows, pairs),
+                    z0,
+                    g,
+                    NO_FLAT,
+                    o,
+                    s,
+                ),
+                (None, true, true) => L::sweep_band::<false, false, true>(
+                    self,
+                    t,
+                    (r, rows, pairs),
+                    z0,
+                    g,
+                    NO_FLAT,
+                    o,
+                    s,
+                ),
+                (None, false, false) => L::sweep_band::<false, true, false>(
+                    self,
+                    t,
+                    (r, rows, pairs),
+                    z0,
+                    g,
+                    NO_FLAT,
+                    o,
+                    s,
+                ),
+                (None, false, true) => L::sweep_band::<false, true, true>(
+                    self,
+                    t,
+                    (r, rows, pairs),
+                    z0,
+                    g,
+                    NO_FLAT,
+                    o,
+                    s,
+                ),
             }
         }
         // The rest of each row, strip by strip.

@@ -11,7 +11,124 @@ use super::job::{FlatConsts, Job};
 use super::strip::{bilinear_rel, finish_cells, flat_factor};
 use super::taps::{RowTaps, Tap};
 use super::{EXIT_CHUNK, EXIT_GROUP, SWEEP_STEPS};
-use crate::kernel::simd::Lanes;
+use crate::kernel::simd::{Lanes, Scalar};
+
+/// A back-end's band sweep ([`Job::sweep`]) compiled as a function of its own, one per
+/// back-end and variant, rather than inlined with the rest of the kernel into the
+/// back-end's entry point. Why: the hot loop needs nearly every vector register, and in
+/// one function of the whole kernel (every variant of the sweep, the strips, the row set-up)
+/// the register allocator's choices for it moved with unrelated code: a change elsewhere in
+/// the crate once made it keep a horizon in memory across steps, a store and reload on the
+/// loop's critical path that slowed the kernel by a quarter. On its own, the loop's
+/// allocation depends on the loop alone.
+pub(super) trait SweepLanes: Lanes {
+    /// [`Job::sweep`] with this back-end.
+    #[allow(clippy::too_many_arguments)]
+    fn sweep_band<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+        job: &Job<'_>,
+        taps: &RowTaps,
+        band: (usize, usize, usize),
+        z0: &[f32],
+        g2: &[f32],
+        flat: FlatConsts,
+        out: &mut [f32],
+        sweep: &mut Sweep,
+    );
+}
+
+impl SweepLanes for Scalar {
+    #[inline(never)]
+    fn sweep_band<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+        job: &Job<'_>,
+        taps: &RowTaps,
+        (r0, rows, pairs): (usize, usize, usize),
+        z0: &[f32],
+        g2: &[f32],
+        flat: FlatConsts,
+        out: &mut [f32],
+        sweep: &mut Sweep,
+    ) {
+        job.sweep::<Self, FLAT, FAST, APPROX>(taps, r0, rows, pairs, z0, g2, flat, out, sweep)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{FlatConsts, Job, RowTaps, Sweep, SweepLanes};
+    use crate::kernel::simd::{Avx2, Avx512};
+
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn sweep_avx2<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+        job: &Job<'_>,
+        taps: &RowTaps,
+        (r0, rows, pairs): (usize, usize, usize),
+        z0: &[f32],
+        g2: &[f32],
+        flat: FlatConsts,
+        out: &mut [f32],
+        sweep: &mut Sweep,
+    ) {
+        job.sweep::<Avx2, FLAT, FAST, APPROX>(taps, r0, rows, pairs, z0, g2, flat, out, sweep)
+    }
+
+    /// # Safety
+    /// The CPU must support AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    #[inline(never)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn sweep_avx512<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+        job: &Job<'_>,
+        taps: &RowTaps,
+        (r0, rows, pairs): (usize, usize, usize),
+        z0: &[f32],
+        g2: &[f32],
+        flat: FlatConsts,
+        out: &mut [f32],
+        sweep: &mut Sweep,
+    ) {
+        job.sweep::<Avx512, FLAT, FAST, APPROX>(taps, r0, rows, pairs, z0, g2, flat, out, sweep)
+    }
+
+    impl SweepLanes for Avx2 {
+        #[inline(always)]
+        fn sweep_band<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+            job: &Job<'_>,
+            taps: &RowTaps,
+            band: (usize, usize, usize),
+            z0: &[f32],
+            g2: &[f32],
+            flat: FlatConsts,
+            out: &mut [f32],
+            sweep: &mut Sweep,
+        ) {
+            // SAFETY: a value of this back-end is only ever used inside functions compiled
+            // for AVX2 and FMA, called only after the CPU was found to support them
+            // (`crate::kernel::simd`'s rule), and this is reached only from there.
+            unsafe { sweep_avx2::<FLAT, FAST, APPROX>(job, taps, band, z0, g2, flat, out, sweep) }
+        }
+    }
+
+    impl SweepLanes for Avx512 {
+        #[inline(always)]
+        fn sweep_band<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+            job: &Job<'_>,
+            taps: &RowTaps,
+            band: (usize, usize, usize),
+            z0: &[f32],
+            g2: &[f32],
+            flat: FlatConsts,
+            out: &mut [f32],
+            sweep: &mut Sweep,
+        ) {
+            // SAFETY: as for `Avx2`, with AVX-512F.
+            unsafe { sweep_avx512::<FLAT, FAST, APPROX>(job, taps, band, z0, g2, flat, out, sweep) }
+        }
+    }
+}
 
 /// Per-band state of a sweep ([`Job::sweep`]), kept between rows to reuse its memory.
 #[derive(Debug, Default)]
