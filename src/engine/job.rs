@@ -151,15 +151,15 @@ pub struct RenderJob {
     /// about 5 % longer in all, a cheap preset about 7 % shorter; docs/performance.md).
     pub stream_cog: bool,
     /// Whether the workers encode the COG's tiles of each block they compute, right after
-    /// its kernel ([`crate::io::block_tiles`]): its base tiles and the overview tiles made
-    /// of its cells alone (level 1 for blocks of twice the tile size), so that the finish
-    /// makes only the overview tiles that straddle blocks (and the tiles of blocks a resume
-    /// found done) and copies; else the finish makes every tile from the staging file. A
-    /// shard's workers encode into its tile pack likewise. The same bytes either way; only
-    /// for block sizes that are multiples of the COG's tile size, outputs whose first
-    /// overview level is half the base (even sizes) and a disk with room for the tiles
-    /// (`stream_cog` wins when both are set). On by default: the work is the same, but the
-    /// time after the last block shrinks to about 3 % of a render (docs/performance.md).
+    /// its kernel ([`crate::io::block_tiles`]): its base tiles, the overview tiles made of
+    /// its cells alone, and every overview tile the tiles stored so far complete (the
+    /// overviews built as the blocks arrive), so that the finish makes only the tiles of
+    /// blocks a resume found done or all nodata, and copies; else the finish makes every
+    /// tile from the staging file. A shard's workers encode into its tile pack likewise.
+    /// The same bytes either way; only for block sizes that are multiples of the COG's tile
+    /// size and a disk with room for the tiles (`stream_cog` wins when both are set). On by
+    /// default: the work is the same, but the time after the last block shrinks to under
+    /// 2 % of a render (docs/performance.md).
     pub encode_on_workers: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
     /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).

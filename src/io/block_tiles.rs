@@ -1,26 +1,29 @@
 //! A render's COG tiles encoded by the workers, block by block: each block computed is cut
 //! into the COG's base tiles, and reduced into the overview tiles that its cells alone make
-//! (level 1 for blocks of twice the tile size, level 2 for four times: [`tiles_within`]),
-//! all encoded on the worker that computed it, right after its kernel (so the encoding
-//! shares the core with nothing), into an unnamed [`TileFile`] beside the output. The
-//! finish then makes only what the workers did not with [`make_tiles`] (the overview tiles
-//! that straddle blocks and the levels above them: a level-1 tile from the staging file's
-//! cells, higher ones from the tiles below; the tiles of blocks a resume found done or that
-//! were all nodata, from the staging file), and lays out the COG by copying
-//! ([`BlockTiles::write_cog`]): the same bytes as a finish from the staging file alone.
+//! ([`tiles_within`]: level 1 for blocks of twice the tile size at even sizes, level 2 for
+//! four times), all encoded on the worker that computed it, right after its kernel, into an
+//! unnamed [`TileFile`] beside the output. The same worker then makes every overview tile
+//! that its tiles complete, from the tiles of the level below stored so far
+//! ([`overview_from_store`]), and in turn those these complete: so the overviews are built
+//! as the blocks arrive, at any size (at odd sizes the level-1 spans drift across tile
+//! edges and every level-1 tile is made this way, once its base tiles are in). The finish
+//! then makes only what the workers did not with [`make_tiles`] (the tiles of blocks a
+//! resume found done or that were all nodata, from the staging file, and the overview tiles
+//! over them), and lays out the COG by copying ([`BlockTiles::write_cog`]): the same bytes
+//! as a finish from the staging file alone.
 //!
 //! Only for block sizes that are multiples of the tile size (every base tile then lies in
-//! one block, [`crate::plan`]) and outputs whose first overview level is half the base
-//! (even sizes, [`TileGrid::first_level_halves`]: at odd sizes the level-1 spans drift
-//! across tile edges, the workers could make only base tiles, and the finish then made the
-//! overviews tile by tile from the staging file's cells more slowly than it reads its rows
-//! once); else the finish reads the staging file for every tile, as before. The staging file and its journal stay the durable state a resume starts from:
+//! one block, [`crate::plan`]); else the finish reads the staging file for every tile, as
+//! before. The staging file and its journal stay the durable state a resume starts from:
 //! the tiles here are only an early copy, gone with the process. Memory per worker, beyond
 //! its block: a copy of the block's samples for several bands (one band is read in place),
-//! the overview cells of one tile at a time and one tile's encoding.
+//! and for one tile at a time its source window one level down (under `(2 tile + 2)^2`
+//! pixels), one decoded tile, its cells and its encoding.
 
+use std::collections::HashSet;
 use std::io::{Seek, Write};
 use std::path::Path;
+use std::sync::Mutex;
 
 use super::cog::{Tile, TileData};
 use super::cog_stream::{build_options, interleaved, StreamSample};
@@ -28,7 +31,9 @@ use super::sink::{CogOptions, OutputType, Overviews};
 use super::staged_cells::{Part, PartCells};
 use super::tiff::cog::{write_cog, GeoTags};
 use super::tiff::overview::Sample;
-use super::tiff::tiling::{make_tiles, tiles_within, NoStoredTiles, TileGrid, TileStyle};
+use super::tiff::tiling::{
+    make_tiles, overview_from_store, tiles_within, NoStoredTiles, TileGrid, TileStyle,
+};
 use super::tile_store::{TileFile, TileKey};
 use crate::error::{Error, Result};
 use crate::plan::BlockPlan;
@@ -97,15 +102,13 @@ pub struct BlockTiles {
     cog: CogOptions,
     /// Set when a put failed: the store is then not used (the staging file has every block).
     failed: std::sync::atomic::AtomicBool,
+    /// Every tile a worker has set out to store, so that each is made and stored once.
+    claimed: Mutex<HashSet<TileKey>>,
 }
 
 impl BlockTiles {
     /// The store for a `size` output of `output_type` with `cog`'s layout, rendered in
-    /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles,
-    /// or when the first overview level is not half the base (odd sizes): the workers could
-    /// then make only the base tiles, and a finish making the overviews from the staging
-    /// file's cells, tile by tile, costs more than one reading its rows once
-    /// (docs/performance.md).
+    /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles.
     pub fn new(
         size: (usize, usize),
         output_type: OutputType,
@@ -113,10 +116,7 @@ impl BlockTiles {
         block_size: usize,
         output: &Path,
     ) -> Result<Option<Self>> {
-        if block_size == 0
-            || !block_size.is_multiple_of(cog.block_size)
-            || !grid_for(size, output_type, cog).first_level_halves()
-        {
+        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
             return Ok(None);
         }
         let dir = super::tiff::from_staging::spill_dir_of(output);
@@ -137,6 +137,7 @@ impl BlockTiles {
             output_type,
             cog: *cog,
             failed: std::sync::atomic::AtomicBool::new(false),
+            claimed: Mutex::new(HashSet::new()),
         }
     }
 
@@ -205,9 +206,53 @@ impl BlockTiles {
             message: format!("block {w} has samples of another type or size"),
         })?;
         let style = style_for::<T>(self.output_type, &self.cog);
+        let mut made = Vec::new();
         tiles_within(&self.grid, &style, w, &cells, &mut |key, bytes| {
-            self.store.put(key, bytes)
-        })
+            if self.claim(key) {
+                self.store.put(key, bytes)?;
+                made.push(key);
+            }
+            Ok(())
+        })?;
+        self.make_completed(&style, made)
+    }
+
+    /// Claims tile `key` for the calling worker: false if another has claimed it (and
+    /// makes the same bytes).
+    fn claim(&self, key: TileKey) -> bool {
+        self.claimed
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(key)
+    }
+
+    /// Makes every overview tile that the tiles `made` complete: those whose sources are now
+    /// all stored, from them ([`overview_from_store`]), and in turn those these complete. So
+    /// the overviews are made as the blocks arrive, on the workers, and the finish is left
+    /// only the tiles of blocks not computed in this run (resumed or all nodata). Each tile
+    /// is claimed before it is made: when two workers store the last two sources of a tile
+    /// at once, the store's lock orders them and the second sees both.
+    fn make_completed<T: Sample>(
+        &self,
+        style: &TileStyle<T>,
+        mut made: Vec<TileKey>,
+    ) -> Result<()> {
+        while let Some(key) = made.pop() {
+            for up in self.grid.readers(key) {
+                let complete = !self.store.contains(up)
+                    && self
+                        .grid
+                        .sources(up)
+                        .iter()
+                        .all(|&s| self.store.contains(s));
+                if complete && self.claim(up) {
+                    let bytes = overview_from_store(&self.grid, style, &self.store, up)?;
+                    self.store.put(up, &bytes)?;
+                    made.push(up);
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Makes the tiles the workers did not from the staging file at `staging` (every block
@@ -239,6 +284,23 @@ impl BlockTiles {
         fin: &Path,
         progress: &mut dyn FnMut(f64),
     ) -> Result<()> {
+        // Progress moves as the tiles are copied: the making, if any, is told only once done.
+        if self.store.len() < self.grid.total() {
+            self.make_rest::<T>(staging, plan)?;
+        }
+        progress(0.5);
+        copy_cog::<T, W>(
+            out,
+            fin,
+            (self.size, self.output_type, &self.cog),
+            geo,
+            &|k| self.store.get(k),
+            &mut |f| progress(0.5 + 0.5 * f),
+        )
+    }
+
+    /// Makes the tiles the workers did not, from the staging file at `staging`.
+    fn make_rest<T: StreamSample>(&self, staging: &Path, plan: &BlockPlan) -> Result<()> {
         let cells = PartCells::<T>::open(
             staging.parent().unwrap_or(Path::new(".")),
             plan.clone(),
@@ -253,8 +315,6 @@ impl BlockTiles {
             )],
         )?;
         let group = plan.block_size.div_ceil(self.grid.tile());
-        // Progress moves as the tiles are copied: the making (a third of the tiles, the
-        // overviews, on every core) is told only once done.
         make_tiles(
             &self.grid,
             &style_for::<T>(self.output_type, &self.cog),
@@ -264,16 +324,6 @@ impl BlockTiles {
             group,
             &self.store,
             &|_| {},
-        )?;
-        progress(0.5);
-        drop(cells);
-        copy_cog::<T, W>(
-            out,
-            fin,
-            (self.size, self.output_type, &self.cog),
-            geo,
-            &|k| self.store.get(k),
-            &mut |f| progress(0.5 + 0.5 * f),
         )
     }
 }
@@ -282,9 +332,10 @@ impl BlockTiles {
 mod tests {
     use super::*;
     use crate::grid::Window;
+    use crate::io::tiff::tiling::BaseCells;
 
     #[test]
-    fn blocks_that_do_not_hold_whole_tiles_or_odd_sizes_get_no_store() {
+    fn blocks_that_do_not_hold_whole_tiles_get_no_store() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("o.tif");
         let cog = CogOptions::default();
@@ -292,15 +343,9 @@ mod tests {
             let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, block, &out).unwrap();
             assert_eq!(s.is_some(), some, "block {block}");
         }
-        // An odd size: the first overview level is not half the base.
+        // Odd sizes too: their first overview level is made from the stored base tiles.
         let odd = BlockTiles::new((1001, 1000), OutputType::U8, &cog, 1024, &out).unwrap();
-        assert!(odd.is_none(), "odd width");
-        let none = CogOptions {
-            overviews: Overviews::None,
-            ..cog
-        };
-        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &none, 1024, &out).unwrap();
-        assert!(odd.is_some(), "odd width without overviews");
+        assert!(odd.is_some(), "odd width");
         let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, 1024, &out)
             .unwrap()
             .unwrap();
@@ -311,5 +356,152 @@ mod tests {
         assert!(s.usable());
         s.put(&bad);
         assert!(!s.usable(), "a block of another type is refused");
+    }
+
+    /// A whole image's cells, read as the finish reads the staging file's.
+    struct Image<T> {
+        width: usize,
+        cells: Vec<T>,
+    }
+
+    impl<T: Copy + Sync> BaseCells<T> for Image<T> {
+        fn read(&self, w: Window) -> Result<Vec<T>> {
+            let mut v = Vec::with_capacity(w.cells());
+            for r in w.row..w.row_end() {
+                v.extend_from_slice(
+                    &self.cells[r * self.width + w.col..r * self.width + w.col_end()],
+                );
+            }
+            Ok(v)
+        }
+    }
+
+    /// Puts the blocks of `block` cells of `cells` (`size`) in a scrambled order from two
+    /// threads, then checks that the store holds every tile of every level, each the bytes
+    /// that [`make_tiles`] makes from the whole image (what the finish would make).
+    fn every_tile_made_as_blocks_arrive<T: StreamSample>(
+        size: (usize, usize),
+        block: usize,
+        cog: &CogOptions,
+        output_type: OutputType,
+        cells: Vec<T>,
+        data: impl Fn(Vec<T>) -> TileData + Sync,
+    ) {
+        let what = format!("{size:?} in blocks of {block}, tiles of {}", cog.block_size);
+        let dir = tempfile::tempdir().unwrap();
+        let store = BlockTiles::new(size, output_type, cog, block, &dir.path().join("o.tif"))
+            .unwrap()
+            .expect("blocks of whole tiles");
+        let (w, h) = size;
+        let mut blocks = Vec::new();
+        for r in (0..h).step_by(block) {
+            for c in (0..w).step_by(block) {
+                blocks.push(Window::new(c, r, block.min(w - c), block.min(h - r)));
+            }
+        }
+        // Neither plan order nor its reverse: a stride through the blocks.
+        let n = blocks.len();
+        let stride = (n / 2 + 1..).find(|s| gcd(*s, n) == 1).unwrap();
+        let order: Vec<Window> = (0..n).map(|i| blocks[i * stride % n]).collect();
+        let image = Image { width: w, cells };
+        std::thread::scope(|scope| {
+            for half in 0..2 {
+                let (store, order, image, data) = (&store, &order, &image, &data);
+                scope.spawn(move || {
+                    for b in order.iter().skip(half).step_by(2) {
+                        let cells = image.read(*b).unwrap();
+                        store.put(&Tile {
+                            window: *b,
+                            data: data(cells),
+                        });
+                    }
+                });
+            }
+        });
+        assert!(store.usable(), "{what}: every put succeeded");
+        let grid = grid_for(size, output_type, cog);
+        assert_eq!(store.store.len(), grid.total(), "{what}: every tile made");
+        let reference = TileFile::unnamed_in(dir.path()).unwrap();
+        let style = style_for::<T>(output_type, cog);
+        make_tiles(
+            &grid,
+            &style,
+            &image,
+            &NoStoredTiles,
+            &|_| true,
+            1,
+            &reference,
+            &|_| {},
+        )
+        .unwrap();
+        for key in reference.keys() {
+            assert!(
+                store.store.get(key).unwrap() == reference.get(key).unwrap(),
+                "{what}: tile {key:?}"
+            );
+        }
+    }
+
+    fn gcd(a: usize, b: usize) -> usize {
+        if b == 0 {
+            a
+        } else {
+            gcd(b, a % b)
+        }
+    }
+
+    #[test]
+    fn overviews_made_as_blocks_arrive_are_the_finishs_at_any_size() {
+        let cog = |tile: usize| CogOptions {
+            block_size: tile,
+            ..CogOptions::default()
+        };
+        // u8 with a nodata corner (0), odd and even sizes, blocks of one, two and four tiles.
+        for (size, block, tile) in [
+            ((1001, 777), 512, 256),
+            ((1024, 1024), 512, 256),
+            ((1300, 901), 256, 256),
+            ((1537, 1100), 1024, 256),
+        ] {
+            let (w, h) = size;
+            let cells: Vec<u8> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = (i % w, i / w);
+                    if x + y < 300 {
+                        0
+                    } else {
+                        (1 + (x * 7 + y * 13 + x * y / 64) % 255) as u8
+                    }
+                })
+                .collect();
+            every_tile_made_as_blocks_arrive(
+                size,
+                block,
+                &cog(tile),
+                OutputType::U8,
+                cells,
+                TileData::U8,
+            );
+        }
+        // f32 with NaN nodata, an odd size.
+        let (w, h) = (901, 613);
+        let cells: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                if (x / 40 + y / 40) % 7 == 0 {
+                    f32::NAN
+                } else {
+                    ((x as f32 * 0.013).sin() * (y as f32 * 0.021).cos()).abs()
+                }
+            })
+            .collect();
+        every_tile_made_as_blocks_arrive(
+            (w, h),
+            512,
+            &cog(256),
+            OutputType::F32,
+            cells,
+            TileData::F32,
+        );
     }
 }

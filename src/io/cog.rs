@@ -22,9 +22,9 @@
 //!    `OUT.partial.cog.tif` with the [`super::sink::CogOptions`] (codec, level, tile size,
 //!    overviews and their resampling; by default DEFLATE, 512, AVERAGE overviews) and the
 //!    staging file's metadata, written by terrain-ao's own COG writer ([`super::tiff`]). By
-//!    default the workers have encoded each block's base tiles and the overview tiles its
-//!    cells alone make ([`super::block_tiles`]), so the finish makes only the tiles that
-//!    straddle blocks (and those of blocks a resume found done) and copies. An assembly
+//!    default the workers have encoded each block's base tiles and the overview tiles as
+//!    the blocks completed them ([`super::block_tiles`]), so the finish makes only the
+//!    tiles of blocks a resume found done or all nodata (and those over them) and copies. An assembly
 //!    copies its shards' tiles likewise, and a render with `stream_cog` has built the COG
 //!    as its blocks came ([`super::cog_stream`]). Otherwise (block sizes that are not
 //!    multiples of the tile size, or `encode_on_workers` off) the staging file is read once,

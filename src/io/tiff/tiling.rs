@@ -18,7 +18,9 @@
 //!
 //! Also [`tiles_within`]: the tiles one block's cells alone make, with the same arithmetic,
 //! made serially on the calling thread from those cells (a worker's, right after the
-//! block's kernel: [`crate::io::block_tiles`]).
+//! block's kernel: [`crate::io::block_tiles`]), and [`overview_from_store`]: one overview
+//! tile from the stored tiles below it, which the same worker makes once the last of them
+//! is in (so the overviews are built as the blocks arrive).
 
 use rayon::prelude::*;
 
@@ -60,13 +62,6 @@ impl TileGrid {
         }
     }
 
-    /// Whether the first overview level (if any) is exactly half the base each way: then
-    /// every overview tile of it lies over whole base tiles ([`tiles_within`] makes them
-    /// from blocks of twice the tile size); else its spans drift across tile edges.
-    pub fn first_level_halves(&self) -> bool {
-        self.steps.first().is_none_or(LevelStep::halves)
-    }
-
     /// Levels, the base included.
     pub fn levels(&self) -> usize {
         self.sizes.len()
@@ -98,6 +93,38 @@ impl TileGrid {
         let (w, h) = self.sizes[level];
         let t = self.tile;
         Window::new(col * t, row * t, t.min(w - col * t), t.min(h - row * t))
+    }
+
+    /// The tiles of the level above tile `key`'s that read it ([`Self::sources`]); none
+    /// at the top level.
+    pub fn readers(&self, key: TileKey) -> Vec<TileKey> {
+        let (level, _, _) = key;
+        if level + 1 >= self.levels() {
+            return Vec::new();
+        }
+        let w = self.window(key);
+        let (wl, hl) = self.sizes[level];
+        let (wu, hu) = self.sizes[level + 1];
+        let t = self.tile;
+        let (cols, rows) = self.tiles(level + 1);
+        // Those over `w` scaled to the level above, one more on each side for spans that
+        // reach past the scaled edge.
+        let c0 = (w.col * wu / wl / t).saturating_sub(1);
+        let r0 = (w.row * hu / hl / t).saturating_sub(1);
+        let c1 = (w.col_end() * wu)
+            .div_ceil(wl)
+            .div_ceil(t)
+            .saturating_add(1)
+            .min(cols);
+        let r1 = (w.row_end() * hu)
+            .div_ceil(hl)
+            .div_ceil(t)
+            .saturating_add(1)
+            .min(rows);
+        (r0..r1)
+            .flat_map(|r| (c0..c1).map(move |c| (level + 1, c, r)))
+            .filter(|&k| self.sources(k).contains(&key))
+            .collect()
     }
 
     /// The keys of the tiles of `level - 1` that tile `key` of `level >= 1` reads.
@@ -187,18 +214,58 @@ pub fn make_tiles<T: Sample>(
             } else {
                 overview_cells(grid, style, base, stored, out, key)?
             };
-            let bytes = encode_tile(
-                T::as_samples(&padded(grid, style.fill(), key, &cells)),
-                grid.tile,
-                grid.bands,
-                &style.encoding,
-            )?;
-            out.put(key, &bytes)?;
+            out.put(key, &encoded(grid, style, key, &cells)?)?;
             progress(1);
             Ok::<(), Error>(())
         })?;
     }
     Ok(())
+}
+
+/// The encoding of tile `key` from the cells of its window.
+fn encoded<T: Sample>(
+    grid: &TileGrid,
+    style: &TileStyle<T>,
+    key: TileKey,
+    cells: &[T],
+) -> Result<Vec<u8>> {
+    encode_tile(
+        T::as_samples(&padded(grid, style.fill(), key, cells)),
+        grid.tile,
+        grid.bands,
+        &style.encoding,
+    )
+}
+
+/// The encoded overview tile `key` made from the tiles of the level below, all of which
+/// ([`TileGrid::sources`]) must be in `store`: as [`make_tiles`] makes it, the same bytes.
+/// Memory: its source window, one decoded tile and its own cells.
+pub fn overview_from_store<T: Sample>(
+    grid: &TileGrid,
+    style: &TileStyle<T>,
+    store: &TileFile,
+    key: TileKey,
+) -> Result<Vec<u8>> {
+    let cells = overview_cells(grid, style, &NoBaseCells, store, store, key)?;
+    encoded(grid, style, key, &cells)
+}
+
+/// Base cells that are never read: every tile read is stored.
+struct NoBaseCells;
+
+impl<T> BaseCells<T> for NoBaseCells {
+    fn read(&self, window: Window) -> Result<Vec<T>> {
+        Err(Error::Internal {
+            stage: "tile pyramid",
+            message: format!("base cells {window} were read where their tiles were stored"),
+        })
+    }
+}
+
+impl StoredTiles for TileFile {
+    fn get(&self, key: TileKey) -> Result<Option<Vec<u8>>> {
+        TileFile::get(self, key)
+    }
 }
 
 /// Every tile, of every level, whose cells depend only on the base cells of `w`: the base
@@ -252,12 +319,7 @@ pub fn tiles_within<T: Sample>(
             }
             src.into_owned()
         };
-        encode_tile(
-            T::as_samples(&padded(grid, style.fill(), *key, &tile_cells)),
-            grid.tile,
-            nb,
-            &style.encoding,
-        )
+        encoded(grid, style, *key, &tile_cells)
     };
     for chain in &work {
         put(chain.0, &make(chain)?)?;
