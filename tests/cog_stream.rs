@@ -197,9 +197,11 @@ fn the_streamed_cog_is_the_cog_of_the_staging_file_byte_for_byte() {
             FinishedBy::TerrainAo,
             "{what}: without the stream the finish reads the staging file"
         );
-        // The workers encode the tiles only when every base tile lies in one block (at any
-        // size: bigtujunga's are odd).
-        let aligned = block % cog.block_size == 0;
+        // The workers encode the tiles only when every base tile lies in one block, and the
+        // first overview level is half the base (bigtujunga's odd sizes: not).
+        let size = gdal::Dataset::open(input).unwrap().raster_size();
+        let aligned = block % cog.block_size == 0
+            && terrain_ao::io::block_tiles::grid_for(size, output_type, &cog).first_level_halves();
         assert_eq!(
             render(input, &workers, Mode::Workers, &edit),
             if aligned {

@@ -136,8 +136,8 @@ pub struct PackReport {
 /// (blocks `run` of the plan), unless a pack of this journal is already there, as a progress
 /// phase of its own. `workers` is the pack being written at its temporary name with the
 /// tiles this run's workers encoded as its blocks came ([`crate::io::block_tiles`]: base
-/// tiles and the overview tiles of one block's cells), if they did: only the rest is made
-/// here.
+/// tiles and the overview tiles the shard's blocks completed), if they did: only the rest is
+/// made here.
 pub(crate) fn write_shard_pack(
     part: &Path,
     shard_index: usize,

@@ -154,10 +154,12 @@ pub struct RenderJob {
     /// its kernel ([`crate::io::block_tiles`]): its base tiles, the overview tiles made of
     /// its cells alone, and every overview tile the tiles stored so far complete (the
     /// overviews built as the blocks arrive), so that the finish makes only the tiles of
-    /// blocks a resume found done or all nodata, and copies; else the finish makes every
-    /// tile from the staging file. A shard's workers encode into its tile pack likewise.
-    /// The same bytes either way; only for block sizes that are multiples of the COG's tile
-    /// size and a disk with room for the tiles (`stream_cog` wins when both are set). On by
+    /// blocks a resume found done or all nodata (and those over them), and copies; else the
+    /// finish makes every tile from the staging file. A shard's workers encode into its
+    /// tile pack likewise. The same bytes either way; only for block sizes that are
+    /// multiples of the COG's tile size, outputs whose first overview level is half the base
+    /// (even sizes; a shard's pack takes odd sizes too) and a disk with room for the tiles
+    /// (`stream_cog` wins when both are set). On by
     /// default: the work is the same, but the time after the last block shrinks to under
     /// 2 % of a render (docs/performance.md).
     pub encode_on_workers: bool,

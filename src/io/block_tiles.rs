@@ -5,16 +5,21 @@
 //! unnamed [`TileFile`] beside the output. The same worker then makes every overview tile
 //! that its tiles complete, from the tiles of the level below stored so far
 //! ([`overview_from_store`]), and in turn those these complete: so the overviews are built
-//! as the blocks arrive, at any size (at odd sizes the level-1 spans drift across tile
-//! edges and every level-1 tile is made this way, once its base tiles are in). The finish
-//! then makes only what the workers did not with [`make_tiles`] (the tiles of blocks a
-//! resume found done or that were all nodata, from the staging file, and the overview tiles
-//! over them), and lays out the COG by copying ([`BlockTiles::write_cog`]): the same bytes
-//! as a finish from the staging file alone.
+//! as the blocks arrive. The finish then makes only what the workers did not with
+//! [`make_tiles`] (the tiles of blocks a resume found done or that were all nodata, from
+//! the staging file, and the overview tiles over them), and lays out the COG by copying
+//! ([`BlockTiles::write_cog`]): the same bytes as a finish from the staging file alone.
 //!
 //! Only for block sizes that are multiples of the tile size (every base tile then lies in
-//! one block, [`crate::plan`]); else the finish reads the staging file for every tile, as
-//! before. The staging file and its journal stay the durable state a resume starts from:
+//! one block, [`crate::plan`]) and outputs whose first overview level is half the base
+//! (even sizes, [`TileGrid::first_level_halves`]); else the finish reads the staging file
+//! for every tile, as before. At odd sizes the level-1 spans drift across tile edges, so a
+//! level-1 tile over a block edge would be made from up to nine decoded base tiles (for a
+//! sliver of a cell or two of most of them): decoding the base about twice over made such
+//! renders slower in all than the staging file's one pass over its rows
+//! (docs/performance.md). A shard's pack takes them at any size ([`BlockTiles::for_pack`]): its
+//! alternative is the same tiles from its part file, one at a time. The staging file and
+//! its journal stay the durable state a resume starts from:
 //! the tiles here are only an early copy, gone with the process. Memory per worker, beyond
 //! its block: a copy of the block's samples for several bands (one band is read in place),
 //! and for one tile at a time its source window one level down (under `(2 tile + 2)^2`
@@ -108,7 +113,9 @@ pub struct BlockTiles {
 
 impl BlockTiles {
     /// The store for a `size` output of `output_type` with `cog`'s layout, rendered in
-    /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles.
+    /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles,
+    /// or when the first overview level is not half the base (odd sizes: see the module
+    /// docs).
     pub fn new(
         size: (usize, usize),
         output_type: OutputType,
@@ -116,7 +123,10 @@ impl BlockTiles {
         block_size: usize,
         output: &Path,
     ) -> Result<Option<Self>> {
-        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
+        if block_size == 0
+            || !block_size.is_multiple_of(cog.block_size)
+            || !grid_for(size, output_type, cog).first_level_halves()
+        {
             return Ok(None);
         }
         let dir = super::tiff::from_staging::spill_dir_of(output);
@@ -164,7 +174,8 @@ impl BlockTiles {
     }
 
     /// Encodes the tiles of a computed block (on the calling worker) into the store: its
-    /// base tiles and the overview tiles made of its cells alone ([`tiles_within`]).
+    /// base tiles, the overview tiles made of its cells alone ([`tiles_within`]) and those
+    /// that these complete (made from the stored tiles below them).
     /// A failure (a full disk under the store, say) only makes the store unusable: the
     /// staging file holds the block, and the finish then reads it for every tile.
     pub fn put(&self, tile: &Tile) {
@@ -335,7 +346,7 @@ mod tests {
     use crate::io::tiff::tiling::BaseCells;
 
     #[test]
-    fn blocks_that_do_not_hold_whole_tiles_get_no_store() {
+    fn blocks_that_do_not_hold_whole_tiles_or_odd_sizes_get_no_store() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("o.tif");
         let cog = CogOptions::default();
@@ -343,9 +354,19 @@ mod tests {
             let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, block, &out).unwrap();
             assert_eq!(s.is_some(), some, "block {block}");
         }
-        // Odd sizes too: their first overview level is made from the stored base tiles.
+        // An odd size: the first overview level is not half the base.
         let odd = BlockTiles::new((1001, 1000), OutputType::U8, &cog, 1024, &out).unwrap();
-        assert!(odd.is_some(), "odd width");
+        assert!(odd.is_none(), "odd width");
+        let none = CogOptions {
+            overviews: Overviews::None,
+            ..cog
+        };
+        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &none, 1024, &out).unwrap();
+        assert!(odd.is_some(), "odd width without overviews");
+        // A shard's pack takes them at any size.
+        let pack = dir.path().join("o.tiles.tmp");
+        let odd = BlockTiles::for_pack((1001, 1000), OutputType::U8, &cog, 1024, &pack).unwrap();
+        assert!(odd.is_some(), "odd width in a pack");
         let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, 1024, &out)
             .unwrap()
             .unwrap();
@@ -389,7 +410,9 @@ mod tests {
     ) {
         let what = format!("{size:?} in blocks of {block}, tiles of {}", cog.block_size);
         let dir = tempfile::tempdir().unwrap();
-        let store = BlockTiles::new(size, output_type, cog, block, &dir.path().join("o.tif"))
+        // A shard's pack: the one store that takes odd sizes too.
+        let pack = dir.path().join("o.tiles.tmp");
+        let store = BlockTiles::for_pack(size, output_type, cog, block, &pack)
             .unwrap()
             .expect("blocks of whole tiles");
         let (w, h) = size;

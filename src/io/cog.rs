@@ -599,7 +599,7 @@ impl Staging {
 
 impl Staging {
     /// Turns the complete staging file into the COG at `spec.path` with the tiles the workers
-    /// encoded (`tiles`: base tiles and the overview tiles of one block's cells; the rest
+    /// encoded (`tiles`: base tiles and the overview tiles made as the blocks came; the rest
     /// made from those and the staging file, whose blocks are those of `plan`), then deletes
     /// the staging file. Uncommitted before, as for
     /// [`Staging::finish`]: on failure the staging file is made durable and `durable`

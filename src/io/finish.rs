@@ -233,7 +233,7 @@ pub enum FinishedBy {
     /// only copied them.
     Streamed,
     /// terrain-ao's own, from the tiles the workers encoded as the blocks came (base tiles
-    /// and the overview tiles of one block's cells, [`super::block_tiles`]) and the rest made
+    /// and the overview tiles the blocks completed, [`super::block_tiles`]) and the rest made
     /// from those and the staging file.
     WorkerTiles,
     /// terrain-ao's own ([`super::tiff`]) from the staging file: tiles encoded in parallel,

@@ -62,6 +62,14 @@ impl TileGrid {
         }
     }
 
+    /// Whether the first overview level (if any) is exactly half the base each way: then
+    /// every overview tile of it lies over whole base tiles ([`tiles_within`] makes them
+    /// from blocks of twice the tile size); else its spans drift across tile edges, and a
+    /// level-1 tile over a block edge reads slivers of up to nine base tiles.
+    pub fn first_level_halves(&self) -> bool {
+        self.steps.first().is_none_or(LevelStep::halves)
+    }
+
     /// Levels, the base included.
     pub fn levels(&self) -> usize {
         self.sizes.len()
@@ -273,7 +281,7 @@ impl StoredTiles for TileFile {
 /// it. `cells` are those of `w` (row-major, pixel-interleaved). Each tile is made as
 /// [`make_tiles`] makes it (the same arithmetic on the same cells: the same bytes) and
 /// encoded and handed to `put` one at a time: what a worker makes of the block it
-/// computed, so that a finish or an assembly makes only the tiles that straddle blocks. On
+/// computed, before it makes the tiles its block completes ([`overview_from_store`]). On
 /// the calling thread. Memory: a tile's cells and its encoding, and the cells of its source
 /// window one level down.
 ///
@@ -666,6 +674,44 @@ mod tests {
                     None => rest.get(*k).unwrap().unwrap(),
                 };
                 assert_eq!(&got, b, "{w}x{h} {resampling:?} {k:?} (own {})", own[k]);
+            }
+        }
+    }
+
+    #[test]
+    fn readers_are_the_inverse_of_sources() {
+        // Odd and even sizes, thin ones (ratios clamped), both resamplings' windows.
+        for (size, tile) in [
+            ((1001, 777), 256),
+            ((5001, 5001), 512),
+            ((4097, 1025), 256),
+            ((300, 10_001), 256),
+            ((2048, 2048), 512),
+            ((1, 1), 256),
+        ] {
+            for resampling in [Resampling::Average, Resampling::Nearest] {
+                let grid = TileGrid::new(size, tile, 1, true, resampling);
+                for level in 1..grid.levels() {
+                    let (cols, rows) = grid.tiles(level);
+                    for (c, r) in (0..rows).flat_map(|r| (0..cols).map(move |c| (c, r))) {
+                        let up = (level, c, r);
+                        for s in grid.sources(up) {
+                            assert!(
+                                grid.readers(s).contains(&up),
+                                "{size:?}/{tile} {resampling:?}: {up:?} reads {s:?}"
+                            );
+                        }
+                    }
+                    let (cols, rows) = grid.tiles(level - 1);
+                    for (c, r) in (0..rows).flat_map(|r| (0..cols).map(move |c| (c, r))) {
+                        let key = (level - 1, c, r);
+                        for up in grid.readers(key) {
+                            assert!(grid.sources(up).contains(&key), "{size:?}: {key:?}");
+                        }
+                    }
+                }
+                let top = (grid.levels() - 1, 0, 0);
+                assert!(grid.readers(top).is_empty(), "{size:?}: the top has no readers");
             }
         }
     }

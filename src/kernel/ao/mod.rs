@@ -28,7 +28,9 @@
 //! This module holds the public face, [`AoKernel`] (construction, block preparation, the halo,
 //! and the choice of back-end whose `#[target_feature]` entry points are here), and the loop
 //! constants; `taps` builds the per-row sample tables, `job` runs the rows of one call,
-//! `sweep` the interior loops and `strip` the remaining strips and the arithmetic they share.
+//! `sweep` the interior loops (with a `#[target_feature]` entry of their own per back-end,
+//! so that the hot loop is compiled apart from the rest) and `strip` the remaining strips
+//! and the arithmetic they share.
 
 mod job;
 mod strip;

@@ -5,7 +5,8 @@
 //! through every ray) and the per-sample arithmetic both share ([`Job::pair_steps`]: direct
 //! loads, doubled sines, halved weights, the early exit). Each cell sees the same operations
 //! in the same order (rays in order, steps in order) in either order, so both give the same
-//! bits as [`Job::strip`].
+//! bits as [`Job::strip`]. Each back-end's sweep is a function of its own ([`SweepLanes`],
+//! its `#[target_feature]` entry points beside the kernel's in `super`'s rule).
 
 use super::job::{FlatConsts, Job};
 use super::strip::{bilinear_rel, finish_cells, flat_factor};
@@ -105,9 +106,10 @@ mod x86 {
             out: &mut [f32],
             sweep: &mut Sweep,
         ) {
-            // SAFETY: a value of this back-end is only ever used inside functions compiled
-            // for AVX2 and FMA, called only after the CPU was found to support them
-            // (`crate::kernel::simd`'s rule), and this is reached only from there.
+            // SAFETY: this back-end's code runs only inside `run_avx2` (compiled for AVX2 and
+            // FMA, called only after the CPU was found to support them: the rule of
+            // `crate::kernel::simd`), the one caller of `Job::run::<Avx2>`, which is how this
+            // is reached.
             unsafe { sweep_avx2::<FLAT, FAST, APPROX>(job, taps, band, z0, g2, flat, out, sweep) }
         }
     }
@@ -124,7 +126,7 @@ mod x86 {
             out: &mut [f32],
             sweep: &mut Sweep,
         ) {
-            // SAFETY: as for `Avx2`, with AVX-512F.
+            // SAFETY: as for `Avx2`, through `run_avx512` (AVX-512F).
             unsafe { sweep_avx512::<FLAT, FAST, APPROX>(job, taps, band, z0, g2, flat, out, sweep) }
         }
     }
