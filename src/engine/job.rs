@@ -160,7 +160,7 @@ pub struct RenderJob {
     /// multiples of the COG's tile size, outputs whose first overview level is half the base
     /// (even sizes; a shard's pack takes odd sizes too) and a disk with room for the tiles
     /// (`stream_cog` wins when both are set). On by
-    /// default: the work is the same, but the time after the last block shrinks to under
+    /// default: the work is the same, but the time after the last block shrinks to about
     /// 2 % of a render (docs/performance.md).
     pub encode_on_workers: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed

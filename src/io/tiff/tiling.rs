@@ -711,7 +711,10 @@ mod tests {
                     }
                 }
                 let top = (grid.levels() - 1, 0, 0);
-                assert!(grid.readers(top).is_empty(), "{size:?}: the top has no readers");
+                assert!(
+                    grid.readers(top).is_empty(),
+                    "{size:?}: the top has no readers"
+                );
             }
         }
     }

@@ -53,83 +53,64 @@ impl SweepLanes for Scalar {
     }
 }
 
+/// A vector back-end's band sweep: its `#[target_feature]` function and its [`SweepLanes`]
+/// impl, which calls it. Arguments: the function's name, the back-end, its features, and
+/// the back-end's entry point in `super` (the only code its lanes run in).
+#[cfg(target_arch = "x86_64")]
+macro_rules! sweep_entry {
+    ($entry:ident, $lanes:ty, $features:literal, $via:literal) => {
+        #[doc = concat!(
+            "[`Job::sweep`] with `", stringify!($lanes), "`, reached only from `", $via, "`."
+        )]
+        ///
+        /// # Safety
+        #[doc = concat!("The CPU must support ", $features, ".")]
+        #[target_feature(enable = $features)]
+        #[inline(never)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $entry<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+            job: &Job<'_>,
+            taps: &RowTaps,
+            (r0, rows, pairs): (usize, usize, usize),
+            z0: &[f32],
+            g2: &[f32],
+            flat: FlatConsts,
+            out: &mut [f32],
+            sweep: &mut Sweep,
+        ) {
+            job.sweep::<$lanes, FLAT, FAST, APPROX>(taps, r0, rows, pairs, z0, g2, flat, out, sweep)
+        }
+
+        impl SweepLanes for $lanes {
+            #[inline(always)]
+            fn sweep_band<const FLAT: bool, const FAST: bool, const APPROX: bool>(
+                job: &Job<'_>,
+                taps: &RowTaps,
+                band: (usize, usize, usize),
+                z0: &[f32],
+                g2: &[f32],
+                flat: FlatConsts,
+                out: &mut [f32],
+                sweep: &mut Sweep,
+            ) {
+                // SAFETY: this back-end's code runs only inside its entry point in `super`
+                // (`run_avx2` or `run_avx512`, named by the invocation), compiled for the
+                // same features and called only after the CPU was found to support them
+                // (the rule of `crate::kernel::simd`): the one caller of `Job::run` with
+                // this back-end, which is how this is reached.
+                unsafe { $entry::<FLAT, FAST, APPROX>(job, taps, band, z0, g2, flat, out, sweep) }
+            }
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{FlatConsts, Job, RowTaps, Sweep, SweepLanes};
     use crate::kernel::simd::{Avx2, Avx512};
 
-    /// # Safety
-    /// The CPU must support AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    #[inline(never)]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn sweep_avx2<const FLAT: bool, const FAST: bool, const APPROX: bool>(
-        job: &Job<'_>,
-        taps: &RowTaps,
-        (r0, rows, pairs): (usize, usize, usize),
-        z0: &[f32],
-        g2: &[f32],
-        flat: FlatConsts,
-        out: &mut [f32],
-        sweep: &mut Sweep,
-    ) {
-        job.sweep::<Avx2, FLAT, FAST, APPROX>(taps, r0, rows, pairs, z0, g2, flat, out, sweep)
-    }
-
-    /// # Safety
-    /// The CPU must support AVX-512F.
-    #[target_feature(enable = "avx512f")]
-    #[inline(never)]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn sweep_avx512<const FLAT: bool, const FAST: bool, const APPROX: bool>(
-        job: &Job<'_>,
-        taps: &RowTaps,
-        (r0, rows, pairs): (usize, usize, usize),
-        z0: &[f32],
-        g2: &[f32],
-        flat: FlatConsts,
-        out: &mut [f32],
-        sweep: &mut Sweep,
-    ) {
-        job.sweep::<Avx512, FLAT, FAST, APPROX>(taps, r0, rows, pairs, z0, g2, flat, out, sweep)
-    }
-
-    impl SweepLanes for Avx2 {
-        #[inline(always)]
-        fn sweep_band<const FLAT: bool, const FAST: bool, const APPROX: bool>(
-            job: &Job<'_>,
-            taps: &RowTaps,
-            band: (usize, usize, usize),
-            z0: &[f32],
-            g2: &[f32],
-            flat: FlatConsts,
-            out: &mut [f32],
-            sweep: &mut Sweep,
-        ) {
-            // SAFETY: this back-end's code runs only inside `run_avx2` (compiled for AVX2 and
-            // FMA, called only after the CPU was found to support them: the rule of
-            // `crate::kernel::simd`), the one caller of `Job::run::<Avx2>`, which is how this
-            // is reached.
-            unsafe { sweep_avx2::<FLAT, FAST, APPROX>(job, taps, band, z0, g2, flat, out, sweep) }
-        }
-    }
-
-    impl SweepLanes for Avx512 {
-        #[inline(always)]
-        fn sweep_band<const FLAT: bool, const FAST: bool, const APPROX: bool>(
-            job: &Job<'_>,
-            taps: &RowTaps,
-            band: (usize, usize, usize),
-            z0: &[f32],
-            g2: &[f32],
-            flat: FlatConsts,
-            out: &mut [f32],
-            sweep: &mut Sweep,
-        ) {
-            // SAFETY: as for `Avx2`, through `run_avx512` (AVX-512F).
-            unsafe { sweep_avx512::<FLAT, FAST, APPROX>(job, taps, band, z0, g2, flat, out, sweep) }
-        }
-    }
+    sweep_entry!(sweep_avx2, Avx2, "avx2,fma", "run_avx2");
+    sweep_entry!(sweep_avx512, Avx512, "avx512f", "run_avx512");
 }
 
 /// Per-band state of a sweep ([`Job::sweep`]), kept between rows to reuse its memory.
