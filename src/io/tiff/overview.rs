@@ -475,7 +475,12 @@ impl LevelStep {
         let mut out = vec![fill; dst.cells() * nb];
         for (y, j) in (dst.row..dst.row_end()).enumerate() {
             let o = &mut out[y * dst.width * nb..(y + 1) * dst.width * nb];
-            if !self.reduce_row(j, dst.col..dst.col_end(), &rows, src_win.col, nb, nodata, o) {
+            // Only the rows this row reads (`rows` runs from `need.row` up, one per row):
+            // `reduce_row` looks its rows up among those it is given, so handing it the whole
+            // window's made a tile's reduction quadratic in its height.
+            let (start, end) = self.row_span(j);
+            let mine = &rows[start - need.row..end - need.row];
+            if !self.reduce_row(j, dst.col..dst.col_end(), mine, src_win.col, nb, nodata, o) {
                 return Err(invalid(
                     "window",
                     format!("{src_win} misses rows of {need}"),
