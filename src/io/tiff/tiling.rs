@@ -110,29 +110,38 @@ impl TileGrid {
         if level + 1 >= self.levels() {
             return Vec::new();
         }
-        let w = self.window(key);
-        let (wl, hl) = self.sizes[level];
-        let (wu, hu) = self.sizes[level + 1];
-        let t = self.tile;
-        let (cols, rows) = self.tiles(level + 1);
-        // Those over `w` scaled to the level above, one more on each side for spans that
-        // reach past the scaled edge.
-        let c0 = (w.col * wu / wl / t).saturating_sub(1);
-        let r0 = (w.row * hu / hl / t).saturating_sub(1);
-        let c1 = (w.col_end() * wu)
-            .div_ceil(wl)
-            .div_ceil(t)
-            .saturating_add(1)
-            .min(cols);
-        let r1 = (w.row_end() * hu)
-            .div_ceil(hl)
-            .div_ceil(t)
-            .saturating_add(1)
-            .min(rows);
-        (r0..r1)
-            .flat_map(|r| (c0..c1).map(move |c| (level + 1, c, r)))
+        let (cols, rows) = self.tiles_over(self.window(key), level, level + 1);
+        rows.flat_map(|r| cols.clone().map(move |c| (level + 1, c, r)))
             .filter(|&k| self.sources(k).contains(&key))
             .collect()
+    }
+
+    /// The columns and rows of the tiles of level `to` over window `w` of level `from`,
+    /// scaled, with one more on each side for spans that reach past the scaled edge: a
+    /// superset of those whose cells read `w` or that `w`'s cells read.
+    fn tiles_over(
+        &self,
+        w: Window,
+        from: usize,
+        to: usize,
+    ) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+        let (wf, hf) = self.sizes[from];
+        let (wt, ht) = self.sizes[to];
+        let t = self.tile;
+        let (cols, rows) = self.tiles(to);
+        let span = |start: usize, end: usize, to: usize, from: usize, n: usize| {
+            let first = (start * to / from / t).saturating_sub(1);
+            let last = (end * to)
+                .div_ceil(from)
+                .div_ceil(t)
+                .saturating_add(1)
+                .min(n);
+            first..last
+        };
+        (
+            span(w.col, w.col_end(), wt, wf, cols),
+            span(w.row, w.row_end(), ht, hf, rows),
+        )
     }
 
     /// The keys of the tiles of `level - 1` that tile `key` of `level >= 1` reads.
@@ -339,27 +348,11 @@ pub fn tiles_within<T: Sample>(
 /// by level from the base up to its own.
 fn chains_within(grid: &TileGrid, w: Window) -> Vec<(TileKey, Vec<Window>)> {
     let mut out = Vec::new();
-    let (w0, h0) = grid.sizes[0];
     for level in 0..grid.levels() {
-        // The tiles that can lie inside: those over `w` scaled to this level, one more on
-        // each side for spans that reach past the scaled edge.
-        let (wl, hl) = grid.sizes[level];
-        let t = grid.tile;
-        let (cols, rows) = grid.tiles(level);
-        let c0 = (w.col * wl / w0 / t).saturating_sub(1);
-        let r0 = (w.row * hl / h0 / t).saturating_sub(1);
-        let c1 = (w.col_end() * wl)
-            .div_ceil(w0)
-            .div_ceil(t)
-            .saturating_add(1)
-            .min(cols);
-        let r1 = (w.row_end() * hl)
-            .div_ceil(h0)
-            .div_ceil(t)
-            .saturating_add(1)
-            .min(rows);
-        for r in r0..r1 {
-            for c in c0..c1 {
+        // The tiles that can lie inside.
+        let (cols, rows) = grid.tiles_over(w, 0, level);
+        for r in rows {
+            for c in cols.clone() {
                 let key = (level, c, r);
                 let mut chain = vec![grid.window(key)];
                 for l in (0..level).rev() {
