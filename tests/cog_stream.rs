@@ -27,6 +27,18 @@ enum Mode {
 /// Renders `input` into `out` with the job `edit` makes of the defaults (radius 6 AO, 2
 /// threads), the COG made as `mode` says; returns who wrote the COG.
 fn render(input: &Path, out: &Path, mode: Mode, edit: &dyn Fn(&mut RenderJob)) -> FinishedBy {
+    render_report(input, out, mode, edit)
+        .cog_writer
+        .expect("a COG was written")
+}
+
+/// The same, returning the whole report.
+fn render_report(
+    input: &Path,
+    out: &Path,
+    mode: Mode,
+    edit: &dyn Fn(&mut RenderJob),
+) -> terrain_ao::engine::RenderReport {
     let mut job = RenderJob::new(input, out);
     job.threads = Some(2);
     if let terrain_ao::products::Product::Ao { params, .. } = &mut job.product {
@@ -35,8 +47,7 @@ fn render(input: &Path, out: &Path, mode: Mode, edit: &dyn Fn(&mut RenderJob)) -
     edit(&mut job);
     job.stream_cog = mode == Mode::Stream;
     job.encode_on_workers = mode == Mode::Workers;
-    let report = render_ao(&job, &NoProgress).expect("render");
-    report.cog_writer.expect("a COG was written")
+    render_ao(&job, &NoProgress).expect("render")
 }
 
 #[test]
@@ -154,6 +165,15 @@ fn the_streamed_cog_is_the_cog_of_the_staging_file_byte_for_byte() {
         (
             &bigtujunga,
             (
+                "rgb, aligned, zstd",
+                512,
+                rgb,
+                cog(Compression::Zstd, 512, Overviews::Auto, Resampling::Average),
+            ),
+        ),
+        (
+            &bigtujunga,
+            (
                 "u16, aligned, nearest",
                 1024,
                 OutputType::U16,
@@ -197,19 +217,26 @@ fn the_streamed_cog_is_the_cog_of_the_staging_file_byte_for_byte() {
             FinishedBy::TerrainAo,
             "{what}: without the stream the finish reads the staging file"
         );
-        // The workers encode the tiles only when every base tile lies in one block, and the
-        // first overview level is half the base (bigtujunga's odd sizes: not).
-        let size = gdal::Dataset::open(input).unwrap().raster_size();
-        let aligned = block % cog.block_size == 0
-            && terrain_ao::io::block_tiles::grid_for(size, output_type, &cog).first_level_halves();
+        // The workers encode the tiles only when every base tile lies in one block; at odd
+        // sizes (bigtujunga's) only the base tiles, the writer making the overview tiles
+        // from the staging file's strips as the blocks complete them.
+        let aligned = block % cog.block_size == 0;
+        let report = render_report(input, &workers, Mode::Workers, &edit);
         assert_eq!(
-            render(input, &workers, Mode::Workers, &edit),
-            if aligned {
+            report.cog_writer,
+            Some(if aligned {
                 FinishedBy::WorkerTiles
             } else {
                 FinishedBy::TerrainAo
-            },
+            }),
             "{what}: the workers' tiles"
+        );
+        // Every tile came from the workers and the overview feed: the finish only copies
+        // (no block of these is all nodata).
+        assert_eq!(
+            report.finish_made_tiles,
+            aligned.then_some(0),
+            "{what}: tiles the finish made"
         );
         let (a, b, c) = (
             std::fs::read(&streamed).unwrap(),

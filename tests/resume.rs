@@ -320,6 +320,8 @@ fn render_ok(what: &str, dem: &Path, out: &Path, args: &[&str]) -> (Summary, Str
 /// A clean render and how long it took.
 struct Reference {
     raster: Raster,
+    /// The file, overviews and all.
+    bytes: Vec<u8>,
     secs: f64,
 }
 
@@ -339,6 +341,7 @@ fn reference(dem: &Path, args: &[&str]) -> Arc<Reference> {
     let secs = t.elapsed().as_secs_f64();
     let r = Arc::new(Reference {
         raster: Raster::read(&out),
+        bytes: std::fs::read(&out).expect("clean output"),
         secs,
     });
     cache.insert(key, r.clone());
@@ -622,19 +625,36 @@ fn kill_and_resume(staging: &'static str) {
 /// A kill in the finish, with blocks written since the last commit (a commit every 0.1 s,
 /// not after every block): the finish starts without a last commit, so the journal lists
 /// fewer blocks than the file holds (never more), and the re-run resumes what it lists and
-/// computes the rest. Through the staging file's finish (unaligned blocks, odd size) and the
-/// workers' tiles (aligned blocks of an even-sized DEM). (That the journal follows the
+/// computes the rest, to the clean render's bytes. Through the staging file's finish
+/// (unaligned blocks, odd size), the workers' base tiles with the writer's overview feed
+/// (aligned blocks, odd size) and the workers' tiles (aligned blocks of an even-sized DEM). (That the journal follows the
 /// fsync is not observable by a kill, which keeps the page cache: only a power cut is.)
 #[test]
 fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
     let (fixture, _, _) = kill_fixture();
     let slovenia = dem_path("slovenia_lidar_1m_nan.tif");
-    let cases: [(&str, &Path, Vec<&str>, usize); 2] = [
+    let cases: [(&str, &Path, Vec<&str>, usize); 3] = [
         (
             "staging file's finish",
             &fixture,
             vec!["--output-type", "f32", "--block", "128", "--radius", "40"],
             128,
+        ),
+        // An odd size in aligned blocks: the resume's overview feed counts the blocks done.
+        (
+            "workers' base tiles and the overview feed",
+            &fixture,
+            vec![
+                "--output-type",
+                "f32",
+                "--block",
+                "256",
+                "--blocksize",
+                "256",
+                "--radius",
+                "40",
+            ],
+            256,
         ),
         (
             "workers' tiles",
@@ -696,6 +716,10 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
         }
         assert_eq!(s.blocks, n, "{what}: {stderr}");
         assert_same(what, &Raster::read(&out), &clean.raster);
+        assert!(
+            std::fs::read(&out).expect("resumed output") == clean.bytes,
+            "{what}: the resumed COG differs from the clean one (overviews, layout)"
+        );
     }
 }
 

@@ -156,10 +156,12 @@ pub struct RenderJob {
     /// overviews built as the blocks arrive), so that the finish makes only the tiles of
     /// blocks a resume found done or all nodata (and those over them), and copies; else the
     /// finish makes every tile from the staging file. A shard's workers encode into its
-    /// tile pack likewise. The same bytes either way; only for block sizes that are
-    /// multiples of the COG's tile size, outputs whose first overview level is half the base
-    /// (even sizes; a shard's pack takes odd sizes too) and a disk with room for the tiles
-    /// (`stream_cog` wins when both are set). On by
+    /// tile pack likewise. At odd sizes (the first overview level not half the base) the
+    /// workers encode only the base tiles, and the writer makes the overview tiles from the
+    /// staging file's strips as the blocks complete them (a fresh render whose feed fits in
+    /// the writer's share of the memory budget; else the finish reads the staging file). The
+    /// same bytes either way; only for block sizes that are multiples of the COG's tile
+    /// size and a disk with room for the tiles (`stream_cog` wins when both are set). On by
     /// default: the work is the same, but the time after the last block shrinks to about
     /// 2 % of a render (docs/performance.md).
     pub encode_on_workers: bool,

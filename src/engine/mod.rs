@@ -25,7 +25,11 @@
 //!   tiles (many per block slot of memory), so the workers ride through a commit. With
 //!   `RenderJob::stream_cog` a fresh render's writer also lays each block into the COG's
 //!   strips, whose tiles and overviews are encoded on rayon's global pool as the strips
-//!   complete ([`crate::io::cog_stream`]), so the finish only copies them.
+//!   complete ([`crate::io::cog_stream`]), so the finish only copies them. By default the
+//!   workers encode their blocks' COG tiles instead ([`crate::io::block_tiles`]); at odd
+//!   sizes only the base tiles, and the writer reads back each strip of one tile row of the
+//!   staging file once its blocks are in and makes the overview tiles from it (the
+//!   crate-private `io::overview_feed`).
 //!
 //! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
@@ -37,8 +41,9 @@
 //! threads + 2) computed (as many as fit, at least 2) and one written; the queues between
 //! the stages get what remains (at most 8 blocks, at least one each; the writer's share as
 //! encoded tiles, up to 64). What is left (`MemoryPlan::writer_bytes`) is the writer's for the
-//! COG it may build as the blocks come: that stream is not made, or dropped, when it would
-//! hold more (the finish then reads the staging file). A budget that cannot hold that is an error naming what the
+//! COG it may build as the blocks come, or for an odd-sized render's overview feed (its
+//! pyramid's bands, a strip read back and the tiles it completes): neither is made (the
+//! stream is dropped) when it would hold more, and the finish then reads the staging file. A budget that cannot hold that is an error naming what the
 //! fixed part (GDAL's cache and the overhead) takes and the smallest budget that holds the
 //! blocks, or a smaller `--block`; budgets whose bytes would not fit a `usize` are refused. Recycled buffers never outnumber those once in use at the same time
 //! ([`buffers`]). Not covered: GDAL's own overhead outside its cache (drivers, VRT
@@ -82,9 +87,10 @@ use stages::write::{WriteMsg, WriteStage};
 use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
 use crate::io::block_tiles::BlockTiles;
-use crate::io::cog::room_for_worker_tiles;
+use crate::io::cog::{room_for_worker_tiles, FinishedBy};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
+use crate::io::overview_feed::OverviewFeed;
 use crate::io::sink::{self, OutputSpec};
 use crate::io::source::DemSource;
 use crate::io::tile_store::pack_temporary_path;
@@ -255,15 +261,47 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     }
     // Else the workers may encode the tiles as they go (a resume's too: the finish makes
     // those of the blocks already done).
+    let size = (spec.width, spec.height);
+    let mut feed = None;
     let block_tiles = match &paths.cog {
         Some(cog) if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) => {
-            BlockTiles::new(
-                (spec.width, spec.height),
-                spec.output_type,
-                &spec.cog,
-                job.block_size,
-                cog,
-            )?
+            match BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, cog)? {
+                Some(tiles) => Some(tiles),
+                // Odd sizes: the workers encode the base tiles, and the writer makes the
+                // overview tiles from the staging file's strips as the blocks complete
+                // them (a resume's blocks done are in it already), if that fits in its
+                // share of the budget.
+                None => {
+                    feed = OverviewFeed::new(
+                        size,
+                        spec.output_type,
+                        &spec.cog,
+                        job.block_size,
+                        mem.writer_bytes,
+                    )?;
+                    if let Some(f) = feed.as_mut() {
+                        for &d in &done {
+                            let Some(pb) = plan.blocks.get(d) else {
+                                continue;
+                            };
+                            if f.filled(pb.output_window(&plan.window)).is_err() {
+                                feed = None;
+                                break;
+                            }
+                        }
+                    }
+                    match feed {
+                        Some(_) => BlockTiles::base_only(
+                            size,
+                            spec.output_type,
+                            &spec.cog,
+                            job.block_size,
+                            cog,
+                        )?,
+                        None => None,
+                    }
+                }
+            }
         }
         // A shard's workers encode into its pack (their blocks' tiles are all its own).
         None if job.shard.is_some()
@@ -358,6 +396,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     rx: write_rx,
                     buffers,
                     checkpoint: job.checkpoint,
+                    expected: pending.len(),
                     cog: paths.cog.as_deref(),
                     output_type: job.output_type,
                     aligned: job.block_size.is_multiple_of(TILE_SIZE),
@@ -365,6 +404,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     finish_room,
                     stream,
                     tiles: block_tiles.map(|t| (t, plan)),
+                    feed,
                 }
                 .run()
             })
@@ -397,6 +437,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         if let Ok((cpu, by)) = &write_result {
             report.writer_cpu = *cpu;
             report.cog_writer = *by;
+            if *by == Some(FinishedBy::WorkerTiles) {
+                report.finish_made_tiles = block_tiles.map(BlockTiles::finish_made);
+                if let Some(n) = report.finish_made_tiles {
+                    marks.mark(&format!("the finish made {n} tiles, copied the rest"));
+                }
+            }
         }
         let write_result = write_result.map(|_| ());
         // The first real cause wins: a writer failure makes the compute stage's send fail.

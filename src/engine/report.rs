@@ -47,6 +47,11 @@ pub struct RenderReport {
     /// Which writer made the COG: terrain-ao's own, or GDAL's COG driver when the own one's
     /// rows would not fit in the memory budget (`None`: no COG was made, e.g. a shard).
     pub cog_writer: Option<crate::io::cog::FinishedBy>,
+    /// Tiles the finish made itself (of blocks not computed in this run, or that the
+    /// workers and the writer's overview feed did not make), when the rest came from the
+    /// workers' store (`cog_writer` [`crate::io::cog::FinishedBy::WorkerTiles`]); else
+    /// `None`.
+    pub finish_made_tiles: Option<usize>,
     /// The most bytes of recycled block buffers (elevations, A values, encoded tiles) out at
     /// once during the blocks.
     pub recycled_peak_bytes: usize,

@@ -11,13 +11,17 @@
 //! ([`BlockTiles::write_cog`]): the same bytes as a finish from the staging file alone.
 //!
 //! Only for block sizes that are multiples of the tile size (every base tile then lies in
-//! one block, [`crate::plan`]) and outputs whose first overview level is half the base
-//! (even sizes, [`TileGrid::first_level_halves`]); else the finish reads the staging file
-//! for every tile, as before. At odd sizes the level-1 spans drift across tile edges, so a
-//! level-1 tile over a block edge would be made from up to nine decoded base tiles (for a
-//! sliver of a cell or two of most of them): decoding the base about twice over made such
-//! renders slower in all than the staging file's one pass over its rows
-//! (docs/performance.md). A shard's pack takes them at any size ([`BlockTiles::for_pack`]): its
+//! one block, [`crate::plan`]). When the first overview level is not half the base (odd
+//! sizes, [`TileGrid::first_level_halves`]), a level-1 tile over a block edge would be made
+//! from up to nine decoded base tiles (for a sliver of a cell or two of most of them):
+//! decoding the base about twice over made such renders slower in all than the staging
+//! file's one pass over its rows (docs/performance.md). So there the workers encode only
+//! the base tiles ([`BlockTiles::base_only`]), and the writer makes the overview tiles from
+//! the staging file's strips as the blocks complete them (the crate-private
+//! `io::overview_feed`, [`BlockTiles::put_encoded`]); without room for that feed in the
+//! memory budget, or on a resume, the finish reads the staging file for every tile
+//! ([`BlockTiles::new`] returns none). A shard's pack takes any size
+//! ([`BlockTiles::for_pack`]): its
 //! alternative is the same tiles from its part file, one at a time. The staging file and
 //! its journal stay the durable state a resume starts from:
 //! the tiles here are only an early copy, gone with the process. Memory per worker, beyond
@@ -109,6 +113,11 @@ pub struct BlockTiles {
     failed: std::sync::atomic::AtomicBool,
     /// Every tile a worker has set out to store, so that each is made and stored once.
     claimed: Mutex<HashSet<TileKey>>,
+    /// Tiles the finish made ([`Self::write_cog`]).
+    finish_made: std::sync::atomic::AtomicUsize,
+    /// Whether the workers make overview tiles too; else only base tiles, the overview
+    /// tiles coming from the writer's [`super::overview_feed`] ([`Self::base_only`]).
+    overviews_here: bool,
 }
 
 impl BlockTiles {
@@ -134,6 +143,28 @@ impl BlockTiles {
         Ok(Some(Self::with_store(store, size, output_type, cog)))
     }
 
+    /// The store of an output whose first overview level is not half its base (odd
+    /// sizes; any size is accepted): the workers encode only the base tiles, and the
+    /// overview tiles come from the writer's [`super::overview_feed`] through
+    /// [`Self::put_encoded`]. `None` when blocks do not hold whole tiles.
+    pub fn base_only(
+        size: (usize, usize),
+        output_type: OutputType,
+        cog: &CogOptions,
+        block_size: usize,
+        output: &Path,
+    ) -> Result<Option<Self>> {
+        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
+            return Ok(None);
+        }
+        let dir = super::tiff::from_staging::spill_dir_of(output);
+        let store = TileFile::unnamed_in(&dir)?;
+        Ok(Some(Self {
+            overviews_here: false,
+            ..Self::with_store(store, size, output_type, cog)
+        }))
+    }
+
     fn with_store(
         store: TileFile,
         size: (usize, usize),
@@ -148,6 +179,8 @@ impl BlockTiles {
             cog: *cog,
             failed: std::sync::atomic::AtomicBool::new(false),
             claimed: Mutex::new(HashSet::new()),
+            finish_made: std::sync::atomic::AtomicUsize::new(0),
+            overviews_here: true,
         }
     }
 
@@ -190,6 +223,11 @@ impl BlockTiles {
         }
     }
 
+    /// Tiles the last [`Self::write_cog`] made itself (0 before one).
+    pub fn finish_made(&self) -> usize {
+        self.finish_made.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
     /// Whether every put so far succeeded.
     pub fn usable(&self) -> bool {
         !self.failed.load(std::sync::atomic::Ordering::Relaxed)
@@ -219,13 +257,36 @@ impl BlockTiles {
         let style = style_for::<T>(self.output_type, &self.cog);
         let mut made = Vec::new();
         tiles_within(&self.grid, &style, w, &cells, &mut |key, bytes| {
-            if self.claim(key) {
+            if (key.0 == 0 || self.overviews_here) && self.claim(key) {
                 self.store.put(key, bytes)?;
                 made.push(key);
             }
             Ok(())
         })?;
+        if !self.overviews_here {
+            return Ok(());
+        }
         self.make_completed(&style, made)
+    }
+
+    /// Stores the encoded tile `key` made elsewhere (the writer's overview feed), unless it
+    /// is claimed already. An error also makes the store unusable, as a failed put does.
+    pub(crate) fn put_encoded(&self, key: TileKey, bytes: &[u8]) -> Result<()> {
+        if !self.usable() || !self.claim(key) {
+            return Ok(());
+        }
+        let r = self.store.put(key, bytes);
+        if r.is_err() {
+            self.failed
+                .store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+        r
+    }
+
+    /// The bytes of tile `key`, if stored (for the tests of the stores' other feeders).
+    #[cfg(test)]
+    pub(crate) fn stored(&self, key: TileKey) -> Result<Option<Vec<u8>>> {
+        self.store.get(key)
     }
 
     /// Claims tile `key` for the calling worker: false if another has claimed it (and
@@ -296,9 +357,12 @@ impl BlockTiles {
         progress: &mut dyn FnMut(f64),
     ) -> Result<()> {
         // Progress moves as the tiles are copied: the making, if any, is told only once done.
-        if self.store.len() < self.grid.total() {
+        let left = self.grid.total().saturating_sub(self.store.len());
+        if left > 0 {
             self.make_rest::<T>(staging, plan)?;
         }
+        self.finish_made
+            .store(left, std::sync::atomic::Ordering::Relaxed);
         progress(0.5);
         copy_cog::<T, W>(
             out,
@@ -367,6 +431,14 @@ mod tests {
         let pack = dir.path().join("o.tiles.tmp");
         let odd = BlockTiles::for_pack((1001, 1000), OutputType::U8, &cog, 1024, &pack).unwrap();
         assert!(odd.is_some(), "odd width in a pack");
+        // The base tiles alone (the writer's feed makes the overviews): any size.
+        let base = BlockTiles::base_only((1001, 1000), OutputType::U8, &cog, 1024, &out).unwrap();
+        assert!(
+            base.is_some_and(|b| !b.overviews_here),
+            "odd width, base tiles only"
+        );
+        let base = BlockTiles::base_only((1001, 1000), OutputType::U8, &cog, 768, &out).unwrap();
+        assert!(base.is_none(), "blocks that do not hold whole tiles");
         let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, 1024, &out)
             .unwrap()
             .unwrap();

@@ -23,7 +23,8 @@
 //!    overviews and their resampling; by default DEFLATE, 512, AVERAGE overviews) and the
 //!    staging file's metadata, written by terrain-ao's own COG writer ([`super::tiff`]). By
 //!    default the workers have encoded each block's base tiles and the overview tiles as
-//!    the blocks completed them ([`super::block_tiles`]), so the finish makes only the
+//!    the blocks completed them ([`super::block_tiles`]; at odd sizes the writer makes the
+//!    overview tiles from the staging file's strips instead), so the finish makes only the
 //!    tiles of blocks a resume found done or all nodata (and those over them) and copies. An assembly
 //!    copies its shards' tiles likewise, and a render with `stream_cog` has built the COG
 //!    as its blocks came ([`super::cog_stream`]). Otherwise (block sizes that are not
@@ -513,6 +514,12 @@ impl Staging {
                 .map_err(|m| self.err(format!("closing the partial output: {m}")))?;
         }
         Ok(())
+    }
+
+    /// The open dataset, to read back what was written through it (on the writer's own
+    /// thread); `None` while it is closed (only ever inside a commit or after the seal).
+    pub(crate) fn dataset(&self) -> Option<&Dataset> {
+        self.ds.as_ref()
     }
 
     /// Reads `window` back from the (open) staging file as a tile of the spec's type.

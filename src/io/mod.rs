@@ -20,6 +20,7 @@ pub mod cog_stream;
 mod finish;
 pub mod guard;
 pub mod journal;
+pub(crate) mod overview_feed;
 pub mod preview;
 pub mod sink;
 pub mod source;

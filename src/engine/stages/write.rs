@@ -14,6 +14,7 @@ use crate::io::block_tiles::BlockTiles;
 use crate::io::cog::{FinishedBy, Staging, Tile};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal::Journal;
+use crate::io::overview_feed::OverviewFeed;
 use crate::io::sink::OutputType;
 use crate::plan::BlockPlan;
 
@@ -43,6 +44,9 @@ pub(crate) struct WriteStage<'a> {
     pub buffers: &'a RenderBuffers,
     /// Time between commits.
     pub checkpoint: Duration,
+    /// Blocks the compute stage hands over (a tile or a skip each): after the last, no
+    /// checkpoint commit, since what follows (the finish, or the seal) makes it needless.
+    pub expected: usize,
     /// The finished COG, or `None` for a shard (its part file stays).
     pub cog: Option<&'a std::path::Path>,
     /// The output's encoding (for the checksums of skipped blocks).
@@ -60,6 +64,10 @@ pub(crate) struct WriteStage<'a> {
     /// The tiles the workers encoded, and the plan (whose blocks the staging file
     /// holds), for a finish that makes only the rest.
     pub tiles: Option<(&'a BlockTiles, &'a BlockPlan)>,
+    /// The overview tiles of an odd-sized fresh render, made from the staging file's
+    /// strips as the blocks complete them and stored with the workers' base tiles
+    /// (`None` otherwise): dropped if it fails, the finish then making what it did not.
+    pub feed: Option<OverviewFeed>,
 }
 
 impl WriteStage<'_> {
@@ -73,6 +81,7 @@ impl WriteStage<'_> {
             rx,
             buffers,
             checkpoint,
+            expected,
             cog,
             output_type,
             aligned,
@@ -80,6 +89,7 @@ impl WriteStage<'_> {
             finish_room,
             mut stream,
             tiles,
+            feed: mut overviews,
         } = self;
         // The stream is an optimisation beside the staging file, which stays the durable
         // state: whatever goes wrong with it only means the finish reads the staging file.
@@ -88,15 +98,37 @@ impl WriteStage<'_> {
                 *stream = None;
             }
         };
+        // Like the stream, the feed is an optimisation: a failure only drops it.
+        let advance = |feed: &mut Option<OverviewFeed>, staging: &Staging, window: Option<_>| {
+            let ok = match (feed.as_mut(), tiles, staging.dataset()) {
+                (Some(f), Some((t, _)), Some(ds)) => window
+                    .map_or(Ok(()), |w| f.filled(w))
+                    .and_then(|()| f.advance(ds, t))
+                    .is_ok(),
+                _ => false,
+            };
+            if !ok {
+                *feed = None;
+            }
+        };
+        if overviews.is_some() {
+            // A resume's strips whose blocks were all done before.
+            advance(&mut overviews, &staging, None);
+        }
         let mut pending: Vec<(usize, u64)> = Vec::new();
         let mut last = Instant::now();
         let mut unflushed = 0usize;
         let mut complete = false;
+        let mut received = 0usize;
         for msg in rx {
+            if !matches!(msg, WriteMsg::Done) {
+                received += 1;
+            }
             match msg {
                 WriteMsg::Tile(index, tile) => {
                     let crc = tile.checksum();
-                    let cells = tile.window.cells();
+                    let window = tile.window;
+                    let cells = window.cells();
                     if let Some(s) = stream.as_mut() {
                         let r = s.put(&tile);
                         feed(&mut stream, r);
@@ -111,6 +143,10 @@ impl WriteStage<'_> {
                         staging.flush()?;
                         unflushed = 0;
                     }
+                    if overviews.is_some() {
+                        // Aligned blocks (the feed's condition): flushed just above.
+                        advance(&mut overviews, &staging, Some(window));
+                    }
                 }
                 WriteMsg::Skip(index, window) => {
                     if let Some(s) = stream.as_mut() {
@@ -119,13 +155,18 @@ impl WriteStage<'_> {
                     }
                     let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
                     pending.push((index, empty.checksum()));
+                    if overviews.is_some() {
+                        advance(&mut overviews, &staging, Some(window));
+                    }
                 }
                 WriteMsg::Done => {
                     complete = true;
                     break;
                 }
             }
-            if last.elapsed() >= checkpoint {
+            // The last block's commit would only delay the finish (which commits if it
+            // fails) or the seal, both of which follow at once.
+            if received < expected && last.elapsed() >= checkpoint {
                 staging.commit()?;
                 journal.record(&pending)?;
                 pending.clear();

@@ -150,32 +150,78 @@ fn run<T: Sample + GdalType, W: Write + Seek>(
         &options.build,
         &spill_dir_of(out_path),
     )?;
-    let mut strip = vec![T::from_mean(0.0); tile * width];
-    let mut rows = vec![T::from_mean(0.0); tile * width * nb];
+    let mut strip = StripBuffers::new(width, nb, tile);
     let mut row0 = 0;
     while row0 < height {
         let h = tile.min(height - row0);
-        let window = Window::new(0, row0, width, h);
-        for b in 0..nb {
-            let band = staging
-                .rasterband(b + 1)
-                .map_err(|e| read_error(staging, Some(window), e))?;
-            let buf = &mut strip[..h * width];
-            band.read_into_slice::<T>((0, row0 as isize), (width, h), (width, h), buf, None)
-                .map_err(|e| read_error(staging, Some(window), e))?;
-            if nb == 1 {
-                rows[..h * width].copy_from_slice(buf);
-            } else {
-                for (i, v) in buf.iter().enumerate() {
-                    rows[i * nb + b] = *v;
-                }
-            }
-        }
+        let rows = strip.read(staging, row0, h)?;
         // The builder encodes this strip's tiles in the background while the next is read.
-        builder.push_rows(&rows[..h * width * nb])?;
+        builder.push_rows(rows)?;
         row0 += h;
         // Reading is most of the work; the copy of the encoded tiles is the last tenth.
         progress(0.9 * row0 as f64 / height as f64);
     }
     builder.write(out, out_path, &mut |f| progress(0.9 + 0.1 * f))
+}
+
+/// The buffers of a strip of whole rows read from a staging dataset: one band's samples as
+/// GDAL reads them, and every band's pixel-interleaved (a one-band strip is read in place).
+pub(crate) struct StripBuffers<T> {
+    width: usize,
+    bands: usize,
+    band: Vec<T>,
+    rows: Vec<T>,
+}
+
+impl<T: Sample + GdalType> StripBuffers<T> {
+    /// Buffers for strips of up to `max_rows` rows of a `width`-wide image of `bands` bands.
+    pub(crate) fn new(width: usize, bands: usize, max_rows: usize) -> Self {
+        let fill = T::from_mean(0.0);
+        Self {
+            width,
+            bands,
+            band: if bands == 1 {
+                Vec::new()
+            } else {
+                vec![fill; max_rows * width]
+            },
+            rows: vec![fill; max_rows * width * bands],
+        }
+    }
+
+    /// Bytes the buffers hold.
+    pub(crate) fn bytes(&self) -> usize {
+        (self.band.len() + self.rows.len()) * std::mem::size_of::<T>()
+    }
+
+    /// Reads rows `row0 .. row0 + h` of every band of `staging`, pixel-interleaved.
+    pub(crate) fn read(&mut self, staging: &Dataset, row0: usize, h: usize) -> Result<&[T]> {
+        let (width, nb) = (self.width, self.bands);
+        let n = h * width;
+        if n * nb > self.rows.len() {
+            return Err(Error::Internal {
+                stage: "staging rows",
+                message: format!("{h} rows do not fit buffers of {} samples", self.rows.len()),
+            });
+        }
+        let window = Window::new(0, row0, width, h);
+        for b in 0..nb {
+            let band = staging
+                .rasterband(b + 1)
+                .map_err(|e| read_error(staging, Some(window), e))?;
+            let buf = if nb == 1 {
+                &mut self.rows[..n]
+            } else {
+                &mut self.band[..n]
+            };
+            band.read_into_slice::<T>((0, row0 as isize), (width, h), (width, h), buf, None)
+                .map_err(|e| read_error(staging, Some(window), e))?;
+            if nb > 1 {
+                for (i, v) in self.band[..n].iter().enumerate() {
+                    self.rows[i * nb + b] = *v;
+                }
+            }
+        }
+        Ok(&self.rows[..n * nb])
+    }
 }
