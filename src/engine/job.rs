@@ -158,7 +158,7 @@ pub struct RenderJob {
     /// finish makes every tile from the staging file. A shard's workers encode into its
     /// tile pack likewise. At odd sizes (the first overview level not half the base) the
     /// workers encode only the base tiles, and the writer makes the overview tiles from the
-    /// staging file's strips as the blocks complete them (a fresh render whose feed fits in
+    /// staging file's strips as the blocks complete them (when the feed fits in
     /// the writer's share of the memory budget; else the finish reads the staging file). The
     /// same bytes either way; only for block sizes that are multiples of the COG's tile
     /// size and a disk with room for the tiles (`stream_cog` wins when both are set). On by

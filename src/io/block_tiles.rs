@@ -18,8 +18,8 @@
 //! file's one pass over its rows (docs/performance.md). So there the workers encode only
 //! the base tiles ([`BlockTiles::base_only`]), and the writer makes the overview tiles from
 //! the staging file's strips as the blocks complete them (the crate-private
-//! `io::overview_feed`, [`BlockTiles::put_encoded`]); without room for that feed in the
-//! memory budget, or on a resume, the finish reads the staging file for every tile
+//! `io::overview_feed`, `BlockTiles::put_encoded`); without room for that feed in the
+//! memory budget, the finish reads the staging file for every tile
 //! ([`BlockTiles::new`] returns none). A shard's pack takes any size
 //! ([`BlockTiles::for_pack`]): its
 //! alternative is the same tiles from its part file, one at a time. The staging file and
@@ -116,7 +116,7 @@ pub struct BlockTiles {
     /// Tiles the finish made ([`Self::write_cog`]).
     finish_made: std::sync::atomic::AtomicUsize,
     /// Whether the workers make overview tiles too; else only base tiles, the overview
-    /// tiles coming from the writer's [`super::overview_feed`] ([`Self::base_only`]).
+    /// tiles coming from the writer's `io::overview_feed` ([`Self::base_only`]).
     overviews_here: bool,
 }
 
@@ -145,8 +145,8 @@ impl BlockTiles {
 
     /// The store of an output whose first overview level is not half its base (odd
     /// sizes; any size is accepted): the workers encode only the base tiles, and the
-    /// overview tiles come from the writer's [`super::overview_feed`] through
-    /// [`Self::put_encoded`]. `None` when blocks do not hold whole tiles.
+    /// overview tiles come from the writer's `io::overview_feed` through
+    /// `put_encoded`. `None` when blocks do not hold whole tiles.
     pub fn base_only(
         size: (usize, usize),
         output_type: OutputType,
@@ -256,13 +256,20 @@ impl BlockTiles {
         })?;
         let style = style_for::<T>(self.output_type, &self.cog);
         let mut made = Vec::new();
-        tiles_within(&self.grid, &style, w, &cells, &mut |key, bytes| {
-            if (key.0 == 0 || self.overviews_here) && self.claim(key) {
-                self.store.put(key, bytes)?;
-                made.push(key);
-            }
-            Ok(())
-        })?;
+        let levels = if self.overviews_here { usize::MAX } else { 1 };
+        tiles_within(
+            &self.grid,
+            &style,
+            (w, &cells),
+            levels,
+            &mut |key, bytes| {
+                if self.claim(key) {
+                    self.store.put(key, bytes)?;
+                    made.push(key);
+                }
+                Ok(())
+            },
+        )?;
         if !self.overviews_here {
             return Ok(());
         }

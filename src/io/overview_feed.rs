@@ -1,5 +1,5 @@
-//! The overview tiles of a fresh render whose first overview level is not half its base
-//! (odd sizes), made while its blocks arrive: the writer, which owns the staging file, reads
+//! The overview tiles of a render whose first overview level is not half its base (odd
+//! sizes), made while its blocks arrive: the writer, which owns the staging file, reads
 //! back each strip of one tile row as soon as every block over it is written, and pushes its
 //! rows through a row [`Pyramid`] that cuts no base tiles; the overview tiles it completes
 //! are encoded (on the rayon pool) and stored with the base tiles that the workers encoded
@@ -20,7 +20,7 @@
 //!
 //! **Memory**: the pyramid's bands of the overview levels ([`Pyramid::memory_bound_bytes`]),
 //! the strip read back (a tile row of the full width, every band), and the raw overview tiles
-//! one strip completes while they are encoded ([`OverviewFeed::memory_bytes`]). The engine
+//! one strip completes with their encodings (`bound_bytes`, from the sizes alone). The engine
 //! makes a feed only when that fits in what the memory plan leaves the writer.
 
 use std::collections::HashSet;
@@ -35,7 +35,7 @@ use super::cog_stream::StreamSample;
 use super::sink::{CogOptions, OutputType, Overviews};
 use super::tiff::encode::{encode_tile, TileEncoding};
 use super::tiff::from_staging::StripBuffers;
-use super::tiff::overview::{LevelTile, Pyramid, PyramidConfig, Sample};
+use super::tiff::overview::{level_sizes, LevelTile, Pyramid, PyramidConfig, Sample};
 use crate::error::{Error, Result};
 use crate::grid::Window;
 
@@ -112,18 +112,9 @@ impl<T: StreamSample + GdalType> Feed<T> {
     }
 
     /// Bytes the feed holds at most (see the module docs).
+    #[cfg(test)]
     fn memory_bytes(&self) -> usize {
-        let s = std::mem::size_of::<T>();
-        // The overview tiles one strip completes: under half a tile row of level 1, and as
-        // many again for all the levels above.
-        let tiles = self.width.div_ceil(self.tile) + self.pyramid.sizes().len();
-        let raw = tiles
-            .saturating_mul(self.tile * self.tile * self.bands)
-            .saturating_mul(s);
-        self.pyramid
-            .memory_bound_bytes()
-            .saturating_add(self.buffers.bytes())
-            .saturating_add(raw)
+        bound_bytes::<T>((self.width, self.height), self.bands, self.tile)
     }
 
     /// Counts `window`'s cells as written (or all nodata).
@@ -193,6 +184,30 @@ impl<T: StreamSample + GdalType> Feed<T> {
     }
 }
 
+/// The most bytes the feed of a `size` output of `bands` samples of `T` per pixel with
+/// `tile`-sided tiles holds, from the sizes alone (so a feed that would not fit is never
+/// allocated): the pyramid's bands of the overview levels and its buffered source rows (as
+/// [`Pyramid::memory_bound_bytes`] counts them), the strip read back ([`StripBuffers`]),
+/// and the raw overview tiles one strip completes with their encodings (under half a tile
+/// row of level 1, as many again for all the levels above, one more tile per level).
+fn bound_bytes<T>((width, height): (usize, usize), bands: usize, tile: usize) -> usize {
+    let sizes = level_sizes(width, height, tile, true);
+    let s = std::mem::size_of::<T>().saturating_mul(bands);
+    let sum = |it: &mut dyn Iterator<Item = usize>| it.fold(0usize, usize::saturating_add);
+    let band_cells = sum(&mut sizes.iter().skip(1).map(|&(w, _)| tile.saturating_mul(w)));
+    let src_cells = sum(&mut sizes
+        .iter()
+        .rev()
+        .skip(1)
+        .map(|&(w, _)| w.saturating_mul(5)));
+    let strip_cells = tile
+        .saturating_mul(width)
+        .saturating_mul(if bands == 1 { 1 } else { 2 });
+    let tiles = width.div_ceil(tile.max(1)).saturating_add(sizes.len());
+    let raw = tiles.saturating_mul(tile.saturating_mul(tile));
+    sum(&mut [band_cells, src_cells, strip_cells, raw, raw].into_iter()).saturating_mul(s)
+}
+
 /// The overview feed of an output (see the module docs), of its sample type.
 pub(crate) enum OverviewFeed {
     /// u8 outputs and RGB (four u8 bands).
@@ -221,6 +236,15 @@ impl OverviewFeed {
         {
             return Ok(None);
         }
+        let (bands, tile) = (output_type.bands(), cog.block_size);
+        let need = match output_type {
+            OutputType::U8 | OutputType::Rgb { .. } => bound_bytes::<u8>(size, bands, tile),
+            OutputType::U16 => bound_bytes::<u16>(size, bands, tile),
+            OutputType::F32 => bound_bytes::<f32>(size, bands, tile),
+        };
+        if need > budget {
+            return Ok(None);
+        }
         let feed = match output_type {
             OutputType::U8 | OutputType::Rgb { .. } => {
                 OverviewFeed::U8(Feed::new(size, output_type, cog)?)
@@ -228,10 +252,11 @@ impl OverviewFeed {
             OutputType::U16 => OverviewFeed::U16(Feed::new(size, output_type, cog)?),
             OutputType::F32 => OverviewFeed::F32(Feed::new(size, output_type, cog)?),
         };
-        Ok((feed.memory_bytes() <= budget).then_some(feed))
+        Ok(Some(feed))
     }
 
     /// Bytes the feed holds at most (see the module docs).
+    #[cfg(test)]
     pub(crate) fn memory_bytes(&self) -> usize {
         match self {
             OverviewFeed::U8(f) => f.memory_bytes(),

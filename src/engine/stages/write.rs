@@ -64,7 +64,7 @@ pub(crate) struct WriteStage<'a> {
     /// The tiles the workers encoded, and the plan (whose blocks the staging file
     /// holds), for a finish that makes only the rest.
     pub tiles: Option<(&'a BlockTiles, &'a BlockPlan)>,
-    /// The overview tiles of an odd-sized fresh render, made from the staging file's
+    /// The overview tiles of an odd-sized render, made from the staging file's
     /// strips as the blocks complete them and stored with the workers' base tiles
     /// (`None` otherwise): dropped if it fails, the finish then making what it did not.
     pub feed: Option<OverviewFeed>,
@@ -101,7 +101,8 @@ impl WriteStage<'_> {
         // Like the stream, the feed is an optimisation: a failure only drops it.
         let advance = |feed: &mut Option<OverviewFeed>, staging: &Staging, window: Option<_>| {
             let ok = match (feed.as_mut(), tiles, staging.dataset()) {
-                (Some(f), Some((t, _)), Some(ds)) => window
+                // A store that failed is not used: neither is what the feed would add.
+                (Some(f), Some((t, _)), Some(ds)) if t.usable() => window
                     .map_or(Ok(()), |w| f.filled(w))
                     .and_then(|()| f.advance(ds, t))
                     .is_ok(),
@@ -144,7 +145,8 @@ impl WriteStage<'_> {
                         unflushed = 0;
                     }
                     if overviews.is_some() {
-                        // Aligned blocks (the feed's condition): flushed just above.
+                        // Read back through the same dataset, whose cache holds what is
+                        // not flushed yet.
                         advance(&mut overviews, &staging, Some(window));
                     }
                 }
@@ -173,8 +175,10 @@ impl WriteStage<'_> {
                 last = Instant::now();
             }
         }
-        // Every tile is in (or the render failed): the idle buffers go before the COG phase.
+        // Every tile is in (or the render failed): the idle buffers and the feed go before
+        // the COG phase, whose room counts on the blocks' memory being free.
         buffers.clear();
+        drop(overviews);
         // Keep what was written, finished or not: a resume starts from here. A finish
         // needs no commit first: the staging file is only made durable (and the rest
         // journaled) if that finish fails.

@@ -242,3 +242,69 @@ fn a_feed_beyond_its_budget_or_without_whole_tiles_is_not_made() {
             .is_none()
     );
 }
+
+#[test]
+fn the_feeds_bound_holds_what_it_allocates() {
+    // The bound comes from the sizes alone (checked before anything is allocated): it must
+    // cover the pyramid's own bound and the strip buffers, for one band and for RGBA.
+    let cog = CogOptions::default();
+    for (size, output_type) in [
+        ((5001, 3001), OutputType::U8),
+        ((1197, 643), OutputType::F32),
+        ((4097, 2049), OutputType::U16),
+        (
+            (3001, 1001),
+            OutputType::Rgb {
+                light: [255; 3],
+                shadow: [0; 3],
+            },
+        ),
+    ] {
+        let bands = output_type.bands();
+        let (held, bound) = match output_type {
+            OutputType::U16 => {
+                let f = Feed::<u16>::new(size, output_type, &cog).unwrap();
+                (
+                    f.pyramid.memory_bound_bytes() + f.buffers.bytes(),
+                    f.memory_bytes(),
+                )
+            }
+            OutputType::F32 => {
+                let f = Feed::<f32>::new(size, output_type, &cog).unwrap();
+                (
+                    f.pyramid.memory_bound_bytes() + f.buffers.bytes(),
+                    f.memory_bytes(),
+                )
+            }
+            _ => {
+                let f = Feed::<u8>::new(size, output_type, &cog).unwrap();
+                (
+                    f.pyramid.memory_bound_bytes() + f.buffers.bytes(),
+                    f.memory_bytes(),
+                )
+            }
+        };
+        assert!(
+            held < bound,
+            "{size:?} {output_type}: {held} held, bound {bound}"
+        );
+        // The raw tiles and their encodings: at least a tile row of level 1 twice.
+        let tile_bytes = 512 * 512 * bands * output_type.tile_bytes_per_cell() / bands;
+        assert!(
+            bound - held >= 2 * size.0.div_ceil(1024) * tile_bytes,
+            "{size:?}"
+        );
+    }
+    // Sizes beyond memory saturate and are refused, never wrap.
+    let huge = OverviewFeed::new(
+        (usize::MAX / 2, 3),
+        OutputType::F32,
+        &cog,
+        1024,
+        usize::MAX - 1,
+    );
+    assert!(
+        matches!(huge, Ok(None)),
+        "a bound that saturates is refused"
+    );
+}

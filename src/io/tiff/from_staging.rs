@@ -190,6 +190,7 @@ impl<T: Sample + GdalType> StripBuffers<T> {
     }
 
     /// Bytes the buffers hold.
+    #[cfg(test)]
     pub(crate) fn bytes(&self) -> usize {
         (self.band.len() + self.rows.len()) * std::mem::size_of::<T>()
     }

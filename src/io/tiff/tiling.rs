@@ -296,12 +296,13 @@ impl StoredTiles for TileFile {
 ///
 /// The rule is the cells' own ([`LevelStep::source_window`] down to the base), finer than
 /// the whole tiles of [`TileGrid::sources`]: a tile can be made here whose source tiles
-/// reach past `w` where its cells do not.
+/// reach past `w` where its cells do not. Only the tiles of the levels below `levels` are
+/// made (1: the base tiles alone; `usize::MAX`: every level).
 pub fn tiles_within<T: Sample>(
     grid: &TileGrid,
     style: &TileStyle<T>,
-    w: Window,
-    cells: &[T],
+    (w, cells): (Window, &[T]),
+    levels: usize,
     put: &mut dyn FnMut(TileKey, &[u8]) -> Result<()>,
 ) -> Result<()> {
     let nb = grid.bands;
@@ -311,7 +312,8 @@ pub fn tiles_within<T: Sample>(
             message: format!("{} samples for the cells of {w}", cells.len()),
         });
     }
-    let work = chains_within(grid, w);
+    let mut work = chains_within(grid, w);
+    work.retain(|(key, _)| key.0 < levels);
     let make = |chain: &(TileKey, Vec<Window>)| -> Result<Vec<u8>> {
         let (key, chain) = chain;
         let tile_cells = if key.0 == 0 {
@@ -737,11 +739,17 @@ mod tests {
                 for c in (0..w).step_by(bw) {
                     let block = Window::new(c, r, bw.min(w - c), bh.min(h - r));
                     let block_cells = image.read(block).unwrap();
-                    tiles_within(&grid, &style, block, &block_cells, &mut |k, b| {
-                        assert_eq!(b, want[&k], "{w}x{h} {resampling:?} block {block} {k:?}");
-                        assert!(made.insert(k, block).is_none(), "{k:?} made twice");
-                        Ok(())
-                    })
+                    tiles_within(
+                        &grid,
+                        &style,
+                        (block, &block_cells),
+                        usize::MAX,
+                        &mut |k, b| {
+                            assert_eq!(b, want[&k], "{w}x{h} {resampling:?} block {block} {k:?}");
+                            assert!(made.insert(k, block).is_none(), "{k:?} made twice");
+                            Ok(())
+                        },
+                    )
                     .unwrap();
                 }
             }
