@@ -1,8 +1,11 @@
 //! Criterion benchmarks of the per-block work between kernel and writer: encoding a 1024 x 1024
 //! block of A values as u8 / u16 tiles, nodata 0 ([`Tile::encode_in`] with recycled
 //! buffers, on a worker thread in the pipeline) and the journal checksum of an encoded tile ([`Tile::checksum`], on the
-//! writer thread). Run with `cargo bench --bench tile`. The A values are the AO of the
-//! synthetic mountains (so the spread of values is real) with a nodata hole.
+//! writer thread), and the row pyramid's overview reductions of a band of rows (`pyramid`:
+//! what the staging file's finish and the writer's overview feed run for every base row; an
+//! even width, whose level 1 halves exactly, and an odd one, whose weights are fractional).
+//! Run with `cargo bench --bench tile`. The A values are the AO of the synthetic mountains
+//! (so the spread of values is real) with a nodata hole.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use terrain_ao::engine::buffers::RenderBuffers;
@@ -53,5 +56,57 @@ fn tile(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, tile);
+fn pyramid(c: &mut Criterion) {
+    use terrain_ao::io::tiff::overview::{Pyramid, PyramidConfig};
+    use terrain_ao::io::tiff::Resampling;
+    let n = 1024;
+    let a = block_of_a(n);
+    // u8 rows as the output has them (nodata 0), 4 blocks wide.
+    let block: Vec<u8> = a
+        .iter()
+        .map(|v| {
+            if v.is_nan() {
+                0
+            } else {
+                (1.0 + v * 254.0) as u8
+            }
+        })
+        .collect();
+    let mut g = c.benchmark_group("pyramid_u8");
+    g.sample_size(10);
+    for width in [4096usize, 4097] {
+        let rows: Vec<u8> = (0..n)
+            .flat_map(|r| (0..width).map(move |x| (r, x)))
+            .map(|(r, x)| block[r * n + x % n])
+            .collect();
+        g.throughput(Throughput::Elements((width * n) as u64));
+        g.bench_with_input(BenchmarkId::new("rows", width), &rows, |b, rows| {
+            b.iter(|| {
+                let mut p = Pyramid::<u8>::new(PyramidConfig {
+                    width,
+                    height: 4 * n,
+                    tile: 512,
+                    bands: 1,
+                    nodata: Some(0.0),
+                    resampling: Resampling::Average,
+                    overviews: true,
+                    emit_base: false,
+                })
+                .unwrap();
+                let mut tiles = 0usize;
+                for row in rows.chunks_exact(width) {
+                    p.push_row(row, &mut |_t| {
+                        tiles += 1;
+                        Ok::<(), terrain_ao::Error>(())
+                    })
+                    .unwrap();
+                }
+                tiles
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, tile, pyramid);
 criterion_main!(benches);

@@ -16,6 +16,9 @@
 #     encoding stretch by sharing the cores: an in-run figure that hides most of their cost.
 # Exits 1 if peak RSS >= 512 MiB.
 # BENCH_MEMORY_BIN=PATH runs another build's binary (to compare two builds on the same DEM).
+# BENCH_MEMORY_ODD=1 renders the window of the first SIZE-1 rows and columns instead: an odd
+# size, whose overview tiles the writer makes from the staging file's strips as the blocks
+# complete them (the overview feed, counted in the same budget).
 #
 # Temporary data (tile, VRT, output: a few GB at most) goes to a fresh directory under WORKDIR
 # (default: a mktemp directory) and is removed at the end. Needs /usr/bin/python3 with numpy and
@@ -28,6 +31,12 @@ SIZE=${BENCH_MEMORY_SIZE:-40000} # a multiple of TILE; smaller only for a quick 
 TILE=4000
 RADIUS=${BENCH_MEMORY_RADIUS:-30}
 RAYS=${BENCH_MEMORY_RAYS:-20}
+OUTSIZE=$SIZE
+WINDOW=()
+if [ "${BENCH_MEMORY_ODD:-0}" = 1 ]; then
+  OUTSIZE=$((SIZE - 1))
+  WINDOW=(--window 0 0 "$OUTSIZE" "$OUTSIZE")
+fi
 
 PY=/usr/bin/python3
 "$PY" -c 'import numpy, osgeo.gdal' 2>/dev/null \
@@ -136,11 +145,11 @@ now() { date +%s.%N; }
 ) &
 watcher=$!
 
-echo "bench-memory: terrain-ao ao big.vrt out.tif --memory $BUDGET_MIB --radius $RADIUS --rays $RAYS" >&2
+echo "bench-memory: terrain-ao ao big.vrt out.tif --memory $BUDGET_MIB --radius $RADIUS --rays $RAYS ${WINDOW[*]}" >&2
 t0=$(now)
 set +e
 /usr/bin/time -v -o "$WORK/time.txt" \
-  "$BIN" ao "$WORK/big.vrt" "$OUT" --memory "$BUDGET_MIB" --radius "$RADIUS" --rays "$RAYS" 2>"$WORK/stderr.txt"
+  "$BIN" ao "$WORK/big.vrt" "$OUT" --memory "$BUDGET_MIB" --radius "$RADIUS" --rays "$RAYS" "${WINDOW[@]}" 2>"$WORK/stderr.txt"
 rc=$?
 set -e
 kill "$watcher" 2>/dev/null || true # still watching if the render failed before the COG
@@ -151,8 +160,8 @@ if [ $rc -ne 0 ]; then
   echo "bench-memory: terrain-ao failed (exit $rc)" >&2
   exit 1
 fi
-gdalinfo "$OUT" | grep -q "Size is $SIZE, $SIZE" \
-  || { echo "bench-memory: $OUT is not $SIZE x $SIZE" >&2; exit 1; }
+gdalinfo "$OUT" | grep -q "Size is $OUTSIZE, $OUTSIZE" \
+  || { echo "bench-memory: $OUT is not $OUTSIZE x $OUTSIZE" >&2; exit 1; }
 
 rss_kb=$(sed -n 's/^[[:space:]]*Maximum resident set size (kbytes): //p' "$WORK/time.txt")
 wall_txt=$(sed -n 's/^[[:space:]]*Elapsed (wall clock) time (h:mm:ss or m:ss): //p' "$WORK/time.txt")
@@ -169,7 +178,7 @@ ao_wall=$(awk -v a="$t0" -v b="$(cat "$WORK/cog_start" 2>/dev/null || echo 0)" \
   'BEGIN { if (b > a) printf "%.2f", b - a; else print "" }')
 
 awk -v rss="$rss_kb" -v wall="$wall_txt" -v total="$total" -v kernel="$kernel" \
-  -v rate="$rate" -v ao="$ao_wall" -v reader="$reader" -v writer="$writer" -v budget="$BUDGET_MIB" -v size="$SIZE" \
+  -v rate="$rate" -v ao="$ao_wall" -v reader="$reader" -v writer="$writer" -v budget="$BUDGET_MIB" -v size="$OUTSIZE" \
   -v kcpu="$kcpu" -v threads="$threads" -v encode="$encode" -v radius="$RADIUS" -v rays="$RAYS" '
 function secs(t,   n, p, s, i) {
   n = split(t, p, ":"); s = 0

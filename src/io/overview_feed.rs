@@ -19,9 +19,10 @@
 //! failure drops it, and the finish makes the tiles it did not from the staging file.
 //!
 //! **Memory**: the pyramid's bands of the overview levels ([`Pyramid::memory_bound_bytes`]),
-//! the strip read back (a tile row of the full width, every band), and the raw overview tiles
-//! one strip completes with their encodings (`bound_bytes`, from the sizes alone). The engine
-//! makes a feed only when that fits in what the memory plan leaves the writer.
+//! the rows read back (64 rows of the full width, every band: a strip is read in pieces),
+//! and a batch of 8 raw overview tiles with their encodings (`bound_bytes`, from the sizes
+//! alone; about 30 MiB for a 40,000-wide u8 output). The engine makes a feed only when that
+//! fits in what the memory plan leaves the writer.
 
 use std::collections::HashSet;
 
@@ -107,7 +108,7 @@ impl<T: StreamSample + GdalType> Feed<T> {
             filled: vec![0; height.div_ceil(tile)],
             counted: HashSet::new(),
             next: 0,
-            buffers: StripBuffers::new(width, bands, tile),
+            buffers: StripBuffers::new(width, bands, READ_ROWS),
         })
     }
 
@@ -145,31 +146,18 @@ impl<T: StreamSample + GdalType> Feed<T> {
         self.next == self.filled.len()
     }
 
-    /// Pushes every strip now complete, in order, from `source`, and stores the overview
-    /// tiles they complete in `tiles`.
+    /// Pushes every strip now complete, in order, from `source` ([`READ_ROWS`] rows at a
+    /// time), and stores the overview tiles they complete in `tiles`, encoded
+    /// [`ENCODE_BATCH`] at a time.
     pub(crate) fn advance(
         &mut self,
         source: &mut dyn StripSource<T>,
         tiles: &BlockTiles,
     ) -> Result<()> {
-        while self.next < self.filled.len() {
-            let row0 = self.next * self.tile;
-            let h = self.tile.min(self.height - row0);
-            if self.filled[self.next] < h * self.width {
-                break;
-            }
-            let rows = source.read(row0, h)?;
-            let mut made: Vec<LevelTile<T>> = Vec::new();
-            for row in rows.chunks_exact(self.width * self.bands) {
-                self.pyramid.push_row(row, &mut |t| {
-                    made.push(t);
-                    Ok::<(), Error>(())
-                })?;
-            }
-            self.next += 1;
-            let (tile, bands, encoding) = (self.tile, self.bands, self.encoding);
-            // On the rayon pool (never the kernel's: this runs on the writer's thread).
-            let encoded = made
+        let (tile, bands, encoding) = (self.tile, self.bands, self.encoding);
+        // On the rayon pool (never the kernel's: this runs on the writer's thread).
+        let store = |made: &mut Vec<LevelTile<T>>| -> Result<()> {
+            let encoded = std::mem::take(made)
                 .into_par_iter()
                 .map(|t| {
                     let bytes = encode_tile(T::as_samples(&t.samples), tile, bands, &encoding)?;
@@ -179,17 +167,48 @@ impl<T: StreamSample + GdalType> Feed<T> {
             for (key, bytes) in encoded {
                 tiles.put_encoded(key, &bytes)?;
             }
+            Ok(())
+        };
+        while self.next < self.filled.len() {
+            let row0 = self.next * self.tile;
+            let h = self.tile.min(self.height - row0);
+            if self.filled[self.next] < h * self.width {
+                break;
+            }
+            let mut made: Vec<LevelTile<T>> = Vec::with_capacity(ENCODE_BATCH);
+            for r0 in (row0..row0 + h).step_by(READ_ROWS) {
+                let rows = source.read(r0, READ_ROWS.min(row0 + h - r0))?;
+                for row in rows.chunks_exact(self.width * self.bands) {
+                    self.pyramid.push_row(row, &mut |t| {
+                        made.push(t);
+                        if made.len() >= ENCODE_BATCH {
+                            store(&mut made)?;
+                        }
+                        Ok::<(), Error>(())
+                    })?;
+                }
+            }
+            store(&mut made)?;
+            self.next += 1;
         }
         Ok(())
     }
 }
 
+/// Rows of the staging file read back at a time: a strip is read in pieces, so that the
+/// feed of a wide raster fits in a small budget.
+const READ_ROWS: usize = 64;
+
+/// Overview tiles encoded at once (on the rayon pool), so that a level's whole tile row is
+/// never held raw.
+const ENCODE_BATCH: usize = 8;
+
 /// The most bytes the feed of a `size` output of `bands` samples of `T` per pixel with
 /// `tile`-sided tiles holds, from the sizes alone (so a feed that would not fit is never
 /// allocated): the pyramid's bands of the overview levels and its buffered source rows (as
-/// [`Pyramid::memory_bound_bytes`] counts them), the strip read back ([`StripBuffers`]),
-/// and the raw overview tiles one strip completes with their encodings (under half a tile
-/// row of level 1, as many again for all the levels above, one more tile per level).
+/// [`Pyramid::memory_bound_bytes`] counts them), the rows read back ([`READ_ROWS`] of them,
+/// [`StripBuffers`]), and a batch of raw overview tiles with their encodings
+/// ([`ENCODE_BATCH`], and the one the pyramid is handing out).
 fn bound_bytes<T>((width, height): (usize, usize), bands: usize, tile: usize) -> usize {
     let sizes = level_sizes(width, height, tile, true);
     let s = std::mem::size_of::<T>().saturating_mul(bands);
@@ -200,11 +219,10 @@ fn bound_bytes<T>((width, height): (usize, usize), bands: usize, tile: usize) ->
         .rev()
         .skip(1)
         .map(|&(w, _)| w.saturating_mul(5)));
-    let strip_cells = tile
+    let strip_cells = READ_ROWS
         .saturating_mul(width)
         .saturating_mul(if bands == 1 { 1 } else { 2 });
-    let tiles = width.div_ceil(tile.max(1)).saturating_add(sizes.len());
-    let raw = tiles.saturating_mul(tile.saturating_mul(tile));
+    let raw = (ENCODE_BATCH + 1).saturating_mul(tile.saturating_mul(tile));
     sum(&mut [band_cells, src_cells, strip_cells, raw, raw].into_iter()).saturating_mul(s)
 }
 

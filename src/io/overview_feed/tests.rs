@@ -164,6 +164,8 @@ fn overviews_fed_from_the_staged_strips_are_the_staging_files_at_odd_sizes() {
         ((1300, 901), 256, 256, &[3, 7][..]),
         ((1537, 1100), 1024, 256, &[1][..]),
         ((1024, 1024), 512, 256, &[][..]),
+        // Wide: a level-1 tile row of 9 tiles, over a batch of encodes.
+        ((4501, 301), 512, 256, &[2][..]),
     ] {
         let (w, h) = size;
         let cells: Vec<u8> = (0..w * h)
@@ -217,8 +219,8 @@ fn a_feed_beyond_its_budget_or_without_whole_tiles_is_not_made() {
         .unwrap()
         .expect("blocks of whole tiles");
     let need = feed.memory_bytes();
-    // A tile row of the full width at least (the strip read back), and the pyramid's bands.
-    assert!(need >= 5001 * 512, "{need} bytes");
+    // The pyramid's band of level 1 (a tile row of it) at least, and the rows read back.
+    assert!(need >= 2500 * 512 + 5001 * 64, "{need} bytes");
     assert!(OverviewFeed::new(size, OutputType::U8, &cog, 1024, need)
         .unwrap()
         .is_some());
@@ -260,7 +262,6 @@ fn the_feeds_bound_holds_what_it_allocates() {
             },
         ),
     ] {
-        let bands = output_type.bands();
         let (held, bound) = match output_type {
             OutputType::U16 => {
                 let f = Feed::<u16>::new(size, output_type, &cog).unwrap();
@@ -288,12 +289,9 @@ fn the_feeds_bound_holds_what_it_allocates() {
             held < bound,
             "{size:?} {output_type}: {held} held, bound {bound}"
         );
-        // The raw tiles and their encodings: at least a tile row of level 1 twice.
-        let tile_bytes = 512 * 512 * bands * output_type.tile_bytes_per_cell() / bands;
-        assert!(
-            bound - held >= 2 * size.0.div_ceil(1024) * tile_bytes,
-            "{size:?}"
-        );
+        // The raw tiles and their encodings: a batch of each.
+        let tile_bytes = 512 * 512 * output_type.tile_bytes_per_cell();
+        assert!(bound - held >= 2 * ENCODE_BATCH * tile_bytes, "{size:?}");
     }
     // Sizes beyond memory saturate and are refused, never wrap.
     let huge = OverviewFeed::new(

@@ -419,6 +419,28 @@ impl LevelStep {
                     }
                     return true;
                 }
+                if nb == 1 {
+                    // One band: the loop below with its sums in registers, in the same order
+                    // (row by row, column by column, each weight `wx * wy`), so the same bits.
+                    for (o, i) in cols.enumerate() {
+                        let (c0, wx) = &self.cols[i];
+                        let c0 = c0 - x0;
+                        let (mut tot, mut wt) = (0f64, 0f64);
+                        for &(wy, r) in &rows {
+                            for (&v, &w) in r[c0..c0 + wx.len()].iter().zip(wx) {
+                                if nodata.is_none_or(|n| !v.is_nodata(n)) {
+                                    let w = w * wy;
+                                    tot += v.to_f64() * w;
+                                    wt += w;
+                                }
+                            }
+                        }
+                        if wt > 0.0 {
+                            out[o] = T::from_mean(tot / wt);
+                        }
+                    }
+                    return true;
+                }
                 for (o, i) in cols.enumerate() {
                     let (c0, wx) = &self.cols[i];
                     let c0 = c0 - x0;

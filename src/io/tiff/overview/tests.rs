@@ -381,3 +381,64 @@ fn means_round_half_up_and_clamp() {
         assert_eq!(u16::from_mean(m), r, "{m}");
     }
 }
+
+#[test]
+fn one_band_weighted_averages_are_the_definitions_bit_for_bit() {
+    // The one-band loop of an odd ratio (fractional weights) against the definition in the
+    // order the several-band loop sums: row by row of the span, column by column, each valid
+    // sample times `wx * wy`. u8 with nodata, u16 with another nodata value, f32 with NaN.
+    fn check<T: Sample + std::fmt::Debug>(src: &[T], (w, h): (usize, usize), nodata: Option<T>) {
+        let step = LevelStep::new((w, h), (w / 2, h / 2), Resampling::Average);
+        assert!(!step.halves());
+        let fill = nodata.unwrap_or(T::from_mean(0.0));
+        let dst = Window::new(0, 0, w / 2, h / 2);
+        let got = step
+            .reduce_window(dst, src, Window::new(0, 0, w, h), 1, nodata, fill)
+            .unwrap();
+        for j in 0..h / 2 {
+            for i in 0..w / 2 {
+                let (start, end) = step.row_span(j);
+                let (c0, wx) = &step.cols[i];
+                let (mut tot, mut wt) = (0f64, 0f64);
+                for s in start..end {
+                    let wy = step.rows.weight(j, s);
+                    for (k, &wk) in wx.iter().enumerate() {
+                        let v = src[s * w + c0 + k];
+                        if nodata.is_none_or(|n| !v.is_nodata(n)) {
+                            tot += v.to_f64() * (wk * wy);
+                            wt += wk * wy;
+                        }
+                    }
+                }
+                let want = if wt > 0.0 {
+                    T::from_mean(tot / wt)
+                } else {
+                    fill
+                };
+                let g = got[j * (w / 2) + i];
+                assert!(
+                    g == want || (g.to_f64().is_nan() && want.to_f64().is_nan()),
+                    "cell {i},{j}: {g:?} against {want:?}"
+                );
+            }
+        }
+    }
+    let (w, h) = (67, 51);
+    let u: Vec<u8> = (0..w * h).map(|i| ((i * 37) % 11) as u8 * 23).collect();
+    check(&u, (w, h), Some(0u8));
+    check(&u, (w, h), None);
+    let u16s: Vec<u16> = (0..w * h)
+        .map(|i| [0, 1, 65535, 65534, 40000, 7][(i * 7 + i / 5) % 6])
+        .collect();
+    check(&u16s, (w, h), Some(65535u16));
+    let f: Vec<f32> = (0..w * h)
+        .map(|i| {
+            if i % 7 == 0 {
+                f32::NAN
+            } else {
+                (i as f32 * 0.271).sin() * 1e3 + 1e-3
+            }
+        })
+        .collect();
+    check(&f, (w, h), Some(f32::NAN));
+}
