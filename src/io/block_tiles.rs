@@ -101,6 +101,11 @@ pub fn copy_cog<T: Sample, W: Write + Seek>(
     Ok(())
 }
 
+/// Whether every base tile of `cog`'s layout lies in one block of `block_size` ([`crate::plan`]).
+fn holds_whole_tiles(block_size: usize, cog: &CogOptions) -> bool {
+    block_size != 0 && block_size.is_multiple_of(cog.block_size)
+}
+
 /// The tiles the workers encoded (see the module docs).
 #[derive(Debug)]
 pub struct BlockTiles {
@@ -132,15 +137,10 @@ impl BlockTiles {
         block_size: usize,
         output: &Path,
     ) -> Result<Option<Self>> {
-        if block_size == 0
-            || !block_size.is_multiple_of(cog.block_size)
-            || !grid_for(size, output_type, cog).first_level_halves()
-        {
+        if !grid_for(size, output_type, cog).first_level_halves() {
             return Ok(None);
         }
-        let dir = super::tiff::from_staging::spill_dir_of(output);
-        let store = TileFile::unnamed_in(&dir)?;
-        Ok(Some(Self::with_store(store, size, output_type, cog)))
+        Self::beside(output, (size, output_type, cog), block_size, true)
     }
 
     /// The store of an output whose first overview level is not half its base (odd
@@ -154,13 +154,24 @@ impl BlockTiles {
         block_size: usize,
         output: &Path,
     ) -> Result<Option<Self>> {
-        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
+        Self::beside(output, (size, output_type, cog), block_size, false)
+    }
+
+    /// An unnamed store beside `output`, unless blocks of `block_size` do not hold whole
+    /// tiles.
+    fn beside(
+        output: &Path,
+        (size, output_type, cog): ((usize, usize), OutputType, &CogOptions),
+        block_size: usize,
+        overviews_here: bool,
+    ) -> Result<Option<Self>> {
+        if !holds_whole_tiles(block_size, cog) {
             return Ok(None);
         }
         let dir = super::tiff::from_staging::spill_dir_of(output);
         let store = TileFile::unnamed_in(&dir)?;
         Ok(Some(Self {
-            overviews_here: false,
+            overviews_here,
             ..Self::with_store(store, size, output_type, cog)
         }))
     }
@@ -193,7 +204,7 @@ impl BlockTiles {
         block_size: usize,
         pack_tmp: &Path,
     ) -> Result<Option<Self>> {
-        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
+        if !holds_whole_tiles(block_size, cog) {
             return Ok(None);
         }
         let _ = std::fs::remove_file(pack_tmp);
@@ -411,8 +422,36 @@ impl BlockTiles {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// A `w` x `h` test image of u8 with a nodata corner (0).
+    pub(crate) fn u8_image(w: usize, h: usize) -> Vec<u8> {
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                if x + y < 300 {
+                    0
+                } else {
+                    (1 + (x * 7 + y * 13 + x * y / 64) % 255) as u8
+                }
+            })
+            .collect()
+    }
+
+    /// A `w` x `h` test image of f32 with squares of NaN.
+    pub(crate) fn f32_image(w: usize, h: usize) -> Vec<f32> {
+        (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                if (x / 40 + y / 40) % 7 == 0 {
+                    f32::NAN
+                } else {
+                    ((x as f32 * 0.013).sin() * (y as f32 * 0.021).cos()).abs()
+                }
+            })
+            .collect()
+    }
     use crate::grid::Window;
     use crate::io::tiff::tiling::BaseCells;
 
@@ -566,16 +605,7 @@ mod tests {
             ((1537, 1100), 1024, 256),
         ] {
             let (w, h) = size;
-            let cells: Vec<u8> = (0..w * h)
-                .map(|i| {
-                    let (x, y) = (i % w, i / w);
-                    if x + y < 300 {
-                        0
-                    } else {
-                        (1 + (x * 7 + y * 13 + x * y / 64) % 255) as u8
-                    }
-                })
-                .collect();
+            let cells = u8_image(w, h);
             every_tile_made_as_blocks_arrive(
                 size,
                 block,
@@ -587,16 +617,7 @@ mod tests {
         }
         // f32 with NaN nodata, an odd size.
         let (w, h) = (901, 613);
-        let cells: Vec<f32> = (0..w * h)
-            .map(|i| {
-                let (x, y) = (i % w, i / w);
-                if (x / 40 + y / 40) % 7 == 0 {
-                    f32::NAN
-                } else {
-                    ((x as f32 * 0.013).sin() * (y as f32 * 0.021).cos()).abs()
-                }
-            })
-            .collect();
+        let cells = f32_image(w, h);
         every_tile_made_as_blocks_arrive(
             (w, h),
             512,

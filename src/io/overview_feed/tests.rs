@@ -1,6 +1,7 @@
 use std::sync::mpsc;
 
 use super::*;
+use crate::io::block_tiles::tests::{f32_image, u8_image};
 use crate::io::cog::{Tile, TileData};
 use crate::io::tiff::tiling::{make_tiles, BaseCells, NoStoredTiles};
 use crate::io::tile_store::TileFile;
@@ -168,16 +169,7 @@ fn overviews_fed_from_the_staged_strips_are_the_staging_files_at_odd_sizes() {
         ((4501, 301), 512, 256, &[2][..]),
     ] {
         let (w, h) = size;
-        let cells: Vec<u8> = (0..w * h)
-            .map(|i| {
-                let (x, y) = (i % w, i / w);
-                if x + y < 300 {
-                    0
-                } else {
-                    (1 + (x * 7 + y * 13 + x * y / 64) % 255) as u8
-                }
-            })
-            .collect();
+        let cells = u8_image(w, h);
         feed_case(
             size,
             block,
@@ -190,16 +182,7 @@ fn overviews_fed_from_the_staged_strips_are_the_staging_files_at_odd_sizes() {
     }
     // f32 with NaN nodata, an odd size.
     let (w, h) = (901, 613);
-    let cells: Vec<f32> = (0..w * h)
-        .map(|i| {
-            let (x, y) = (i % w, i / w);
-            if (x / 40 + y / 40) % 7 == 0 {
-                f32::NAN
-            } else {
-                ((x as f32 * 0.013).sin() * (y as f32 * 0.021).cos()).abs()
-            }
-        })
-        .collect();
+    let cells = f32_image(w, h);
     feed_case(
         (w, h),
         256,
