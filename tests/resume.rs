@@ -723,6 +723,78 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
     }
 }
 
+/// A journaled block that is all nodata (a skip: nothing written) whose cells in the staging
+/// file are damaged fails verification on resume, is computed again, and is skipped again:
+/// its window must go back to nodata, or the damage would reach the COG.
+#[test]
+fn a_damaged_all_nodata_block_goes_back_to_nodata_on_resume() {
+    let dem = dem_path("ventoux_srtm_utm31_90m.tif");
+    let block = 64;
+    let args = with_arg(
+        &committing_args(&["--radius", "8", "--rays", "12"]),
+        "--block",
+        "64",
+    );
+    let clean = reference(&dem, &args);
+    let (w, h) = (clean.raster.width, clean.raster.height);
+    let n = n_blocks(&clean.raster, block);
+    let all_nodata = |i: usize| {
+        let (c, r, bw, bh) = block_window(i, block, w, h);
+        (r..r + bh).all(|y| (c..c + bw).all(|x| clean.raster.data[y * w + x].is_nan()))
+    };
+    assert!((0..n).any(all_nodata), "fixture: no all-nodata block");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("ao.tif");
+    // Killed once the journal lists an all-nodata block (a few tries: the render is quick).
+    let mut target = None;
+    for attempt in 0..8 {
+        let _ = std::fs::remove_file(journal_of(&out));
+        let _ = std::fs::remove_file(staging_of(&out));
+        let k = spawn_and_kill(&dem, &out, &args, Kill::Done(n / 2));
+        if k.finished || out.exists() {
+            let _ = std::fs::remove_file(&out);
+            eprintln!("attempt {attempt} finished before the kill");
+            continue;
+        }
+        target = k
+            .done
+            .as_ref()
+            .and_then(|d| d.iter().copied().find(|&i| all_nodata(i)));
+        if target.is_some() {
+            break;
+        }
+    }
+    let target = target.expect("never killed with an all-nodata block journaled");
+    // Valid-looking cells where the clean render has none.
+    let (c, r, bw, bh) = block_window(target, block, w, h);
+    {
+        let ds = Dataset::open_ex(
+            staging_of(&out),
+            gdal::DatasetOptions {
+                open_flags: gdal::GdalOpenFlags::GDAL_OF_RASTER
+                    | gdal::GdalOpenFlags::GDAL_OF_UPDATE,
+                ..Default::default()
+            },
+        )
+        .expect("open the staging file for update");
+        let mut band = ds.rasterband(1).expect("band 1");
+        let mut buf = gdal::raster::Buffer::new((bw, bh), vec![0.5f32; bw * bh]);
+        band.write((c as isize, r as isize), (bw, bh), &mut buf)
+            .expect("write into the staging file");
+    }
+    let (s, stderr) = render_ok("resume over a damaged all-nodata block", &dem, &out, &args);
+    assert!(
+        stderr.contains("failed verification"),
+        "the damaged block was not re-verified: {stderr}"
+    );
+    assert_eq!(s.blocks, n, "{stderr}");
+    assert_same(
+        "resumed over a damaged all-nodata block",
+        &Raster::read(&out),
+        &clean.raster,
+    );
+}
+
 // ---- 2. --resume refusals -----------------------------------------------------------------
 
 /// `--resume` refuses, in one line that says so and without touching the partial output, when

@@ -115,6 +115,19 @@ pub(crate) fn open_output(
                              finished block is in"
                         ));
                     }
+                    // A recorded block that failed verification holds wrong cells, and one
+                    // computed again as all nodata writes none: its window goes back to
+                    // nodata now (its tiles are readable: cleared above, or read by a
+                    // verified block). A block with data overwrites it anyway.
+                    let is_verified: std::collections::HashSet<usize> =
+                        verified.iter().copied().collect();
+                    let failed: Vec<Window> = done
+                        .iter()
+                        .filter(|(i, _)| !is_verified.contains(i))
+                        .filter_map(|(i, _)| plan.blocks.get(*i))
+                        .map(|pb| pb.output_window(&plan.window))
+                        .collect();
+                    staging.clear(&failed)?;
                     let journal = Journal::append_to(jpath)?;
                     return Ok((staging, journal, verified));
                 }

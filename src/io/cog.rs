@@ -476,6 +476,19 @@ impl Staging {
         Ok(cleared)
     }
 
+    /// Resume: writes each of `windows` (output windows) as nodata, e.g. the blocks whose
+    /// recorded checksum did not match (a block computed again as all nodata writes
+    /// nothing, so its old cells would stay). Their tiles must be readable (a partial
+    /// tile's write reads it first).
+    pub fn clear(&mut self, windows: &[Window]) -> Result<()> {
+        for &w in windows {
+            let empty = Tile::encode(w, vec![f32::NAN; w.cells()], self.spec.output_type);
+            self.write(empty)
+                .map_err(|e| self.err(format!("clearing the unverified block at {w}: {e}")))?;
+        }
+        Ok(())
+    }
+
     /// Makes everything written so far durable: close, fsync, reopen.
     pub fn commit(&mut self) -> Result<()> {
         self.close()?;

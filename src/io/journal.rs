@@ -50,7 +50,8 @@
 //! that block has been closed and fsynced, so the journal is never ahead of the file. A torn
 //! last line (a kill during the append) is ignored. On resume every recorded block is read
 //! back from the staging file and checked against its checksum; a block that does not match
-//! (a commit the file system lost, a torn write) is computed again instead of trusted.
+//! (a commit the file system lost, a torn write) is computed again instead of trusted, its
+//! window first written back to nodata (a block computed again as all nodata writes nothing).
 
 use std::collections::BTreeMap;
 use std::fmt::Display;
