@@ -101,11 +101,6 @@ pub fn copy_cog<T: Sample, W: Write + Seek>(
     Ok(())
 }
 
-/// Whether every base tile of `cog`'s layout lies in one block of `block_size` ([`crate::plan`]).
-fn holds_whole_tiles(block_size: usize, cog: &CogOptions) -> bool {
-    block_size != 0 && block_size.is_multiple_of(cog.block_size)
-}
-
 /// The tiles the workers encoded (see the module docs).
 #[derive(Debug)]
 pub struct BlockTiles {
@@ -137,10 +132,15 @@ impl BlockTiles {
         block_size: usize,
         output: &Path,
     ) -> Result<Option<Self>> {
-        if !grid_for(size, output_type, cog).first_level_halves() {
+        if block_size == 0
+            || !block_size.is_multiple_of(cog.block_size)
+            || !grid_for(size, output_type, cog).first_level_halves()
+        {
             return Ok(None);
         }
-        Self::beside(output, (size, output_type, cog), block_size, true)
+        let dir = super::tiff::from_staging::spill_dir_of(output);
+        let store = TileFile::unnamed_in(&dir)?;
+        Ok(Some(Self::with_store(store, size, output_type, cog)))
     }
 
     /// The store of an output whose first overview level is not half its base (odd
@@ -154,24 +154,13 @@ impl BlockTiles {
         block_size: usize,
         output: &Path,
     ) -> Result<Option<Self>> {
-        Self::beside(output, (size, output_type, cog), block_size, false)
-    }
-
-    /// An unnamed store beside `output`, unless blocks of `block_size` do not hold whole
-    /// tiles.
-    fn beside(
-        output: &Path,
-        (size, output_type, cog): ((usize, usize), OutputType, &CogOptions),
-        block_size: usize,
-        overviews_here: bool,
-    ) -> Result<Option<Self>> {
-        if !holds_whole_tiles(block_size, cog) {
+        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
             return Ok(None);
         }
         let dir = super::tiff::from_staging::spill_dir_of(output);
         let store = TileFile::unnamed_in(&dir)?;
         Ok(Some(Self {
-            overviews_here,
+            overviews_here: false,
             ..Self::with_store(store, size, output_type, cog)
         }))
     }
@@ -204,7 +193,7 @@ impl BlockTiles {
         block_size: usize,
         pack_tmp: &Path,
     ) -> Result<Option<Self>> {
-        if !holds_whole_tiles(block_size, cog) {
+        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
             return Ok(None);
         }
         let _ = std::fs::remove_file(pack_tmp);
