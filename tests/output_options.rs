@@ -296,12 +296,13 @@ fn parse_params(params: &str) -> toml::Value {
     parsed.remove("p").unwrap()
 }
 
-/// The three provenance items of `path`.
-fn provenance(path: &Path) -> [String; 3] {
+/// The four provenance items of `path`.
+fn provenance(path: &Path) -> [String; 4] {
     let info = gdalinfo(path, &[]);
     [
         "TERRAIN_AO_PRODUCT",
         "TERRAIN_AO_PARAMS",
+        "TERRAIN_AO_INPUT",
         "TERRAIN_AO_VERSION",
     ]
     .map(|k| {
@@ -337,18 +338,28 @@ fn the_output_records_its_product_parameters_and_version() {
     let version = env!("CARGO_PKG_VERSION");
     let ao = dir.path().join("ao.tif");
     render(&dem, &ao, &["--radius", "7", "--rays", "6", "--flat", "3"]);
-    let [product, params, v] = provenance(&ao);
+    let [product, params, input, v] = provenance(&ao);
     assert_eq!((product.as_str(), v.as_str()), ("ao", version));
+    let input = parse_params(&input);
+    assert_eq!(input["band"].as_integer(), Some(1), "{input}");
+    assert_eq!(input["zfactor"].as_float(), Some(1.0), "{input}");
     let p = &parse_params(&params)["params"];
     assert_eq!(p["radius_cells"].as_float(), Some(7.0));
     assert_eq!(p["rays"].as_integer(), Some(6));
     assert_eq!(p["flat"].as_float(), Some(3.0));
 
     let hs = dir.path().join("hs.tif");
-    run_quiet_ok("hillshade", &dem, &hs, &["--azimuth", "300"]);
-    let [product, params, _] = provenance(&hs);
+    run_quiet_ok(
+        "hillshade",
+        &dem,
+        &hs,
+        &["--azimuth", "300", "--zfactor", "5"],
+    );
+    let [product, params, input, _] = provenance(&hs);
     assert_eq!(product, "hillshade");
     assert_eq!(parse_params(&params)["azimuth_deg"].as_float(), Some(300.0));
+    // The z-factor is applied to the elevations as they are read: the input item has it.
+    assert_eq!(parse_params(&input)["zfactor"].as_float(), Some(5.0));
 
     // Two shards and their assembly: the same items as the single render, and the params are
     // the manifest's canonical form.

@@ -417,6 +417,85 @@ fn assembling_into_a_part_file_is_refused() {
 }
 
 #[test]
+fn assembling_into_an_input_of_the_shards_is_refused() {
+    let dir = dir_with_dem("dem.tif");
+    let d = dir.path();
+    let shards = |dem: &str, parts: &str| {
+        for i in 0..2 {
+            let shard = format!("{i}/2");
+            run_ok(
+                d,
+                &[
+                    "ao", dem, parts, "--block", "32", "--radius", "5", "--shard", &shard,
+                    "--quiet",
+                ],
+            );
+        }
+    };
+    shards("dem.tif", "parts");
+    // `assemble parts dem.tif`, a slip of the hand, must not replace the DEM.
+    let canonical = |name: &str| std::fs::canonicalize(d.join(name)).unwrap();
+    refused(
+        "the shards' DEM",
+        d,
+        &["assemble", "parts", "dem.tif"],
+        &format!(
+            "terrain-ao: error: assembling parts -> dem.tif: the output dem.tif is {}, an \
+             input of the render these parts are of; choose another output name",
+            canonical("dem.tif").display()
+        ),
+    );
+    // Nor a file GDAL read for it: a VRT's source.
+    let o = Command::new("gdalbuildvrt")
+        .args(["-q", "m.vrt", "dem.tif"])
+        .current_dir(d)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "gdalbuildvrt: {o:?}");
+    shards("m.vrt", "vparts");
+    refused(
+        "a VRT source of the shards' DEM",
+        d,
+        &["assemble", "vparts", "dem.tif"],
+        &format!(
+            "terrain-ao: error: assembling vparts -> dem.tif: the output dem.tif is {}, an \
+             input of the render these parts are of",
+            canonical("dem.tif").display()
+        ),
+    );
+}
+
+#[test]
+fn an_output_or_preview_that_is_the_recipe_is_refused() {
+    let dir = dir_with_dem("dem.tif");
+    let d = dir.path();
+    // GDAL goes by content, the recipe reader by nothing but the text: any name will do.
+    std::fs::write(d.join("r.tif"), PLAIN_RECIPE).unwrap();
+    std::fs::write(d.join("r.png"), PLAIN_RECIPE).unwrap();
+    refused(
+        "output = recipe",
+        d,
+        &["render", "r.tif", "dem.tif", "r.tif"],
+        "terrain-ao: error: rendering dem.tif -> r.tif: the output r.tif is the recipe r.tif; \
+         choose another output name",
+    );
+    refused(
+        "preview = recipe",
+        d,
+        &[
+            "render",
+            "r.png",
+            "dem.tif",
+            "out.tif",
+            "--preview",
+            "r.png",
+        ],
+        "terrain-ao: error: rendering dem.tif -> out.tif: the preview r.png is the recipe \
+         r.png; choose another preview name",
+    );
+}
+
+#[test]
 fn special_files_at_the_output_are_refused() {
     use std::os::unix::fs::symlink;
     let dir = dir_with_dem("dem.tif");

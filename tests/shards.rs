@@ -109,6 +109,31 @@ fn shard_index_from_slurm_environment() {
         &common::read_band_f32(&out),
         &common::read_band_f32(&single)
     ));
+    // A stepped array, --array=3-7:2: IDs 3, 5 and 7 are shards 0, 1 and 2.
+    let stepped = dir.path().join("stepped");
+    let slurm = |id: usize| {
+        let mut c = ao(&dem, &stepped, &ARGS);
+        c.args(["--shard", "auto", "--quiet"])
+            .env("SLURM_ARRAY_TASK_ID", id.to_string())
+            .env("SLURM_ARRAY_TASK_MIN", "3")
+            .env("SLURM_ARRAY_TASK_STEP", "2")
+            .env("SLURM_ARRAY_TASK_COUNT", "3");
+        c
+    };
+    for id in [3, 5, 7] {
+        run_ok(&mut slurm(id));
+    }
+    let out = dir.path().join("stepped.tif");
+    run_ok(assemble(&stepped, &out).arg("--quiet"));
+    assert!(same(
+        &common::read_band_f32(&out),
+        &common::read_band_f32(&single)
+    ));
+    // An ID off the step is refused, naming the variables.
+    let o = slurm(4).output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("SLURM_ARRAY_TASK_STEP 2"), "{err}");
     // Kubernetes Indexed Jobs need the count flag.
     let o = ao(&dem, &dir.path().join("k8s"), &["--shard", "auto"])
         .env_remove("SLURM_ARRAY_TASK_ID")

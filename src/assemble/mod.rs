@@ -268,6 +268,18 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         reads.add_raster(&tif, "part file");
         reads.add(&p.journal, format!("the part file {}", p.journal.display()));
     }
+    // Nor is any file the shards were rendered from (the DEM, its VRT's sources, masks,
+    // as their manifest lists them): `assemble parts dem.tif` must not replace the DEM.
+    for input in &manifest.inputs {
+        let path = Path::new(&input.path);
+        reads.add(
+            path,
+            format!(
+                "{}, an input of the render these parts are of",
+                path.display()
+            ),
+        );
+    }
     guard::check_writes(&cog_written_files(output), &reads, "output")?;
     let _lock = guard::OutputLock::acquire(&lock_path(output), output)?;
     // A render of the same OUT that was interrupted left its staging file and journal for a

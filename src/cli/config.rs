@@ -79,6 +79,7 @@ impl EngineArgs {
             checkpoint,
             shard,
             preview: None,
+            recipe: None,
             stream_cog: false,
             // A measurement switch, as TERRAIN_AO_SIMD is: `0` (or `off`, `false`, `no`) has
             // the finish make every tile from the staging file (the same bytes;
@@ -133,6 +134,7 @@ impl RenderArgs {
         let mut cfg =
             self.engine
                 .into_job(self.dem, self.out, Product::Recipe(Box::new(recipe)))?;
+        cfg.job.recipe = Some(self.recipe);
         if let OutputMode::Rgb { light, shadow } = mode {
             if cfg.job.output_type != OutputType::U8 {
                 anyhow::bail!("invalid parameter --output-type: an RGB recipe writes 8-bit colour");
@@ -200,12 +202,21 @@ fn shard_from_env(count_flag: Option<usize>) -> Result<Shard> {
             Some(c) => c,
             None => need_count("SLURM_ARRAY_TASK_ID")?,
         };
-        let index = id.checked_sub(min).ok_or_else(|| {
+        let offset = id.checked_sub(min).ok_or_else(|| {
             anyhow::anyhow!(
                 "--shard auto: SLURM_ARRAY_TASK_ID {id} is below SLURM_ARRAY_TASK_MIN {min}"
             )
         })?;
-        return Ok(Shard::new(index, count)?);
+        // A stepped array (`--array=0-8:2`) numbers its tasks min, min + step, ...: the
+        // shards are their ranks, or one shard would never run and another be out of range.
+        let step = var("SLURM_ARRAY_TASK_STEP")?.unwrap_or(1);
+        if step == 0 || offset % step != 0 {
+            anyhow::bail!(
+                "--shard auto: SLURM_ARRAY_TASK_ID {id} is not SLURM_ARRAY_TASK_MIN {min} plus \
+                 a multiple of SLURM_ARRAY_TASK_STEP {step}; give --shard I/N"
+            );
+        }
+        return Ok(Shard::new(offset / step, count)?);
     }
     if let Some(i) = var("JOB_COMPLETION_INDEX")? {
         return Ok(Shard::new(i, need_count("JOB_COMPLETION_INDEX")?)?);

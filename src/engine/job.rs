@@ -143,6 +143,9 @@ pub struct RenderJob {
     /// with the render's own files before anything is written, so that it cannot be an input
     /// or the output.
     pub preview: Option<Preview>,
+    /// The recipe file the product was read from (`render`), if any: checked with the
+    /// inputs, so that neither the output nor the preview can replace it.
+    pub recipe: Option<PathBuf>,
     /// Whether a fresh render builds its COG as the blocks come ([`crate::io::cog_stream`]),
     /// so that the finish only copies encoded tiles; else the finish uses the workers' tiles
     /// (`encode_on_workers`) or reads the staging file. The same bytes either way. Off by default:
@@ -249,6 +252,7 @@ impl RenderJob {
             checkpoint: Duration::from_secs(5),
             shard: None,
             preview: None,
+            recipe: None,
             stream_cog: false,
             encode_on_workers: true,
             timings: false,
@@ -362,6 +366,9 @@ pub(crate) fn check_render_files(job: &RenderJob, paths: &OutputPaths) -> Result
     reads.add_raster(&job.input, "input DEM");
     for mask in job.product.input_files() {
         reads.add_raster(&mask, "mask raster");
+    }
+    if let Some(recipe) = &job.recipe {
+        reads.add(recipe, format!("the recipe {}", recipe.display()));
     }
     let written = paths.written_files();
     guard::check_writes(&written, &reads, "output")?;

@@ -419,9 +419,25 @@ impl Manifest {
     }
 
     /// What the output's metadata records of this render: its product, canonical
-    /// parameters and tool version.
+    /// parameters, how the DEM was read and the tool version.
     pub fn provenance(&self) -> Provenance {
-        Provenance::new(&self.product, &self.tool_version)
+        let r = &self.raster;
+        let mut input = toml::Table::new();
+        input.insert(
+            "band".into(),
+            toml::Value::Integer(i64::try_from(r.band).unwrap_or(i64::MAX)),
+        );
+        input.insert("zfactor".into(), toml::Value::Float(r.zfactor));
+        input.insert(
+            "open_options".into(),
+            toml::Value::Array(
+                r.open_options
+                    .iter()
+                    .map(|o| toml::Value::String(o.clone()))
+                    .collect(),
+            ),
+        );
+        Provenance::new(&self.product, &input, &self.tool_version)
     }
 
     /// The manifest as the journal's TOML header.

@@ -314,21 +314,26 @@ impl CogOptions {
 /// What made an output, as its GDAL metadata records it (default domain, visible in
 /// `gdalinfo`): `TERRAIN_AO_PRODUCT` (`ao`, `hillshade`, `recipe`), `TERRAIN_AO_PARAMS` (the
 /// product's canonical parameters as the render's manifest records them, on one line: a TOML
-/// inline table) and `TERRAIN_AO_VERSION` (the tool's version).
+/// inline table), `TERRAIN_AO_INPUT` (how the DEM was read: its band, the z-factor applied
+/// to its elevations, GDAL's open options; a TOML inline table) and `TERRAIN_AO_VERSION`
+/// (the tool's version).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Provenance {
     /// The product's name.
     pub product: String,
     /// Its canonical parameters, one line.
     pub params: String,
+    /// How the DEM was read, one line.
+    pub input: String,
     /// The tool version.
     pub version: String,
 }
 
 impl Provenance {
     /// The provenance of a render of `canonical` (the product table of a manifest, one key
-    /// naming the product: [`crate::products::Product::canonical_params`]) by `version`.
-    pub fn new(canonical: &toml::Table, version: &str) -> Self {
+    /// naming the product: [`crate::products::Product::canonical_params`]) from a DEM read
+    /// as `input` says (band, z-factor, open options) by `version`.
+    pub fn new(canonical: &toml::Table, input: &toml::Table, version: &str) -> Self {
         let (product, params) = match canonical.iter().next() {
             Some((name, value)) if canonical.len() == 1 => {
                 (name.to_ascii_lowercase(), one_line(value))
@@ -341,15 +346,17 @@ impl Provenance {
         Self {
             product,
             params,
+            input: one_line(&toml::Value::Table(input.clone())),
             version: version.to_string(),
         }
     }
 
     /// The metadata items, in order.
-    pub fn items(&self) -> [(&'static str, &str); 3] {
+    pub fn items(&self) -> [(&'static str, &str); 4] {
         [
             ("TERRAIN_AO_PRODUCT", &self.product),
             ("TERRAIN_AO_PARAMS", &self.params),
+            ("TERRAIN_AO_INPUT", &self.input),
             ("TERRAIN_AO_VERSION", &self.version),
         ]
     }
@@ -818,8 +825,11 @@ mod tests {
         );
         let mut product = toml::Table::new();
         product.insert("Ao".into(), toml::Value::Table(inner.clone()));
-        let p = Provenance::new(&product, "9.9.9");
+        let mut input = toml::Table::new();
+        input.insert("zfactor".into(), toml::Value::Float(5.0));
+        let p = Provenance::new(&product, &input, "9.9.9");
         assert_eq!(p.product, "ao");
+        assert_eq!(p.input, "{ zfactor = 5.0 }");
         assert_eq!(p.version, "9.9.9");
         assert!(!p.params.contains('\n'), "{}", p.params);
         // It parses back to the manifest's table.
