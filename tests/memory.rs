@@ -47,3 +47,72 @@ fn recycled_bytes_outstanding_stay_within_the_plans_blocks_in_flight() {
         );
     }
 }
+
+/// Resident KiB now and at the peak, from a render's `memory at ...` timing line.
+fn resident(stderr: &str, when: &str) -> (u64, u64) {
+    let line = stderr
+        .lines()
+        .find(|l| l.contains(&format!("memory at {when}: ")))
+        .unwrap_or_else(|| panic!("no memory line for {when} in {stderr}"));
+    let kib = |key: &str| -> u64 {
+        line.split(key)
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no {key} in {line}"))
+    };
+    (kib("resident "), kib("peak "))
+}
+
+/// A codec whose state is large (ZSTD level 22 holds hundreds of MiB per encoding thread)
+/// stays within `--memory`: every worker encoding its tiles at once would take several
+/// times the budget, so the finish encodes on the threads that fit. The render runs in a
+/// process of its own, so that its peak is its own.
+#[test]
+fn a_codec_of_large_state_stays_within_the_budget() {
+    let Some(dem) = common::shared_dem("N44E005.hgt") else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("z22.tif");
+    let memory_mib = 1100;
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
+        .arg("ao")
+        .arg(&dem)
+        .arg(&out)
+        .args(["--compress", "zstd", "--level", "22", "--block", "512"])
+        .args(["--radius", "5", "--rays", "8", "--threads", "2"])
+        .args(["--memory", &memory_mib.to_string()])
+        .env("TERRAIN_AO_TIMINGS", "1")
+        .output()
+        .expect("run terrain-ao");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    let (start, _) = resident(&stderr, "the start");
+    let (_, peak) = resident(&stderr, "the end");
+    eprintln!("resident {start} KiB at the start, peak {peak} KiB");
+    assert!(
+        peak - start <= memory_mib << 10,
+        "peak {peak} KiB, {start} KiB at the start: more than --memory {memory_mib} MiB"
+    );
+    // The same cells as a DEFLATE render.
+    let deflate = dir.path().join("deflate.tif");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
+        .arg("ao")
+        .arg(&dem)
+        .arg(&deflate)
+        .args(["--block", "512", "--radius", "5", "--rays", "8", "--quiet"])
+        .output()
+        .expect("run terrain-ao");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let cells = |p: &std::path::Path| -> Vec<u32> {
+        common::read_band_f32(p)
+            .iter()
+            .map(|v| v.to_bits())
+            .collect()
+    };
+    assert!(
+        cells(&out) == cells(&deflate),
+        "ZSTD 22 and DEFLATE renders differ"
+    );
+}

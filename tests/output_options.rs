@@ -421,6 +421,11 @@ fn compress_and_level_are_the_cogs() {
     let size = |codec: &str, level: Option<&str>| {
         let mut extra = vec!["--compress", codec];
         extra.extend(level.map(|l| ["--level", l]).into_iter().flatten());
+        // ZSTD's top level holds more per encoding thread than the default budget leaves
+        // the finish (refused, below): it takes a larger one.
+        if level == Some("22") {
+            extra.extend(["--memory", "1100"]);
+        }
         let name = format!("{codec}-{}.tif", level.unwrap_or("default"));
         let (out, _) = render_with(dir.path(), &name, &extra);
         std::fs::metadata(out).unwrap().len()
@@ -431,6 +436,20 @@ fn compress_and_level_are_the_cogs() {
     assert!(
         z[0] != z[1] && z[1] != z[2] && z[0] != z[2],
         "zstd: default, level 1 and level 22 give {z:?} B"
+    );
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
+        .arg("ao")
+        .arg(dem_path("bigtujunga_30m.tif"))
+        .arg(dir.path().join("z22-1024.tif"))
+        .args(["--compress", "zstd", "--level", "22", "--quiet"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && !dir.path().join("z22-1024.tif").exists());
+    assert!(
+        err.contains("invalid parameter --level: ZSTD level 22 holds")
+            && err.contains("raise --memory to at least"),
+        "{err}"
     );
 }
 

@@ -633,12 +633,15 @@ fn kill_and_resume(staging: &'static str) {
 fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
     let (fixture, _, _) = kill_fixture();
     let slovenia = dem_path("slovenia_lidar_1m_nan.tif");
-    let cases: [(&str, &Path, Vec<&str>, usize); 3] = [
+    // Whether the resume's overview feed is to make every overview tile (one base tile per
+    // block here, so the finish then makes one per block resumed or all nodata).
+    let cases: [(&str, &Path, Vec<&str>, usize, bool); 3] = [
         (
             "staging file's finish",
             &fixture,
             vec!["--output-type", "f32", "--block", "128", "--radius", "40"],
             128,
+            false,
         ),
         // An odd size in aligned blocks: the resume's overview feed counts the blocks done.
         (
@@ -655,6 +658,7 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
                 "40",
             ],
             256,
+            true,
         ),
         (
             "workers' tiles",
@@ -670,9 +674,10 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
                 "40",
             ],
             256,
+            false,
         ),
     ];
-    for (what, dem, mut args, block) in cases {
+    for (what, dem, mut args, block, feed) in cases {
         args.extend(["--checkpoint-secs", "0.1"]);
         let clean = reference(dem, &args);
         let n = n_blocks(&clean.raster, block);
@@ -705,7 +710,13 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
             journaled > 0,
             "{what}: no commit before the finish: nothing to resume"
         );
-        let (s, stderr) = render_ok(&format!("{what}: re-run"), dem, &out, &args);
+        let o = ao_command(dem, &out, &args)
+            .env("TERRAIN_AO_TIMINGS", "1")
+            .output()
+            .expect("run terrain-ao");
+        let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{what}: re-run failed: {stderr}");
+        let s = summary(&stderr).unwrap_or_else(|| panic!("{what}: no summary in {stderr}"));
         if damaged {
             assert!(
                 s.resumed < journaled,
@@ -715,6 +726,16 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
             assert_eq!(s.resumed, journaled, "{what}: {stderr}");
         }
         assert_eq!(s.blocks, n, "{what}: {stderr}");
+        if feed {
+            // The same bytes would come from a finish that made every tile itself: the
+            // count tells that the feed took the resumed blocks into account.
+            let made = stderr
+                .lines()
+                .find_map(|l| l.split("the finish made ").nth(1)?.split(' ').next())
+                .and_then(|n| n.parse::<usize>().ok())
+                .unwrap_or_else(|| panic!("{what}: no count of the tiles made in {stderr}"));
+            assert_eq!(made, s.resumed + s.empty, "{what}: tiles the finish made");
+        }
         assert_same(what, &Raster::read(&out), &clean.raster);
         assert!(
             std::fs::read(&out).expect("resumed output") == clean.bytes,

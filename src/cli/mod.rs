@@ -133,7 +133,7 @@ fn run_product(cfg: Config) -> Result<()> {
         };
         let cog = match report.cog_writer {
             Some(terrain_ao::io::cog::FinishedBy::Gdal) => {
-                "; COG by GDAL's driver (its rows would not fit in --memory)"
+                "; COG by GDAL's driver (its rows or codec states would not fit in --memory)"
             }
             _ => "",
         };

@@ -73,6 +73,46 @@ pub(crate) fn finish_room_bytes(memory_mib: usize) -> Result<usize> {
     Ok(budget.saturating_sub(gdal_cache_bytes(budget)))
 }
 
+/// Refuses a codec whose state for one encoding thread
+/// ([`CogOptions::encoder_state_bytes`](crate::io::sink::CogOptions::encoder_state_bytes))
+/// is more than the COG phase may hold of `memory_mib` ([`finish_room_bytes`]): no finish,
+/// not even GDAL's on one thread, would stay within the budget (ZSTD's top levels hold
+/// hundreds of MiB each). The message names the budget that would do.
+pub(crate) fn check_encoder_room(
+    memory_mib: usize,
+    cog: &crate::io::sink::CogOptions,
+) -> Result<()> {
+    let state = cog.encoder_state_bytes();
+    let fits = |mib: usize| finish_room_bytes(mib).is_ok_and(|room| room >= state);
+    if fits(memory_mib) {
+        return Ok(());
+    }
+    let (mut lo, mut hi) = (memory_mib, MAX_MEMORY_MIB);
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        if fits(mid) {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    let level = cog.level.or(cog.compression.default_level());
+    Err(Error::InvalidParameter {
+        name: if cog.level.is_some() {
+            "level"
+        } else {
+            "compress"
+        },
+        message: format!(
+            "{}{} holds {} MiB per encoding thread, more than --memory {memory_mib} leaves \
+             for writing the COG; raise --memory to at least {hi} or lower the level",
+            cog.compression.gdal_name(),
+            level.map_or(String::new(), |l| format!(" level {l}")),
+            state.div_ceil(1 << 20),
+        ),
+    })
+}
+
 /// GDAL's block cache for a budget of `budget` bytes: a quarter of it, 16 to 256 MiB.
 pub fn gdal_cache_bytes(budget: usize) -> usize {
     (budget / 4).clamp(16 << 20, 256 << 20)
@@ -220,6 +260,34 @@ pub(crate) fn serial_blocks(compute_blocks: usize, threads: usize) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_codec_whose_state_the_finish_cannot_hold_is_refused_naming_the_budget() {
+        use crate::io::sink::{CogOptions, Compression};
+        let zstd = |level| CogOptions {
+            compression: Compression::Zstd,
+            level,
+            ..CogOptions::default()
+        };
+        assert!(check_encoder_room(256, &zstd(None)).is_ok());
+        assert!(check_encoder_room(64, &CogOptions::default()).is_ok());
+        let m = check_encoder_room(256, &zstd(Some(22)))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            m.starts_with("invalid parameter --level: ZSTD level 22 holds "),
+            "{m}"
+        );
+        // The budget it names is the least that holds one encoder.
+        let at_least: usize = m
+            .split("at least ")
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("{m}"));
+        assert!(check_encoder_room(at_least, &zstd(Some(22))).is_ok());
+        assert!(check_encoder_room(at_least - 1, &zstd(Some(22))).is_err());
+    }
 
     #[test]
     fn memory_plan_fits_blocks_scratch_tiles_and_threads_into_the_budget() {

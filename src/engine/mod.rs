@@ -104,6 +104,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let t0 = Instant::now();
     let marks = Marks::new(t0, job.timings);
     marks.mark("render starts");
+    marks.memory("memory at the start");
     job.validate()?;
     let paths = OutputPaths::of(job);
     if let Some(p) = &job.preview {
@@ -263,8 +264,18 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     // those of the blocks already done).
     let size = (spec.width, spec.height);
     let mut feed = None;
-    let block_tiles = match &paths.cog {
-        Some(cog) if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) => {
+    // Each worker that encodes holds a codec's state meanwhile (ZSTD's grows to hundreds
+    // of MiB at its top levels), out of what the plan leaves the writer; without room for
+    // them all, the finish encodes, on as many threads as its room holds.
+    let encoders = spec
+        .cog
+        .encoder_state_bytes()
+        .saturating_mul(pool.current_num_threads());
+    let tiles_budget = mem.writer_bytes.checked_sub(encoders);
+    let block_tiles = match (&paths.cog, tiles_budget) {
+        (Some(cog), Some(budget))
+            if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) =>
+        {
             match BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, cog)? {
                 Some(tiles) => Some(tiles),
                 // Odd sizes: the workers encode the base tiles, and the writer makes the
@@ -277,7 +288,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                         spec.output_type,
                         &spec.cog,
                         job.block_size,
-                        mem.writer_bytes,
+                        budget,
                     )?;
                     if let Some(f) = feed.as_mut() {
                         for &d in &done {
@@ -304,10 +315,11 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             }
         }
         // A shard's workers encode into its pack (their blocks' tiles are all its own).
-        None if job.shard.is_some()
-            && done.len() < owned.len()
-            && job.encode_on_workers
-            && room_for_worker_tiles(&spec) =>
+        (None, Some(_))
+            if job.shard.is_some()
+                && done.len() < owned.len()
+                && job.encode_on_workers
+                && room_for_worker_tiles(&spec) =>
         {
             BlockTiles::for_pack(
                 (spec.width, spec.height),
@@ -387,6 +399,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         let paths = &paths;
         let block_tiles = block_tiles.as_ref();
         let plan = &plan;
+        let render_pool = &pool;
         let writer = std::thread::Builder::new()
             .name("ao-writer".into())
             .spawn_scoped(scope, move || {
@@ -402,6 +415,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     aligned: job.block_size.is_multiple_of(TILE_SIZE),
                     progress,
                     finish_room,
+                    pool: render_pool,
                     stream,
                     tiles: block_tiles.map(|t| (t, plan)),
                     feed,
@@ -481,6 +495,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         preview::write_preview(cog, &p.path, p.max_size)?;
     }
     report.total_time = t0.elapsed();
+    marks.memory("memory at the end");
     marks.mark("render ends");
     Ok(report)
 }

@@ -60,6 +60,23 @@ impl Marks {
         }
     }
 
+    /// Prints the process's resident memory now and at its peak (Linux's `VmRSS` and
+    /// `VmHWM`), if enabled: at a render's start and end, what a memory test compares with
+    /// `--memory`.
+    pub(crate) fn memory(&self, when: &str) {
+        if !self.on {
+            return;
+        }
+        let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+        let kib = |key: &str| -> Option<u64> {
+            let line = status.lines().find(|l| l.starts_with(key))?;
+            line.split_whitespace().nth(1)?.parse().ok()
+        };
+        if let (Some(now), Some(peak)) = (kib("VmRSS:"), kib("VmHWM:")) {
+            self.mark(&format!("{when}: resident {now} KiB, peak {peak} KiB"));
+        }
+    }
+
     /// Prints `what` the first time slot `slot` (below [`Marks::SLOTS`]) is marked, from any
     /// thread; later marks of the slot print nothing.
     pub(crate) fn first(&self, slot: usize, what: &str) {

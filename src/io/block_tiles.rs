@@ -120,6 +120,15 @@ pub struct BlockTiles {
     overviews_here: bool,
 }
 
+/// How a finish makes the tiles the workers did not ([`BlockTiles::finish_plan`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FinishPlan {
+    /// Threads it runs on.
+    pub threads: usize,
+    /// Blocks of the staging file it keeps read at once (0: nothing to make).
+    pub blocks: usize,
+}
+
 impl BlockTiles {
     /// The store for a `size` output of `output_type` with `cog`'s layout, rendered in
     /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles,
@@ -226,6 +235,50 @@ impl BlockTiles {
     /// Tiles the last [`Self::write_cog`] made itself (0 before one).
     pub fn finish_made(&self) -> usize {
         self.finish_made.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// How the finish ([`Self::write_cog`]) makes the tiles the workers did not, within
+    /// `room` bytes with at most `threads` threads: the threads it runs on and the blocks it
+    /// keeps read ([`FinishPlan`]); `None` when not even one thread fits (the finish is then
+    /// the staging file's, which has a bound of its own). A resume's finish makes every tile
+    /// of the blocks it found done, and any finish those of all-nodata blocks, so what it
+    /// holds grows with the block and the threads, not with the raster: per thread the block
+    /// it is reading (GDAL's buffer and the interleaved copy) and one tile's work (the source
+    /// window one level down, under `(2 tile + 2)^2` cells, the tile's cells, their
+    /// predicted copy and the encoding, and the codec's state:
+    /// [`CogOptions::encoder_state_bytes`]), and the blocks kept read (at least one more than
+    /// the threads, at most two per thread and two more, as `assemble` keeps: so
+    /// neighbouring tiles read a block once). Fewer threads are taken rather than the
+    /// budget exceeded.
+    pub fn finish_plan(&self, plan: &BlockPlan, room: usize, threads: usize) -> Option<FinishPlan> {
+        let threads = threads.max(1);
+        if self.store.len() >= self.grid.total() {
+            return Some(FinishPlan { threads, blocks: 0 });
+        }
+        let cell = self.output_type.tile_bytes_per_cell();
+        let block = plan
+            .block_size
+            .saturating_mul(plan.block_size)
+            .saturating_mul(cell)
+            .max(1);
+        let t = self.grid.tile();
+        let window = t.saturating_mul(2).saturating_add(2);
+        let tile_work = window
+            .saturating_mul(window)
+            .saturating_add(t.saturating_mul(t).saturating_mul(3))
+            .saturating_mul(cell);
+        let per_thread = block
+            .saturating_mul(2)
+            .saturating_add(tile_work)
+            .saturating_add(self.cog.encoder_state_bytes());
+        // The most threads k with k per-thread shares and k + 1 blocks kept in `room`.
+        let k = (room.checked_sub(block)? / per_thread.saturating_add(block)).min(threads);
+        if k == 0 {
+            return None;
+        }
+        let left = room.saturating_sub(per_thread.saturating_mul(k));
+        let blocks = (left / block).min(k.saturating_mul(2).saturating_add(2));
+        Some(FinishPlan { threads: k, blocks })
     }
 
     /// Whether every put so far succeeded.
@@ -335,29 +388,29 @@ impl BlockTiles {
     }
 
     /// Makes the tiles the workers did not from the staging file at `staging` (every block
-    /// of `plan` in it), then writes the COG to `out` (named `fin`) with `geo`'s tags.
-    /// `progress` is told the fraction done (making, then copying).
+    /// of `plan` in it), keeping at most `blocks` of them read ([`Self::finish_plan`]), then
+    /// writes the COG to `out` (named `fin`) with `geo`'s tags. `progress` is told the
+    /// fraction done (making, then copying).
     pub fn write_cog<W: Write + Seek>(
         &self,
-        staging: &Path,
-        plan: &BlockPlan,
+        (staging, plan, blocks): (&Path, &BlockPlan, usize),
         geo: GeoTags,
         (out, fin): (&mut W, &Path),
         progress: &mut dyn FnMut(f64),
     ) -> Result<()> {
+        let ctx = (staging, plan, blocks);
         match self.output_type {
             OutputType::U8 | OutputType::Rgb { .. } => {
-                self.write_typed::<u8, W>(staging, plan, geo, out, fin, progress)
+                self.write_typed::<u8, W>(ctx, geo, out, fin, progress)
             }
-            OutputType::U16 => self.write_typed::<u16, W>(staging, plan, geo, out, fin, progress),
-            OutputType::F32 => self.write_typed::<f32, W>(staging, plan, geo, out, fin, progress),
+            OutputType::U16 => self.write_typed::<u16, W>(ctx, geo, out, fin, progress),
+            OutputType::F32 => self.write_typed::<f32, W>(ctx, geo, out, fin, progress),
         }
     }
 
     fn write_typed<T: StreamSample, W: Write + Seek>(
         &self,
-        staging: &Path,
-        plan: &BlockPlan,
+        (staging, plan, blocks): (&Path, &BlockPlan, usize),
         geo: GeoTags,
         out: &mut W,
         fin: &Path,
@@ -366,7 +419,7 @@ impl BlockTiles {
         // Progress moves as the tiles are copied: the making, if any, is told only once done.
         let left = self.grid.total().saturating_sub(self.store.len());
         if left > 0 {
-            self.make_rest::<T>(staging, plan)?;
+            self.make_rest::<T>(staging, plan, blocks)?;
         }
         self.finish_made
             .store(left, std::sync::atomic::Ordering::Relaxed);
@@ -381,8 +434,14 @@ impl BlockTiles {
         )
     }
 
-    /// Makes the tiles the workers did not, from the staging file at `staging`.
-    fn make_rest<T: StreamSample>(&self, staging: &Path, plan: &BlockPlan) -> Result<()> {
+    /// Makes the tiles the workers did not, from the staging file at `staging`, keeping
+    /// at most `blocks` of its blocks read.
+    fn make_rest<T: StreamSample>(
+        &self,
+        staging: &Path,
+        plan: &BlockPlan,
+        blocks: usize,
+    ) -> Result<()> {
         let cells = PartCells::<T>::open(
             staging.parent().unwrap_or(Path::new(".")),
             plan.clone(),
@@ -395,7 +454,8 @@ impl BlockTiles {
                 },
                 0..plan.len(),
             )],
-        )?;
+        )?
+        .with_cache_blocks(blocks);
         let group = plan.block_size.div_ceil(self.grid.tile());
         make_tiles(
             &self.grid,
@@ -443,6 +503,57 @@ pub(crate) mod tests {
     }
     use crate::grid::Window;
     use crate::io::tiff::tiling::BaseCells;
+
+    #[test]
+    fn the_finish_takes_fewer_threads_rather_than_more_room() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("o.tif");
+        let cog = CogOptions::default();
+        let (w, block) = (4096, 2048);
+        let plan = BlockPlan::new(w, w, Window::new(0, 0, w, w), block, |_| 0).unwrap();
+        let tiles = BlockTiles::new((w, w), OutputType::F32, &cog, block, &out)
+            .unwrap()
+            .unwrap();
+        // The definition: f32 blocks of 16 MiB, per thread two of them and a tile's work.
+        let b = block * block * 4;
+        let per_thread = 2 * b + (1026 * 1026 + 3 * 512 * 512) * 4 + cog.encoder_state_bytes();
+        let need = |k: usize, blocks: usize| k * per_thread + blocks * b;
+        let plan_for = |room| tiles.finish_plan(&plan, room, 16);
+        // Room for everything: 16 threads, two blocks each and two more kept read.
+        assert_eq!(
+            plan_for(need(16, 34)),
+            Some(FinishPlan {
+                threads: 16,
+                blocks: 34
+            })
+        );
+        // A little less: as many blocks as fit, more than the threads.
+        assert_eq!(
+            plan_for(need(16, 34) - 1),
+            Some(FinishPlan {
+                threads: 16,
+                blocks: 33
+            })
+        );
+        // Not even one block more than 16 threads: fewer threads, and what they take fits.
+        let room = need(16, 16);
+        let how = plan_for(room).unwrap();
+        assert!(how.threads < 16 && how.blocks > how.threads, "{how:?}");
+        assert!(need(how.threads, how.blocks) <= room, "{how:?} in {room}");
+        // Not one thread: the staging file's finish.
+        assert_eq!(plan_for(need(1, 2) - 1), None);
+        assert_eq!(
+            plan_for(need(1, 2)),
+            Some(FinishPlan {
+                threads: 1,
+                blocks: 2
+            })
+        );
+        // Extremes saturate: the threads asked for are a bound, the room too.
+        let huge = tiles.finish_plan(&plan, usize::MAX, usize::MAX).unwrap();
+        assert!(huge.blocks > huge.threads, "{huge:?}");
+        assert_eq!(tiles.finish_plan(&plan, 0, 16), None);
+    }
 
     #[test]
     fn blocks_that_do_not_hold_whole_tiles_or_odd_sizes_get_no_store() {

@@ -620,7 +620,8 @@ impl Staging {
 impl Staging {
     /// Turns the complete staging file into the COG at `spec.path` with the tiles the workers
     /// encoded (`tiles`: base tiles and the overview tiles made as the blocks came; the rest
-    /// made from those and the staging file, whose blocks are those of `plan`), then deletes
+    /// made from those and the staging file, whose blocks are those of `plan`, keeping
+    /// `blocks` of them read: [`super::block_tiles::BlockTiles::finish_plan`]), then deletes
     /// the staging file. Uncommitted before, as for
     /// [`Staging::finish`]: on failure the staging file is made durable and `durable`
     /// called, and both stay for a re-run.
@@ -628,6 +629,7 @@ impl Staging {
         self,
         tiles: &super::block_tiles::BlockTiles,
         plan: &crate::plan::BlockPlan,
+        blocks: usize,
         durable: &mut dyn FnMut() -> Result<()>,
         progress: &mut dyn FnMut(f64),
     ) -> Result<FinishedBy> {
@@ -637,8 +639,9 @@ impl Staging {
                 None => cog_tags_for(&s.spec)?,
             };
             let path = s.path.clone();
-            let write: Box<WriteEncoded<'_>> =
-                Box::new(move |out, fin, p| tiles.write_cog(&path, plan, geo, (out, fin), p));
+            let write: Box<WriteEncoded<'_>> = Box::new(move |out, fin, p| {
+                tiles.write_cog((&path, plan, blocks), geo, (out, fin), p)
+            });
             make_cog(&s.spec, &s.path, 0, Some(write), None, progress)?;
             Ok(FinishedBy::WorkerTiles)
         })

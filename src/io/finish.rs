@@ -76,14 +76,19 @@ pub(super) fn make_cog(
             )));
         }
     }
-    // terrain-ao's writer holds a few tile rows of the full width; when those do not fit
-    // in `room` (outputs very wide for their `--memory`), GDAL's COG driver makes the file
-    // within its block cache instead, at its (slower, serial) pace.
+    // terrain-ao's writer holds a few tile rows of the full width, and a codec's state per
+    // thread of the pool it encodes on; when those do not fit in `room` (outputs very wide
+    // for their `--memory`, or a ZSTD level of large state), GDAL's COG driver makes the
+    // file within its block cache instead, at its (slower) pace, on as many threads as
+    // their codec states fit in `room`.
+    let threads = rayon::current_num_threads().max(1);
+    let state = spec.cog.encoder_state_bytes();
     let need = memory_bytes(
         spec.width,
         spec.output_type.tile_bytes_per_cell(),
         spec.cog.block_size,
-    );
+    )
+    .saturating_add(state.saturating_mul(threads));
     let by = if encoded.is_some() {
         FinishedBy::Streamed
     } else if need <= room {
@@ -98,8 +103,9 @@ pub(super) fn make_cog(
             let _ = super::take_gdal_errors();
             match by {
                 FinishedBy::Gdal => {
-                    create_copy_with_progress("COG", &src, &fin, &spec.cog.gdal_options(), progress)
-                        .map_err(werr)
+                    let gdal_threads = (room / state.max(1)).clamp(1, threads);
+                    let options = spec.cog.gdal_options_on(gdal_threads);
+                    create_copy_with_progress("COG", &src, &fin, &options, progress).map_err(werr)
                 }
                 _ => write_finishing(&src, &fin, &spec.cog, tags, progress),
             }

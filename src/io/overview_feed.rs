@@ -20,8 +20,9 @@
 //!
 //! **Memory**: the pyramid's bands of the overview levels ([`Pyramid::memory_bound_bytes`]),
 //! the rows read back (64 rows of the full width, every band: a strip is read in pieces),
-//! and a batch of 8 raw overview tiles with their encodings (`bound_bytes`, from the sizes
-//! alone; about 30 MiB for a 40,000-wide u8 output). The engine makes a feed only when that
+//! and a batch of 8 raw overview tiles with their encodings and the codecs' state of those
+//! encoding at once (`bound_bytes`, from the sizes alone; about 30 MiB for a 40,000-wide
+//! u8 DEFLATE output on 2 cores, a ZSTD level of large state adding its state per core). The engine makes a feed only when that
 //! fits in what the memory plan leaves the writer.
 
 use std::collections::HashSet;
@@ -115,7 +116,12 @@ impl<T: StreamSample + GdalType> Feed<T> {
     /// Bytes the feed holds at most (see the module docs).
     #[cfg(test)]
     fn memory_bytes(&self) -> usize {
-        bound_bytes::<T>((self.width, self.height), self.bands, self.tile)
+        bound_bytes::<T>(
+            (self.width, self.height),
+            self.bands,
+            self.tile,
+            (self.encoding.state_bytes(), encoders()),
+        )
     }
 
     /// Counts `window`'s cells as written (or all nodata).
@@ -177,7 +183,19 @@ impl<T: StreamSample + GdalType> Feed<T> {
             }
             let mut made: Vec<LevelTile<T>> = Vec::with_capacity(ENCODE_BATCH);
             for r0 in (row0..row0 + h).step_by(READ_ROWS) {
-                let rows = source.read(r0, READ_ROWS.min(row0 + h - r0))?;
+                let n = READ_ROWS.min(row0 + h - r0);
+                let rows = source.read(r0, n)?;
+                if rows.len() != n * self.width * self.bands {
+                    return Err(Error::Internal {
+                        stage: "overview feed",
+                        message: format!(
+                            "rows {r0}..{} read back as {} samples, not {}",
+                            r0 + n,
+                            rows.len(),
+                            n * self.width * self.bands
+                        ),
+                    });
+                }
                 for row in rows.chunks_exact(self.width * self.bands) {
                     self.pyramid.push_row(row, &mut |t| {
                         made.push(t);
@@ -207,9 +225,16 @@ const ENCODE_BATCH: usize = 8;
 /// `tile`-sided tiles holds, from the sizes alone (so a feed that would not fit is never
 /// allocated): the pyramid's bands of the overview levels and its buffered source rows (as
 /// [`Pyramid::memory_bound_bytes`] counts them), the rows read back ([`READ_ROWS`] of them,
-/// [`StripBuffers`]), and a batch of raw overview tiles with their encodings
-/// ([`ENCODE_BATCH`], and the one the pyramid is handing out).
-fn bound_bytes<T>((width, height): (usize, usize), bands: usize, tile: usize) -> usize {
+/// [`StripBuffers`]), a batch of raw overview tiles ([`ENCODE_BATCH`], and the one the
+/// pyramid is handing out) with their encodings (each at most half as large again as the
+/// tile: LZW's worst), and for each of the `encoders` encodes that run at once a predicted
+/// copy of its tile and its codec's `state` bytes.
+fn bound_bytes<T>(
+    (width, height): (usize, usize),
+    bands: usize,
+    tile: usize,
+    (state, encoders): (usize, usize),
+) -> usize {
     let sizes = level_sizes(width, height, tile, true);
     let s = std::mem::size_of::<T>().saturating_mul(bands);
     let sum = |it: &mut dyn Iterator<Item = usize>| it.fold(0usize, usize::saturating_add);
@@ -222,8 +247,19 @@ fn bound_bytes<T>((width, height): (usize, usize), bands: usize, tile: usize) ->
     let strip_cells = READ_ROWS
         .saturating_mul(width)
         .saturating_mul(if bands == 1 { 1 } else { 2 });
-    let raw = (ENCODE_BATCH + 1).saturating_mul(tile.saturating_mul(tile));
-    sum(&mut [band_cells, src_cells, strip_cells, raw, raw].into_iter()).saturating_mul(s)
+    let tile_bytes = tile.saturating_mul(tile).saturating_mul(s);
+    let cells = sum(&mut [band_cells, src_cells, strip_cells].into_iter()).saturating_mul(s);
+    let raw = (ENCODE_BATCH + 1).saturating_mul(tile_bytes);
+    let encoded = ENCODE_BATCH.saturating_mul(tile_bytes.saturating_add(tile_bytes / 2 + 1024));
+    let encoding = encoders
+        .min(ENCODE_BATCH)
+        .saturating_mul(tile_bytes.saturating_add(state));
+    sum(&mut [cells, raw, encoded, encoding].into_iter())
+}
+
+/// The encodes a feed runs at once: a batch on the rayon pool it is advanced from.
+fn encoders() -> usize {
+    rayon::current_num_threads().min(ENCODE_BATCH)
 }
 
 /// The overview feed of an output (see the module docs), of its sample type.
@@ -255,10 +291,11 @@ impl OverviewFeed {
             return Ok(None);
         }
         let (bands, tile) = (output_type.bands(), cog.block_size);
+        let codec = (cog.encoder_state_bytes(), encoders());
         let need = match output_type {
-            OutputType::U8 | OutputType::Rgb { .. } => bound_bytes::<u8>(size, bands, tile),
-            OutputType::U16 => bound_bytes::<u16>(size, bands, tile),
-            OutputType::F32 => bound_bytes::<f32>(size, bands, tile),
+            OutputType::U8 | OutputType::Rgb { .. } => bound_bytes::<u8>(size, bands, tile, codec),
+            OutputType::U16 => bound_bytes::<u16>(size, bands, tile, codec),
+            OutputType::F32 => bound_bytes::<f32>(size, bands, tile, codec),
         };
         if need > budget {
             return Ok(None);

@@ -243,6 +243,13 @@ impl Default for CogOptions {
 }
 
 impl CogOptions {
+    /// Bytes each thread that encodes these tiles holds for its codec meanwhile
+    /// ([`crate::io::tiff::encode::codec_state_bytes`] at the level used).
+    pub fn encoder_state_bytes(&self) -> usize {
+        let level = self.level.or(self.compression.default_level()).unwrap_or(0);
+        crate::io::tiff::encode::codec_state_bytes(self.compression, level)
+    }
+
     /// Checks the level against the codec and the tile side.
     pub fn validate(&self) -> Result<()> {
         let invalid = |name, message: String| Err(Error::InvalidParameter { name, message });
@@ -285,8 +292,18 @@ impl CogOptions {
         Ok(())
     }
 
-    /// The COG driver's creation options for these settings (and BigTIFF when needed).
+    /// The COG driver's creation options for these settings (and BigTIFF when needed), on
+    /// every core.
     pub fn gdal_options(&self) -> Vec<String> {
+        self.options_with("NUM_THREADS=ALL_CPUS".into())
+    }
+
+    /// [`Self::gdal_options`] with at most `threads` threads encoding.
+    pub fn gdal_options_on(&self, threads: usize) -> Vec<String> {
+        self.options_with(format!("NUM_THREADS={}", threads.max(1)))
+    }
+
+    fn options_with(&self, num_threads: String) -> Vec<String> {
         let mut opts = vec![
             format!("COMPRESS={}", self.compression.gdal_name()),
             format!("BLOCKSIZE={}", self.block_size),
@@ -299,7 +316,7 @@ impl CogOptions {
                 }
             ),
             "BIGTIFF=IF_SAFER".into(),
-            "NUM_THREADS=ALL_CPUS".into(),
+            num_threads,
         ];
         if self.compression != Compression::None {
             opts.push("PREDICTOR=YES".into());

@@ -22,10 +22,13 @@ use crate::io::sink::OutputType;
 use crate::io::tiff::tiling::BaseCells;
 use crate::plan::BlockPlan;
 
-/// Blocks kept read (per [`PartCells`]): enough for each worker's current block and the
+/// Blocks kept read (per [`PartCells`]) unless told otherwise
+/// ([`PartCells::with_cache_blocks`]): enough for each worker's current block and the
 /// next, so that neighbouring tiles do not read a block twice.
 fn cache_blocks() -> usize {
-    2 * rayon::current_num_threads() + 2
+    rayon::current_num_threads()
+        .saturating_mul(2)
+        .saturating_add(2)
 }
 
 /// One shard's part file and what its journal says of its blocks.
@@ -49,6 +52,8 @@ pub struct PartCells<T> {
     parts: Vec<Part>,
     datasets: Vec<Mutex<Dataset>>,
     cache: Mutex<VecDeque<(usize, Arc<Vec<T>>)>>,
+    /// Most blocks `cache` keeps.
+    cache_cap: usize,
     /// Where the assembly's errors point.
     dir: PathBuf,
 }
@@ -97,8 +102,15 @@ impl<T: StreamSample> PartCells<T> {
             parts: list,
             datasets,
             cache: Mutex::new(VecDeque::new()),
+            cache_cap: cache_blocks(),
             dir: dir.to_path_buf(),
         })
+    }
+
+    /// Keeps at most `blocks` blocks read (at least one), for a caller with a memory bound.
+    pub fn with_cache_blocks(mut self, blocks: usize) -> Self {
+        self.cache_cap = blocks.max(1);
+        self
     }
 
     /// Block `b`'s cells (its output window, pixel-interleaved), checked against its journal.
@@ -137,7 +149,7 @@ impl<T: StreamSample> PartCells<T> {
         let cells = Arc::new(cells.into_owned());
         let mut cache = self.cache.lock().unwrap_or_else(|p| p.into_inner());
         if !cache.iter().any(|(i, _)| *i == b) {
-            if cache.len() >= cache_blocks() {
+            if cache.len() >= self.cache_cap {
                 cache.pop_front();
             }
             cache.push_back((b, Arc::clone(&cells)));

@@ -57,6 +57,8 @@ pub(crate) struct WriteStage<'a> {
     pub progress: &'a dyn Progress,
     /// What the COG phase may hold (bytes) besides GDAL's cache, once the blocks are done.
     pub finish_room: usize,
+    /// The render's pool: the finish runs on it, so that `--threads` holds there too.
+    pub pool: &'a rayon::ThreadPool,
     /// A fresh render's COG, built as the blocks come (`None` unless the job asks for it,
     /// and for a resume or a shard, or when it would not fit in its share of the budget): dropped as soon as it would hold
     /// more than that share or fails, the finish then reading the staging file instead.
@@ -87,6 +89,7 @@ impl WriteStage<'_> {
             aligned,
             progress,
             finish_room,
+            pool,
             mut stream,
             tiles,
             feed: mut overviews,
@@ -98,14 +101,19 @@ impl WriteStage<'_> {
                 *stream = None;
             }
         };
-        // Like the stream, the feed is an optimisation: a failure only drops it.
+        // Like the stream, the feed is an optimisation: a failure only drops it, a panic
+        // too (as a worker's in the tile store), so that the writer still journals.
         let advance = |feed: &mut Option<OverviewFeed>, staging: &Staging, window: Option<_>| {
             let ok = match (feed.as_mut(), tiles, staging.dataset()) {
                 // A store that failed is not used: neither is what the feed would add.
-                (Some(f), Some((t, _)), Some(ds)) if t.usable() => window
-                    .map_or(Ok(()), |w| f.filled(w))
-                    .and_then(|()| f.advance(ds, t))
-                    .is_ok(),
+                (Some(f), Some((t, _)), Some(ds)) if t.usable() => {
+                    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        window
+                            .map_or(Ok(()), |w| f.filled(w))
+                            .and_then(|()| f.advance(ds, t))
+                    }))
+                    .is_ok_and(|r| r.is_ok())
+                }
                 _ => false,
             };
             if !ok {
@@ -198,18 +206,46 @@ impl WriteStage<'_> {
             // A shard: its part file and journal stay for `assemble`.
             return Ok((ao_cpu, None));
         }
-        let by = match tiles.filter(|(t, _)| !streamed && t.usable()) {
-            Some((t, plan)) => cog_phase(progress, |p| {
-                staging.finish_tiles(t, plan, &mut || journal.record(&pending), p)
-            })?,
+        // The workers' tiles, when the finish can make the rest within its room (a
+        // resume's finish makes every tile of the blocks it found done), on the render's
+        // pool or on fewer threads if that is what fits.
+        let threads = pool.current_num_threads();
+        let planned = tiles
+            .filter(|(t, _)| !streamed && t.usable())
+            .and_then(|(t, plan)| Some((t, plan, t.finish_plan(plan, finish_room, threads)?)));
+        let by = match planned {
+            Some((t, plan, how)) => {
+                let make = || {
+                    cog_phase(progress, |p| {
+                        let durable = &mut || journal.record(&pending);
+                        staging.finish_tiles(t, plan, how.blocks, durable, p)
+                    })
+                };
+                if how.threads == threads {
+                    pool.install(make)
+                } else {
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(how.threads)
+                        .thread_name(|i| format!("ao-finish-{i}"))
+                        .build()
+                        .map_err(|e| crate::error::Error::Internal {
+                            stage: "finish",
+                            message: format!("no pool of {} threads: {e}", how.threads),
+                        })?
+                        .install(make)
+                }
+            }
+            // Not on the render's pool: the staging file's finish waits on the encodes it
+            // hands to rayon, which from inside a pool would queue behind the waiting
+            // thread itself (with one thread, for ever).
             None => finish_cog(
                 staging,
                 finish_room,
                 stream,
                 &mut || journal.record(&pending),
                 progress,
-            )?,
-        };
+            ),
+        }?;
         journal.remove()?;
         Ok((ao_cpu, Some(by)))
     }

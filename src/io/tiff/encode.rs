@@ -99,6 +99,11 @@ impl TileEncoding {
         self.level.or(self.codec.default_level()).unwrap_or(0)
     }
 
+    /// Bytes one encode holds besides the tile's bytes (see [`codec_state_bytes`]).
+    pub fn state_bytes(&self) -> usize {
+        codec_state_bytes(self.codec, self.effective_level())
+    }
+
     /// Checks the level against the codec and the predictor against the codec and
     /// `sample_type`.
     pub fn validate(&self, sample_type: SampleType) -> Result<()> {
@@ -140,6 +145,33 @@ impl TileEncoding {
             });
         }
         Ok(())
+    }
+}
+
+/// The most bytes one encode with `codec` at `level` holds besides the tile's own bytes
+/// (its predicted copy and its output): the codec's working memory, which every thread that
+/// encodes holds at once, so the memory plans count it per encoding thread. ZSTD's grows
+/// with the level (a window and match tables sized for an input of unknown size, as libtiff
+/// streams it; from tens of KiB at level 1 to hundreds of MiB at 22): libzstd's own
+/// estimate for a stream at that level. libdeflate's compressor is a fixed table per level
+/// class, larger for the near-optimal parser of levels 10 to 12; LZW's dictionary is small.
+pub fn codec_state_bytes(codec: Compression, level: u32) -> usize {
+    match codec {
+        Compression::None => 0,
+        Compression::Deflate if level >= 10 => 8 << 20,
+        Compression::Deflate => 1 << 20,
+        Compression::Lzw => 256 << 10,
+        Compression::Zstd => {
+            // Within zstd's levels: the estimate takes the largest over every level up to
+            // the one given, one at a time (a level near i32::MAX would take minutes).
+            let max = zstd::zstd_safe::max_c_level();
+            let level = i32::try_from(level).unwrap_or(max).clamp(1, max);
+            // SAFETY: ZSTD_estimateCStreamSize only computes a size from the level; it
+            // reads and writes no memory of ours.
+            let zstd = unsafe { zstd::zstd_safe::zstd_sys::ZSTD_estimateCStreamSize(level) };
+            // The stream encoder's own in and out buffers.
+            zstd.saturating_add(256 << 10)
+        }
     }
 }
 
@@ -269,6 +301,25 @@ fn encode_failed(codec: &str, e: &dyn std::fmt::Display) -> Error {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_codecs_state_grows_with_zstds_level_and_covers_an_encode() {
+        let zstd = |l| codec_state_bytes(Compression::Zstd, l);
+        for l in 1..22 {
+            assert!(zstd(l) <= zstd(l + 1), "level {l}");
+        }
+        // libzstd sizes a stream of unknown size: a window and tables of MiBs at the default
+        // level, hundreds of MiB at the top one.
+        assert!(zstd(9) > 4 << 20 && zstd(9) < 64 << 20, "{}", zstd(9));
+        assert!(zstd(22) > 256 << 20, "{}", zstd(22));
+        assert_eq!(codec_state_bytes(Compression::None, 0), 0);
+        assert!(
+            codec_state_bytes(Compression::Deflate, 12)
+                > codec_state_bytes(Compression::Deflate, 6)
+        );
+        // A level beyond zstd's is taken as its highest, not wrapped into a negative one.
+        assert_eq!(zstd(u32::MAX), zstd(22));
+    }
 
     #[test]
     fn horizontal_predictor_differences_each_band() {

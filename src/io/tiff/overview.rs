@@ -697,8 +697,8 @@ impl<T: Sample> Pyramid<T> {
                 "row",
                 format!(
                     "a row has {} samples, not {}",
-                    cfg.width * cfg.bands,
-                    row.len()
+                    row.len(),
+                    cfg.width * cfg.bands
                 ),
             )
             .into());
