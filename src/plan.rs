@@ -121,6 +121,15 @@ impl BlockPlan {
         self.blocks.is_empty()
     }
 
+    /// The largest block core (its output cells) in cells.
+    pub fn max_core_cells(&self) -> usize {
+        self.blocks
+            .iter()
+            .map(|b| b.block.core.cells())
+            .max()
+            .unwrap_or(0)
+    }
+
     /// The largest block buffer (core plus halo on every side) in cells.
     pub fn max_buffer_cells(&self) -> usize {
         self.blocks

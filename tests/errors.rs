@@ -57,7 +57,7 @@ fn an_assembly_inconsistency_is_an_assembly_error_of_the_directory() {
     )
     .unwrap();
     let out = dir.path().join("o.tif");
-    match assemble(&parts, &out, &NoProgress) {
+    match assemble(&parts, &out, 1024, &NoProgress) {
         Err(Error::Assemble { dir, reason }) => {
             assert_eq!(dir, parts);
             assert_eq!(

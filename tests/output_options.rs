@@ -440,12 +440,20 @@ fn compress_and_level_are_the_cogs() {
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_terrain-ao"))
         .arg("ao")
         .arg(dem_path("bigtujunga_30m.tif"))
-        .arg(dir.path().join("z22-1024.tif"))
-        .args(["--compress", "zstd", "--level", "22", "--quiet"])
+        .arg(dir.path().join("z22-512.tif"))
+        .args([
+            "--compress",
+            "zstd",
+            "--level",
+            "22",
+            "--memory",
+            "512",
+            "--quiet",
+        ])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && !dir.path().join("z22-1024.tif").exists());
+    assert!(!o.status.success() && !dir.path().join("z22-512.tif").exists());
     assert!(
         err.contains("invalid parameter --level: ZSTD level 22 holds")
             && err.contains("raise --memory to at least"),

@@ -445,6 +445,21 @@ fn assembling_into_an_input_of_the_shards_is_refused() {
             canonical("dem.tif").display()
         ),
     );
+    // Nor the DEM under another path (as a node that mounts the data elsewhere sees it):
+    // the same inode, size and modification time.
+    std::fs::rename(d.join("dem.tif"), d.join("moved.tif")).unwrap();
+    refused(
+        "the shards' DEM, moved",
+        d,
+        &["assemble", "parts", "moved.tif"],
+        &format!(
+            "terrain-ao: error: assembling parts -> moved.tif: the output moved.tif is {}, an \
+             input of the render these parts are of (the same inode, size and modification \
+             time)",
+            d.canonicalize().unwrap().join("dem.tif").display()
+        ),
+    );
+    std::fs::rename(d.join("moved.tif"), d.join("dem.tif")).unwrap();
     // Nor a file GDAL read for it: a VRT's source.
     let o = Command::new("gdalbuildvrt")
         .args(["-q", "m.vrt", "dem.tif"])

@@ -89,9 +89,17 @@ struct Part {
     blocks: Range<usize>,
 }
 
-/// Assembles the parts in `dir` into the COG `output`.
-pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<AssembleReport> {
+/// Assembles the parts in `dir` into the COG `output`, within a budget of `memory_mib` MiB
+/// (`--memory`: GDAL's cache, which the caller sets, then the tiles it makes, on as many of
+/// the rayon pool's threads as their blocks and codec states fit).
+pub fn assemble(
+    dir: &Path,
+    output: &Path,
+    memory_mib: usize,
+    progress: &dyn Progress,
+) -> Result<AssembleReport> {
     sink::check_output_path(output)?;
+    let room = crate::engine::finish_room_bytes(memory_mib)?;
     let entries = std::fs::read_dir(dir).map_err(|cause| Error::Io {
         path: dir.to_path_buf(),
         cause,
@@ -281,6 +289,26 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         );
     }
     guard::check_writes(&cog_written_files(output), &reads, "output")?;
+    // Also when this node mounts the inputs elsewhere than the rendering nodes did (the
+    // recorded path then names nothing here): an existing output that is a recorded input
+    // by inode, size and modification time is refused too.
+    if output.exists() {
+        let now = journal::FileIdentity::of(output);
+        if let Some(input) = manifest.inputs.iter().find(|i| {
+            i.size > 0 && i.inode == now.inode && i.size == now.size && i.mtime == now.mtime
+        }) {
+            return Err(Error::SameFile {
+                what: "output",
+                path: output.to_path_buf(),
+                other: format!(
+                    "{}, an input of the render these parts are of (the same inode, size \
+                     and modification time)",
+                    input.path
+                ),
+                choose: "output",
+            });
+        }
+    }
     let _lock = guard::OutputLock::acquire(&lock_path(output), output)?;
     // A render of the same OUT that was interrupted left its staging file and journal for a
     // resume: that staging file is not this assembly's to replace.
@@ -324,6 +352,7 @@ pub fn assemble(dir: &Path, output: &Path, progress: &dyn Progress) -> Result<As
         plan,
         parts: &parts,
         part_path: &part_path,
+        room,
     };
     let tiles = match output_type {
         OutputType::U8 | OutputType::Rgb { .. } => job.run::<u8>(progress)?,
@@ -347,6 +376,8 @@ struct Job<'a> {
     plan: BlockPlan,
     parts: &'a BTreeMap<usize, Part>,
     part_path: &'a dyn Fn(Shard) -> PathBuf,
+    /// Bytes the tiles it makes may hold (the budget less GDAL's cache).
+    room: usize,
 }
 
 impl Job<'_> {
@@ -411,23 +442,27 @@ impl Job<'_> {
                 )
             })
             .collect();
-        let cells = PartCells::<T>::open(self.dir, self.plan.clone(), self.spec.output_type, runs)?;
+        let how = pack::tile_plan(self.manifest, self.room, rayon::current_num_threads())?;
+        let cells = PartCells::<T>::open(self.dir, self.plan.clone(), self.spec.output_type, runs)?
+            .with_cache_blocks(how.blocks);
         let made = TileFile::unnamed_in(&spill_dir_of(&self.spec.path))?;
         let total = grid.total();
         let copied = packs.holder.len();
         progress.start("assembling", (total - copied) as u64, "tiles");
         let group = self.plan.block_size.div_ceil(grid.tile());
         let cells_per_tile = (grid.tile() * grid.tile()) as u64;
-        make_tiles(
-            &grid,
-            &style,
-            &cells,
-            &packs,
-            &|k| !packs.holder.contains_key(&k),
-            group,
-            &made,
-            &|n| progress.advance(n as u64, n as u64 * cells_per_tile),
-        )?;
+        how.run(|| {
+            make_tiles(
+                &grid,
+                &style,
+                &cells,
+                &packs,
+                &|k| !packs.holder.contains_key(&k),
+                group,
+                &made,
+                &|n| progress.advance(n as u64, n as u64 * cells_per_tile),
+            )
+        })?;
         progress.finish();
         drop(cells);
         let (geo, _) = cog_tags_for(self.spec)?;

@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use crate::engine::Progress;
 use crate::error::{Error, Result};
 use crate::grid::Window;
-use crate::io::block_tiles::{grid_for, style_for};
+use crate::io::block_tiles::{grid_for, style_for, FinishPlan};
 use crate::io::cog::LaneHash;
 use crate::io::cog_stream::StreamSample;
 use crate::io::journal::{Contents, Manifest};
@@ -137,12 +137,13 @@ pub struct PackReport {
 /// phase of its own. `workers` is the pack being written at its temporary name with the
 /// tiles this run's workers encoded as its blocks came ([`crate::io::block_tiles`]: base
 /// tiles and the overview tiles the shard's blocks completed), if they did: only the rest is
-/// made here.
+/// made here, on the current rayon pool or fewer of its threads, within `room` bytes
+/// ([`FinishPlan::within`]).
 pub(crate) fn write_shard_pack(
     part: &Path,
     shard_index: usize,
     contents: &Contents,
-    run: std::ops::Range<usize>,
+    (run, room): (std::ops::Range<usize>, usize),
     workers: Option<TileFile>,
     progress: &dyn Progress,
 ) -> Result<PackReport> {
@@ -168,13 +169,15 @@ pub(crate) fn write_shard_pack(
         }
     };
     let manifest = &contents.manifest;
-    let made = match manifest.plan.output_type {
-        OutputType::U8 | OutputType::Rgb { .. } => {
-            make_pack::<u8>(part, shard_index, contents, run, store, progress)
-        }
-        OutputType::U16 => make_pack::<u16>(part, shard_index, contents, run, store, progress),
-        OutputType::F32 => make_pack::<f32>(part, shard_index, contents, run, store, progress),
-    };
+    let how = tile_plan(manifest, room, rayon::current_num_threads());
+    let made = how.and_then(|how| {
+        let at = (part, shard_index, contents, run, how);
+        how.run(|| match manifest.plan.output_type {
+            OutputType::U8 | OutputType::Rgb { .. } => make_pack::<u8>(at, store, progress),
+            OutputType::U16 => make_pack::<u16>(at, store, progress),
+            OutputType::F32 => make_pack::<f32>(at, store, progress),
+        })
+    });
     let store = match made {
         Ok(s) => s,
         Err(e) => {
@@ -191,11 +194,39 @@ pub(crate) fn write_shard_pack(
     Ok(report)
 }
 
+/// How tiles of `manifest`'s render are made from its blocks within `room` bytes on at most
+/// `threads` threads ([`FinishPlan::within`]), or the refusal naming the budget.
+pub(crate) fn tile_plan(manifest: &Manifest, room: usize, threads: usize) -> Result<FinishPlan> {
+    let block = manifest.plan.block_size;
+    FinishPlan::within(
+        plan_of(manifest)?.max_core_cells(),
+        manifest.plan.output_type,
+        &manifest.plan.cog,
+        room,
+        threads,
+    )
+    .ok_or_else(|| Error::InvalidParameter {
+        name: "memory",
+        message: format!(
+            "{} MiB left besides GDAL's cache do not hold one block of {block} and one \
+             encoder to make the tiles from; raise --memory",
+            room >> 20
+        ),
+    })
+}
+
+/// The pack's tiles the workers did not make, from the part file `part` (blocks `run`),
+/// as `how` says.
+type PackAt<'a> = (
+    &'a Path,
+    usize,
+    &'a Contents,
+    std::ops::Range<usize>,
+    FinishPlan,
+);
+
 fn make_pack<T: StreamSample>(
-    part: &Path,
-    shard_index: usize,
-    contents: &Contents,
-    run: std::ops::Range<usize>,
+    (part, shard_index, contents, run, how): PackAt<'_>,
     store: TileFile,
     progress: &dyn Progress,
 ) -> Result<TileFile> {
@@ -216,7 +247,8 @@ fn make_pack<T: StreamSample>(
             },
             run,
         )],
-    )?;
+    )?
+    .with_cache_blocks(how.blocks);
     // The own tiles the workers did not make (they may have made others too: their rule is
     // the cells', finer than the whole tiles of `own_tiles`).
     let count = (0..grid.levels())

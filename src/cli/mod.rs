@@ -60,8 +60,8 @@ fn run_assemble(args: AssembleArgs) -> Result<()> {
     let progress = progress::on_stderr(args.quiet);
     let progress = &*progress;
     let t = std::time::Instant::now();
-    let report =
-        terrain_ao::assemble::assemble(&args.dir, &args.out, progress).with_context(|| {
+    let report = terrain_ao::assemble::assemble(&args.dir, &args.out, args.memory, progress)
+        .with_context(|| {
             format!(
                 "assembling {} -> {}",
                 args.dir.display(),

@@ -215,7 +215,6 @@ impl RenderJob {
         }
         super::memory::memory_budget_bytes(self.memory_mib)?;
         self.cog.validate()?;
-        super::memory::check_encoder_room(self.memory_mib, &self.cog)?;
         self.region.validate()?;
         if let Some(p) = &self.preview {
             if !PREVIEW_SIZES.contains(&p.max_size) {

@@ -25,6 +25,11 @@ pub struct MemoryPlan {
     /// writer's share while the blocks come, for the COG it builds as they do
     /// ([`crate::io::cog_stream`]).
     pub writer_bytes: usize,
+    /// Workers whose codec states ([`PlanSizes::encoder_bytes`]) the plan holds besides:
+    /// one per block in compute (at most one per thread) when they fit with at least the
+    /// fewest blocks in compute, else 0 (the caller then gives the encoders what is left
+    /// to the writer, if anything).
+    pub encoder_slots: usize,
 }
 
 /// What the memory plan needs to know of a render.
@@ -44,6 +49,10 @@ pub struct PlanSizes {
     pub mask_bands: usize,
     /// Block side (cells), to name in the message of a budget that cannot hold the blocks.
     pub block_size: usize,
+    /// Bytes each worker that encodes its block's tiles holds for its codec meanwhile
+    /// ([`CogOptions::encoder_state_bytes`](crate::io::sink::CogOptions::encoder_state_bytes);
+    /// 0 when the workers encode nothing).
+    pub encoder_bytes: usize,
 }
 
 /// Most encoded tiles the writer's queue holds, whatever the budget.
@@ -73,17 +82,26 @@ pub(crate) fn finish_room_bytes(memory_mib: usize) -> Result<usize> {
     Ok(budget.saturating_sub(gdal_cache_bytes(budget)))
 }
 
-/// Refuses a codec whose state for one encoding thread
-/// ([`CogOptions::encoder_state_bytes`](crate::io::sink::CogOptions::encoder_state_bytes))
-/// is more than the COG phase may hold of `memory_mib` ([`finish_room_bytes`]): no finish,
-/// not even GDAL's on one thread, would stay within the budget (ZSTD's top levels hold
-/// hundreds of MiB each). The message names the budget that would do.
+/// Refuses, before anything is written, a budget of `memory_mib` in which not even one
+/// thread can make the output's tiles from blocks of `block_cells` (the plan's largest;
+/// `block_size` is named in the message) after the blocks are done
+/// ([`FinishPlan::within`](crate::io::block_tiles::FinishPlan::within) in what the COG
+/// phase may hold, [`finish_room_bytes`]: a finish, a shard's pack, `assemble`), so that no
+/// render fails at its end for it. The codec's state per encoding thread counts
+/// ([`CogOptions::encoder_state_bytes`](crate::io::sink::CogOptions::encoder_state_bytes):
+/// ZSTD's top levels hold hundreds of MiB each). The message names the budget that would do.
 pub(crate) fn check_encoder_room(
     memory_mib: usize,
+    (block_size, block_cells): (usize, usize),
+    output_type: crate::io::sink::OutputType,
     cog: &crate::io::sink::CogOptions,
 ) -> Result<()> {
-    let state = cog.encoder_state_bytes();
-    let fits = |mib: usize| finish_room_bytes(mib).is_ok_and(|room| room >= state);
+    let fits = |mib: usize| {
+        finish_room_bytes(mib).is_ok_and(|room| {
+            crate::io::block_tiles::FinishPlan::within(block_cells, output_type, cog, room, 1)
+                .is_some()
+        })
+    };
     if fits(memory_mib) {
         return Ok(());
     }
@@ -96,20 +114,37 @@ pub(crate) fn check_encoder_room(
             lo = mid;
         }
     }
+    let state = cog.encoder_state_bytes();
     let level = cog.level.or(cog.compression.default_level());
-    Err(Error::InvalidParameter {
-        name: if cog.level.is_some() {
-            "level"
-        } else {
-            "compress"
-        },
-        message: format!(
-            "{}{} holds {} MiB per encoding thread, more than --memory {memory_mib} leaves \
-             for writing the COG; raise --memory to at least {hi} or lower the level",
-            cog.compression.gdal_name(),
-            level.map_or(String::new(), |l| format!(" level {l}")),
-            state.div_ceil(1 << 20),
-        ),
+    let codec = format!(
+        "{}{}",
+        cog.compression.gdal_name(),
+        level.map_or(String::new(), |l| format!(" level {l}"))
+    );
+    let leaves = finish_room_bytes(memory_mib).unwrap_or(0);
+    Err(if state > leaves {
+        Error::InvalidParameter {
+            name: if cog.level.is_some() {
+                "level"
+            } else {
+                "compress"
+            },
+            message: format!(
+                "{codec} holds {} MiB per encoding thread, more than --memory {memory_mib} \
+                 leaves for writing the COG; raise --memory to at least {hi} or lower the level",
+                state.div_ceil(1 << 20),
+            ),
+        }
+    } else {
+        Error::InvalidParameter {
+            name: "memory",
+            message: format!(
+                "{memory_mib} MiB leaves {} MiB for writing the COG, less than one thread \
+                 needs to make its tiles from blocks of {block_size} with {codec}; raise \
+                 --memory to at least {hi}, or lower --block or the level",
+                leaves >> 20
+            ),
+        }
     })
 }
 
@@ -126,6 +161,7 @@ impl MemoryPlan {
             core_cells,
             scratch_per_cell,
             threads,
+            encoder_bytes,
             ..
         } = sizes;
         let budget = memory_budget_bytes(memory_mib)?;
@@ -142,22 +178,42 @@ impl MemoryPlan {
         let scratch_each = buffer_cells.saturating_mul(scratch_per_cell);
         // With `compute_blocks` in compute, the blocks left for the queues if there is at
         // least one for each (as many blocks in compute as fit, at least MIN_COMPUTE_BLOCKS).
-        let fits = |budget: usize, compute_blocks: usize| {
+        // Each worker encodes the block it computed: with `encoders` true, the codec states
+        // of one per block in compute are held beside the blocks.
+        let encoding = |compute_blocks: usize, encoders: bool| {
+            if encoders {
+                compute_blocks.min(threads).saturating_mul(encoder_bytes)
+            } else {
+                0
+            }
+        };
+        let fits_with = |budget: usize, compute_blocks: usize, encoders: bool| {
             // Only the blocks being computed hold the product's scratch.
             let scratch = compute_blocks.saturating_mul(scratch_each);
             let taken = gdal_cache_bytes(budget)
                 .saturating_add(FIXED_OVERHEAD_MIB << 20)
-                .saturating_add(scratch);
+                .saturating_add(scratch)
+                .saturating_add(encoding(compute_blocks, encoders));
             let rest = budget.saturating_sub(taken);
             let fixed = fixed_blocks(compute_blocks);
             let in_flight = rest / per_block.max(1);
             // At least one block in each queue besides.
             (in_flight >= fixed + 2).then(|| in_flight - fixed)
         };
-        let Some((compute_blocks, spare)) = (MIN_COMPUTE_BLOCKS..=max_compute_blocks(threads))
-            .rev()
-            .find_map(|n| fits(budget, n).map(|spare| (n, spare)))
-        else {
+        let fits = |budget: usize, compute_blocks: usize| fits_with(budget, compute_blocks, false);
+        let plan_with = |encoders: bool| {
+            (MIN_COMPUTE_BLOCKS..=max_compute_blocks(threads))
+                .rev()
+                .find_map(|n| fits_with(budget, n, encoders).map(|spare| (n, spare, encoders)))
+        };
+        // The encoders' states first; a budget that cannot hold them with the fewest blocks
+        // in compute is planned without them.
+        let planned = if encoder_bytes > 0 {
+            plan_with(true).or_else(|| plan_with(false))
+        } else {
+            plan_with(false)
+        };
+        let Some((compute_blocks, spare, encoders)) = planned else {
             let mib = |bytes: usize| bytes as f64 / (1 << 20) as f64;
             let left = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20));
             let scratch = if scratch_each > 0 {
@@ -215,7 +271,8 @@ impl MemoryPlan {
             .saturating_sub(gdal_cache)
             .saturating_sub(FIXED_OVERHEAD_MIB << 20)
             .saturating_sub(compute_blocks.saturating_mul(scratch_each))
-            .saturating_sub(block_bytes);
+            .saturating_sub(block_bytes)
+            .saturating_sub(encoding(compute_blocks, encoders));
         Ok(Self {
             gdal_cache,
             read_queue,
@@ -223,6 +280,11 @@ impl MemoryPlan {
             compute_blocks,
             block_bytes,
             writer_bytes,
+            encoder_slots: if encoders {
+                compute_blocks.min(threads)
+            } else {
+                0
+            },
         })
     }
 }
@@ -263,17 +325,17 @@ mod tests {
 
     #[test]
     fn a_codec_whose_state_the_finish_cannot_hold_is_refused_naming_the_budget() {
-        use crate::io::sink::{CogOptions, Compression};
+        use crate::io::sink::{CogOptions, Compression, OutputType};
         let zstd = |level| CogOptions {
             compression: Compression::Zstd,
             level,
             ..CogOptions::default()
         };
-        assert!(check_encoder_room(256, &zstd(None)).is_ok());
-        assert!(check_encoder_room(64, &CogOptions::default()).is_ok());
-        let m = check_encoder_room(256, &zstd(Some(22)))
-            .unwrap_err()
-            .to_string();
+        let check =
+            |mib, cog: &CogOptions| check_encoder_room(mib, (1024, 1 << 20), OutputType::U8, cog);
+        assert!(check(256, &zstd(None)).is_ok());
+        assert!(check(64, &CogOptions::default()).is_ok());
+        let m = check(256, &zstd(Some(22))).unwrap_err().to_string();
         assert!(
             m.starts_with("invalid parameter --level: ZSTD level 22 holds "),
             "{m}"
@@ -285,8 +347,16 @@ mod tests {
             .and_then(|r| r.split(' ').next())
             .and_then(|n| n.parse().ok())
             .unwrap_or_else(|| panic!("{m}"));
-        assert!(check_encoder_room(at_least, &zstd(Some(22))).is_ok());
-        assert!(check_encoder_room(at_least - 1, &zstd(Some(22))).is_err());
+        assert!(check(at_least, &zstd(Some(22))).is_ok());
+        assert!(check(at_least - 1, &zstd(Some(22))).is_err());
+        // Room for the codec's state, not for it and the blocks a thread reads besides.
+        let m = check_encoder_room(128, (4096, 1 << 24), OutputType::F32, &zstd(Some(19)))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            m.starts_with("invalid parameter --memory: 128 MiB leaves "),
+            "{m}"
+        );
     }
 
     #[test]
@@ -300,6 +370,7 @@ mod tests {
             threads,
             block_size: 1024,
             mask_bands: 0,
+            encoder_bytes: 0,
         };
         let plain = MemoryPlan::new(1024, sizes(0, 2)).unwrap();
         let fast = MemoryPlan::new(1024, sizes(12, 2)).unwrap();
@@ -343,6 +414,43 @@ mod tests {
     }
 
     #[test]
+    fn the_workers_codec_states_are_held_beside_the_blocks_when_they_fit() {
+        // AO at the defaults: blocks of 1024 with a halo of 30, u8 tiles.
+        let sizes = |threads, encoder_bytes| PlanSizes {
+            buffer_cells: 1084 * 1084,
+            core_cells: 1024 * 1024,
+            scratch_per_cell: 0,
+            tile_bytes_per_cell: 1,
+            threads,
+            block_size: 1024,
+            mask_bands: 0,
+            encoder_bytes,
+        };
+        for threads in [2, 8, 16, 32, 64] {
+            let without = MemoryPlan::new(1024, sizes(threads, 0)).unwrap();
+            // DEFLATE's 1 MiB per worker: held for every block in compute, at the price of
+            // fewer blocks in compute or in the queues, never of the encoders themselves.
+            let deflate = MemoryPlan::new(1024, sizes(threads, 1 << 20)).unwrap();
+            assert_eq!(
+                deflate.encoder_slots,
+                deflate.compute_blocks.min(threads),
+                "{threads} threads: {deflate:?}"
+            );
+            let held = deflate.encoder_slots << 20;
+            assert!(
+                deflate.block_bytes + deflate.writer_bytes + held
+                    <= without.block_bytes + without.writer_bytes,
+                "{threads} threads: {deflate:?} against {without:?}"
+            );
+            assert_eq!(without.encoder_slots, 0);
+        }
+        // States that do not fit with the fewest blocks in compute: planned without them.
+        let huge = MemoryPlan::new(1024, sizes(64, 500 << 20)).unwrap();
+        assert_eq!(huge.encoder_slots, 0, "{huge:?}");
+        assert_eq!(huge, MemoryPlan::new(1024, sizes(64, 0)).unwrap());
+    }
+
+    #[test]
     fn a_refused_budget_names_the_fixed_part_and_the_real_minimum() {
         for (buf, core, scratch, threads) in [
             (1200 * 1200, 1024 * 1024, 0, 2),
@@ -358,6 +466,7 @@ mod tests {
                 threads,
                 block_size: 1024,
                 mask_bands: 0,
+                encoder_bytes: 0,
             };
             let message = |mib: usize| match MemoryPlan::new(mib, sizes) {
                 Err(Error::InvalidParameter { name, message }) => {
@@ -393,6 +502,7 @@ mod tests {
                 threads: 1,
                 block_size: 16,
                 mask_bands: 0,
+                encoder_bytes: 0,
             };
             match MemoryPlan::new(mib, sizes) {
                 Err(Error::InvalidParameter { message, .. }) => {

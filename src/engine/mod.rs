@@ -156,6 +156,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         .unwrap_or(0);
     marks.mark("block plan made");
     check_threads(job.threads)?;
+    memory::check_encoder_room(
+        job.memory_mib,
+        (job.block_size, max_core),
+        job.output_type,
+        &job.cog,
+    )?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(job.threads.unwrap_or(0))
         .thread_name(|i| format!("ao-worker-{i}"))
@@ -174,6 +180,11 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             tile_bytes_per_cell: job.output_type.tile_bytes_per_cell(),
             threads: pool.current_num_threads(),
             block_size: job.block_size,
+            encoder_bytes: if job.encode_on_workers {
+                job.cog.encoder_state_bytes()
+            } else {
+                0
+            },
         },
     )?;
     crate::io::set_gdal_cache_bytes(mem.gdal_cache);
@@ -265,15 +276,22 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let size = (spec.width, spec.height);
     let mut feed = None;
     // Each worker that encodes holds a codec's state meanwhile (ZSTD's grows to hundreds
-    // of MiB at its top levels), out of what the plan leaves the writer; without room for
-    // them all, the finish encodes, on as many threads as its room holds.
-    let encoders = spec
-        .cog
-        .encoder_state_bytes()
-        .saturating_mul(pool.current_num_threads());
-    let tiles_budget = mem.writer_bytes.checked_sub(encoders);
-    let block_tiles = match (&paths.cog, tiles_budget) {
-        (Some(cog), Some(budget))
+    // of MiB at its top levels): the plan holds one per block in compute if they fit, else
+    // as many as fit in what it leaves the writer encode at once, the others leaving their
+    // blocks' tiles to the finish (none fit: the finish makes them all).
+    let state = spec.cog.encoder_state_bytes();
+    let threads = pool.current_num_threads();
+    let (encoder_slots, tiles_budget) = match mem.encoder_slots {
+        0 if state > 0 => {
+            let slots = (mem.writer_bytes / state).min(threads);
+            (slots, mem.writer_bytes - slots * state)
+        }
+        0 => (threads, mem.writer_bytes),
+        n => (n, mem.writer_bytes),
+    };
+    let block_tiles = match (&paths.cog, encoder_slots) {
+        (_, 0) => None,
+        (Some(cog), _)
             if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) =>
         {
             match BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, cog)? {
@@ -288,7 +306,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                         spec.output_type,
                         &spec.cog,
                         job.block_size,
-                        budget,
+                        tiles_budget,
                     )?;
                     if let Some(f) = feed.as_mut() {
                         for &d in &done {
@@ -315,7 +333,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             }
         }
         // A shard's workers encode into its pack (their blocks' tiles are all its own).
-        (None, Some(_))
+        (None, _)
             if job.shard.is_some()
                 && done.len() < owned.len()
                 && job.encode_on_workers
@@ -330,7 +348,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             )?
         }
         _ => None,
-    };
+    }
+    .map(|t| t.with_encoders(encoder_slots));
     marks.mark("staging output and journal open");
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
@@ -483,7 +502,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                 &paths.staging,
                 shard.index,
                 &contents,
-                owned.clone(),
+                (owned.clone(), finish_room),
                 block_tiles.and_then(BlockTiles::into_store),
                 progress,
             )

@@ -118,15 +118,79 @@ pub struct BlockTiles {
     /// Whether the workers make overview tiles too; else only base tiles, the overview
     /// tiles coming from the writer's `io::overview_feed` ([`Self::base_only`]).
     overviews_here: bool,
+    /// Most puts encoding at once ([`Self::with_encoders`]): each holds a codec's state.
+    encoders: usize,
+    /// Puts encoding now.
+    encoding: std::sync::atomic::AtomicUsize,
 }
 
-/// How a finish makes the tiles the workers did not ([`BlockTiles::finish_plan`]).
+/// How tiles are made from the blocks of a staging or part file within a memory bound
+/// ([`FinishPlan::within`]): a render's finish ([`BlockTiles::finish_plan`]), a shard's
+/// pack, `assemble`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FinishPlan {
     /// Threads it runs on.
     pub threads: usize,
-    /// Blocks of the staging file it keeps read at once (0: nothing to make).
+    /// Blocks it keeps read at once (0: nothing to make).
     pub blocks: usize,
+}
+
+impl FinishPlan {
+    /// The most threads, up to `threads`, that make tiles of `cog`'s layout and an output of
+    /// `output_type` from blocks of at most `block_cells` cells within `room` bytes, and the blocks they
+    /// keep read; `None` when not even one thread fits. What they hold grows with the block
+    /// and the threads, not with the raster: per thread the block it is reading (GDAL's
+    /// buffer and the interleaved copy) and one tile's work (the source window one level
+    /// down, under `(2 tile + 2)^2` cells, the tile's cells, their predicted copy and the
+    /// encoding, and the codec's state: [`CogOptions::encoder_state_bytes`]), and the blocks
+    /// kept read (at least one more than the threads, at most two per thread and two more:
+    /// so neighbouring tiles read a block once). Fewer threads are taken rather than the
+    /// budget exceeded.
+    pub fn within(
+        block_cells: usize,
+        output_type: OutputType,
+        cog: &CogOptions,
+        room: usize,
+        threads: usize,
+    ) -> Option<FinishPlan> {
+        let cell = output_type.tile_bytes_per_cell();
+        let block = block_cells.saturating_mul(cell).max(1);
+        let t = cog.block_size;
+        let window = t.saturating_mul(2).saturating_add(2);
+        let tile_work = window
+            .saturating_mul(window)
+            .saturating_add(t.saturating_mul(t).saturating_mul(3))
+            .saturating_mul(cell);
+        let per_thread = block
+            .saturating_mul(2)
+            .saturating_add(tile_work)
+            .saturating_add(cog.encoder_state_bytes());
+        // The most threads k with k per-thread shares and k + 1 blocks kept in `room`.
+        let k = (room.checked_sub(block)? / per_thread.saturating_add(block)).min(threads);
+        if k == 0 {
+            return None;
+        }
+        let left = room.saturating_sub(per_thread.saturating_mul(k));
+        let blocks = (left / block).min(k.saturating_mul(2).saturating_add(2));
+        Some(FinishPlan { threads: k, blocks })
+    }
+
+    /// Runs `make` on the current rayon pool if it has at most [`Self::threads`] threads,
+    /// else on a pool of that many of its own.
+    pub fn run<R: Send>(&self, make: impl FnOnce() -> Result<R> + Send) -> Result<R> {
+        if self.threads >= rayon::current_num_threads() {
+            return make();
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(self.threads)
+            .thread_name(|i| format!("ao-tiles-{i}"))
+            .build()
+            .map_err(|e| Error::Internal {
+                stage: "tile making",
+                message: format!("no pool of {} threads: {e}", self.threads),
+            })?
+            .install(make)
+    }
 }
 
 impl BlockTiles {
@@ -190,7 +254,17 @@ impl BlockTiles {
             claimed: Mutex::new(HashSet::new()),
             finish_made: std::sync::atomic::AtomicUsize::new(0),
             overviews_here: true,
+            encoders: usize::MAX,
+            encoding: std::sync::atomic::AtomicUsize::new(0),
         }
+    }
+
+    /// At most `n` workers encode at once (each holds its codec's state meanwhile, counted
+    /// in the memory plan); a worker that finds them all busy leaves its block's tiles to
+    /// the finish, which makes whatever is missing from the staging file.
+    pub fn with_encoders(mut self, n: usize) -> Self {
+        self.encoders = n;
+        self
     }
 
     /// The same for a shard, whose tiles go into its pack being written at `pack_tmp`
@@ -221,14 +295,19 @@ impl BlockTiles {
     /// A failure (a full disk under the store, say) only makes the store unusable: the
     /// staging file holds the block, and the finish then reads it for every tile.
     pub fn put(&self, tile: &Tile) {
+        use std::sync::atomic::Ordering;
         if !self.usable() {
+            return;
+        }
+        if self.encoding.fetch_add(1, Ordering::AcqRel) >= self.encoders {
+            self.encoding.fetch_sub(1, Ordering::AcqRel);
             return;
         }
         // A panic here would be a bug in an optimisation: it too only unuses the store.
         let put = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.try_put(tile)));
+        self.encoding.fetch_sub(1, Ordering::AcqRel);
         if !matches!(put, Ok(Ok(()))) {
-            self.failed
-                .store(true, std::sync::atomic::Ordering::Relaxed);
+            self.failed.store(true, Ordering::Relaxed);
         }
     }
 
@@ -238,47 +317,24 @@ impl BlockTiles {
     }
 
     /// How the finish ([`Self::write_cog`]) makes the tiles the workers did not, within
-    /// `room` bytes with at most `threads` threads: the threads it runs on and the blocks it
-    /// keeps read ([`FinishPlan`]); `None` when not even one thread fits (the finish is then
-    /// the staging file's, which has a bound of its own). A resume's finish makes every tile
-    /// of the blocks it found done, and any finish those of all-nodata blocks, so what it
-    /// holds grows with the block and the threads, not with the raster: per thread the block
-    /// it is reading (GDAL's buffer and the interleaved copy) and one tile's work (the source
-    /// window one level down, under `(2 tile + 2)^2` cells, the tile's cells, their
-    /// predicted copy and the encoding, and the codec's state:
-    /// [`CogOptions::encoder_state_bytes`]), and the blocks kept read (at least one more than
-    /// the threads, at most two per thread and two more, as `assemble` keeps: so
-    /// neighbouring tiles read a block once). Fewer threads are taken rather than the
-    /// budget exceeded.
+    /// `room` bytes with at most `threads` threads ([`FinishPlan::within`]; a resume's
+    /// finish makes every tile of the blocks it found done, and any finish those of
+    /// all-nodata blocks); `None` when not even one thread fits (the finish is then the
+    /// staging file's, which has a bound of its own).
     pub fn finish_plan(&self, plan: &BlockPlan, room: usize, threads: usize) -> Option<FinishPlan> {
-        let threads = threads.max(1);
         if self.store.len() >= self.grid.total() {
-            return Some(FinishPlan { threads, blocks: 0 });
+            return Some(FinishPlan {
+                threads: threads.max(1),
+                blocks: 0,
+            });
         }
-        let cell = self.output_type.tile_bytes_per_cell();
-        let block = plan
-            .block_size
-            .saturating_mul(plan.block_size)
-            .saturating_mul(cell)
-            .max(1);
-        let t = self.grid.tile();
-        let window = t.saturating_mul(2).saturating_add(2);
-        let tile_work = window
-            .saturating_mul(window)
-            .saturating_add(t.saturating_mul(t).saturating_mul(3))
-            .saturating_mul(cell);
-        let per_thread = block
-            .saturating_mul(2)
-            .saturating_add(tile_work)
-            .saturating_add(self.cog.encoder_state_bytes());
-        // The most threads k with k per-thread shares and k + 1 blocks kept in `room`.
-        let k = (room.checked_sub(block)? / per_thread.saturating_add(block)).min(threads);
-        if k == 0 {
-            return None;
-        }
-        let left = room.saturating_sub(per_thread.saturating_mul(k));
-        let blocks = (left / block).min(k.saturating_mul(2).saturating_add(2));
-        Some(FinishPlan { threads: k, blocks })
+        FinishPlan::within(
+            plan.max_core_cells(),
+            self.output_type,
+            &self.cog,
+            room,
+            threads,
+        )
     }
 
     /// Whether every put so far succeeded.
@@ -503,6 +559,36 @@ pub(crate) mod tests {
     }
     use crate::grid::Window;
     use crate::io::tiff::tiling::BaseCells;
+
+    #[test]
+    fn a_worker_finding_every_encoder_busy_leaves_its_tiles_to_the_finish() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("o.tif");
+        let cog = CogOptions::default();
+        let tile = Tile {
+            window: Window::new(0, 0, 512, 512),
+            data: TileData::U8(vec![7; 512 * 512]),
+        };
+        let store = |n| {
+            BlockTiles::new((1024, 1024), OutputType::U8, &cog, 512, &out)
+                .unwrap()
+                .unwrap()
+                .with_encoders(n)
+        };
+        let none = store(0);
+        none.put(&tile);
+        assert_eq!(none.store.len(), 0, "no encoder: nothing stored");
+        assert!(none.usable(), "a skipped block is not a failure");
+        let one = store(1);
+        one.put(&tile);
+        assert_eq!(one.store.len(), 1, "the block's base tile");
+        // The slot is given back: the next block encodes too.
+        one.put(&Tile {
+            window: Window::new(512, 0, 512, 512),
+            ..tile.clone()
+        });
+        assert_eq!(one.store.len(), 2);
+    }
 
     #[test]
     fn the_finish_takes_fewer_threads_rather_than_more_room() {

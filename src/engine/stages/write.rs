@@ -213,6 +213,18 @@ impl WriteStage<'_> {
         let planned = tiles
             .filter(|(t, _)| !streamed && t.usable())
             .and_then(|(t, plan)| Some((t, plan, t.finish_plan(plan, finish_room, threads)?)));
+        // Fewer threads than the render's: a pool of their own, or, if the system gives
+        // none, the staging file's finish (which has its own bound).
+        let fewer = match &planned {
+            Some((_, _, how)) if how.threads < threads => Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(how.threads)
+                    .thread_name(|i| format!("ao-finish-{i}"))
+                    .build(),
+            ),
+            _ => None,
+        };
+        let planned = planned.filter(|_| !matches!(fewer, Some(Err(_))));
         let by = match planned {
             Some((t, plan, how)) => {
                 let make = || {
@@ -221,18 +233,9 @@ impl WriteStage<'_> {
                         staging.finish_tiles(t, plan, how.blocks, durable, p)
                     })
                 };
-                if how.threads == threads {
-                    pool.install(make)
-                } else {
-                    rayon::ThreadPoolBuilder::new()
-                        .num_threads(how.threads)
-                        .thread_name(|i| format!("ao-finish-{i}"))
-                        .build()
-                        .map_err(|e| crate::error::Error::Internal {
-                            stage: "finish",
-                            message: format!("no pool of {} threads: {e}", how.threads),
-                        })?
-                        .install(make)
+                match &fewer {
+                    Some(Ok(small)) => small.install(make),
+                    _ => pool.install(make),
                 }
             }
             // Not on the render's pool: the staging file's finish waits on the encodes it
