@@ -95,7 +95,8 @@ pub(crate) struct AssembleArgs {
     pub(crate) dir: PathBuf,
     /// Output GeoTIFF (COG layout).
     pub(crate) out: PathBuf,
-    /// Memory budget in MiB (GDAL's cache gets a quarter of it).
+    /// Memory budget in MiB (GDAL's cache gets a quarter of it, the tiles made from the
+    /// parts the rest: as many threads make them as their blocks and codec states fit).
     #[arg(
         long,
         default_value_t = job_defaults().memory_mib,
