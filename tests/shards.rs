@@ -142,6 +142,22 @@ fn shard_index_from_slurm_environment() {
         .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--shard-count"));
+    // A count besides an explicit I/N would be ignored: refused instead.
+    let o = ao(
+        &dem,
+        &dir.path().join("mixed"),
+        &["--shard", "0/2", "--shard-count", "3"],
+    )
+    .output()
+    .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr)
+            .contains("invalid parameter --shard-count: it goes with --shard auto"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(!dir.path().join("mixed").exists());
 }
 
 #[test]

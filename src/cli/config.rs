@@ -36,6 +36,12 @@ impl EngineArgs {
             (None, Some(w)) => Region::Window(Window::new(w[0], w[1], w[2], w[3])),
             (None, None) => Region::Whole,
         };
+        if self.shard_count.is_some() && self.shard.as_deref() != Some("auto") {
+            anyhow::bail!(
+                "invalid parameter --shard-count: it goes with --shard auto (--shard I/N names \
+                 the count itself)"
+            );
+        }
         let shard = match self.shard.as_deref() {
             None => None,
             Some("auto") => Some(shard_from_env(self.shard_count)?),
