@@ -565,7 +565,7 @@ impl Staging {
     /// file closed; else it is closed (every tile written) for the finish to read.
     pub fn finish(
         self,
-        room: usize,
+        room: (usize, usize),
         stream: Option<CogStream>,
         durable: &mut dyn FnMut() -> Result<()>,
         progress: &mut dyn FnMut(f64),
@@ -642,7 +642,7 @@ impl Staging {
             let write: Box<WriteEncoded<'_>> = Box::new(move |out, fin, p| {
                 tiles.write_cog((&path, plan, blocks), geo, (out, fin), p)
             });
-            make_cog(&s.spec, &s.path, 0, Some(write), None, progress)?;
+            make_cog(&s.spec, &s.path, (0, 1), Some(write), None, progress)?;
             Ok(FinishedBy::WorkerTiles)
         })
     }

@@ -245,6 +245,7 @@ pub fn build_options(cog: &CogOptions) -> BuildOptions {
         overviews: cog.overviews == Overviews::Auto,
         resampling: cog.resampling,
         bigtiff: BigTiff::Auto,
+        encode_threads: None,
     }
 }
 

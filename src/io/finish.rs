@@ -19,6 +19,7 @@ use gdal::{Dataset, DriverManager, Metadata};
 use super::cog::{finishing_path, staging_bytes_per_cell};
 use super::cog_stream::build_options;
 use super::sink::{CogOptions, Compression, OutputSpec, OutputType, Overviews};
+use super::tiff::builder::BuildOptions;
 use super::tiff::cog::GeoTags;
 use super::tiff::from_staging::{
     memory_bytes, staging_geo, write_cog_from_staging, StagingCogOptions,
@@ -43,7 +44,7 @@ pub type CogTags = (GeoTags, Option<f64>);
 pub(super) fn make_cog(
     spec: &OutputSpec,
     staging: &Path,
-    room: usize,
+    (room, threads): (usize, usize),
     encoded: Option<Box<WriteEncoded<'_>>>,
     tags: Option<CogTags>,
     progress: &mut dyn FnMut(f64),
@@ -77,21 +78,26 @@ pub(super) fn make_cog(
         }
     }
     // terrain-ao's writer holds a few tile rows of the full width, and a codec's state per
-    // thread of the pool it encodes on; when those do not fit in `room` (outputs very wide
-    // for their `--memory`, or a ZSTD level of large state), GDAL's COG driver makes the
-    // file within its block cache instead, at its (slower) pace, on as many threads as
-    // their codec states fit in `room`.
-    let threads = rayon::current_num_threads().max(1);
+    // thread that encodes: at most `threads` (the render's), as many as fit in `room`
+    // beside the rows. When the rows and one state do not fit (outputs very wide for their
+    // `--memory`, or a ZSTD level of large state), GDAL's COG driver makes the file within
+    // its block cache instead, at its (slower) pace, on as many threads as their codec
+    // states fit in `room`.
+    let threads = threads.max(1);
     let state = spec.cog.encoder_state_bytes();
-    let need = memory_bytes(
+    let rows = memory_bytes(
         spec.width,
         spec.output_type.tile_bytes_per_cell(),
         spec.cog.block_size,
-    )
-    .saturating_add(state.saturating_mul(threads));
+    );
+    let encoders = match room.checked_sub(rows) {
+        Some(left) if state > 0 => (left / state).min(threads),
+        Some(_) => threads,
+        None => 0,
+    };
     let by = if encoded.is_some() {
         FinishedBy::Streamed
-    } else if need <= room {
+    } else if encoders > 0 {
         FinishedBy::TerrainAo
     } else {
         FinishedBy::Gdal
@@ -107,7 +113,7 @@ pub(super) fn make_cog(
                     let options = spec.cog.gdal_options_on(gdal_threads);
                     create_copy_with_progress("COG", &src, &fin, &options, progress).map_err(werr)
                 }
-                _ => write_finishing(&src, &fin, &spec.cog, tags, progress),
+                _ => write_finishing(&src, &fin, (&spec.cog, encoders), tags, progress),
             }
         }
     };
@@ -158,7 +164,7 @@ pub fn finish_encoded(
     write: Box<WriteEncoded<'_>>,
     progress: &mut dyn FnMut(f64),
 ) -> Result<FinishedBy> {
-    make_cog(spec, Path::new(""), 0, Some(write), None, progress)
+    make_cog(spec, Path::new(""), (0, 1), Some(write), None, progress)
 }
 
 /// Sets the georeferencing, provenance, nodata and colour interpretation of `spec` on a new
@@ -256,12 +262,15 @@ pub enum FinishedBy {
 fn write_finishing(
     src: &Dataset,
     fin: &Path,
-    cog: &CogOptions,
+    (cog, encoders): (&CogOptions, usize),
     tags: Option<CogTags>,
     progress: &mut dyn FnMut(f64),
 ) -> Result<()> {
     let options = StagingCogOptions {
-        build: build_options(cog),
+        build: BuildOptions {
+            encode_threads: Some(encoders),
+            ..build_options(cog)
+        },
         metadata: dataset_metadata(src),
         tags,
     };

@@ -243,7 +243,7 @@ impl WriteStage<'_> {
             // thread itself (with one thread, for ever).
             None => finish_cog(
                 staging,
-                finish_room,
+                (finish_room, threads),
                 stream,
                 &mut || journal.record(&pending),
                 progress,
@@ -258,7 +258,7 @@ impl WriteStage<'_> {
 /// progress phase of its own.
 pub(crate) fn finish_cog(
     staging: Staging,
-    room: usize,
+    room: (usize, usize),
     stream: Option<CogStream>,
     durable: &mut dyn FnMut() -> Result<()>,
     progress: &dyn Progress,

@@ -18,9 +18,12 @@
 //! tile row of the base and, under half as many, of the overviews), and 16 bytes of index per
 //! tile. [`CogBuilder::memory_bytes`] bounds it from the sizes alone.
 //!
-//! **Threads.** Batches are encoded on rayon's global pool, never on the caller's: the
-//! engine's writer calls from its own thread while the kernel's pool may be waiting on the
-//! writer's queue, so an encode that needed a kernel thread could wait for ever.
+//! **Threads.** Batches are encoded on rayon's global pool, or on a pool of the builder's
+//! own when its threads are to be bounded ([`BuildOptions::encode_threads`]: each holds a
+//! codec's state), never on the caller's: the engine's writer calls from its own thread
+//! while the kernel's pool may be waiting on the writer's queue, so an encode that needed a
+//! kernel thread could wait for ever (and a caller inside the pool it waits on, with one
+//! thread, would).
 
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -54,6 +57,9 @@ pub struct BuildOptions {
     pub resampling: Resampling,
     /// BigTIFF or not.
     pub bigtiff: BigTiff,
+    /// Threads that encode at once: a pool of the builder's own of that many (each holds its
+    /// codec's state: a memory bound counts them), or `None` for rayon's global pool.
+    pub encode_threads: Option<usize>,
 }
 
 impl Default for BuildOptions {
@@ -68,6 +74,7 @@ impl Default for BuildOptions {
             overviews: true,
             resampling: Resampling::Average,
             bigtiff: BigTiff::Auto,
+            encode_threads: None,
         }
     }
 }
@@ -161,6 +168,9 @@ pub struct CogBuilder<T: Sample> {
     pending: Vec<LevelTile<T>>,
     /// Where the spill lives (named in its errors).
     spill_dir: PathBuf,
+    /// The pool batches are encoded on ([`BuildOptions::encode_threads`]); `None`: rayon's
+    /// global one.
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl<T: Sample> std::fmt::Debug for CogBuilder<T> {
@@ -197,6 +207,19 @@ impl<T: Sample> CogBuilder<T> {
             emit_base: true,
         })?;
         let config = options.cog_config::<T>((width, height), bands, geo)?;
+        let pool = match options.encode_threads {
+            None => None,
+            Some(n) => Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n.max(1))
+                    .thread_name(|i| format!("ao-cog-{i}"))
+                    .build()
+                    .map_err(|e| Error::Internal {
+                        stage: "COG builder",
+                        message: format!("no pool of {n} threads: {e}"),
+                    })?,
+            )),
+        };
         let spill = tempfile::tempfile_in(spill_dir).map_err(|cause| Error::Io {
             path: spill_dir.to_path_buf(),
             cause,
@@ -216,6 +239,7 @@ impl<T: Sample> CogBuilder<T> {
             }),
             pending: Vec::new(),
             spill_dir: spill_dir.to_path_buf(),
+            pool,
         })
     }
 
@@ -285,7 +309,7 @@ impl<T: Sample> CogBuilder<T> {
         let shared = Arc::clone(&self.shared);
         let (tile, bands, encoding) = (self.config.tile, self.config.bands, self.config.encoding);
         let dir = self.spill_dir.clone();
-        rayon::spawn(move || {
+        let job = move || {
             let done: Vec<(Key, Result<Vec<u8>>)> = batch
                 .into_par_iter()
                 .map(|t| {
@@ -318,7 +342,11 @@ impl<T: Sample> CogBuilder<T> {
             let mut busy = shared.in_flight.lock().unwrap_or_else(|p| p.into_inner());
             *busy -= 1;
             shared.ended.notify_all();
-        });
+        };
+        match &self.pool {
+            Some(pool) => pool.spawn(job),
+            None => rayon::spawn(job),
+        }
         Ok(())
     }
 
