@@ -38,7 +38,7 @@ use crate::engine::Progress;
 use crate::engine::{cog_phase, cog_written_files, lock_path, part_stem};
 use crate::error::{Error, Result};
 use crate::grid::GeoTransform;
-use crate::io::block_tiles::copy_cog;
+use crate::io::block_tiles::{copy_cog, FinishPlan};
 use crate::io::cog::{cog_tags_for, finish_encoded, staging_path};
 use crate::io::cog_stream::StreamSample;
 use crate::io::journal::{self, Contents, Manifest};
@@ -352,7 +352,7 @@ pub fn assemble(
         plan,
         parts: &parts,
         part_path: &part_path,
-        room,
+        room: (memory_mib, room),
     };
     let tiles = match output_type {
         OutputType::U8 | OutputType::Rgb { .. } => job.run::<u8>(progress)?,
@@ -376,8 +376,9 @@ struct Job<'a> {
     plan: BlockPlan,
     parts: &'a BTreeMap<usize, Part>,
     part_path: &'a dyn Fn(Shard) -> PathBuf,
-    /// Bytes the tiles it makes may hold (the budget less GDAL's cache).
-    room: usize,
+    /// The budget (MiB), and the bytes the tiles it makes may hold (the budget less GDAL's
+    /// cache).
+    room: (usize, usize),
 }
 
 impl Job<'_> {
@@ -442,12 +443,29 @@ impl Job<'_> {
                 )
             })
             .collect();
-        let how = pack::tile_plan(self.manifest, self.room, rayon::current_num_threads())?;
+        let total = grid.total();
+        let copied = packs.holder.len();
+        // Room to make tiles is needed only if there are some to make (the packs may hold
+        // them all); a budget without it is refused naming the one that would do.
+        let how = if copied < total {
+            let (memory_mib, room) = self.room;
+            let m = &self.manifest.plan;
+            crate::engine::check_encoder_room(
+                memory_mib,
+                (m.block_size, self.plan.max_core_cells()),
+                m.output_type,
+                &m.cog,
+            )?;
+            pack::tile_plan(self.manifest, room, rayon::current_num_threads())?
+        } else {
+            FinishPlan {
+                threads: 1,
+                blocks: 1,
+            }
+        };
         let cells = PartCells::<T>::open(self.dir, self.plan.clone(), self.spec.output_type, runs)?
             .with_cache_blocks(how.blocks);
         let made = TileFile::unnamed_in(&spill_dir_of(&self.spec.path))?;
-        let total = grid.total();
-        let copied = packs.holder.len();
         progress.start("assembling", (total - copied) as u64, "tiles");
         let group = self.plan.block_size.div_ceil(grid.tile());
         let cells_per_tile = (grid.tile() * grid.tile()) as u64;

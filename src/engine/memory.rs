@@ -26,9 +26,9 @@ pub struct MemoryPlan {
     /// ([`crate::io::cog_stream`]).
     pub writer_bytes: usize,
     /// Workers whose codec states ([`PlanSizes::encoder_bytes`]) the plan holds besides:
-    /// one per block in compute (at most one per thread) when they fit with at least the
-    /// fewest blocks in compute, else 0 (the caller then gives the encoders what is left
-    /// to the writer, if anything).
+    /// one per block in compute (at most one per thread), out of what the blocks in compute
+    /// leave down to one block per queue, as many as fit (never at the cost of a block in
+    /// compute); 0 when none fits or the workers encode nothing.
     pub encoder_slots: usize,
 }
 
@@ -176,44 +176,27 @@ impl MemoryPlan {
                     .saturating_mul(sizes.mask_bands),
             );
         let scratch_each = buffer_cells.saturating_mul(scratch_per_cell);
-        // With `compute_blocks` in compute, the blocks left for the queues if there is at
-        // least one for each (as many blocks in compute as fit, at least MIN_COMPUTE_BLOCKS).
-        // Each worker encodes the block it computed: with `encoders` true, the codec states
-        // of one per block in compute are held beside the blocks.
-        let encoding = |compute_blocks: usize, encoders: bool| {
-            if encoders {
-                compute_blocks.min(threads).saturating_mul(encoder_bytes)
-            } else {
-                0
-            }
-        };
-        let fits_with = |budget: usize, compute_blocks: usize, encoders: bool| {
+        // With `compute_blocks` in compute, the bytes left for the blocks in flight and the
+        // writer (after GDAL's cache, the overhead and the compute blocks' scratch).
+        let rest_of = |budget: usize, compute_blocks: usize| {
             // Only the blocks being computed hold the product's scratch.
             let scratch = compute_blocks.saturating_mul(scratch_each);
             let taken = gdal_cache_bytes(budget)
                 .saturating_add(FIXED_OVERHEAD_MIB << 20)
-                .saturating_add(scratch)
-                .saturating_add(encoding(compute_blocks, encoders));
-            let rest = budget.saturating_sub(taken);
+                .saturating_add(scratch);
+            budget.saturating_sub(taken)
+        };
+        // The blocks left for the queues if there is at least one for each (as many blocks
+        // in compute as fit, at least MIN_COMPUTE_BLOCKS).
+        let fits = |budget: usize, compute_blocks: usize| {
             let fixed = fixed_blocks(compute_blocks);
-            let in_flight = rest / per_block.max(1);
-            // At least one block in each queue besides.
+            let in_flight = rest_of(budget, compute_blocks) / per_block.max(1);
             (in_flight >= fixed + 2).then(|| in_flight - fixed)
         };
-        let fits = |budget: usize, compute_blocks: usize| fits_with(budget, compute_blocks, false);
-        let plan_with = |encoders: bool| {
-            (MIN_COMPUTE_BLOCKS..=max_compute_blocks(threads))
-                .rev()
-                .find_map(|n| fits_with(budget, n, encoders).map(|spare| (n, spare, encoders)))
-        };
-        // The encoders' states first; a budget that cannot hold them with the fewest blocks
-        // in compute is planned without them.
-        let planned = if encoder_bytes > 0 {
-            plan_with(true).or_else(|| plan_with(false))
-        } else {
-            plan_with(false)
-        };
-        let Some((compute_blocks, spare, encoders)) = planned else {
+        let planned = (MIN_COMPUTE_BLOCKS..=max_compute_blocks(threads))
+            .rev()
+            .find_map(|n| fits(budget, n).map(|spare| (n, spare)));
+        let Some((compute_blocks, spare)) = planned else {
             let mib = |bytes: usize| bytes as f64 / (1 << 20) as f64;
             let left = budget.saturating_sub(gdal_cache + (FIXED_OVERHEAD_MIB << 20));
             let scratch = if scratch_each > 0 {
@@ -253,6 +236,22 @@ impl MemoryPlan {
                 ),
             });
         };
+        // Each worker encodes the block it computed, holding its codec's state meanwhile:
+        // the states of one per block in compute (at most one per thread) come out of what
+        // the compute blocks leave, down to one block in each queue (never out of the blocks
+        // in compute), as many as fit; the caller gives the others what is left to the writer.
+        let rest = rest_of(budget, compute_blocks);
+        let for_encoders =
+            rest.saturating_sub((fixed_blocks(compute_blocks) + 2).saturating_mul(per_block));
+        let encoder_slots = match encoder_bytes {
+            0 => 0,
+            each => (for_encoders / each).min(compute_blocks.min(threads)),
+        };
+        let encoders = encoder_slots.saturating_mul(encoder_bytes);
+        let spare = spare.min(
+            (rest.saturating_sub(encoders) / per_block.max(1))
+                .saturating_sub(fixed_blocks(compute_blocks)),
+        );
         let queues = spare.min(8);
         let read_queue = (queues / 2).max(1);
         // The writer's queue holds encoded tiles, a fraction of a block's memory each (u8: 2
@@ -272,7 +271,7 @@ impl MemoryPlan {
             .saturating_sub(FIXED_OVERHEAD_MIB << 20)
             .saturating_sub(compute_blocks.saturating_mul(scratch_each))
             .saturating_sub(block_bytes)
-            .saturating_sub(encoding(compute_blocks, encoders));
+            .saturating_sub(encoders);
         Ok(Self {
             gdal_cache,
             read_queue,
@@ -280,11 +279,7 @@ impl MemoryPlan {
             compute_blocks,
             block_bytes,
             writer_bytes,
-            encoder_slots: if encoders {
-                compute_blocks.min(threads)
-            } else {
-                0
-            },
+            encoder_slots,
         })
     }
 }
@@ -426,25 +421,34 @@ mod tests {
             mask_bands: 0,
             encoder_bytes,
         };
-        for threads in [2, 8, 16, 32, 64] {
+        for threads in [2, 8, 16, 32, 33, 34, 64] {
             let without = MemoryPlan::new(1024, sizes(threads, 0)).unwrap();
-            // DEFLATE's 1 MiB per worker: held for every block in compute, at the price of
-            // fewer blocks in compute or in the queues, never of the encoders themselves.
             let deflate = MemoryPlan::new(1024, sizes(threads, 1 << 20)).unwrap();
-            assert_eq!(
-                deflate.encoder_slots,
-                deflate.compute_blocks.min(threads),
-                "{threads} threads: {deflate:?}"
-            );
-            let held = deflate.encoder_slots << 20;
+            let what = format!("{threads} threads: {deflate:?} against {without:?}");
+            // Never a block in compute fewer for the states (whole blocks per thread where
+            // they were: 34 at 32 threads).
+            assert_eq!(deflate.compute_blocks, without.compute_blocks, "{what}");
+            assert_eq!(without.encoder_slots, 0, "{what}");
+            // DEFLATE's 1 MiB: at least one worker's, at most one per block in compute.
             assert!(
-                deflate.block_bytes + deflate.writer_bytes + held
-                    <= without.block_bytes + without.writer_bytes,
-                "{threads} threads: {deflate:?} against {without:?}"
+                deflate.encoder_slots >= 1
+                    && deflate.encoder_slots <= deflate.compute_blocks.min(threads),
+                "{what}"
             );
-            assert_eq!(without.encoder_slots, 0);
+            // Where room is plenty, every worker's; the queues keep one block each.
+            if threads <= 16 {
+                assert_eq!(
+                    deflate.encoder_slots,
+                    deflate.compute_blocks.min(threads),
+                    "{what}"
+                );
+            }
+            assert!(
+                deflate.read_queue >= 1 && deflate.write_queue >= 1,
+                "{what}"
+            );
         }
-        // States that do not fit with the fewest blocks in compute: planned without them.
+        // States larger than all that is left: none held, the rest of the plan unchanged.
         let huge = MemoryPlan::new(1024, sizes(64, 500 << 20)).unwrap();
         assert_eq!(huge.encoder_slots, 0, "{huge:?}");
         assert_eq!(huge, MemoryPlan::new(1024, sizes(64, 0)).unwrap());

@@ -69,7 +69,7 @@ pub use job::{
     OutputPaths, Preview, Region, RenderJob, ResumeMode, DEFAULT_MEMORY_MIB, DEFAULT_PREVIEW_SIZE,
     MAX_BLOCK, MAX_CHECKPOINT_SECS, MIN_BLOCK, PREVIEW_SIZES,
 };
-pub(crate) use memory::finish_room_bytes;
+pub(crate) use memory::{check_encoder_room, finish_room_bytes};
 pub use memory::{
     gdal_cache_bytes, memory_budget_bytes, MemoryPlan, PlanSizes, COMPUTE_BLOCKS, MAX_MEMORY_MIB,
 };
