@@ -447,6 +447,15 @@ mod tests {
                 deflate.read_queue >= 1 && deflate.write_queue >= 1,
                 "{what}"
             );
+            if threads == 32 {
+                // 720 MiB for 40 blocks of 17.96 MiB: 34 in compute, 3 fixed, 2 in the
+                // queues leave 19.4 MiB, 19 states.
+                assert_eq!(
+                    (deflate.compute_blocks, deflate.encoder_slots),
+                    (34, 19),
+                    "{what}"
+                );
+            }
         }
         // States larger than all that is left: none held, the rest of the plan unchanged.
         let huge = MemoryPlan::new(1024, sizes(64, 500 << 20)).unwrap();
