@@ -99,7 +99,7 @@ pub fn assemble(
     progress: &dyn Progress,
 ) -> Result<AssembleReport> {
     sink::check_output_path(output)?;
-    let room = crate::engine::finish_room_bytes(memory_mib)?;
+    crate::engine::memory_budget_bytes(memory_mib)?;
     let entries = std::fs::read_dir(dir).map_err(|cause| Error::Io {
         path: dir.to_path_buf(),
         cause,
@@ -352,7 +352,7 @@ pub fn assemble(
         plan,
         parts: &parts,
         part_path: &part_path,
-        room: (memory_mib, room),
+        memory_mib,
     };
     let tiles = match output_type {
         OutputType::U8 | OutputType::Rgb { .. } => job.run::<u8>(progress)?,
@@ -376,9 +376,8 @@ struct Job<'a> {
     plan: BlockPlan,
     parts: &'a BTreeMap<usize, Part>,
     part_path: &'a dyn Fn(Shard) -> PathBuf,
-    /// The budget (MiB), and the bytes the tiles it makes may hold (the budget less GDAL's
-    /// cache).
-    room: (usize, usize),
+    /// The budget (MiB): GDAL's cache, and the tiles it makes.
+    memory_mib: usize,
 }
 
 impl Job<'_> {
@@ -448,14 +447,14 @@ impl Job<'_> {
         // Room to make tiles is needed only if there are some to make (the packs may hold
         // them all); a budget without it is refused naming the one that would do.
         let how = if copied < total {
-            let (memory_mib, room) = self.room;
             let m = &self.manifest.plan;
             crate::engine::check_encoder_room(
-                memory_mib,
+                self.memory_mib,
                 (m.block_size, self.plan.max_core_cells()),
                 m.output_type,
                 &m.cog,
             )?;
+            let room = crate::engine::finish_room_bytes(self.memory_mib)?;
             pack::tile_plan(self.manifest, room, rayon::current_num_threads())?
         } else {
             FinishPlan {

@@ -181,15 +181,7 @@ impl FinishPlan {
         if self.threads >= rayon::current_num_threads() {
             return make();
         }
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(self.threads)
-            .thread_name(|i| format!("ao-tiles-{i}"))
-            .build()
-            .map_err(|e| Error::Internal {
-                stage: "tile making",
-                message: format!("no pool of {} threads: {e}", self.threads),
-            })?
-            .install(make)
+        super::bounded_pool(self.threads, "ao-tiles")?.install(make)
     }
 }
 

@@ -43,6 +43,19 @@ pub(crate) fn gdal_message(e: GdalError) -> String {
     }
 }
 
+/// A rayon pool of `threads` threads named `name-i`, for work whose threads a memory bound
+/// counts (the tiles a finish, a shard's pack or `assemble` makes, a COG builder's encodes).
+pub(crate) fn bounded_pool(threads: usize, name: &'static str) -> crate::Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .thread_name(move |i| format!("{name}-{i}"))
+        .build()
+        .map_err(|e| crate::Error::Internal {
+            stage: name,
+            message: format!("no pool of {threads} threads: {e}"),
+        })
+}
+
 /// Flushes a file's data and metadata to disk (the commit point of a checkpoint).
 pub(crate) fn fsync_path(path: &std::path::Path) -> std::io::Result<()> {
     std::fs::File::open(path)?.sync_all()

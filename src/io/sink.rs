@@ -246,8 +246,12 @@ impl CogOptions {
     /// Bytes each thread that encodes these tiles holds for its codec meanwhile
     /// ([`crate::io::tiff::encode::codec_state_bytes`] at the level used).
     pub fn encoder_state_bytes(&self) -> usize {
-        let level = self.level.or(self.compression.default_level()).unwrap_or(0);
-        crate::io::tiff::encode::codec_state_bytes(self.compression, level)
+        crate::io::tiff::encode::TileEncoding {
+            codec: self.compression,
+            level: self.level,
+            predictor: crate::io::tiff::Predictor::None,
+        }
+        .state_bytes()
     }
 
     /// Checks the level against the codec and the tile side.

@@ -216,12 +216,9 @@ impl WriteStage<'_> {
         // Fewer threads than the render's: a pool of their own, or, if the system gives
         // none, the staging file's finish (which has its own bound).
         let fewer = match &planned {
-            Some((_, _, how)) if how.threads < threads => Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(how.threads)
-                    .thread_name(|i| format!("ao-finish-{i}"))
-                    .build(),
-            ),
+            Some((_, _, how)) if how.threads < threads => {
+                Some(crate::io::bounded_pool(how.threads, "ao-finish"))
+            }
             _ => None,
         };
         let planned = planned.filter(|_| !matches!(fewer, Some(Err(_))));

@@ -209,16 +209,7 @@ impl<T: Sample> CogBuilder<T> {
         let config = options.cog_config::<T>((width, height), bands, geo)?;
         let pool = match options.encode_threads {
             None => None,
-            Some(n) => Some(Arc::new(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(n.max(1))
-                    .thread_name(|i| format!("ao-cog-{i}"))
-                    .build()
-                    .map_err(|e| Error::Internal {
-                        stage: "COG builder",
-                        message: format!("no pool of {n} threads: {e}"),
-                    })?,
-            )),
+            Some(n) => Some(Arc::new(crate::io::bounded_pool(n, "ao-cog")?)),
         };
         let spill = tempfile::tempfile_in(spill_dir).map_err(|cause| Error::Io {
             path: spill_dir.to_path_buf(),

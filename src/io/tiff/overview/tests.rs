@@ -279,6 +279,26 @@ fn windows_reduce_to_the_pyramids_cells() {
     }
 }
 
+/// `n` u16 samples up to the type's top (sums past 2^16), with 0 and 65535 among them.
+fn u16_extremes(n: usize) -> Vec<u16> {
+    (0..n)
+        .map(|i| [0, 1, 65535, 65534, 40000, 7][(i * 7 + i / 5) % 6])
+        .collect()
+}
+
+/// `n` f32 samples of both signs, every seventh NaN.
+fn f32_with_nan(n: usize) -> Vec<f32> {
+    (0..n)
+        .map(|i| {
+            if i % 7 == 0 {
+                f32::NAN
+            } else {
+                (i as f32 * 0.271).sin() * 1e3 + 1e-3
+            }
+        })
+        .collect()
+}
+
 #[test]
 fn halving_without_weights_is_the_weighted_average_bit_for_bit() {
     // The weightless paths against the weighted one on the same halving step: u8 with and
@@ -316,20 +336,10 @@ fn halving_without_weights_is_the_weighted_average_bit_for_bit() {
     both(&u, (w, h), 1, Some(0u8), 0);
     both(&u, (w, h), 1, None, 0);
     // u16 up to its top (sums past 2^16), nodata 0 and another nodata value.
-    let u16s: Vec<u16> = (0..w * h)
-        .map(|i| [0, 1, 65535, 65534, 40000, 7][(i * 7 + i / 5) % 6])
-        .collect();
+    let u16s = u16_extremes(w * h);
     both(&u16s, (w, h), 1, Some(0u16), 0);
     both(&u16s, (w, h), 1, Some(65535u16), 65535);
-    let f: Vec<f32> = (0..w * h)
-        .map(|i| {
-            if i % 7 == 0 {
-                f32::NAN
-            } else {
-                (i as f32 * 0.271).sin() * 1e3 + 1e-3
-            }
-        })
-        .collect();
+    let f = f32_with_nan(w * h);
     both(&f, (w, h), 1, Some(f32::NAN), f32::NAN);
     let rgba: Vec<u8> = (0..w * h * 4)
         .map(|i| {
@@ -427,18 +437,8 @@ fn one_band_weighted_averages_are_the_definitions_bit_for_bit() {
     let u: Vec<u8> = (0..w * h).map(|i| ((i * 37) % 11) as u8 * 23).collect();
     check(&u, (w, h), Some(0u8));
     check(&u, (w, h), None);
-    let u16s: Vec<u16> = (0..w * h)
-        .map(|i| [0, 1, 65535, 65534, 40000, 7][(i * 7 + i / 5) % 6])
-        .collect();
+    let u16s = u16_extremes(w * h);
     check(&u16s, (w, h), Some(65535u16));
-    let f: Vec<f32> = (0..w * h)
-        .map(|i| {
-            if i % 7 == 0 {
-                f32::NAN
-            } else {
-                (i as f32 * 0.271).sin() * 1e3 + 1e-3
-            }
-        })
-        .collect();
+    let f = f32_with_nan(w * h);
     check(&f, (w, h), Some(f32::NAN));
 }
