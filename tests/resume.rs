@@ -6,7 +6,9 @@
 //! Every check that matters compares with a clean render cell for cell (NaN == NaN): a journal
 //! that records blocks the staging file does not hold would make a resumed run skip them, and
 //! they would read back as NaN. The journal is also checked directly after every kill: each
-//! block it lists must already read back from `OUT.partial.tif` as in the clean render.
+//! block it lists must already read back from `OUT.partial.tif` as in the clean render, and
+//! each tile it lists must already be in the tile store `OUT.partial.tiles` with the bytes
+//! it records (at every block size: the store's tiles are written once, never rewritten).
 
 mod common;
 
@@ -288,6 +290,52 @@ fn journal_promise_broken(out: &Path, block: usize, reference: &Raster) -> Optio
     None
 }
 
+/// The tile store's side of the journal's promise (strict, at every block size): every
+/// `tile LEVEL COL ROW OFFSET LEN CHECKSUM` line it lists lies inside `OUT.partial.tiles`
+/// and those bytes have that checksum. Returns the tiles listed, or how the promise broke.
+fn journal_tiles_broken(out: &Path) -> Result<usize, String> {
+    let Ok(bytes) = std::fs::read(journal_of(out)) else {
+        return Ok(0);
+    };
+    let text = String::from_utf8_lossy(&bytes);
+    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let lines: Vec<&str> = complete
+        .lines()
+        .filter_map(|l| l.strip_prefix("tile "))
+        .collect();
+    if lines.is_empty() {
+        return Ok(0);
+    }
+    let store_path = suffixed(out, ".partial.tiles");
+    let store = std::fs::read(&store_path).map_err(|e| {
+        format!(
+            "the journal lists {} tiles but {} does not read: {e}",
+            lines.len(),
+            store_path.display()
+        )
+    })?;
+    for line in &lines {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        let (offset, len): (usize, usize) = match (f.get(3), f.get(4)) {
+            (Some(o), Some(l)) => (o.parse().unwrap(), l.parse().unwrap()),
+            _ => return Err(format!("malformed tile line `tile {line}`")),
+        };
+        let want = u64::from_str_radix(f[5], 16).unwrap();
+        let Some(tile) = store.get(offset..offset + len) else {
+            return Err(format!(
+                "the journal lists `tile {line}` past the end of the store ({} bytes)",
+                store.len()
+            ));
+        };
+        let mut h = terrain_ao::io::cog::LaneHash::new();
+        h.part(tile);
+        if h.finish() != want {
+            return Err(format!("the store's bytes of `tile {line}` do not match"));
+        }
+    }
+    Ok(lines.len())
+}
+
 /// Runs a render that must succeed and returns its summary (runs are not --quiet: stderr is
 /// not a terminal, so the binary prints notes and one summary line).
 fn render_ok(what: &str, dem: &Path, out: &Path, args: &[&str]) -> (Summary, String) {
@@ -445,6 +493,9 @@ fn check_killed_state(
             "{what}: journal without staging file {}",
             staging_of(out).display()
         );
+    }
+    if let Err(msg) = journal_tiles_broken(out) {
+        panic!("{what}: journal ahead of the tile store: {msg}");
     }
     let broken = journal_promise_broken(out, block, reference);
     if let Some(msg) = &broken {
@@ -728,19 +779,119 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
         assert_eq!(s.blocks, n, "{what}: {stderr}");
         if feed {
             // The same bytes would come from a finish that made every tile itself: the
-            // count tells that the feed took the resumed blocks into account.
-            let made = stderr
-                .lines()
-                .find_map(|l| l.split("the finish made ").nth(1)?.split(' ').next())
-                .and_then(|n| n.parse::<usize>().ok())
+            // count tells that the feed took the resumed blocks into account, and that their
+            // base tiles (one per block) came from the tile store, not from the finish.
+            let made = finish_made(&stderr)
                 .unwrap_or_else(|| panic!("{what}: no count of the tiles made in {stderr}"));
-            assert_eq!(made, s.resumed + s.empty, "{what}: tiles the finish made");
+            assert_eq!(made, s.empty, "{what}: tiles the finish made");
+            let kept = store_kept(&stderr);
+            assert!(
+                kept.is_some_and(|k| k >= s.resumed),
+                "{what}: {} resumed blocks, tiles kept {kept:?}: {stderr}",
+                s.resumed
+            );
         }
         assert_same(what, &Raster::read(&out), &clean.raster);
         assert!(
             std::fs::read(&out).expect("resumed output") == clean.bytes,
             "{what}: the resumed COG differs from the clean one (overviews, layout)"
         );
+    }
+}
+
+/// The count of `the finish made N tiles` in a TIMINGS run's stderr.
+fn finish_made(stderr: &str) -> Option<usize> {
+    stderr
+        .lines()
+        .find_map(|l| l.split("the finish made ").nth(1)?.split(' ').next())
+        .and_then(|n| n.parse::<usize>().ok())
+}
+
+/// The count of `resuming: N tile(s) of the tile store kept` in a resumed run's stderr.
+fn store_kept(stderr: &str) -> Option<usize> {
+    stderr.lines().find_map(|l| {
+        let (n, rest) = l.split("resuming: ").nth(1)?.split_once(' ')?;
+        rest.starts_with("tile(s) of the tile store kept")
+            .then(|| n.parse().ok())?
+    })
+}
+
+/// Killed half-way with the workers' tiles (blocks of whole tiles, an even-sized window), at
+/// several block and tile sizes: the journal never lists a tile the store does not hold
+/// (checked after each kill), the resume keeps every listed tile (none fails verification),
+/// its finish makes no tile (every block has data: all came from the store or the workers),
+/// and the COG is the clean render's, byte for byte.
+#[test]
+fn killed_with_the_workers_tiles_resumes_from_the_tile_store_at_every_block_size() {
+    if !have_shared("N44E005.hgt") {
+        return;
+    }
+    let dem = dem_path("N44E005.hgt");
+    for (block, tile) in [
+        ("256", "256"),
+        ("512", "256"),
+        ("512", "512"),
+        ("1024", "512"),
+    ] {
+        let args = vec![
+            "--output-type",
+            "f32",
+            "--window",
+            "0",
+            "0",
+            "1200",
+            "1200",
+            "--radius",
+            "30",
+            "--block",
+            block,
+            "--blocksize",
+            tile,
+            "--checkpoint-secs",
+            "0",
+        ];
+        let what = format!("blocks of {block}, tiles of {tile}");
+        let clean = reference(&dem, &args);
+        let b: usize = block.parse().unwrap();
+        let n = 1200usize.div_ceil(b).pow(2);
+        let mut killed = None;
+        for attempt in 0..8 {
+            let dir = tempfile::tempdir().expect("tempdir");
+            let out = dir.path().join("ao.tif");
+            let k = spawn_and_kill(&dem, &out, &args, Kill::Done(n / 2));
+            if k.finished || out.exists() || k.done.as_ref().is_some_and(|d| d.len() == n) {
+                eprintln!("{what}: attempt {attempt} got to the end before the kill");
+                continue;
+            }
+            killed = Some((dir, out, k));
+            break;
+        }
+        let (_dir, out, k) = killed.unwrap_or_else(|| panic!("{what}: never killed half-way"));
+        let listed = journal_tiles_broken(&out)
+            .unwrap_or_else(|m| panic!("{what}: journal ahead of the tile store: {m}"));
+        assert!(listed > 0, "{what}: the journal lists no tile");
+        let journaled = k.done.as_ref().map_or(0, |d| d.len());
+        let o = ao_command(&dem, &out, &args)
+            .env("TERRAIN_AO_TIMINGS", "1")
+            .output()
+            .expect("run terrain-ao");
+        let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{what}: resume failed: {stderr}");
+        let s = summary(&stderr).unwrap_or_else(|| panic!("{what}: no summary in {stderr}"));
+        assert_eq!(s.resumed, journaled, "{what}: {stderr}");
+        assert_eq!(store_kept(&stderr), Some(listed), "{what}: {stderr}");
+        assert!(
+            !stderr.contains("failed verification"),
+            "{what}: a listed tile failed verification: {stderr}"
+        );
+        assert_eq!(s.empty, 0, "{what}: the window has data everywhere");
+        assert_eq!(finish_made(&stderr), Some(0), "{what}: {stderr}");
+        assert!(
+            std::fs::read(&out).expect("resumed output") == clean.bytes,
+            "{what}: the resumed COG differs from the clean one"
+        );
+        let left = partial_files(&out);
+        assert!(left.is_empty(), "{what}: partial files left: {left:?}");
     }
 }
 

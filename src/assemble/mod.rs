@@ -318,10 +318,12 @@ pub fn assemble(
             output,
             format!(
                 "{} is the partial output of an interrupted render of {} (its journal {} is \
-                 there): resume that render, or delete both files to assemble into this name",
+                 there): resume that render, or delete it, the journal and any {} to \
+                 assemble into this name",
                 staging_path(output).display(),
                 output.display(),
-                render_journal.display()
+                render_journal.display(),
+                crate::engine::tiles_path(output).display()
             ),
         ));
     }

@@ -267,6 +267,10 @@ pub struct OutputPaths {
     pub staging: PathBuf,
     /// The journal next to it.
     pub journal: PathBuf,
+    /// The render's journaled tile store (`OUT.partial.tiles`: the tiles the workers
+    /// encoded, [`crate::io::block_tiles::TilesAt::Journaled`]), or `None` for a shard (whose
+    /// tiles go into its pack).
+    pub tiles: Option<PathBuf>,
     /// The finished COG, or `None` for a shard (assembled later).
     pub cog: Option<PathBuf>,
     /// The lock file held for the whole render ([`guard::OutputLock`]).
@@ -287,12 +291,14 @@ impl OutputPaths {
             None => Self {
                 staging: staging_path(&job.output),
                 journal: journal::journal_path(&job.output),
+                tiles: Some(tiles_path(&job.output)),
                 cog: Some(job.output.clone()),
                 lock: lock_path(&job.output),
             },
             Some(s) => Self {
                 staging: job.output.join(format!("{}.tif", part_stem(s))),
                 journal: job.output.join(format!("{}.journal", part_stem(s))),
+                tiles: None,
                 cog: None,
                 lock: job.output.join(format!("{}.lock", part_stem(s))),
             },
@@ -307,6 +313,7 @@ impl OutputPaths {
                 let mut files = cog_written_files(cog);
                 files.extend([
                     (self.journal.clone(), "journal"),
+                    (tiles_path(cog), "tile store"),
                     (
                         journal::temporary_path(&self.journal),
                         "journal's temporary file",
@@ -349,6 +356,13 @@ pub(crate) fn cog_written_files(cog: &std::path::Path) -> Vec<(PathBuf, &'static
         (fin, "partial COG"),
         (lock_path(cog), "lock file"),
     ]
+}
+
+/// The journaled tile store of the render of `output` ([`OutputPaths::tiles`]).
+pub fn tiles_path(output: &std::path::Path) -> PathBuf {
+    let mut s = output.as_os_str().to_owned();
+    s.push(".partial.tiles");
+    PathBuf::from(s)
 }
 
 /// The lock file of the output `output` (a render's or an assembly's).

@@ -66,8 +66,8 @@ pub use compute::{ao_in_memory, compute_block, halo_for_raster, Split};
 pub(crate) use job::{check_render_files, cog_written_files};
 pub use job::{
     check_threads, checkpoint_from_secs, lock_path, max_threads, part_stem, resolve_region,
-    OutputPaths, Preview, Region, RenderJob, ResumeMode, DEFAULT_MEMORY_MIB, DEFAULT_PREVIEW_SIZE,
-    MAX_BLOCK, MAX_CHECKPOINT_SECS, MIN_BLOCK, PREVIEW_SIZES,
+    tiles_path, OutputPaths, Preview, Region, RenderJob, ResumeMode, DEFAULT_MEMORY_MIB,
+    DEFAULT_PREVIEW_SIZE, MAX_BLOCK, MAX_CHECKPOINT_SECS, MIN_BLOCK, PREVIEW_SIZES,
 };
 pub(crate) use memory::{check_encoder_room, finish_room_bytes};
 pub use memory::{
@@ -86,7 +86,7 @@ use stages::write::{WriteMsg, WriteStage};
 
 use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
-use crate::io::block_tiles::BlockTiles;
+use crate::io::block_tiles::{BlockTiles, TilesAt};
 use crate::io::cog::{room_for_worker_tiles, FinishedBy};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
@@ -234,7 +234,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         fp.shard = Some(shard_line(shard, &owned));
     }
     marks.mark("output checked and locked, fingerprint taken");
-    let (mut staging, journal, done) =
+    let (mut staging, journal, done, recorded_tiles) =
         open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
     // A fresh render may build its COG as the blocks come (`stream_cog`); a resume's blocks
     // already done are only in the staging file, which its finish reads instead.
@@ -271,8 +271,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             }
         }
     }
-    // Else the workers may encode the tiles as they go (a resume's too: the finish makes
-    // those of the blocks already done).
+    // Else the workers may encode the tiles as they go (a resume's too: the tile store
+    // keeps those of the blocks already done that its journal records, and the finish
+    // makes the rest).
     let size = (spec.width, spec.height);
     let mut feed = None;
     // Each worker that encodes holds a codec's state meanwhile (ZSTD's grows to hundreds
@@ -289,12 +290,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         0 => (threads, mem.writer_bytes),
         n => (n, mem.writer_bytes),
     };
-    let block_tiles = match (&paths.cog, encoder_slots) {
-        (_, 0) => None,
-        (Some(cog), _)
+    let block_tiles = match (&paths.cog, &paths.tiles, encoder_slots) {
+        (_, _, 0) => None,
+        (Some(_), Some(store), _)
             if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) =>
         {
-            match BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, cog)? {
+            let at = TilesAt::Journaled(store, &recorded_tiles);
+            match BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, at)? {
                 Some(tiles) => Some(tiles),
                 // Odd sizes: the workers encode the base tiles, and the writer makes the
                 // overview tiles from the staging file's strips as the blocks complete
@@ -325,7 +327,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                             spec.output_type,
                             &spec.cog,
                             job.block_size,
-                            cog,
+                            at,
                         )?,
                         None => None,
                     }
@@ -333,7 +335,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             }
         }
         // A shard's workers encode into its pack (their blocks' tiles are all its own).
-        (None, _)
+        (None, _, _)
             if job.shard.is_some()
                 && done.len() < owned.len()
                 && job.encode_on_workers
@@ -350,6 +352,22 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         _ => None,
     }
     .map(|t| t.with_encoders(encoder_slots));
+    if let Some(kept) = block_tiles.as_ref().map(BlockTiles::kept) {
+        if kept.tiles + kept.dropped > 0 {
+            progress.note(&format!(
+                "resuming: {} tile(s) of the tile store kept{}",
+                kept.tiles,
+                if kept.dropped > 0 {
+                    format!(
+                        "; {} recorded tile(s) failed verification and are made again",
+                        kept.dropped
+                    )
+                } else {
+                    String::new()
+                }
+            ));
+        }
+    }
     marks.mark("staging output and journal open");
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];

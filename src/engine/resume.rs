@@ -11,6 +11,7 @@ use crate::io::cog::Staging;
 use crate::io::journal::{self, Existing, Journal, Manifest};
 use crate::io::sink::{CogOptions, OutputSpec, OutputType};
 use crate::io::source::DemSource;
+use crate::io::tile_store::StoredTile;
 use crate::plan::{BlockPlan, Shard};
 use crate::plan::{PlannedBlock, TILE_SIZE};
 
@@ -64,7 +65,9 @@ pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> journal::Sha
     }
 }
 
-/// Decides between resuming and starting over, and opens staging file and journal.
+/// Decides between resuming and starting over, and opens staging file and journal; returns
+/// them with the blocks verified done and the tiles the journal records in the render's tile
+/// store (verified when the store is opened: [`crate::io::tile_store::TileFile::journaled`]).
 pub(crate) fn open_output(
     job: &RenderJob,
     paths: &OutputPaths,
@@ -73,7 +76,7 @@ pub(crate) fn open_output(
     plan: &BlockPlan,
     n_blocks: usize,
     progress: &dyn Progress,
-) -> Result<(Staging, Journal, Vec<usize>)> {
+) -> Result<(Staging, Journal, Vec<usize>, Vec<StoredTile>)> {
     let jpath = &paths.journal;
     let existing = journal::inspect(jpath, fp)?;
     let refuse = |why: String| Error::Resume {
@@ -82,7 +85,7 @@ pub(crate) fn open_output(
     };
     let staged = paths.staging.exists();
     match existing {
-        Existing::Matches(done) if staged => {
+        Existing::Matches(done, tiles) if staged => {
             match Staging::reopen(spec, &paths.staging) {
                 Ok(mut staging) => {
                     // Trust nothing: read every recorded block back and check its checksum.
@@ -129,7 +132,7 @@ pub(crate) fn open_output(
                         .collect();
                     staging.clear(&failed)?;
                     let journal = Journal::append_to(jpath)?;
-                    return Ok((staging, journal, verified));
+                    return Ok((staging, journal, verified, tiles));
                 }
                 // A kill during a write can leave the staging file unreadable; the journal's
                 // render is still the same, so even --resume starts over rather than fail.
@@ -138,7 +141,7 @@ pub(crate) fn open_output(
                 )),
             }
         }
-        Existing::Matches(_) if job.resume == ResumeMode::Required => {
+        Existing::Matches(..) if job.resume == ResumeMode::Required => {
             return Err(refuse("the partial output file is missing".into()))
         }
         Existing::Differs(changes) if job.resume == ResumeMode::Required => {
@@ -164,7 +167,7 @@ pub(crate) fn open_output(
     }
     let staging = Staging::create(spec, &paths.staging)?;
     let journal = Journal::create(jpath, fp)?;
-    Ok((staging, journal, Vec::new()))
+    Ok((staging, journal, Vec::new(), Vec::new()))
 }
 
 /// The output tiles (whole 512 x 512 tiles, cut at the window's edge) that blocks other than

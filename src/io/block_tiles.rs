@@ -1,8 +1,8 @@
 //! A render's COG tiles encoded by the workers, block by block: each block computed is cut
 //! into the COG's base tiles, and reduced into the overview tiles that its cells alone make
 //! ([`tiles_within`]: level 1 for blocks of twice the tile size at even sizes, level 2 for
-//! four times), all encoded on the worker that computed it, right after its kernel, into an
-//! unnamed [`TileFile`] beside the output. The same worker then makes every overview tile
+//! four times), all encoded on the worker that computed it, right after its kernel, into the
+//! render's journaled [`TileFile`] `OUT.partial.tiles` ([`TilesAt::Journaled`]). The same worker then makes every overview tile
 //! that its tiles complete, from the tiles of the level below stored so far
 //! ([`overview_from_store`]), and in turn those these complete: so the overviews are built
 //! as the blocks arrive. The finish then makes only what the workers did not with
@@ -22,9 +22,10 @@
 //! memory budget, the finish reads the staging file for every tile
 //! ([`BlockTiles::new`] returns none). A shard's pack takes any size
 //! ([`BlockTiles::for_pack`]): its
-//! alternative is the same tiles from its part file, one at a time. The staging file and
-//! its journal stay the durable state a resume starts from:
-//! the tiles here are only an early copy, gone with the process. Memory per worker, beyond
+//! alternative is the same tiles from its part file, one at a time. The staging file stays
+//! the durable state of the cells, and the store that of the tiles: the writer commits the
+//! store with the staging file ([`BlockTiles::commit`]) and the journal records both, so a
+//! resume keeps every tile committed and its finish makes only the rest. Memory per worker, beyond
 //! its block: a copy of the block's samples for several bands (one band is read in place),
 //! and for one tile at a time its source window one level down (under `(2 tile + 2)^2`
 //! pixels), one decoded tile, its cells and its encoding.
@@ -43,7 +44,7 @@ use super::tiff::overview::Sample;
 use super::tiff::tiling::{
     make_tiles, overview_from_store, tiles_within, NoStoredTiles, TileGrid, TileStyle,
 };
-use super::tile_store::{TileFile, TileKey};
+use super::tile_store::{Kept, StoredTile, TileFile, TileKey};
 use crate::error::{Error, Result};
 use crate::plan::BlockPlan;
 
@@ -122,6 +123,27 @@ pub struct BlockTiles {
     encoders: usize,
     /// Puts encoding now.
     encoding: std::sync::atomic::AtomicUsize,
+    /// What a resume kept of the journaled store.
+    kept: Kept,
+}
+
+/// Where a [`BlockTiles`] keeps its tiles.
+#[derive(Debug, Clone, Copy)]
+pub enum TilesAt<'a> {
+    /// An unnamed file in this directory, gone with the process.
+    Unnamed(&'a Path),
+    /// A render's journaled store at this path, with the tiles its journal recorded (none
+    /// for a fresh render: [`TileFile::journaled`]).
+    Journaled(&'a Path, &'a [StoredTile]),
+}
+
+impl TilesAt<'_> {
+    fn open(self) -> Result<(TileFile, Kept)> {
+        match self {
+            TilesAt::Unnamed(dir) => Ok((TileFile::unnamed_in(dir)?, Kept::default())),
+            TilesAt::Journaled(path, recorded) => TileFile::journaled(path, recorded),
+        }
+    }
 }
 
 /// How tiles are made from the blocks of a staging or part file within a memory bound
@@ -187,7 +209,7 @@ impl FinishPlan {
 
 impl BlockTiles {
     /// The store for a `size` output of `output_type` with `cog`'s layout, rendered in
-    /// blocks of `block_size`, beside `output`; `None` when blocks do not hold whole tiles,
+    /// blocks of `block_size`, in `at`; `None` when blocks do not hold whole tiles,
     /// or when the first overview level is not half the base (odd sizes: see the module
     /// docs).
     pub fn new(
@@ -195,7 +217,7 @@ impl BlockTiles {
         output_type: OutputType,
         cog: &CogOptions,
         block_size: usize,
-        output: &Path,
+        at: TilesAt<'_>,
     ) -> Result<Option<Self>> {
         if block_size == 0
             || !block_size.is_multiple_of(cog.block_size)
@@ -203,9 +225,11 @@ impl BlockTiles {
         {
             return Ok(None);
         }
-        let dir = super::tiff::from_staging::spill_dir_of(output);
-        let store = TileFile::unnamed_in(&dir)?;
-        Ok(Some(Self::with_store(store, size, output_type, cog)))
+        let (store, kept) = at.open()?;
+        Ok(Some(Self {
+            kept,
+            ..Self::with_store(store, size, output_type, cog)
+        }))
     }
 
     /// The store of an output whose first overview level is not half its base (odd
@@ -217,15 +241,15 @@ impl BlockTiles {
         output_type: OutputType,
         cog: &CogOptions,
         block_size: usize,
-        output: &Path,
+        at: TilesAt<'_>,
     ) -> Result<Option<Self>> {
         if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
             return Ok(None);
         }
-        let dir = super::tiff::from_staging::spill_dir_of(output);
-        let store = TileFile::unnamed_in(&dir)?;
+        let (store, kept) = at.open()?;
         Ok(Some(Self {
             overviews_here: false,
+            kept,
             ..Self::with_store(store, size, output_type, cog)
         }))
     }
@@ -236,6 +260,8 @@ impl BlockTiles {
         output_type: OutputType,
         cog: &CogOptions,
     ) -> Self {
+        // A resumed store's tiles are made: nobody makes them again.
+        let claimed = store.keys().into_iter().collect();
         Self {
             store,
             grid: grid_for(size, output_type, cog),
@@ -243,7 +269,8 @@ impl BlockTiles {
             output_type,
             cog: *cog,
             failed: std::sync::atomic::AtomicBool::new(false),
-            claimed: Mutex::new(HashSet::new()),
+            claimed: Mutex::new(claimed),
+            kept: Kept::default(),
             finish_made: std::sync::atomic::AtomicUsize::new(0),
             overviews_here: true,
             encoders: usize::MAX,
@@ -303,6 +330,26 @@ impl BlockTiles {
         }
     }
 
+    /// What a resume kept of the journaled store's tiles ([`TilesAt::Journaled`]).
+    pub fn kept(&self) -> Kept {
+        self.kept
+    }
+
+    /// Makes the tiles stored since the last commit durable and returns them for the
+    /// journal ([`TileFile::commit`]): none if the store is not journaled or not usable (a
+    /// failed fsync makes it unusable, as a failed put does: the staging file has every
+    /// block).
+    pub fn commit(&self) -> Vec<StoredTile> {
+        if !self.usable() {
+            return Vec::new();
+        }
+        self.store.commit().unwrap_or_else(|_| {
+            self.failed
+                .store(true, std::sync::atomic::Ordering::Relaxed);
+            Vec::new()
+        })
+    }
+
     /// Tiles the last [`Self::write_cog`] made itself (0 before one).
     pub fn finish_made(&self) -> usize {
         self.finish_made.load(std::sync::atomic::Ordering::Relaxed)
@@ -310,8 +357,8 @@ impl BlockTiles {
 
     /// How the finish ([`Self::write_cog`]) makes the tiles the workers did not, within
     /// `room` bytes with at most `threads` threads ([`FinishPlan::within`]; a resume's
-    /// finish makes every tile of the blocks it found done, and any finish those of
-    /// all-nodata blocks); `None` when not even one thread fits (the finish is then the
+    /// finish makes the tiles of the blocks it found done that the tile store did not keep,
+    /// and any finish those of all-nodata blocks); `None` when not even one thread fits (the finish is then the
     /// staging file's, which has a bound of its own).
     pub fn finish_plan(&self, plan: &BlockPlan, room: usize, threads: usize) -> Option<FinishPlan> {
         if self.store.len() >= self.grid.total() {
@@ -366,6 +413,10 @@ impl BlockTiles {
             &mut |key, bytes| {
                 if self.claim(key) {
                     self.store.put(key, bytes)?;
+                    made.push(key);
+                } else if self.store.contains(key) {
+                    // A resume kept it (its block is computed again): the tiles it
+                    // completes may not have been, and are made here as if it were new.
                     made.push(key);
                 }
                 Ok(())
@@ -555,17 +606,22 @@ pub(crate) mod tests {
     #[test]
     fn a_worker_finding_every_encoder_busy_leaves_its_tiles_to_the_finish() {
         let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("o.tif");
         let cog = CogOptions::default();
         let tile = Tile {
             window: Window::new(0, 0, 512, 512),
             data: TileData::U8(vec![7; 512 * 512]),
         };
         let store = |n| {
-            BlockTiles::new((1024, 1024), OutputType::U8, &cog, 512, &out)
-                .unwrap()
-                .unwrap()
-                .with_encoders(n)
+            BlockTiles::new(
+                (1024, 1024),
+                OutputType::U8,
+                &cog,
+                512,
+                TilesAt::Unnamed(dir.path()),
+            )
+            .unwrap()
+            .unwrap()
+            .with_encoders(n)
         };
         let none = store(0);
         none.put(&tile);
@@ -583,15 +639,95 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn a_resumed_store_keeps_its_committed_tiles_and_the_workers_make_only_the_rest() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("o.tif.partial.tiles");
+        let cog = CogOptions::default();
+        let block = |c: usize, v: u8| Tile {
+            window: Window::new(c, 0, 512, 512),
+            data: TileData::U8(vec![v; 512 * 512]),
+        };
+        let open = |recorded: &[StoredTile]| {
+            BlockTiles::new(
+                (1024, 512),
+                OutputType::U8,
+                &cog,
+                512,
+                TilesAt::Journaled(&path, recorded),
+            )
+            .unwrap()
+            .unwrap()
+        };
+        let first = open(&[]);
+        first.put(&block(0, 7));
+        let committed = first.commit();
+        assert_eq!(committed.len(), 1, "block 0's base tile");
+        // Block 1 and the overview it completes, never committed.
+        first.put(&block(512, 9));
+        assert_eq!(first.store.len(), 3);
+        let want = first.store.get((0, 0, 0)).unwrap();
+        drop(first);
+        let resumed = open(&committed);
+        assert_eq!(
+            resumed.kept(),
+            Kept {
+                tiles: 1,
+                dropped: 0
+            }
+        );
+        assert_eq!(resumed.store.get((0, 0, 0)).unwrap(), want);
+        assert!(!resumed.store.contains((0, 1, 0)), "uncommitted: gone");
+        // Block 0 computed again (its `done` line was lost): its tile is not made twice.
+        resumed.put(&block(0, 7));
+        resumed.put(&block(512, 9));
+        assert!(resumed.usable(), "no tile stored twice");
+        assert_eq!(resumed.store.len(), 3, "both base tiles and the overview");
+        assert_eq!(
+            resumed.commit().len(),
+            2,
+            "only the new tiles are committed"
+        );
+        drop(resumed);
+
+        // Both base tiles committed, the overview they complete not (a kill between): the
+        // block computed again completes it although its own tile was kept.
+        let first = open(&[]);
+        first.put(&block(0, 7));
+        first.put(&block(512, 9));
+        let bases: Vec<StoredTile> = first
+            .commit()
+            .into_iter()
+            .filter(|t| t.key.0 == 0)
+            .collect();
+        assert_eq!(bases.len(), 2);
+        let overview = first.store.get((1, 0, 0)).unwrap();
+        drop(first);
+        let resumed = open(&bases);
+        assert!(!resumed.store.contains((1, 0, 0)));
+        resumed.put(&block(512, 9));
+        assert!(resumed.usable());
+        assert_eq!(
+            resumed.store.get((1, 0, 0)).unwrap(),
+            overview,
+            "made again"
+        );
+    }
+
+    #[test]
     fn the_finish_takes_fewer_threads_rather_than_more_room() {
         let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("o.tif");
         let cog = CogOptions::default();
         let (w, block) = (4096, 2048);
         let plan = BlockPlan::new(w, w, Window::new(0, 0, w, w), block, |_| 0).unwrap();
-        let tiles = BlockTiles::new((w, w), OutputType::F32, &cog, block, &out)
-            .unwrap()
-            .unwrap();
+        let tiles = BlockTiles::new(
+            (w, w),
+            OutputType::F32,
+            &cog,
+            block,
+            TilesAt::Unnamed(dir.path()),
+        )
+        .unwrap()
+        .unwrap();
         // The definition: f32 blocks of 16 MiB, per thread two of them and a tile's work.
         let b = block * block * 4;
         let per_thread = 2 * b + (1026 * 1026 + 3 * 512 * 512) * 4 + cog.encoder_state_bytes();
@@ -636,36 +772,76 @@ pub(crate) mod tests {
     #[test]
     fn blocks_that_do_not_hold_whole_tiles_or_odd_sizes_get_no_store() {
         let dir = tempfile::tempdir().unwrap();
-        let out = dir.path().join("o.tif");
         let cog = CogOptions::default();
         for (block, some) in [(1024, true), (512, true), (300, false), (768, false)] {
-            let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, block, &out).unwrap();
+            let s = BlockTiles::new(
+                (1000, 1000),
+                OutputType::U8,
+                &cog,
+                block,
+                TilesAt::Unnamed(dir.path()),
+            )
+            .unwrap();
             assert_eq!(s.is_some(), some, "block {block}");
         }
         // An odd size: the first overview level is not half the base.
-        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &cog, 1024, &out).unwrap();
+        let odd = BlockTiles::new(
+            (1001, 1000),
+            OutputType::U8,
+            &cog,
+            1024,
+            TilesAt::Unnamed(dir.path()),
+        )
+        .unwrap();
         assert!(odd.is_none(), "odd width");
         let none = CogOptions {
             overviews: Overviews::None,
             ..cog
         };
-        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &none, 1024, &out).unwrap();
+        let odd = BlockTiles::new(
+            (1001, 1000),
+            OutputType::U8,
+            &none,
+            1024,
+            TilesAt::Unnamed(dir.path()),
+        )
+        .unwrap();
         assert!(odd.is_some(), "odd width without overviews");
         // A shard's pack takes them at any size.
         let pack = dir.path().join("o.tiles.tmp");
         let odd = BlockTiles::for_pack((1001, 1000), OutputType::U8, &cog, 1024, &pack).unwrap();
         assert!(odd.is_some(), "odd width in a pack");
         // The base tiles alone (the writer's feed makes the overviews): any size.
-        let base = BlockTiles::base_only((1001, 1000), OutputType::U8, &cog, 1024, &out).unwrap();
+        let base = BlockTiles::base_only(
+            (1001, 1000),
+            OutputType::U8,
+            &cog,
+            1024,
+            TilesAt::Unnamed(dir.path()),
+        )
+        .unwrap();
         assert!(
             base.is_some_and(|b| !b.overviews_here),
             "odd width, base tiles only"
         );
-        let base = BlockTiles::base_only((1001, 1000), OutputType::U8, &cog, 768, &out).unwrap();
+        let base = BlockTiles::base_only(
+            (1001, 1000),
+            OutputType::U8,
+            &cog,
+            768,
+            TilesAt::Unnamed(dir.path()),
+        )
+        .unwrap();
         assert!(base.is_none(), "blocks that do not hold whole tiles");
-        let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, 1024, &out)
-            .unwrap()
-            .unwrap();
+        let s = BlockTiles::new(
+            (1000, 1000),
+            OutputType::U8,
+            &cog,
+            1024,
+            TilesAt::Unnamed(dir.path()),
+        )
+        .unwrap()
+        .unwrap();
         let bad = Tile {
             window: Window::new(0, 0, 10, 10),
             data: TileData::F32(vec![0.0; 100]),

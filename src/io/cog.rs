@@ -14,8 +14,9 @@
 //!    no compression, for the same ratio (docs/performance.md). That CPU is taken from the
 //!    kernel, hence no compression whenever the disk allows.
 //! 2. **Commit** ([`Staging::commit`]): close the dataset (this, not `FlushCache`, is what
-//!    makes GDAL write every tile and the directory), fsync the file, reopen it. Only after a
-//!    commit may the journal record the blocks written before it. A render that makes its
+//!    makes GDAL write every tile and the directory), fsync the file, reopen it; then fsync
+//!    the workers' tile store ([`super::block_tiles::BlockTiles::commit`]). Only after a
+//!    commit may the journal record the blocks and tiles written before it. A render that makes its
 //!    COG skips the last commit: the finish follows at once, and only if it fails is the file
 //!    made durable and the rest journaled ([`Staging::finish`]).
 //! 3. **Finish** ([`Staging::finish`], [`Staging::finish_tiles`]): the staging file becomes

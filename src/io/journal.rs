@@ -5,9 +5,9 @@
 //! staging file:
 //!
 //! ```text
-//! terrain-ao journal 4
+//! terrain-ao journal 5
 //! manifest 750                  (byte length of the TOML manifest that follows)
-//! format = 4                    (the manifest, [`Manifest`], as `toml` writes it)
+//! format = 5                    (the manifest, [`Manifest`], as `toml` writes it)
 //! tool_version = "0.1.0"
 //! output = "/abs/out.tif"
 //!
@@ -27,13 +27,15 @@
 //! inode = "10010993"
 //! done 0 9a3c5e...              (block index, checksum of its encoded tile: cog::LaneHash)
 //! done 1 04f1b2...
+//! tile 0 3 1 16 48213 77c1e0...  (a tile of the render's tile store: level, column, row,
+//!                                offset, length, checksum of its bytes: cog::LaneHash)
 //! ...
 //! ```
 //!
 //! The first line names the format. A journal of another format (an older terrain-ao wrote
-//! format 2, with description lines instead of a manifest, and format 3, with the compression
-//! alone for the output's options and a mask in the integer outputs' checksums) is not
-//! resumed: that render starts over, and `--resume` refuses it.
+//! format 2, with description lines instead of a manifest, format 3, with the compression
+//! alone for the output's options and a mask in the integer outputs' checksums, and format
+//! 4, without tile lines) is not resumed: that render starts over, and `--resume` refuses it.
 //!
 //! The manifest says what the render is: the identity of every input file (the DEM, every file
 //! in GDAL's file list of it such as a VRT's sources, recursively, and every mask raster with
@@ -47,7 +49,9 @@
 //! [`Manifest::changes`] names what differs.
 //!
 //! A `done` line is appended (and the journal fsynced) only after the staging file holding
-//! that block has been closed and fsynced, so the journal is never ahead of the file. A torn
+//! that block has been closed and fsynced, and a `tile` line only after the render's tile
+//! store `OUT.partial.tiles` ([`super::tile_store::TileFile::journaled`]) has been fsynced
+//! with that tile in it, so the journal is never ahead of either file. A torn
 //! last line (a kill during the append) is ignored. On resume every recorded block is read
 //! back from the staging file and checked against its checksum; a block that does not match
 //! (a commit the file system lost, a torn write) is computed again instead of trusted, its
@@ -64,11 +68,12 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::io::guard;
 use crate::io::sink::{CogOptions, OutputType, Provenance};
+use crate::io::tile_store::StoredTile;
 
 /// The journal format this build writes and resumes.
-pub const FORMAT: u32 = 4;
+pub const FORMAT: u32 = 5;
 
-const MAGIC: &str = "terrain-ao journal 4";
+const MAGIC: &str = "terrain-ao journal 5";
 
 /// What a render is: everything a resume or an assembly must find unchanged.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -471,8 +476,9 @@ pub fn temporary_path(path: &Path) -> PathBuf {
 pub enum Existing {
     /// No journal.
     None,
-    /// A journal of the same render, with these blocks done and their checksums.
-    Matches(Vec<(usize, u64)>),
+    /// A journal of the same render, with these blocks done and their checksums, and
+    /// these tiles in its tile store.
+    Matches(Vec<(usize, u64)>, Vec<StoredTile>),
     /// A journal of another render (parameters or input changed): what changed
     /// ([`Manifest::changes`], never empty).
     Differs(Vec<String>),
@@ -489,6 +495,8 @@ pub struct Contents {
     pub done: Vec<usize>,
     /// The checksum recorded with each done block (see `Tile::checksum`), by block.
     pub checksums: BTreeMap<usize, u64>,
+    /// The tiles recorded in the render's tile store, in the order recorded.
+    pub tiles: Vec<StoredTile>,
 }
 
 /// Reads the journal at `path`: `Ok(None)` if there is none, `Err` on I/O errors, and
@@ -544,7 +552,12 @@ fn parse(bytes: &[u8]) -> std::result::Result<Contents, ()> {
     };
     let mut done = Vec::new();
     let mut checksums = BTreeMap::new();
+    let mut tiles = Vec::new();
     for line in complete.lines() {
+        if let Some(rest) = line.strip_prefix("tile ") {
+            tiles.push(parse_tile(rest).ok_or(())?);
+            continue;
+        }
         let rest = line.strip_prefix("done ").ok_or(())?;
         let mut parts = rest.split_whitespace();
         let i = parts
@@ -562,6 +575,29 @@ fn parse(bytes: &[u8]) -> std::result::Result<Contents, ()> {
         manifest,
         done,
         checksums,
+        tiles,
+    })
+}
+
+/// A `tile` line after its keyword: `LEVEL COL ROW OFFSET LEN CHECKSUM` (the checksum hex).
+fn parse_tile(rest: &str) -> Option<StoredTile> {
+    let mut parts = rest.split_whitespace();
+    let mut int = || parts.next()?.parse::<u64>().ok();
+    let (level, col, row, offset, len) = (int()?, int()?, int()?, int()?, int()?);
+    let checksum = u64::from_str_radix(parts.next()?, 16).ok()?;
+    if parts.next().is_some() {
+        return None;
+    }
+    let key = (
+        usize::try_from(level).ok()?,
+        usize::try_from(col).ok()?,
+        usize::try_from(row).ok()?,
+    );
+    Some(StoredTile {
+        key,
+        offset,
+        len,
+        checksum,
     })
 }
 
@@ -573,7 +609,7 @@ pub fn inspect(path: &Path, now: &Manifest) -> Result<Existing> {
         Some(Ok(c)) => {
             let changes = c.manifest.changes(now);
             if changes.is_empty() {
-                Existing::Matches(c.checksums.into_iter().collect())
+                Existing::Matches(c.checksums.into_iter().collect(), c.tiles)
             } else {
                 Existing::Differs(changes)
             }
@@ -635,12 +671,20 @@ impl Journal {
         })
     }
 
-    /// Records `blocks` (index, tile checksum) as durably written: append, then fsync.
-    pub fn record(&mut self, blocks: &[(usize, u64)]) -> Result<()> {
-        if blocks.is_empty() {
+    /// Records `blocks` (index, tile checksum) as durably written in the staging file and
+    /// `tiles` as durably in the tile store: append, then fsync.
+    pub fn record(&mut self, blocks: &[(usize, u64)], tiles: &[StoredTile]) -> Result<()> {
+        if blocks.is_empty() && tiles.is_empty() {
             return Ok(());
         }
-        let mut text = String::with_capacity(blocks.len() * 26);
+        let mut text = String::with_capacity(blocks.len() * 26 + tiles.len() * 48);
+        for t in tiles {
+            let (l, c, r) = t.key;
+            text.push_str(&format!(
+                "tile {l} {c} {r} {} {} {:016x}\n",
+                t.offset, t.len, t.checksum
+            ));
+        }
         for (b, c) in blocks {
             text.push_str(&format!("done {b} {c:016x}\n"));
         }
@@ -778,37 +822,54 @@ mod tests {
         let p = dir.path().join("o.tif.partial.journal");
         assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::None);
         let mut j = Journal::create(&p, &manifest(1.0)).unwrap();
-        j.record(&[(3, 30), (1, 10)]).unwrap();
-        j.record(&[(2, 0xabc)]).unwrap();
-        assert_eq!(
-            inspect(&p, &manifest(1.0)).unwrap(),
-            Existing::Matches(vec![(1, 10), (2, 0xabc), (3, 30)])
-        );
+        let tile = |c: usize, offset: u64| StoredTile {
+            key: (0, c, 2),
+            offset,
+            len: 100,
+            checksum: u64::MAX - offset,
+        };
+        j.record(&[(3, 30), (1, 10)], &[tile(0, 16), tile(1, 116)])
+            .unwrap();
+        j.record(&[(2, 0xabc)], &[]).unwrap();
+        j.record(&[], &[tile(5, 216)]).unwrap();
+        let tiles = vec![tile(0, 16), tile(1, 116), tile(5, 216)];
+        let matches = Existing::Matches(vec![(1, 10), (2, 0xabc), (3, 30)], tiles.clone());
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), matches);
         assert_eq!(
             inspect(&p, &manifest(2.0)).unwrap(),
             Existing::Differs(vec!["radius changed 1 -> 2".into()])
         );
-        // A torn last line is ignored.
+        // A torn last line is ignored, a tile's too.
         let mut f = OpenOptions::new().append(true).open(&p).unwrap();
         f.write_all(b"done 4").unwrap();
-        assert_eq!(
-            inspect(&p, &manifest(1.0)).unwrap(),
-            Existing::Matches(vec![(1, 10), (2, 0xabc), (3, 30)])
-        );
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), matches);
+        let text = std::fs::read_to_string(&p).unwrap();
+        let whole = text.trim_end_matches("done 4");
+        std::fs::write(&p, format!("{whole}tile 0 1 2 3")).unwrap();
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), matches);
+        // A malformed complete tile line is not a journal this build reads.
+        std::fs::write(&p, format!("{whole}tile 0 1 2 3 4\n")).unwrap();
+        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
         std::fs::write(&p, "garbage\n").unwrap();
         assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
-        // A journal of format 3 (the output options were the compression alone) is not one
-        // this build resumes, whatever its manifest.
+        // Journals of formats 3 (the output options were the compression alone) and 4 (no
+        // tile lines) are not ones this build resumes, whatever their manifests.
         let mut j = Journal::create(&p, &manifest(1.0)).unwrap();
-        j.record(&[(1, 10)]).unwrap();
+        j.record(&[(1, 10)], &[]).unwrap();
         let text = std::fs::read_to_string(&p).unwrap();
-        std::fs::write(
-            &p,
-            text.replacen("terrain-ao journal 4", "terrain-ao journal 3", 1)
-                .replacen("format = 4", "format = 3", 1),
-        )
-        .unwrap();
-        assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
+        for older in [3, 4] {
+            std::fs::write(
+                &p,
+                text.replacen(MAGIC, &format!("terrain-ao journal {older}"), 1)
+                    .replacen(
+                        &format!("format = {FORMAT}"),
+                        &format!("format = {older}"),
+                        1,
+                    ),
+            )
+            .unwrap();
+            assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
+        }
         // Nor is one of format 2 (an older terrain-ao still).
         std::fs::write(
             &p,

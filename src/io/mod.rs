@@ -7,6 +7,8 @@
 //!   atomic rename;
 //! - [`cog_stream`]: a fresh render's COG built as its blocks arrive (tiles encoded on the
 //!   pool while the kernel runs), so that the finish is a copy;
+//! - [`block_tiles`], [`tile_store`]: the COG tiles the workers encode, appended once each
+//!   to the render's tile store (journaled, kept by a resume), and shards' tile packs;
 //! - [`journal`]: the resume journal beside the staging file;
 //! - [`guard`]: file identity, the inputs a run reads, special files, the output lock;
 //! - [`preview`]: quick-look PNGs of finished outputs.

@@ -1,6 +1,9 @@
 //! Stores of encoded COG tiles: [`TileFile`], tiles appended to one file and found by their
-//! key, and its durable form, the **tile pack** a shard leaves beside its part file for
-//! `assemble` to copy from ([`TileFile::seal`], [`TileFile::open_pack`]).
+//! key, in three forms: unnamed (gone with the process), a render's **journaled store**
+//! `OUT.partial.tiles` ([`TileFile::journaled`]: every tile written once, appended, and
+//! recorded in the render's journal after an fsync of the store, [`TileFile::commit`]), and
+//! the **tile pack** a shard leaves beside its part file for `assemble` to copy from
+//! ([`TileFile::seal`], [`TileFile::open_pack`]).
 //!
 //! A key is `(level, col, row)`: level 0 the base, level `k` the `k`-th overview, tile
 //! `(col, row)` of a level covering its pixels `col * tile ..` and rows `row * tile ..`
@@ -14,6 +17,13 @@
 //! - the index: per tile `level, col, row, offset, length, checksum` as six `u64`;
 //! - the trailer: `u64` source digest, `u64` tile count, `u64` index offset, `u64` checksum
 //!   of the index bytes, `b"TAOTILES"`.
+//!
+//! A journaled store has the pack's header and then tiles only: its index is the journal's
+//! `tile` lines ([`StoredTile`], [`super::journal`]). A commit takes the tiles appended since
+//! the last one, fsyncs the store, and only then hands them to the journal, so the journal
+//! is never ahead of the file. A resume ([`TileFile::journaled`] with the journal's tiles)
+//! truncates the store to the end of the last tile the journal records, reads every
+//! recorded tile back and keeps those whose bytes match their checksum.
 //!
 //! The source digest ties a pack to what it was made from (the shard's journal: its manifest
 //! and its blocks' checksums, [`crate::assemble`]); a pack whose digest does not match is
@@ -53,11 +63,37 @@ fn checksum(bytes: &[u8]) -> u64 {
     h.finish()
 }
 
+/// A tile of a journaled store as its journal records it: key, place, length, checksum of
+/// its bytes ([`LaneHash`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StoredTile {
+    /// Level, column, row.
+    pub key: TileKey,
+    /// Byte offset in the store.
+    pub offset: u64,
+    /// Byte length.
+    pub len: u64,
+    /// Checksum of the bytes.
+    pub checksum: u64,
+}
+
 /// The index and the end of the data.
 #[derive(Debug, Default)]
 struct Index {
     tiles: HashMap<TileKey, Entry>,
     end: u64,
+    /// A journaled store's tiles appended since the last [`TileFile::commit`] (`None` for
+    /// the other stores, which keep no such list).
+    uncommitted: Option<Vec<TileKey>>,
+}
+
+/// What a resume kept of a journaled store ([`TileFile::journaled`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Kept {
+    /// Recorded tiles whose bytes matched their checksum.
+    pub tiles: usize,
+    /// Recorded tiles that did not (or lay outside the file): made again.
+    pub dropped: usize,
 }
 
 /// Encoded tiles in one file, appended from any thread and read back by key (see the module
@@ -98,29 +134,178 @@ impl TileFile {
     /// A new pack being written at `path` (which must not exist: a temporary name, see
     /// [`Self::seal`]).
     pub fn create_pack(path: &Path) -> Result<Self> {
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(path);
+        Self::started(path, file, None)
+    }
+
+    /// A store in `file` (just opened at `path`, empty or to be emptied) with its header
+    /// written.
+    fn started(
+        path: &Path,
+        file: std::io::Result<File>,
+        uncommitted: Option<Vec<TileKey>>,
+    ) -> Result<Self> {
         let io = |cause| Error::Io {
             path: path.to_path_buf(),
             cause,
         };
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create_new(true)
-            .open(path)
-            .map_err(io)?;
-        let mut head = Vec::with_capacity(HEADER_BYTES as usize);
-        head.extend_from_slice(MAGIC);
-        head.extend_from_slice(&VERSION.to_le_bytes());
-        head.extend_from_slice(&0u32.to_le_bytes());
-        file.write_all(&head).map_err(io)?;
+        let mut file = file.map_err(io)?;
+        file.set_len(0).map_err(io)?;
+        file.write_all(&header()).map_err(io)?;
+        if uncommitted.is_some() {
+            // A journaled store's name is durable before the journal can name its tiles.
+            super::fsync_dir_of(path).map_err(io)?;
+        }
         Ok(Self {
             file,
             path: path.to_path_buf(),
             index: Mutex::new(Index {
                 tiles: HashMap::new(),
                 end: HEADER_BYTES,
+                uncommitted,
             }),
         })
+    }
+
+    /// The journaled store of a render at `path` (see the module docs): a new, empty one
+    /// when `recorded` is empty (any file at `path` is emptied), else the store a journal
+    /// recorded `recorded` of, truncated to the end of the last of them, keeping those whose
+    /// bytes match their checksum (a store missing or of another format keeps none, and its
+    /// new tiles go after where the recorded ones were).
+    pub fn journaled(path: &Path, recorded: &[StoredTile]) -> Result<(Self, Kept)> {
+        let open = || {
+            std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .open(path)
+        };
+        // New tiles go after every byte a recorded tile names, kept or not, so that no
+        // line of the journal ever describes bytes written since (a hole if the file is
+        // shorter: a lost tail).
+        let recorded_end = recorded
+            .iter()
+            .filter_map(|t| t.offset.checked_add(t.len))
+            .fold(HEADER_BYTES, u64::max);
+        let fresh = |dropped| {
+            let store = Self::started(path, open(), Some(Vec::new()))?;
+            store.extend_to(recorded_end)?;
+            Ok((store, Kept { tiles: 0, dropped }))
+        };
+        if recorded.is_empty() {
+            return fresh(0);
+        }
+        let file = match std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(path)
+        {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return fresh(recorded.len()),
+            Err(cause) => {
+                return Err(Error::Io {
+                    path: path.to_path_buf(),
+                    cause,
+                })
+            }
+        };
+        let io = |cause| Error::Io {
+            path: path.to_path_buf(),
+            cause,
+        };
+        let size = file.metadata().map_err(io)?.len();
+        let mut head = [0u8; HEADER_BYTES as usize];
+        if size < HEADER_BYTES || file.read_exact_at(&mut head, 0).is_err() || head != header() {
+            drop(file);
+            return fresh(recorded.len());
+        }
+        let store = Self {
+            file,
+            path: path.to_path_buf(),
+            index: Mutex::new(Index {
+                tiles: HashMap::new(),
+                end: HEADER_BYTES,
+                uncommitted: Some(Vec::new()),
+            }),
+        };
+        let mut kept = Kept::default();
+        {
+            let mut index = store.index();
+            for t in recorded {
+                let entry = Entry {
+                    offset: t.offset,
+                    len: t.len,
+                    checksum: t.checksum,
+                };
+                let end = t.offset.checked_add(t.len).filter(|&e| e <= size);
+                let good = t.offset >= HEADER_BYTES
+                    && end.is_some()
+                    && usize::try_from(t.len).is_ok_and(|len| {
+                        let mut bytes = vec![0u8; len];
+                        store.file.read_exact_at(&mut bytes, t.offset).is_ok()
+                            && checksum(&bytes) == t.checksum
+                    });
+                if good {
+                    if index.tiles.insert(t.key, entry).is_none() {
+                        kept.tiles += 1;
+                    }
+                } else {
+                    kept.dropped += 1;
+                }
+            }
+        }
+        // What follows the last recorded tile (tiles appended after the last commit, a torn
+        // append) goes: the next tile is appended there.
+        store.file.set_len(recorded_end).map_err(io)?;
+        store.index().end = recorded_end;
+        Ok((store, kept))
+    }
+
+    /// Makes `end` (at least the current end) the offset of the next tile, the file
+    /// extended to it (a hole).
+    fn extend_to(&self, end: u64) -> Result<()> {
+        let mut index = self.index();
+        if end > index.end {
+            self.file.set_len(end).map_err(|e| self.io(e))?;
+            index.end = end;
+        }
+        Ok(())
+    }
+
+    /// Makes the tiles appended since the last commit durable (fsync) and returns them, for
+    /// the journal to record; none for a store that is not journaled.
+    pub fn commit(&self) -> Result<Vec<StoredTile>> {
+        let fresh: Vec<StoredTile> = {
+            let mut index = self.index();
+            let Some(keys) = index.uncommitted.as_mut().map(std::mem::take) else {
+                return Ok(Vec::new());
+            };
+            keys.into_iter()
+                .filter_map(|key| {
+                    let e = index.tiles.get(&key)?;
+                    Some(StoredTile {
+                        key,
+                        offset: e.offset,
+                        len: e.len,
+                        checksum: e.checksum,
+                    })
+                })
+                .collect()
+        };
+        if !fresh.is_empty() {
+            self.file.sync_data().map_err(|e| self.io(e))?;
+        }
+        Ok(fresh)
+    }
+
+    /// The path of the store (the directory of an unnamed one).
+    pub fn path(&self) -> &Path {
+        &self.path
     }
 
     /// Appends the encoded tile `key`.
@@ -135,6 +320,9 @@ impl TileFile {
         let at = index.end;
         self.file.write_all_at(bytes, at).map_err(|e| self.io(e))?;
         index.end += bytes.len() as u64;
+        if let Some(u) = index.uncommitted.as_mut() {
+            u.push(key);
+        }
         index.tiles.insert(
             key,
             Entry {
@@ -328,11 +516,20 @@ impl TileFile {
                 index: Mutex::new(Index {
                     tiles,
                     end: index_at,
+                    uncommitted: None,
                 }),
             },
             digest,
         )))
     }
+}
+
+/// A store's first bytes: magic, version, 0.
+fn header() -> [u8; HEADER_BYTES as usize] {
+    let mut head = [0u8; HEADER_BYTES as usize];
+    head[..8].copy_from_slice(MAGIC);
+    head[8..12].copy_from_slice(&VERSION.to_le_bytes());
+    head
 }
 
 /// The temporary name a pack is written under before [`TileFile::seal`] renames it.
@@ -388,6 +585,94 @@ mod tests {
         assert!(TileFile::open_pack(&dir.path().join("none"))
             .unwrap()
             .is_none());
+    }
+
+    #[test]
+    fn a_journaled_store_resumes_what_its_commits_recorded_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("o.tif.partial.tiles");
+        std::fs::write(&path, b"an older store's bytes, emptied").unwrap();
+        let (store, kept) = TileFile::journaled(&path, &[]).unwrap();
+        assert_eq!(kept, Kept::default());
+        assert_eq!(store.len(), 0, "a fresh store is empty");
+        store.put((0, 0, 0), &[1u8; 300]).unwrap();
+        store.put((0, 1, 0), &[2u8; 200]).unwrap();
+        let first = store.commit().unwrap();
+        assert_eq!(first.len(), 2);
+        assert!(store.commit().unwrap().is_empty(), "nothing new");
+        store.put((1, 0, 0), &[3u8; 100]).unwrap();
+        let second = store.commit().unwrap();
+        assert_eq!(
+            second.iter().map(|t| t.key).collect::<Vec<_>>(),
+            [(1, 0, 0)]
+        );
+        // Appended after the last commit, never recorded: a kill here loses it.
+        store.put((0, 0, 1), &[4u8; 50]).unwrap();
+        drop(store);
+        let recorded: Vec<StoredTile> = first.iter().chain(&second).copied().collect();
+        let (store, kept) = TileFile::journaled(&path, &recorded).unwrap();
+        assert_eq!(
+            kept,
+            Kept {
+                tiles: 3,
+                dropped: 0
+            }
+        );
+        assert_eq!(store.get((1, 0, 0)).unwrap().unwrap(), vec![3u8; 100]);
+        assert!(!store.contains((0, 0, 1)), "the uncommitted tile is gone");
+        let end = HEADER_BYTES + 600;
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), end, "truncated");
+        // New tiles go after the kept ones.
+        store.put((0, 0, 1), &[5u8; 10]).unwrap();
+        let third = store.commit().unwrap();
+        assert_eq!(third[0].offset, end);
+        drop(store);
+
+        // A damaged tile is dropped, the others kept; a recorded tile past the end too.
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[HEADER_BYTES as usize + 310] ^= 0xff;
+        std::fs::write(&path, &bytes).unwrap();
+        let mut all: Vec<StoredTile> = recorded.iter().chain(&third).copied().collect();
+        all.push(StoredTile {
+            key: (2, 0, 0),
+            offset: end + 10,
+            len: 5,
+            checksum: 0,
+        });
+        let (store, kept) = TileFile::journaled(&path, &all).unwrap();
+        assert_eq!(
+            kept,
+            Kept {
+                tiles: 3,
+                dropped: 2
+            }
+        );
+        assert!(!store.contains((0, 1, 0)), "the damaged tile");
+        assert_eq!(store.get((0, 0, 1)).unwrap().unwrap(), vec![5u8; 10]);
+        drop(store);
+        // A store of another format, or none: nothing kept, a fresh store.
+        std::fs::write(&path, b"not a tile store at all").unwrap();
+        let (store, kept) = TileFile::journaled(&path, &all).unwrap();
+        assert_eq!(
+            kept,
+            Kept {
+                tiles: 0,
+                dropped: 5
+            }
+        );
+        assert!(store.is_empty());
+        // New tiles never land where a recorded line says another tile was.
+        store.put((0, 0, 0), b"new").unwrap();
+        assert_eq!(store.commit().unwrap()[0].offset, end + 15);
+        drop(store);
+        std::fs::remove_file(&path).unwrap();
+        let (_, kept) = TileFile::journaled(&path, &all).unwrap();
+        assert_eq!(kept.dropped, 5);
+        assert!(path.is_file());
+        // Unnamed stores and packs are not journaled.
+        let unnamed = TileFile::unnamed_in(dir.path()).unwrap();
+        unnamed.put((0, 0, 0), b"x").unwrap();
+        assert!(unnamed.commit().unwrap().is_empty());
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The writer stage: the one thread that owns the output (staging file, commits, journal)
-//! and finally turns it into the COG.
+//! and finally turns it into the COG. A commit fsyncs the staging file, then the tile store
+//! (the workers append to it; the writer alone commits it), then appends to the journal.
 
 use std::time::{Duration, Instant};
 
@@ -120,6 +121,9 @@ impl WriteStage<'_> {
                 *feed = None;
             }
         };
+        // The tiles stored since the last commit, made durable for the journal (which only
+        // then records them: never ahead of the store).
+        let commit_tiles = || tiles.map(|(t, _)| t.commit()).unwrap_or_default();
         if overviews.is_some() {
             // A resume's strips whose blocks were all done before.
             advance(&mut overviews, &staging, None);
@@ -178,7 +182,7 @@ impl WriteStage<'_> {
             // fails) or the seal, both of which follow at once.
             if received < expected && last.elapsed() >= checkpoint {
                 staging.commit()?;
-                journal.record(&pending)?;
+                journal.record(&pending, &commit_tiles())?;
                 pending.clear();
                 last = Instant::now();
             }
@@ -194,7 +198,7 @@ impl WriteStage<'_> {
         let streamed = finishing && stream.as_ref().is_some_and(CogStream::is_complete);
         if !finishing {
             staging.seal()?;
-            journal.record(&pending)?;
+            journal.record(&pending, &commit_tiles())?;
             pending.clear();
         }
         let ao_cpu = thread_cpu();
@@ -207,7 +211,8 @@ impl WriteStage<'_> {
             return Ok((ao_cpu, None));
         }
         // The workers' tiles, when the finish can make the rest within its room (a
-        // resume's finish makes every tile of the blocks it found done), on the render's
+        // resume's finish makes the tiles of the blocks it found done that the store did
+        // not keep), on the render's
         // pool or on fewer threads if that is what fits.
         let threads = pool.current_num_threads();
         let planned = tiles
@@ -226,7 +231,7 @@ impl WriteStage<'_> {
             Some((t, plan, how)) => {
                 let make = || {
                     cog_phase(progress, |p| {
-                        let durable = &mut || journal.record(&pending);
+                        let durable = &mut || journal.record(&pending, &commit_tiles());
                         staging.finish_tiles(t, plan, how.blocks, durable, p)
                     })
                 };
@@ -242,11 +247,25 @@ impl WriteStage<'_> {
                 staging,
                 (finish_room, threads),
                 stream,
-                &mut || journal.record(&pending),
+                &mut || journal.record(&pending, &commit_tiles()),
                 progress,
             ),
         }?;
         journal.remove()?;
+        // The tile store goes last (whether or not this run used it): a kill before leaves
+        // it without a journal, and the next render of this output starts it afresh.
+        if let Some(cog) = cog {
+            let store = crate::engine::tiles_path(cog);
+            match std::fs::remove_file(&store) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(crate::error::Error::Io {
+                        path: store,
+                        cause: e,
+                    })
+                }
+                _ => {}
+            }
+        }
         Ok((ao_cpu, Some(by)))
     }
 }

@@ -2,6 +2,7 @@ use std::sync::mpsc;
 
 use super::*;
 use crate::io::block_tiles::tests::{f32_image, u8_image};
+use crate::io::block_tiles::TilesAt;
 use crate::io::cog::{Tile, TileData};
 use crate::io::tiff::tiling::{make_tiles, BaseCells, NoStoredTiles};
 use crate::io::tile_store::TileFile;
@@ -58,7 +59,7 @@ fn feed_case<T: StreamSample + GdalType>(
 ) {
     let what = format!("{size:?} in blocks of {block}, tiles of {}", cog.block_size);
     let dir = tempfile::tempdir().unwrap();
-    let store = BlockTiles::base_only(size, output_type, cog, block, &dir.path().join("o.tif"))
+    let store = BlockTiles::base_only(size, output_type, cog, block, TilesAt::Unnamed(dir.path()))
         .unwrap()
         .expect("blocks of whole tiles");
     let mut feed = Feed::<T>::new(size, output_type, cog).unwrap();
