@@ -245,6 +245,9 @@ fn journal_promise_broken(out: &Path, block: usize, reference: &Raster) -> Optio
         return None;
     }
     let staging = staging_of(out);
+    if !staging.exists() && suffixed(out, ".partial.tiles").exists() {
+        return tiles_only_promise_broken(out, &done, block, reference);
+    }
     let ds = match Dataset::open(&staging) {
         Ok(ds) => ds,
         Err(e) => {
@@ -334,6 +337,53 @@ fn journal_tiles_broken(out: &Path) -> Result<usize, String> {
         }
     }
     Ok(lines.len())
+}
+
+/// The promise of a render staged in its tile store alone (no staging GeoTIFF): every block
+/// the journal lists that has data in the clean render has all its base tiles listed too
+/// (whose bytes [`journal_tiles_broken`] checks).
+fn tiles_only_promise_broken(
+    out: &Path,
+    done: &BTreeSet<usize>,
+    block: usize,
+    reference: &Raster,
+) -> Option<String> {
+    let text = std::fs::read_to_string(journal_of(out)).ok()?;
+    // The COG's tile size, from the manifest's `[plan.cog]` table.
+    let tile: usize = text
+        .split("[plan.cog]")
+        .nth(1)?
+        .lines()
+        .find_map(|l| l.strip_prefix("block_size = ")?.trim().parse().ok())?;
+    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let listed: BTreeSet<(usize, usize)> = complete
+        .lines()
+        .filter_map(|l| {
+            let f: Vec<usize> = l
+                .strip_prefix("tile 0 ")?
+                .split_whitespace()
+                .take(2)
+                .map(|v| v.parse().ok())
+                .collect::<Option<_>>()?;
+            Some((f[0], f[1]))
+        })
+        .collect();
+    let (w, h) = (reference.width, reference.height);
+    for &i in done {
+        let (c, r, bw, bh) = block_window(i, block, w, h);
+        let has_data =
+            (r..r + bh).any(|y| (c..c + bw).any(|x| !reference.data[y * w + x].is_nan()));
+        for tr in r / tile..(r + bh).div_ceil(tile) {
+            for tc in c / tile..(c + bw).div_ceil(tile) {
+                if has_data && !listed.contains(&(tc, tr)) {
+                    return Some(format!(
+                        "the journal lists block {i} as done but not its base tile {tc},{tr}"
+                    ));
+                }
+            }
+        }
+    }
+    None
 }
 
 /// Runs a render that must succeed and returns its summary (runs are not --quiet: stderr is
@@ -489,8 +539,8 @@ fn check_killed_state(
     );
     if k.done.is_some() {
         assert!(
-            staging_of(out).is_file(),
-            "{what}: journal without staging file {}",
+            staging_of(out).is_file() || suffixed(out, ".partial.tiles").is_file(),
+            "{what}: journal without staging file {} or tile store",
             staging_of(out).display()
         );
     }
@@ -1424,6 +1474,62 @@ fn full_disk_while_aligned_blocks_are_written_journals_no_damaged_block() {
         "the journal recorded a block the full disk damaged: {stderr}"
     );
     assert_same("after the full disk", &Raster::read(&out), &clean.raster);
+}
+
+/// The disk fills up while the workers store the tiles of a render staged in its tile store
+/// alone (aligned blocks of an even-sized DEM: no staging GeoTIFF): one line naming the
+/// output and the cause, no final output, and no block journaled whose tiles the disk lost:
+/// the re-run with room finds no recorded block or tile that fails verification and gives
+/// the clean render's bytes.
+#[test]
+fn full_disk_while_tiles_are_stored_journals_no_lost_block() {
+    let dem = dem_path("slovenia_lidar_1m_nan.tif");
+    let args = [
+        "--output-type",
+        "f32",
+        "--radius",
+        "5",
+        "--block",
+        "256",
+        "--blocksize",
+        "256",
+        "--checkpoint-secs",
+        "0",
+    ];
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Room for the tiles of a few of the 16 blocks.
+    let Some(mount) = Mount::tmpfs(dir.path(), "size=1500k") else {
+        return;
+    };
+    let clean = reference(&dem, &args);
+    let out = dir.path().join("ao.tif");
+    let o = run_ao(&dem, &out, &args);
+    let line = assert_one_line_failure("full disk", &o, &["ao.tif"]);
+    assert!(line.contains("No space left on device"), "{line}");
+    assert!(!out.exists());
+    assert!(
+        !staging_of(&out).exists(),
+        "a render staged in its tile store wrote a staging file"
+    );
+    let journaled = journal_done(&out).map_or(0, |d| d.len());
+    assert!(
+        journaled > 0,
+        "full disk: no block journaled before it filled"
+    );
+    if let Err(m) = journal_tiles_broken(&out) {
+        panic!("full disk: journal ahead of the tile store: {m}");
+    }
+    mount.remount("size=64m");
+    let (s, stderr) = render_ok("after the full disk", &dem, &out, &args);
+    assert_eq!(s.resumed, journaled, "{stderr}");
+    assert!(
+        !stderr.contains("failed verification") && !stderr.contains("not whole"),
+        "the journal recorded a block or tile the full disk lost: {stderr}"
+    );
+    assert!(
+        std::fs::read(&out).expect("output") == clean.bytes,
+        "after the full disk: the COG differs from the clean one"
+    );
 }
 
 /// The disk fills up in the COG phase, after the whole staging file was written: one line

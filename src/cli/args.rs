@@ -344,10 +344,11 @@ pub(crate) struct EngineArgs {
     /// Number of shards for `--shard auto` with Kubernetes Indexed Jobs or AWS Batch arrays.
     #[arg(long, value_name = "N", help_heading = "Engine")]
     pub(crate) shard_count: Option<usize>,
-    /// Storage of the partial output while rendering: `auto` leaves it uncompressed when that
-    /// fits in a quarter of the free disk space (saves the CPU the kernel would lose to
+    /// Storage of the staging GeoTIFF while rendering: `auto` leaves it uncompressed when
+    /// that fits in a quarter of the free disk space (saves the CPU the kernel would lose to
     /// compressing it), `zstd` always compresses it (small disks, slow shared file systems),
-    /// `none` never does.
+    /// `none` never does. A render staged in its tile store alone (even sizes, blocks of
+    /// whole tiles) writes none: its tiles are already compressed with `--compress`.
     #[arg(
         long,
         value_parser = named::<StagingCodec>(StagingCodec::NAMES),

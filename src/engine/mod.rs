@@ -29,7 +29,11 @@
 //!   workers encode their blocks' COG tiles instead ([`crate::io::block_tiles`]); at odd
 //!   sizes only the base tiles, and the writer reads back each strip of one tile row of the
 //!   staging file once its blocks are in and makes the overview tiles from it (the
-//!   crate-private `io::overview_feed`).
+//!   crate-private `io::overview_feed`). Where the workers make every tile (even sizes, blocks
+//!   of whole tiles, not a shard) the render is staged in that tile store alone: no staging
+//!   GeoTIFF, commits fsync the store before the journal records its tiles, and a resume
+//!   takes a block as done when the store kept every base tile of it (or it was all
+//!   nodata). The manifest says which staging a render has ([`journal::Staged`]).
 //!
 //! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
@@ -82,12 +86,12 @@ pub use resume::{fingerprint, shard_line};
 use stages::compute::ComputeStage;
 use stages::read::{ReadMsg, ReadStage};
 pub(crate) use stages::write::cog_phase;
-use stages::write::{WriteMsg, WriteStage};
+use stages::write::{TilesOnly, WriteMsg, WriteStage};
 
 use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
 use crate::io::block_tiles::{BlockTiles, TilesAt};
-use crate::io::cog::{room_for_worker_tiles, FinishedBy};
+use crate::io::cog::{room_for_worker_tiles, FinishedBy, Tile};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
 use crate::io::overview_feed::OverviewFeed;
@@ -218,7 +222,26 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let _lock =
         guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
 
-    let mut fp = fingerprint(job, &src, &plan)?;
+    // A render whose workers make every tile of their blocks keeps them in its tile store
+    // alone (no staging GeoTIFF); decided from the job alone, and recorded in the manifest,
+    // so that a resume is staged as the render it resumes.
+    let tiles_only = paths.cog.is_some()
+        && paths.tiles.is_some()
+        && job.shard.is_none()
+        && job.encode_on_workers
+        && !job.stream_cog
+        && BlockTiles::make_every_tile(
+            (window.width, window.height),
+            job.output_type,
+            &job.cog,
+            job.block_size,
+        );
+    let staged = if tiles_only {
+        journal::Staged::Tiles
+    } else {
+        journal::Staged::GeoTiff
+    };
+    let mut fp = fingerprint(job, &src, &plan, staged)?;
     let spec = OutputSpec {
         path: job.output.clone(),
         width: window.width,
@@ -234,26 +257,32 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         fp.shard = Some(shard_line(shard, &owned));
     }
     marks.mark("output checked and locked, fingerprint taken");
-    let (mut staging, journal, done, recorded_tiles) =
-        open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
+    let opened = open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
+    let (mut staging, journal, recorded_tiles) = (opened.staging, opened.journal, opened.tiles);
+    // Verified against the staging file; a render staged in its tile store alone verifies
+    // them below, once the store is open.
+    let mut done: Vec<usize> = match tiles_only {
+        true => Vec::new(),
+        false => opened.done.iter().map(|(i, _)| *i).collect(),
+    };
     // A fresh render may build its COG as the blocks come (`stream_cog`); a resume's blocks
     // already done are only in the staging file, which its finish reads instead.
-    let stream = match &paths.cog {
-        Some(cog) if job.stream_cog && done.is_empty() => CogStream::new(
+    let stream = match (&paths.cog, staging.as_mut()) {
+        (Some(cog), Some(st)) if job.stream_cog && done.is_empty() => CogStream::new(
             (spec.width, spec.height),
             spec.output_type,
             &spec.cog,
-            staging.cog_tags()?,
+            st.cog_tags()?,
             mem.writer_bytes,
             cog,
         )?,
         _ => None,
     };
-    if paths.cog.is_some() && stream.is_none() {
+    if let (Some(_), None, Some(st)) = (&paths.cog, &stream, staging.as_mut()) {
         // Here PROJ is warm (the input's CRS was read on this thread); on the writer's
         // thread it would first open its database, while the first block is read. (A
         // stream has its tags already.)
-        staging.prepare_finish();
+        st.prepare_finish();
     }
     if job.shard.is_some() && done.len() < owned.len() {
         // The blocks about to be computed would make a pack left by an earlier run
@@ -291,6 +320,17 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         n => (n, mem.writer_bytes),
     };
     let block_tiles = match (&paths.cog, &paths.tiles, encoder_slots) {
+        // The store holds the only copy of the blocks: every worker encodes, waiting for
+        // an encoder's state when all are busy.
+        (Some(_), Some(store), slots) if tiles_only => {
+            let at = TilesAt::Journaled(store, &recorded_tiles);
+            let tiles = BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, at)?
+                .ok_or_else(|| Error::Internal {
+                    stage: "tile store",
+                    message: "a render staged in its tile store has none".into(),
+                })?;
+            Some(tiles.with_encoders(slots.max(1)).waiting())
+        }
         (_, _, 0) => None,
         (Some(_), Some(store), _)
             if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) =>
@@ -351,7 +391,46 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         }
         _ => None,
     }
-    .map(|t| t.with_encoders(encoder_slots));
+    .map(|t| match tiles_only {
+        true => t,
+        false => t.with_encoders(encoder_slots),
+    });
+    // A render staged in its tile store alone: a block recorded done is verified when the
+    // store kept every base tile of it, or when it was all nodata (nothing stored).
+    let mut empty_done = Vec::new();
+    if let (true, Some(t)) = (tiles_only, block_tiles.as_ref()) {
+        let mut failed = 0usize;
+        for &(index, crc) in &opened.done {
+            let Some(pb) = plan.blocks.get(index) else {
+                continue;
+            };
+            let w = pb.output_window(&plan.window);
+            let nodata = Tile::encode(w, vec![f32::NAN; w.cells()], spec.output_type);
+            if crc == nodata.checksum() {
+                empty_done.push(w);
+                done.push(index);
+            } else if t.holds_block(w) {
+                done.push(index);
+            } else {
+                failed += 1;
+            }
+        }
+        if !opened.done.is_empty() {
+            progress.note(&format!(
+                "resuming: {} of {} blocks already done{}",
+                done.len(),
+                owned.len(),
+                if failed > 0 {
+                    format!(
+                        "; {failed} recorded block(s) are not whole in the tile store and \
+                         are computed again"
+                    )
+                } else {
+                    String::new()
+                }
+            ));
+        }
+    }
     if let Some(kept) = block_tiles.as_ref().map(BlockTiles::kept) {
         if kept.tiles + kept.dropped > 0 {
             progress.note(&format!(
@@ -442,6 +521,10 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             .spawn_scoped(scope, move || {
                 WriteStage {
                     staging,
+                    tiles_only: tiles_only.then_some(TilesOnly {
+                        spec: &spec,
+                        empty: empty_done,
+                    }),
                     journal,
                     rx: write_rx,
                     buffers,

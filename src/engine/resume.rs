@@ -17,7 +17,12 @@ use crate::plan::{PlannedBlock, TILE_SIZE};
 
 /// The manifest of a render: the identity of every input file and every parameter that
 /// changes the output (the shard is added by the caller).
-pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Result<Manifest> {
+pub fn fingerprint(
+    job: &RenderJob,
+    src: &DemSource,
+    plan: &BlockPlan,
+    staged: journal::Staged,
+) -> Result<Manifest> {
     let product = job
         .product
         .canonical_params()
@@ -36,7 +41,10 @@ pub fn fingerprint(job: &RenderJob, src: &DemSource, plan: &BlockPlan) -> Result
             open_options: job.open_options.clone(),
             geotransform: src.georef().geotransform.0,
         },
-        plan: plan_line(plan, job.output_type, job.cog),
+        plan: journal::PlanRecord {
+            staged,
+            ..plan_line(plan, job.output_type, job.cog)
+        },
         shard: None,
         inputs: journal::input_identities(&job.input, &job.product.input_files()),
     })
@@ -52,6 +60,7 @@ fn plan_line(plan: &BlockPlan, t: OutputType, cog: CogOptions) -> journal::PlanR
         block_size: plan.block_size,
         output_type: t,
         cog,
+        staged: journal::Staged::GeoTiff,
     }
 }
 
@@ -65,9 +74,23 @@ pub fn shard_line(shard: Shard, blocks: &std::ops::Range<usize>) -> journal::Sha
     }
 }
 
-/// Decides between resuming and starting over, and opens staging file and journal; returns
-/// them with the blocks verified done and the tiles the journal records in the render's tile
-/// store (verified when the store is opened: [`crate::io::tile_store::TileFile::journaled`]).
+/// What [`open_output`] opened.
+pub(crate) struct Opened {
+    /// The staging file (`None` for a render staged in its tile store alone).
+    pub staging: Option<Staging>,
+    /// The journal, appended to from here.
+    pub journal: Journal,
+    /// The blocks done, with their checksums: verified against the staging file, or for a
+    /// render staged in its tile store alone as the journal lists them, to be verified
+    /// against the store ([`crate::io::block_tiles::BlockTiles::holds_block`]).
+    pub done: Vec<(usize, u64)>,
+    /// The tiles the journal records in the render's tile store (verified when the store
+    /// is opened: [`crate::io::tile_store::TileFile::journaled`]).
+    pub tiles: Vec<StoredTile>,
+}
+
+/// Decides between resuming and starting over, and opens staging file (unless the render
+/// is staged in its tile store alone: `fp.plan.staged`) and journal.
 pub(crate) fn open_output(
     job: &RenderJob,
     paths: &OutputPaths,
@@ -76,15 +99,29 @@ pub(crate) fn open_output(
     plan: &BlockPlan,
     n_blocks: usize,
     progress: &dyn Progress,
-) -> Result<(Staging, Journal, Vec<usize>, Vec<StoredTile>)> {
+) -> Result<Opened> {
     let jpath = &paths.journal;
     let existing = journal::inspect(jpath, fp)?;
     let refuse = |why: String| Error::Resume {
         output: job.output.clone(),
         reason: why,
     };
-    let staged = paths.staging.exists();
+    let tiles_only = fp.plan.staged == journal::Staged::Tiles;
+    let staged = if tiles_only {
+        paths.tiles.as_ref().is_some_and(|t| t.exists())
+    } else {
+        paths.staging.exists()
+    };
     match existing {
+        Existing::Matches(done, tiles) if staged && tiles_only => {
+            let journal = Journal::append_to(jpath)?;
+            return Ok(Opened {
+                staging: None,
+                journal,
+                done,
+                tiles,
+            });
+        }
         Existing::Matches(done, tiles) if staged => {
             match Staging::reopen(spec, &paths.staging) {
                 Ok(mut staging) => {
@@ -132,7 +169,15 @@ pub(crate) fn open_output(
                         .collect();
                     staging.clear(&failed)?;
                     let journal = Journal::append_to(jpath)?;
-                    return Ok((staging, journal, verified, tiles));
+                    return Ok(Opened {
+                        staging: Some(staging),
+                        journal,
+                        done: done
+                            .into_iter()
+                            .filter(|(i, _)| is_verified.contains(i))
+                            .collect(),
+                        tiles,
+                    });
                 }
                 // A kill during a write can leave the staging file unreadable; the journal's
                 // render is still the same, so even --resume starts over rather than fail.
@@ -165,9 +210,28 @@ pub(crate) fn open_output(
         }
         _ => {}
     }
-    let staging = Staging::create(spec, &paths.staging)?;
+    let staging = if tiles_only {
+        // A staging file of an earlier render of this output (staged otherwise) is not
+        // this one's: it goes, as a new one would replace it.
+        match std::fs::remove_file(&paths.staging) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(Error::Io {
+                    path: paths.staging.clone(),
+                    cause: e,
+                })
+            }
+            _ => None,
+        }
+    } else {
+        Some(Staging::create(spec, &paths.staging)?)
+    };
     let journal = Journal::create(jpath, fp)?;
-    Ok((staging, journal, Vec::new(), Vec::new()))
+    Ok(Opened {
+        staging,
+        journal,
+        done: Vec::new(),
+        tiles: Vec::new(),
+    })
 }
 
 /// The output tiles (whole 512 x 512 tiles, cut at the window's edge) that blocks other than

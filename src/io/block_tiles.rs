@@ -22,8 +22,10 @@
 //! memory budget, the finish reads the staging file for every tile
 //! ([`BlockTiles::new`] returns none). A shard's pack takes any size
 //! ([`BlockTiles::for_pack`]): its
-//! alternative is the same tiles from its part file, one at a time. The staging file stays
-//! the durable state of the cells, and the store that of the tiles: the writer commits the
+//! alternative is the same tiles from its part file, one at a time. Where the workers make
+//! every tile ([`BlockTiles::make_every_tile`]) a render is staged in the store alone (no
+//! staging file: [`BlockTiles::waiting`], [`RestFrom::Nodata`]); otherwise the staging
+//! file stays the durable state of the cells, and the store that of the tiles: the writer commits the
 //! store with the staging file ([`BlockTiles::commit`]) and the journal records both, so a
 //! resume keeps every tile committed and its finish makes only the rest. Memory per worker, beyond
 //! its block: a copy of the block's samples for several bands (one band is read in place),
@@ -42,10 +44,11 @@ use super::staged_cells::{Part, PartCells};
 use super::tiff::cog::{write_cog, GeoTags};
 use super::tiff::overview::Sample;
 use super::tiff::tiling::{
-    make_tiles, overview_from_store, tiles_within, NoStoredTiles, TileGrid, TileStyle,
+    make_tiles, overview_from_store, tiles_within, BaseCells, NoStoredTiles, TileGrid, TileStyle,
 };
 use super::tile_store::{Kept, StoredTile, TileFile, TileKey};
 use crate::error::{Error, Result};
+use crate::grid::Window;
 use crate::plan::BlockPlan;
 
 /// The tile grid of a `size` output of `output_type` with `cog`'s layout.
@@ -102,6 +105,39 @@ pub fn copy_cog<T: Sample, W: Write + Seek>(
     Ok(())
 }
 
+/// Where the finish ([`BlockTiles::write_cog`]) reads the cells of the base tiles the
+/// workers did not make.
+#[derive(Clone, Copy)]
+pub enum RestFrom<'a> {
+    /// The staging file at this path, holding every block of the plan; keeping at most this
+    /// many blocks read ([`BlockTiles::finish_plan`]).
+    Staging(&'a Path, &'a BlockPlan, usize),
+    /// Nowhere (a render staged in its tile store alone): every such tile is of an
+    /// all-nodata block, of whose windows the function says yes.
+    Nodata(&'a (dyn Fn(Window) -> bool + Sync)),
+}
+
+/// The cells of all-nodata blocks: `fill` everywhere; an error for a window not in one.
+struct NodataCells<'a, T> {
+    empty: &'a (dyn Fn(Window) -> bool + Sync),
+    fill: T,
+    bands: usize,
+}
+
+impl<T: Copy + Sync> BaseCells<T> for NodataCells<'_, T> {
+    fn read(&self, w: Window) -> Result<Vec<T>> {
+        if !(self.empty)(w) {
+            return Err(Error::Internal {
+                stage: "COG finish",
+                message: format!(
+                    "the tiles of {w} were never stored, and its block is not all nodata"
+                ),
+            });
+        }
+        Ok(vec![self.fill; w.cells() * self.bands])
+    }
+}
+
 /// The tiles the workers encoded (see the module docs).
 #[derive(Debug)]
 pub struct BlockTiles {
@@ -125,6 +161,10 @@ pub struct BlockTiles {
     encoding: std::sync::atomic::AtomicUsize,
     /// What a resume kept of the journaled store.
     kept: Kept,
+    /// Whether a put waits for a busy encoder ([`Self::waiting`]).
+    wait_for_encoder: bool,
+    /// The first cause of a failed put or commit.
+    failure: Mutex<Option<String>>,
 }
 
 /// Where a [`BlockTiles`] keeps its tiles.
@@ -219,10 +259,7 @@ impl BlockTiles {
         block_size: usize,
         at: TilesAt<'_>,
     ) -> Result<Option<Self>> {
-        if block_size == 0
-            || !block_size.is_multiple_of(cog.block_size)
-            || !grid_for(size, output_type, cog).first_level_halves()
-        {
+        if !Self::make_every_tile(size, output_type, cog, block_size) {
             return Ok(None);
         }
         let (store, kept) = at.open()?;
@@ -271,6 +308,8 @@ impl BlockTiles {
             failed: std::sync::atomic::AtomicBool::new(false),
             claimed: Mutex::new(claimed),
             kept: Kept::default(),
+            wait_for_encoder: false,
+            failure: Mutex::new(None),
             finish_made: std::sync::atomic::AtomicUsize::new(0),
             overviews_here: true,
             encoders: usize::MAX,
@@ -313,21 +352,85 @@ impl BlockTiles {
     /// that these complete (made from the stored tiles below them).
     /// A failure (a full disk under the store, say) only makes the store unusable: the
     /// staging file holds the block, and the finish then reads it for every tile.
+    /// A store that holds the only copy of the blocks ([`Self::waiting`]): a failure is
+    /// the render's, which the writer reports ([`Self::failure`]).
     pub fn put(&self, tile: &Tile) {
         use std::sync::atomic::Ordering;
         if !self.usable() {
             return;
         }
-        if self.encoding.fetch_add(1, Ordering::AcqRel) >= self.encoders {
+        while self.encoding.fetch_add(1, Ordering::AcqRel) >= self.encoders {
             self.encoding.fetch_sub(1, Ordering::AcqRel);
-            return;
+            if !self.wait_for_encoder {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_micros(200));
         }
-        // A panic here would be a bug in an optimisation: it too only unuses the store.
+        // A panic here would be a bug: it too only unuses the store.
         let put = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.try_put(tile)));
         self.encoding.fetch_sub(1, Ordering::AcqRel);
-        if !matches!(put, Ok(Ok(()))) {
-            self.failed.store(true, Ordering::Relaxed);
+        match put {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => self.fail(e.to_string()),
+            Err(_) => self.fail(format!(
+                "encoding the tiles of block {} panicked",
+                tile.window
+            )),
         }
+    }
+
+    /// Marks the store unusable, keeping the first cause.
+    fn fail(&self, why: String) {
+        self.failure
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get_or_insert(why);
+        self.failed
+            .store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Why the store became unusable, if it did.
+    pub fn failure(&self) -> Option<String> {
+        if self.usable() {
+            return None;
+        }
+        let why = self.failure.lock().unwrap_or_else(|p| p.into_inner());
+        Some(
+            why.clone()
+                .unwrap_or_else(|| "a tile could not be stored".into()),
+        )
+    }
+
+    /// For a store that holds the only copy of the blocks (a render staged in it alone): a
+    /// worker that finds every encoder busy waits for one instead of leaving its tiles to
+    /// the finish.
+    pub fn waiting(mut self) -> Self {
+        self.wait_for_encoder = true;
+        self
+    }
+
+    /// Whether the store holds every base tile of the output window `w` (a block's).
+    pub fn holds_block(&self, w: Window) -> bool {
+        let t = self.grid.tile();
+        if w.width == 0 || w.height == 0 {
+            return true;
+        }
+        (w.row / t..=(w.row_end() - 1) / t)
+            .all(|r| (w.col / t..=(w.col_end() - 1) / t).all(|c| self.store.contains((0, c, r))))
+    }
+
+    /// Whether blocks of `block_size` hold whole tiles of a `size` output of `output_type`
+    /// with `cog`'s layout and its first overview level is half the base: then the workers
+    /// make every tile ([`Self::new`]), and a render may be staged in its store alone.
+    pub fn make_every_tile(
+        size: (usize, usize),
+        output_type: OutputType,
+        cog: &CogOptions,
+        block_size: usize,
+    ) -> bool {
+        block_size != 0
+            && block_size.is_multiple_of(cog.block_size)
+            && grid_for(size, output_type, cog).first_level_halves()
     }
 
     /// What a resume kept of the journaled store's tiles ([`TilesAt::Journaled`]).
@@ -343,9 +446,8 @@ impl BlockTiles {
         if !self.usable() {
             return Vec::new();
         }
-        self.store.commit().unwrap_or_else(|_| {
-            self.failed
-                .store(true, std::sync::atomic::Ordering::Relaxed);
+        self.store.commit().unwrap_or_else(|e| {
+            self.fail(e.to_string());
             Vec::new()
         })
     }
@@ -435,9 +537,8 @@ impl BlockTiles {
             return Ok(());
         }
         let r = self.store.put(key, bytes);
-        if r.is_err() {
-            self.failed
-                .store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Err(e) = &r {
+            self.fail(e.to_string());
         }
         r
     }
@@ -492,12 +593,11 @@ impl BlockTiles {
     /// fraction done (making, then copying).
     pub fn write_cog<W: Write + Seek>(
         &self,
-        (staging, plan, blocks): (&Path, &BlockPlan, usize),
+        ctx: RestFrom<'_>,
         geo: GeoTags,
         (out, fin): (&mut W, &Path),
         progress: &mut dyn FnMut(f64),
     ) -> Result<()> {
-        let ctx = (staging, plan, blocks);
         match self.output_type {
             OutputType::U8 | OutputType::Rgb { .. } => {
                 self.write_typed::<u8, W>(ctx, geo, out, fin, progress)
@@ -509,7 +609,7 @@ impl BlockTiles {
 
     fn write_typed<T: StreamSample, W: Write + Seek>(
         &self,
-        (staging, plan, blocks): (&Path, &BlockPlan, usize),
+        rest: RestFrom<'_>,
         geo: GeoTags,
         out: &mut W,
         fin: &Path,
@@ -517,8 +617,12 @@ impl BlockTiles {
     ) -> Result<()> {
         // Progress moves as the tiles are copied: the making, if any, is told only once done.
         let left = self.grid.total().saturating_sub(self.store.len());
-        if left > 0 {
-            self.make_rest::<T>(staging, plan, blocks)?;
+        match rest {
+            _ if left == 0 => {}
+            RestFrom::Staging(staging, plan, blocks) => {
+                self.make_rest::<T>(staging, plan, blocks)?
+            }
+            RestFrom::Nodata(empty) => self.make_rest_nodata::<T>(empty)?,
         }
         self.finish_made
             .store(left, std::sync::atomic::Ordering::Relaxed);
@@ -530,6 +634,32 @@ impl BlockTiles {
             geo,
             &|k| self.store.get(k),
             &mut |f| progress(0.5 + 0.5 * f),
+        )
+    }
+
+    /// Makes the tiles the workers did not when there is no staging file: base tiles of
+    /// all-nodata blocks (`empty` says of a tile's window whether its block is one: any
+    /// other missing base tile is an error, never nodata made up), and the overview tiles
+    /// over them.
+    fn make_rest_nodata<T: StreamSample>(
+        &self,
+        empty: &(dyn Fn(Window) -> bool + Sync),
+    ) -> Result<()> {
+        let style = style_for::<T>(self.output_type, &self.cog);
+        let cells = NodataCells {
+            empty,
+            fill: style.fill(),
+            bands: self.output_type.bands(),
+        };
+        make_tiles(
+            &self.grid,
+            &style,
+            &cells,
+            &NoStoredTiles,
+            &|k| !self.store.contains(k),
+            1,
+            &self.store,
+            &|_| {},
         )
     }
 
@@ -600,8 +730,6 @@ pub(crate) mod tests {
             })
             .collect()
     }
-    use crate::grid::Window;
-    use crate::io::tiff::tiling::BaseCells;
 
     #[test]
     fn a_worker_finding_every_encoder_busy_leaves_its_tiles_to_the_finish() {

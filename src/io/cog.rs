@@ -1,7 +1,8 @@
 //! The output file, from first tile to finished COG. Owned by exactly one writer thread.
 //!
 //! 1. **Staging**: a tiled (512 x 512), sparse GeoTIFF `OUT.partial.tif` receives each finished
-//!    block as it arrives (blocks need not align with tiles: GDAL merges partial tiles).
+//!    block as it arrives (except in a render staged in its tile store alone,
+//!    [`super::journal::Staged::Tiles`], which has none: [`finish_tiles_only`]) (blocks need not align with tiles: GDAL merges partial tiles).
 //!    `u8` and `u16` outputs get the nodata value 0 (valid cells are at least 1), RGB an
 //!    alpha band, `f32` NaN nodata ([`super::sink`]); no mask band, so the COG has none
 //!    either. Its metadata holds the [`super::sink::Provenance`]. Blocks
@@ -641,11 +642,56 @@ impl Staging {
             };
             let path = s.path.clone();
             let write: Box<WriteEncoded<'_>> = Box::new(move |out, fin, p| {
-                tiles.write_cog((&path, plan, blocks), geo, (out, fin), p)
+                tiles.write_cog(
+                    super::block_tiles::RestFrom::Staging(&path, plan, blocks),
+                    geo,
+                    (out, fin),
+                    p,
+                )
             });
             make_cog(&s.spec, &s.path, (0, 1), Some(write), None, progress)?;
             Ok(FinishedBy::WorkerTiles)
         })
+    }
+}
+
+/// Makes the COG at `spec.path` of a render staged in its tile store alone: every tile the
+/// workers did not make is of an all-nodata block (`empty` says of a window whether its
+/// block is one) or over them, and is made here; then the copy. On failure `durable` is
+/// called (the tiles made since the last commit are committed) and the store and journal
+/// stay for a re-run.
+pub fn finish_tiles_only(
+    spec: &OutputSpec,
+    tiles: &super::block_tiles::BlockTiles,
+    empty: &(dyn Fn(Window) -> bool + Sync),
+    durable: &mut dyn FnMut() -> Result<()>,
+    progress: &mut dyn FnMut(f64),
+) -> Result<FinishedBy> {
+    let made = (|| {
+        let (geo, _) = cog_tags_for(spec)?;
+        let write: Box<WriteEncoded<'_>> = Box::new(move |out, fin, p| {
+            tiles.write_cog(
+                super::block_tiles::RestFrom::Nodata(empty),
+                geo,
+                (out, fin),
+                p,
+            )
+        });
+        make_cog(
+            spec,
+            &staging_path(&spec.path),
+            (0, 1),
+            Some(write),
+            None,
+            progress,
+        )
+    })();
+    match made {
+        Ok(_) => Ok(FinishedBy::WorkerTiles),
+        Err(e) => {
+            let _ = durable();
+            Err(e)
+        }
     }
 }
 

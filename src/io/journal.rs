@@ -18,6 +18,7 @@
 //! [plan]                        (raster size, window, block_size, output_type)
 //! [plan.cog]                    (the COG's creation options: compression, level,
 //!                                block_size, overviews, resampling)
+//!                                (and in [plan], `staged`: "geotiff" or "tiles", Staged)
 //! [shard]                       (a part's: index, count, first_block, end_block)
 //! [[inputs]]                    (one per input file)
 //! path = "/abs/dem.tif"
@@ -124,6 +125,31 @@ pub struct PlanRecord {
     pub output_type: OutputType,
     /// The COG's creation options.
     pub cog: CogOptions,
+    /// Where the blocks are kept until the finish.
+    #[serde(default)]
+    pub staged: Staged,
+}
+
+/// Where a render keeps its blocks until the finish: the staging GeoTIFF's cells (with the
+/// workers' tiles, if any, journaled beside them), or the tile store alone (a render whose
+/// workers encode every tile of their blocks: no staging GeoTIFF is written).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Staged {
+    /// `OUT.partial.tif` (a shard's part file).
+    #[default]
+    GeoTiff,
+    /// `OUT.partial.tiles` alone.
+    Tiles,
+}
+
+impl Display for Staged {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Staged::GeoTiff => "staging GeoTIFF",
+            Staged::Tiles => "tile store",
+        })
+    }
 }
 
 /// Which blocks a shard owns.
@@ -375,6 +401,7 @@ impl Manifest {
         field("blocksize", &c.block_size, &d.block_size);
         field("overviews", &c.overviews, &d.overviews);
         field("resampling", &c.resampling, &d.resampling);
+        field("staging", &p.staged, &q.staged);
         let shard = |s: &Option<ShardRecord>| match s {
             Some(s) => format!(
                 "{}/{} (blocks {}..{})",
@@ -734,6 +761,7 @@ mod tests {
                     overviews: crate::io::sink::Overviews::None,
                     resampling: crate::io::sink::Resampling::Nearest,
                 },
+                staged: Staged::GeoTiff,
             },
             shard: Some(ShardRecord {
                 index: 1,
@@ -788,6 +816,13 @@ mod tests {
             with(&|c| c.resampling = Resampling::Average),
             vec!["resampling changed nearest -> average".to_string()]
         );
+        let mut b = manifest(30.0);
+        b.plan.staged = Staged::Tiles;
+        assert_eq!(
+            a.changes(&b),
+            vec!["staging changed staging GeoTIFF -> tile store".to_string()]
+        );
+        assert_eq!(Manifest::from_toml(&b.to_toml().unwrap()).unwrap(), b);
         // A default level is left out of the TOML and reads back as the default.
         let mut m = manifest(30.0);
         m.plan.cog.level = None;

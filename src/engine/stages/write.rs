@@ -9,14 +9,14 @@ use crossbeam_channel::Receiver;
 use crate::engine::buffers::RenderBuffers;
 use crate::engine::progress::Progress;
 use crate::engine::report::thread_cpu;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::block_tiles::BlockTiles;
-use crate::io::cog::{FinishedBy, Staging, Tile};
+use crate::io::cog::{finish_tiles_only, FinishedBy, Staging, Tile};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal::Journal;
 use crate::io::overview_feed::OverviewFeed;
-use crate::io::sink::OutputType;
+use crate::io::sink::{OutputSpec, OutputType};
 use crate::plan::BlockPlan;
 
 /// Cells written between flushes of the staging file when blocks do not align with tiles.
@@ -35,8 +35,11 @@ pub(crate) enum WriteMsg {
 
 /// Writer stage: owns staging file and journal; commits every `checkpoint`; then the COG.
 pub(crate) struct WriteStage<'a> {
-    /// The staging GeoTIFF.
-    pub staging: Staging,
+    /// The staging GeoTIFF (`None` for a render staged in its tile store alone).
+    pub staging: Option<Staging>,
+    /// For a render staged in its tile store alone ([`crate::io::journal::Staged::Tiles`]):
+    /// its output and the blocks a resume found done and all nodata.
+    pub tiles_only: Option<TilesOnly<'a>>,
     /// The journal of the blocks committed to it.
     pub journal: Journal,
     /// From the compute stage.
@@ -80,6 +83,7 @@ impl WriteStage<'_> {
     pub(crate) fn run(self) -> Result<(Option<Duration>, Option<FinishedBy>)> {
         let WriteStage {
             mut staging,
+            tiles_only,
             mut journal,
             rx,
             buffers,
@@ -104,26 +108,46 @@ impl WriteStage<'_> {
         };
         // Like the stream, the feed is an optimisation: a failure only drops it, a panic
         // too (as a worker's in the tile store), so that the writer still journals.
-        let advance = |feed: &mut Option<OverviewFeed>, staging: &Staging, window: Option<_>| {
-            let ok = match (feed.as_mut(), tiles, staging.dataset()) {
-                // A store that failed is not used: neither is what the feed would add.
-                (Some(f), Some((t, _)), Some(ds)) if t.usable() => {
-                    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        window
-                            .map_or(Ok(()), |w| f.filled(w))
-                            .and_then(|()| f.advance(ds, t))
-                    }))
-                    .is_ok_and(|r| r.is_ok())
+        let advance =
+            |feed: &mut Option<OverviewFeed>, staging: &Option<Staging>, window: Option<_>| {
+                let ok = match (
+                    feed.as_mut(),
+                    tiles,
+                    staging.as_ref().and_then(Staging::dataset),
+                ) {
+                    // A store that failed is not used: neither is what the feed would add.
+                    (Some(f), Some((t, _)), Some(ds)) if t.usable() => {
+                        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                            window
+                                .map_or(Ok(()), |w| f.filled(w))
+                                .and_then(|()| f.advance(ds, t))
+                        }))
+                        .is_ok_and(|r| r.is_ok())
+                    }
+                    _ => false,
+                };
+                if !ok {
+                    *feed = None;
                 }
-                _ => false,
             };
-            if !ok {
-                *feed = None;
-            }
-        };
         // The tiles stored since the last commit, made durable for the journal (which only
         // then records them: never ahead of the store).
         let commit_tiles = || tiles.map(|(t, _)| t.commit()).unwrap_or_default();
+        // Where the store holds the only copy of the blocks, its failure is the render's:
+        // no block whose tiles it lost may be journaled.
+        let store_failed = || -> Result<()> {
+            match (&tiles_only, tiles.and_then(|(t, _)| t.failure()), cog) {
+                (Some(_), Some(why), Some(cog)) => Err(Error::Write {
+                    path: crate::engine::tiles_path(cog),
+                    message: format!("the tile store failed: {why}"),
+                }),
+                _ => Ok(()),
+            }
+        };
+        let mut empty: Vec<Window> = tiles_only
+            .as_ref()
+            .map(|t| t.empty.clone())
+            .unwrap_or_default();
         if overviews.is_some() {
             // A resume's strips whose blocks were all done before.
             advance(&mut overviews, &staging, None);
@@ -146,16 +170,26 @@ impl WriteStage<'_> {
                         let r = s.put(&tile);
                         feed(&mut stream, r);
                     }
-                    staging.write(tile)?.recycle(buffers);
-                    pending.push((index, crc));
-                    // Compress as we go, not all at the next commit. Blocks aligned to the 512
-                    // tiles complete their tiles, so flushing after each is free; otherwise flush
-                    // now and then, since a flushed partial tile is written again later.
-                    unflushed += cells;
-                    if aligned || unflushed >= FLUSH_CELLS {
-                        staging.flush()?;
-                        unflushed = 0;
+                    match staging.as_mut() {
+                        Some(st) => {
+                            st.write(tile)?.recycle(buffers);
+                            // Compress as we go, not all at the next commit. Blocks aligned
+                            // to the 512 tiles complete their tiles, so flushing after each
+                            // is free; otherwise flush now and then, since a flushed partial
+                            // tile is written again later.
+                            unflushed += cells;
+                            if aligned || unflushed >= FLUSH_CELLS {
+                                st.flush()?;
+                                unflushed = 0;
+                            }
+                        }
+                        // The worker stored its tiles before handing it over.
+                        None => {
+                            store_failed()?;
+                            tile.recycle(buffers);
+                        }
                     }
+                    pending.push((index, crc));
                     if overviews.is_some() {
                         // Read back through the same dataset, whose cache holds what is
                         // not flushed yet.
@@ -167,8 +201,11 @@ impl WriteStage<'_> {
                         let r = s.skip(window);
                         feed(&mut stream, r);
                     }
-                    let empty = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
-                    pending.push((index, empty.checksum()));
+                    let nodata = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
+                    pending.push((index, nodata.checksum()));
+                    if tiles_only.is_some() {
+                        empty.push(window);
+                    }
                     if overviews.is_some() {
                         advance(&mut overviews, &staging, Some(window));
                     }
@@ -181,8 +218,12 @@ impl WriteStage<'_> {
             // The last block's commit would only delay the finish (which commits if it
             // fails) or the seal, both of which follow at once.
             if received < expected && last.elapsed() >= checkpoint {
-                staging.commit()?;
-                journal.record(&pending, &commit_tiles())?;
+                if let Some(st) = staging.as_mut() {
+                    st.commit()?;
+                }
+                let stored = commit_tiles();
+                store_failed()?;
+                journal.record(&pending, &stored)?;
                 pending.clear();
                 last = Instant::now();
             }
@@ -197,8 +238,12 @@ impl WriteStage<'_> {
         let finishing = complete && cog.is_some();
         let streamed = finishing && stream.as_ref().is_some_and(CogStream::is_complete);
         if !finishing {
-            staging.seal()?;
-            journal.record(&pending, &commit_tiles())?;
+            if let Some(st) = staging.as_mut() {
+                st.seal()?;
+            }
+            let stored = commit_tiles();
+            store_failed()?;
+            journal.record(&pending, &stored)?;
             pending.clear();
         }
         let ao_cpu = thread_cpu();
@@ -210,47 +255,42 @@ impl WriteStage<'_> {
             // A shard: its part file and journal stay for `assemble`.
             return Ok((ao_cpu, None));
         }
-        // The workers' tiles, when the finish can make the rest within its room (a
-        // resume's finish makes the tiles of the blocks it found done that the store did
-        // not keep), on the render's
-        // pool or on fewer threads if that is what fits.
-        let threads = pool.current_num_threads();
-        let planned = tiles
-            .filter(|(t, _)| !streamed && t.usable())
-            .and_then(|(t, plan)| Some((t, plan, t.finish_plan(plan, finish_room, threads)?)));
-        // Fewer threads than the render's: a pool of their own, or, if the system gives
-        // none, the staging file's finish (which has its own bound).
-        let fewer = match &planned {
-            Some((_, _, how)) if how.threads < threads => {
-                Some(crate::io::bounded_pool(how.threads, "ao-finish"))
-            }
-            _ => None,
-        };
-        let planned = planned.filter(|_| !matches!(fewer, Some(Err(_))));
-        let by = match planned {
-            Some((t, plan, how)) => {
-                let make = || {
+        let by = match (staging, tiles_only.as_ref(), tiles) {
+            (Some(staging), _, _) => Self::finish_staged(
+                staging,
+                (&mut journal, &pending),
+                (stream, streamed, tiles),
+                (finish_room, pool, progress),
+                &commit_tiles,
+            )?,
+            (None, Some(only), Some((t, _))) => {
+                store_failed()?;
+                // Every base tile the workers did not store is of an all-nodata block.
+                let g = only.spec.cog.block_size.max(1);
+                let nodata: std::collections::HashSet<(usize, usize)> = empty
+                    .iter()
+                    .filter(|w| w.width > 0 && w.height > 0)
+                    .flat_map(|w| {
+                        (w.row / g..=(w.row_end() - 1) / g).flat_map(move |r| {
+                            (w.col / g..=(w.col_end() - 1) / g).map(move |c| (c, r))
+                        })
+                    })
+                    .collect();
+                let is_empty = move |w: Window| nodata.contains(&(w.col / g, w.row / g));
+                pool.install(|| {
                     cog_phase(progress, |p| {
                         let durable = &mut || journal.record(&pending, &commit_tiles());
-                        staging.finish_tiles(t, plan, how.blocks, durable, p)
+                        finish_tiles_only(only.spec, t, &is_empty, durable, p)
                     })
-                };
-                match &fewer {
-                    Some(Ok(small)) => small.install(make),
-                    _ => pool.install(make),
-                }
+                })?
             }
-            // Not on the render's pool: the staging file's finish waits on the encodes it
-            // hands to rayon, which from inside a pool would queue behind the waiting
-            // thread itself (with one thread, for ever).
-            None => finish_cog(
-                staging,
-                (finish_room, threads),
-                stream,
-                &mut || journal.record(&pending, &commit_tiles()),
-                progress,
-            ),
-        }?;
+            (None, ..) => {
+                return Err(Error::Internal {
+                    stage: "writer",
+                    message: "neither a staging file nor a tile store to finish from".into(),
+                })
+            }
+        };
         journal.remove()?;
         // The tile store goes last (whether or not this run used it): a kill before leaves
         // it without a journal, and the next render of this output starts it afresh.
@@ -268,6 +308,64 @@ impl WriteStage<'_> {
         }
         Ok((ao_cpu, Some(by)))
     }
+
+    /// The finish of a render with a staging file: the workers' tiles, when the finish can
+    /// make the rest within its room (a resume's finish makes the tiles of the blocks it
+    /// found done that the store did not keep), on the render's pool or on fewer threads if
+    /// that is what fits; else the staging file's finish.
+    fn finish_staged(
+        staging: Staging,
+        (journal, pending): (&mut Journal, &[(usize, u64)]),
+        (stream, streamed, tiles): (Option<CogStream>, bool, Option<(&BlockTiles, &BlockPlan)>),
+        (finish_room, pool, progress): (usize, &rayon::ThreadPool, &dyn Progress),
+        commit_tiles: &(dyn Fn() -> Vec<crate::io::tile_store::StoredTile> + Sync),
+    ) -> Result<FinishedBy> {
+        let threads = pool.current_num_threads();
+        let planned = tiles
+            .filter(|(t, _)| !streamed && t.usable())
+            .and_then(|(t, plan)| Some((t, plan, t.finish_plan(plan, finish_room, threads)?)));
+        // Fewer threads than the render's: a pool of their own, or, if the system gives
+        // none, the staging file's finish (which has its own bound).
+        let fewer = match &planned {
+            Some((_, _, how)) if how.threads < threads => {
+                Some(crate::io::bounded_pool(how.threads, "ao-finish"))
+            }
+            _ => None,
+        };
+        let planned = planned.filter(|_| !matches!(fewer, Some(Err(_))));
+        match planned {
+            Some((t, plan, how)) => {
+                let make = || {
+                    cog_phase(progress, |p| {
+                        let durable = &mut || journal.record(pending, &commit_tiles());
+                        staging.finish_tiles(t, plan, how.blocks, durable, p)
+                    })
+                };
+                match &fewer {
+                    Some(Ok(small)) => small.install(make),
+                    _ => pool.install(make),
+                }
+            }
+            // Not on the render's pool: the staging file's finish waits on the encodes it
+            // hands to rayon, which from inside a pool would queue behind the waiting
+            // thread itself (with one thread, for ever).
+            None => finish_cog(
+                staging,
+                (finish_room, threads),
+                stream,
+                &mut || journal.record(pending, &commit_tiles()),
+                progress,
+            ),
+        }
+    }
+}
+
+/// A render staged in its tile store alone, for the writer ([`WriteStage::tiles_only`]).
+pub(crate) struct TilesOnly<'a> {
+    /// The output.
+    pub spec: &'a OutputSpec,
+    /// Output windows of the blocks a resume found done and all nodata.
+    pub empty: Vec<Window>,
 }
 
 /// Turns a complete staging file (and its complete `stream`, if any) into the COG, as a
