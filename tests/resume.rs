@@ -549,6 +549,11 @@ fn check_killed_state(
     }
     let broken = journal_promise_broken(out, block, reference);
     if let Some(msg) = &broken {
+        // Only a staging file shares tiles between blocks: a tile store has no excuse.
+        assert!(
+            staging_of(out).exists(),
+            "{what}: journal ahead of the tile store: {msg}"
+        );
         assert!(
             !block.is_multiple_of(512),
             "{what}: journal ahead of the file with tile-aligned blocks: {msg}"
@@ -942,6 +947,79 @@ fn killed_with_the_workers_tiles_resumes_from_the_tile_store_at_every_block_size
         );
         let left = partial_files(&out);
         assert!(left.is_empty(), "{what}: partial files left: {left:?}");
+    }
+}
+
+/// A render staged in its tile store alone, where an overview tile spans an all-nodata
+/// block (whose tiles the finish makes) and blocks with data (whose base tiles only the
+/// store has): the finish reads those from the store, and the COG is byte for byte the one
+/// the staging file's finish makes (`TERRAIN_AO_WORKER_TILES=0`). Also killed half-way and
+/// resumed, to the same bytes.
+#[test]
+fn a_tile_store_finish_next_to_all_nodata_blocks_is_the_staging_files() {
+    if !have_shared("N44E005.hgt") {
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Nodata columns before the 1201 x 1201 DEM: an even 2048 x 1024 raster.
+    let cases = [
+        // Blocks of one tile: block 0 is all nodata, block 1 has data, and the level-1
+        // tile over both spans them.
+        (623, "512", "512"),
+        // Blocks of one 1024 tile: the same one level up.
+        (1100, "1024", "1024"),
+    ];
+    for (pad, block, tile) in cases {
+        let dem = dir.path().join(format!("pad{pad}.tif"));
+        let o = Command::new("gdal_translate")
+            .args(["-q", "-srcwin", &format!("-{pad}"), "0", "2048", "1024"])
+            .args(["-a_nodata", "-9999"])
+            .arg(dem_path("N44E005.hgt"))
+            .arg(&dem)
+            .output()
+            .expect("run gdal_translate");
+        assert!(o.status.success(), "gdal_translate: {o:?}");
+        let args = vec![
+            "--radius",
+            "5",
+            "--rays",
+            "8",
+            "--block",
+            block,
+            "--blocksize",
+            tile,
+            "--checkpoint-secs",
+            "0",
+        ];
+        let what = format!("pad {pad}, blocks of {block}, tiles of {tile}");
+        let staged = dir.path().join(format!("staged{pad}.tif"));
+        let o = ao_command(&dem, &staged, &args)
+            .env("TERRAIN_AO_WORKER_TILES", "0")
+            .output()
+            .expect("run terrain-ao");
+        assert!(o.status.success(), "{what}: staging render: {o:?}");
+        let out = dir.path().join(format!("tiles{pad}.tif"));
+        let (s, stderr) = render_ok(&what, &dem, &out, &args);
+        assert!(s.empty > 0, "{what}: no all-nodata block: {stderr}");
+        let want = std::fs::read(&staged).expect("staging render's COG");
+        assert!(
+            std::fs::read(&out).expect("COG") == want,
+            "{what}: the tile store's COG differs from the staging file's"
+        );
+        // Killed half-way (a tile store, no staging file), resumed: the same bytes.
+        std::fs::remove_file(&out).unwrap();
+        let n =
+            2048usize.div_ceil(block.parse().unwrap()) * 1024usize.div_ceil(block.parse().unwrap());
+        let k = spawn_and_kill(&dem, &out, &args, Kill::Done(n / 2));
+        if !k.finished && !out.exists() {
+            assert!(!staging_of(&out).exists(), "{what}: a staging file");
+            let (_, stderr) = render_ok(&format!("{what}: resume"), &dem, &out, &args);
+            assert!(!stderr.contains("not whole"), "{what}: {stderr}");
+        }
+        assert!(
+            std::fs::read(&out).expect("COG") == want,
+            "{what}: the resumed COG differs from the staging file's"
+        );
     }
 }
 

@@ -314,16 +314,22 @@ pub fn assemble(
     // resume: that staging file is not this assembly's to replace.
     let render_journal = journal::journal_path(output);
     if render_journal.exists() {
+        // A render staged in its tile store alone has no staging file: name what is there.
+        let (staging, tiles) = (staging_path(output), crate::engine::tiles_path(output));
+        let (partial, other) = match staging.exists() || !tiles.exists() {
+            true => (staging, tiles),
+            false => (tiles, staging),
+        };
         return Err(bad(
             output,
             format!(
                 "{} is the partial output of an interrupted render of {} (its journal {} is \
                  there): resume that render, or delete it, the journal and any {} to \
                  assemble into this name",
-                staging_path(output).display(),
+                partial.display(),
                 output.display(),
                 render_journal.display(),
-                crate::engine::tiles_path(output).display()
+                other.display()
             ),
         ));
     }

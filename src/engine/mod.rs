@@ -222,10 +222,26 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let _lock =
         guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
 
-    // A render whose workers make every tile of their blocks keeps them in its tile store
-    // alone (no staging GeoTIFF); decided from the job alone, and recorded in the manifest,
-    // so that a resume is staged as the render it resumes.
-    let tiles_only = paths.cog.is_some()
+    // Each worker that encodes holds a codec's state meanwhile (ZSTD's grows to hundreds
+    // of MiB at its top levels): the plan holds one per block in compute if they fit, else
+    // as many as fit in what it leaves the writer encode at once, the others leaving their
+    // blocks' tiles to the finish (none fit: the finish makes them all).
+    let state = job.cog.encoder_state_bytes();
+    let threads = pool.current_num_threads();
+    let (encoder_slots, tiles_budget) = match mem.encoder_slots {
+        0 if state > 0 => {
+            let slots = (mem.writer_bytes / state).min(threads);
+            (slots, mem.writer_bytes - slots * state)
+        }
+        0 => (threads, mem.writer_bytes),
+        n => (n, mem.writer_bytes),
+    };
+    // A render whose workers make every tile of their blocks (and may hold at least one
+    // codec's state while the blocks are computed) keeps them in its tile store alone (no
+    // staging GeoTIFF); recorded in the manifest, so that a resume is staged as the render
+    // it resumes (or starts over, when a smaller `--memory` changes that).
+    let tiles_only = encoder_slots > 0
+        && paths.cog.is_some()
         && paths.tiles.is_some()
         && job.shard.is_none()
         && job.encode_on_workers
@@ -305,20 +321,6 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     // makes the rest).
     let size = (spec.width, spec.height);
     let mut feed = None;
-    // Each worker that encodes holds a codec's state meanwhile (ZSTD's grows to hundreds
-    // of MiB at its top levels): the plan holds one per block in compute if they fit, else
-    // as many as fit in what it leaves the writer encode at once, the others leaving their
-    // blocks' tiles to the finish (none fit: the finish makes them all).
-    let state = spec.cog.encoder_state_bytes();
-    let threads = pool.current_num_threads();
-    let (encoder_slots, tiles_budget) = match mem.encoder_slots {
-        0 if state > 0 => {
-            let slots = (mem.writer_bytes / state).min(threads);
-            (slots, mem.writer_bytes - slots * state)
-        }
-        0 => (threads, mem.writer_bytes),
-        n => (n, mem.writer_bytes),
-    };
     let block_tiles = match (&paths.cog, &paths.tiles, encoder_slots) {
         // The store holds the only copy of the blocks: every worker encodes, waiting for
         // an encoder's state when all are busy.
@@ -329,7 +331,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     stage: "tile store",
                     message: "a render staged in its tile store has none".into(),
                 })?;
-            Some(tiles.with_encoders(slots.max(1)).waiting())
+            Some(tiles.with_encoders(slots).waiting())
         }
         (_, _, 0) => None,
         (Some(_), Some(store), _)

@@ -187,7 +187,14 @@ pub(crate) fn open_output(
             }
         }
         Existing::Matches(..) if job.resume == ResumeMode::Required => {
-            return Err(refuse("the partial output file is missing".into()))
+            let missing = match (tiles_only, &paths.tiles) {
+                (true, Some(t)) => t,
+                _ => &paths.staging,
+            };
+            return Err(refuse(format!(
+                "the partial output file {} is missing",
+                missing.display()
+            )));
         }
         Existing::Differs(changes) if job.resume == ResumeMode::Required => {
             return Err(refuse(Manifest::describe_changes(&changes)));

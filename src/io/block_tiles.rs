@@ -651,11 +651,13 @@ impl BlockTiles {
             fill: style.fill(),
             bands: self.output_type.bands(),
         };
+        // An overview tile over an all-nodata block and blocks with data reads the latter's
+        // base tiles from the store, decoded.
         make_tiles(
             &self.grid,
             &style,
             &cells,
-            &NoStoredTiles,
+            &self.store,
             &|k| !self.store.contains(k),
             1,
             &self.store,

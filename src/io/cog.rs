@@ -1,8 +1,9 @@
 //! The output file, from first tile to finished COG. Owned by exactly one writer thread.
 //!
 //! 1. **Staging**: a tiled (512 x 512), sparse GeoTIFF `OUT.partial.tif` receives each finished
-//!    block as it arrives (except in a render staged in its tile store alone,
-//!    [`super::journal::Staged::Tiles`], which has none: [`finish_tiles_only`]) (blocks need not align with tiles: GDAL merges partial tiles).
+//!    block as it arrives (blocks need not align with tiles: GDAL merges partial tiles),
+//!    except in a render staged in its tile store alone
+//!    ([`super::journal::Staged::Tiles`], which has none: [`finish_tiles_only`]).
 //!    `u8` and `u16` outputs get the nodata value 0 (valid cells are at least 1), RGB an
 //!    alpha band, `f32` NaN nodata ([`super::sink`]); no mask band, so the COG has none
 //!    either. Its metadata holds the [`super::sink::Provenance`]. Blocks

@@ -279,7 +279,11 @@ impl WriteStage<'_> {
                 let is_empty = move |w: Window| nodata.contains(&(w.col / g, w.row / g));
                 pool.install(|| {
                     cog_phase(progress, |p| {
-                        let durable = &mut || journal.record(&pending, &commit_tiles());
+                        let durable = &mut || {
+                            let stored = commit_tiles();
+                            store_failed()?;
+                            journal.record(&pending, &stored)
+                        };
                         finish_tiles_only(only.spec, t, &is_empty, durable, p)
                     })
                 })?
