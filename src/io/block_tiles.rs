@@ -903,75 +903,35 @@ pub(crate) mod tests {
     fn blocks_that_do_not_hold_whole_tiles_or_odd_sizes_get_no_store() {
         let dir = tempfile::tempdir().unwrap();
         let cog = CogOptions::default();
+        let at = TilesAt::Unnamed(dir.path());
         for (block, some) in [(1024, true), (512, true), (300, false), (768, false)] {
-            let s = BlockTiles::new(
-                (1000, 1000),
-                OutputType::U8,
-                &cog,
-                block,
-                TilesAt::Unnamed(dir.path()),
-            )
-            .unwrap();
+            let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, block, at).unwrap();
             assert_eq!(s.is_some(), some, "block {block}");
         }
         // An odd size: the first overview level is not half the base.
-        let odd = BlockTiles::new(
-            (1001, 1000),
-            OutputType::U8,
-            &cog,
-            1024,
-            TilesAt::Unnamed(dir.path()),
-        )
-        .unwrap();
+        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &cog, 1024, at).unwrap();
         assert!(odd.is_none(), "odd width");
         let none = CogOptions {
             overviews: Overviews::None,
             ..cog
         };
-        let odd = BlockTiles::new(
-            (1001, 1000),
-            OutputType::U8,
-            &none,
-            1024,
-            TilesAt::Unnamed(dir.path()),
-        )
-        .unwrap();
+        let odd = BlockTiles::new((1001, 1000), OutputType::U8, &none, 1024, at).unwrap();
         assert!(odd.is_some(), "odd width without overviews");
         // A shard's pack takes them at any size.
         let pack = dir.path().join("o.tiles.tmp");
         let odd = BlockTiles::for_pack((1001, 1000), OutputType::U8, &cog, 1024, &pack).unwrap();
         assert!(odd.is_some(), "odd width in a pack");
         // The base tiles alone (the writer's feed makes the overviews): any size.
-        let base = BlockTiles::base_only(
-            (1001, 1000),
-            OutputType::U8,
-            &cog,
-            1024,
-            TilesAt::Unnamed(dir.path()),
-        )
-        .unwrap();
+        let base = BlockTiles::base_only((1001, 1000), OutputType::U8, &cog, 1024, at).unwrap();
         assert!(
             base.is_some_and(|b| !b.overviews_here),
             "odd width, base tiles only"
         );
-        let base = BlockTiles::base_only(
-            (1001, 1000),
-            OutputType::U8,
-            &cog,
-            768,
-            TilesAt::Unnamed(dir.path()),
-        )
-        .unwrap();
+        let base = BlockTiles::base_only((1001, 1000), OutputType::U8, &cog, 768, at).unwrap();
         assert!(base.is_none(), "blocks that do not hold whole tiles");
-        let s = BlockTiles::new(
-            (1000, 1000),
-            OutputType::U8,
-            &cog,
-            1024,
-            TilesAt::Unnamed(dir.path()),
-        )
-        .unwrap()
-        .unwrap();
+        let s = BlockTiles::new((1000, 1000), OutputType::U8, &cog, 1024, at)
+            .unwrap()
+            .unwrap();
         let bad = Tile {
             window: Window::new(0, 0, 10, 10),
             data: TileData::F32(vec![0.0; 100]),

@@ -200,19 +200,8 @@ impl TileFile {
         if recorded.is_empty() {
             return fresh(0);
         }
-        let file = match std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .open(path)
-        {
-            Ok(f) => f,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return fresh(recorded.len()),
-            Err(cause) => {
-                return Err(Error::Io {
-                    path: path.to_path_buf(),
-                    cause,
-                })
-            }
+        let Some(file) = existing(path, std::fs::OpenOptions::new().read(true).write(true))? else {
+            return fresh(recorded.len());
         };
         let io = |cause| Error::Io {
             path: path.to_path_buf(),
@@ -435,15 +424,8 @@ impl TileFile {
     /// of this version (then it is not used, and the tiles are made again), else the store
     /// and its source digest.
     pub fn open_pack(path: &Path) -> Result<Option<(Self, u64)>> {
-        let file = match File::open(path) {
-            Ok(f) => f,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(cause) => {
-                return Err(Error::Io {
-                    path: path.to_path_buf(),
-                    cause,
-                })
-            }
+        let Some(file) = existing(path, std::fs::OpenOptions::new().read(true))? else {
+            return Ok(None);
         };
         let io = |cause| Error::Io {
             path: path.to_path_buf(),
@@ -521,6 +503,18 @@ impl TileFile {
             },
             digest,
         )))
+    }
+}
+
+/// The file at `path` opened with `options`, or `None` if there is none.
+fn existing(path: &Path, options: &std::fs::OpenOptions) -> Result<Option<File>> {
+    match options.open(path) {
+        Ok(f) => Ok(Some(f)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(cause) => Err(Error::Io {
+            path: path.to_path_buf(),
+            cause,
+        }),
     }
 }
 
