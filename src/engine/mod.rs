@@ -81,8 +81,8 @@ use progress::Marks;
 pub use progress::{NoProgress, Progress};
 use report::thread_cpu;
 pub use report::RenderReport;
-use resume::open_output;
 pub use resume::{fingerprint, shard_line};
+use resume::{open_output, resumed_note, verify_in_store};
 use stages::compute::ComputeStage;
 use stages::read::{ReadMsg, ReadStage};
 pub(crate) use stages::write::cog_phase;
@@ -91,7 +91,7 @@ use stages::write::{TilesOnly, WriteMsg, WriteStage};
 use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
 use crate::io::block_tiles::{BlockTiles, TilesAt};
-use crate::io::cog::{room_for_worker_tiles, FinishedBy, Tile};
+use crate::io::cog::{room_for_worker_tiles, FinishedBy};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
 use crate::io::overview_feed::OverviewFeed;
@@ -397,39 +397,16 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         true => t,
         false => t.with_encoders(encoder_slots),
     });
-    // A render staged in its tile store alone: a block recorded done is verified when the
-    // store kept every base tile of it, or when it was all nodata (nothing stored).
     let mut empty_done = Vec::new();
     if let (true, Some(t)) = (tiles_only, block_tiles.as_ref()) {
-        let mut failed = 0usize;
-        for &(index, crc) in &opened.done {
-            let Some(pb) = plan.blocks.get(index) else {
-                continue;
-            };
-            let w = pb.output_window(&plan.window);
-            let nodata = Tile::encode(w, vec![f32::NAN; w.cells()], spec.output_type);
-            if crc == nodata.checksum() {
-                empty_done.push(w);
-                done.push(index);
-            } else if t.holds_block(w) {
-                done.push(index);
-            } else {
-                failed += 1;
-            }
-        }
+        (done, empty_done) = verify_in_store(&opened.done, &plan, spec.output_type, t);
         if !opened.done.is_empty() {
-            progress.note(&format!(
-                "resuming: {} of {} blocks already done{}",
+            let failed = opened.done.len() - done.len();
+            progress.note(&resumed_note(
                 done.len(),
                 owned.len(),
-                if failed > 0 {
-                    format!(
-                        "; {failed} recorded block(s) are not whole in the tile store and \
-                         are computed again"
-                    )
-                } else {
-                    String::new()
-                }
+                failed,
+                "are not whole in the tile store",
             ));
         }
     }

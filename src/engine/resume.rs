@@ -7,7 +7,8 @@ use crate::engine::job::{OutputPaths, RenderJob, ResumeMode};
 use crate::engine::progress::Progress;
 use crate::error::{Error, Result};
 use crate::grid::Window;
-use crate::io::cog::Staging;
+use crate::io::block_tiles::BlockTiles;
+use crate::io::cog::{Staging, Tile};
 use crate::io::journal::{self, Existing, Journal, Manifest};
 use crate::io::sink::{CogOptions, OutputSpec, OutputType};
 use crate::io::source::DemSource;
@@ -138,16 +139,12 @@ pub(crate) fn open_output(
                             verified.push(index);
                         }
                     }
-                    let bad = done.len() - verified.len();
-                    progress.note(&format!(
-                    "resuming: {} of {n_blocks} blocks already done{}",
-                    verified.len(),
-                    if bad > 0 {
-                        format!("; {bad} recorded block(s) failed verification and are computed again")
-                    } else {
-                        String::new()
-                    }
-                ));
+                    progress.note(&resumed_note(
+                        verified.len(),
+                        n_blocks,
+                        done.len() - verified.len(),
+                        "failed verification",
+                    ));
                     let cleared = staging.clear_unreadable(&unverified_tiles(plan, &verified))?;
                     if cleared > 0 {
                         progress.note(&format!(
@@ -239,6 +236,43 @@ pub(crate) fn open_output(
         done: Vec::new(),
         tiles: Vec::new(),
     })
+}
+
+/// The note of a resume: `done` of `n_blocks` blocks already done, and `failed` recorded
+/// blocks that `why` and are computed again.
+pub(crate) fn resumed_note(done: usize, n_blocks: usize, failed: usize, why: &str) -> String {
+    let mut note = format!("resuming: {done} of {n_blocks} blocks already done");
+    if failed > 0 {
+        note.push_str(&format!(
+            "; {failed} recorded block(s) {why} and are computed again"
+        ));
+    }
+    note
+}
+
+/// A render staged in its tile store alone: of the blocks its journal records done (index,
+/// checksum), those verified (the store kept every base tile of them, or they were all
+/// nodata: nothing stored), and the output windows of the all-nodata ones.
+pub(crate) fn verify_in_store(
+    recorded: &[(usize, u64)],
+    plan: &BlockPlan,
+    output_type: OutputType,
+    tiles: &BlockTiles,
+) -> (Vec<usize>, Vec<Window>) {
+    let (mut done, mut empty) = (Vec::new(), Vec::new());
+    for &(index, crc) in recorded {
+        let Some(pb) = plan.blocks.get(index) else {
+            continue;
+        };
+        let w = pb.output_window(&plan.window);
+        if crc == Tile::nodata(w, output_type).checksum() {
+            empty.push(w);
+            done.push(index);
+        } else if tiles.holds_block(w) {
+            done.push(index);
+        }
+    }
+    (done, empty)
 }
 
 /// The output tiles (whole 512 x 512 tiles, cut at the window's edge) that blocks other than

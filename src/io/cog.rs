@@ -163,6 +163,12 @@ impl Tile {
         Self::encode_in(window, a, output_type, &RenderBuffers::new(0))
     }
 
+    /// `window` all nodata, encoded for `output_type` (what an all-nodata block's checksum
+    /// is of, and what clears a window).
+    pub fn nodata(window: Window, output_type: OutputType) -> Tile {
+        Self::encode(window, vec![f32::NAN; window.cells()], output_type)
+    }
+
     /// [`Tile::encode`] with the sample and alpha buffers taken from `buffers`, to which `a`
     /// goes back when the tile does not keep it.
     pub fn encode_in(
@@ -471,7 +477,7 @@ impl Staging {
                 continue;
             }
             let _ = super::take_gdal_errors(); // the failed read's messages
-            let empty = Tile::encode(w, vec![f32::NAN; w.cells()], self.spec.output_type);
+            let empty = Tile::nodata(w, self.spec.output_type);
             self.write(empty)
                 .map_err(|e| self.err(format!("clearing the damaged tile at {w}: {e}")))?;
             cleared += 1;
@@ -485,7 +491,7 @@ impl Staging {
     /// tile's write reads it first).
     pub fn clear(&mut self, windows: &[Window]) -> Result<()> {
         for &w in windows {
-            let empty = Tile::encode(w, vec![f32::NAN; w.cells()], self.spec.output_type);
+            let empty = Tile::nodata(w, self.spec.output_type);
             self.write(empty)
                 .map_err(|e| self.err(format!("clearing the unverified block at {w}: {e}")))?;
         }

@@ -292,11 +292,6 @@ impl TileFile {
         Ok(fresh)
     }
 
-    /// The path of the store (the directory of an unnamed one).
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
     /// Appends the encoded tile `key`.
     pub fn put(&self, key: TileKey, bytes: &[u8]) -> Result<()> {
         let mut index = self.index();

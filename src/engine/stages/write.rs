@@ -201,8 +201,7 @@ impl WriteStage<'_> {
                         let r = s.skip(window);
                         feed(&mut stream, r);
                     }
-                    let nodata = Tile::encode(window, vec![f32::NAN; window.cells()], output_type);
-                    pending.push((index, nodata.checksum()));
+                    pending.push((index, Tile::nodata(window, output_type).checksum()));
                     if tiles_only.is_some() {
                         empty.push(window);
                     }
@@ -266,17 +265,9 @@ impl WriteStage<'_> {
             (None, Some(only), Some((t, _))) => {
                 store_failed()?;
                 // Every base tile the workers did not store is of an all-nodata block.
-                let g = only.spec.cog.block_size.max(1);
-                let nodata: std::collections::HashSet<(usize, usize)> = empty
-                    .iter()
-                    .filter(|w| w.width > 0 && w.height > 0)
-                    .flat_map(|w| {
-                        (w.row / g..=(w.row_end() - 1) / g).flat_map(move |r| {
-                            (w.col / g..=(w.col_end() - 1) / g).map(move |c| (c, r))
-                        })
-                    })
-                    .collect();
-                let is_empty = move |w: Window| nodata.contains(&(w.col / g, w.row / g));
+                let nodata: std::collections::HashSet<_> =
+                    empty.iter().flat_map(|w| t.base_tiles_over(*w)).collect();
+                let is_empty = move |w: Window| t.base_tiles_over(w).all(|k| nodata.contains(&k));
                 pool.install(|| {
                     cog_phase(progress, |p| {
                         let durable = &mut || {

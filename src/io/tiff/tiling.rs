@@ -103,6 +103,19 @@ impl TileGrid {
         Window::new(col * t, row * t, t.min(w - col * t), t.min(h - row * t))
     }
 
+    /// The base tiles that the base window `w` touches (none for an empty window).
+    pub fn base_tiles_over(&self, w: Window) -> impl Iterator<Item = TileKey> {
+        let t = self.tile;
+        let (rows, cols) = match w.width > 0 && w.height > 0 {
+            true => (
+                w.row / t..(w.row_end() - 1) / t + 1,
+                w.col / t..(w.col_end() - 1) / t + 1,
+            ),
+            false => (0..0, 0..0),
+        };
+        rows.flat_map(move |r| cols.clone().map(move |c| (0, c, r)))
+    }
+
     /// The tiles of the level above tile `key`'s that read it ([`Self::sources`]); none
     /// at the top level.
     pub fn readers(&self, key: TileKey) -> Vec<TileKey> {
