@@ -17,8 +17,9 @@
 # Exits 1 if peak RSS >= 512 MiB.
 # BENCH_MEMORY_BIN=PATH runs another build's binary (to compare two builds on the same DEM).
 # BENCH_MEMORY_ODD=1 renders the window of the first SIZE-1 rows and columns instead: an odd
-# size, whose overview tiles the writer makes from the staging file's strips as the blocks
-# complete them (the overview feed, counted in the same budget).
+# size, whose overview tiles the writer makes from strips of the base (decoded from the tile
+# store, or read from the staging file) as the blocks complete them (the overview feed,
+# counted in the same budget; TERRAIN_AO_TIMINGS=1 prints which staging the render used).
 #
 # Temporary data (tile, VRT, output: a few GB at most) goes to a fresh directory under WORKDIR
 # (default: a mktemp directory) and is removed at the end. Needs /usr/bin/python3 with numpy and

@@ -25,6 +25,21 @@ fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_terrain-ao")
 }
 
+std::thread_local! {
+    /// Environment set for every render a test thread runs (each test runs on its own
+    /// thread): a measurement switch such as `TERRAIN_AO_WORKER_TILES`.
+    static RENDER_ENV: std::cell::RefCell<Vec<(&'static str, &'static str)>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` with `env` set for the renders of this thread ([`ao_command`]).
+fn with_render_env<R>(env: &[(&'static str, &'static str)], f: impl FnOnce() -> R) -> R {
+    let before = RENDER_ENV.with(|e| std::mem::replace(&mut *e.borrow_mut(), env.to_vec()));
+    let r = f();
+    RENDER_ENV.with(|e| *e.borrow_mut() = before);
+    r
+}
+
 /// `terrain-ao ao DEM OUT ARGS...` as a user would type it (backtraces on, so a panic could
 /// not pass for a one-line error).
 fn ao_command(dem: &Path, out: &Path, args: &[&str]) -> Command {
@@ -35,6 +50,11 @@ fn ao_command(dem: &Path, out: &Path, args: &[&str]) -> Command {
         .args(args)
         .env("RUST_BACKTRACE", "1")
         .env("GDAL_PAM_ENABLED", "NO");
+    RENDER_ENV.with(|e| {
+        for (k, v) in e.borrow().iter() {
+            c.env(k, v);
+        }
+    });
     c
 }
 
@@ -427,7 +447,8 @@ struct Reference {
 /// directory).
 fn reference(dem: &Path, args: &[&str]) -> Arc<Reference> {
     static CACHE: OnceLock<Mutex<HashMap<String, Arc<Reference>>>> = OnceLock::new();
-    let key = format!("{}|{}", dem.display(), args.join(" "));
+    let env = RENDER_ENV.with(|e| format!("{:?}", e.borrow()));
+    let key = format!("{}|{}|{env}", dem.display(), args.join(" "));
     let mut cache = CACHE.get_or_init(Default::default).lock().unwrap();
     if let Some(r) = cache.get(&key) {
         return r.clone();
@@ -733,57 +754,70 @@ fn kill_and_resume(staging: &'static str) {
 /// fewer blocks than the file holds (never more), and the re-run resumes what it lists and
 /// computes the rest, to the clean render's bytes. Through the staging file's finish
 /// (unaligned blocks, odd size), the workers' base tiles with the writer's overview feed
-/// (aligned blocks, odd size) and the workers' tiles (aligned blocks of an even-sized DEM). (That the journal follows the
-/// fsync is not observable by a kill, which keeps the page cache: only a power cut is.)
+/// (aligned blocks, odd size) from the staging file (`TERRAIN_AO_WORKER_TILES=staged`) and
+/// from the tile store (no staging file), and the workers' tiles (aligned blocks of an
+/// even-sized DEM). (That the journal follows the fsync is not observable by a kill, which
+/// keeps the page cache: only a power cut is.)
 #[test]
 fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
     let (fixture, _, _) = kill_fixture();
     let slovenia = dem_path("slovenia_lidar_1m_nan.tif");
+    let aligned = vec![
+        "--output-type",
+        "f32",
+        "--block",
+        "256",
+        "--blocksize",
+        "256",
+        "--radius",
+        "40",
+    ];
     // Whether the resume's overview feed is to make every overview tile (one base tile per
-    // block here, so the finish then makes one per block resumed or all nodata).
-    let cases: [(&str, &Path, Vec<&str>, usize, bool); 3] = [
+    // block here, so the finish then makes one per block resumed or all nodata), and the
+    // environment of the renders.
+    type Case<'a> = (
+        &'a str,
+        &'a Path,
+        Vec<&'a str>,
+        usize,
+        bool,
+        &'a [(&'static str, &'static str)],
+    );
+    let cases: [Case; 4] = [
         (
             "staging file's finish",
             &fixture,
             vec!["--output-type", "f32", "--block", "128", "--radius", "40"],
             128,
             false,
+            &[],
         ),
         // An odd size in aligned blocks: the resume's overview feed counts the blocks done.
         (
-            "workers' base tiles and the overview feed",
+            "workers' base tiles and the staging file's overview feed",
             &fixture,
-            vec![
-                "--output-type",
-                "f32",
-                "--block",
-                "256",
-                "--blocksize",
-                "256",
-                "--radius",
-                "40",
-            ],
+            aligned.clone(),
             256,
             true,
+            &[("TERRAIN_AO_WORKER_TILES", "staged")],
         ),
         (
-            "workers' tiles",
-            &slovenia,
-            vec![
-                "--output-type",
-                "f32",
-                "--block",
-                "256",
-                "--blocksize",
-                "256",
-                "--radius",
-                "40",
-            ],
+            "workers' base tiles and the tile store's overview feed",
+            &fixture,
+            aligned.clone(),
             256,
-            false,
+            true,
+            &[],
         ),
+        ("workers' tiles", &slovenia, aligned, 256, false, &[]),
     ];
-    for (what, dem, mut args, block, feed) in cases {
+    for (what, dem, args, block, feed, env) in cases {
+        with_render_env(env, || finish_kill_case(what, dem, args, block, feed));
+    }
+}
+
+fn finish_kill_case(what: &str, dem: &Path, mut args: Vec<&str>, block: usize, feed: bool) {
+    {
         args.extend(["--checkpoint-secs", "0.1"]);
         let clean = reference(dem, &args);
         let n = n_blocks(&clean.raster, block);
@@ -812,6 +846,15 @@ fn killed_in_the_finish_resumes_with_the_journal_behind_the_file() {
         let damaged = check_killed_state(what, &out, &k, block, &clean.raster).is_some();
         let journaled = k.done.as_ref().map_or(0, |d| d.len());
         eprintln!("{what}: killed in the finish, {journaled} of {n} blocks journaled");
+        if feed {
+            // Aligned blocks: staged in the tile store alone unless the switch says not.
+            let staged = RENDER_ENV.with(|e| e.borrow().iter().any(|(_, v)| *v == "staged"));
+            assert_eq!(
+                staging_of(&out).exists(),
+                staged,
+                "{what}: whether there is a staging file"
+            );
+        }
         assert!(
             journaled > 0,
             "{what}: no commit before the finish: nothing to resume"
@@ -871,22 +914,26 @@ fn store_kept(stderr: &str) -> Option<usize> {
     })
 }
 
-/// Killed half-way with the workers' tiles (blocks of whole tiles, an even-sized window), at
-/// several block and tile sizes: the journal never lists a tile the store does not hold
-/// (checked after each kill), the resume keeps every listed tile (none fails verification),
-/// its finish makes no tile (every block has data: all came from the store or the workers),
-/// and the COG is the clean render's, byte for byte.
+/// Killed half-way with the workers' tiles (blocks of whole tiles, so staged in the tile
+/// store alone), at several block and tile sizes, even-sized windows (the workers make every
+/// tile) and odd ones (the workers make the base tiles, the writer's overview feed the
+/// overview tiles from them): no staging file, the journal never lists a tile the store does
+/// not hold (checked after each kill), the resume keeps every listed tile (none fails
+/// verification), its finish makes no tile (every block has data: all came from the store,
+/// the workers or the feed), and the COG is the clean render's, byte for byte.
 #[test]
 fn killed_with_the_workers_tiles_resumes_from_the_tile_store_at_every_block_size() {
     if !have_shared("N44E005.hgt") {
         return;
     }
     let dem = dem_path("N44E005.hgt");
-    for (block, tile) in [
-        ("256", "256"),
-        ("512", "256"),
-        ("512", "512"),
-        ("1024", "512"),
+    for (block, tile, size) in [
+        ("256", "256", "1200"),
+        ("512", "256", "1200"),
+        ("512", "512", "1200"),
+        ("1024", "512", "1200"),
+        ("512", "256", "1199"),
+        ("1024", "512", "1201"),
     ] {
         let args = vec![
             "--output-type",
@@ -894,8 +941,8 @@ fn killed_with_the_workers_tiles_resumes_from_the_tile_store_at_every_block_size
             "--window",
             "0",
             "0",
-            "1200",
-            "1200",
+            size,
+            size,
             "--radius",
             "30",
             "--block",
@@ -905,10 +952,10 @@ fn killed_with_the_workers_tiles_resumes_from_the_tile_store_at_every_block_size
             "--checkpoint-secs",
             "0",
         ];
-        let what = format!("blocks of {block}, tiles of {tile}");
+        let what = format!("{size}², blocks of {block}, tiles of {tile}");
         let clean = reference(&dem, &args);
         let b: usize = block.parse().unwrap();
-        let n = 1200usize.div_ceil(b).pow(2);
+        let n = size.parse::<usize>().unwrap().div_ceil(b).pow(2);
         let mut killed = None;
         for attempt in 0..8 {
             let dir = tempfile::tempdir().expect("tempdir");
@@ -922,6 +969,7 @@ fn killed_with_the_workers_tiles_resumes_from_the_tile_store_at_every_block_size
             break;
         }
         let (_dir, out, k) = killed.unwrap_or_else(|| panic!("{what}: never killed half-way"));
+        assert!(!staging_of(&out).exists(), "{what}: a staging file");
         let listed = journal_tiles_broken(&out)
             .unwrap_or_else(|m| panic!("{what}: journal ahead of the tile store: {m}"));
         assert!(listed > 0, "{what}: the journal lists no tile");
@@ -961,18 +1009,23 @@ fn a_tile_store_finish_next_to_all_nodata_blocks_is_the_staging_files() {
         return;
     }
     let dir = tempfile::tempdir().expect("tempdir");
-    // Nodata columns before the 1201 x 1201 DEM: an even 2048 x 1024 raster.
+    // Nodata columns before the 1201 x 1201 DEM: an even 2048 x 1024 raster, and an odd one
+    // (whose overview tiles the writer's feed makes from the store's base tiles, reading
+    // those of the all-nodata blocks as nodata).
     let cases = [
         // Blocks of one tile: block 0 is all nodata, block 1 has data, and the level-1
         // tile over both spans them.
-        (623, "512", "512"),
+        (623, (2048usize, 1024usize), "512", "512"),
         // Blocks of one 1024 tile: the same one level up.
-        (1100, "1024", "1024"),
+        (1100, (2048, 1024), "1024", "1024"),
+        (623, (2047, 1023), "512", "512"),
+        (1100, (2047, 1023), "1024", "512"),
     ];
-    for (pad, block, tile) in cases {
-        let dem = dir.path().join(format!("pad{pad}.tif"));
+    for (pad, (w, h), block, tile) in cases {
+        let dem = dir.path().join(format!("pad{pad}-{w}.tif"));
         let o = Command::new("gdal_translate")
-            .args(["-q", "-srcwin", &format!("-{pad}"), "0", "2048", "1024"])
+            .args(["-q", "-srcwin", &format!("-{pad}"), "0"])
+            .args([w.to_string(), h.to_string()])
             .args(["-a_nodata", "-9999"])
             .arg(dem_path("N44E005.hgt"))
             .arg(&dem)
@@ -991,14 +1044,14 @@ fn a_tile_store_finish_next_to_all_nodata_blocks_is_the_staging_files() {
             "--checkpoint-secs",
             "0",
         ];
-        let what = format!("pad {pad}, blocks of {block}, tiles of {tile}");
-        let staged = dir.path().join(format!("staged{pad}.tif"));
+        let what = format!("pad {pad}, {w} x {h}, blocks of {block}, tiles of {tile}");
+        let staged = dir.path().join(format!("staged{pad}-{w}.tif"));
         let o = ao_command(&dem, &staged, &args)
             .env("TERRAIN_AO_WORKER_TILES", "0")
             .output()
             .expect("run terrain-ao");
         assert!(o.status.success(), "{what}: staging render: {o:?}");
-        let out = dir.path().join(format!("tiles{pad}.tif"));
+        let out = dir.path().join(format!("tiles{pad}-{w}.tif"));
         let (s, stderr) = render_ok(&what, &dem, &out, &args);
         assert!(s.empty > 0, "{what}: no all-nodata block: {stderr}");
         let want = std::fs::read(&staged).expect("staging render's COG");
@@ -1008,8 +1061,8 @@ fn a_tile_store_finish_next_to_all_nodata_blocks_is_the_staging_files() {
         );
         // Killed half-way (a tile store, no staging file), resumed: the same bytes.
         std::fs::remove_file(&out).unwrap();
-        let n =
-            2048usize.div_ceil(block.parse().unwrap()) * 1024usize.div_ceil(block.parse().unwrap());
+        let b: usize = block.parse().unwrap();
+        let n = w.div_ceil(b) * h.div_ceil(b);
         let k = spawn_and_kill(&dem, &out, &args, Kill::Done(n / 2));
         if !k.finished && !out.exists() {
             assert!(!staging_of(&out).exists(), "{what}: a staging file");
@@ -1021,6 +1074,53 @@ fn a_tile_store_finish_next_to_all_nodata_blocks_is_the_staging_files() {
             "{what}: the resumed COG differs from the staging file's"
         );
     }
+}
+
+/// Starting over (another render of the same output) removes the tile store that a killed
+/// render staged in it left, also when the new render uses none (blocks that are not whole
+/// tiles): its disk space is not held until the finish.
+#[test]
+fn starting_over_removes_an_earlier_renders_tile_store() {
+    let (dem, args, _) = kill_fixture();
+    let mut tiles = with_arg(&args, "--block", "256");
+    tiles.extend(["--blocksize", "256"]);
+    let unaligned = with_arg(&args, "--block", "300");
+    for attempt in 0..5 {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join("ao.tif");
+        let store = suffixed(&out, ".partial.tiles");
+        let k = spawn_and_kill(&dem, &out, &tiles, Kill::Done(2));
+        if k.finished || out.exists() {
+            eprintln!("attempt {attempt}: the first render finished before the kill");
+            continue;
+        }
+        assert!(store.exists(), "the first render left no tile store");
+        // The earlier journal lists blocks already: wait for the new render's staging
+        // file instead, made once it has decided to start over.
+        let mut child = ao_command(&dem, &out, &unaligned)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn terrain-ao");
+        let t0 = Instant::now();
+        while !staging_of(&out).exists() && child.try_wait().expect("try_wait").is_none() {
+            assert!(t0.elapsed() < Duration::from_secs(60), "no staging file");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let store_left = store.exists();
+        let _ = child.kill();
+        let status = child.wait().expect("wait");
+        if status.success() || out.exists() {
+            eprintln!("attempt {attempt}: the second render finished before the kill");
+            continue;
+        }
+        assert!(
+            !store_left,
+            "the first render's tile store outlived the start over"
+        );
+        return;
+    }
+    panic!("never killed both renders half-way");
 }
 
 /// A journaled block that is all nodata (a skip: nothing written) whose cells in the staging
@@ -1555,14 +1655,15 @@ fn full_disk_while_aligned_blocks_are_written_journals_no_damaged_block() {
 }
 
 /// The disk fills up while the workers store the tiles of a render staged in its tile store
-/// alone (aligned blocks of an even-sized DEM: no staging GeoTIFF): one line naming the
-/// output and the cause, no final output, and no block journaled whose tiles the disk lost:
-/// the re-run with room finds no recorded block or tile that fails verification and gives
-/// the clean render's bytes.
+/// alone (aligned blocks: no staging GeoTIFF; an even size, where the workers make every
+/// tile, and an odd one, where the writer's overview feed makes the overview tiles): one
+/// line naming the output and the cause, no final output, and no block journaled whose
+/// tiles the disk lost: the re-run with room finds no recorded block or tile that fails
+/// verification and gives the clean render's bytes.
 #[test]
 fn full_disk_while_tiles_are_stored_journals_no_lost_block() {
     let dem = dem_path("slovenia_lidar_1m_nan.tif");
-    let args = [
+    let even = vec![
         "--output-type",
         "f32",
         "--radius",
@@ -1574,89 +1675,115 @@ fn full_disk_while_tiles_are_stored_journals_no_lost_block() {
         "--checkpoint-secs",
         "0",
     ];
-    let dir = tempfile::tempdir().expect("tempdir");
-    // Room for the tiles of a few of the 16 blocks.
-    let Some(mount) = Mount::tmpfs(dir.path(), "size=1500k") else {
-        return;
-    };
-    let clean = reference(&dem, &args);
-    let out = dir.path().join("ao.tif");
-    let o = run_ao(&dem, &out, &args);
-    let line = assert_one_line_failure("full disk", &o, &["ao.tif"]);
-    assert!(line.contains("No space left on device"), "{line}");
-    assert!(!out.exists());
-    assert!(
-        !staging_of(&out).exists(),
-        "a render staged in its tile store wrote a staging file"
-    );
-    let journaled = journal_done(&out).map_or(0, |d| d.len());
-    assert!(
-        journaled > 0,
-        "full disk: no block journaled before it filled"
-    );
-    if let Err(m) = journal_tiles_broken(&out) {
-        panic!("full disk: journal ahead of the tile store: {m}");
+    let mut odd = even.clone();
+    odd.extend(["--window", "0", "0", "999", "999"]);
+    for (what, args) in [("even size", even), ("odd size", odd)] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        // Room for the tiles of a few of the 16 blocks.
+        let Some(mount) = Mount::tmpfs(dir.path(), "size=1500k") else {
+            return;
+        };
+        let clean = reference(&dem, &args);
+        let out = dir.path().join("ao.tif");
+        let o = run_ao(&dem, &out, &args);
+        let line = assert_one_line_failure(&format!("{what}: full disk"), &o, &["ao.tif"]);
+        assert!(line.contains("No space left on device"), "{what}: {line}");
+        assert!(!out.exists());
+        assert!(
+            !staging_of(&out).exists(),
+            "{what}: a render staged in its tile store wrote a staging file"
+        );
+        let journaled = journal_done(&out).map_or(0, |d| d.len());
+        assert!(
+            journaled > 0,
+            "{what}: full disk: no block journaled before it filled"
+        );
+        if let Err(m) = journal_tiles_broken(&out) {
+            panic!("{what}: full disk: journal ahead of the tile store: {m}");
+        }
+        mount.remount("size=64m");
+        let (s, stderr) = render_ok(&format!("{what}: after the full disk"), &dem, &out, &args);
+        assert_eq!(s.resumed, journaled, "{what}: {stderr}");
+        assert!(
+            !stderr.contains("failed verification") && !stderr.contains("not whole"),
+            "{what}: the journal recorded a block or tile the full disk lost: {stderr}"
+        );
+        assert!(
+            std::fs::read(&out).expect("output") == clean.bytes,
+            "{what}: after the full disk: the COG differs from the clean one"
+        );
     }
-    mount.remount("size=64m");
-    let (s, stderr) = render_ok("after the full disk", &dem, &out, &args);
-    assert_eq!(s.resumed, journaled, "{stderr}");
-    assert!(
-        !stderr.contains("failed verification") && !stderr.contains("not whole"),
-        "the journal recorded a block or tile the full disk lost: {stderr}"
-    );
-    assert!(
-        std::fs::read(&out).expect("output") == clean.bytes,
-        "after the full disk: the COG differs from the clean one"
-    );
 }
 
 /// The disk fills up in the COG phase, after the whole staging file was written: one line
 /// that names the cause and OUT, no final output and no finishing file, the staging file and
 /// its journal kept; with room again the same command finishes from them. `--compress none`
 /// gives a COG of known size, refused before the copy starts; a compressed COG's size is only
-/// known once written, so that copy starts and its failure is mapped to the cause.
+/// known once written, so that copy starts and its failure is mapped to the cause. The
+/// staging GeoTIFF is kept beside the workers' tiles (`TERRAIN_AO_WORKER_TILES=staged`),
+/// except in the last case: a render staged in its tile store alone keeps the store and its
+/// journal instead.
 #[test]
 fn full_disk_in_the_cog_phase_names_the_cause_and_keeps_the_staging_file() {
-    let dem = dem_path("bigtujunga_30m.tif");
     // bigtujunga (1197 x 643) as f32: an uncompressed staging file of 6 tiles (6 MiB); the
     // uncompressed COG adds two overview levels (9 MiB in all), the deflate one about 3 MB.
     // The third case leaves room for the staging file and the tiles the render encoded as
     // its blocks came (about the deflate COG's size), not for the COG: a streamed finish
     // fails, and must first make the staging file durable and journal the blocks since the
     // last commit (the re-run resumes every block).
-    let cases: [(&str, &str, [&str; 6]); 3] = [
+    let uncompressed = [
+        "--output-type",
+        "f32",
+        "--compress",
+        "none",
+        "--radius",
+        "5",
+    ];
+    let deflate = ["--output-type", "f32", "--staging", "none", "--radius", "5"];
+    let staged: &[(&'static str, &'static str)] = &[("TERRAIN_AO_WORKER_TILES", "staged")];
+    type Case<'a> = (
+        &'a str,
+        &'a str,
+        [&'a str; 6],
+        &'a [(&'static str, &'static str)],
+    );
+    let cases: [Case; 4] = [
+        ("uncompressed COG", "size=12m", uncompressed, staged),
+        ("deflate COG", "size=7m", deflate, staged),
+        ("deflate COG, streamed", "size=10m", deflate, staged),
+        // The uncompressed tiles (9 MiB) fit, the COG beside them does not.
         (
-            "uncompressed COG",
+            "uncompressed COG, staged in the tile store",
             "size=12m",
-            [
-                "--output-type",
-                "f32",
-                "--compress",
-                "none",
-                "--radius",
-                "5",
-            ],
-        ),
-        (
-            "deflate COG",
-            "size=7m",
-            ["--output-type", "f32", "--staging", "none", "--radius", "5"],
-        ),
-        (
-            "deflate COG, streamed",
-            "size=10m",
-            ["--output-type", "f32", "--staging", "none", "--radius", "5"],
+            uncompressed,
+            &[],
         ),
     ];
     let mut problems = Vec::new();
-    for (what, size, args) in cases {
+    for (what, size, args, env) in cases {
+        with_render_env(env, || {
+            full_disk_in_the_cog_phase_case(what, size, &args, env.is_empty(), &mut problems)
+        });
+    }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
+}
+
+fn full_disk_in_the_cog_phase_case(
+    what: &str,
+    size: &str,
+    args: &[&str],
+    tiles_only: bool,
+    problems: &mut Vec<String>,
+) {
+    let dem = dem_path("bigtujunga_30m.tif");
+    {
         let dir = tempfile::tempdir().expect("tempdir");
         let Some(mount) = Mount::tmpfs(dir.path(), size) else {
             return;
         };
-        let clean = reference(&dem, &args);
+        let clean = reference(&dem, args);
         let out = dir.path().join("ao.tif");
-        let o = run_ao(&dem, &out, &args);
+        let o = run_ao(&dem, &out, args);
         let line = assert_one_line_failure(what, &o, &["ao.tif"]);
         eprintln!("{what}: {line}");
         let want = format!(
@@ -1670,14 +1797,18 @@ fn full_disk_in_the_cog_phase_names_the_cause_and_keeps_the_staging_file() {
         }
         assert!(!out.exists(), "{what}: a failed run left {}", out.display());
         let left = partial_files(&out);
+        let kept = match tiles_only {
+            true => suffixed(&out, ".partial.tiles"),
+            false => staging_of(&out),
+        };
         assert_eq!(
             left,
-            vec![journal_of(&out), staging_of(&out)],
-            "{what}: only the staging file and its journal should be left"
+            vec![journal_of(&out), kept],
+            "{what}: only the staging file (or tile store) and its journal should be left"
         );
         // Room again: the same command finishes from the kept files.
         mount.remount("size=64m");
-        let (s, stderr) = render_ok(what, &dem, &out, &args);
+        let (s, stderr) = render_ok(what, &dem, &out, args);
         if s.resumed != s.blocks {
             problems.push(format!(
                 "{what}: the re-run did not resume every block: {stderr}"
@@ -1685,5 +1816,4 @@ fn full_disk_in_the_cog_phase_names_the_cause_and_keeps_the_staging_file() {
         }
         assert_same(what, &Raster::read(&out), &clean.raster);
     }
-    assert!(problems.is_empty(), "{}", problems.join("\n"));
 }

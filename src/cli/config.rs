@@ -57,6 +57,7 @@ impl EngineArgs {
                 Some(Shard::new(i, n)?)
             }
         };
+        let worker_tiles = std::env::var_os("TERRAIN_AO_WORKER_TILES");
         let job = RenderJob {
             input: dem,
             output: out,
@@ -88,13 +89,17 @@ impl EngineArgs {
             recipe: None,
             stream_cog: false,
             // A measurement switch, as TERRAIN_AO_SIMD is: `0` (or `off`, `false`, `no`) has
-            // the finish make every tile from the staging file (the same bytes;
-            // docs/performance.md), to compare in one binary.
-            encode_on_workers: std::env::var_os("TERRAIN_AO_WORKER_TILES").is_none_or(|v| {
+            // the finish make every tile from the staging file, `staged` keeps the staging
+            // GeoTIFF beside the workers' tiles (the same bytes; docs/performance.md), to
+            // compare in one binary.
+            encode_on_workers: worker_tiles.as_ref().is_none_or(|v| {
                 !["0", "off", "false", "no"]
                     .iter()
                     .any(|off| v.eq_ignore_ascii_case(off))
             }),
+            stage_in_tile_store: worker_tiles
+                .as_ref()
+                .is_none_or(|v| !v.eq_ignore_ascii_case("staged")),
             // The one place the environment switches the phase marks on (the worker tiles'
             // switch above aside).
             timings: std::env::var_os("TERRAIN_AO_TIMINGS").is_some(),

@@ -161,13 +161,20 @@ pub struct RenderJob {
     /// finish makes every tile from the staging file. A shard's workers encode into its
     /// tile pack likewise. At odd sizes (the first overview level not half the base) the
     /// workers encode only the base tiles, and the writer makes the overview tiles from the
-    /// staging file's strips as the blocks complete them (when the feed fits in
-    /// the writer's share of the memory budget; else the finish reads the staging file). The
-    /// same bytes either way; only for block sizes that are multiples of the COG's tile
-    /// size and a disk with room for the tiles (`stream_cog` wins when both are set). On by
-    /// default: the work is the same, but the time after the last block shrinks to about
-    /// 2 % of a render (docs/performance.md).
+    /// store's base tiles or the staging file's strips as the blocks complete them (when
+    /// the feed fits in the writer's share of the memory budget; else the finish reads the
+    /// staging file). The same bytes either way; only for block sizes that are multiples of
+    /// the COG's tile size and a disk with room for the tiles (`stream_cog` wins when both
+    /// are set). On by default: the work is the same, but the time after the last block
+    /// shrinks to about 2 % of a render (docs/performance.md).
     pub encode_on_workers: bool,
+    /// Whether a render whose workers make every tile it needs in the tile store (with
+    /// `encode_on_workers` and without `stream_cog`: blocks of whole tiles, not a shard,
+    /// room for an encoder and, at odd sizes, for the overview feed) is staged in its tile
+    /// store alone, with no staging GeoTIFF. Off keeps the staging GeoTIFF beside the
+    /// store: a measurement switch (the CLI's `TERRAIN_AO_WORKER_TILES=staged`), the same
+    /// bytes either way.
+    pub stage_in_tile_store: bool,
     /// Print a timestamped line per phase of the render to stderr, for measuring its fixed
     /// costs (`docs/performance.md`; the CLI sets it from `TERRAIN_AO_TIMINGS`).
     pub timings: bool,
@@ -255,6 +262,7 @@ impl RenderJob {
             recipe: None,
             stream_cog: false,
             encode_on_workers: true,
+            stage_in_tile_store: true,
             timings: false,
         }
     }

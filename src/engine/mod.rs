@@ -28,12 +28,13 @@
 //!   complete ([`crate::io::cog_stream`]), so the finish only copies them. By default the
 //!   workers encode their blocks' COG tiles instead ([`crate::io::block_tiles`]); at odd
 //!   sizes only the base tiles, and the writer reads back each strip of one tile row of the
-//!   staging file once its blocks are in and makes the overview tiles from it (the
-//!   crate-private `io::overview_feed`). Where the workers make every tile (even sizes, blocks
-//!   of whole tiles, not a shard) the render is staged in that tile store alone: no staging
-//!   GeoTIFF, commits fsync the store before the journal records its tiles, and a resume
-//!   takes a block as done when the store kept every base tile of it (or it was all
-//!   nodata). The manifest says which staging a render has ([`journal::Staged`]).
+//!   base once its blocks are in and makes the overview tiles from it (the crate-private
+//!   `io::overview_feed`). Where the workers make every tile, or every base tile with that
+//!   feed decoding them back (blocks of whole tiles, not a shard, room in the budget), the
+//!   render is staged in that tile store alone: no staging GeoTIFF, commits fsync the store
+//!   before the journal records its tiles, and a resume takes a block as done when the
+//!   store kept every base tile of it (or it was all nodata). The manifest says which
+//!   staging a render has ([`journal::Staged`]).
 //!
 //! **Memory bound** (`--memory`): GDAL's block cache gets a quarter of the budget (16 to
 //! 256 MiB); the rest, less a fixed 48 MiB for code, rayon stacks and small buffers, pays for
@@ -94,7 +95,7 @@ use crate::io::block_tiles::{BlockTiles, TilesAt};
 use crate::io::cog::{room_for_worker_tiles, FinishedBy};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
-use crate::io::overview_feed::OverviewFeed;
+use crate::io::overview_feed::{FeedFrom, OverviewFeed};
 use crate::io::sink::{self, OutputSpec};
 use crate::io::source::DemSource;
 use crate::io::tile_store::pack_temporary_path;
@@ -236,22 +237,31 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         0 => (threads, mem.writer_bytes),
         n => (n, mem.writer_bytes),
     };
-    // A render whose workers make every tile of their blocks (and may hold at least one
-    // codec's state while the blocks are computed) keeps them in its tile store alone (no
-    // staging GeoTIFF); recorded in the manifest, so that a resume is staged as the render
-    // it resumes (or starts over, when a smaller `--memory` changes that).
+    // A render whose workers make every tile of their blocks, or (odd sizes) every base
+    // tile while the writer's overview feed makes the overview tiles from them, and that
+    // may hold at least one codec's state while the blocks are computed, keeps its tiles
+    // in its tile store alone (no staging GeoTIFF); recorded in the manifest, so that a
+    // resume is staged as the render it resumes (or starts over, when a smaller `--memory`
+    // changes that).
+    let size = (window.width, window.height);
+    let every_tile = BlockTiles::make_every_tile(size, job.output_type, &job.cog, job.block_size);
+    let feed_from_store = !every_tile
+        && OverviewFeed::fits(
+            size,
+            job.output_type,
+            &job.cog,
+            job.block_size,
+            tiles_budget,
+            FeedFrom::Store,
+        );
     let tiles_only = encoder_slots > 0
         && paths.cog.is_some()
         && paths.tiles.is_some()
         && job.shard.is_none()
         && job.encode_on_workers
+        && job.stage_in_tile_store
         && !job.stream_cog
-        && BlockTiles::make_every_tile(
-            (window.width, window.height),
-            job.output_type,
-            &job.cog,
-            job.block_size,
-        );
+        && (every_tile || feed_from_store);
     let staged = if tiles_only {
         journal::Staged::Tiles
     } else {
@@ -319,18 +329,24 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     // Else the workers may encode the tiles as they go (a resume's too: the tile store
     // keeps those of the blocks already done that its journal records, and the finish
     // makes the rest).
-    let size = (spec.width, spec.height);
     let mut feed = None;
     let block_tiles = match (&paths.cog, &paths.tiles, encoder_slots) {
         // The store holds the only copy of the blocks: every worker encodes, waiting for
         // an encoder's state when all are busy.
         (Some(_), Some(store), slots) if tiles_only => {
             let at = TilesAt::Journaled(store, &recorded_tiles);
-            let tiles = BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, at)?
-                .ok_or_else(|| Error::Internal {
-                    stage: "tile store",
-                    message: "a render staged in its tile store has none".into(),
-                })?;
+            let (ot, cog, block) = (spec.output_type, &spec.cog, job.block_size);
+            let tiles = match feed_from_store {
+                false => BlockTiles::new(size, ot, cog, block, at)?,
+                true => {
+                    feed = OverviewFeed::new(size, ot, cog, block, tiles_budget, FeedFrom::Store)?;
+                    BlockTiles::base_only(size, ot, cog, block, at)?.filter(|_| feed.is_some())
+                }
+            };
+            let tiles = tiles.ok_or_else(|| Error::Internal {
+                stage: "tile store",
+                message: "a render staged in its tile store has none, or no overview feed".into(),
+            })?;
             Some(tiles.with_encoders(slots).waiting())
         }
         (_, _, 0) => None,
@@ -340,7 +356,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             let at = TilesAt::Journaled(store, &recorded_tiles);
             match BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, at)? {
                 Some(tiles) => Some(tiles),
-                // Odd sizes: the workers encode the base tiles, and the writer makes the
+                // Odd sizes, staged in a GeoTIFF (the store feed did not fit, or the
+                // switch): the workers encode the base tiles, and the writer makes the
                 // overview tiles from the staging file's strips as the blocks complete
                 // them (a resume's blocks done are in it already), if that fits in its
                 // share of the budget.
@@ -351,6 +368,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                         &spec.cog,
                         job.block_size,
                         tiles_budget,
+                        FeedFrom::Staging,
                     )?;
                     if let Some(f) = feed.as_mut() {
                         for &d in &done {
@@ -400,6 +418,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let mut empty_done = Vec::new();
     if let (true, Some(t)) = (tiles_only, block_tiles.as_ref()) {
         (done, empty_done) = verify_in_store(&opened.done, &plan, spec.output_type, t);
+        // The feed's strips of the blocks done go first (from their kept base tiles).
+        if let Some(f) = feed.as_mut() {
+            for pb in done.iter().filter_map(|&d| plan.blocks.get(d)) {
+                f.filled(pb.output_window(&plan.window))?;
+            }
+        }
         if !opened.done.is_empty() {
             let failed = opened.done.len() - done.len();
             progress.note(&resumed_note(
@@ -426,7 +450,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             ));
         }
     }
-    marks.mark("staging output and journal open");
+    marks.mark(&format!(
+        "staging output and journal open: staged in the {staged}"
+    ));
     let pending: Vec<PlannedBlock> = {
         let mut is_done = vec![false; plan.len()];
         for &d in &done {

@@ -214,6 +214,20 @@ pub(crate) fn open_output(
         }
         _ => {}
     }
+    // A tile store of an earlier render of this output is not this one's (a fresh store
+    // would replace it, and one this render does not use would hold its disk space until
+    // the finish): it goes.
+    if let Some(t) = &paths.tiles {
+        match std::fs::remove_file(t) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(Error::Io {
+                    path: t.clone(),
+                    cause: e,
+                })
+            }
+            _ => {}
+        }
+    }
     let staging = if tiles_only {
         // A staging file of an earlier render of this output (staged otherwise) is not
         // this one's: it goes, as a new one would replace it.

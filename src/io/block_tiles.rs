@@ -17,14 +17,16 @@
 //! decoding the base about twice over made such renders slower in all than the staging
 //! file's one pass over its rows (docs/performance.md). So there the workers encode only
 //! the base tiles ([`BlockTiles::base_only`]), and the writer makes the overview tiles from
-//! the staging file's strips as the blocks complete them (the crate-private
-//! `io::overview_feed`, `BlockTiles::put_encoded`); without room for that feed in the
-//! memory budget, the finish reads the staging file for every tile
+//! strips of one tile row of the base as the blocks complete them, each strip read once:
+//! decoded from this store (a render staged in it alone), or read from the staging file
+//! (the crate-private `io::overview_feed`, `BlockTiles::put_encoded`); without room for
+//! that feed in the memory budget, the finish reads the staging file for every tile
 //! ([`BlockTiles::new`] returns none). A shard's pack takes any size
 //! ([`BlockTiles::for_pack`]): its
 //! alternative is the same tiles from its part file, one at a time. Where the workers make
-//! every tile ([`BlockTiles::make_every_tile`]) a render is staged in the store alone (no
-//! staging file: [`BlockTiles::waiting`], [`RestFrom::Nodata`]); otherwise the staging
+//! every tile ([`BlockTiles::make_every_tile`]), or every base tile with the writer's feed
+//! reading them back, a render is staged in the store alone (no staging file:
+//! [`BlockTiles::waiting`], [`RestFrom::Nodata`]); otherwise the staging
 //! file stays the durable state of the cells, and the store that of the tiles: the writer commits the
 //! store with the staging file ([`BlockTiles::commit`]) and the journal records both, so a
 //! resume keeps every tile committed and its finish makes only the rest. Memory per worker, beyond
@@ -543,10 +545,15 @@ impl BlockTiles {
         r
     }
 
-    /// The bytes of tile `key`, if stored (for the tests of the stores' other feeders).
-    #[cfg(test)]
+    /// The bytes of tile `key`, if stored (checked against its checksum): what the
+    /// writer's overview feed reads of a render staged in its tile store alone.
     pub(crate) fn stored(&self, key: TileKey) -> Result<Option<Vec<u8>>> {
         self.store.get(key)
+    }
+
+    /// Whether tile `key` is stored.
+    pub(crate) fn holds(&self, key: TileKey) -> bool {
+        self.store.contains(key)
     }
 
     /// Claims tile `key` for the calling worker: false if another has claimed it (and

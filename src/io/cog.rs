@@ -27,8 +27,9 @@
 //!    staging file's metadata, written by terrain-ao's own COG writer ([`super::tiff`]). By
 //!    default the workers have encoded each block's base tiles and the overview tiles as
 //!    the blocks completed them ([`super::block_tiles`]; at odd sizes the writer makes the
-//!    overview tiles from the staging file's strips instead), so the finish makes only the
-//!    tiles of blocks a resume found done or all nodata (and those over them) and copies. An assembly
+//!    overview tiles from strips of the base instead, in the crate-private
+//!    `io::overview_feed`), so the finish makes only the tiles of blocks a resume found done
+//!    or all nodata (and those over them) and copies. An assembly
 //!    copies its shards' tiles likewise, and a render with `stream_cog` has built the COG
 //!    as its blocks came ([`super::cog_stream`]). Otherwise (block sizes that are not
 //!    multiples of the tile size, or `encode_on_workers` off) the staging file is read once,

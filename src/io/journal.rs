@@ -132,7 +132,8 @@ pub struct PlanRecord {
 
 /// Where a render keeps its blocks until the finish: the staging GeoTIFF's cells (with the
 /// workers' tiles, if any, journaled beside them), or the tile store alone (a render whose
-/// workers encode every tile of their blocks: no staging GeoTIFF is written).
+/// workers encode every base tile of their blocks, the overview tiles made from them: no
+/// staging GeoTIFF is written).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Staged {
@@ -401,7 +402,12 @@ impl Manifest {
         field("blocksize", &c.block_size, &d.block_size);
         field("overviews", &c.overviews, &d.overviews);
         field("resampling", &c.resampling, &d.resampling);
-        field("staging", &p.staged, &q.staged);
+        // Not an option of its own: say what decides it.
+        field(
+            "staging (which follows --memory, --block and --blocksize)",
+            &p.staged,
+            &q.staged,
+        );
         let shard = |s: &Option<ShardRecord>| match s {
             Some(s) => format!(
                 "{}/{} (blocks {}..{})",

@@ -2,6 +2,7 @@
 //! and finally turns it into the COG. A commit fsyncs the staging file, then the tile store
 //! (the workers append to it; the writer alone commits it), then appends to the journal.
 
+use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::Receiver;
@@ -15,8 +16,9 @@ use crate::io::block_tiles::BlockTiles;
 use crate::io::cog::{finish_tiles_only, FinishedBy, Staging, Tile};
 use crate::io::cog_stream::CogStream;
 use crate::io::journal::Journal;
-use crate::io::overview_feed::OverviewFeed;
+use crate::io::overview_feed::{OverviewFeed, StripsIn};
 use crate::io::sink::{OutputSpec, OutputType};
+use crate::io::tile_store::TileKey;
 use crate::plan::BlockPlan;
 
 /// Cells written between flushes of the staging file when blocks do not align with tiles.
@@ -70,9 +72,11 @@ pub(crate) struct WriteStage<'a> {
     /// The tiles the workers encoded, and the plan (whose blocks the staging file
     /// holds), for a finish that makes only the rest.
     pub tiles: Option<(&'a BlockTiles, &'a BlockPlan)>,
-    /// The overview tiles of an odd-sized render, made from the staging file's
-    /// strips as the blocks complete them and stored with the workers' base tiles
-    /// (`None` otherwise): dropped if it fails, the finish then making what it did not.
+    /// The overview tiles of an odd-sized render, made from the staging file's strips (or,
+    /// for a render staged in its tile store alone, its base tiles) as the blocks complete
+    /// them and stored with the workers' base tiles (`None` otherwise). With a staging
+    /// file dropped if it fails, the finish then making what it did not; without, its
+    /// failure is the render's.
     pub feed: Option<OverviewFeed>,
 }
 
@@ -106,30 +110,6 @@ impl WriteStage<'_> {
                 *stream = None;
             }
         };
-        // Like the stream, the feed is an optimisation: a failure only drops it, a panic
-        // too (as a worker's in the tile store), so that the writer still journals.
-        let advance =
-            |feed: &mut Option<OverviewFeed>, staging: &Option<Staging>, window: Option<_>| {
-                let ok = match (
-                    feed.as_mut(),
-                    tiles,
-                    staging.as_ref().and_then(Staging::dataset),
-                ) {
-                    // A store that failed is not used: neither is what the feed would add.
-                    (Some(f), Some((t, _)), Some(ds)) if t.usable() => {
-                        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                            window
-                                .map_or(Ok(()), |w| f.filled(w))
-                                .and_then(|()| f.advance(ds, t))
-                        }))
-                        .is_ok_and(|r| r.is_ok())
-                    }
-                    _ => false,
-                };
-                if !ok {
-                    *feed = None;
-                }
-            };
         // The tiles stored since the last commit, made durable for the journal (which only
         // then records them: never ahead of the store).
         let commit_tiles = || tiles.map(|(t, _)| t.commit()).unwrap_or_default();
@@ -144,13 +124,76 @@ impl WriteStage<'_> {
                 _ => Ok(()),
             }
         };
-        let mut empty: Vec<Window> = tiles_only
-            .as_ref()
-            .map(|t| t.empty.clone())
-            .unwrap_or_default();
+        // Beside a staging file the feed is an optimisation, like the stream: a failure only
+        // drops it, a panic too (as a worker's in the tile store), so that the writer still
+        // journals. Without one it reads the store's base tiles (those of all-nodata blocks,
+        // which only the finish stores, read as nodata) and is the only maker of the
+        // overview tiles: its failure is the render's.
+        let advance = |feed: &mut Option<OverviewFeed>,
+                       staging: &Option<Staging>,
+                       nodata: &HashSet<TileKey>,
+                       window: Option<Window>|
+         -> Result<()> {
+            let (Some(f), Some((t, _))) = (feed.as_mut(), tiles) else {
+                return Ok(());
+            };
+            let in_nodata = |k: TileKey| nodata.contains(&k);
+            let from = match staging.as_ref().map(Staging::dataset) {
+                // A store that failed is not used: neither is what the feed would add.
+                Some(Some(ds)) if t.usable() => StripsIn::Staging(ds),
+                Some(_) => {
+                    *feed = None;
+                    return Ok(());
+                }
+                None => {
+                    store_failed()?;
+                    StripsIn::Store(&in_nodata)
+                }
+            };
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                window
+                    .map_or(Ok(()), |w| f.filled(w))
+                    .and_then(|()| f.advance(from, t))
+            }));
+            match (r, staging.is_some()) {
+                (Ok(Ok(())), _) => Ok(()),
+                (_, true) => {
+                    *feed = None;
+                    Ok(())
+                }
+                (Ok(Err(e)), false) => Err(e),
+                (Err(_), false) => Err(Error::Internal {
+                    stage: "overview feed",
+                    message: "making the overview tiles panicked".into(),
+                }),
+            }
+        };
+        // The base tiles of the all-nodata blocks of a render staged in its tile store
+        // alone: the only ones the workers did not store.
+        let mut nodata: HashSet<TileKey> = match (&tiles_only, tiles) {
+            (Some(only), Some((t, _))) => only
+                .empty
+                .iter()
+                .flat_map(|w| t.base_tiles_over(*w))
+                .collect(),
+            _ => HashSet::new(),
+        };
+        // A failure of a render staged in its tile store alone that is not the store's (the
+        // feed's) still journals the blocks since the last commit: their tiles are in the
+        // store, made durable first, and a resume keeps them.
+        let journal_then = |journal: &mut Journal, pending: &[(usize, u64)], e: Error| -> Error {
+            if tiles_only.is_some() && store_failed().is_ok() {
+                let stored = commit_tiles();
+                if store_failed().is_ok() {
+                    let _ = journal.record(pending, &stored);
+                }
+            }
+            e
+        };
         if overviews.is_some() {
             // A resume's strips whose blocks were all done before.
-            advance(&mut overviews, &staging, None);
+            advance(&mut overviews, &staging, &nodata, None)
+                .map_err(|e| journal_then(&mut journal, &[], e))?;
         }
         let mut pending: Vec<(usize, u64)> = Vec::new();
         let mut last = Instant::now();
@@ -192,8 +235,9 @@ impl WriteStage<'_> {
                     pending.push((index, crc));
                     if overviews.is_some() {
                         // Read back through the same dataset, whose cache holds what is
-                        // not flushed yet.
-                        advance(&mut overviews, &staging, Some(window));
+                        // not flushed yet (or from the store, which has the block's tiles).
+                        advance(&mut overviews, &staging, &nodata, Some(window))
+                            .map_err(|e| journal_then(&mut journal, &pending, e))?;
                     }
                 }
                 WriteMsg::Skip(index, window) => {
@@ -202,11 +246,12 @@ impl WriteStage<'_> {
                         feed(&mut stream, r);
                     }
                     pending.push((index, Tile::nodata(window, output_type).checksum()));
-                    if tiles_only.is_some() {
-                        empty.push(window);
+                    if let (Some(_), Some((t, _))) = (&tiles_only, tiles) {
+                        nodata.extend(t.base_tiles_over(window));
                     }
                     if overviews.is_some() {
-                        advance(&mut overviews, &staging, Some(window));
+                        advance(&mut overviews, &staging, &nodata, Some(window))
+                            .map_err(|e| journal_then(&mut journal, &pending, e))?;
                     }
                 }
                 WriteMsg::Done => {
@@ -228,8 +273,18 @@ impl WriteStage<'_> {
             }
         }
         // Every tile is in (or the render failed): the idle buffers and the feed go before
-        // the COG phase, whose room counts on the blocks' memory being free.
+        // the COG phase, whose room counts on the blocks' memory being free. Without a
+        // staging file the feed made every overview tile, or the finish could not.
         buffers.clear();
+        if let (true, Some(_), Some(f)) = (complete, &tiles_only, &overviews) {
+            if !f.is_complete() {
+                let e = Error::Internal {
+                    stage: "overview feed",
+                    message: "every block is in, but not every strip went through the feed".into(),
+                };
+                return Err(journal_then(&mut journal, &pending, e));
+            }
+        }
         drop(overviews);
         // Keep what was written, finished or not: a resume starts from here. A finish
         // needs no commit first: the staging file is only made durable (and the rest
@@ -265,8 +320,6 @@ impl WriteStage<'_> {
             (None, Some(only), Some((t, _))) => {
                 store_failed()?;
                 // Every base tile the workers did not store is of an all-nodata block.
-                let nodata: std::collections::HashSet<_> =
-                    empty.iter().flat_map(|w| t.base_tiles_over(*w)).collect();
                 let is_empty = move |w: Window| t.base_tiles_over(w).all(|k| nodata.contains(&k));
                 pool.install(|| {
                     cog_phase(progress, |p| {

@@ -92,7 +92,11 @@ fn every_output_option_is_named_when_it_changes() {
     b.plan.staged = Staged::Tiles;
     assert_eq!(
         a.changes(&b),
-        vec!["staging changed staging GeoTIFF -> tile store".to_string()]
+        vec![
+            "staging (which follows --memory, --block and --blocksize) changed staging \
+             GeoTIFF -> tile store"
+                .to_string()
+        ]
     );
     assert_eq!(Manifest::from_toml(&b.to_toml().unwrap()).unwrap(), b);
     // A default level is left out of the TOML and reads back as the default.
