@@ -62,6 +62,7 @@ mod progress;
 mod report;
 mod resume;
 mod stages;
+mod tile_staging;
 
 use std::time::Instant;
 
@@ -82,20 +83,20 @@ use progress::Marks;
 pub use progress::{NoProgress, Progress};
 use report::thread_cpu;
 pub use report::RenderReport;
+use resume::open_output;
 pub use resume::{fingerprint, shard_line};
-use resume::{open_output, resumed_note, verify_in_store};
 use stages::compute::ComputeStage;
 use stages::read::{ReadMsg, ReadStage};
 pub(crate) use stages::write::cog_phase;
 use stages::write::{TilesOnly, WriteMsg, WriteStage};
+use tile_staging::{note_kept, resume_from_store, OpenTiles, TileStaging};
 
 use crate::assemble::{pack_path, write_shard_pack};
 use crate::error::{Error, Result};
-use crate::io::block_tiles::{BlockTiles, TilesAt};
-use crate::io::cog::{room_for_worker_tiles, FinishedBy};
+use crate::io::block_tiles::BlockTiles;
+use crate::io::cog::FinishedBy;
 use crate::io::cog_stream::CogStream;
 use crate::io::journal;
-use crate::io::overview_feed::{FeedFrom, OverviewFeed};
 use crate::io::sink::{self, OutputSpec};
 use crate::io::source::DemSource;
 use crate::io::tile_store::pack_temporary_path;
@@ -223,50 +224,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let _lock =
         guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
 
-    // Each worker that encodes holds a codec's state meanwhile (ZSTD's grows to hundreds
-    // of MiB at its top levels): the plan holds one per block in compute if they fit, else
-    // as many as fit in what it leaves the writer encode at once, the others leaving their
-    // blocks' tiles to the finish (none fit: the finish makes them all).
-    let state = job.cog.encoder_state_bytes();
-    let threads = pool.current_num_threads();
-    let (encoder_slots, tiles_budget) = match mem.encoder_slots {
-        0 if state > 0 => {
-            let slots = (mem.writer_bytes / state).min(threads);
-            (slots, mem.writer_bytes - slots * state)
-        }
-        0 => (threads, mem.writer_bytes),
-        n => (n, mem.writer_bytes),
-    };
-    // A render whose workers make every tile of their blocks, or (odd sizes) every base
-    // tile while the writer's overview feed makes the overview tiles from them, and that
-    // may hold at least one codec's state while the blocks are computed, keeps its tiles
-    // in its tile store alone (no staging GeoTIFF); recorded in the manifest, so that a
-    // resume is staged as the render it resumes (or starts over, when a smaller `--memory`
-    // changes that).
     let size = (window.width, window.height);
-    let every_tile = BlockTiles::make_every_tile(size, job.output_type, &job.cog, job.block_size);
-    let feed_from_store = !every_tile
-        && OverviewFeed::fits(
-            size,
-            job.output_type,
-            &job.cog,
-            job.block_size,
-            tiles_budget,
-            FeedFrom::Store,
-        );
-    let tiles_only = encoder_slots > 0
-        && paths.cog.is_some()
-        && paths.tiles.is_some()
-        && job.shard.is_none()
-        && job.encode_on_workers
-        && job.stage_in_tile_store
-        && !job.stream_cog
-        && (every_tile || feed_from_store);
-    let staged = if tiles_only {
-        journal::Staged::Tiles
-    } else {
-        journal::Staged::GeoTiff
-    };
+    let tiling = TileStaging::plan(job, &paths, &mem, pool.current_num_threads(), size);
+    let (tiles_only, staged) = (tiling.tiles_only, tiling.staged());
     let mut fp = fingerprint(job, &src, &plan, staged)?;
     let spec = OutputSpec {
         path: job.output.clone(),
@@ -326,129 +286,29 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             }
         }
     }
-    // Else the workers may encode the tiles as they go (a resume's too: the tile store
-    // keeps those of the blocks already done that its journal records, and the finish
-    // makes the rest).
-    let mut feed = None;
-    let block_tiles = match (&paths.cog, &paths.tiles, encoder_slots) {
-        // The store holds the only copy of the blocks: every worker encodes, waiting for
-        // an encoder's state when all are busy.
-        (Some(_), Some(store), slots) if tiles_only => {
-            let at = TilesAt::Journaled(store, &recorded_tiles);
-            let (ot, cog, block) = (spec.output_type, &spec.cog, job.block_size);
-            let tiles = match feed_from_store {
-                false => BlockTiles::new(size, ot, cog, block, at)?,
-                true => {
-                    feed = OverviewFeed::new(size, ot, cog, block, tiles_budget, FeedFrom::Store)?;
-                    BlockTiles::base_only(size, ot, cog, block, at)?.filter(|_| feed.is_some())
-                }
-            };
-            let tiles = tiles.ok_or_else(|| Error::Internal {
-                stage: "tile store",
-                message: "a render staged in its tile store has none, or no overview feed".into(),
-            })?;
-            Some(tiles.with_encoders(slots).waiting())
-        }
-        (_, _, 0) => None,
-        (Some(_), Some(store), _)
-            if stream.is_none() && job.encode_on_workers && room_for_worker_tiles(&spec) =>
-        {
-            let at = TilesAt::Journaled(store, &recorded_tiles);
-            match BlockTiles::new(size, spec.output_type, &spec.cog, job.block_size, at)? {
-                Some(tiles) => Some(tiles),
-                // Odd sizes, staged in a GeoTIFF (the store feed did not fit, or the
-                // switch): the workers encode the base tiles, and the writer makes the
-                // overview tiles from the staging file's strips as the blocks complete
-                // them (a resume's blocks done are in it already), if that fits in its
-                // share of the budget.
-                None => {
-                    feed = OverviewFeed::new(
-                        size,
-                        spec.output_type,
-                        &spec.cog,
-                        job.block_size,
-                        tiles_budget,
-                        FeedFrom::Staging,
-                    )?;
-                    if let Some(f) = feed.as_mut() {
-                        for &d in &done {
-                            let Some(pb) = plan.blocks.get(d) else {
-                                continue;
-                            };
-                            if f.filled(pb.output_window(&plan.window)).is_err() {
-                                feed = None;
-                                break;
-                            }
-                        }
-                    }
-                    match feed {
-                        Some(_) => BlockTiles::base_only(
-                            size,
-                            spec.output_type,
-                            &spec.cog,
-                            job.block_size,
-                            at,
-                        )?,
-                        None => None,
-                    }
-                }
-            }
-        }
-        // A shard's workers encode into its pack (their blocks' tiles are all its own).
-        (None, _, _)
-            if job.shard.is_some()
-                && done.len() < owned.len()
-                && job.encode_on_workers
-                && room_for_worker_tiles(&spec) =>
-        {
-            BlockTiles::for_pack(
-                (spec.width, spec.height),
-                spec.output_type,
-                &spec.cog,
-                job.block_size,
-                &pack_temporary_path(&pack_path(&paths.staging)),
-            )?
-        }
-        _ => None,
-    }
-    .map(|t| match tiles_only {
-        true => t,
-        false => t.with_encoders(encoder_slots),
-    });
+    let (block_tiles, mut feed) = tiling.open(OpenTiles {
+        job,
+        paths: &paths,
+        spec: &spec,
+        plan: &plan,
+        recorded: &recorded_tiles,
+        done: &done,
+        streaming: stream.is_some(),
+        owned: owned.len(),
+    })?;
     let mut empty_done = Vec::new();
     if let (true, Some(t)) = (tiles_only, block_tiles.as_ref()) {
-        (done, empty_done) = verify_in_store(&opened.done, &plan, spec.output_type, t);
-        // The feed's strips of the blocks done go first (from their kept base tiles).
-        if let Some(f) = feed.as_mut() {
-            for pb in done.iter().filter_map(|&d| plan.blocks.get(d)) {
-                f.filled(pb.output_window(&plan.window))?;
-            }
-        }
-        if !opened.done.is_empty() {
-            let failed = opened.done.len() - done.len();
-            progress.note(&resumed_note(
-                done.len(),
-                owned.len(),
-                failed,
-                "are not whole in the tile store",
-            ));
-        }
+        (done, empty_done) = resume_from_store(
+            &opened.done,
+            &plan,
+            &spec,
+            owned.len(),
+            (t, feed.as_mut()),
+            progress,
+        )?;
     }
-    if let Some(kept) = block_tiles.as_ref().map(BlockTiles::kept) {
-        if kept.tiles + kept.dropped > 0 {
-            progress.note(&format!(
-                "resuming: {} tile(s) of the tile store kept{}",
-                kept.tiles,
-                if kept.dropped > 0 {
-                    format!(
-                        "; {} recorded tile(s) failed verification and are made again",
-                        kept.dropped
-                    )
-                } else {
-                    String::new()
-                }
-            ));
-        }
+    if let Some(t) = block_tiles.as_ref() {
+        note_kept(t, progress);
     }
     marks.mark(&format!(
         "staging output and journal open: staged in the {staged}"
