@@ -1076,6 +1076,52 @@ fn a_tile_store_finish_next_to_all_nodata_blocks_is_the_staging_files() {
     }
 }
 
+/// A render that would be staged in its tile store alone but for `--memory` (blocks of
+/// 2048 on an odd-sized DEM: the plan leaves the writer no room for the feed's strip or an
+/// encoder) says so in a note, and is the same bytes; with a larger budget it is staged in
+/// the store and prints no such note.
+#[test]
+fn a_render_short_of_memory_for_the_tile_store_says_so() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let dem = dir.path().join("pad.tif");
+    let o = Command::new("gdal_translate")
+        .args([
+            "-q",
+            "-srcwin",
+            "-300",
+            "0",
+            "2301",
+            "1901",
+            "-a_nodata",
+            "-9999",
+        ])
+        .arg(dem_path("N44E005.hgt"))
+        .arg(&dem)
+        .output()
+        .expect("run gdal_translate");
+    assert!(o.status.success(), "gdal_translate: {o:?}");
+    let note = "staged in a GeoTIFF, not in the tile store alone: --memory leaves the writer";
+    let mut bytes = Vec::new();
+    for (memory, short) in [("1024", true), ("4096", false)] {
+        let out = dir.path().join(format!("m{memory}.tif"));
+        let args = ["--block", "2048", "--radius", "20", "--memory", memory];
+        let o = ao_command(&dem, &out, &args)
+            .env("TERRAIN_AO_TIMINGS", "1")
+            .output()
+            .expect("run terrain-ao");
+        let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "--memory {memory}: {stderr}");
+        assert_eq!(stderr.contains(note), short, "--memory {memory}: {stderr}");
+        let staged = match short {
+            true => "staged in the staging GeoTIFF",
+            false => "staged in the tile store",
+        };
+        assert!(stderr.contains(staged), "--memory {memory}: {stderr}");
+        bytes.push(std::fs::read(&out).expect("COG"));
+    }
+    assert!(bytes[0] == bytes[1], "the two budgets gave different files");
+}
+
 /// Starting over (another render of the same output) removes the tile store that a killed
 /// render staged in it left, also when the new render uses none (blocks that are not whole
 /// tiles): its disk space is not held until the finish.

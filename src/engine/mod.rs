@@ -227,6 +227,13 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     let size = (window.width, window.height);
     let tiling = TileStaging::plan(job, &paths, &mem, pool.current_num_threads(), size);
     let (tiles_only, staged) = (tiling.tiles_only, tiling.staged());
+    if tiling.short_of_memory {
+        progress.note(
+            "staged in a GeoTIFF, not in the tile store alone: --memory leaves the writer no \
+             room for an encoder or the overview feed's strip (a larger --memory or a \
+             smaller --block avoids it)",
+        );
+    }
     let mut fp = fingerprint(job, &src, &plan, staged)?;
     let spec = OutputSpec {
         path: job.output.clone(),

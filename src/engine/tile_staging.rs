@@ -32,6 +32,9 @@ pub(crate) struct TileStaging {
     pub tiles_only: bool,
     /// Whether (odd sizes, tiles only) the overview feed decodes the store's base tiles.
     feed_from_store: bool,
+    /// Whether the render would be staged in its tile store alone but for the memory
+    /// budget (no room for an encoder's state, or for the feed's decoded strip).
+    pub short_of_memory: bool,
 }
 
 /// What [`TileStaging::open`] needs of the render.
@@ -84,19 +87,21 @@ impl TileStaging {
         let every_tile = BlockTiles::make_every_tile(size, ot, cog, block);
         let feed_from_store =
             !every_tile && OverviewFeed::fits(size, ot, cog, block, writer_budget, FeedFrom::Store);
-        let tiles_only = encoder_slots > 0
-            && paths.cog.is_some()
+        let could = paths.cog.is_some()
             && paths.tiles.is_some()
             && job.shard.is_none()
             && job.encode_on_workers
             && job.stage_in_tile_store
             && !job.stream_cog
-            && (every_tile || feed_from_store);
+            && block != 0
+            && block.is_multiple_of(cog.block_size);
+        let tiles_only = could && encoder_slots > 0 && (every_tile || feed_from_store);
         Self {
             encoder_slots,
             writer_budget,
             tiles_only,
             feed_from_store: tiles_only && feed_from_store,
+            short_of_memory: could && !tiles_only,
         }
     }
 
