@@ -1122,6 +1122,38 @@ fn a_render_short_of_memory_for_the_tile_store_says_so() {
     assert!(bytes[0] == bytes[1], "the two budgets gave different files");
 }
 
+/// The file a killed finish left (`OUT.partial.cog.tif`, up to the COG's size) goes when
+/// the next render of the output opens it (before its journal exists), not at its finish.
+#[test]
+fn a_killed_finishs_file_goes_when_the_next_render_starts() {
+    let (dem, args, _) = kill_fixture();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().join("ao.tif");
+    let fin = suffixed(&out, ".partial.cog.tif");
+    std::fs::write(&fin, vec![0u8; 1 << 20]).expect("a stale finishing file");
+    let mut child = ao_command(&dem, &out, &args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn terrain-ao");
+    let t0 = Instant::now();
+    while !journal_of(&out).exists() && child.try_wait().expect("try_wait").is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no journal");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let left = fin.exists();
+    let _ = child.kill();
+    let status = child.wait().expect("wait");
+    assert!(
+        !status.success() && !out.exists(),
+        "the render finished before the check: the fixture is too quick"
+    );
+    assert!(
+        !left,
+        "the stale finishing file outlived the render's start"
+    );
+}
+
 /// Starting over (another render of the same output) removes the tile store that a killed
 /// render staged in it left, also when the new render uses none (blocks that are not whole
 /// tiles): its disk space is not held until the finish.

@@ -8,7 +8,7 @@ use crate::engine::progress::Progress;
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::block_tiles::BlockTiles;
-use crate::io::cog::{Staging, Tile};
+use crate::io::cog::{finishing_path, Staging, Tile};
 use crate::io::journal::{self, Existing, Journal, Manifest};
 use crate::io::sink::{CogOptions, OutputSpec, OutputType};
 use crate::io::source::DemSource;
@@ -102,6 +102,20 @@ pub(crate) fn open_output(
     progress: &dyn Progress,
 ) -> Result<Opened> {
     let jpath = &paths.journal;
+    // The file of a finish that was killed (up to the COG's size) is no run's state: a
+    // finish writes it afresh. It goes now rather than hold its disk space until then.
+    if let Some(cog) = &paths.cog {
+        let fin = finishing_path(cog);
+        match std::fs::remove_file(&fin) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(Error::Io {
+                    path: fin,
+                    cause: e,
+                })
+            }
+            _ => {}
+        }
+    }
     let existing = journal::inspect(jpath, fp)?;
     let refuse = |why: String| Error::Resume {
         output: job.output.clone(),
