@@ -539,6 +539,36 @@ fn spawn_and_kill(dem: &Path, out: &Path, args: &[&str], when: Kill) -> Killed {
     }
 }
 
+/// Spawns the render, waits until `ready` (or its exit, or a minute: a failure), takes
+/// `look` there, then kills and reaps it. Returns what `look` saw and whether the render
+/// had finished (successfully, or with `OUT` in place) before the kill.
+fn look_then_kill<R>(
+    dem: &Path,
+    out: &Path,
+    args: &[&str],
+    ready: impl Fn() -> bool,
+    look: impl FnOnce() -> R,
+) -> (R, bool) {
+    let mut child = ao_command(dem, out, args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn terrain-ao");
+    let t0 = Instant::now();
+    while !ready() && child.try_wait().expect("try_wait").is_none() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "`{}` never got ready",
+            describe(dem, out, args)
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let seen = look();
+    let _ = child.kill();
+    let status = child.wait().expect("wait for terrain-ao");
+    (seen, status.success() || out.exists())
+}
+
 /// The state a kill must leave: no final output; a journal only next to a staging file, with
 /// only blocks that the staging file really holds.
 /// Checks the state a kill left and returns how a journaled block fails to read back, if one
@@ -1131,21 +1161,15 @@ fn a_killed_finishs_file_goes_when_the_next_render_starts() {
     let out = dir.path().join("ao.tif");
     let fin = suffixed(&out, ".partial.cog.tif");
     std::fs::write(&fin, vec![0u8; 1 << 20]).expect("a stale finishing file");
-    let mut child = ao_command(&dem, &out, &args)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn terrain-ao");
-    let t0 = Instant::now();
-    while !journal_of(&out).exists() && child.try_wait().expect("try_wait").is_none() {
-        assert!(t0.elapsed() < Duration::from_secs(60), "no journal");
-        std::thread::sleep(Duration::from_millis(1));
-    }
-    let left = fin.exists();
-    let _ = child.kill();
-    let status = child.wait().expect("wait");
+    let (left, finished) = look_then_kill(
+        &dem,
+        &out,
+        &args,
+        || journal_of(&out).exists(),
+        || fin.exists(),
+    );
     assert!(
-        !status.success() && !out.exists(),
+        !finished,
         "the render finished before the check: the fixture is too quick"
     );
     assert!(
@@ -1175,20 +1199,14 @@ fn starting_over_removes_an_earlier_renders_tile_store() {
         assert!(store.exists(), "the first render left no tile store");
         // The earlier journal lists blocks already: wait for the new render's staging
         // file instead, made once it has decided to start over.
-        let mut child = ao_command(&dem, &out, &unaligned)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("spawn terrain-ao");
-        let t0 = Instant::now();
-        while !staging_of(&out).exists() && child.try_wait().expect("try_wait").is_none() {
-            assert!(t0.elapsed() < Duration::from_secs(60), "no staging file");
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        let store_left = store.exists();
-        let _ = child.kill();
-        let status = child.wait().expect("wait");
-        if status.success() || out.exists() {
+        let (store_left, finished) = look_then_kill(
+            &dem,
+            &out,
+            &unaligned,
+            || staging_of(&out).exists(),
+            || store.exists(),
+        );
+        if finished {
             eprintln!("attempt {attempt}: the second render finished before the kill");
             continue;
         }

@@ -299,19 +299,7 @@ fn every_tile_made_as_blocks_arrive<T: StreamSample>(
     assert!(store.usable(), "{what}: every put succeeded");
     let grid = grid_for(size, output_type, cog);
     assert_eq!(store.store.len(), grid.total(), "{what}: every tile made");
-    let reference = TileFile::unnamed_in(dir.path()).unwrap();
-    let style = style_for::<T>(output_type, cog);
-    make_tiles(
-        &grid,
-        &style,
-        &image,
-        &NoStoredTiles,
-        &|_| true,
-        1,
-        &reference,
-        &|_| {},
-    )
-    .unwrap();
+    let reference = reference_tiles(&grid, &style_for::<T>(output_type, cog), &image, dir.path());
     for key in reference.keys() {
         assert!(
             store.store.get(key).unwrap() == reference.get(key).unwrap(),
@@ -363,4 +351,27 @@ fn overviews_made_as_blocks_arrive_are_the_finishs_at_any_size() {
         cells,
         TileData::F32,
     );
+}
+
+/// Every tile of `grid` made from `image` by the staging file's finish ([`make_tiles`]), in
+/// an unnamed store in `dir`: the reference the stores' other feeders are compared with.
+pub(crate) fn reference_tiles<T: Sample>(
+    grid: &TileGrid,
+    style: &TileStyle<T>,
+    image: &dyn BaseCells<T>,
+    dir: &std::path::Path,
+) -> TileFile {
+    let reference = TileFile::unnamed_in(dir).unwrap();
+    make_tiles(
+        grid,
+        style,
+        image,
+        &NoStoredTiles,
+        &|_| true,
+        1,
+        &reference,
+        &|_| {},
+    )
+    .unwrap();
+    reference
 }

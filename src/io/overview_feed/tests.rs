@@ -2,11 +2,11 @@ use std::collections::HashSet;
 use std::sync::mpsc;
 
 use super::*;
-use crate::io::block_tiles::tests::{f32_image, u8_image};
+use crate::io::block_tiles::tests::{f32_image, reference_tiles, u8_image};
 use crate::io::block_tiles::TilesAt;
 use crate::io::cog::{Tile, TileData};
-use crate::io::tiff::tiling::{make_tiles, BaseCells, NoStoredTiles};
-use crate::io::tile_store::{TileFile, TileKey};
+use crate::io::tiff::tiling::BaseCells;
+use crate::io::tile_store::TileKey;
 
 /// One band of `width` columns, row-major: the whole image (the reference's cells), or a
 /// staging file in memory (nodata until a block's cells are written into it).
@@ -134,18 +134,7 @@ fn feed_case<T: StreamSample + GdalType>(
     assert!(feed.is_complete(), "{what}: every strip went through");
     assert!(store.usable(), "{what}: every put succeeded");
     let grid = super::super::block_tiles::grid_for(size, output_type, cog);
-    let reference = TileFile::unnamed_in(dir.path()).unwrap();
-    make_tiles(
-        &grid,
-        &style_for::<T>(output_type, cog),
-        &image,
-        &NoStoredTiles,
-        &|_| true,
-        1,
-        &reference,
-        &|_| {},
-    )
-    .unwrap();
+    let reference = reference_tiles(&grid, &style_for::<T>(output_type, cog), &image, dir.path());
     assert!(grid.levels() > 2, "{what}: overviews to make");
     let mut base_missing = 0;
     for key in reference.keys() {
