@@ -232,3 +232,113 @@ fn parts_of_different_renders_are_refused() {
     let msg = assemble_refused(&parts, &dir.path().join("o.tif"), "another render");
     assert_eq!(msg.lines().count(), 1, "{msg}");
 }
+
+/// The shard weights' estimate of a block's valid cells (`DemSource::estimate_valid_cells`)
+/// is exact for blocks wholly valid or wholly nodata, whatever the input's layout: tiles of
+/// 256 and of 16, strips of one row, and with overviews (which GDAL samples instead).
+#[test]
+fn block_weights_are_exact_for_whole_blocks_in_every_layout() {
+    use gdal::raster::{Buffer, RasterCreationOptions};
+    use terrain_ao::io::source::DemSource;
+    use terrain_ao::Window;
+    let dir = tempfile::tempdir().unwrap();
+    let (n, block) = (3072usize, 1024usize);
+    // Nodata in the top-left 2 x 1 blocks; elsewhere valid but for a disk of nodata inside
+    // the bottom-right block (a mixed block).
+    let mut z = vec![0f32; n * n];
+    for r in 0..n {
+        for c in 0..n {
+            let (dr, dc) = (r as f64 - 2560.0, c as f64 - 2560.0);
+            z[r * n + c] = if (c < 2 * block && r < block) || dr * dr + dc * dc < 300.0 * 300.0 {
+                -9999.0
+            } else {
+                ((r * 7 + c * 3) % 200) as f32
+            };
+        }
+    }
+    let base = dir.path().join("base.tif");
+    {
+        let drv = gdal::DriverManager::get_driver_by_name("GTiff").unwrap();
+        let opts =
+            RasterCreationOptions::from_iter(["TILED=YES", "BLOCKXSIZE=256", "BLOCKYSIZE=256"]);
+        let mut ds = drv
+            .create_with_band_type_with_options::<f32, _>(&base, n, n, 1, &opts)
+            .unwrap();
+        ds.set_geo_transform(&[500_000.0, 1.0, 0.0, 5_000_000.0, 0.0, -1.0])
+            .unwrap();
+        let mut b = ds.rasterband(1).unwrap();
+        b.set_no_data_value(Some(-9999.0)).unwrap();
+        b.write((0, 0), (n, n), &mut Buffer::new((n, n), z.clone()))
+            .unwrap();
+    }
+    let layouts: [(&str, &[&str]); 3] = [
+        (
+            "tiles16.tif",
+            &[
+                "-co",
+                "TILED=YES",
+                "-co",
+                "BLOCKXSIZE=16",
+                "-co",
+                "BLOCKYSIZE=16",
+            ],
+        ),
+        ("strips.tif", &["-co", "TILED=NO", "-co", "BLOCKYSIZE=1"]),
+        ("overviews.tif", &["-co", "TILED=YES"]),
+    ];
+    let mut paths = vec![base.clone()];
+    for (name, args) in layouts {
+        let p = dir.path().join(name);
+        common::gdal_convert("gdal_translate", args, &base, &p);
+        paths.push(p);
+    }
+    common::gdal_tool(
+        "gdaladdo",
+        &[
+            "-r",
+            "nearest",
+            paths[3].to_str().unwrap(),
+            "2",
+            "4",
+            "8",
+            "16",
+        ],
+    );
+    for path in &paths {
+        let src = DemSource::open(path, 1, 1.0).unwrap();
+        let mut one_by_one = Vec::new();
+        for br in 0..n / block {
+            for bc in 0..n / block {
+                let w = Window {
+                    col: bc * block,
+                    row: br * block,
+                    width: block,
+                    height: block,
+                };
+                let valid = (0..block)
+                    .flat_map(|r| (0..block).map(move |c| (r, c)))
+                    .filter(|&(r, c)| z[(w.row + r) * n + w.col + c] != -9999.0)
+                    .count() as u64;
+                let est = src.estimate_valid_cells(w).unwrap();
+                one_by_one.push((w, est));
+                let what = format!("{} block ({bc}, {br}): {est} of {valid}", path.display());
+                match valid {
+                    0 => assert_eq!(est, 0, "{what}"),
+                    v if v == w.cells() as u64 => assert_eq!(est, v, "{what}"),
+                    _ => assert!(est <= w.cells() as u64, "{what}"),
+                }
+            }
+        }
+        // On threads of their own, the same estimates in the same order.
+        let windows: Vec<Window> = one_by_one.iter().map(|&(w, _)| w).collect();
+        let expect: Vec<u64> = one_by_one.iter().map(|&(_, e)| e).collect();
+        for threads in [1, 2, 4, 64] {
+            assert_eq!(
+                src.estimate_valid_cells_of(&windows, threads).unwrap(),
+                expect,
+                "{} on {threads} threads",
+                path.display()
+            );
+        }
+    }
+}

@@ -202,11 +202,9 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         None => 0..plan.len(),
         Some(shard) => {
             shard.check_blocks(plan.len())?;
-            let weights = plan
-                .blocks
-                .iter()
-                .map(|b| src.estimate_valid_cells(b.block.core))
-                .collect::<Result<Vec<u64>>>()?;
+            let cores: Vec<crate::grid::Window> =
+                plan.blocks.iter().map(|b| b.block.core).collect();
+            let weights = src.estimate_valid_cells_of(&cores, pool.current_num_threads())?;
             shard_range(&weights, shard)
         }
     };
