@@ -67,7 +67,8 @@ if [ -n "${BENCH_OUTPUT_ASSEMBLE:-}" ]; then
   make_dem "$n" "$dem"
   echo
   echo "assemble of 4 shards of $n x $n (ao --quality fast), against cp of what it reads:"
-  echo "  (shards_s: the 4 shards one after the other; packs: the shards' tile packs, parts: their part files)"
+  echo "  (shards_s: the 4 shards one after the other; packs: the shards' tile packs, parts: their part files, if any;"
+  echo "   shards_mb: what the shards left in their directory)"
   for run in $(seq 1 "${BENCH_OUTPUT_RUNS:-1}"); do
   for bin in $BENCH_OUTPUT_BINS; do
     parts=$tmp/parts; rm -rf "$parts" "$tmp/assembled.tif" "$tmp/copy"; mkdir -p "$tmp/copy"
@@ -76,11 +77,15 @@ if [ -n "${BENCH_OUTPUT_ASSEMBLE:-}" ]; then
       "$bin" ao "$dem" "$parts" --quality fast --shard "$i/4" -q 2>/dev/null || "$bin" ao "$dem" "$parts" --quality fast --shard "$i/4" > /dev/null 2>&1
     done
     e=$(date +%s.%N); shards_s=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.2f", e - s }')
-    tif_bytes=$(cat "$parts"/*.tif | wc -c)
+    # Shards of blocks of whole tiles leave no part files, only their packs.
+    tif_bytes=$( (cat "$parts"/*.tif 2>/dev/null || true) | wc -c)
     pack_bytes=$( (cat "$parts"/*.tiles 2>/dev/null || true) | wc -c)
     sync
-    s=$(date +%s.%N); cp "$parts"/*.tif "$tmp/copy/"; sync; e=$(date +%s.%N)
-    cp_parts=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.3f", e - s }')
+    cp_parts=0
+    if [ "$tif_bytes" -gt 0 ]; then
+      s=$(date +%s.%N); cp "$parts"/*.tif "$tmp/copy/"; sync; e=$(date +%s.%N)
+      cp_parts=$(awk -v s="$s" -v e="$e" 'BEGIN { printf "%.3f", e - s }')
+    fi
     cp_packs=0
     if [ "$pack_bytes" -gt 0 ]; then
       s=$(date +%s.%N); cp "$parts"/*.tiles "$tmp/copy/"; sync; e=$(date +%s.%N)
@@ -89,8 +94,9 @@ if [ -n "${BENCH_OUTPUT_ASSEMBLE:-}" ]; then
     rm -rf "$tmp/copy"
     s=$(date +%s.%N); "$bin" assemble "$parts" "$tmp/assembled.tif" > /dev/null 2>&1; sync; e=$(date +%s.%N)
     out_bytes=$(wc -c < "$tmp/assembled.tif")
-    awk -v b="$bin" -v s="$s" -v e="$e" -v cpt="$cp_parts" -v cpk="$cp_packs" -v tb="$tif_bytes" -v pb="$pack_bytes" -v ob="$out_bytes" -v sh="$shards_s" \
-      'BEGIN { t = e - s; printf "  %-40s shards_s %6.2f  assemble %.3f s (%4.0f MB/s of output)  cp parts %.3f s (%.0f MB)  cp packs %.3f s (%.0f MB)  assemble/cp-of-packs %.1fx\n", b, sh, t, ob / t / 1e6, cpt, tb / 1e6, cpk, pb / 1e6, (cpk > 0 ? t / cpk : 0) }'
+    dir_bytes=$(du -sb "$parts" | cut -f1)
+    awk -v b="$bin" -v s="$s" -v e="$e" -v cpt="$cp_parts" -v cpk="$cp_packs" -v tb="$tif_bytes" -v pb="$pack_bytes" -v ob="$out_bytes" -v sh="$shards_s" -v db="$dir_bytes" \
+      'BEGIN { t = e - s; printf "  %-40s shards_s %6.2f  shards_mb %4.0f  assemble %.3f s (%4.0f MB/s of output)  cp parts %.3f s (%.0f MB)  cp packs %.3f s (%.0f MB)  assemble/cp-of-packs %.1fx\n", b, sh, db / 1e6, t, ob / t / 1e6, cpt, tb / 1e6, cpk, pb / 1e6, (cpk > 0 ? t / cpk : 0) }'
   done
   done
 fi

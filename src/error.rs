@@ -228,6 +228,20 @@ pub enum Error {
         /// The number of shards.
         count: usize,
     },
+    /// The tile pack of a shard staged in its tile store alone (which leaves no part file)
+    /// is gone, damaged or made under another journal.
+    #[error(
+        "tile pack {} is missing or not the one its journal made: re-run shard {index}/{count}",
+        .path.display()
+    )]
+    MissingPack {
+        /// The tile pack.
+        path: PathBuf,
+        /// The shard's index.
+        index: usize,
+        /// The number of shards.
+        count: usize,
+    },
     /// A stage of the engine stopped or panicked without an error of its own: a bug, not
     /// a problem with the input or the output.
     #[error("internal error in the {stage}: {message}")]

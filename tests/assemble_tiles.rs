@@ -3,7 +3,9 @@
 //! those straddling shards, and the COG is the single render's byte for byte, whatever the
 //! block size (aligned with the tiles or not, shards splitting block rows), tile size, odd
 //! raster sizes (overview ratios above 2), output type, overviews and codec; with the packs
-//! gone (the fallback: every tile made from the part files) it is the same again. A pack
+//! gone (the fallback: every tile made from the part files) it is the same again; shards
+//! of blocks of whole tiles leave no part file at all (their packs are sealed from their
+//! tile stores). A pack
 //! that does not belong to its journal is not used; a damaged one is an error naming it,
 //! with nothing written; a complete shard run again keeps its valid pack, or writes a
 //! missing one.
@@ -152,13 +154,30 @@ fn assembled_from_packs_or_from_parts_alone_it_is_the_single_render() {
             "{what}: differs from the single render"
         );
 
-        // Shards whose workers encoded their base tiles into the packs: the same packs'
-        // tiles, the same bytes.
+        // Shards whose workers encoded their tiles as the blocks came: the same packs'
+        // tiles, the same bytes. With blocks of whole tiles they are staged in their tile
+        // stores alone and leave their packs and journals only (no part file, no store).
         let parts_w = dir.path().join("parts-workers");
         let _ = std::fs::remove_dir_all(&parts_w);
         for i in 0..shard_count {
             shard_with(&dem, &parts_w, &args, i, shard_count, true);
         }
+        let value = |flag: &str, default: usize| {
+            args.windows(2)
+                .find(|a| a[0] == flag)
+                .map_or(default, |a| a[1].parse().unwrap())
+        };
+        let aligned = value("--block", 1024) % value("--blocksize", 512) == 0;
+        let left: Vec<String> = std::fs::read_dir(&parts_w)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| !n.ends_with(".journal") && !n.ends_with(".tiles"))
+            .collect();
+        assert_eq!(
+            left.is_empty(),
+            aligned,
+            "{what}: files besides the journals and packs: {left:?}"
+        );
         let assembled_w = dir.path().join("assembled-workers.tif");
         let _ = std::fs::remove_file(&assembled_w);
         let o = assemble(&parts_w, &assembled_w);

@@ -342,3 +342,138 @@ fn block_weights_are_exact_for_whole_blocks_in_every_layout() {
         }
     }
 }
+
+/// The files of `parts` (names), sorted.
+fn files_of(parts: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(parts)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    v.sort();
+    v
+}
+
+/// With blocks of whole tiles a shard is staged in its tile store alone: it leaves its
+/// journal and tile pack, no part file and no store; killed, it resumes from the store; run
+/// again complete, it keeps its pack; with its pack gone, assemble names it and a re-run
+/// makes it again. Every assembly is the single render's file byte for byte, as is the
+/// assembly of shards staged in part files (`TERRAIN_AO_WORKER_TILES=staged`). The DEM is
+/// odd-sized (2401², overview ratios above 2) with a nodata collar wider than a block (so
+/// the pack has the nodata tiles of all-nodata blocks, which no worker stores).
+#[test]
+fn a_shard_staged_in_its_tile_store_leaves_only_its_pack_and_resumes() {
+    let Some(hgt) = common::shared_dem("N44E005.hgt") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let dem = dir.path().join("collar.tif");
+    common::gdal_convert(
+        "gdal_translate",
+        &[
+            "-q",
+            "-srcwin",
+            "-600",
+            "-600",
+            "2401",
+            "2401",
+            "-a_nodata",
+            "-32768",
+        ],
+        &hgt,
+        &dem,
+    );
+    let args = ["--radius", "20", "--block", "512", "--blocksize", "256"];
+    let single = dir.path().join("single.tif");
+    run_ok(ao(&dem, &single, &args).arg("--quiet"));
+    let same_file = |a: &Path, b: &Path| std::fs::read(a).unwrap() == std::fs::read(b).unwrap();
+    let parts = dir.path().join("parts");
+    let shard = |i: usize| {
+        let mut c = ao(&dem, &parts, &args);
+        c.args(["--shard", &format!("{i}/2")])
+            .args(["--checkpoint-secs", "0", "--threads", "1"]);
+        c
+    };
+    let stem = |i: usize| format!("part-0000{i}-of-00002");
+    run_ok(&mut shard(0));
+    assert_eq!(
+        files_of(&parts),
+        [format!("{}.journal", stem(0)), format!("{}.tiles", stem(0))],
+        "a complete shard's files"
+    );
+    // Shard 1 killed part-way: its store and journal stay for the resume, and assemble
+    // names the shard to re-run.
+    let mut child = shard(1)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let journal = parts.join(format!("{}.journal", stem(1)));
+    let t = std::time::Instant::now();
+    while t.elapsed() < Duration::from_secs(20) {
+        let done = std::fs::read_to_string(&journal)
+            .map(|j| j.lines().filter(|l| l.starts_with("done ")).count())
+            .unwrap_or(0);
+        if done >= 2 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    let status = child.wait().unwrap();
+    let out = dir.path().join("assembled.tif");
+    if !status.success() {
+        assert!(parts.join(format!("{}.partial.tiles", stem(1))).exists());
+        assemble_refused(&parts, &out, "re-run shard 1");
+    }
+    let stderr = run_ok(&mut shard(1));
+    if !status.success() {
+        assert!(!stderr.contains(" 0 resumed"), "{stderr}");
+    }
+    assert!(
+        files_of(&parts)
+            .iter()
+            .all(|f| !f.ends_with(".tif") && !f.contains("partial")),
+        "{:?}",
+        files_of(&parts)
+    );
+    run_ok(assemble(&parts, &out).arg("--quiet"));
+    assert!(same_file(&out, &single), "assembled from the packs");
+
+    // Run again complete: nothing computed, the pack kept as it is.
+    use std::os::unix::fs::MetadataExt;
+    let pack0 = parts.join(format!("{}.tiles", stem(0)));
+    let before = std::fs::metadata(&pack0).unwrap();
+    let stderr = run_ok(&mut shard(0));
+    assert!(
+        stderr.contains("already done") && stderr.contains(" 0 computed"),
+        "{stderr}"
+    );
+    let after = std::fs::metadata(&pack0).unwrap();
+    assert_eq!(
+        (before.ino(), before.mtime_nsec()),
+        (after.ino(), after.mtime_nsec())
+    );
+    // Its pack gone (or another render's): named, then made again by a re-run.
+    std::fs::remove_file(&pack0).unwrap();
+    std::fs::remove_file(&out).unwrap();
+    assemble_refused(&parts, &out, "re-run shard 0/2");
+    let stderr = run_ok(&mut shard(0));
+    assert!(stderr.contains(" 0 resumed"), "{stderr}");
+    run_ok(assemble(&parts, &out).arg("--quiet"));
+    assert!(same_file(&out, &single), "assembled after the re-run");
+
+    // Staged in part files, as shards of blocks that do not hold whole tiles are: the
+    // same COG.
+    let staged = dir.path().join("staged");
+    for i in 0..2 {
+        run_ok(
+            ao(&dem, &staged, &args)
+                .args(["--shard", &format!("{i}/2"), "--quiet"])
+                .env("TERRAIN_AO_WORKER_TILES", "staged"),
+        );
+    }
+    assert!(staged.join(format!("{}.tif", stem(1))).exists());
+    let out = dir.path().join("staged.tif");
+    run_ok(assemble(&staged, &out).arg("--quiet"));
+    assert!(same_file(&out, &single), "assembled from part files");
+}

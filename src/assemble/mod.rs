@@ -1,23 +1,27 @@
-//! Assembling a sharded render: the part files and journals that `ao --shard I/N` left in a
-//! shared directory become one COG.
+//! Assembling a sharded render: the journals, tile packs and part files that `ao --shard
+//! I/N` left in a shared directory become one COG.
 //!
 //! Checks, before any output is written: every shard 0..N-1 has its journal, all journals
-//! carry the same manifest (inputs, parameters, plan; only their shard differs), the
-//! shards' block runs partition the plan, and every block is recorded done exactly once.
-//! Missing shards, blocks or part files are named, with the shard to re-run; the output may
+//! carry the same manifest (inputs, parameters, plan; only their shard and staging differ),
+//! the shards' block runs partition the plan, and every block is recorded done exactly
+//! once. Missing shards, blocks, part files or packs are named, with the shard to re-run;
+//! the output may
 //! be no part file, nor have an interrupted render's partial files beside it (they are that
 //! render's to resume), and is locked as a render's is ([`crate::io::guard`]).
 //!
 //! Then the COG is laid out from tiles that are already encoded. Each shard left a **tile
-//! pack** beside its part file ([`pack_path`]): the tiles wholly its own, base and overviews,
-//! encoded once by the shard. Packs are used only if they belong to their journal (source
-//! digest); their tiles are copied undecoded, each checked against its checksum (a damaged
-//! one is an error naming the pack: re-running that complete shard only rewrites it). The
-//! tiles no pack holds (overview tiles straddling shards and the levels above them, or
-//! every tile of a shard without a valid pack, e.g. from an older terrain-ao) are made with
-//! [`crate::io::tiff::tiling`]: from the tiles of the level below, decoded from a pack or
-//! made before, and from the part files' cells, each block checked against its journal
-//! (`io::staged_cells`). Creation options and provenance are the shards' manifest's
+//! pack** ([`pack_path`]): the tiles wholly its own, base and overviews, encoded once by the
+//! shard. Packs are used only if they belong to their journal (source digest); their tiles
+//! are copied undecoded, each checked against its checksum (a damaged one is an error
+//! naming the pack). The tiles no pack holds (overview tiles straddling shards and the
+//! levels above them, or every tile of a shard without a valid pack, e.g. from an older
+//! terrain-ao) are made with [`crate::io::tiff::tiling`]: from the tiles of the level
+//! below, decoded from a pack or made before, and from the part files' cells, each block
+//! checked against its journal (`io::staged_cells`). A shard staged in its tile store alone
+//! (blocks of whole tiles: its journal says so) left no part file, only its pack, which
+//! must then be valid (else [`Error::MissingPack`] names the shard to re-run); a shard
+//! staged in a part file needs it (re-running that complete shard only rewrites its pack).
+//! The COG is georeferenced as the journals record the input (geotransform and CRS). Creation options and provenance are the shards' manifest's
 //! (`--compress`, `--blocksize`, ... are the render's, not the assembly's); the COG is the
 //! same, byte for byte, as a single-process render of the plan. Memory does not grow with
 //! the output's width: per tile being made, its source window and the tiles it reads, a
@@ -25,14 +29,12 @@
 
 mod pack;
 
-pub(crate) use pack::write_shard_pack;
+pub(crate) use pack::{pack_digest, write_shard_pack, PackFrom};
 pub use pack::{pack_path, PackReport};
 
 use std::collections::{BTreeMap, HashMap};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
-
-use gdal::Dataset;
 
 use crate::engine::Progress;
 use crate::engine::{cog_phase, cog_written_files, lock_path, part_stem};
@@ -41,15 +43,15 @@ use crate::grid::GeoTransform;
 use crate::io::block_tiles::{copy_cog, FinishPlan};
 use crate::io::cog::{cog_tags_for, finish_encoded, staging_path};
 use crate::io::cog_stream::StreamSample;
+use crate::io::guard;
 use crate::io::journal::{self, Contents, Manifest};
 use crate::io::sink::{self, OutputSpec, OutputType};
 use crate::io::staged_cells::{Part as PartFile, PartCells};
 use crate::io::tiff::from_staging::spill_dir_of;
 use crate::io::tiff::tiling::{make_tiles, StoredTiles, TileGrid};
 use crate::io::tile_store::{TileFile, TileKey};
-use crate::io::{gdal_message, guard};
 use crate::plan::{BlockPlan, Shard};
-use pack::{grid_of, pack_digest, plan_of, style_of};
+use pack::{grid_of, plan_of, style_of};
 
 /// What assembling did.
 #[derive(Debug, Clone, Default)]
@@ -185,10 +187,15 @@ pub fn assemble(
             },
         );
     }
-    // Same render everywhere, the shard aside.
-    let common = |c: &Contents| Manifest {
-        shard: None,
-        ..c.manifest.clone()
+    // Same render everywhere, the shard aside, and how each shard was staged (which only
+    // says whether it left a part file: see below).
+    let common = |c: &Contents| {
+        let mut m = Manifest {
+            shard: None,
+            ..c.manifest.clone()
+        };
+        m.plan.staged = journal::Staged::GeoTiff;
+        m
     };
     let first = &parts[&0];
     let manifest = common(&first.contents);
@@ -261,19 +268,33 @@ pub fn assemble(
     }
 
     let part_path = |s: Shard| dir.join(format!("{}.tif", part_stem(s)));
-    // Every part file is there, none of them (nor their journals) is a file written here,
-    // and no other run writes this output; all before anything is written.
+    // Every shard has its part file, or (staged in its tile store alone, it made none) a
+    // pack of its journal; none of them (nor their journals) is a file written here, and
+    // no other run writes this output; all before anything is written.
     let mut reads = guard::Reads::default();
     for p in parts.values() {
         let tif = part_path(p.shard);
-        if std::fs::metadata(&tif).is_err() {
-            return Err(Error::MissingPart {
-                path: tif,
-                index: p.shard.index,
-                count: p.shard.count,
-            });
+        let pack = pack_path(&tif);
+        let packed = p.contents.manifest.plan.staged == journal::Staged::Tiles;
+        match packed {
+            false if std::fs::metadata(&tif).is_ok() => reads.add_raster(&tif, "part file"),
+            false => {
+                return Err(Error::MissingPart {
+                    path: tif,
+                    index: p.shard.index,
+                    count: p.shard.count,
+                })
+            }
+            true if !pack_of_journal(&pack, &p.contents)? => {
+                return Err(Error::MissingPack {
+                    path: pack,
+                    index: p.shard.index,
+                    count: p.shard.count,
+                })
+            }
+            true => {}
         }
-        reads.add_raster(&tif, "part file");
+        reads.add(&pack, format!("the tile pack {}", pack.display()));
         reads.add(&p.journal, format!("the part file {}", p.journal.display()));
     }
     // Nor is any file the shards were rendered from (the DEM, its VRT's sources, masks,
@@ -334,25 +355,18 @@ pub fn assemble(
         ));
     }
 
-    // Georeferencing from the first part file.
-    let first_ds = open_part(&part_path(first.shard))?;
-    let gt = GeoTransform(
-        first_ds
-            .geo_transform()
-            .map_err(|e| bad(dir, gdal_message(e)))?,
-    );
+    // Georeferencing as the shards' journals record it: the input's, for the window.
     let spec = OutputSpec {
         path: output.to_path_buf(),
         width: plan.window.width,
         height: plan.window.height,
-        geotransform: gt,
-        projection_wkt: first_ds.projection(),
+        geotransform: GeoTransform(manifest.raster.geotransform).for_window(&plan.window),
+        projection_wkt: manifest.raster.projection_wkt.clone(),
         output_type,
         cog,
         staging: Default::default(),
         provenance: manifest.provenance(),
     };
-    drop(first_ds);
     let job = Job {
         dir,
         spec: &spec,
@@ -397,7 +411,7 @@ impl Job<'_> {
             let Some((store, digest)) = TileFile::open_pack(&path)? else {
                 continue;
             };
-            if digest != pack_digest(&p.contents)? {
+            if digest != pack::pack_digest(&p.contents)? {
                 // Left by another run of this shard: its tiles are made again.
                 continue;
             }
@@ -436,9 +450,12 @@ impl Job<'_> {
         let grid = grid_of(self.manifest);
         let style = style_of::<T>(self.manifest);
         let packs = self.packs(&grid)?;
+        // The cells of the shards that have a part file (the others' tiles, all in their
+        // packs, checked above, are never read from cells: their blocks hold whole tiles).
         let runs = self
             .parts
             .values()
+            .filter(|p| p.contents.manifest.plan.staged != journal::Staged::Tiles)
             .map(|p| {
                 (
                     PartFile {
@@ -548,10 +565,11 @@ impl StoredTiles for Packs {
     }
 }
 
-fn open_part(path: &Path) -> Result<Dataset> {
-    Dataset::open(path).map_err(|e| Error::Open {
-        path: path.to_path_buf(),
-        message: gdal_message(e),
+/// Whether `pack` is a whole pack made under the journal `contents`.
+fn pack_of_journal(pack: &Path, contents: &Contents) -> Result<bool> {
+    Ok(match TileFile::open_pack(pack)? {
+        Some((_, digest)) => digest == pack::pack_digest(contents)?,
+        None => false,
     })
 }
 

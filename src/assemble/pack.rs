@@ -10,12 +10,19 @@
 //! tiles) lie in one of its blocks: also its own, and the same bytes. The assembly makes
 //! the others (those straddling shards, and the levels above).
 //!
-//! **When.** The workers write their tiles into the pack's temporary file as the blocks
-//! come; the rest is made after the shard's last block is journaled (and on a re-run of a
-//! complete shard whose pack is missing or stale), then the pack is sealed. The pack's source digest is that of the shard's journal
-//! ([`pack_digest`]: manifest and block checksums), so a pack left by an earlier run of other
-//! inputs or parameters is never used; a shard that (re)starts computing removes its pack
-//! first. The cells are read from the shard's part file, checked against the journal.
+//! **When.** A shard staged in its tile store alone (blocks of whole tiles) has its workers
+//! append their tiles to its journaled store (`part-I-of-N.partial.tiles`) as the blocks
+//! come; after its last block is journaled it makes the rest from the store
+//! ([`PackFrom::Store`]: the nodata tiles of its all-nodata blocks, which no worker stores,
+//! and its own overview tiles from the stored tiles below them) and seals the store into the
+//! pack. A complete shard run again with its pack there does nothing; with its pack gone, it
+//! is computed again (the store went into the pack). A shard staged in a part file has its
+//! workers write into the pack's temporary file; the rest is made after its last block is
+//! journaled, from the part file's cells checked against the journal ([`PackFrom::Part`];
+//! also on a re-run of a complete shard whose pack is missing or stale), then the pack is
+//! sealed. The pack's source digest is that of the shard's journal ([`pack_digest`]:
+//! manifest and block checksums), so a pack left by an earlier run of other inputs or
+//! parameters is never used; a shard that (re)starts computing removes its pack first.
 
 use std::path::{Path, PathBuf};
 
@@ -23,13 +30,15 @@ use crate::engine::Progress;
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::block_tiles::{grid_for, style_for, FinishPlan};
-use crate::io::cog::LaneHash;
+use crate::io::cog::{LaneHash, Tile};
 use crate::io::cog_stream::StreamSample;
 use crate::io::journal::{Contents, Manifest};
 use crate::io::sink::OutputType;
 use crate::io::staged_cells::{Part, PartCells};
 use crate::io::tiff::overview::Sample;
-use crate::io::tiff::tiling::{make_tiles, NoStoredTiles, TileGrid, TileStyle};
+use crate::io::tiff::tiling::{
+    make_tiles, BaseCells, NoStoredTiles, StoredTiles, TileGrid, TileStyle,
+};
 use crate::io::tile_store::{pack_temporary_path, TileFile, TileKey};
 use crate::plan::BlockPlan;
 
@@ -132,15 +141,25 @@ pub struct PackReport {
     pub kept: bool,
 }
 
+/// Where a shard's pack is made from ([`write_shard_pack`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum PackFrom {
+    /// The part file's cells, and the tiles the workers put in the pack's temporary file.
+    Part,
+    /// The shard's journaled tile store (it has no part file), which holds every base tile
+    /// of its blocks but those of the all-nodata ones, and is sealed into the pack.
+    Store,
+}
+
 /// Writes the pack of the complete shard whose part file is `part` and journal `contents`
 /// (blocks `run` of the plan), unless a pack of this journal is already there, as a progress
-/// phase of its own. `workers` is the pack being written at its temporary name with the
-/// tiles this run's workers encoded as its blocks came ([`crate::io::block_tiles`]: base
-/// tiles and the overview tiles the shard's blocks completed), if they did: only the rest is
-/// made here, on the current rayon pool or fewer of its threads, within `room` bytes
-/// ([`FinishPlan::within`]).
+/// phase of its own. `workers` is the store of the tiles this run's workers encoded as its
+/// blocks came ([`crate::io::block_tiles`]: base tiles and the overview tiles the shard's
+/// blocks completed), if they did: the pack being written at its temporary name, or (`from`
+/// the store) the shard's journaled store. Only the rest is made here, on the current rayon
+/// pool or fewer of its threads, within `room` bytes ([`FinishPlan::within`]).
 pub(crate) fn write_shard_pack(
-    part: &Path,
+    (part, from): (&Path, PackFrom),
     shard_index: usize,
     contents: &Contents,
     (run, room): (std::ops::Range<usize>, usize),
@@ -150,7 +169,14 @@ pub(crate) fn write_shard_pack(
     let path = pack_path(part);
     let tmp = pack_temporary_path(&path);
     let digest = pack_digest(contents)?;
-    if let Some((pack, d)) = TileFile::open_pack(&path)? {
+    // A shard staged in its store always seals it (a valid pack of its journal is found
+    // before it computes anything, `engine::tile_staging::sealed_shard`): its store must
+    // not be left behind.
+    let found = match from {
+        PackFrom::Part => TileFile::open_pack(&path)?,
+        PackFrom::Store => None,
+    };
+    if let Some((pack, d)) = found {
         if d == digest {
             drop(workers);
             let _ = std::fs::remove_file(&tmp);
@@ -161,21 +187,34 @@ pub(crate) fn write_shard_pack(
             });
         }
     }
-    let store = match workers {
-        Some(s) => s,
-        None => {
+    let store = match (workers, from) {
+        (Some(s), _) => s,
+        (None, PackFrom::Part) => {
             let _ = std::fs::remove_file(&tmp);
             TileFile::create_pack(&tmp)?
+        }
+        (None, PackFrom::Store) => {
+            return Err(Error::Internal {
+                stage: "tile pack",
+                message: "a shard staged in its tile store has no store to seal".into(),
+            })
         }
     };
     let manifest = &contents.manifest;
     let how = tile_plan(manifest, room, rayon::current_num_threads());
     let made = how.and_then(|how| {
         let at = (part, shard_index, contents, run, how);
-        how.run(|| match manifest.plan.output_type {
-            OutputType::U8 | OutputType::Rgb { .. } => make_pack::<u8>(at, store, progress),
-            OutputType::U16 => make_pack::<u16>(at, store, progress),
-            OutputType::F32 => make_pack::<f32>(at, store, progress),
+        how.run(|| match (manifest.plan.output_type, from) {
+            (OutputType::U8 | OutputType::Rgb { .. }, PackFrom::Part) => {
+                make_pack::<u8>(at, store, progress)
+            }
+            (OutputType::U16, PackFrom::Part) => make_pack::<u16>(at, store, progress),
+            (OutputType::F32, PackFrom::Part) => make_pack::<f32>(at, store, progress),
+            (OutputType::U8 | OutputType::Rgb { .. }, PackFrom::Store) => {
+                pack_from_store::<u8>(at, store, progress)
+            }
+            (OutputType::U16, PackFrom::Store) => pack_from_store::<u16>(at, store, progress),
+            (OutputType::F32, PackFrom::Store) => pack_from_store::<f32>(at, store, progress),
         })
     });
     let store = match made {
@@ -249,27 +288,125 @@ fn make_pack<T: StreamSample>(
         )],
     )?
     .with_cache_blocks(how.blocks);
-    // The own tiles the workers did not make (they may have made others too: their rule is
-    // the cells', finer than the whole tiles of `own_tiles`).
+    let style = style_of::<T>(manifest);
+    make_rest(
+        (&grid, &own, &style),
+        (&cells, &NoStoredTiles),
+        group,
+        &store,
+        progress,
+    )?;
+    Ok(store)
+}
+
+/// Makes into `store`, as a progress phase, the own tiles (`own`, [`own_tiles`]) it does
+/// not hold: the workers may have made others too (their rule is the cells', finer than
+/// the whole tiles of `own_tiles`). Base tiles come from `base`, the tiles below an
+/// overview tile from `stored` or `store` ([`make_tiles`]).
+fn make_rest<T: Sample>(
+    (grid, own, style): (&TileGrid, &[Vec<bool>], &TileStyle<T>),
+    (base, stored): (&dyn BaseCells<T>, &dyn StoredTiles),
+    group: usize,
+    store: &TileFile,
+    progress: &dyn Progress,
+) -> Result<()> {
+    let wanted = |k| is_own(grid, own, k) && !store.contains(k);
     let count = (0..grid.levels())
         .flat_map(|l| {
             let (cols, rows) = grid.tiles(l);
             (0..rows).flat_map(move |r| (0..cols).map(move |c| (l, c, r)))
         })
-        .filter(|&k| is_own(&grid, &own, k) && !store.contains(k))
+        .filter(|&k| wanted(k))
         .count();
     let cells_per_tile = (grid.tile() * grid.tile()) as u64;
     progress.start("encoding the shard's tiles", count as u64, "tiles");
-    make_tiles(
-        &grid,
-        &style_of::<T>(manifest),
-        &cells,
-        &NoStoredTiles,
-        &|k| is_own(&grid, &own, k) && !store.contains(k),
-        group,
-        &store,
-        &|n| progress.advance(n as u64, n as u64 * cells_per_tile),
-    )?;
+    make_tiles(grid, style, base, stored, &wanted, group, store, &|n| {
+        progress.advance(n as u64, n as u64 * cells_per_tile)
+    })?;
     progress.finish();
+    Ok(())
+}
+
+/// The pack's tiles the workers did not make, from the shard's journaled tile store `store`
+/// alone (blocks `run`): the base tiles of its all-nodata blocks (the only ones the workers
+/// store none of), then its own overview tiles, each from the stored tiles of the level
+/// below; the same bytes as [`make_pack`] makes from the part file.
+fn pack_from_store<T: StreamSample>(
+    (_, _, contents, run, _): PackAt<'_>,
+    store: TileFile,
+    progress: &dyn Progress,
+) -> Result<TileFile> {
+    let manifest = &contents.manifest;
+    let plan = plan_of(manifest)?;
+    let grid = grid_of(manifest);
+    let style = style_of::<T>(manifest);
+    let own = own_tiles(&grid, &plan, &run);
+    let (ot, tile) = (manifest.plan.output_type, grid.tile());
+    // Every block of the run is journaled done; one whose base tiles are not all stored
+    // must be all nodata (its checksum says so), or the store lost it.
+    let mut empty = vec![false; plan.len()];
+    for b in run.clone() {
+        let Some(pb) = plan.blocks.get(b) else {
+            continue;
+        };
+        let w = pb.output_window(&plan.window);
+        let stored = (w.row / tile..=(w.row_end() - 1) / tile)
+            .all(|r| (w.col / tile..=(w.col_end() - 1) / tile).all(|c| store.contains((0, c, r))));
+        if stored {
+            continue;
+        }
+        match contents.checksums.get(&b) {
+            Some(&crc) if crc == Tile::nodata(w, ot).checksum() => empty[b] = true,
+            _ => {
+                return Err(Error::Internal {
+                    stage: "tile pack",
+                    message: format!(
+                        "block {b} is journaled done but its base tiles are not all in the \
+                         shard's tile store"
+                    ),
+                })
+            }
+        }
+    }
+    let nodata = EmptyBlocks {
+        plan: &plan,
+        empty,
+        fill: style.fill(),
+        bands: grid.bands(),
+    };
+    // The base tiles a level-1 tile reads are looked up in `stored` (the store), not made.
+    make_rest(
+        (&grid, &own, &style),
+        (&nodata, &store),
+        1,
+        &store,
+        progress,
+    )?;
     Ok(store)
+}
+
+/// The base cells of a shard staged in its tile store: those of its all-nodata blocks
+/// (`empty`, by block index), read as nodata; any other is an error (its tiles are stored).
+struct EmptyBlocks<'a, T> {
+    plan: &'a BlockPlan,
+    empty: Vec<bool>,
+    fill: T,
+    bands: usize,
+}
+
+impl<T: Copy + Sync> BaseCells<T> for EmptyBlocks<'_, T> {
+    fn read(&self, w: Window) -> Result<Vec<T>> {
+        let bs = self.plan.block_size.max(1);
+        let all_empty = (w.row / bs..=(w.row_end() - 1) / bs).all(|br| {
+            (w.col / bs..=(w.col_end() - 1) / bs)
+                .all(|bc| self.empty.get(br * self.plan.cols + bc) == Some(&true))
+        });
+        match all_empty && w.cells() > 0 {
+            true => Ok(vec![self.fill; w.cells() * self.bands]),
+            false => Err(Error::Internal {
+                stage: "tile pack",
+                message: format!("base cells {w} were read where their tiles were stored"),
+            }),
+        }
+    }
 }

@@ -347,8 +347,8 @@ pub(crate) struct EngineArgs {
     /// Storage of the staging GeoTIFF while rendering: `auto` leaves it uncompressed when
     /// that fits in a quarter of the free disk space (saves the CPU the kernel would lose to
     /// compressing it), `zstd` always compresses it (small disks, slow shared file systems),
-    /// `none` never does. A render staged in its tile store alone (blocks of whole tiles,
-    /// not a shard) writes none: its tiles are already compressed with `--compress`.
+    /// `none` never does. A render or shard staged in its tile store alone (blocks of whole
+    /// tiles) writes none: its tiles are already compressed with `--compress`.
     #[arg(
         long,
         value_parser = named::<StagingCodec>(StagingCodec::NAMES),

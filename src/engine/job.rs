@@ -276,8 +276,8 @@ pub struct OutputPaths {
     /// The journal next to it.
     pub journal: PathBuf,
     /// The render's journaled tile store (`OUT.partial.tiles`: the tiles the workers
-    /// encoded, [`crate::io::block_tiles::TilesAt::Journaled`]), or `None` for a shard (whose
-    /// tiles go into its pack).
+    /// encoded, [`crate::io::block_tiles::TilesAt::Journaled`]); a shard's is
+    /// `part-I-of-N.partial.tiles`, sealed into its pack when its blocks are done.
     pub tiles: Option<PathBuf>,
     /// The finished COG, or `None` for a shard (assembled later).
     pub cog: Option<PathBuf>,
@@ -306,7 +306,7 @@ impl OutputPaths {
             Some(s) => Self {
                 staging: job.output.join(format!("{}.tif", part_stem(s))),
                 journal: job.output.join(format!("{}.journal", part_stem(s))),
-                tiles: None,
+                tiles: Some(job.output.join(format!("{}.partial.tiles", part_stem(s)))),
                 cog: None,
                 lock: job.output.join(format!("{}.lock", part_stem(s))),
             },
@@ -338,6 +338,10 @@ impl OutputPaths {
                         &self.staging,
                     )),
                     "tile pack's temporary file",
+                ),
+                (
+                    self.tiles.clone().unwrap_or_else(|| self.staging.clone()),
+                    "part tile store",
                 ),
                 (self.journal.clone(), "part journal"),
                 (

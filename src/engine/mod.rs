@@ -89,9 +89,9 @@ use stages::compute::ComputeStage;
 use stages::read::{ReadMsg, ReadStage};
 pub(crate) use stages::write::cog_phase;
 use stages::write::{TilesOnly, WriteMsg, WriteStage};
-use tile_staging::{note_kept, resume_from_store, OpenTiles, TileStaging};
+use tile_staging::{note_kept, resume_from_store, sealed_shard, OpenTiles, TileStaging};
 
-use crate::assemble::{pack_path, write_shard_pack};
+use crate::assemble::{pack_path, write_shard_pack, PackFrom};
 use crate::error::{Error, Result};
 use crate::io::block_tiles::BlockTiles;
 use crate::io::cog::FinishedBy;
@@ -248,6 +248,23 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
         fp.shard = Some(shard_line(shard, &owned));
     }
     marks.mark("output checked and locked, fingerprint taken");
+    // A shard staged in its tile store alone keeps no store once its pack is sealed from
+    // it: a complete one is known by its journal and its pack (a resume would find no
+    // store, and start over).
+    if let (Some(_), true) = (job.shard, tiles_only) {
+        if let Some(pack) = sealed_shard(&paths, &fp, &owned)? {
+            progress.note(&resume::resumed_note(owned.len(), owned.len(), 0, ""));
+            return Ok(RenderReport {
+                width: window.width,
+                height: window.height,
+                blocks: owned.len(),
+                resumed: owned.len(),
+                pack: Some(pack),
+                total_time: t0.elapsed(),
+                ..Default::default()
+            });
+        }
+    }
     let opened = open_output(job, &paths, &spec, &fp, &plan, owned.len(), progress)?;
     let (mut staging, journal, recorded_tiles) = (opened.staging, opened.journal, opened.tiles);
     // Verified against the staging file; a render staged in its tile store alone verifies
@@ -393,6 +410,7 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                     staging,
                     tiles_only: tiles_only.then_some(TilesOnly {
                         spec: &spec,
+                        store: paths.tiles.as_deref().unwrap_or(&paths.staging),
                         empty: empty_done,
                     }),
                     journal,
@@ -467,10 +485,16 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
                 })
             }
         };
-        // On the render's pool, so `--threads` holds here too.
+        // Staged in its tile store alone, the shard seals that store into its pack; else
+        // the pack is made from the part file and the workers' tiles. On the render's
+        // pool, so `--threads` holds here too.
+        let from = match tiles_only {
+            true => PackFrom::Store,
+            false => PackFrom::Part,
+        };
         report.pack = Some(pool.install(|| {
             write_shard_pack(
-                &paths.staging,
+                (&paths.staging, from),
                 shard.index,
                 &contents,
                 (owned.clone(), finish_room),

@@ -41,6 +41,7 @@ pub fn fingerprint(
             zfactor: job.zfactor,
             open_options: job.open_options.clone(),
             geotransform: src.georef().geotransform.0,
+            projection_wkt: src.projection_wkt().to_string(),
         },
         plan: journal::PlanRecord {
             staged,

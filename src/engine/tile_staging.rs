@@ -1,23 +1,27 @@
 //! Who makes a render's COG tiles and where its blocks are staged, for
 //! [`super::render_ao`]: the workers into the journaled tile store, which is the only
 //! staging (no staging GeoTIFF) where they make every tile, or every base tile with the
-//! writer's overview feed decoding them back (odd sizes); the workers beside a staging
-//! GeoTIFF; a shard's workers into its pack; or the finish, from the staging file. Also a
-//! resume's blocks verified against the store, and the notes a resume prints of it.
+//! writer's overview feed decoding them back (odd sizes), or (a shard) every base tile and
+//! the overview tiles its blocks complete, sealed into its pack at its end; the workers
+//! beside a staging GeoTIFF; a shard's workers beside its part file, into its pack; or the
+//! finish, from the staging file. Also a resume's blocks verified against the store, a
+//! complete shard known by its pack, and the notes a resume prints of it.
+
+use std::ops::Range;
 
 use super::job::{OutputPaths, RenderJob};
 use super::memory::MemoryPlan;
 use super::resume::{resumed_note, verify_in_store};
 use super::Progress;
-use crate::assemble::pack_path;
+use crate::assemble::{pack_digest, pack_path, PackReport};
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::block_tiles::{BlockTiles, TilesAt};
 use crate::io::cog::room_for_worker_tiles;
-use crate::io::journal;
+use crate::io::journal::{self, Manifest};
 use crate::io::overview_feed::{FeedFrom, OverviewFeed};
 use crate::io::sink::OutputSpec;
-use crate::io::tile_store::{pack_temporary_path, StoredTile};
+use crate::io::tile_store::{pack_temporary_path, StoredTile, TileFile};
 use crate::plan::BlockPlan;
 
 /// How a render's tiles are made and staged ([`TileStaging::plan`]).
@@ -82,20 +86,23 @@ impl TileStaging {
         // may hold at least one codec's state while the blocks are computed, keeps its tiles
         // in its tile store alone (no staging GeoTIFF); recorded in the manifest, so that a
         // resume is staged as the render it resumes (or starts over, when a smaller
-        // `--memory` changes that).
+        // `--memory` changes that). A shard needs no feed: the overview tiles its blocks'
+        // tiles leave to make (odd sizes, or sources in another shard) are made from its
+        // store once its blocks are done, and the store is then sealed into its pack
+        // (`assemble::pack`).
         let (ot, cog, block) = (job.output_type, &job.cog, job.block_size);
-        let every_tile = BlockTiles::make_every_tile(size, ot, cog, block);
-        let feed_from_store =
-            !every_tile && OverviewFeed::fits(size, ot, cog, block, writer_budget, FeedFrom::Store);
-        let could = paths.cog.is_some()
+        let shard = job.shard.is_some();
+        let without_feed = shard || BlockTiles::make_every_tile(size, ot, cog, block);
+        let feed_from_store = !without_feed
+            && OverviewFeed::fits(size, ot, cog, block, writer_budget, FeedFrom::Store);
+        let could = (paths.cog.is_some() || shard)
             && paths.tiles.is_some()
-            && job.shard.is_none()
             && job.encode_on_workers
             && job.stage_in_tile_store
             && !job.stream_cog
             && block != 0
             && block.is_multiple_of(cog.block_size);
-        let tiles_only = could && encoder_slots > 0 && (every_tile || feed_from_store);
+        let tiles_only = could && encoder_slots > 0 && (without_feed || feed_from_store);
         Self {
             encoder_slots,
             writer_budget,
@@ -134,6 +141,18 @@ impl TileStaging {
         let (ot, cog, block) = (spec.output_type, &spec.cog, job.block_size);
         let mut feed = None;
         let tiles = match (&paths.cog, &paths.tiles, self.encoder_slots) {
+            // A shard staged in its store alone: the same, into the store its pack is
+            // sealed from.
+            (None, Some(store), slots) if self.tiles_only => {
+                let at = TilesAt::Journaled(store, recorded);
+                let tiles = BlockTiles::for_shard(size, ot, cog, block, at)?.ok_or_else(|| {
+                    Error::Internal {
+                        stage: "tile store",
+                        message: "a shard staged in its tile store has none".into(),
+                    }
+                })?;
+                return Ok((Some(tiles.with_encoders(slots).waiting()), None));
+            }
             // The store holds the only copy of the blocks: every worker encodes, waiting
             // for an encoder's state when all are busy.
             (Some(_), Some(store), slots) if self.tiles_only => {
@@ -232,6 +251,33 @@ pub(crate) fn resume_from_store(
         ));
     }
     Ok((done, empty))
+}
+
+/// A shard staged in its tile store alone that is complete: its journal (of the render
+/// `fp`) records every block of `owned` done, and its pack was sealed from them (the
+/// pack's source digest is of this journal). Nothing is then computed or written again;
+/// the pack's figures are returned.
+pub(crate) fn sealed_shard(
+    paths: &OutputPaths,
+    fp: &Manifest,
+    owned: &Range<usize>,
+) -> Result<Option<PackReport>> {
+    let Some(Ok(contents)) = journal::read(&paths.journal)? else {
+        return Ok(None);
+    };
+    if !contents.manifest.changes(fp).is_empty()
+        || !owned.clone().all(|b| contents.checksums.contains_key(&b))
+    {
+        return Ok(None);
+    }
+    let Some((pack, digest)) = TileFile::open_pack(&pack_path(&paths.staging))? else {
+        return Ok(None);
+    };
+    Ok((digest == pack_digest(&contents)?).then(|| PackReport {
+        tiles: pack.len(),
+        bytes: pack.data_bytes(),
+        kept: true,
+    }))
 }
 
 /// The note of what a resume kept of the tile store, if it kept or dropped any tile.

@@ -344,6 +344,26 @@ impl BlockTiles {
         Ok(Some(Self::with_store(store, size, output_type, cog)))
     }
 
+    /// The same for a shard staged in its tile store alone, at `at` (its journaled store,
+    /// sealed into its pack once its blocks are done: [`crate::assemble`]): as
+    /// [`Self::for_pack`], at any size.
+    pub fn for_shard(
+        size: (usize, usize),
+        output_type: OutputType,
+        cog: &CogOptions,
+        block_size: usize,
+        at: TilesAt<'_>,
+    ) -> Result<Option<Self>> {
+        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
+            return Ok(None);
+        }
+        let (store, kept) = at.open()?;
+        Ok(Some(Self {
+            kept,
+            ..Self::with_store(store, size, output_type, cog)
+        }))
+    }
+
     /// The store, if every put succeeded.
     pub fn into_store(self) -> Option<TileFile> {
         self.usable().then_some(self.store)

@@ -5,16 +5,17 @@
 //! staging file:
 //!
 //! ```text
-//! terrain-ao journal 5
+//! terrain-ao journal 6
 //! manifest 750                  (byte length of the TOML manifest that follows)
-//! format = 5                    (the manifest, [`Manifest`], as `toml` writes it)
+//! format = 6                    (the manifest, [`Manifest`], as `toml` writes it)
 //! tool_version = "0.1.0"
 //! output = "/abs/out.tif"
 //!
 //! [product.Ao.params]           (the product's canonical parameters)
 //! radius_cells = 60.0
 //! ...
-//! [raster]                      (band, zfactor, open_options, geotransform)
+//! [raster]                      (band, zfactor, open_options, geotransform, and the
+//!                                CRS as WKT: `assemble` georeferences the COG with them)
 //! [plan]                        (raster size, window, block_size, output_type)
 //! [plan.cog]                    (the COG's creation options: compression, level,
 //!                                block_size, overviews, resampling)
@@ -34,9 +35,10 @@
 //! ```
 //!
 //! The first line names the format. A journal of another format (an older terrain-ao wrote
-//! format 2, with description lines instead of a manifest, format 3, with the compression
-//! alone for the output's options and a mask in the integer outputs' checksums, and format
-//! 4, without tile lines) is not resumed: that render starts over, and `--resume` refuses it.
+//! format 2, with description lines instead of a manifest; format 3, with the compression
+//! alone for the output's options and a mask in the integer outputs' checksums; format
+//! 4, without tile lines; and format 5, without the CRS) is not resumed: that render starts
+//! over, and `--resume` refuses it.
 //!
 //! The manifest says what the render is: the identity of every input file (the DEM, every file
 //! in GDAL's file list of it such as a VRT's sources, recursively, and every mask raster with
@@ -45,13 +47,14 @@
 //! number, which each node of a cluster assigns to its own mounts, so a shard or a requeued
 //! render on another node sees the same file under another device), the
 //! product's canonical parameters (no diagnostics such as recipe line numbers or paths as
-//! typed), band, z factor, open options, geotransform, block plan, output type, the COG's
+//! typed), band, z factor, open options, geotransform, CRS, block plan, output type, the COG's
 //! creation options, output and shard. A journal whose manifest differs in anything is never resumed;
 //! [`Manifest::changes`] names what differs.
 //!
 //! A `done` line is appended (and the journal fsynced) only after the staging file holding
 //! that block has been closed and fsynced, and a `tile` line only after the render's tile
-//! store `OUT.partial.tiles` ([`super::tile_store::TileFile::journaled`]) has been fsynced
+//! store `OUT.partial.tiles` (a shard's `part-I-of-N.partial.tiles`,
+//! [`super::tile_store::TileFile::journaled`]) has been fsynced
 //! with that tile in it, so the journal is never ahead of either file. A torn
 //! last line (a kill during the append) is ignored. On resume every recorded block is read
 //! back from the staging file and checked against its checksum; a block that does not match
@@ -72,9 +75,9 @@ use crate::io::sink::{CogOptions, OutputType, Provenance};
 use crate::io::tile_store::StoredTile;
 
 /// The journal format this build writes and resumes.
-pub const FORMAT: u32 = 5;
+pub const FORMAT: u32 = 6;
 
-const MAGIC: &str = "terrain-ao journal 5";
+const MAGIC: &str = "terrain-ao journal 6";
 
 /// What a render is: everything a resume or an assembly must find unchanged.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -108,6 +111,8 @@ pub struct RasterRead {
     pub open_options: Vec<String>,
     /// The raster's geotransform.
     pub geotransform: [f64; 6],
+    /// The raster's CRS as WKT ("" for none), as the output carries it.
+    pub projection_wkt: String,
 }
 
 /// The block plan and the encoding of the output.

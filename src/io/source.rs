@@ -563,7 +563,7 @@ impl DemSource {
     /// the window would decode every storage block (tile or strip) under it: each shard
     /// weighs every block of the plan, so that would decode the whole input once per shard.
     /// The sample is taken instead from a few of the storage blocks the window spans
-    /// ([`sample_spans`]), each read once, densely (a sixteenth or less of them where the
+    /// (`sample_spans`), each read once, densely (a sixteenth or less of them where the
     /// window spans four or more along both axes).
     pub fn estimate_valid_cells(&self, window: Window) -> Result<u64> {
         let rb = self

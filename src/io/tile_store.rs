@@ -373,11 +373,13 @@ impl TileFile {
         }
     }
 
-    /// Makes a pack of this store (made by [`Self::create_pack`]): writes the index and the
-    /// trailer with `source_digest`, fsyncs, and renames it to `path` (then fsyncs the
-    /// directory). On error the temporary file is removed.
+    /// Makes a pack of this store (made by [`Self::create_pack`], or a shard's journaled
+    /// store): writes the index and the trailer with `source_digest`, fsyncs, and renames
+    /// it to `path` (then fsyncs the directory). On error a temporary pack is removed; a
+    /// journaled store stays for a resume (which truncates it to its journal's tiles).
     pub fn seal(self, source_digest: u64, path: &Path) -> Result<()> {
         let tmp = self.path.clone();
+        let journaled = self.index().uncommitted.is_some();
         let r = (|| {
             let index = self.index();
             let mut keys: Vec<&TileKey> = index.tiles.keys().collect();
@@ -409,7 +411,7 @@ impl TileFile {
                 cause,
             })
         })();
-        if r.is_err() {
+        if r.is_err() && !journaled {
             let _ = std::fs::remove_file(&tmp);
         }
         r

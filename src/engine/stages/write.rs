@@ -116,9 +116,9 @@ impl WriteStage<'_> {
         // Where the store holds the only copy of the blocks, its failure is the render's:
         // no block whose tiles it lost may be journaled.
         let store_failed = || -> Result<()> {
-            match (&tiles_only, tiles.and_then(|(t, _)| t.failure()), cog) {
-                (Some(_), Some(why), Some(cog)) => Err(Error::Write {
-                    path: crate::engine::tiles_path(cog),
+            match (&tiles_only, tiles.and_then(|(t, _)| t.failure())) {
+                (Some(only), Some(why)) => Err(Error::Write {
+                    path: only.store.to_path_buf(),
                     message: format!("the tile store failed: {why}"),
                 }),
                 _ => Ok(()),
@@ -412,6 +412,8 @@ impl WriteStage<'_> {
 pub(crate) struct TilesOnly<'a> {
     /// The output.
     pub spec: &'a OutputSpec,
+    /// The tile store (named in its failure).
+    pub store: &'a std::path::Path,
     /// Output windows of the blocks a resume found done and all nodata.
     pub empty: Vec<Window>,
 }

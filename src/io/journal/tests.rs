@@ -16,6 +16,7 @@ fn manifest(radius: f64) -> Manifest {
             zfactor: 1.0,
             open_options: vec!["NUM_THREADS=2".into()],
             geotransform: [0.0, 30.0, 0.0, 100.0, 0.0, -30.0],
+            projection_wkt: "LOCAL_CS[\"x\"]".into(),
         },
         plan: PlanRecord {
             raster_width: 100,
@@ -163,12 +164,12 @@ fn round_trip_and_mismatch() {
     assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
     std::fs::write(&p, "garbage\n").unwrap();
     assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
-    // Journals of formats 3 (the output options were the compression alone) and 4 (no
-    // tile lines) are not ones this build resumes, whatever their manifests.
+    // Journals of formats 3 (the output options were the compression alone), 4 (no tile
+    // lines) and 5 (no CRS) are not ones this build resumes, whatever their manifests.
     let mut j = Journal::create(&p, &manifest(1.0)).unwrap();
     j.record(&[(1, 10)], &[]).unwrap();
     let text = std::fs::read_to_string(&p).unwrap();
-    for older in [3, 4] {
+    for older in [3, 4, 5] {
         std::fs::write(
             &p,
             text.replacen(MAGIC, &format!("terrain-ao journal {older}"), 1)

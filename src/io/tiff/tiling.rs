@@ -80,6 +80,11 @@ impl TileGrid {
         self.tile
     }
 
+    /// Samples per pixel.
+    pub fn bands(&self) -> usize {
+        self.bands
+    }
+
     /// Tiles in every level, the base included.
     pub fn total(&self) -> usize {
         (0..self.levels())
