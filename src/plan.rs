@@ -164,8 +164,9 @@ impl Shard {
     }
 
     /// Checks that a plan of `blocks` blocks has at least one block per shard. More shards
-    /// than blocks is refused rather than run as empty shards: each would still write a
-    /// part file and a journal the size of the whole output, for nothing.
+    /// than blocks is refused rather than run as empty shards: each would still take a
+    /// node, read the input's plan and write a journal (and, staged in a part file, a part
+    /// file the size of the whole output), for nothing.
     pub fn check_blocks(&self, blocks: usize) -> Result<()> {
         if self.count > blocks {
             return Err(Error::InvalidParameter {

@@ -411,8 +411,17 @@ fn assembling_into_a_part_file_is_refused() {
         "part journal",
         d,
         &["assemble", "parts", "j.tif"],
-        "terrain-ao: error: assembling parts -> j.tif: the output j.tif is the part file \
+        "terrain-ao: error: assembling parts -> j.tif: the output j.tif is the part journal \
          parts/part-00001-of-00002.journal; choose another output name",
+    );
+    // And the tile packs.
+    std::os::unix::fs::symlink("parts/part-00001-of-00002.tiles", d.join("k.tif")).unwrap();
+    refused(
+        "tile pack",
+        d,
+        &["assemble", "parts", "k.tif"],
+        "terrain-ao: error: assembling parts -> k.tif: the output k.tif is the tile pack \
+         parts/part-00001-of-00002.tiles; choose another output name",
     );
 }
 

@@ -355,9 +355,11 @@ fn files_of(parts: &Path) -> Vec<String> {
 
 /// With blocks of whole tiles a shard is staged in its tile store alone: it leaves its
 /// journal and tile pack, no part file and no store; killed, it resumes from the store; run
-/// again complete, it keeps its pack; with its pack gone, assemble names it and a re-run
-/// makes it again. Every assembly is the single render's file byte for byte, as is the
-/// assembly of shards staged in part files (`TERRAIN_AO_WORKER_TILES=staged`). The DEM is
+/// again complete (also with `--resume`), it keeps its pack; with its pack gone, assemble
+/// names it and a re-run makes it again (`--resume` refuses, saying why), as it does a
+/// damaged pack. Every assembly is the single render's file byte for byte, as is the
+/// assembly of shards staged in part files (`TERRAIN_AO_WORKER_TILES=staged`), and of one
+/// shard of each kind. The DEM is
 /// odd-sized (2401², overview ratios above 2) with a nodata collar wider than a block (so
 /// the pack has the nodata tiles of all-nodata blocks, which no worker stores).
 #[test]
@@ -420,15 +422,12 @@ fn a_shard_staged_in_its_tile_store_leaves_only_its_pack_and_resumes() {
     }
     child.kill().unwrap();
     let status = child.wait().unwrap();
+    assert!(!status.success(), "shard 1 finished before it was killed");
     let out = dir.path().join("assembled.tif");
-    if !status.success() {
-        assert!(parts.join(format!("{}.partial.tiles", stem(1))).exists());
-        assemble_refused(&parts, &out, "re-run shard 1");
-    }
+    assert!(parts.join(format!("{}.partial.tiles", stem(1))).exists());
+    assemble_refused(&parts, &out, "re-run shard 1");
     let stderr = run_ok(&mut shard(1));
-    if !status.success() {
-        assert!(!stderr.contains(" 0 resumed"), "{stderr}");
-    }
+    assert!(!stderr.contains(" 0 resumed"), "{stderr}");
     assert!(
         files_of(&parts)
             .iter()
@@ -453,14 +452,38 @@ fn a_shard_staged_in_its_tile_store_leaves_only_its_pack_and_resumes() {
         (before.ino(), before.mtime_nsec()),
         (after.ino(), after.mtime_nsec())
     );
-    // Its pack gone (or another render's): named, then made again by a re-run.
+    let stderr = run_ok(shard(0).arg("--resume"));
+    assert!(
+        stderr.contains("already done") && stderr.contains(" 0 computed"),
+        "{stderr}"
+    );
+    // Its pack gone (or another render's): named, then made again by a re-run (which
+    // `--resume` refuses, saying so).
     std::fs::remove_file(&pack0).unwrap();
     std::fs::remove_file(&out).unwrap();
     assemble_refused(&parts, &out, "re-run shard 0/2");
+    let o = shard(0).arg("--resume").output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("run without --resume to compute the shard again"),
+        "{err}"
+    );
     let stderr = run_ok(&mut shard(0));
     assert!(stderr.contains(" 0 resumed"), "{stderr}");
     run_ok(assemble(&parts, &out).arg("--quiet"));
     assert!(same_file(&out, &single), "assembled after the re-run");
+    // A damaged pack (a byte of a tile flipped) is not kept by a re-run either.
+    let mut bytes = std::fs::read(&pack0).unwrap();
+    bytes[100] ^= 0x40;
+    std::fs::write(&pack0, &bytes).unwrap();
+    let stderr = run_ok(&mut shard(0));
+    assert!(stderr.contains(" 0 resumed"), "{stderr}");
+    std::fs::remove_file(&out).unwrap();
+    run_ok(assemble(&parts, &out).arg("--quiet"));
+    assert!(
+        same_file(&out, &single),
+        "assembled after the damaged pack's re-run"
+    );
 
     // Staged in part files, as shards of blocks that do not hold whole tiles are: the
     // same COG.
@@ -476,4 +499,20 @@ fn a_shard_staged_in_its_tile_store_leaves_only_its_pack_and_resumes() {
     let out = dir.path().join("staged.tif");
     run_ok(assemble(&staged, &out).arg("--quiet"));
     assert!(same_file(&out, &single), "assembled from part files");
+    // One shard of each kind in one directory (as on nodes run with other settings).
+    std::fs::remove_file(parts.join(format!("{}.journal", stem(1)))).unwrap();
+    std::fs::remove_file(parts.join(format!("{}.tiles", stem(1)))).unwrap();
+    run_ok(
+        ao(&dem, &parts, &args)
+            .args(["--shard", "1/2", "--quiet"])
+            .env("TERRAIN_AO_WORKER_TILES", "staged"),
+    );
+    assert!(parts.join(format!("{}.tif", stem(1))).exists());
+    assert!(!parts.join(format!("{}.tif", stem(0))).exists());
+    let out = dir.path().join("mixed.tif");
+    run_ok(assemble(&parts, &out).arg("--quiet"));
+    assert!(
+        same_file(&out, &single),
+        "assembled from a pack and a part file"
+    );
 }

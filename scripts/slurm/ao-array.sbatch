@@ -7,7 +7,7 @@
 # Knobs (environment, exported to the job by sbatch):
 #   TERRAIN_AO  path to the terrain-ao binary (default: terrain-ao on PATH)
 #   DEM         input DEM, readable from every node (required)
-#   OUTDIR      shared output directory for the part files (required)
+#   OUTDIR      shared output directory for the shards' journals and tile packs (required)
 #   AO_ARGS     extra `terrain-ao ao` flags, identical for every shard (e.g. "--radius 50")
 #SBATCH --job-name=terrain-ao
 #SBATCH --cpus-per-task=2

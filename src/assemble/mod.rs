@@ -5,9 +5,9 @@
 //! carry the same manifest (inputs, parameters, plan; only their shard and staging differ),
 //! the shards' block runs partition the plan, and every block is recorded done exactly
 //! once. Missing shards, blocks, part files or packs are named, with the shard to re-run;
-//! the output may
-//! be no part file, nor have an interrupted render's partial files beside it (they are that
-//! render's to resume), and is locked as a render's is ([`crate::io::guard`]).
+//! the output may be no part file or pack, nor have an interrupted render's partial files
+//! beside it (they are that render's to resume), and is locked as a render's is
+//! ([`crate::io::guard`]).
 //!
 //! Then the COG is laid out from tiles that are already encoded. Each shard left a **tile
 //! pack** ([`pack_path`]): the tiles wholly its own, base and overviews, encoded once by the
@@ -21,7 +21,8 @@
 //! (blocks of whole tiles: its journal says so) left no part file, only its pack, which
 //! must then be valid (else [`Error::MissingPack`] names the shard to re-run); a shard
 //! staged in a part file needs it (re-running that complete shard only rewrites its pack).
-//! The COG is georeferenced as the journals record the input (geotransform and CRS). Creation options and provenance are the shards' manifest's
+//! The COG is georeferenced as the journals record the input (geotransform and CRS).
+//! Creation options and provenance are the shards' manifest's
 //! (`--compress`, `--blocksize`, ... are the render's, not the assembly's); the COG is the
 //! same, byte for byte, as a single-process render of the plan. Memory does not grow with
 //! the output's width: per tile being made, its source window and the tiles it reads, a
@@ -120,7 +121,7 @@ pub fn assemble(
         counts.insert(shard.count);
         let contents = match journal::read(&e.path())? {
             Some(Ok(c)) => c,
-            _ => return Err(bad(dir, format!("{name} is not a terrain-ao journal"))),
+            _ => return Err(bad(dir, unreadable_journal(&e.path(), &name))),
         };
         found.insert(shard.index, (shard, name, e.path(), contents));
     }
@@ -295,7 +296,10 @@ pub fn assemble(
             true => {}
         }
         reads.add(&pack, format!("the tile pack {}", pack.display()));
-        reads.add(&p.journal, format!("the part file {}", p.journal.display()));
+        reads.add(
+            &p.journal,
+            format!("the part journal {}", p.journal.display()),
+        );
     }
     // Nor is any file the shards were rendered from (the DEM, its VRT's sources, masks,
     // as their manifest lists them): `assemble parts dem.tif` must not replace the DEM.
@@ -408,13 +412,24 @@ impl Job<'_> {
         let mut packs = Packs::default();
         for p in self.parts.values() {
             let path = pack_path(&(self.part_path)(p.shard));
-            let Some((store, digest)) = TileFile::open_pack(&path)? else {
-                continue;
+            let found = match TileFile::open_pack(&path)? {
+                Some((store, digest)) if digest == pack::pack_digest(&p.contents)? => Some(store),
+                _ => None,
             };
-            if digest != pack::pack_digest(&p.contents)? {
+            let store = match found {
+                Some(store) => store,
+                // Staged in its tile store alone, the shard has nothing else (checked at the
+                // start: its pack changed since, a re-run of the shard, say).
+                None if p.contents.manifest.plan.staged == journal::Staged::Tiles => {
+                    return Err(Error::MissingPack {
+                        path,
+                        index: p.shard.index,
+                        count: p.shard.count,
+                    })
+                }
                 // Left by another run of this shard: its tiles are made again.
-                continue;
-            }
+                None => continue,
+            };
             let i = packs.stores.len();
             for key in store.keys() {
                 let (level, col, row) = key;
@@ -562,6 +577,26 @@ impl StoredTiles for Packs {
             Some(&i) => self.stores[i].get(key),
             None => Ok(None),
         }
+    }
+}
+
+/// Why the journal `path` (named `name`) cannot be read: another terrain-ao's format (its
+/// shard is to be rendered again with this one), or not a journal at all.
+fn unreadable_journal(path: &Path, name: &str) -> String {
+    use std::io::Read;
+    let mut head = Vec::new();
+    let _ = std::fs::File::open(path).map(|f| f.take(64).read_to_end(&mut head));
+    let first = head.split(|&b| b == b'\n').next().unwrap_or_default();
+    match std::str::from_utf8(first)
+        .ok()
+        .and_then(|l| l.strip_prefix("terrain-ao journal "))
+    {
+        Some(v) if v != journal::FORMAT.to_string() => format!(
+            "{name} is a journal of format {v}, written by another terrain-ao (this one reads \
+             format {}): render that shard again with this one",
+            journal::FORMAT
+        ),
+        _ => format!("{name} is not a terrain-ao journal"),
     }
 }
 

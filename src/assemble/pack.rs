@@ -152,8 +152,8 @@ pub(crate) enum PackFrom {
 }
 
 /// Writes the pack of the complete shard whose part file is `part` and journal `contents`
-/// (blocks `run` of the plan), unless a pack of this journal is already there, as a progress
-/// phase of its own. `workers` is the store of the tiles this run's workers encoded as its
+/// (blocks `run` of the plan), unless a whole pack of this journal is already there, as a
+/// progress phase of its own. `workers` is the store of the tiles this run's workers encoded as its
 /// blocks came ([`crate::io::block_tiles`]: base tiles and the overview tiles the shard's
 /// blocks completed), if they did: the pack being written at its temporary name, or (`from`
 /// the store) the shard's journaled store. Only the rest is made here, on the current rayon
@@ -177,7 +177,8 @@ pub(crate) fn write_shard_pack(
         PackFrom::Store => None,
     };
     if let Some((pack, d)) = found {
-        if d == digest {
+        // A damaged pack (a tile off its checksum) is made anew.
+        if d == digest && pack.verify()? {
             drop(workers);
             let _ = std::fs::remove_file(&tmp);
             return Ok(PackReport {

@@ -159,7 +159,7 @@ pub struct RenderJob {
     /// overviews built as the blocks arrive), so that the finish makes only the tiles of
     /// blocks a resume found done or all nodata (and those over them), and copies; else the
     /// finish makes every tile from the staging file. A shard's workers encode into its
-    /// tile pack likewise. At odd sizes (the first overview level not half the base) the
+    /// tile store (or, staged in a part file, its pack) likewise. At odd sizes (the first overview level not half the base) the
     /// workers encode only the base tiles, and the writer makes the overview tiles from the
     /// store's base tiles or the staging file's strips as the blocks complete them (when
     /// the feed fits in the writer's share of the memory budget; else the finish reads the
@@ -169,9 +169,10 @@ pub struct RenderJob {
     /// shrinks to about 2 % of a render (docs/performance.md).
     pub encode_on_workers: bool,
     /// Whether a render whose workers make every tile it needs in the tile store (with
-    /// `encode_on_workers` and without `stream_cog`: blocks of whole tiles, not a shard,
-    /// room for an encoder and, at odd sizes, for the overview feed) is staged in its tile
-    /// store alone, with no staging GeoTIFF. Off keeps the staging GeoTIFF beside the
+    /// `encode_on_workers` and without `stream_cog`: blocks of whole tiles, room for an
+    /// encoder and, at odd sizes, for the overview feed; a shard always, its pack sealed
+    /// from the store) is staged in its tile store alone, with no staging GeoTIFF (a
+    /// shard: no part file). Off keeps the staging GeoTIFF beside the
     /// store: a measurement switch (the CLI's `TERRAIN_AO_WORKER_TILES=staged`), the same
     /// bytes either way.
     pub stage_in_tile_store: bool,
@@ -291,9 +292,10 @@ pub fn part_stem(s: Shard) -> String {
 }
 
 impl OutputPaths {
-    /// The paths of `job`: `OUT.partial.tif` + `OUT.partial.journal` -> `OUT`, locked by
-    /// `OUT.partial.lock`, or for a shard `OUTDIR/part-I-of-N.tif` + `.journal`, locked by
-    /// `.lock`.
+    /// The paths of `job`: `OUT.partial.tif` + `OUT.partial.journal` (and the tile store
+    /// `OUT.partial.tiles`) -> `OUT`, locked by `OUT.partial.lock`, or for a shard
+    /// `OUTDIR/part-I-of-N.tif` + `.journal` (and `.partial.tiles`, sealed into the pack
+    /// `.tiles`), locked by `.lock`.
     pub fn of(job: &RenderJob) -> Self {
         match job.shard {
             None => Self {

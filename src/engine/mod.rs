@@ -30,8 +30,9 @@
 //!   sizes only the base tiles, and the writer reads back each strip of one tile row of the
 //!   base once its blocks are in and makes the overview tiles from it (the crate-private
 //!   `io::overview_feed`). Where the workers make every tile, or every base tile with that
-//!   feed decoding them back (blocks of whole tiles, not a shard, room in the budget), the
-//!   render is staged in that tile store alone: no staging GeoTIFF, commits fsync the store
+//!   feed decoding them back (blocks of whole tiles, room in the budget; a shard makes the
+//!   rest from the store and seals it into its pack), the render is staged in that tile
+//!   store alone: no staging GeoTIFF, commits fsync the store
 //!   before the journal records its tiles, and a resume takes a block as done when the
 //!   store kept every base tile of it (or it was all nodata). The manifest says which
 //!   staging a render has ([`journal::Staged`]).

@@ -198,6 +198,20 @@ pub(crate) fn open_output(
                 )),
             }
         }
+        // A shard staged in its tile store whose journal is complete sealed the store into
+        // its pack: that pack is gone (a valid one was found before, `sealed_shard`).
+        Existing::Matches(done, _)
+            if job.resume == ResumeMode::Required
+                && tiles_only
+                && job.shard.is_some()
+                && done.len() >= n_blocks =>
+        {
+            return Err(refuse(format!(
+                "its tile pack {} is gone or not the one its journal made (the shard's tile \
+                 store was sealed into it): run without --resume to compute the shard again",
+                crate::assemble::pack_path(&paths.staging).display()
+            )));
+        }
         Existing::Matches(..) if job.resume == ResumeMode::Required => {
             let missing = match (tiles_only, &paths.tiles) {
                 (true, Some(t)) => t,

@@ -99,7 +99,7 @@ impl TileStaging {
             && paths.tiles.is_some()
             && job.encode_on_workers
             && job.stage_in_tile_store
-            && !job.stream_cog
+            && !(job.stream_cog && paths.cog.is_some())
             && block != 0
             && block.is_multiple_of(cog.block_size);
         let tiles_only = could && encoder_slots > 0 && (without_feed || feed_from_store);
@@ -255,8 +255,9 @@ pub(crate) fn resume_from_store(
 
 /// A shard staged in its tile store alone that is complete: its journal (of the render
 /// `fp`) records every block of `owned` done, and its pack was sealed from them (the
-/// pack's source digest is of this journal). Nothing is then computed or written again;
-/// the pack's figures are returned.
+/// pack's source digest is of this journal) and is whole (every tile read back against its
+/// checksum: a damaged pack is not kept, the shard is computed again). Nothing is then
+/// computed or written again; the pack's figures are returned.
 pub(crate) fn sealed_shard(
     paths: &OutputPaths,
     fp: &Manifest,
@@ -273,7 +274,10 @@ pub(crate) fn sealed_shard(
     let Some((pack, digest)) = TileFile::open_pack(&pack_path(&paths.staging))? else {
         return Ok(None);
     };
-    Ok((digest == pack_digest(&contents)?).then(|| PackReport {
+    if digest != pack_digest(&contents)? || !pack.verify()? {
+        return Ok(None);
+    }
+    Ok(Some(PackReport {
         tiles: pack.len(),
         bytes: pack.data_bytes(),
         kept: true,

@@ -21,9 +21,10 @@
 //! decoded from this store (a render staged in it alone), or read from the staging file
 //! (the crate-private `io::overview_feed`, `BlockTiles::put_encoded`); without room for
 //! that feed in the memory budget, the finish reads the staging file for every tile
-//! ([`BlockTiles::new`] returns none). A shard's pack takes any size
-//! ([`BlockTiles::for_pack`]): its
-//! alternative is the same tiles from its part file, one at a time. Where the workers make
+//! ([`BlockTiles::new`] returns none). A shard's store takes any size
+//! ([`BlockTiles::for_shard`], or [`BlockTiles::for_pack`] beside a part file): the
+//! overview tiles its blocks leave are made from the store at its end (from its part
+//! file, one at a time, beside one). Where the workers make
 //! every tile ([`BlockTiles::make_every_tile`]), or every base tile with the writer's feed
 //! reading them back, a render is staged in the store alone (no staging file:
 //! [`BlockTiles::waiting`], [`RestFrom::Nodata`]); otherwise the staging

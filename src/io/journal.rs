@@ -145,7 +145,8 @@ pub enum Staged {
     /// `OUT.partial.tif` (a shard's part file).
     #[default]
     GeoTiff,
-    /// `OUT.partial.tiles` alone.
+    /// `OUT.partial.tiles` alone (a shard's `part-I-of-N.partial.tiles`, sealed into its
+    /// pack).
     Tiles,
 }
 
@@ -359,6 +360,21 @@ impl Manifest {
     /// same render.
     pub fn changes(&self, now: &Manifest) -> Vec<String> {
         let mut out = Vec::new();
+        if self.raster.projection_wkt != now.raster.projection_wkt {
+            // A WKT is long: named by its CRS's name (the first quoted string) and length.
+            let crs = |w: &str| match w.split('"').nth(1) {
+                Some(name) => format!("\"{name}\" ({} bytes of WKT)", w.len()),
+                None => format!("{} bytes of WKT", w.len()),
+            };
+            let (a, b) = (
+                crs(&self.raster.projection_wkt),
+                crs(&now.raster.projection_wkt),
+            );
+            out.push(match a == b {
+                true => format!("CRS changed {a}: the WKT differs"),
+                false => format!("CRS changed {a} -> {b}"),
+            });
+        }
         // Fields are compared as they are shown, so a phrase never says `x changed x -> x`.
         let mut field = |name: &str, a: &dyn Display, b: &dyn Display| {
             let (a, b) = (a.to_string(), b.to_string());

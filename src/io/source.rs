@@ -624,28 +624,41 @@ impl DemSource {
         std::thread::scope(|scope| {
             let mut chunks = windows.chunks(chunk);
             let first = chunks.next().unwrap_or(&[]);
-            let others: Vec<_> = chunks
-                .zip(sources)
-                .map(|(part, src)| {
-                    scope.spawn(move || {
+            let mut others = Vec::new();
+            for (part, src) in chunks.zip(sources) {
+                let spawned = std::thread::Builder::new()
+                    .name("ao-weights".into())
+                    .spawn_scoped(scope, move || {
                         part.iter()
                             .map(|&w| src.estimate_valid_cells(w))
                             .collect::<Result<Vec<u64>>>()
-                    })
-                })
-                .collect();
+                    });
+                // Without the thread its windows are weighed here.
+                others.push(spawned.map_err(|_| part));
+            }
             let mut all = first
                 .iter()
                 .map(|&w| self.estimate_valid_cells(w))
-                .collect::<Result<Vec<u64>>>()?;
-            for h in others {
-                let part = h.join().map_err(|_| Error::Internal {
-                    stage: "block weights",
-                    message: "the thread panicked".into(),
-                })??;
-                all.extend(part);
+                .collect::<Result<Vec<u64>>>();
+            // Every thread is joined before any result is looked at.
+            let joined: Vec<Result<Vec<u64>>> = others
+                .into_iter()
+                .map(|h| match h {
+                    Ok(h) => h.join().unwrap_or_else(|_| {
+                        Err(Error::Internal {
+                            stage: "block weights",
+                            message: "the thread panicked".into(),
+                        })
+                    }),
+                    Err(part) => part.iter().map(|&w| self.estimate_valid_cells(w)).collect(),
+                })
+                .collect();
+            if let Ok(all) = all.as_mut() {
+                for part in joined {
+                    all.extend(part?);
+                }
             }
-            Ok(all)
+            all
         })
     }
 
@@ -708,8 +721,9 @@ impl DemSource {
 /// Where [`DemSource::estimate_valid_cells`] samples the span `start..start + len` of one
 /// axis whose storage blocks are `block` cells long: `(start, len, samples)` runs, each
 /// inside one storage block, at most 16 samples in all. Of the `n` blocks the span
-/// crosses, `n / 4` (1 to 16) spread evenly are sampled, each as densely as the total
-/// allows; a span inside one block (strips along their rows) is sampled 16 times in it.
+/// crosses, `n / 4` (1 to 16) spread evenly are sampled (one: the block at the span's
+/// centre), each as densely as the total allows; a span inside one block (strips along
+/// their rows) is sampled 16 times in it.
 fn sample_spans(start: usize, len: usize, block: usize) -> Vec<(usize, usize, usize)> {
     const SAMPLES: usize = 16;
     let block = block.max(1);
@@ -723,7 +737,10 @@ fn sample_spans(start: usize, len: usize, block: usize) -> Vec<(usize, usize, us
     let per = SAMPLES / picked;
     (0..picked)
         .map(|i| {
-            let b = first + (2 * i + 1) * n / (2 * picked);
+            let b = match picked {
+                1 => (start + len / 2) / block,
+                _ => first + (2 * i + 1) * n / (2 * picked),
+            };
             let (s, e) = ((b * block).max(start), ((b + 1) * block).min(end));
             (s, e - s, per.min(e - s))
         })
@@ -835,6 +852,8 @@ mod tests {
         );
         assert_eq!(sample_spans(0, 2048, 4096), vec![(0, 2048, 16)]);
         assert!(sample_spans(0, 0, 256).is_empty());
+        // One block sampled: the one at the span's centre, not a sliver at its end.
+        assert_eq!(sample_spans(250, 10, 256), vec![(250, 6, 6)]);
     }
 
     #[test]

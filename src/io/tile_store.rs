@@ -1,9 +1,9 @@
 //! Stores of encoded COG tiles: [`TileFile`], tiles appended to one file and found by their
 //! key, in three forms: unnamed (gone with the process), a render's **journaled store**
 //! `OUT.partial.tiles` ([`TileFile::journaled`]: every tile written once, appended, and
-//! recorded in the render's journal after an fsync of the store, [`TileFile::commit`]), and
-//! the **tile pack** a shard leaves beside its part file for `assemble` to copy from
-//! ([`TileFile::seal`], [`TileFile::open_pack`]).
+//! recorded in the render's journal after an fsync of the store, [`TileFile::commit`]; a
+//! shard's `part-I-of-N.partial.tiles`), and the **tile pack** a shard leaves for
+//! `assemble` to copy from ([`TileFile::seal`], [`TileFile::open_pack`]).
 //!
 //! A key is `(level, col, row)`: level 0 the base, level `k` the `k`-th overview, tile
 //! `(col, row)` of a level covering its pixels `col * tile ..` and rows `row * tile ..`
@@ -27,8 +27,9 @@
 //!
 //! The source digest ties a pack to what it was made from (the shard's journal: its manifest
 //! and its blocks' checksums, [`crate::assemble`]); a pack whose digest does not match is
-//! not used. A pack is written under a temporary name, fsynced, then renamed into place, so
-//! a pack under its final name is always whole.
+//! not used. A pack is written under a temporary name (or is a shard's journaled store),
+//! fsynced with its index, then renamed into place, so a pack under its final name is
+//! always whole.
 
 use std::collections::HashMap;
 use std::fs::File;
@@ -343,6 +344,20 @@ impl TileFile {
         self.index().tiles.values().map(|e| e.len).sum()
     }
 
+    /// Whether every tile's bytes match their checksum (read back, each once).
+    pub fn verify(&self) -> Result<bool> {
+        for key in self.keys() {
+            match self.get(key) {
+                Ok(_) => {}
+                Err(Error::Io { cause, .. }) if cause.kind() == std::io::ErrorKind::InvalidData => {
+                    return Ok(false)
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(true)
+    }
+
     /// The bytes of tile `key`, checked against their checksum; `None` if it is not stored.
     pub fn get(&self, key: TileKey) -> Result<Option<Vec<u8>>> {
         let Some(e) = self.index().tiles.get(&key).copied() else {
@@ -366,8 +381,7 @@ impl TileFile {
                 std::io::ErrorKind::InvalidData,
                 format!(
                     "tile {col},{row} of level {level} does not match {what}: the tile store is \
-                     damaged (a shard's pack: delete it and run that shard again, which only \
-                     rewrites the pack)"
+                     damaged (a shard's pack: run that shard again, which makes the pack anew)"
                 ),
             ),
         }

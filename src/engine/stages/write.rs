@@ -53,7 +53,8 @@ pub(crate) struct WriteStage<'a> {
     /// Blocks the compute stage hands over (a tile or a skip each): after the last, no
     /// checkpoint commit, since what follows (the finish, or the seal) makes it needless.
     pub expected: usize,
-    /// The finished COG, or `None` for a shard (its part file stays).
+    /// The finished COG, or `None` for a shard (its part file or tile store stays, for its
+    /// pack).
     pub cog: Option<&'a std::path::Path>,
     /// The output's encoding (for the checksums of skipped blocks).
     pub output_type: OutputType,
@@ -306,7 +307,7 @@ impl WriteStage<'_> {
         }
         progress.finish();
         if cog.is_none() {
-            // A shard: its part file and journal stay for `assemble`.
+            // A shard: its part file or tile store, and its journal, stay for its pack.
             return Ok((ao_cpu, None));
         }
         let by = match (staging, tiles_only.as_ref(), tiles) {

@@ -126,6 +126,27 @@ fn changes_are_named() {
         Manifest::describe_changes(&c),
         format!("{}; {}; and 2 more", c[0], c[1])
     );
+    // The CRS, by its name and the length of its WKT.
+    let mut d = manifest(30.0);
+    d.raster.projection_wkt = "PROJCS[\"WGS 84 / UTM zone 31N\",GEOGCS[]]".into();
+    assert_eq!(
+        a.changes(&d),
+        vec![
+            "CRS changed \"x\" (13 bytes of WKT) -> \"WGS 84 / UTM zone 31N\" (40 bytes \
+              of WKT)"
+                .to_string()
+        ]
+    );
+    d.raster.projection_wkt = "LOCAL_CS[\"x\"]".replace('[', "(");
+    assert_eq!(
+        a.changes(&d),
+        vec!["CRS changed \"x\" (13 bytes of WKT): the WKT differs".to_string()]
+    );
+    d.raster.projection_wkt = String::new();
+    assert_eq!(
+        a.changes(&d),
+        vec!["CRS changed \"x\" (13 bytes of WKT) -> 0 bytes of WKT".to_string()]
+    );
 }
 
 #[test]
