@@ -181,24 +181,12 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
     let out = dir.path().join("assembled.tif");
     assemble_refused(&parts, &out, "shard(s) 1 of 2 missing");
     // Shard 1 killed part-way: assemble names the missing blocks and the shard to re-run.
-    let mut child = shard(1)
+    let child = shard(1)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let journal = parts.join("part-00001-of-00002.journal");
-    let t = std::time::Instant::now();
-    while t.elapsed() < Duration::from_secs(20) {
-        let done = std::fs::read_to_string(&journal)
-            .map(|j| j.lines().filter(|l| l.starts_with("done ")).count())
-            .unwrap_or(0);
-        if done >= 2 {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    child.kill().unwrap();
-    let status = child.wait().unwrap();
+    let status = kill_after_done(child, &parts.join("part-00001-of-00002.journal"), 2);
     if !status.success() {
         assemble_refused(&parts, &out, "re-run shard 1");
     }
@@ -212,6 +200,26 @@ fn a_killed_shard_resumes_and_a_missing_shard_is_named() {
         &common::read_band_f32(&out),
         &common::read_band_f32(&single)
     ));
+}
+
+/// Kills `child` once its `journal` records `n` blocks done (or after 20 s); its status.
+fn kill_after_done(
+    mut child: std::process::Child,
+    journal: &Path,
+    n: usize,
+) -> std::process::ExitStatus {
+    let t = std::time::Instant::now();
+    while t.elapsed() < Duration::from_secs(20) {
+        let done = std::fs::read_to_string(journal)
+            .map(|j| j.lines().filter(|l| l.starts_with("done ")).count())
+            .unwrap_or(0);
+        if done >= n {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap()
 }
 
 #[test]
@@ -404,24 +412,12 @@ fn a_shard_staged_in_its_tile_store_leaves_only_its_pack_and_resumes() {
     );
     // Shard 1 killed part-way: its store and journal stay for the resume, and assemble
     // names the shard to re-run.
-    let mut child = shard(1)
+    let child = shard(1)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let journal = parts.join(format!("{}.journal", stem(1)));
-    let t = std::time::Instant::now();
-    while t.elapsed() < Duration::from_secs(20) {
-        let done = std::fs::read_to_string(&journal)
-            .map(|j| j.lines().filter(|l| l.starts_with("done ")).count())
-            .unwrap_or(0);
-        if done >= 2 {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    child.kill().unwrap();
-    let status = child.wait().unwrap();
+    let status = kill_after_done(child, &parts.join(format!("{}.journal", stem(1))), 2);
     assert!(!status.success(), "shard 1 finished before it was killed");
     let out = dir.path().join("assembled.tif");
     assert!(parts.join(format!("{}.partial.tiles", stem(1))).exists());

@@ -15,8 +15,9 @@
 //! come; after its last block is journaled it makes the rest from the store
 //! ([`PackFrom::Store`]: the nodata tiles of its all-nodata blocks, which no worker stores,
 //! and its own overview tiles from the stored tiles below them) and seals the store into the
-//! pack. A complete shard run again with its pack there does nothing; with its pack gone, it
-//! is computed again (the store went into the pack). A shard staged in a part file has its
+//! pack. A complete shard run again with its pack there reads the pack's tiles back and,
+//! if they are whole, does nothing else; with its pack gone or damaged, it is computed
+//! again (the store went into the pack). A shard staged in a part file has its
 //! workers write into the pack's temporary file; the rest is made after its last block is
 //! journaled, from the part file's cells checked against the journal ([`PackFrom::Part`];
 //! also on a re-run of a complete shard whose pack is missing or stale), then the pack is

@@ -283,12 +283,22 @@ impl BlockTiles {
         block_size: usize,
         at: TilesAt<'_>,
     ) -> Result<Option<Self>> {
+        Self::of_whole_tiles((size, output_type, cog, block_size), at, false)
+    }
+
+    /// The store in `at` of blocks of whole tiles (else `None`), whose workers make the
+    /// overview tiles their cells make too (`overviews_here`) or only the base tiles.
+    fn of_whole_tiles(
+        (size, output_type, cog, block_size): ((usize, usize), OutputType, &CogOptions, usize),
+        at: TilesAt<'_>,
+        overviews_here: bool,
+    ) -> Result<Option<Self>> {
         if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
             return Ok(None);
         }
         let (store, kept) = at.open()?;
         Ok(Some(Self {
-            overviews_here: false,
+            overviews_here,
             kept,
             ..Self::with_store(store, size, output_type, cog)
         }))
@@ -355,14 +365,7 @@ impl BlockTiles {
         block_size: usize,
         at: TilesAt<'_>,
     ) -> Result<Option<Self>> {
-        if block_size == 0 || !block_size.is_multiple_of(cog.block_size) {
-            return Ok(None);
-        }
-        let (store, kept) = at.open()?;
-        Ok(Some(Self {
-            kept,
-            ..Self::with_store(store, size, output_type, cog)
-        }))
+        Self::of_whole_tiles((size, output_type, cog, block_size), at, true)
     }
 
     /// The store, if every put succeeded.
