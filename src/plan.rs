@@ -182,10 +182,19 @@ impl Shard {
     }
 }
 
+/// The weight of a block of `cells` cells of which about `valid` (an estimate from a
+/// sample) are not nodata, for [`shard_range`]: its valid cells, which the kernel computes,
+/// and a sixteenth of all its cells, for what every block costs whatever it holds (its
+/// read, with the halo, and its nodata check). So a block whose few valid cells the sample
+/// missed still weighs what reading it costs.
+pub fn block_weight(valid: u64, cells: u64) -> u64 {
+    valid.saturating_add(cells / 16)
+}
+
 /// The blocks of `shard`: blocks `0..weights.len()` (plan order) split into `shard.count`
 /// contiguous runs of nearly equal total weight, block `b` going to the shard in which the
 /// midpoint of its weight interval falls. Contiguous runs keep each shard's reads local;
-/// zero-weight blocks (all nodata) cost nothing. Deterministic: every shard computes the same
+/// zero-weight blocks cost nothing. Deterministic: every shard computes the same
 /// split. Only this shard's run is computed (one pass over the blocks, nothing allocated per
 /// shard), so the shard count costs nothing; a shard can still own no block (a run of heavy
 /// blocks elsewhere), and `assemble` accepts such empty runs.
@@ -267,6 +276,22 @@ mod tests {
         (0..count)
             .map(|index| shard_range(weights, Shard::new(index, count).unwrap()))
             .collect()
+    }
+
+    #[test]
+    fn blocks_whose_sample_found_little_still_weigh_their_reading() {
+        // 16 blocks of 1024², nodata but for a 40 x 40 island each, which the sample saw
+        // in three of them: the 7 shards get 2 or 3 blocks each, not 10 and some none.
+        let cells = 1024 * 1024;
+        let weights: Vec<u64> = (0..16)
+            .map(|b| block_weight(if [3, 9, 12].contains(&b) { 1600 } else { 0 }, cells))
+            .collect();
+        for i in 0..7 {
+            let r = shard_range(&weights, Shard { index: i, count: 7 });
+            assert!((2..=3).contains(&r.len()), "shard {i}: {r:?}");
+        }
+        assert_eq!(block_weight(0, cells), cells / 16);
+        assert_eq!(block_weight(u64::MAX, cells), u64::MAX);
     }
 
     #[test]

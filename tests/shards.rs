@@ -511,4 +511,10 @@ fn a_shard_staged_in_its_tile_store_leaves_only_its_pack_and_resumes() {
         same_file(&out, &single),
         "assembled from a pack and a part file"
     );
+    // A complete shard run again staged the other way (another `--memory` can do that)
+    // is still complete: nothing computed.
+    for (i, env) in [(0, "staged"), (1, "1")] {
+        let stderr = run_ok(shard(i).env("TERRAIN_AO_WORKER_TILES", env));
+        assert!(stderr.contains(" 0 computed"), "shard {i}, {env}: {stderr}");
+    }
 }

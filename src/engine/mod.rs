@@ -103,7 +103,7 @@ use crate::io::source::DemSource;
 use crate::io::tile_store::pack_temporary_path;
 use crate::io::{guard, preview};
 use crate::kernel::Backend;
-use crate::plan::{shard_range, BlockPlan, PlannedBlock, TILE_SIZE};
+use crate::plan::{block_weight, shard_range, BlockPlan, PlannedBlock, TILE_SIZE};
 use buffers::RenderBuffers;
 
 /// Renders the AO of `job.input` into `job.output` through the block pipeline.
@@ -205,7 +205,12 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             shard.check_blocks(plan.len())?;
             let cores: Vec<crate::grid::Window> =
                 plan.blocks.iter().map(|b| b.block.core).collect();
-            let weights = src.estimate_valid_cells_of(&cores, pool.current_num_threads())?;
+            let valid = src.estimate_valid_cells_of(&cores, pool.current_num_threads())?;
+            let weights: Vec<u64> = valid
+                .iter()
+                .zip(&cores)
+                .map(|(&v, w)| block_weight(v, w.cells() as u64))
+                .collect();
             shard_range(&weights, shard)
         }
     };
@@ -220,12 +225,17 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
             cause,
         })?;
     }
-    let _lock =
-        guard::OutputLock::acquire(&paths.lock, paths.cog.as_ref().unwrap_or(&paths.staging))?;
-
     let size = (window.width, window.height);
     let tiling = TileStaging::plan(job, &paths, &mem, pool.current_num_threads(), size);
     let (tiles_only, staged) = (tiling.tiles_only, tiling.staged());
+    // Named in a second run's refusal: the output, or what the shard writes.
+    let writes = match (&paths.cog, tiles_only) {
+        (Some(cog), _) => cog.clone(),
+        (None, true) => pack_path(&paths.staging),
+        (None, false) => paths.staging.clone(),
+    };
+    let _lock = guard::OutputLock::acquire(&paths.lock, &writes)?;
+
     if tiling.short_of_memory {
         progress.note(
             "staged in a GeoTIFF, not in the tile store alone: --memory leaves the writer no \
@@ -251,8 +261,8 @@ pub fn render_ao(job: &RenderJob, progress: &dyn Progress) -> Result<RenderRepor
     marks.mark("output checked and locked, fingerprint taken");
     // A shard staged in its tile store alone keeps no store once its pack is sealed from
     // it: a complete one is known by its journal and its pack (a resume would find no
-    // store, and start over).
-    if let (Some(_), true) = (job.shard, tiles_only) {
+    // store, and start over); so is one staged in a part file.
+    if job.shard.is_some() {
         if let Some(pack) = sealed_shard(&paths, &fp, &owned)? {
             progress.note(&resume::resumed_note(owned.len(), owned.len(), 0, ""));
             return Ok(RenderReport {

@@ -238,9 +238,10 @@ pub(crate) fn open_output(
                 jpath.display()
             )))
         }
-        Existing::Differs(_) => {
-            progress.note("the partial output is from another render; starting over")
-        }
+        Existing::Differs(changes) => progress.note(&format!(
+            "the partial output is from another render ({}); starting over",
+            Manifest::describe_changes(&changes)
+        )),
         _ => {}
     }
     // A tile store of an earlier render of this output is not this one's (a fresh store

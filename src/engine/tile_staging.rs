@@ -253,10 +253,11 @@ pub(crate) fn resume_from_store(
     Ok((done, empty))
 }
 
-/// A shard staged in its tile store alone that is complete: its journal (of the render
-/// `fp`) records every block of `owned` done, and its pack was sealed from them (the
-/// pack's source digest is of this journal) and is whole (every tile read back against its
-/// checksum: a damaged pack is not kept, the shard is computed again). Nothing is then
+/// A shard that is complete: its journal (of the render `fp`, however each was staged: a
+/// `--memory` that changes the staging does not undo a finished shard) records every
+/// block of `owned` done, and its pack was made from them (the pack's source digest is of
+/// this journal) and is whole (every tile read back against its checksum: a damaged pack
+/// is not kept, the shard is computed again or its pack made anew). Nothing is then
 /// computed or written again; the pack's figures are returned.
 pub(crate) fn sealed_shard(
     paths: &OutputPaths,
@@ -266,7 +267,9 @@ pub(crate) fn sealed_shard(
     let Some(Ok(contents)) = journal::read(&paths.journal)? else {
         return Ok(None);
     };
-    if !contents.manifest.changes(fp).is_empty()
+    let mut now = fp.clone();
+    now.plan.staged = contents.manifest.plan.staged;
+    if !contents.manifest.changes(&now).is_empty()
         || !owned.clone().all(|b| contents.checksums.contains_key(&b))
     {
         return Ok(None);

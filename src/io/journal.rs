@@ -671,6 +671,24 @@ pub fn inspect(path: &Path, now: &Manifest) -> Result<Existing> {
     })
 }
 
+/// The length of the first `len` bytes of `file` up to and with its last newline (`len` if
+/// it ends with one, 0 if it has none).
+fn complete_lines_end(file: &File, len: u64) -> std::io::Result<u64> {
+    use std::os::unix::fs::FileExt;
+    let mut end = len;
+    let mut buf = vec![0u8; 4096];
+    while end > 0 {
+        let start = end.saturating_sub(buf.len() as u64);
+        let part = &mut buf[..(end - start) as usize];
+        file.read_exact_at(part, start)?;
+        if let Some(i) = part.iter().rposition(|&b| b == b'\n') {
+            return Ok(start + i as u64 + 1);
+        }
+        end = start;
+    }
+    Ok(0)
+}
+
 /// An open journal, appended to at each checkpoint.
 #[derive(Debug)]
 pub struct Journal {
@@ -703,13 +721,24 @@ impl Journal {
 
     /// Opens an existing journal for appending.
     pub fn append_to(path: &Path) -> Result<Self> {
+        let io = |cause| Error::Io {
+            path: path.to_path_buf(),
+            cause,
+        };
         let file = OpenOptions::new()
+            .read(true)
             .append(true)
             .open(path)
-            .map_err(|cause| Error::Io {
-                path: path.to_path_buf(),
-                cause,
-            })?;
+            .map_err(io)?;
+        // A kill or a full disk during an append can leave a torn last line, which reading
+        // ignores; an append after it would run into it, and the journal would no longer
+        // read: it goes first.
+        let len = file.metadata().map_err(io)?.len();
+        let keep = complete_lines_end(&file, len).map_err(io)?;
+        if keep < len {
+            file.set_len(keep).map_err(io)?;
+            file.sync_data().map_err(io)?;
+        }
         Ok(Self {
             path: path.to_path_buf(),
             file,

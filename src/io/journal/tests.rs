@@ -180,6 +180,26 @@ fn round_trip_and_mismatch() {
     let whole = text.trim_end_matches("done 4");
     std::fs::write(&p, format!("{whole}tile 0 1 2 3")).unwrap();
     assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), matches);
+    // A resume appends after the last whole line: the torn one goes (else the next record
+    // would run into it and the journal no longer read).
+    for torn in ["tile 0 1 2 3", "done 6 77f3ff7a1aa5"] {
+        std::fs::write(&p, format!("{whole}{torn}")).unwrap();
+        let mut j = Journal::append_to(&p).unwrap();
+        j.record(&[(4, 40)], &[]).unwrap();
+        drop(j);
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            format!("{whole}done 4 {:016x}\n", 40)
+        );
+        let Existing::Matches(done, _) = inspect(&p, &manifest(1.0)).unwrap() else {
+            panic!("the resumed journal does not read");
+        };
+        assert_eq!(done, vec![(1, 10), (2, 0xabc), (3, 30), (4, 40)]);
+    }
+    // A journal that ends with its last line whole is kept as it is.
+    std::fs::write(&p, whole).unwrap();
+    drop(Journal::append_to(&p).unwrap());
+    assert_eq!(std::fs::read_to_string(&p).unwrap(), whole);
     // A malformed complete tile line is not a journal this build reads.
     std::fs::write(&p, format!("{whole}tile 0 1 2 3 4\n")).unwrap();
     assert_eq!(inspect(&p, &manifest(1.0)).unwrap(), Existing::Corrupt);
