@@ -495,6 +495,22 @@ fn a_shard_staged_in_its_tile_store_leaves_only_its_pack_and_resumes() {
     let out = dir.path().join("staged.tif");
     run_ok(assemble(&staged, &out).arg("--quiet"));
     assert!(same_file(&out, &single), "assembled from part files");
+    // Its part file gone, a shard staged in one is named, and a re-run computes it again
+    // (its pack alone does not make it complete).
+    std::fs::remove_file(staged.join(format!("{}.tif", stem(1)))).unwrap();
+    std::fs::remove_file(&out).unwrap();
+    assemble_refused(&staged, &out, "re-run shard 1/2");
+    let stderr = run_ok(
+        ao(&dem, &staged, &args)
+            .args(["--shard", "1/2"])
+            .env("TERRAIN_AO_WORKER_TILES", "staged"),
+    );
+    assert!(stderr.contains(" 0 resumed"), "{stderr}");
+    run_ok(assemble(&staged, &out).arg("--quiet"));
+    assert!(
+        same_file(&out, &single),
+        "assembled after the part file's re-run"
+    );
     // One shard of each kind in one directory (as on nodes run with other settings).
     std::fs::remove_file(parts.join(format!("{}.journal", stem(1)))).unwrap();
     std::fs::remove_file(parts.join(format!("{}.tiles", stem(1)))).unwrap();

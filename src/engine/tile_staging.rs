@@ -269,8 +269,11 @@ pub(crate) fn sealed_shard(
     };
     let mut now = fp.clone();
     now.plan.staged = contents.manifest.plan.staged;
+    // A shard staged in a part file needs it too (`assemble` reads its cells for the tiles
+    // it shares with other shards).
     if !contents.manifest.changes(&now).is_empty()
         || !owned.clone().all(|b| contents.checksums.contains_key(&b))
+        || (contents.manifest.plan.staged == journal::Staged::GeoTiff && !paths.staging.exists())
     {
         return Ok(None);
     }
