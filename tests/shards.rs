@@ -134,6 +134,14 @@ fn shard_index_from_slurm_environment() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("SLURM_ARRAY_TASK_STEP 2"), "{err}");
+    // A count flag that disagrees with Slurm's is refused; one that agrees is fine.
+    let o = slurm(3).args(["--shard-count", "5"]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--shard-count 5 is not SLURM_ARRAY_TASK_COUNT 3"),
+        "{err}"
+    );
+    run_ok(slurm(3).args(["--shard-count", "3"]));
     // Kubernetes Indexed Jobs need the count flag.
     let o = ao(&dem, &dir.path().join("k8s"), &["--shard", "auto"])
         .env_remove("SLURM_ARRAY_TASK_ID")

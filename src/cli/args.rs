@@ -341,7 +341,8 @@ pub(crate) struct EngineArgs {
         help_heading = "Engine"
     )]
     pub(crate) shard: Option<String>,
-    /// Number of shards for `--shard auto` with Kubernetes Indexed Jobs or AWS Batch arrays.
+    /// Number of shards for `--shard auto` with Kubernetes Indexed Jobs or AWS Batch arrays
+    /// (Slurm gives its own: a flag that differs from it is refused).
     #[arg(long, value_name = "N", help_heading = "Engine")]
     pub(crate) shard_count: Option<usize>,
     /// Storage of the staging GeoTIFF while rendering: `auto` leaves it uncompressed when

@@ -209,9 +209,15 @@ fn shard_from_env(count_flag: Option<usize>) -> Result<Shard> {
     };
     if let Some(id) = var("SLURM_ARRAY_TASK_ID")? {
         let min = var("SLURM_ARRAY_TASK_MIN")?.unwrap_or(0);
-        let count = match var("SLURM_ARRAY_TASK_COUNT")? {
-            Some(c) => c,
-            None => need_count("SLURM_ARRAY_TASK_ID")?,
+        let count = match (var("SLURM_ARRAY_TASK_COUNT")?, count_flag) {
+            // Two counts that disagree: one of them is a mistake, and a wrong count splits
+            // the plan into runs the other shards do not share.
+            (Some(c), Some(n)) if c != n => anyhow::bail!(
+                "--shard auto: --shard-count {n} is not SLURM_ARRAY_TASK_COUNT {c}; give one \
+                 (Slurm's count is used without the flag)"
+            ),
+            (Some(c), _) => c,
+            (None, _) => need_count("SLURM_ARRAY_TASK_ID")?,
         };
         let offset = id.checked_sub(min).ok_or_else(|| {
             anyhow::anyhow!(
