@@ -30,7 +30,7 @@
 
 mod pack;
 
-pub(crate) use pack::{pack_digest, write_shard_pack, PackFrom};
+pub(crate) use pack::{pack_of, write_shard_pack, PackFrom};
 pub use pack::{pack_path, PackReport};
 
 use std::collections::{BTreeMap, HashMap};
@@ -286,7 +286,7 @@ pub fn assemble(
                     count: p.shard.count,
                 })
             }
-            true if !pack_of_journal(&pack, &p.contents)? => {
+            true if pack::pack_of(&pack, &p.contents)?.is_none() => {
                 return Err(Error::MissingPack {
                     path: pack,
                     index: p.shard.index,
@@ -412,11 +412,7 @@ impl Job<'_> {
         let mut packs = Packs::default();
         for p in self.parts.values() {
             let path = pack_path(&(self.part_path)(p.shard));
-            let found = match TileFile::open_pack(&path)? {
-                Some((store, digest)) if digest == pack::pack_digest(&p.contents)? => Some(store),
-                _ => None,
-            };
-            let store = match found {
+            let store = match pack::pack_of(&path, &p.contents)? {
                 Some(store) => store,
                 // Staged in its tile store alone, the shard has nothing else (checked at the
                 // start: its pack changed since, a re-run of the shard, say).
@@ -598,14 +594,6 @@ fn unreadable_journal(path: &Path, name: &str) -> String {
         ),
         _ => format!("{name} is not a terrain-ao journal"),
     }
-}
-
-/// Whether `pack` is a whole pack made under the journal `contents`.
-fn pack_of_journal(pack: &Path, contents: &Contents) -> Result<bool> {
-    Ok(match TileFile::open_pack(pack)? {
-        Some((_, digest)) => digest == pack::pack_digest(contents)?,
-        None => false,
-    })
 }
 
 #[cfg(test)]

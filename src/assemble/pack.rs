@@ -68,6 +68,15 @@ pub(crate) fn pack_digest(contents: &Contents) -> Result<u64> {
     Ok(h.finish())
 }
 
+/// The pack at `path` if it is whole and was made under the journal `contents` (its
+/// source digest), else `None`.
+pub(crate) fn pack_of(path: &Path, contents: &Contents) -> Result<Option<TileFile>> {
+    Ok(match TileFile::open_pack(path)? {
+        Some((pack, digest)) if digest == pack_digest(contents)? => Some(pack),
+        _ => None,
+    })
+}
+
 /// The block plan a manifest records (halos aside: only the cores matter here).
 pub(crate) fn plan_of(manifest: &Manifest) -> Result<BlockPlan> {
     let p = &manifest.plan;
@@ -174,12 +183,12 @@ pub(crate) fn write_shard_pack(
     // before it computes anything, `engine::tile_staging::sealed_shard`): its store must
     // not be left behind.
     let found = match from {
-        PackFrom::Part => TileFile::open_pack(&path)?,
+        PackFrom::Part => pack_of(&path, contents)?,
         PackFrom::Store => None,
     };
-    if let Some((pack, d)) = found {
+    if let Some(pack) = found {
         // A damaged pack (a tile off its checksum) is made anew.
-        if d == digest && pack.verify()? {
+        if pack.verify()? {
             drop(workers);
             let _ = std::fs::remove_file(&tmp);
             return Ok(PackReport {
@@ -347,6 +356,8 @@ fn pack_from_store<T: StreamSample>(
     // Every block of the run is journaled done; one whose base tiles are not all stored
     // must be all nodata (its checksum says so), or the store lost it.
     let mut empty = vec![false; plan.len()];
+    // The checksum of an all-nodata block depends on its size alone (the edges' differ).
+    let mut nodata_crc = std::collections::HashMap::new();
     for b in run.clone() {
         let Some(pb) = plan.blocks.get(b) else {
             continue;
@@ -357,8 +368,11 @@ fn pack_from_store<T: StreamSample>(
         if stored {
             continue;
         }
+        let nodata = *nodata_crc
+            .entry((w.width, w.height))
+            .or_insert_with(|| Tile::nodata(w, ot).checksum());
         match contents.checksums.get(&b) {
-            Some(&crc) if crc == Tile::nodata(w, ot).checksum() => empty[b] = true,
+            Some(&crc) if crc == nodata => empty[b] = true,
             _ => {
                 return Err(Error::Internal {
                     stage: "tile pack",

@@ -13,7 +13,7 @@ use super::job::{OutputPaths, RenderJob};
 use super::memory::MemoryPlan;
 use super::resume::{resumed_note, verify_in_store};
 use super::Progress;
-use crate::assemble::{pack_digest, pack_path, PackReport};
+use crate::assemble::{pack_of, pack_path, PackReport};
 use crate::error::{Error, Result};
 use crate::grid::Window;
 use crate::io::block_tiles::{BlockTiles, TilesAt};
@@ -21,7 +21,7 @@ use crate::io::cog::room_for_worker_tiles;
 use crate::io::journal::{self, Manifest};
 use crate::io::overview_feed::{FeedFrom, OverviewFeed};
 use crate::io::sink::OutputSpec;
-use crate::io::tile_store::{pack_temporary_path, StoredTile, TileFile};
+use crate::io::tile_store::{pack_temporary_path, StoredTile};
 use crate::plan::BlockPlan;
 
 /// How a render's tiles are made and staged ([`TileStaging::plan`]).
@@ -277,10 +277,10 @@ pub(crate) fn sealed_shard(
     {
         return Ok(None);
     }
-    let Some((pack, digest)) = TileFile::open_pack(&pack_path(&paths.staging))? else {
+    let Some(pack) = pack_of(&pack_path(&paths.staging), &contents)? else {
         return Ok(None);
     };
-    if digest != pack_digest(&contents)? || !pack.verify()? {
+    if !pack.verify()? {
         return Ok(None);
     }
     Ok(Some(PackReport {
